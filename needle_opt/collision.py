@@ -1,0 +1,167 @@
+"""Swept-needle collision checks with python-fcl.
+
+The needle along one arc is a chain of capsules on the arc's chords. Each capsule has the needle
+radius plus the clearance margin plus the chord's sagitta, so it contains the true swept tube
+(conservative). Obstacles live in one broad-phase manager; truncated cones are circumscribed
+convex polyhedra (they contain the true cone, so the check stays conservative). The workspace test
+keeps every chord end inside the workspace shrunk by the sagitta: the box is convex, so the whole
+arc is then inside.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import fcl
+import numpy as np
+
+from .kinematics import Pose, Triplet, move_arrays
+from .rotations import cross
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .path import Path
+    from .scene import Obstacle, Scene
+
+__all__ = ["CollisionChecker", "arc_samples", "sagitta"]
+
+#: Largest chord of the capsule chain, mm; also bounded so that the sagitta stays <= SAGITTA_TOLERANCE.
+MAX_CHORD = 2.0
+#: Largest allowed chord sagitta, mm (the conservative inflation band).
+SAGITTA_TOLERANCE = 0.02
+#: Sides of the polygon circumscribing each end disc of a truncated cone.
+CONE_SIDES = 32
+
+
+def sagitta(chord_arc_length: np.ndarray | float, curvature: np.ndarray | float) -> np.ndarray:
+    """Largest distance (mm) between an arc of the given arc length and its chord: ``2 sin^2(phi/4)/kappa``."""
+    s = np.asarray(chord_arc_length, dtype=float)
+    quarter = 0.25 * np.asarray(curvature, dtype=float) * s
+    return 0.5 * s * np.sin(quarter) * np.sinc(quarter / np.pi)
+
+
+def arc_samples(position: np.ndarray, quaternion: np.ndarray, theta: float, length: float, curvature: float) -> tuple[np.ndarray, float]:
+    """Chord end points along one arc, shape (n + 1, 3), and their (common) sagitta in mm.
+
+    ``n`` is the smallest number of equal chords with length ``<= MAX_CHORD`` and sagitta
+    ``<= SAGITTA_TOLERANCE``.
+    """
+    step = MAX_CHORD
+    if curvature > 0.0:
+        step = min(step, math.sqrt(8.0 * SAGITTA_TOLERANCE / curvature))
+    n = max(1, math.ceil(length / step - 1e-12))
+    s = np.linspace(0.0, length, n + 1)
+    points, _ = move_arrays(position, quaternion, theta, s, curvature)
+    return points, float(sagitta(length / n, curvature))
+
+
+def _rotation_z_to(direction: np.ndarray) -> np.ndarray:
+    """A rotation matrix whose third column is the unit vector ``direction``."""
+    z = direction / np.linalg.norm(direction)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def _rotations_z_to(directions: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Vectorised :func:`_rotation_z_to` for directions (n, 3) with norms ``lengths`` (n,)."""
+    z = directions / np.where(lengths > 0, lengths, 1.0)[:, None]
+    z[lengths <= 0] = (0.0, 0.0, 1.0)
+    use_x = np.abs(z[:, 0]) < 0.9
+    helper = np.where(use_x[:, None], np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    x = cross(helper, z)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return np.stack([x, cross(z, x), z], axis=-1)
+
+
+def _frustum_convex(start: np.ndarray, end: np.ndarray, r0: float, r1: float, sides: int = CONE_SIDES) -> fcl.Convex:
+    """Convex polyhedron circumscribing a truncated cone (polygon edges tangent to the end circles)."""
+    axis = end - start
+    rot = _rotation_z_to(axis)
+    grow = 1.0 / math.cos(math.pi / sides)
+    angles = 2.0 * math.pi * np.arange(sides) / sides
+    ring = np.column_stack([np.cos(angles), np.sin(angles), np.zeros(sides)])
+    bottom = start + (ring * r0 * grow) @ rot.T
+    top = end + (ring * r1 * grow) @ rot.T
+    vertices = np.vstack([bottom, top])
+    faces: list[int] = []
+    # fcl expects each face as [count, i0, i1, ...] with outward (counter-clockwise) winding.
+    faces += [sides] + list(range(sides - 1, -1, -1))
+    faces += [sides] + list(range(sides, 2 * sides))
+    for i in range(sides):
+        j = (i + 1) % sides
+        faces += [4, i, j, sides + j, sides + i]
+    return fcl.Convex(vertices, 2 + sides, faces)
+
+
+def _fcl_object(obstacle: "Obstacle") -> fcl.CollisionObject:
+    kind = obstacle.kind
+    if kind == "sphere":
+        return fcl.CollisionObject(fcl.Sphere(obstacle.radius), fcl.Transform(obstacle.center))
+    if kind == "box":
+        return fcl.CollisionObject(fcl.Box(*obstacle.size), fcl.Transform(obstacle.center))
+    if kind == "cylinder":
+        mid = 0.5 * (obstacle.start + obstacle.end)
+        return fcl.CollisionObject(fcl.Cylinder(obstacle.radius, obstacle.height), fcl.Transform(_rotation_z_to(obstacle.axis), mid))
+    if kind == "truncated_cone":
+        geom = _frustum_convex(obstacle.start, obstacle.end, obstacle.start_radius, obstacle.end_radius)
+        return fcl.CollisionObject(geom, fcl.Transform())
+    raise TypeError(f"unsupported obstacle kind {kind!r}")  # unreachable: Scene validates kinds
+
+
+class CollisionChecker:
+    """Conservative swept-needle checks of one scene (python-fcl broad phase + narrow phase).
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene; its obstacles are registered once in a dynamic AABB tree.
+    """
+
+    def __init__(self, scene: "Scene") -> None:
+        self.scene = scene
+        self._objects = [_fcl_object(o) for o in scene.obstacles]
+        self._manager = fcl.DynamicAABBTreeCollisionManager()
+        if self._objects:
+            self._manager.registerObjects(self._objects)
+            self._manager.setup()
+        self._request = fcl.CollisionRequest()
+
+    def capsules_collide(self, points: np.ndarray, radius: float) -> bool:
+        """Whether any capsule on consecutive ``points (n + 1, 3)`` with ``radius`` (mm) hits an obstacle."""
+        if not self._objects:
+            return False
+        chords = points[1:] - points[:-1]
+        lengths = np.sqrt(np.einsum("ij,ij->i", chords, chords))
+        mids = 0.5 * (points[1:] + points[:-1])
+        rotations = _rotations_z_to(chords, lengths)
+        request, manager, callback = self._request, self._manager, fcl.defaultCollisionCallback
+        for rotation, length, mid in zip(rotations, lengths.tolist(), mids):
+            geom = fcl.Capsule(radius, length) if length > 1e-12 else fcl.Sphere(radius)
+            data = fcl.CollisionData(request=request)
+            manager.collide(fcl.CollisionObject(geom, fcl.Transform(rotation, mid)), data, callback)
+            if data.result.is_collision:
+                return True
+        return False
+
+    def arc_is_free(self, pose: Pose, triplet: Triplet | tuple[float, float, float], margin: float = 0.0) -> bool:
+        """Whether the needle tube (radius + ``margin``) along the arc ``triplet`` from ``pose`` is free.
+
+        Also requires the centre line to stay inside the workspace.
+        """
+        theta, length, curvature = (float(v) for v in triplet)
+        points, sag = arc_samples(pose.position, pose.quaternion, theta, length, curvature)
+        return self._points_free(points, sag, margin)
+
+    def _points_free(self, points: np.ndarray, sag: float, margin: float) -> bool:
+        if not np.all(self.scene.workspace.contains(points, margin=sag)):
+            return False
+        return not self.capsules_collide(points, self.scene.needle_radius + margin + sag)
+
+    def path_is_free(self, path: "Path", margin: float = 0.0) -> bool:
+        """Whether every arc of ``path`` (pose ``i`` to position ``i + 1``) is free."""
+        for i, triplet in enumerate(path.triplets()):
+            if not self.arc_is_free(path.pose(i), triplet, margin):
+                return False
+        return True

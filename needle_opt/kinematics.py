@@ -1,0 +1,489 @@
+r"""Bevel-tip needle kinematics: poses, constant-curvature arcs, their exact inverse, duty cycling.
+
+Conventions (paper Fig. 2): the body x-axis is the insertion direction, the body y-axis the bending
+direction of the bevel, z = x × y. Units: mm, rad, 1/mm. Quaternions are scalar-last ``[x, y, z, w]``
+and map body to world coordinates.
+
+A *triplet* ``(theta, length, curvature)`` is one motion step: rotate the tip about its body x-axis by
+``theta``, then insert an arc of ``length`` with ``curvature`` in the (rotated) body x–y plane:
+
+.. math::
+
+    q' = q \otimes R_x(\theta) \otimes R_z(\kappa l), \qquad
+    p' = p + R(q) R_x(\theta) \left[\tfrac{\sin \kappa l}{\kappa},\ \tfrac{1-\cos \kappa l}{\kappa},\ 0\right]^T.
+
+Functions whose names end in ``_many`` (and the private ``*_arrays`` helpers) are vectorised over
+candidate points or controls; they trust their inputs and are meant for inner loops.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ._validation import as_array, as_float
+from .errors import InvalidInputError
+from .rotations import (
+    IDENTITY,
+    quat_about_x,
+    quat_about_z,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_normalize,
+    quat_rotate,
+    quat_to_matrix,
+)
+
+__all__ = [
+    "Pose",
+    "Triplet",
+    "move",
+    "move_many",
+    "get_triplet",
+    "get_triplets",
+    "is_reachable",
+    "reachable_many",
+    "required_curvature",
+    "curvature_from_duty_cycle",
+    "duty_cycle_from_curvature",
+    "duty_cycled_insertion",
+]
+
+_UNIT_TOLERANCE = 1e-3  # a quaternion whose norm is off by more than this is a caller's mistake
+
+
+@dataclass(frozen=True, eq=False)
+class Pose:
+    """Needle tip pose: position (mm) and body-to-world unit quaternion ``[x, y, z, w]``.
+
+    Parameters
+    ----------
+    position : array_like, shape (3,)
+        Tip position in world coordinates, mm.
+    quaternion : array_like, shape (4,)
+        Orientation, scalar-last. A near-unit quaternion (norm within 1e-3 of 1) is normalised;
+        a zero, non-finite or clearly non-unit one raises :class:`InvalidInputError`.
+
+    The arrays are stored read-only, so a pose can be shared safely.
+    """
+
+    position: np.ndarray
+    quaternion: np.ndarray = field(default_factory=lambda: IDENTITY.copy())
+
+    def __post_init__(self) -> None:
+        position = as_array("position", self.position, (3,))
+        quaternion = as_array("quaternion", self.quaternion, (4,))
+        norm = float(np.linalg.norm(quaternion))
+        if norm < 1e-12:
+            raise InvalidInputError(f"quaternion must be non-zero, got {quaternion.tolist()}")
+        if abs(norm - 1.0) > _UNIT_TOLERANCE:
+            raise InvalidInputError(
+                f"quaternion must be a unit quaternion [x, y, z, w], got {quaternion.tolist()} with norm {norm:.6g}"
+            )
+        quaternion = quaternion / norm
+        position.setflags(write=False)
+        quaternion.setflags(write=False)
+        object.__setattr__(self, "position", position)
+        object.__setattr__(self, "quaternion", quaternion)
+
+    @classmethod
+    def from_matrix(cls, position: Any, rotation: Any) -> "Pose":
+        """Pose from a position (3,) and a body-to-world rotation matrix (3, 3)."""
+        from .rotations import matrix_to_quat
+
+        matrix = as_array("rotation", rotation, (3, 3))
+        if not np.allclose(matrix @ matrix.T, np.eye(3), atol=1e-6) or np.linalg.det(matrix) < 0:
+            raise InvalidInputError("rotation must be a proper orthonormal 3x3 matrix")
+        return cls(position, matrix_to_quat(matrix))
+
+    @classmethod
+    def from_vector(cls, vector: Any) -> "Pose":
+        """Pose from the paper's 7-vector ``[px, py, pz, qx, qy, qz, qw]``."""
+        v = as_array("pose vector", vector, (7,))
+        return cls(v[:3], v[3:])
+
+    @classmethod
+    def looking_along(cls, position: Any, direction: Any, up: Any | None = None) -> "Pose":
+        """Pose at ``position`` whose tangent (body x) points along ``direction``.
+
+        ``up`` (optional, (3,)) fixes the roll: the bending direction (body y) is the component of
+        ``up`` orthogonal to ``direction``; by default any perpendicular vector is used.
+        """
+        d = as_array("direction", direction, (3,))
+        n = np.linalg.norm(d)
+        if n < 1e-12:
+            raise InvalidInputError(f"direction must be non-zero, got {d.tolist()}")
+        x = d / n
+        if up is None:
+            helper = np.eye(3)[int(np.argmin(np.abs(x)))]
+        else:
+            helper = as_array("up", up, (3,))
+        y = helper - np.dot(helper, x) * x
+        if np.linalg.norm(y) < 1e-9:
+            raise InvalidInputError("up must not be parallel to direction")
+        y /= np.linalg.norm(y)
+        return cls.from_matrix(position, np.column_stack([x, y, np.cross(x, y)]))
+
+    @property
+    def rotation_matrix(self) -> np.ndarray:
+        """Body-to-world rotation matrix, shape (3, 3); columns are the body axes."""
+        return quat_to_matrix(self.quaternion)
+
+    @property
+    def tangent(self) -> np.ndarray:
+        """Insertion direction (body x) in world coordinates, unit, shape (3,)."""
+        return quat_rotate(self.quaternion, np.array([1.0, 0.0, 0.0]))
+
+    @property
+    def bending_direction(self) -> np.ndarray:
+        """Bevel bending direction (body y) in world coordinates, unit, shape (3,)."""
+        return quat_rotate(self.quaternion, np.array([0.0, 1.0, 0.0]))
+
+    @property
+    def normal(self) -> np.ndarray:
+        """Body z = x × y in world coordinates, unit, shape (3,)."""
+        return quat_rotate(self.quaternion, np.array([0.0, 0.0, 1.0]))
+
+    def as_vector(self) -> np.ndarray:
+        """The paper's 7-vector ``[px, py, pz, qx, qy, qz, qw]``."""
+        return np.concatenate([self.position, self.quaternion])
+
+    def to_body(self, points: Any) -> np.ndarray:
+        """World points ``(..., 3)`` expressed in this pose's body frame (mm)."""
+        return (np.asarray(points, dtype=float) - self.position) @ self.rotation_matrix
+
+    def __repr__(self) -> str:
+        p = ", ".join(f"{v:.6g}" for v in self.position)
+        q = ", ".join(f"{v:.6g}" for v in self.quaternion)
+        return f"Pose(position=[{p}], quaternion=[{q}])"
+
+
+class Triplet(NamedTuple):
+    """One duty-cycle motion step: bevel rotation ``theta`` (rad), arc ``length`` (mm), ``curvature`` (1/mm)."""
+
+    theta: float
+    length: float
+    curvature: float
+
+
+# --------------------------------------------------------------------------------------------
+# array-level kernels (no validation)
+
+
+def _arc_in_plane(length: np.ndarray, curvature: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """In-plane end point ``(forward, sideways)`` of an arc, exact and smooth as curvature -> 0."""
+    phi = curvature * length
+    # sin(phi)/kappa = l sinc(phi);  (1 - cos phi)/kappa = l sin(phi/2) sinc(phi/2)
+    forward = length * np.sinc(phi / np.pi)
+    sideways = length * np.sin(0.5 * phi) * np.sinc(0.5 * phi / np.pi)
+    return forward, sideways
+
+
+def move_arrays(
+    position: np.ndarray, quaternion: np.ndarray, theta: np.ndarray, length: np.ndarray, curvature: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised :func:`move` on raw arrays; all arguments broadcast (positions (...,3), quats (...,4))."""
+    theta = np.asarray(theta, dtype=float)
+    forward, sideways = _arc_in_plane(np.asarray(length, dtype=float), np.asarray(curvature, dtype=float))
+    # displacement in the tip frame after the roll by theta: R_x(theta) [forward, sideways, 0]
+    delta_body = np.stack(np.broadcast_arrays(forward, sideways * np.cos(theta), sideways * np.sin(theta)), axis=-1)
+    new_position = np.asarray(position, dtype=float) + quat_rotate(quaternion, delta_body)
+    relative = quat_multiply(quat_about_x(theta), quat_about_z(np.asarray(curvature) * np.asarray(length)))
+    new_quaternion = quat_normalize(quat_multiply(quaternion, relative))
+    return new_position, new_quaternion
+
+
+def triplets_arrays(position: np.ndarray, quaternion: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Vectorised exact inverse: ``(theta, length, curvature)`` arrays reaching ``points (..., 3)``.
+
+    The circle through the point tangent to body x has ``r = |p|^2 / (2 rho)`` with
+    ``rho = sqrt(p_y^2 + p_z^2)``; the arc angle is twice the tangent–chord angle
+    ``alpha = atan2(rho, p_x)``, so ``length = alpha |p|^2 / rho`` (→ ``p_x`` as ``rho → 0``).
+    Points exactly behind the tip (``rho = 0, p_x < 0``) get ``length = inf``.
+    """
+    body = quat_rotate(_conj(quaternion), np.asarray(points, dtype=float) - position)
+    x, y, z = body[..., 0], body[..., 1], body[..., 2]
+    rho = np.hypot(y, z)
+    dist2 = x * x + rho * rho
+    # a numerically straight segment has no meaningful bending plane: report theta = 0, not noise
+    theta = np.where(rho > 1e-12 * np.sqrt(dist2), np.arctan2(z, y), 0.0)
+    alpha = np.arctan2(rho, x)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(rho > 0.0, alpha / np.where(rho > 0.0, rho, 1.0), np.where(x > 0, 1.0 / np.where(x > 0, x, 1.0), np.inf))
+        length = np.where(dist2 > 0.0, dist2 * ratio, 0.0)
+        curvature = np.where(dist2 > 0.0, 2.0 * rho / np.where(dist2 > 0.0, dist2, 1.0), 0.0)
+    return theta, length, curvature
+
+
+def _conj(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
+
+
+def reachable_arrays(position: np.ndarray, quaternion: np.ndarray, points: np.ndarray, max_curvature: float) -> np.ndarray:
+    """Eq. (1) for many points: forward (``p_x >= 0``), not the tip itself, and ``2 rho <= kmax |p|^2``."""
+    body = quat_rotate(_conj(quaternion), np.asarray(points, dtype=float) - position)
+    x = body[..., 0]
+    rho = np.hypot(body[..., 1], body[..., 2])
+    dist2 = x * x + rho * rho
+    return (x >= 0.0) & (dist2 > 0.0) & (2.0 * rho <= max_curvature * dist2)
+
+
+# --------------------------------------------------------------------------------------------
+# public API
+
+
+def _check_pose(pose: Any) -> Pose:
+    if not isinstance(pose, Pose):
+        raise InvalidInputError(f"pose must be a needle_opt.Pose, got {type(pose).__name__}")
+    return pose
+
+
+def move(pose: Pose, theta: float, length: float, curvature: float) -> Pose:
+    """Rotate the tip by ``theta`` about body x, then insert an arc (exact closed form).
+
+    Parameters
+    ----------
+    pose : Pose
+        Start pose.
+    theta : float
+        Bevel rotation about the body x-axis before insertion, rad.
+    length : float
+        Inserted arc length, mm (>= 0).
+    curvature : float
+        Effective curvature, 1/mm (>= 0); 0 is a straight insertion.
+
+    Returns
+    -------
+    Pose
+        End pose: orientation ``q ⊗ Rx(theta) ⊗ Rz(curvature · length)``.
+    """
+    _check_pose(pose)
+    theta = as_float("theta", theta)
+    length = as_float("length", length, nonnegative=True)
+    curvature = as_float("curvature", curvature, nonnegative=True)
+    p, q = move_arrays(pose.position, pose.quaternion, theta, length, curvature)
+    return Pose(p, q)
+
+
+def move_many(pose: Pose, theta: Any, length: Any, curvature: Any) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`move` from one pose for many controls at once.
+
+    Parameters
+    ----------
+    pose : Pose
+    theta, length, curvature : array_like, shape (N,)
+        Controls (rad, mm >= 0, 1/mm >= 0).
+
+    Returns
+    -------
+    positions : ndarray, shape (N, 3)
+    quaternions : ndarray, shape (N, 4)
+    """
+    _check_pose(pose)
+    theta = as_array("theta", np.atleast_1d(theta), (None,))
+    length = as_array("length", np.atleast_1d(length), (None,))
+    curvature = as_array("curvature", np.atleast_1d(curvature), (None,))
+    if np.any(length < 0):
+        raise InvalidInputError(f"length must be >= 0, got min {length.min()}")
+    if np.any(curvature < 0):
+        raise InvalidInputError(f"curvature must be >= 0, got min {curvature.min()}")
+    return move_arrays(pose.position, pose.quaternion, theta, length, curvature)
+
+
+def get_triplet(pose: Pose, point: Any) -> Triplet:
+    """Exact controls ``(theta, length, curvature)`` whose arc from ``pose`` ends at ``point``.
+
+    Unlike the paper's eq. (2), which drops the cross term ``2 y z sinθ cosθ`` from the numerator,
+    this uses the exact circle through the point tangent to the body x-axis. The end *orientation*
+    is whatever that arc produces. A point at the tip returns ``Triplet(0, 0, 0)``.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``point`` is not a finite (3,) array, or lies exactly behind the tip on its axis
+        (no finite-curvature arc reaches it).
+    """
+    _check_pose(pose)
+    point = as_array("point", point, (3,))
+    theta, length, curvature = triplets_arrays(pose.position, pose.quaternion, point)
+    if not np.isfinite(length):
+        raise InvalidInputError(f"point {point.tolist()} lies straight behind the tip; no arc reaches it")
+    return Triplet(float(theta), float(length), float(curvature))
+
+
+def get_triplets(pose: Pose, points: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vectorised :func:`get_triplet`: arrays ``theta, length, curvature`` of shape (N,) for points (N, 3)."""
+    _check_pose(pose)
+    points = as_array("points", points, (None, 3))
+    return triplets_arrays(pose.position, pose.quaternion, points)
+
+
+def required_curvature(pose: Pose, points: Any) -> np.ndarray:
+    """Curvature (1/mm) of the arc from ``pose`` to each of ``points (N, 3)``, shape (N,)."""
+    return get_triplets(pose, points)[2]
+
+
+def is_reachable(pose: Pose, point: Any, max_curvature: float) -> bool:
+    r"""Eq. (1): can one forward arc with curvature ``<= max_curvature`` reach ``point``?
+
+    In the body frame, with :math:`\rho = \sqrt{p_y^2 + p_z^2}`, the point is reachable iff
+    :math:`p_x \ge \sqrt{2 r_{min} \rho - \rho^2}` (taken as ``p_x >= 0`` where the radicand is
+    negative), i.e. iff the tangent circle through the point has radius ``>= 1/max_curvature``.
+    Only forward points (``p_x >= 0``) count; the tip itself is not reachable.
+    """
+    _check_pose(pose)
+    point = as_array("point", point, (3,))
+    kmax = as_float("max_curvature", max_curvature, positive=True)
+    return bool(reachable_arrays(pose.position, pose.quaternion, point, kmax))
+
+
+def reachable_many(pose: Pose, points: Any, max_curvature: float) -> np.ndarray:
+    """Vectorised :func:`is_reachable` for points (N, 3); returns a bool array (N,)."""
+    _check_pose(pose)
+    points = as_array("points", points, (None, 3))
+    kmax = as_float("max_curvature", max_curvature, positive=True)
+    return reachable_arrays(pose.position, pose.quaternion, points, kmax)
+
+
+def curvature_from_duty_cycle(duty_cycle: float, max_curvature: float) -> float:
+    """Eq. (3): effective curvature ``kmax (1 - DC)`` (1/mm) of a duty cycle ``DC`` in [0, 1]."""
+    dc = as_float("duty_cycle", duty_cycle, low=0.0, high=1.0)
+    kmax = as_float("max_curvature", max_curvature, positive=True)
+    return kmax * (1.0 - dc)
+
+
+def duty_cycle_from_curvature(curvature: float, max_curvature: float) -> float:
+    """Inverse of eq. (3): the duty cycle ``1 - kappa/kmax`` in [0, 1] for ``0 <= kappa <= kmax``."""
+    kmax = as_float("max_curvature", max_curvature, positive=True)
+    kappa = as_float("curvature", curvature, nonnegative=True)
+    if kappa > kmax * (1.0 + 1e-12):
+        raise InvalidInputError(f"curvature must be <= max_curvature={kmax}, got {kappa}")
+    return max(0.0, 1.0 - kappa / kmax)
+
+
+# --------------------------------------------------------------------------------------------
+# literal duty-cycled insertion
+
+
+def _screw_step(omega_body: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """Relative (displacement, quaternion) of inserting ``length`` mm at constant body twist.
+
+    The tip moves along body x at unit speed while rotating with body angular velocity
+    ``omega_body`` (rad/mm): an SE(3) screw motion with closed form
+    ``p = J(phi) e_x l``, ``J = I + (1 - cos a)/a^2 [phi] + (a - sin a)/a^3 [phi]^2``, ``phi = omega l``.
+    """
+    phi = omega_body * length
+    a = float(np.linalg.norm(phi))
+    if a < 1e-4:
+        c1 = 0.5 - a * a / 24.0
+        c2 = 1.0 / 6.0 - a * a / 120.0
+    else:
+        c1 = (1.0 - math.cos(a)) / (a * a)
+        c2 = (a - math.sin(a)) / (a**3)
+    ex = np.array([1.0, 0.0, 0.0])
+    cross1 = np.cross(phi, ex)
+    displacement = (ex + c1 * cross1 + c2 * np.cross(phi, cross1)) * length
+    return displacement, quat_from_rotvec(phi)
+
+
+def _compose(p: np.ndarray, q: np.ndarray, dp: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return p + quat_rotate(q, dp), quat_normalize(quat_multiply(q, dq))
+
+
+def duty_cycled_insertion(
+    pose: Pose,
+    theta: float,
+    curvature: float,
+    length: float,
+    max_curvature: float,
+    spin_length: float,
+    *,
+    samples: bool = False,
+    samples_per_spin: int = 8,
+) -> Pose | tuple[Pose, np.ndarray]:
+    """The literal duty-cycled motion of a bevel-tip needle (the realistic plant).
+
+    After rotating the bevel by ``theta``, each duty-cycle period inserts a stretch *without*
+    rotation (curving at ``max_curvature`` in the bevel direction) and then a stretch of
+    ``spin_length`` while spinning one full turn about the body x-axis (Webster's unicycle model
+    with constant twist, integrated in closed form). The duty cycle ``DC = 1 - curvature/max_curvature``
+    (eq. 3) sets the spinning fraction of each period. ``length`` is split into
+    ``n = ceil(length / period)`` equal periods, so the spinning stretch per period is at most
+    ``spin_length``. As ``spin_length -> 0`` the motion converges to
+    ``move(pose, theta, length, curvature)``.
+
+    Parameters
+    ----------
+    pose : Pose
+        Start pose.
+    theta : float
+        Bevel rotation before the insertion, rad.
+    curvature : float
+        Commanded effective curvature, 1/mm, in ``[0, max_curvature]``.
+    length : float
+        Total insertion length, mm (>= 0).
+    max_curvature : float
+        Natural curvature of the needle without rotation, 1/mm (> 0).
+    spin_length : float
+        Insertion length over which one full spin happens, mm (> 0).
+    samples : bool
+        Also return the poses at every stretch boundary and ``samples_per_spin`` points per spin.
+    samples_per_spin : int
+        Samples inside each spinning stretch when ``samples`` is true.
+
+    Returns
+    -------
+    Pose, or (Pose, ndarray of shape (M, 7))
+        The end pose, and optionally the sampled 7-vectors ``[p, q]`` including the start.
+    """
+    _check_pose(pose)
+    theta = as_float("theta", theta)
+    kmax = as_float("max_curvature", max_curvature, positive=True)
+    kappa = as_float("curvature", curvature, nonnegative=True)
+    length = as_float("length", length, nonnegative=True)
+    spin = as_float("spin_length", spin_length, positive=True)
+    if kappa > kmax * (1.0 + 1e-12):
+        raise InvalidInputError(f"curvature must be <= max_curvature={kmax}, got {kappa}")
+    duty = max(0.0, 1.0 - kappa / kmax)
+
+    p = pose.position.copy()
+    q = quat_normalize(quat_multiply(pose.quaternion, quat_about_x(theta)))
+    trace = [np.concatenate([pose.position, pose.quaternion])] if samples else None
+
+    if duty == 0.0 or length == 0.0:
+        n_periods, straight, spinning = 1, length, 0.0
+    else:
+        period = spin / duty
+        n_periods = max(1, math.ceil(length / period - 1e-9))
+        straight = (1.0 - duty) * length / n_periods
+        spinning = duty * length / n_periods
+
+    zero = np.zeros(())
+    dp_straight, dq_straight = move_arrays(np.zeros(3), IDENTITY, zero, np.array(straight), np.array(kmax))
+    omega_spin = np.array([2.0 * math.pi / spinning, 0.0, kmax]) if spinning > 0 else None
+    if omega_spin is not None:
+        dp_spin, dq_spin = _screw_step(omega_spin, spinning)
+        if samples:
+            sub = [_screw_step(omega_spin, spinning * k / samples_per_spin) for k in range(1, samples_per_spin)]
+
+    for _ in range(n_periods):
+        if straight > 0.0:
+            p, q = _compose(p, q, dp_straight, dq_straight)
+            if samples:
+                trace.append(np.concatenate([p, q]))
+        if omega_spin is not None:
+            if samples:
+                for dps, dqs in sub:
+                    ps, qs = _compose(p, q, dps, dqs)
+                    trace.append(np.concatenate([ps, qs]))
+            p, q = _compose(p, q, dp_spin, dq_spin)
+            if samples:
+                trace.append(np.concatenate([p, q]))
+    end = Pose(p, q)
+    if samples:
+        return end, np.array(trace)
+    return end

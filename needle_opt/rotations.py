@@ -1,0 +1,203 @@
+r"""Unit quaternions, scalar-last ``[x, y, z, w]``, Hamilton product; pure vectorised functions.
+
+Every function broadcasts over leading dimensions: a quaternion array has shape ``(..., 4)`` and a
+vector array shape ``(..., 3)``. A quaternion ``q`` maps body (tip) coordinates to world
+coordinates: ``v_world = quat_rotate(q, v_body)`` (``tip2world`` in pytransform3d's naming).
+The order matches :mod:`scipy.spatial.transform` and ROS.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "IDENTITY",
+    "cross",
+    "quat_multiply",
+    "quat_conjugate",
+    "quat_normalize",
+    "quat_rotate",
+    "quat_to_matrix",
+    "matrix_to_quat",
+    "quat_about_x",
+    "quat_about_z",
+    "quat_from_rotvec",
+    "quat_to_rotvec",
+    "quat_angle",
+    "slerp",
+]
+
+IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (broadcast); much cheaper than ``np.cross`` on small arrays."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a ⊗ b`` of scalar-last quaternions, shapes ``(..., 4)`` broadcast."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    """Conjugate (the inverse of a unit quaternion), shape ``(..., 4)``."""
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    """Scale to unit norm, shape ``(..., 4)``. The caller guarantees a non-zero input."""
+    q = np.asarray(q, dtype=float)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)``: ``q ⊗ v ⊗ q*``."""
+    q = np.asarray(q, dtype=float)
+    v = np.asarray(v, dtype=float)
+    u = q[..., :3]
+    w = q[..., 3:]
+    # Rodrigues form of q v q*, cheaper than two products: v + 2w (u × v) + 2 u × (u × v).
+    t = 2.0 * cross(u, v)
+    return v + w * t + cross(u, t)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` (columns = body axes in world)."""
+    q = np.asarray(q, dtype=float)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def matrix_to_quat(matrix: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(..., 4)`` (with ``w >= 0``) of rotation matrices ``(..., 3, 3)``.
+
+    Shepperd's method: take the largest of the four squared components to stay well conditioned.
+    """
+    m = np.asarray(matrix, dtype=float)
+    shape = m.shape[:-2]
+    m = m.reshape(-1, 3, 3)
+    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    candidates = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], trace], axis=-1)
+    choice = np.argmax(candidates, axis=-1)
+    q = np.empty((m.shape[0], 4))
+    for k in range(4):
+        sel = choice == k
+        if not np.any(sel):
+            continue
+        r = m[sel]
+        if k == 3:
+            s = np.sqrt(1.0 + trace[sel]) * 2.0
+            q[sel] = np.stack(
+                [(r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 1, 0] - r[:, 0, 1]) / s, 0.25 * s],
+                axis=-1,
+            )
+        else:
+            i, j, l = k, (k + 1) % 3, (k + 2) % 3
+            s = np.sqrt(1.0 + r[:, i, i] - r[:, j, j] - r[:, l, l]) * 2.0
+            comp = np.empty((r.shape[0], 4))
+            comp[:, i] = 0.25 * s
+            comp[:, j] = (r[:, j, i] + r[:, i, j]) / s
+            comp[:, l] = (r[:, l, i] + r[:, i, l]) / s
+            comp[:, 3] = (r[:, l, j] - r[:, j, l]) / s
+            q[sel] = comp
+    q = quat_normalize(q)
+    q[q[:, 3] < 0] *= -1.0
+    return q.reshape(*shape, 4)
+
+
+def _about_axis(angle: np.ndarray, axis: int) -> np.ndarray:
+    half = 0.5 * np.asarray(angle, dtype=float)
+    q = np.zeros(half.shape + (4,))
+    q[..., axis] = np.sin(half)
+    q[..., 3] = np.cos(half)
+    return q
+
+
+def quat_about_x(angle: np.ndarray | float) -> np.ndarray:
+    """Rotation by ``angle`` (rad) about the x-axis, shape ``angle.shape + (4,)``."""
+    return _about_axis(angle, 0)
+
+
+def quat_about_z(angle: np.ndarray | float) -> np.ndarray:
+    """Rotation by ``angle`` (rad) about the z-axis, shape ``angle.shape + (4,)``."""
+    return _about_axis(angle, 2)
+
+
+def quat_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
+    """Quaternions ``(..., 4)`` of rotation vectors ``(..., 3)`` (axis × angle in rad)."""
+    rotvec = np.asarray(rotvec, dtype=float)
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    # sin(a/2)/a written with np.sinc (sin(pi x)/(pi x)) stays exact as a -> 0.
+    scale = 0.5 * np.sinc(angle / (2.0 * np.pi))
+    return np.concatenate([rotvec * scale, np.cos(0.5 * angle)], axis=-1)
+
+
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors ``(..., 3)`` (angle in ``[0, π]``) of unit quaternions ``(..., 4)``."""
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., 3:] < 0, -q, q)
+    s = np.linalg.norm(q[..., :3], axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., 3:])
+    scale = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0 / np.maximum(q[..., 3:], 1e-300))
+    return q[..., :3] * scale
+
+
+def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation angle (rad, in ``[0, π]``) between unit quaternions ``a`` and ``b``, shape ``(...)``."""
+    rel = quat_multiply(quat_conjugate(a), b)
+    return 2.0 * np.arctan2(np.linalg.norm(rel[..., :3], axis=-1), np.abs(rel[..., 3]))
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray | float) -> np.ndarray:
+    """Spherical linear interpolation between unit quaternions along the shorter arc.
+
+    Parameters
+    ----------
+    q0, q1 : array, shape (..., 4)
+        End quaternions (scalar-last).
+    t : array or float, shape broadcastable to (...)
+        Fraction in ``[0, 1]``; ``t = 0`` returns ``q0``, ``t = 1`` returns ``q1`` (or ``-q1``).
+
+    Returns
+    -------
+    array, shape (..., 4)
+        Unit quaternions.
+    """
+    q0 = np.asarray(q0, dtype=float)
+    q1 = np.asarray(q1, dtype=float)
+    t = np.asarray(t, dtype=float)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0.0, -q1, q1)
+    dot = np.abs(dot)
+    omega = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin_omega = np.sin(omega)
+    small = sin_omega < 1e-9
+    safe = np.where(small, 1.0, sin_omega)
+    w0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * omega) / safe)
+    w1 = np.where(small, t, np.sin(t * omega) / safe)
+    return quat_normalize(w0 * q0 + w1 * q1)

@@ -1,0 +1,1 @@
+"""Arc-based RRT planner for bevel-tip needles (the paper's Alg. 1), grown backwards from the target."""
