@@ -90,6 +90,18 @@ class Pose:
         object.__setattr__(self, "quaternion", quaternion)
 
     @classmethod
+    def _trusted(cls, position: np.ndarray, quaternion: np.ndarray) -> "Pose":
+        """Internal fast constructor for float64 arrays already known to be valid (unit quaternion)."""
+        pose = object.__new__(cls)
+        position = np.array(position, dtype=float)
+        quaternion = np.array(quaternion, dtype=float)
+        position.setflags(write=False)
+        quaternion.setflags(write=False)
+        object.__setattr__(pose, "position", position)
+        object.__setattr__(pose, "quaternion", quaternion)
+        return pose
+
+    @classmethod
     def from_matrix(cls, position: Any, rotation: Any) -> "Pose":
         """Pose from a position (3,) and a body-to-world rotation matrix (3, 3)."""
         from .rotations import matrix_to_quat
@@ -208,13 +220,15 @@ def triplets_arrays(position: np.ndarray, quaternion: np.ndarray, points: np.nda
     x, y, z = body[..., 0], body[..., 1], body[..., 2]
     rho = np.hypot(y, z)
     dist2 = x * x + rho * rho
-    # a numerically straight segment has no meaningful bending plane: report theta = 0, not noise
-    theta = np.where(rho > 1e-12 * np.sqrt(dist2), np.arctan2(z, y), 0.0)
+    # A numerically straight segment (rho below 1e-12 of the distance) has no meaningful bending
+    # plane: report theta = 0 and curvature = 0, not rounding noise, and its length is p_x.
+    bent = rho > 1e-12 * np.sqrt(dist2)
+    theta = np.where(bent, np.arctan2(z, y), 0.0)
     alpha = np.arctan2(rho, x)
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(rho > 0.0, alpha / np.where(rho > 0.0, rho, 1.0), np.where(x > 0, 1.0 / np.where(x > 0, x, 1.0), np.inf))
+        ratio = np.where(bent, alpha / np.where(bent, rho, 1.0), np.where(x > 0, 1.0 / np.where(x > 0, x, 1.0), np.inf))
         length = np.where(dist2 > 0.0, dist2 * ratio, 0.0)
-        curvature = np.where(dist2 > 0.0, 2.0 * rho / np.where(dist2 > 0.0, dist2, 1.0), 0.0)
+        curvature = np.where(bent, 2.0 * rho / np.where(bent, dist2, 1.0), 0.0)
     return theta, length, curvature
 
 
@@ -265,8 +279,37 @@ def move(pose: Pose, theta: float, length: float, curvature: float) -> Pose:
     theta = as_float("theta", theta)
     length = as_float("length", length, nonnegative=True)
     curvature = as_float("curvature", curvature, nonnegative=True)
-    p, q = move_arrays(pose.position, pose.quaternion, theta, length, curvature)
-    return Pose(p, q)
+    p, q = _move_scalar(pose.position, pose.quaternion, theta, length, curvature)
+    return Pose._trusted(p, q)
+
+
+def _move_scalar(position: np.ndarray, quaternion: np.ndarray, theta: float, length: float, curvature: float):
+    """:func:`move_arrays` for one pose and one control with ``math`` (10x less overhead than numpy)."""
+    phi = curvature * length
+    if abs(phi) < 1e-8:
+        forward, sideways = length * (1.0 - phi * phi / 6.0), 0.5 * length * phi
+    else:
+        forward, sideways = math.sin(phi) / curvature, (1.0 - math.cos(phi)) / curvature
+    ct, st = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cp, sp = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    # relative rotation Rx(theta) ⊗ Rz(phi) = [st cp, -st sp, ct sp, ct cp]  (x, y, z, w)
+    rx, ry, rz, rw = st * cp, -st * sp, ct * sp, ct * cp
+    dx, dy, dz = forward, sideways * math.cos(theta), sideways * math.sin(theta)
+    x, y, z, w = (float(v) for v in quaternion)
+    # rotate the body displacement into the world: v + 2w(u × v) + 2u × (u × v)
+    tx, ty, tz = 2.0 * (y * dz - z * dy), 2.0 * (z * dx - x * dz), 2.0 * (x * dy - y * dx)
+    wx = dx + w * tx + (y * tz - z * ty)
+    wy = dy + w * ty + (z * tx - x * tz)
+    wz = dz + w * tz + (x * ty - y * tx)
+    qx = w * rx + x * rw + y * rz - z * ry
+    qy = w * ry - x * rz + y * rw + z * rx
+    qz = w * rz + x * ry - y * rx + z * rw
+    qw = w * rw - x * rx - y * ry - z * rz
+    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    return (
+        np.array([position[0] + wx, position[1] + wy, position[2] + wz]),
+        np.array([qx / norm, qy / norm, qz / norm, qw / norm]),
+    )
 
 
 def move_many(pose: Pose, theta: Any, length: Any, curvature: Any) -> tuple[np.ndarray, np.ndarray]:

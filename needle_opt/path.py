@@ -19,7 +19,7 @@ import numpy as np
 from ._validation import as_array, as_float
 from .errors import PathError
 from .kinematics import Pose, Triplet, move_arrays, triplets_arrays
-from .rotations import quat_normalize, quat_rotate, slerp
+from .rotations import quat_conjugate, quat_multiply, quat_normalize, quat_rotate, slerp
 
 __all__ = ["Path", "NearestPoint"]
 
@@ -88,6 +88,13 @@ class Path:
         if not np.all(np.isfinite(length)):
             bad = int(np.argmax(~np.isfinite(length)))
             raise PathError(f"position {bad + 1} lies straight behind pose {bad}; no arc joins them")
+        # A straight segment has no bending plane; its bevel rotation is the roll between the stored
+        # orientations, so that replaying triplets() reproduces them.
+        straight = curvature == 0.0
+        if np.any(straight):
+            rel = quat_multiply(quat_conjugate(self._quaternions[:-1][straight]), self._quaternions[1:][straight])
+            theta = theta.copy()
+            theta[straight] = np.angle(np.exp(1j * 2.0 * np.arctan2(rel[:, 0], rel[:, 3])))
         self._theta, self._segment_lengths, self._curvatures = theta, length, curvature
 
     # ----------------------------------------------------------------------------- construction

@@ -1,0 +1,18 @@
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def random_pose(rng: np.random.Generator):
+    from needle_opt import Pose
+
+    q = rng.normal(size=4)
+    return Pose(rng.uniform(-50, 50, size=3), q / np.linalg.norm(q))
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
