@@ -31,6 +31,8 @@ MAX_CHORD = 2.0
 SAGITTA_TOLERANCE = 0.02
 #: Sides of the polygon circumscribing each end disc of a truncated cone.
 CONE_SIDES = 32
+#: Sample spacing (mm) of the exact-clearance pre-check in ``method="hybrid"``.
+EXACT_STEP = 0.5
 
 
 def sagitta(chord_arc_length: np.ndarray | float, curvature: np.ndarray | float) -> np.ndarray:
@@ -145,23 +147,57 @@ class CollisionChecker:
                 return True
         return False
 
-    def arc_is_free(self, pose: Pose, triplet: Triplet | tuple[float, float, float], margin: float = 0.0) -> bool:
+    def arc_is_free(self, pose: Pose, triplet: Triplet | tuple[float, float, float], margin: float = 0.0, method: str = "hybrid") -> bool:
         """Whether the needle tube (radius + ``margin``) along the arc ``triplet`` from ``pose`` is free.
 
         Also requires the centre line to stay inside the workspace.
+
+        ``method="fcl"`` runs the capsule chain through python-fcl. ``method="hybrid"`` (default)
+        first samples the exact signed distance every ``EXACT_STEP`` mm: a sample closer than the
+        radius + margin is a certain collision, and a minimum above radius + margin + step/2 is a
+        certain pass (signed distances are 1-Lipschitz); only arcs in that thin band go to fcl.
+        Both are conservative: neither ever calls a colliding arc free.
         """
         theta, length, curvature = (float(v) for v in triplet)
-        points, sag = arc_samples(pose.position, pose.quaternion, theta, length, curvature)
+        return self.arc_free_arrays(pose.position, pose.quaternion, theta, length, curvature, margin, method)
+
+    def arc_free_arrays(
+        self, position: np.ndarray, quaternion: np.ndarray, theta: float, length: float, curvature: float, margin: float, method: str = "hybrid"
+    ) -> bool:
+        """:meth:`arc_is_free` on raw arrays (no validation; for planners' inner loops)."""
+        if method == "hybrid":
+            verdict = self._exact_verdict(position, quaternion, theta, length, curvature, margin)
+            if verdict is not None:
+                return verdict
+        elif method != "fcl":
+            raise ValueError(f"method must be 'hybrid' or 'fcl', got {method!r}")
+        points, sag = arc_samples(position, quaternion, theta, length, curvature)
         return self._points_free(points, sag, margin)
+
+    def _exact_verdict(self, position, quaternion, theta, length, curvature, margin) -> bool | None:
+        n = max(1, math.ceil(length / EXACT_STEP))
+        s = np.linspace(0.0, length, n + 1)
+        points, _ = move_arrays(position, quaternion, theta, s, curvature)
+        half = 0.5 * length / n
+        inside = -self.scene.workspace._sdf(points)
+        if np.any(inside < 0.0):
+            return False
+        need = self.scene.needle_radius + margin
+        clearance = self.scene._clearance(points)
+        if np.any(clearance < need):
+            return False
+        if clearance.min() >= need + half and inside.min() >= half:
+            return True
+        return None
 
     def _points_free(self, points: np.ndarray, sag: float, margin: float) -> bool:
         if not np.all(self.scene.workspace.contains(points, margin=sag)):
             return False
         return not self.capsules_collide(points, self.scene.needle_radius + margin + sag)
 
-    def path_is_free(self, path: "Path", margin: float = 0.0) -> bool:
+    def path_is_free(self, path: "Path", margin: float = 0.0, method: str = "hybrid") -> bool:
         """Whether every arc of ``path`` (pose ``i`` to position ``i + 1``) is free."""
-        for i, triplet in enumerate(path.triplets()):
-            if not self.arc_is_free(path.pose(i), triplet, margin):
+        for i, (theta, length, curvature) in enumerate(path.triplets()):
+            if not self.arc_free_arrays(path.positions[i], path.quaternions[i], theta, length, curvature, margin, method):
                 return False
         return True

@@ -286,10 +286,11 @@ def move(pose: Pose, theta: float, length: float, curvature: float) -> Pose:
 def _move_scalar(position: np.ndarray, quaternion: np.ndarray, theta: float, length: float, curvature: float):
     """:func:`move_arrays` for one pose and one control with ``math`` (10x less overhead than numpy)."""
     phi = curvature * length
-    if abs(phi) < 1e-8:
-        forward, sideways = length * (1.0 - phi * phi / 6.0), 0.5 * length * phi
-    else:
-        forward, sideways = math.sin(phi) / curvature, (1.0 - math.cos(phi)) / curvature
+    if abs(phi) < 1e-150:  # straight (or so close that phi would underflow)
+        forward, sideways = length, 0.5 * length * phi
+    else:  # 2 sin^2(phi/2), not 1 - cos(phi): no cancellation for tiny phi
+        half = math.sin(0.5 * phi)
+        forward, sideways = math.sin(phi) / curvature, 2.0 * half * half / curvature
     ct, st = math.cos(0.5 * theta), math.sin(0.5 * theta)
     cp, sp = math.cos(0.5 * phi), math.sin(0.5 * phi)
     # relative rotation Rx(theta) ⊗ Rz(phi) = [st cp, -st sp, ct sp, ct cp]  (x, y, z, w)

@@ -379,17 +379,18 @@ class Scene:
 
         return CollisionChecker(self)
 
-    def arc_is_free(self, pose, triplet, margin: float = 0.0) -> bool:
+    def arc_is_free(self, pose, triplet, margin: float = 0.0, method: str = "hybrid") -> bool:
         """Whether the needle (radius + ``margin``) swept along one arc stays clear and in the workspace.
 
         Conservative: never reports a colliding arc as free; may report "collides" for arcs that
-        pass within the sagitta inflation band (< 0.05 mm) or the circumscribed-cone slack.
+        pass within the sagitta inflation band (<= 0.02 mm) or the circumscribed-cone slack
+        (< 0.5 % of the cone radius). See :meth:`CollisionChecker.arc_is_free` for ``method``.
         """
-        return self.collision_checker.arc_is_free(pose, triplet, margin)
+        return self.collision_checker.arc_is_free(pose, triplet, margin, method)
 
-    def path_is_free(self, path, margin: float = 0.0) -> bool:
+    def path_is_free(self, path, margin: float = 0.0, method: str = "hybrid") -> bool:
         """Whether every arc of ``path`` is free (see :meth:`arc_is_free`)."""
-        return self.collision_checker.path_is_free(path, margin)
+        return self.collision_checker.path_is_free(path, margin, method)
 
     # ------------------------------------------------------------------------- variants / sampling
     def with_target(self, target: Any) -> "Scene":

@@ -2,6 +2,11 @@ import os
 
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# Same examples on every run (CI and local): a failure is reproducible, never a coin flip.
+settings.register_profile("needle-opt", derandomize=True, deadline=None)
+settings.load_profile("needle-opt")
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 

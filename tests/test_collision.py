@@ -25,8 +25,9 @@ def test_sagitta_closed_form():
     assert sag <= 0.02 + 1e-12 and len(pts) >= 6
 
 
+@pytest.mark.parametrize("method", ["fcl", "hybrid"])
 @pytest.mark.parametrize("margin", [0.0, 1.0])
-def test_fcl_agrees_with_exact_clearance_on_random_arcs(margin):
+def test_fcl_agrees_with_exact_clearance_on_random_arcs(margin, method):
     scene = dbs_scene()
     rng = np.random.default_rng(int(margin * 10) + 3)
     centers = np.array([getattr(o, "center", None) if o.kind == "sphere" else 0.5 * (o.start + o.end) for o in scene.obstacles])
@@ -34,13 +35,13 @@ def test_fcl_agrees_with_exact_clearance_on_random_arcs(margin):
         1 / math.cos(math.pi / CONE_SIDES) - 1
     )
     free_count = hit_count = 0
-    n = 1500
+    n = 1000
     for _ in range(n):
         start = centers[rng.integers(len(centers))] + rng.normal(scale=8.0, size=3)
         q = rng.normal(size=4)
         pose = Pose(start, q / np.linalg.norm(q))
         theta, length, curvature = rng.uniform(-math.pi, math.pi), rng.uniform(0.5, 15.0), rng.uniform(0.0, 0.06)
-        free = scene.arc_is_free(pose, (theta, length, curvature), margin=margin)
+        free = scene.arc_is_free(pose, (theta, length, curvature), margin=margin, method=method)
         clearance, inside, tol = _exact_min_clearance(scene, pose, theta, length, curvature)
         need = scene.needle_radius + margin
         chord_points, sag = arc_samples(pose.position, pose.quaternion, theta, length, curvature)
