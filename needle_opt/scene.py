@@ -32,6 +32,7 @@ __all__ = [
     "load_scene",
     "scene_from_dict",
     "dbs_scene",
+    "random_scene",
 ]
 
 
@@ -523,6 +524,50 @@ def _load_scene_text(text: str, where: str) -> Scene:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"malformed TOML in {where}: {exc}") from None
     return scene_from_dict(data)
+
+
+def random_scene(
+    rng: np.random.Generator,
+    n_obstacles: int = 12,
+    depth: float = 80.0,
+    spread: float = 18.0,
+    entry_radius: float = 5.0,
+    keep_clear: float = 4.0,
+) -> Scene:
+    """A random obstacle field between an entry zone at the origin and a target ``depth`` mm along x.
+
+    Spheres, cylinders and truncated cones (radii 2–7 mm) are scattered in the corridor
+    ``x in [10, depth - 5]``, ``|y|, |z| <= spread``; any obstacle closer than ``keep_clear`` mm to the
+    entry zone or the target is redrawn. Used by tests and studies as scenes unlike the DBS one.
+    """
+    target = np.array([depth, 0.0, 0.0])
+    zone = Sphere([0.0, 0.0, 0.0], entry_radius, name="entry zone")
+    obstacles: list[Obstacle] = []
+    while len(obstacles) < n_obstacles:
+        center = rng.uniform([10.0, -spread, -spread], [depth - 5.0, spread, spread])
+        kind = rng.integers(3)
+        radius = float(rng.uniform(2.0, 7.0))
+        if kind == 0:
+            obstacle: Obstacle = Sphere(center, radius, name=f"sphere {len(obstacles)}")
+        else:
+            axis = rng.normal(size=3)
+            axis *= rng.uniform(4.0, 15.0) / np.linalg.norm(axis)
+            if kind == 1:
+                obstacle = Cylinder(center - axis, center + axis, radius, name=f"cylinder {len(obstacles)}")
+            else:
+                obstacle = TruncatedCone(center - axis, center + axis, radius, float(rng.uniform(1.0, 6.0)), name=f"cone {len(obstacles)}")
+        if float(obstacle._sdf(target)) < keep_clear or float(obstacle._sdf(zone.center)) < entry_radius + keep_clear:
+            continue
+        obstacles.append(obstacle)
+    return Scene(
+        workspace=Box([-10.0, -40.0, -40.0], [depth + 15.0, 40.0, 40.0], name="workspace"),
+        obstacles=tuple(obstacles),
+        entry_zone=zone,
+        target=target,
+        needle_radius=0.5,
+        target_region=Box([depth - 4.0, -4.0, -4.0], [depth + 4.0, 4.0, 4.0], name="target_region"),
+        name="random",
+    )
 
 
 def dbs_scene() -> Scene:

@@ -1,0 +1,119 @@
+"""Independent verification of an insertion plan against its scene.
+
+Planners and the smoother call :func:`verify_plan` before they report success. It does not trust
+the planner's own bookkeeping: it replays the forward controls from the entry pose, samples the
+exact signed distance densely along every arc and runs the python-fcl swept check.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .kinematics import Pose, Triplet, move_arrays
+from .path import Path
+
+__all__ = ["Verification", "verify_plan", "replay"]
+
+
+@dataclass(frozen=True)
+class Verification:
+    """Outcome of :func:`verify_plan`.
+
+    Attributes
+    ----------
+    ok : bool
+        Every check passed.
+    reasons : tuple of str
+        One line per failed check (empty when ``ok``).
+    end_error : float
+        Distance from the replayed end point to the target, mm.
+    max_curvature : float
+        Largest curvature among the controls, 1/mm.
+    min_clearance : float
+        Smallest distance between the needle *surface* and any obstacle along the densely
+        sampled arcs, mm (centre-line clearance minus the needle radius).
+    length : float
+        Total inserted length, mm.
+    """
+
+    ok: bool
+    reasons: tuple[str, ...]
+    end_error: float
+    max_curvature: float
+    min_clearance: float
+    length: float
+
+
+def replay(entry: Pose, triplets: Sequence[Triplet | Sequence[float]], spacing: float | None = None) -> np.ndarray:
+    """Positions along the replayed controls, shape (M, 3); with ``spacing`` (mm) dense samples of each arc."""
+    p, q = entry.position, entry.quaternion
+    points = [p[None]]
+    for theta, length, curvature in triplets:
+        if spacing is not None:
+            n = max(1, math.ceil(length / spacing))
+            s = np.linspace(0.0, length, n + 1)[1:]
+            pts, _ = move_arrays(p, q, theta, s, curvature)
+            points.append(pts)
+        p, q = move_arrays(p, q, theta, length, curvature)
+        if spacing is None:
+            points.append(p[None])
+    return np.vstack(points)
+
+
+def verify_plan(
+    scene,
+    entry: Pose,
+    triplets: Sequence[Triplet | Sequence[float]],
+    *,
+    max_curvature: float,
+    margin: float,
+    target_tolerance: float = 1e-6,
+    spacing: float = 0.1,
+    entry_direction: np.ndarray | None = None,
+    entry_cone: float | None = None,
+) -> Verification:
+    """Check a forward plan (entry pose + controls) against ``scene``.
+
+    Checks: the entry lies in the entry zone (and its tangent within ``entry_cone`` rad of
+    ``entry_direction`` if given); the replayed end lies within ``target_tolerance`` mm of the
+    target; every curvature is ``<= max_curvature``; the exact clearance of the centre line,
+    sampled every ``spacing`` mm, is ``>= needle_radius + margin`` and the samples stay inside the
+    workspace; and the python-fcl capsule check (conservative) finds no contact.
+    """
+    reasons: list[str] = []
+    controls = np.asarray([tuple(t) for t in triplets], dtype=float).reshape(-1, 3)
+    if controls.shape[0] == 0:
+        return Verification(False, ("plan has no motion steps",), math.inf, 0.0, -math.inf, 0.0)
+    if not np.all(np.isfinite(controls)) or np.any(controls[:, 1] <= 0) or np.any(controls[:, 2] < 0):
+        return Verification(False, ("controls must be finite with length > 0 and curvature >= 0",), math.inf, math.nan, -math.inf, math.nan)
+    kmax = float(controls[:, 2].max())
+    if kmax > max_curvature * (1.0 + 1e-9):
+        reasons.append(f"curvature {kmax:.6g} 1/mm exceeds the limit {max_curvature:.6g} 1/mm")
+    if not bool(scene.in_entry_zone(entry.position, tolerance=1e-6)):
+        reasons.append(f"entry {np.round(entry.position, 4).tolist()} is outside the entry zone")
+    if entry_direction is not None and entry_cone is not None:
+        angle = math.acos(float(np.clip(np.dot(entry.tangent, entry_direction) / np.linalg.norm(entry_direction), -1, 1)))
+        if angle > entry_cone + 1e-9:
+            reasons.append(f"entry heading is {math.degrees(angle):.2f} deg off entry_direction (limit {math.degrees(entry_cone):.2f} deg)")
+    dense = replay(entry, controls, spacing)
+    end_error = float(np.linalg.norm(dense[-1] - scene.target))
+    if end_error > target_tolerance:
+        reasons.append(f"replayed end is {end_error:.3g} mm from the target (tolerance {target_tolerance:.3g} mm)")
+    need = scene.needle_radius + margin
+    clearance = scene.clearance(dense).min() if scene.obstacles else math.inf
+    min_clearance = float(clearance - scene.needle_radius)
+    if clearance < need - 1e-9:
+        reasons.append(f"needle clearance {min_clearance:.4f} mm is below the margin {margin:.4f} mm")
+    if not np.all(scene.in_workspace(dense)):
+        reasons.append("the needle leaves the workspace")
+    if not reasons:
+        path = Path.from_triplets(entry, controls)
+        # fcl inflates by the chord sagitta (<= 0.02 mm) and circumscribes cones (< 0.05 mm for
+        # r <= 10 mm), so it checks a slightly looser margin: continuous, not sampled, evidence.
+        if not scene.path_is_free(path, margin=max(0.0, margin - 0.1), method="fcl"):
+            reasons.append("python-fcl swept check reports a contact")
+    return Verification(not reasons, tuple(reasons), end_error, kmax, min_clearance, float(controls[:, 1].sum()))

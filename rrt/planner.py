@@ -1,0 +1,446 @@
+"""The arc-based RRT of the paper (Alg. 1), grown backwards from the target, and its improved variant.
+
+The tree grows from the target towards the entry zone. Each node stores a *backward* pose whose
+body x-axis points from the target towards the entry (the needle's insertion direction reversed).
+A backward arc from a parent to a child is the same circle the needle follows forward from the
+child to the parent, so the solution is read off the tree, reversed, and replayed forward with the
+exact :func:`~needle_opt.kinematics.get_triplet`.
+
+Two variants (``RRTOptions.variant``):
+
+``"paper"``
+    Alg. 1 as printed: Euclidean nearest node, a step of ``segment_length`` straight towards the
+    sample, accepted only when the new point satisfies eq. (1) from the parent and the arc is
+    collision-free; the root (target) has a fixed heading (towards the entry-zone centre); samples
+    are drawn in the whole workspace, or in the entry zone with probability ``goal_bias``.
+
+``"improved"`` (default)
+    What made the paper's planner slow and unreliable is removed:
+
+    * the needle heading at the target is free (the root joins its children by straight segments);
+    * the parent is the node with the *shortest feasible arc* to the sample (reachability-aware
+      nearest neighbour), computed for all nodes at once; when no node can reach the sample the
+      Euclidean-nearest node steers towards it at full curvature instead of rejecting it;
+    * every new node tries to connect straight into the entry zone with one feasible arc of any
+      length (to the zone centre and ``connect_candidates`` random zone points);
+    * samples are drawn from the box around the entry zone and the target (padded by
+      ``sampling_padding``), not the whole workspace;
+    * collision checks use exact signed distances first and python-fcl only near contact.
+
+Every returned success is verified independently (:func:`needle_opt.verify.verify_plan`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from needle_opt._validation import as_array, as_float, as_int
+from needle_opt.errors import OptionsError, ScenarioError
+from needle_opt.kinematics import Pose, Triplet, move_arrays, triplets_arrays
+from needle_opt.path import Path
+from needle_opt.rotations import quat_about_z, quat_multiply, quat_rotate
+from needle_opt.scene import Box, Scene
+from needle_opt.verify import Verification, verify_plan
+
+__all__ = ["RRTOptions", "RRTPlanner", "PlanResult", "Tree"]
+
+_EX = np.array([1.0, 0.0, 0.0])
+_VARIANTS = ("improved", "paper")
+
+
+@dataclass(frozen=True)
+class RRTOptions:
+    """Settings of :class:`RRTPlanner` (all validated on construction).
+
+    Attributes
+    ----------
+    max_curvature : float
+        Largest needle curvature κmax, 1/mm (> 0). Default 1/25 (the paper's Figs. 6–7).
+    segment_length : float
+        Arc length L of one tree extension, mm (> 0).
+    goal_bias : float
+        Probability λ in [0, 1] of sampling inside the entry zone.
+    max_iterations : int
+        Largest number of samples K drawn (>= 1); each sample is one iteration.
+    clearance_margin : float
+        Required gap between the needle surface and any obstacle, mm (>= 0).
+    entry_direction : array_like (3,), optional
+        Preferred insertion direction at the entry; with ``entry_cone`` it limits the entry heading.
+    entry_cone : float, optional
+        Largest angle between the entry heading and ``entry_direction``, rad, in (0, π].
+    time_limit : float, optional
+        Wall-clock budget, s (> 0).
+    variant : {"improved", "paper"}
+        Which algorithm to run (see the module docstring).
+    path_spacing : float
+        Arc-length spacing of the returned interpolated :class:`~needle_opt.path.Path`, mm (> 0).
+    connect_candidates : int
+        Random entry-zone points tried by the improved variant's connection step (>= 0).
+    sampling_padding : float
+        Padding of the improved variant's sampling box around entry zone and target, mm (>= 0).
+    """
+
+    max_curvature: float = 1.0 / 25.0
+    segment_length: float = 5.0
+    goal_bias: float = 0.1
+    max_iterations: int = 20000
+    clearance_margin: float = 1.0
+    entry_direction: Any = None
+    entry_cone: float | None = None
+    time_limit: float | None = None
+    variant: str = "improved"
+    path_spacing: float = 1.0
+    connect_candidates: int = 16
+    sampling_padding: float = 15.0
+
+    def __post_init__(self) -> None:
+        E = OptionsError
+        object.__setattr__(self, "max_curvature", as_float("max_curvature", self.max_curvature, E, positive=True))
+        object.__setattr__(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True))
+        object.__setattr__(self, "goal_bias", as_float("goal_bias", self.goal_bias, E, low=0.0, high=1.0))
+        object.__setattr__(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
+        object.__setattr__(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
+        object.__setattr__(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, positive=True))
+        object.__setattr__(self, "connect_candidates", as_int("connect_candidates", self.connect_candidates, E, low=0))
+        object.__setattr__(self, "sampling_padding", as_float("sampling_padding", self.sampling_padding, E, nonnegative=True))
+        if self.time_limit is not None:
+            object.__setattr__(self, "time_limit", as_float("time_limit", self.time_limit, E, positive=True))
+        if self.variant not in _VARIANTS:
+            raise OptionsError(f"variant must be one of {', '.join(_VARIANTS)}, got {self.variant!r}")
+        if (self.entry_direction is None) != (self.entry_cone is None):
+            raise OptionsError("entry_direction and entry_cone must be given together")
+        if self.entry_direction is not None:
+            d = as_array("entry_direction", self.entry_direction, (3,), E)
+            if np.linalg.norm(d) < 1e-12:
+                raise OptionsError(f"entry_direction must be non-zero, got {d.tolist()}")
+            object.__setattr__(self, "entry_direction", tuple((d / np.linalg.norm(d)).tolist()))
+            object.__setattr__(self, "entry_cone", as_float("entry_cone", self.entry_cone, E, positive=True, high=math.pi))
+
+
+@dataclass(frozen=True, eq=False)
+class Tree:
+    """The search tree, for plotting and analysis.
+
+    Attributes
+    ----------
+    positions : ndarray (n, 3)
+        Node positions, mm; node 0 is the target.
+    quaternions : ndarray (n, 4)
+        *Backward* orientations: body x points from the target towards the entry. The root's
+        heading is meaningless in the improved variant (free).
+    parents : ndarray (n,) of int
+        Parent index of each node (-1 for the root).
+    """
+
+    positions: np.ndarray
+    quaternions: np.ndarray
+    parents: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.parents.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class PlanResult:
+    """Outcome of :meth:`RRTPlanner.plan`.
+
+    Attributes
+    ----------
+    success : bool
+        A path was found *and* passed independent verification.
+    message : str
+        What happened (the reason on failure: iteration limit, time limit, target not reachable, ...).
+    iterations : int
+        Samples drawn.
+    seconds : float
+        Wall-clock planning time including verification, s.
+    tree : Tree
+        The search tree.
+    waypoints : ndarray (m, 3)
+        The solution's tree nodes, forward (entry → target); empty on failure.
+    entry : Pose or None
+        Forward entry pose (tangent = insertion direction).
+    triplets : tuple of Triplet
+        Forward controls from ``entry`` that replay to the target.
+    path : Path or None
+        Forward path interpolated along the arcs every ``RRTOptions.path_spacing`` mm.
+    verification : Verification or None
+        The independent check of the solution.
+    variant : str
+        The algorithm that ran.
+    """
+
+    success: bool
+    message: str
+    iterations: int
+    seconds: float
+    tree: Tree
+    waypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    entry: Pose | None = None
+    triplets: tuple[Triplet, ...] = ()
+    path: Path | None = None
+    verification: Verification | None = None
+    variant: str = "improved"
+
+    @property
+    def tree_size(self) -> int:
+        """Number of nodes in the tree (the paper's "iterations" count successful extensions)."""
+        return len(self.tree)
+
+    @property
+    def length(self) -> float:
+        """Inserted length of the solution, mm (nan on failure)."""
+        return float(sum(t.length for t in self.triplets)) if self.triplets else math.nan
+
+
+class _Growth:
+    """Growable node storage (amortised O(1) appends, contiguous arrays for vectorised queries)."""
+
+    def __init__(self, capacity: int = 256) -> None:
+        self.p = np.empty((capacity, 3))
+        self.q = np.empty((capacity, 4))
+        self.parent = np.empty(capacity, dtype=int)
+        self.n = 0
+
+    def add(self, p: np.ndarray, q: np.ndarray, parent: int) -> int:
+        if self.n == self.p.shape[0]:
+            self.p = np.vstack([self.p, np.empty_like(self.p)])
+            self.q = np.vstack([self.q, np.empty_like(self.q)])
+            self.parent = np.concatenate([self.parent, np.empty_like(self.parent)])
+        self.p[self.n], self.q[self.n], self.parent[self.n] = p, q, parent
+        self.n += 1
+        return self.n - 1
+
+    def freeze(self) -> Tree:
+        return Tree(self.p[: self.n].copy(), self.q[: self.n].copy(), self.parent[: self.n].copy())
+
+
+def _looking_along(direction: np.ndarray) -> np.ndarray:
+    """A quaternion whose body x-axis is ``direction`` (roll arbitrary)."""
+    return Pose.looking_along(np.zeros(3), direction).quaternion
+
+
+class RRTPlanner:
+    """Arc-based RRT for a bevel-tip needle in ``scene`` (the paper's Alg. 1, grown from the target).
+
+    Parameters
+    ----------
+    scene : Scene
+    options : RRTOptions
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from needle_opt import dbs_scene
+    >>> from rrt import RRTPlanner, RRTOptions
+    >>> result = RRTPlanner(dbs_scene(), RRTOptions()).plan(np.random.default_rng(0))
+    >>> result.success
+    True
+    """
+
+    def __init__(self, scene: Scene, options: RRTOptions | None = None) -> None:
+        if not isinstance(scene, Scene):
+            raise ScenarioError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
+        options = RRTOptions() if options is None else options
+        if not isinstance(options, RRTOptions):
+            raise OptionsError(f"options must be RRTOptions, got {type(options).__name__}")
+        self.scene = scene
+        self.options = options
+        self._checker = scene.collision_checker
+        if options.variant == "paper":
+            self._sampling = scene.workspace
+        else:
+            lo_e, hi_e = scene.entry_zone.bounds()
+            lo = np.minimum(lo_e, scene.target) - options.sampling_padding
+            hi = np.maximum(hi_e, scene.target) + options.sampling_padding
+            self._sampling = Box(np.maximum(lo, scene.workspace.lower), np.minimum(hi, scene.workspace.upper))
+        self._entry_dir = None if options.entry_direction is None else np.array(options.entry_direction)
+
+    # ---------------------------------------------------------------------------------- public
+    def plan(self, rng: np.random.Generator) -> PlanResult:
+        """Search for a feasible insertion; never raises for an expected failure.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+            Source of all randomness (same seed ⇒ same result).
+        """
+        if not isinstance(rng, np.random.Generator):
+            raise OptionsError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        start = time.perf_counter()
+        opts, scene = self.options, self.scene
+        tree = _Growth()
+        margin = opts.clearance_margin
+        need = scene.needle_radius + margin
+        target_clearance = float(scene.clearance(scene.target)) if scene.obstacles else math.inf
+        if target_clearance < need:
+            return PlanResult(
+                False,
+                f"target not reachable: its clearance {target_clearance:.3f} mm is below needle radius + margin = {need:.3f} mm",
+                0,
+                time.perf_counter() - start,
+                tree.freeze(),
+                variant=opts.variant,
+            )
+        paper = opts.variant == "paper"
+        root_q = _looking_along(scene.entry_center - scene.target) if paper else np.array([0.0, 0.0, 0.0, 1.0])
+        tree.add(scene.target.copy(), root_q, -1)
+        free_root = not paper
+
+        goal_node = -1
+        iterations = 0
+        message = ""
+        if free_root:
+            goal_node = self._connect(tree, 0, rng, free_root=True)
+        while goal_node < 0:
+            if iterations >= opts.max_iterations:
+                message = f"iteration limit reached: {opts.max_iterations} samples without reaching the entry zone"
+                break
+            if opts.time_limit is not None and time.perf_counter() - start > opts.time_limit:
+                message = f"time limit reached: {opts.time_limit:g} s without reaching the entry zone"
+                break
+            iterations += 1
+            if rng.random() < opts.goal_bias:
+                sample = scene.entry_zone.sample(rng)
+            else:
+                sample = self._sampling.sample(rng)
+            node = self._extend_paper(tree, sample) if paper else self._extend_improved(tree, sample, free_root)
+            if node < 0:
+                continue
+            if bool(scene.in_entry_zone(tree.p[node])) and self._entry_heading_ok(tree.q[node]):
+                goal_node = node
+            elif not paper:
+                goal_node = self._connect(tree, node, rng, free_root=False)
+
+        frozen = tree.freeze()
+        if goal_node < 0:
+            return PlanResult(False, message, iterations, time.perf_counter() - start, frozen, variant=opts.variant)
+        return self._finish(frozen, goal_node, iterations, start)
+
+    # ---------------------------------------------------------------------------------- growth
+    def _arc_free(self, p: np.ndarray, q: np.ndarray, theta: float, length: float, curvature: float) -> bool:
+        return self._checker.arc_free_arrays(p, q, theta, length, curvature, self.options.clearance_margin)
+
+    def _extend_paper(self, tree: _Growth, sample: np.ndarray) -> int:
+        opts = self.options
+        d = tree.p[: tree.n] - sample
+        parent = int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        p, q = tree.p[parent], tree.q[parent]
+        direction = sample - p
+        dist = float(np.linalg.norm(direction))
+        if dist < 1e-9:
+            return -1
+        new = p + direction * (opts.segment_length / dist)
+        theta, length, curvature = (float(v) for v in triplets_arrays(p, q, new))
+        body = quat_rotate(np.array([-q[0], -q[1], -q[2], q[3]]), new - p)
+        rho = math.hypot(body[1], body[2])
+        if body[0] < 0 or 2.0 * rho > opts.max_curvature * float(body @ body):  # eq. (1)
+            return -1
+        if not self._arc_free(p, q, theta, length, curvature):
+            return -1
+        p_new, q_new = move_arrays(p, q, theta, length, curvature)
+        return tree.add(p_new, q_new, parent)
+
+    def _extend_improved(self, tree: _Growth, sample: np.ndarray, free_root: bool) -> int:
+        opts = self.options
+        n = tree.n
+        theta, length, curvature = triplets_arrays(tree.p[:n], tree.q[:n], sample)
+        if free_root:  # the target's heading is free: a straight segment reaches any point
+            theta[0], length[0], curvature[0] = 0.0, float(np.linalg.norm(sample - tree.p[0])), 0.0
+        feasible = (curvature <= opts.max_curvature) & np.isfinite(length) & (length > 1e-6)
+        if np.any(feasible):
+            parent = int(np.flatnonzero(feasible)[np.argmin(length[feasible])])
+            step, kappa = min(opts.segment_length, float(length[parent])), float(curvature[parent])
+        else:  # nobody reaches it: the Euclidean-nearest node turns towards it as hard as it can
+            d = tree.p[:n] - sample
+            parent = int(np.argmin(np.einsum("ij,ij->i", d, d)))
+            step, kappa = opts.segment_length, opts.max_curvature
+        th = float(theta[parent])
+        p = tree.p[parent]
+        q = _looking_along(sample - p) if (free_root and parent == 0) else tree.q[parent]
+        if free_root and parent == 0:
+            th = 0.0
+        if not self._arc_free(p, q, th, step, kappa):
+            return -1
+        p_new, q_new = move_arrays(p, q, th, step, kappa)
+        return tree.add(p_new, q_new, parent)
+
+    def _entry_heading_ok(self, q_backward: np.ndarray) -> bool:
+        if self._entry_dir is None:
+            return True
+        forward = -quat_rotate(q_backward, _EX)
+        return float(np.dot(forward, self._entry_dir)) >= math.cos(self.options.entry_cone) - 1e-12
+
+    def _connect(self, tree: _Growth, node: int, rng: np.random.Generator, free_root: bool) -> int:
+        """Try one feasible arc from ``node`` into the entry zone; return the new node or -1."""
+        opts, zone = self.options, self.scene.entry_zone
+        candidates = np.vstack([zone.center[None], zone.sample(rng, opts.connect_candidates)]) if opts.connect_candidates else zone.center[None]
+        p = tree.p[node]
+        if free_root:
+            q_list = [_looking_along(c - p) for c in candidates]
+            q = np.array(q_list)
+            theta = np.zeros(len(candidates))
+            length = np.linalg.norm(candidates - p, axis=1)
+            curvature = np.zeros(len(candidates))
+        else:
+            q = np.broadcast_to(tree.q[node], (len(candidates), 4))
+            theta, length, curvature = triplets_arrays(p, tree.q[node], candidates)
+        ok = (curvature <= opts.max_curvature) & np.isfinite(length) & (length > 1e-6)
+        if self._entry_dir is not None and np.any(ok):
+            _, q_end = move_arrays(p, q, theta, length, curvature)
+            forward = -quat_rotate(q_end, _EX)
+            ok &= forward @ self._entry_dir >= math.cos(opts.entry_cone) - 1e-12
+        for i in np.flatnonzero(ok)[np.argsort(length[ok])][:3]:
+            if self._arc_free(p, q[i], float(theta[i]), float(length[i]), float(curvature[i])):
+                p_new, q_new = move_arrays(p, q[i], float(theta[i]), float(length[i]), float(curvature[i]))
+                return tree.add(p_new, q_new, node)
+        return -1
+
+    # ---------------------------------------------------------------------------------- result
+    def _finish(self, tree: Tree, goal_node: int, iterations: int, start: float) -> PlanResult:
+        opts, scene = self.options, self.scene
+        chain = [goal_node]
+        while tree.parents[chain[-1]] >= 0:
+            chain.append(int(tree.parents[chain[-1]]))
+        waypoints = tree.positions[chain]  # entry ... target (forward order)
+        # forward orientation at the entry: the backward frame turned by pi about z (x -> -x)
+        q_entry = quat_multiply(tree.quaternions[goal_node], quat_about_z(math.pi))
+        entry = Pose(waypoints[0], q_entry)
+        triplets = []
+        p, q = entry.position, entry.quaternion
+        for point in waypoints[1:]:
+            theta, length, curvature = (float(v) for v in triplets_arrays(p, q, point))
+            triplets.append(Triplet(theta, length, curvature))
+            p, q = move_arrays(p, q, theta, length, curvature)
+        verification = verify_plan(
+            scene,
+            entry,
+            triplets,
+            max_curvature=opts.max_curvature,
+            margin=opts.clearance_margin,
+            entry_direction=self._entry_dir,
+            entry_cone=opts.entry_cone,
+        )
+        seconds = time.perf_counter() - start
+        if not verification.ok:
+            return PlanResult(
+                False,
+                "solution rejected by verification: " + "; ".join(verification.reasons),
+                iterations,
+                seconds,
+                tree,
+                waypoints,
+                entry,
+                tuple(triplets),
+                None,
+                verification,
+                opts.variant,
+            )
+        path = Path.from_triplets(entry, triplets).interpolate(opts.path_spacing, method="arc")
+        message = f"reached the entry zone after {iterations} samples ({len(tree)} nodes, {len(triplets)} arcs, {verification.length:.1f} mm)"
+        return PlanResult(True, message, iterations, time.perf_counter() - start, tree, waypoints, entry, tuple(triplets), path, verification, opts.variant)
