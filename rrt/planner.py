@@ -69,10 +69,16 @@ class RRTOptions:
         Largest number of samples K drawn (>= 1); each sample is one iteration.
     clearance_margin : float
         Required gap between the needle surface and any obstacle, mm (>= 0).
-    entry_direction : array_like (3,), optional
-        Preferred insertion direction at the entry; with ``entry_cone`` it limits the entry heading.
-    entry_cone : float, optional
-        Largest angle between the entry heading and ``entry_direction``, rad, in (0, π].
+    entry_direction : array_like (3,) or "target"
+        Reference insertion direction at the entry. ``"target"`` (default) is the direction from
+        the entry-zone centre to the target.
+    entry_cone : float or None
+        Largest angle between the entry heading and ``entry_direction``, rad, in (0, π]. Default
+        60°: a needle entering at Kocher's point must head into the brain, not along the skull or
+        out of it. ``None`` leaves the entry heading free (with ``entry_direction`` ignored).
+    max_arc_angle : float
+        Largest turning angle κ·l of one arc, rad, in (0, π]; stops the connection step from
+        closing the gap with looping arcs. Default π/2.
     time_limit : float, optional
         Wall-clock budget, s (> 0).
     variant : {"improved", "paper"}
@@ -90,8 +96,9 @@ class RRTOptions:
     goal_bias: float = 0.1
     max_iterations: int = 20000
     clearance_margin: float = 1.0
-    entry_direction: Any = None
-    entry_cone: float | None = None
+    entry_direction: Any = "target"
+    entry_cone: float | None = math.radians(60.0)
+    max_arc_angle: float = math.pi / 2
     time_limit: float | None = None
     variant: str = "improved"
     path_spacing: float = 1.0
@@ -112,13 +119,18 @@ class RRTOptions:
             object.__setattr__(self, "time_limit", as_float("time_limit", self.time_limit, E, positive=True))
         if self.variant not in _VARIANTS:
             raise OptionsError(f"variant must be one of {', '.join(_VARIANTS)}, got {self.variant!r}")
-        if (self.entry_direction is None) != (self.entry_cone is None):
-            raise OptionsError("entry_direction and entry_cone must be given together")
-        if self.entry_direction is not None:
+        object.__setattr__(self, "max_arc_angle", as_float("max_arc_angle", self.max_arc_angle, E, positive=True, high=math.pi))
+        if isinstance(self.entry_direction, str):
+            if self.entry_direction != "target":
+                raise OptionsError(f"entry_direction must be a (3,) vector or 'target', got {self.entry_direction!r}")
+        elif self.entry_direction is not None:
             d = as_array("entry_direction", self.entry_direction, (3,), E)
             if np.linalg.norm(d) < 1e-12:
                 raise OptionsError(f"entry_direction must be non-zero, got {d.tolist()}")
             object.__setattr__(self, "entry_direction", tuple((d / np.linalg.norm(d)).tolist()))
+        if self.entry_cone is not None:
+            if self.entry_direction is None:
+                raise OptionsError("entry_cone needs an entry_direction (a vector or 'target')")
             object.__setattr__(self, "entry_cone", as_float("entry_cone", self.entry_cone, E, positive=True, high=math.pi))
 
 
@@ -259,7 +271,13 @@ class RRTPlanner:
             lo = np.minimum(lo_e, scene.target) - options.sampling_padding
             hi = np.maximum(hi_e, scene.target) + options.sampling_padding
             self._sampling = Box(np.maximum(lo, scene.workspace.lower), np.minimum(hi, scene.workspace.upper))
-        self._entry_dir = None if options.entry_direction is None else np.array(options.entry_direction)
+        if options.entry_cone is None:
+            self._entry_dir = None
+        elif options.entry_direction == "target":
+            d = scene.target - scene.entry_center
+            self._entry_dir = d / np.linalg.norm(d)
+        else:
+            self._entry_dir = np.array(options.entry_direction)
 
     # ---------------------------------------------------------------------------------- public
     def plan(self, rng: np.random.Generator) -> PlanResult:
@@ -390,7 +408,7 @@ class RRTPlanner:
         else:
             q = np.broadcast_to(tree.q[node], (len(candidates), 4))
             theta, length, curvature = triplets_arrays(p, tree.q[node], candidates)
-        ok = (curvature <= opts.max_curvature) & np.isfinite(length) & (length > 1e-6)
+        ok = (curvature <= opts.max_curvature) & np.isfinite(length) & (length > 1e-6) & (curvature * length <= opts.max_arc_angle)
         if self._entry_dir is not None and np.any(ok):
             _, q_end = move_arrays(p, q, theta, length, curvature)
             forward = -quat_rotate(q_end, _EX)

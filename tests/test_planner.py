@@ -25,6 +25,12 @@ def independent_check(scene, result, options):
         pose = move(pose, theta, length, curvature)
     # reversing is correct: the forward replay ends at the target
     assert np.linalg.norm(pose.position - scene.target) < 1e-6
+    # default entry cone: the needle heads into the brain (within 60 deg of entry -> target)
+    if options.entry_cone is not None and isinstance(options.entry_direction, str):
+        to_target = (scene.target - scene.entry_center) / np.linalg.norm(scene.target - scene.entry_center)
+        assert result.entry.tangent @ to_target >= math.cos(options.entry_cone) - 1e-9
+    for _, length, curvature in result.triplets:
+        assert curvature * length <= options.max_arc_angle + 1e-9
     np.testing.assert_allclose(result.waypoints[0], result.entry.position)
     np.testing.assert_allclose(result.waypoints[-1], scene.target)
     np.testing.assert_allclose(result.path.positions[0], result.entry.position)
@@ -132,8 +138,10 @@ def test_paper_variant_plans_are_feasible_when_found():
         (dict(clearance_margin=-1.0), "clearance_margin"),
         (dict(time_limit=0.0), "time_limit"),
         (dict(variant="fast"), "variant"),
-        (dict(entry_direction=[1, 0, 0]), "entry_direction and entry_cone"),
+        (dict(entry_direction=None), "entry_cone needs an entry_direction"),
+        (dict(entry_direction="sideways"), "entry_direction"),
         (dict(entry_direction=[0, 0, 0], entry_cone=0.3), "entry_direction"),
+        (dict(max_arc_angle=0.0), "max_arc_angle"),
         (dict(entry_direction=[1, 0, 0], entry_cone=4.0), "entry_cone"),
         (dict(path_spacing=math.nan), "path_spacing"),
     ],

@@ -1,0 +1,191 @@
+"""Reproduce the paper's Table 1 (planner performance) for the paper's Alg. 1 and needle-opt's RRT.
+
+For each of the paper's five (kmax, lambda) rows, 20 trials with random targets drawn from the DBS
+target region; both variants see the same targets and seeds. Writes to ``--out`` (default results/):
+``table1.csv``, ``table1.md``, ``fig3_paths.png`` (eight feasible paths, like the paper's Fig. 3),
+``fig4_tree.png`` (searched tree and the interpolated path with orientation frames, like Fig. 4),
+``sweep_bias_length.csv/.png`` (success and time against lambda and L: the greedy-bias effect).
+
+Run: ``python studies/table1_planner.py [--trials 20] [--out results]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import markdown_table, out_dir, progress, write_csv  # noqa: E402
+
+from needle_opt import dbs_scene  # noqa: E402
+from rrt import RRTOptions, RRTPlanner  # noqa: E402
+
+#: The paper's Table 1: (trials, kmax, lambda, avg iterations, avg CPU time s, success %).
+PAPER_ROWS = [
+    (20, 1 / 20, 0.1, 309, 76, 80),
+    (20, 1 / 20, 0.0, 348, 59, 50),
+    (20, 1 / 25, 0.1, 237, 100, 70),
+    (20, 1 / 30, 0.0, 273, 97, 55),
+    (20, 1 / 30, 0.0, 267, 211, 40),
+]
+#: The paper variant needs a "relatively large segment length" (Sec. 4); K bounds its failures.
+PAPER_VARIANT = dict(variant="paper", segment_length=20.0, max_iterations=5000)
+IMPROVED_VARIANT = dict(variant="improved")
+
+
+def trial_targets(scene, trials: int, seed: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [scene.sample_target(rng) for _ in range(trials)]
+
+
+def run_row(scene, targets, kmax, bias, settings, seed) -> list:
+    results = []
+    for i, target in enumerate(targets):
+        planner = RRTPlanner(scene.with_target(target), RRTOptions(max_curvature=kmax, goal_bias=bias, **settings))
+        results.append(planner.plan(np.random.default_rng([seed, i])))
+    return results
+
+
+def summarise(results) -> dict:
+    ok = [r for r in results if r.success]
+    times = [r.seconds for r in results]
+    return {
+        "success_rate_pct": 100.0 * len(ok) / len(results),
+        "avg_tree_nodes": statistics.mean(r.tree_size for r in ok) if ok else float("nan"),
+        "avg_samples": statistics.mean(r.iterations for r in ok) if ok else float("nan"),
+        "avg_cpu_time_s": statistics.mean(r.seconds for r in ok) if ok else float("nan"),
+        "median_time_s": statistics.median(times),
+        "p95_time_s": float(np.percentile(times, 95)),
+    }
+
+
+def table1(scene, trials: int, out: Path) -> list[dict]:
+    rows = []
+    for index, (paper_trials, kmax, bias, p_iter, p_time, p_success) in enumerate(progress(PAPER_ROWS, len(PAPER_ROWS), "table 1")):
+        targets = trial_targets(scene, trials, seed=100 + index)
+        for name, settings in (("paper Alg. 1 (ours)", PAPER_VARIANT), ("needle-opt", IMPROVED_VARIANT)):
+            summary = summarise(run_row(scene, targets, kmax, bias, settings, seed=index))
+            rows.append({"row": index + 1, "planner": name, "trials": trials, "kmax_per_mm": f"1/{round(1 / kmax)}", "lambda": bias, **summary})
+        rows.append(
+            {
+                "row": index + 1,
+                "planner": "paper (Matlab, Core 2)",
+                "trials": paper_trials,
+                "kmax_per_mm": f"1/{round(1 / kmax)}",
+                "lambda": bias,
+                "success_rate_pct": float(p_success),
+                "avg_tree_nodes": float(p_iter),
+                "avg_samples": float("nan"),
+                "avg_cpu_time_s": float(p_time),
+                "median_time_s": float("nan"),
+                "p95_time_s": float("nan"),
+            }
+        )
+    write_csv(out / "table1.csv", rows)
+    (out / "table1.md").write_text(
+        "Table 1 — planner performance on the DBS scene (random targets in the STN region). "
+        "Averages over successful runs, as in the paper; 'avg_tree_nodes' is the paper's 'iterations'.\n\n" + markdown_table(rows)
+    )
+    return rows
+
+
+def sweep(scene, trials: int, out: Path) -> list[dict]:
+    """Success and time against the goal bias lambda and the segment length L (improved variant)."""
+    import matplotlib.pyplot as plt
+
+    rows = []
+    biases = (0.0, 0.1, 0.3, 0.6, 0.9, 1.0)
+    lengths = (3.0, 5.0, 10.0)
+    targets = trial_targets(scene, trials, seed=999)
+    grid = [(b, length) for length in lengths for b in biases]
+    for b, length in progress(grid, len(grid), "bias/length sweep"):
+        settings = dict(variant="improved", segment_length=length, max_iterations=3000)
+        summary = summarise(run_row(scene, targets, 1 / 25, b, settings, seed=7))
+        rows.append({"lambda": b, "segment_length_mm": length, **summary})
+    write_csv(out / "sweep_bias_length.csv", rows)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for length in lengths:
+        sel = [r for r in rows if r["segment_length_mm"] == length]
+        axes[0].plot(biases, [r["success_rate_pct"] for r in sel], "o-", label=f"L = {length:g} mm")
+        axes[1].plot(biases, [1e3 * r["median_time_s"] for r in sel], "o-", label=f"L = {length:g} mm")
+    axes[0].set(xlabel="goal bias λ", ylabel="success rate (%)", title="success (K = 3000 samples)")
+    axes[1].set(xlabel="goal bias λ", ylabel="median wall time (ms)", title="planning time", yscale="log")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle("needle-opt RRT on the DBS scene, κmax = 1/25 mm⁻¹: greedy bias and segment length")
+    fig.tight_layout()
+    fig.savefig(out / "sweep_bias_length.png", dpi=130)
+    plt.close(fig)
+    return rows
+
+
+def figures(scene, out: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    from needle_opt.plotting import plot_path, plot_scene
+
+    planner = RRTPlanner(scene, RRTOptions())
+    rng = np.random.default_rng(3)
+    paths, results = [], []
+    while len(paths) < 8:
+        result = planner.plan(rng)
+        if result.success:
+            paths.append(result.path)
+            results.append(result)
+    fig = plt.figure(figsize=(9, 7))
+    ax = fig.add_subplot(projection="3d")
+    plot_scene(ax, scene, alpha=0.18)
+    for i, path in enumerate(paths):
+        plot_path(ax, path, lw=1.8, label=f"path {i + 1}")
+    ax.view_init(elev=18, azim=-70)
+    ax.set_title("Eight feasible paths (cf. the paper's Fig. 3), κmax = 1/25 mm⁻¹")
+    fig.tight_layout()
+    fig.savefig(out / "fig3_paths.png", dpi=130)
+    plt.close(fig)
+
+    slowest = max(results, key=lambda r: r.tree_size)
+    fig = plt.figure(figsize=(13, 6))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    plot_scene(ax, scene, alpha=0.12, legend=False)
+    tree = slowest.tree
+    for child, parent in enumerate(tree.parents):
+        if parent >= 0:
+            ax.plot(*np.stack([tree.positions[parent], tree.positions[child]]).T, color="0.35", lw=0.7)
+    ax.scatter(*tree.positions.T, s=6, color="k")
+    plot_path(ax, slowest.waypoints, color="red", lw=2.0)
+    ax.set_title(f"A: searched tree ({slowest.tree_size} nodes), grown from the target")
+    ax2 = fig.add_subplot(1, 2, 2, projection="3d")
+    plot_scene(ax2, scene, alpha=0.12, legend=False)
+    plot_path(ax2, slowest.path, color="red", lw=1.5, frames=25, frame_length=3.0)
+    ax2.set_title(f"B: interpolated path ({len(slowest.path)} poses, 1 mm) with body frames")
+    for a in (ax, ax2):
+        a.view_init(elev=18, azim=-70)
+    fig.tight_layout()
+    fig.savefig(out / "fig4_tree.png", dpi=130)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=20, help="trials per row (default 20, as the paper)")
+    parser.add_argument("--sweep-trials", type=int, default=20, help="trials per cell of the bias/length sweep")
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
+    args = parser.parse_args(argv)
+    out = out_dir(args.out)
+    scene = dbs_scene()
+    rows = table1(scene, args.trials, out)
+    print(markdown_table(rows, ["row", "planner", "trials", "kmax_per_mm", "lambda", "avg_tree_nodes", "avg_cpu_time_s", "success_rate_pct", "median_time_s", "p95_time_s"]))
+    sweep_rows = sweep(scene, args.sweep_trials, out)
+    print(markdown_table(sweep_rows, ["lambda", "segment_length_mm", "success_rate_pct", "median_time_s", "p95_time_s"]))
+    figures(scene, out)
+    print(f"wrote {out}/table1.csv, table1.md, sweep_bias_length.csv/.png, fig3_paths.png, fig4_tree.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
