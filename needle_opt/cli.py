@@ -51,15 +51,80 @@ def _write_scene_figure(scene, out: FilePath, title: str | None = None) -> FileP
     return out
 
 
+def _plan(scene, args: argparse.Namespace):
+    import numpy as np
+
+    from rrt import RRTOptions, RRTPlanner
+
+    options = RRTOptions(
+        max_curvature=args.max_curvature,
+        goal_bias=args.goal_bias,
+        segment_length=args.segment_length,
+        clearance_margin=args.margin,
+        variant=args.variant,
+        time_limit=args.time_limit,
+    )
+    return RRTPlanner(scene, options).plan(np.random.default_rng(args.seed)), options
+
+
+def _print_plan(result, options) -> None:
+    if not result.success:
+        print(f"no plan: {result.message} ({result.seconds:.3f} s)")
+        return
+    v = result.verification
+    print(
+        f"plan: {len(result.triplets)} arcs, {v.length:.1f} mm, max curvature {v.max_curvature:.4f} 1/mm "
+        f"(limit {options.max_curvature:.4f}), min needle clearance {v.min_clearance:.2f} mm, "
+        f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} samples; verified"
+    )
+
+
+def _write_plan_figure(scene, result, out: FilePath, title: str) -> FilePath:
+    _figure_backend()
+    import matplotlib.pyplot as plt
+
+    from .plotting import scene_figure
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig = scene_figure(scene, title=title, paths=[result.path], labels=["RRT plan"])
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
+    from .plan_io import write_plan_csv
+
     start = time.perf_counter()
     out = FilePath(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     scene = _load(None)
     print("needle-opt demo on the embedded DBS scene (Kocher's point -> subthalamic nucleus)")
     _print_summary(scene)
     figure = _write_scene_figure(scene, out / "scene.png", "DBS scene: Kocher's point -> subthalamic nucleus")
     print(f"wrote {figure}")
+    result, options = _plan(scene, _PLAN_DEFAULTS)
+    _print_plan(result, options)
+    if result.success:
+        write_plan_csv(out / "plan.csv", result.entry, result.triplets, options.max_curvature, notes=f"scene: {scene.name}; seed 0")
+        print(f"wrote {out / 'plan.csv'} (entry pose + triplets with duty cycles)")
+        print(f"wrote {_write_plan_figure(scene, result, out / 'plan.png', 'DBS scene: verified RRT plan')}")
     print(f"done in {time.perf_counter() - start:.1f} s")
+    return 0 if result.success else 1
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from .plan_io import write_plan_csv
+
+    scene = _load(args.scene)
+    result, options = _plan(scene, args)
+    _print_plan(result, options)
+    if not result.success:
+        return 1
+    write_plan_csv(args.out, result.entry, result.triplets, options.max_curvature, notes=f"scene: {scene.name}; seed {args.seed}; variant {args.variant}")
+    print(f"wrote {args.out}")
+    if args.plot:
+        print(f"wrote {_write_plan_figure(scene, result, FilePath(args.plot), f'{scene.name}: verified RRT plan (seed {args.seed})')}")
     return 0
 
 
@@ -77,6 +142,26 @@ def cmd_scene_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _add_plan_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    parser.add_argument("--max-curvature", type=_positive, default=1 / 25, help="kmax in 1/mm (default: 1/25)")
+    parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
+    parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
+    parser.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
+    parser.add_argument("--variant", choices=["improved", "paper"], default="improved", help="RRT variant (default: %(default)s)")
+    parser.add_argument("--time-limit", type=_positive, default=30.0, help="planning time budget in s (default: %(default)s)")
+
+
+_PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=1 / 25, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="needle-opt",
@@ -87,6 +172,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="run the main job on the embedded DBS scene", description="Run the main job on the embedded DBS scene and write its figures.")
     demo.add_argument("--out", default="needle-opt-demo", help="output directory (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
+
+    plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write the entry pose and forward triplets (with duty cycles) as CSV.")
+    plan.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
+    _add_plan_options(plan)
+    plan.add_argument("--out", default="plan.csv", help="output plan CSV (default: %(default)s)")
+    plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
+    plan.set_defaults(func=cmd_plan)
 
     scene = sub.add_parser("scene", help="inspect scene files", description="Inspect and validate scene TOML files.")
     scene_sub = scene.add_subparsers(dest="scene_command", metavar="ACTION", required=True)

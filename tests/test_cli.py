@@ -17,7 +17,7 @@ def test_help_lists_subcommands(capsys):
         assert command in out
 
 
-@pytest.mark.parametrize("argv", [["demo", "--help"], ["scene", "show", "--help"], ["scene", "check", "--help"]])
+@pytest.mark.parametrize("argv", [["demo", "--help"], ["plan", "--help"], ["scene", "show", "--help"], ["scene", "check", "--help"]])
 def test_subcommand_help(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
@@ -25,11 +25,38 @@ def test_subcommand_help(argv, capsys):
     assert "usage" in capsys.readouterr().out
 
 
-def test_demo_writes_figure(tmp_path, capsys):
+def test_demo_writes_figure_and_plan(tmp_path, capsys):
+    from needle_opt import dbs_scene
+    from needle_opt.plan_io import read_plan_csv
+    from needle_opt.verify import verify_plan
+
     assert main(["demo", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "11 obstacles" in out and "blocked" in out
+    assert "11 obstacles" in out and "blocked" in out and "verified" in out
     assert (tmp_path / "scene.png").stat().st_size > 20000
+    assert (tmp_path / "plan.png").stat().st_size > 20000
+    entry, triplets, kmax = read_plan_csv(tmp_path / "plan.csv")
+    assert verify_plan(dbs_scene(), entry, triplets, max_curvature=kmax, margin=1.0).ok
+
+
+def test_plan_command(tmp_path, capsys):
+    from needle_opt.plan_io import read_plan_csv
+
+    out = tmp_path / "p.csv"
+    assert main(["plan", "--seed", "3", "--out", str(out), "--plot", str(tmp_path / "p.png")]) == 0
+    text = out.read_text()
+    assert "duty_cycle" in text and "theta rad" in text
+    _, triplets, kmax = read_plan_csv(out)
+    assert kmax == 1 / 25 and len(triplets) >= 1
+    for row in text.splitlines():
+        if row[:1].isdigit():
+            step, theta, length, kappa, dc = (float(v) for v in row.split(","))
+            assert abs(dc - (1 - kappa / kmax)) < 1e-12  # eq. (3)
+    assert (tmp_path / "p.png").exists()
+    # argparse rejects a bad option value with exit code 2
+    with pytest.raises(SystemExit) as exc:
+        main(["plan", "--max-curvature", "-1"])
+    assert exc.value.code == 2
 
 
 def test_scene_show_and_check(tmp_path, capsys):
