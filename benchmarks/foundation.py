@@ -5,7 +5,6 @@ Run: ``python benchmarks/foundation.py``. Prints medians; never fails on time.
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
@@ -31,7 +30,7 @@ def main() -> None:
         ("get_triplet (one point)", per_call(lambda: get_triplet(pose, point), 5000)),
         ("get_triplets (1000 points)", per_call(lambda: get_triplets(pose, points), 500)),
         ("Scene.clearance (1000 points, 11 obstacles)", per_call(lambda: scene.clearance(points), 300)),
-        (f"Scene.arc_is_free (10 mm arc, free)", per_call(lambda: scene.arc_is_free(free_pose, arc), 1000)),
+        ("Scene.arc_is_free (10 mm arc, free)", per_call(lambda: scene.arc_is_free(free_pose, arc), 1000)),
         ("duty_cycled_insertion (2 mm step, 1 mm spin)", per_call(lambda: duty_cycled_insertion(pose, 0.3, 0.02, 2.0, 1 / 25, 1.0), 2000)),
     ]
     print("needle-opt foundation benchmark (median per call)")
@@ -44,7 +43,6 @@ def main() -> None:
         end = duty_cycled_insertion(Pose([0, 0, 0]), 0.0, 0.02, 10.0, 1 / 25, spin)
         dev = np.linalg.norm(end.position - ideal.position)
         print(f"  spin length {spin:4.1f} mm: end-point deviation {dev:.4f} mm ({100 * dev / 10:.2f} % of the insertion)")
-    _ = math
 
 
 if __name__ == "__main__":

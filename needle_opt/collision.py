@@ -58,12 +58,8 @@ def arc_samples(position: np.ndarray, quaternion: np.ndarray, theta: float, leng
 
 
 def _rotation_z_to(direction: np.ndarray) -> np.ndarray:
-    """A rotation matrix whose third column is the unit vector ``direction``."""
-    z = direction / np.linalg.norm(direction)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
+    """A rotation matrix whose third column is the unit vector along ``direction``."""
+    return _rotations_z_to(direction[None], np.linalg.norm(direction)[None])[0]
 
 
 def _rotations_z_to(directions: np.ndarray, lengths: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from .rotations import (
     IDENTITY,
     quat_about_x,
     quat_about_z,
+    quat_conjugate,
     quat_from_rotvec,
     quat_multiply,
     quat_normalize,
@@ -216,7 +217,7 @@ def triplets_arrays(position: np.ndarray, quaternion: np.ndarray, points: np.nda
     ``alpha = atan2(rho, p_x)``, so ``length = alpha |p|^2 / rho`` (→ ``p_x`` as ``rho → 0``).
     Points exactly behind the tip (``rho = 0, p_x < 0``) get ``length = inf``.
     """
-    body = quat_rotate(_conj(quaternion), np.asarray(points, dtype=float) - position)
+    body = quat_rotate(quat_conjugate(quaternion), np.asarray(points, dtype=float) - position)
     x, y, z = body[..., 0], body[..., 1], body[..., 2]
     rho = np.hypot(y, z)
     dist2 = x * x + rho * rho
@@ -232,14 +233,9 @@ def triplets_arrays(position: np.ndarray, quaternion: np.ndarray, points: np.nda
     return theta, length, curvature
 
 
-def _conj(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=float)
-    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
-
-
 def reachable_arrays(position: np.ndarray, quaternion: np.ndarray, points: np.ndarray, max_curvature: float) -> np.ndarray:
     """Eq. (1) for many points: forward (``p_x >= 0``), not the tip itself, and ``2 rho <= kmax |p|^2``."""
-    body = quat_rotate(_conj(quaternion), np.asarray(points, dtype=float) - position)
+    body = quat_rotate(quat_conjugate(quaternion), np.asarray(points, dtype=float) - position)
     x = body[..., 0]
     rho = np.hypot(body[..., 1], body[..., 2])
     dist2 = x * x + rho * rho

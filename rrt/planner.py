@@ -41,7 +41,7 @@ import numpy as np
 
 from needle_opt._validation import as_array, as_float, as_int
 from needle_opt.errors import OptionsError, ScenarioError
-from needle_opt.kinematics import Pose, Triplet, move_arrays, triplets_arrays
+from needle_opt.kinematics import Pose, Triplet, move_arrays, reachable_arrays, triplets_arrays
 from needle_opt.path import Path
 from needle_opt.rotations import quat_about_z, quat_multiply, quat_rotate
 from needle_opt.scene import Box, Scene
@@ -354,11 +354,9 @@ class RRTPlanner:
         if dist < 1e-9:
             return -1
         new = p + direction * (opts.segment_length / dist)
-        theta, length, curvature = (float(v) for v in triplets_arrays(p, q, new))
-        body = quat_rotate(np.array([-q[0], -q[1], -q[2], q[3]]), new - p)
-        rho = math.hypot(body[1], body[2])
-        if body[0] < 0 or 2.0 * rho > opts.max_curvature * float(body @ body):  # eq. (1)
+        if not reachable_arrays(p, q, new, opts.max_curvature):  # eq. (1) in the parent's frame
             return -1
+        theta, length, curvature = (float(v) for v in triplets_arrays(p, q, new))
         if not self._arc_free(p, q, theta, length, curvature):
             return -1
         p_new, q_new = move_arrays(p, q, theta, length, curvature)
