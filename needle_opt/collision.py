@@ -125,6 +125,10 @@ class CollisionChecker:
             self._manager.registerObjects(self._objects)
             self._manager.setup()
         self._request = fcl.CollisionRequest()
+        # bounding spheres (of the AABBs) let the exact pre-check skip far obstacles
+        boxes = [o.bounds() for o in scene.obstacles]
+        self._sphere_centers = np.array([0.5 * (lo + hi) for lo, hi in boxes]).reshape(-1, 3)
+        self._sphere_radii = np.array([0.5 * np.linalg.norm(hi - lo) for lo, hi in boxes])
 
     def capsules_collide(self, points: np.ndarray, radius: float) -> bool:
         """Whether any capsule on consecutive ``points (n + 1, 3)`` with ``radius`` (mm) hits an obstacle."""
@@ -179,7 +183,15 @@ class CollisionChecker:
         if np.any(inside < 0.0):
             return False
         need = self.scene.needle_radius + margin
-        clearance = self.scene._clearance(points)
+        # An obstacle whose bounding sphere is farther than need + half from the samples' bounding
+        # sphere cannot change the verdict: its clearance already exceeds the pass threshold.
+        center = 0.5 * (points.min(axis=0) + points.max(axis=0))
+        reach = float(np.sqrt(np.max(np.einsum("ij,ij->i", points - center, points - center))))
+        gap = np.linalg.norm(self._sphere_centers - center, axis=1) - self._sphere_radii - reach
+        near = np.flatnonzero(gap < need + half)
+        clearance = np.full(points.shape[0], np.inf)
+        for i in near:
+            clearance = np.minimum(clearance, self.scene.obstacles[i]._sdf(points))
         if np.any(clearance < need):
             return False
         if clearance.min() >= need + half and inside.min() >= half:
