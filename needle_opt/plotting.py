@@ -161,6 +161,9 @@ def scene_figure(scene: Scene, title: str | None = None, paths: Sequence[Any] = 
             label = labels[i] if i < len(labels) else None
             plot_path(ax, path, label=label)
         ax.view_init(elev=elev, azim=azim)
+        if k == 1:  # seen along z, the z axis is only clutter
+            ax.set_zticks([])
+            ax.set_zlabel("")
         ax.set_title(("perspective" if k == 0 else "top view (along z)"), fontsize=10)
     fig.suptitle(title or f"scene {scene.name!r}: {len(scene.obstacles)} obstacles", fontsize=12)
     fig.tight_layout()
