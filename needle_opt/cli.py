@@ -38,14 +38,15 @@ def _print_summary(scene) -> None:
     )
 
 
-def _write_scene_figure(scene, out: FilePath, title: str | None = None) -> FilePath:
+def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=(), labels=()) -> FilePath:
+    """Save :func:`~needle_opt.plotting.scene_figure` (scene plus optional paths) as a PNG."""
     _figure_backend()
     import matplotlib.pyplot as plt
 
     from .plotting import scene_figure
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig = scene_figure(scene, title=title)
+    fig = scene_figure(scene, title=title, paths=paths, labels=labels)
     fig.savefig(out, dpi=130)
     plt.close(fig)
     return out
@@ -80,16 +81,7 @@ def _print_plan(result, options) -> None:
 
 
 def _write_plan_figure(scene, result, out: FilePath, title: str) -> FilePath:
-    _figure_backend()
-    import matplotlib.pyplot as plt
-
-    from .plotting import scene_figure
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig = scene_figure(scene, title=title, paths=[result.path], labels=["RRT plan"])
-    fig.savefig(out, dpi=130)
-    plt.close(fig)
-    return out
+    return _write_scene_figure(scene, out, title, paths=[result.path], labels=["RRT plan"])
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

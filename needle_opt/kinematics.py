@@ -84,7 +84,10 @@ class Pose:
             raise InvalidInputError(
                 f"quaternion must be a unit quaternion [x, y, z, w], got {quaternion.tolist()} with norm {norm:.6g}"
             )
-        quaternion = quaternion / norm
+        self._store(position, quaternion / norm)
+
+    def _store(self, position: np.ndarray, quaternion: np.ndarray) -> None:
+        """Freeze and attach the arrays (shared by the validating and the trusted constructor)."""
         position.setflags(write=False)
         quaternion.setflags(write=False)
         object.__setattr__(self, "position", position)
@@ -94,12 +97,7 @@ class Pose:
     def _trusted(cls, position: np.ndarray, quaternion: np.ndarray) -> "Pose":
         """Internal fast constructor for float64 arrays already known to be valid (unit quaternion)."""
         pose = object.__new__(cls)
-        position = np.array(position, dtype=float)
-        quaternion = np.array(quaternion, dtype=float)
-        position.setflags(write=False)
-        quaternion.setflags(write=False)
-        object.__setattr__(pose, "position", position)
-        object.__setattr__(pose, "quaternion", quaternion)
+        pose._store(np.array(position, dtype=float), np.array(quaternion, dtype=float))
         return pose
 
     @classmethod

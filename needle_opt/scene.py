@@ -433,16 +433,14 @@ class Scene:
     def summary(self) -> dict[str, Any]:
         """Key facts for reports: obstacle count, entry-to-target depth, straight-line clearance."""
         line = np.linspace(self.entry_center, self.target, 2001)
-        clearance = self._clearance(line)
+        per_obstacle = self.obstacle_distances(line).min(axis=0)  # closest approach of the line to each
         return {
             "name": self.name,
             "obstacles": len(self.obstacles),
             "obstacle_kinds": sorted({o.kind for o in self.obstacles}),
             "entry_to_target_mm": float(np.linalg.norm(self.target - self.entry_center)),
-            "straight_line_clearance_mm": float(clearance.min() - self.needle_radius) if self.obstacles else math.inf,
-            "straight_line_blocked_by": (
-                self.obstacles[int(np.argmin(self.obstacle_distances(line).min(axis=0)))].name if self.obstacles else ""
-            ),
+            "straight_line_clearance_mm": float(per_obstacle.min() - self.needle_radius) if self.obstacles else math.inf,
+            "straight_line_blocked_by": self.obstacles[int(np.argmin(per_obstacle))].name if self.obstacles else "",
             "target_clearance_mm": float(self._clearance(self.target)) if self.obstacles else math.inf,
         }
 

@@ -376,11 +376,9 @@ class RRTPlanner:
             d = tree.p[:n] - sample
             parent = int(np.argmin(np.einsum("ij,ij->i", d, d)))
             step, kappa = opts.segment_length, opts.max_curvature
-        th = float(theta[parent])
+        th = float(theta[parent])  # 0 for the free root, whose frame is built to face the sample
         p = tree.p[parent]
         q = _looking_along(sample - p) if (free_root and parent == 0) else tree.q[parent]
-        if free_root and parent == 0:
-            th = 0.0
         if not self._arc_free(p, q, th, step, kappa):
             return -1
         p_new, q_new = move_arrays(p, q, th, step, kappa)
