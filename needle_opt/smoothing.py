@@ -165,7 +165,9 @@ class SmoothingResult:
     ``path``, ``entry`` and ``triplets`` are the smoothed plan when ``success`` and the seed's
     otherwise (the fallback). ``objective`` maps ``"seed"`` and ``"smoothed"`` to the NLP objective.
     ``length`` (mm), ``max_curvature`` (1/mm) and ``min_clearance`` (needle surface to obstacle, mm)
-    describe the returned plan as measured by the independent verification.
+    describe the returned plan as measured by the independent verification. ``controls`` (N, 2) are
+    the optimal curvature vectors (1/mm) and ``constraint_violation`` the largest violation of the
+    NLP's constraint and variable bounds at the returned solver point.
     """
 
     success: bool
@@ -183,6 +185,7 @@ class SmoothingResult:
     verification: Verification | None = None
     seed: Path | None = None
     controls: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    constraint_violation: float = math.nan
 
 
 # ------------------------------------------------------------------------------------- dynamics
@@ -408,6 +411,10 @@ class Smoother:
         iterations = int(stats.get("iter_count", -1))
         x = np.array(result["x"]).ravel()
         smoothed_objective = float(result["f"])
+        g = np.array(result["g"]).ravel()
+        violation = float(
+            max(np.max(np.maximum(self._lbg - g, 0.0)), np.max(np.maximum(g - self._ubg, 0.0)), np.max(np.maximum(self._lbx - x, 0.0)), np.max(np.maximum(x - self._ubx, 0.0)))
+        )
         fallback = self._fallback(seed, target, start_time, status, iterations, seed_objective, smoothed_objective)
         if not stats.get("success", False):
             return fallback(f"solver did not converge: {status}")
@@ -451,6 +458,7 @@ class Smoother:
             verification,
             seed,
             controls,
+            violation,
         )
 
     def _fallback(self, seed, target, start_time, status, iterations, seed_objective, smoothed_objective):
