@@ -138,7 +138,7 @@ def ompl_peer(planner_name: str, runs: int, budget: float) -> dict:
             return outside + 10.0 * max(0.0, angle - CONE)
 
     found = verified = 0
-    times = []
+    times, reasons = [], []
     starts = _cone_headings(-to_target, 24, CONE)
     for run in range(runs):
         ou.RNG.setSeed(run + 1)
@@ -172,12 +172,15 @@ def ompl_peer(planner_name: str, runs: int, budget: float) -> dict:
         times.append(elapsed)
         path = setup.getSolutionPath()
         states = [path.getState(i) for i in range(path.getStateCount())]
-        if _verify_backward(scene, [position(s) for s in states], quaternion(states[-1])):
+        verdict = _verify_backward(scene, [position(s) for s in states], quaternion(states[-1]))
+        if verdict.ok:
             verified += 1
-    return {"name": f"OMPL control {planner_name}", "found": found, "verified": verified, "runs": runs, "times": times}
+        else:
+            reasons.append("; ".join(verdict.reasons))
+    return {"name": f"OMPL control {planner_name}", "found": found, "verified": verified, "runs": runs, "times": times, "rejected": reasons}
 
 
-def _verify_backward(scene, positions: list[np.ndarray], q_last: np.ndarray) -> bool:
+def _verify_backward(scene, positions: list[np.ndarray], q_last: np.ndarray):
     """Replay a backward solution forward with exact arcs and check it with verify_plan."""
     waypoints = positions[::-1]
     entry = Pose(waypoints[0], quat_multiply(q_last, quat_about_z(math.pi)))
@@ -189,7 +192,7 @@ def _verify_backward(scene, positions: list[np.ndarray], q_last: np.ndarray) -> 
         triplets.append(t)
         p, q = move_arrays(p, q, *t)
     to_target = scene.target - scene.entry_center
-    return verify_plan(scene, entry, triplets, max_curvature=KMAX, margin=MARGIN, entry_direction=to_target / np.linalg.norm(to_target), entry_cone=CONE).ok
+    return verify_plan(scene, entry, triplets, max_curvature=KMAX, margin=MARGIN, entry_direction=to_target / np.linalg.norm(to_target), entry_cone=CONE)
 
 
 def main() -> None:
@@ -211,6 +214,8 @@ def main() -> None:
         median = statistics.median(r["times"]) if r["times"] else math.nan
         print(f"{r['name']:<22} {100 * r['found'] / r['runs']:>5.0f}% {100 * r['verified'] / r['runs']:>8.0f}% {median:>10.3f} s")
     for r in rows[1:]:
+        for reason in sorted(set(r.get("rejected", [])))[:3]:
+            print(f"  {r['name']} solution rejected by verify_plan: {reason}")
         if r["times"]:
             median = statistics.median(r["times"])
             print(f"ours/{r['name']}: time ratio {base_median / median:.3g}, verified-success ratio {base['verified'] / max(r['verified'], 1e-9):.3g}")

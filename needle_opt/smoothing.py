@@ -54,7 +54,9 @@ from .verify import Verification, verify_plan
 
 __all__ = ["SmoothingOptions", "SmoothingResult", "Smoother", "smooth", "straight_seed", "arc_seed"]
 
-_SOLVERS = ("ipopt", "sqpmethod")
+# sqpmethod + qrqp (fine for the small MPC) did not finish within 2 minutes on this NLP
+# (~500 variables, ~700 constraints), so IPOPT is the only choice offered here.
+_SOLVERS = ("ipopt",)
 
 
 @dataclass(frozen=True)
@@ -95,8 +97,9 @@ class SmoothingOptions:
         apart an arc passing a convex obstacle at distance ``b`` from its nearest feature dips by
         about ``(s/2)^2 / (2 b)`` (≈ 0.09 mm for 3 mm segments, one intermediate point and
         b = 1.5 mm); the verification that follows catches any remainder.
-    solver : {"ipopt", "sqpmethod"}
-        CasADi NLP solver (IPOPT is silent and the default).
+    solver : {"ipopt"}
+        CasADi NLP solver (IPOPT with MUMPS, silent). ``sqpmethod`` was tried and is not offered:
+        it did not finish within 2 minutes on this problem.
     max_iterations : int
         Solver iteration limit (>= 1).
     tolerance : float
@@ -330,19 +333,16 @@ class Smoother:
         x = ca.vertcat(ca.reshape(P, -1, 1), ca.reshape(Rs, -1, 1), q0, ca.reshape(U, -1, 1), h)
         self._sizes = (3 * (n + 1), 9 * n, 4, 2 * n, 1)
         problem = {"x": x, "f": objective, "g": ca.vertcat(*g), "p": target}
-        if options.solver == "ipopt":
-            solver_options = {
-                "ipopt.print_level": 0,
-                "ipopt.sb": "yes",
-                "print_time": False,
-                "ipopt.max_iter": options.max_iterations,
-                "ipopt.tol": options.tolerance,
-                "ipopt.constr_viol_tol": 1e-9,
-                "ipopt.bound_relax_factor": 0.0,
-                "ipopt.mu_strategy": "adaptive",
-            }
-        else:
-            solver_options = {"print_time": False, "print_header": False, "print_iteration": False, "print_status": False, "max_iter": options.max_iterations, "qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False}}
+        solver_options = {
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "print_time": False,
+            "ipopt.max_iter": options.max_iterations,
+            "ipopt.tol": options.tolerance,
+            "ipopt.constr_viol_tol": 1e-9,  # verification demands the bounds, not IPOPT's 1e-4 default
+            "ipopt.bound_relax_factor": 0.0,
+            "ipopt.mu_strategy": "adaptive",
+        }
         self._solver = ca.nlpsol("needle_smoother", options.solver, problem, solver_options)
         self._objective = ca.Function("objective", [x, target], [objective])
         self._lbg = np.array(lbg)

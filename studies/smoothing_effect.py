@@ -1,0 +1,137 @@
+"""What smoothing does: raw RRT plans vs CasADi-smoothed plans, and the seed ablation.
+
+Writes to ``--out`` (default results/):
+
+* ``smoothing_effect.csv/.md``: per random STN target, length, max curvature, min clearance,
+  curvature variation and bevel re-orientations before and after smoothing, and time;
+* ``smoothing_effect.png``: raw vs smoothed paths in the scene, curvature and clearance along depth;
+* ``smoothing_ablation.csv/.md``: smoothing success from a straight-line seed, a single-arc seed and
+  the RRT seed over the same random targets (the TrajOpt-style ablation).
+
+Run: ``python studies/smoothing_effect.py [--targets 20] [--out results]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import markdown_table, out_dir, progress, write_csv  # noqa: E402
+
+from needle_opt import dbs_scene  # noqa: E402
+from needle_opt.plan_metrics import plan_metrics  # noqa: E402
+from needle_opt.smoothing import SmoothingOptions, arc_seed, smooth, straight_seed  # noqa: E402
+from rrt import RRTOptions, RRTPlanner  # noqa: E402
+
+KEYS = ("length_mm", "max_curvature_per_mm", "min_clearance_mm", "curvature_variation_per_mm", "reorientations")
+
+
+def run(n_targets: int, seed: int):
+    base = dbs_scene()
+    rng = np.random.default_rng(seed)
+    options = SmoothingOptions()
+    effect, ablation, examples = [], [], []
+    for i in progress(range(n_targets), n_targets, "targets"):
+        scene = base.with_target(base.sample_target(rng))
+        plan = RRTPlanner(scene, RRTOptions()).plan(np.random.default_rng([seed, i]))
+        if not plan.success:
+            effect.append({"target": i, "rrt_success": False})
+            continue
+        smoothed = smooth(plan.path, scene, options)
+        row = {"target": i, "rrt_success": True, "smoothing_success": smoothed.success, "rrt_seconds": plan.seconds, "smoothing_seconds": smoothed.seconds}
+        before = plan_metrics(scene, plan.entry, plan.triplets, options.max_curvature)
+        after = plan_metrics(scene, smoothed.entry, smoothed.triplets, options.max_curvature)
+        for key in KEYS:
+            row[f"{key}_rrt"] = before[key]
+            row[f"{key}_smoothed"] = after[key]
+        effect.append(row)
+        if len(examples) < 3 and smoothed.success:
+            examples.append((scene, plan, smoothed))
+        ablation_row = {"target": i}
+        for name, seed_path in (("straight", straight_seed(scene)), ("single_arc", arc_seed(scene)), ("rrt", plan.path)):
+            result = smooth(seed_path, scene, options)
+            ablation_row[f"{name}_success"] = result.success
+            ablation_row[f"{name}_seconds"] = result.seconds
+        ablation.append(ablation_row)
+    return effect, ablation, examples
+
+
+def figure(examples, out: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    from needle_opt.plotting import plot_path, plot_scene
+
+    scene, plan, smoothed = examples[0]
+    fig = plt.figure(figsize=(16, 5.2))
+    ax = fig.add_subplot(1, 3, 1, projection="3d")
+    plot_scene(ax, scene, alpha=0.15, legend=False)
+    plot_path(ax, plan.path, color="tab:orange", lw=1.8, label="RRT seed")
+    plot_path(ax, smoothed.path, color="tab:blue", lw=2.2, label="smoothed")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.view_init(elev=20, azim=-70)
+    ax.set_title("paths in the DBS scene")
+    axk = fig.add_subplot(1, 3, 2)
+    axc = fig.add_subplot(1, 3, 3)
+    for label, path, color in (("RRT seed", plan.path, "tab:orange"), ("smoothed", smoothed.path, "tab:blue")):
+        s = path.arc_lengths
+        axk.step(s[:-1], path.curvatures, where="post", color=color, label=label)
+        dense = path.interpolate(0.1)
+        axc.plot(dense.arc_lengths, scene.clearance(dense.positions) - scene.needle_radius, color=color, label=label)
+    axk.axhline(SmoothingOptions().max_curvature, color="k", ls="--", lw=0.8, label="κmax")
+    axk.set(xlabel="inserted length (mm)", ylabel="curvature (1/mm)", title="curvature along the insertion")
+    axc.axhline(SmoothingOptions().clearance_margin, color="k", ls="--", lw=0.8, label="margin")
+    axc.set(xlabel="inserted length (mm)", ylabel="needle clearance (mm)", title="clearance along the insertion", ylim=(0, None))
+    for a in (axk, axc):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout(w_pad=4.0)
+    fig.savefig(out / "smoothing_effect.png", dpi=130)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--targets", type=int, default=20, help="random STN targets (default 20)")
+    parser.add_argument("--seed", type=int, default=2026)
+    parser.add_argument("--out", default="results")
+    args = parser.parse_args(argv)
+    out = out_dir(args.out)
+    effect, ablation, examples = run(args.targets, args.seed)
+    rows = [r for r in effect if r.get("rrt_success")]
+    write_csv(out / "smoothing_effect.csv", rows)
+    summary = []
+    for key in KEYS:
+        summary.append(
+            {
+                "metric (median)": key,
+                "RRT seed": statistics.median(r[f"{key}_rrt"] for r in rows),
+                "smoothed": statistics.median(r[f"{key}_smoothed"] for r in rows),
+            }
+        )
+    summary.append({"metric (median)": "seconds", "RRT seed": statistics.median(r["rrt_seconds"] for r in rows), "smoothed": statistics.median(r["smoothing_seconds"] for r in rows)})
+    text = f"Smoothing effect over {len(rows)} random STN targets (smoothing success {sum(r['smoothing_success'] for r in rows)}/{len(rows)}):\n\n" + markdown_table(summary)
+    write_csv(out / "smoothing_ablation.csv", ablation)
+    ab = [
+        {
+            "seed": name,
+            "smoothing_success_pct": 100.0 * sum(r[f"{name}_success"] for r in ablation) / len(ablation),
+            "median_seconds": statistics.median(r[f"{name}_seconds"] for r in ablation),
+        }
+        for name in ("straight", "single_arc", "rrt")
+    ]
+    text += "\nSeed ablation (same targets):\n\n" + markdown_table(ab)
+    (out / "smoothing_effect.md").write_text(text)
+    print(text)
+    if examples:
+        figure(examples, out)
+    print(f"wrote {out}/smoothing_effect.csv, smoothing_effect.md, smoothing_ablation.csv, smoothing_effect.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
