@@ -36,7 +36,7 @@ import numpy as np
 
 from needle_opt import Pose, dbs_scene
 from needle_opt.kinematics import move_arrays, triplets_arrays
-from needle_opt.rotations import quat_about_z, quat_multiply, quat_rotate
+from needle_opt.rotations import quat_about_x, quat_about_z, quat_multiply, quat_rotate
 from needle_opt.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 
@@ -107,7 +107,12 @@ def ompl_peer(planner_name: str, runs: int, budget: float) -> dict:
         return bool(scene.workspace.contains(p, margin=0.5 * STEP)) and float(scene.clearance(p)) >= need
 
     def propagate(start, control, duration, result) -> None:
-        p2, q2 = move_arrays(position(start), quaternion(start), control[0], duration, control[1])
+        # OMPL calls this once per 1 mm step with the same control, so the frame must not keep the
+        # bevel roll: bend towards angle theta, then roll back (a roll-free, parallel-transported
+        # frame). Repeated steps of one control are then exactly one arc, as our replay assumes.
+        theta = control[0]
+        p2, q2 = move_arrays(position(start), quaternion(start), theta, duration, control[1])
+        q2 = quat_multiply(q2, quat_about_x(-theta))
         for i in range(3):
             result[i] = float(p2[i])
         for i in range(4):

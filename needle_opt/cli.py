@@ -97,12 +97,31 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"wrote {figure}")
     result, options = _plan(scene, _PLAN_DEFAULTS)
     _print_plan(result, options)
-    if result.success:
-        write_plan_csv(out / "plan.csv", result.entry, result.triplets, options.max_curvature, notes=f"scene: {scene.name}; seed 0")
-        print(f"wrote {out / 'plan.csv'} (entry pose + triplets with duty cycles)")
-        print(f"wrote {_write_plan_figure(scene, result, out / 'plan.png', 'DBS scene: verified RRT plan')}")
+    if not result.success:
+        print(f"done in {time.perf_counter() - start:.1f} s")
+        return 1
+    from .smoothing import SmoothingOptions, smooth
+
+    smoothing_start = time.perf_counter()
+    smoothed = smooth(result.path, scene, SmoothingOptions(max_curvature=options.max_curvature, clearance_margin=options.clearance_margin))
+    total = time.perf_counter() - smoothing_start
+    if smoothed.success:
+        print(
+            f"smoothed (CasADi/IPOPT: {total:.1f} s incl. the one-off NLP build, solve {1e3 * smoothed.seconds:.0f} ms): {result.verification.length:.1f} -> "
+            f"{smoothed.length:.1f} mm, max curvature {result.verification.max_curvature:.4f} -> {smoothed.max_curvature:.4f} 1/mm, "
+            f"min clearance {result.verification.min_clearance:.2f} -> {smoothed.min_clearance:.2f} mm; verified"
+        )
+    else:
+        print(f"smoothing failed ({smoothed.message}); keeping the RRT plan")
+    final = smoothed  # the seed itself when smoothing failed
+    write_plan_csv(out / "plan.csv", final.entry, final.triplets, options.max_curvature, notes=f"scene: {scene.name}; seed 0; {'smoothed' if smoothed.success else 'RRT'}")
+    print(f"wrote {out / 'plan.csv'} (entry pose + triplets with duty cycles)")
+    figure = _write_scene_figure(
+        scene, out / "plan.png", "DBS scene: RRT seed and smoothed plan (both verified)", paths=[result.path, final.path], labels=["RRT seed", "smoothed"]
+    )
+    print(f"wrote {figure}")
     print(f"done in {time.perf_counter() - start:.1f} s")
-    return 0 if result.success else 1
+    return 0
 
 
 def cmd_plan(args: argparse.Namespace) -> int:

@@ -156,10 +156,12 @@ def scene_figure(scene: Scene, title: str | None = None, paths: Sequence[Any] = 
     fig = plt.figure(figsize=(13, 6.2))
     for k, (elev, azim) in enumerate(((22, -60), (85, -90))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        plot_scene(ax, scene, legend=(k == 0))
+        handles = plot_scene(ax, scene, legend=False)
         for i, path in enumerate(paths):
-            label = labels[i] if i < len(labels) else None
-            plot_path(ax, path, label=label)
+            label = labels[i] if i < len(labels) else f"path {i + 1}"
+            handles.append(plot_path(ax, path, label=label))
+        if k == 0:
+            ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.8)
         ax.view_init(elev=elev, azim=azim)
         if k == 1:  # seen along z, the z axis is only clutter
             ax.set_zticks([])

@@ -32,7 +32,7 @@ def test_demo_writes_figure_and_plan(tmp_path, capsys):
 
     assert main(["demo", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "11 obstacles" in out and "blocked" in out and "verified" in out
+    assert "11 obstacles" in out and "blocked" in out and "verified" in out and "smoothed" in out
     assert (tmp_path / "scene.png").stat().st_size > 20000
     assert (tmp_path / "plan.png").stat().st_size > 20000
     entry, triplets, kmax = read_plan_csv(tmp_path / "plan.csv")
