@@ -9,7 +9,6 @@ follow the needle rather than the chords. Lengths in mm.
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path as FilePath
 from typing import Any, Iterable, NamedTuple, Sequence

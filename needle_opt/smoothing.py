@@ -48,7 +48,7 @@ from .casadi_geometry import signed_distance
 from .errors import OptionsError, PathError, ScenarioError
 from .kinematics import Pose, Triplet, get_triplet, move_arrays, triplets_arrays
 from .path import Path
-from .rotations import matrix_to_quat, quat_to_matrix
+from .rotations import quat_about_x, quat_multiply, quat_to_matrix
 from .scene import Box, Scene, Sphere
 from .verify import Verification, verify_plan
 
@@ -386,8 +386,6 @@ class Smoother:
             theta = math.atan2(u[1], u[0]) if kappa > 0 else 0.0
             # the NLP frames carry no roll: bend in direction theta without rotating the frame
             step_p, step_q = move_arrays(p, q, theta, h, float(np.linalg.norm(u)))
-            from .rotations import quat_about_x, quat_multiply
-
             q = quat_multiply(step_q, quat_about_x(-theta))
             p = step_p
             positions.append(p)

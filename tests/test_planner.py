@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from needle_opt import Box, OptionsError, Path, Pose, Scene, Sphere, dbs_scene, move
+from needle_opt import Box, OptionsError, Path, Scene, Sphere, dbs_scene, move
 from needle_opt.scene import random_scene
 from rrt import RRTOptions, RRTPlanner
 
