@@ -224,10 +224,12 @@ def triplets_arrays(position: np.ndarray, quaternion: np.ndarray, points: np.nda
     bent = rho > 1e-12 * np.sqrt(dist2)
     theta = np.where(bent, np.arctan2(z, y), 0.0)
     alpha = np.arctan2(rho, x)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(bent, alpha / np.where(bent, rho, 1.0), np.where(x > 0, 1.0 / np.where(x > 0, x, 1.0), np.inf))
-        length = np.where(dist2 > 0.0, dist2 * ratio, 0.0)
-        curvature = np.where(bent, 2.0 * rho / np.where(bent, dist2, 1.0), 0.0)
+    # straight: the length is p_x (rho^2/p_x <= 1e-24 p_x is below rounding; dividing by a
+    # subnormal p_x would overflow); a point straight behind is unreachable (inf)
+    straight_length = np.where(x > 0, x, np.where(dist2 > 0.0, np.inf, 0.0))
+    safe_rho = np.where(bent, rho, 1.0)
+    length = np.where(bent, dist2 * (alpha / safe_rho), straight_length)
+    curvature = np.where(bent, 2.0 * rho / np.where(bent, dist2, 1.0), 0.0)
     return theta, length, curvature
 
 
