@@ -31,7 +31,6 @@ from .rotations import (
     quat_about_x,
     quat_about_z,
     quat_conjugate,
-    quat_from_rotvec,
     quat_multiply,
     quat_normalize,
     quat_rotate,
@@ -409,29 +408,48 @@ def duty_cycle_from_curvature(curvature: float, max_curvature: float) -> float:
 # literal duty-cycled insertion
 
 
-def _screw_step(omega_body: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray]:
+def _screw_step(omega_body: np.ndarray, length: float) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
     """Relative (displacement, quaternion) of inserting ``length`` mm at constant body twist.
 
     The tip moves along body x at unit speed while rotating with body angular velocity
     ``omega_body`` (rad/mm): an SE(3) screw motion with closed form
     ``p = J(phi) e_x l``, ``J = I + (1 - cos a)/a^2 [phi] + (a - sin a)/a^3 [phi]^2``, ``phi = omega l``.
+    Scalar ``math`` throughout: this runs once per spin inside the simulator's plant.
     """
-    phi = omega_body * length
-    a = float(np.linalg.norm(phi))
+    px, py, pz = (float(w) * length for w in omega_body)
+    a = math.sqrt(px * px + py * py + pz * pz)
     if a < 1e-4:
         c1 = 0.5 - a * a / 24.0
         c2 = 1.0 / 6.0 - a * a / 120.0
+        half = 0.5 - a * a / 48.0  # sin(a/2)/a
     else:
         c1 = (1.0 - math.cos(a)) / (a * a)
         c2 = (a - math.sin(a)) / (a**3)
-    ex = np.array([1.0, 0.0, 0.0])
-    cross1 = np.cross(phi, ex)
-    displacement = (ex + c1 * cross1 + c2 * np.cross(phi, cross1)) * length
-    return displacement, quat_from_rotvec(phi)
+        half = math.sin(0.5 * a) / a
+    # phi x e_x = (0, pz, -py);  phi x (phi x e_x) = (-(py^2 + pz^2), px py, px pz)
+    dx = (1.0 - c2 * (py * py + pz * pz)) * length
+    dy = (c1 * pz + c2 * px * py) * length
+    dz = (-c1 * py + c2 * px * pz) * length
+    return (dx, dy, dz), (px * half, py * half, pz * half, math.cos(0.5 * a))
 
 
-def _compose(p: np.ndarray, q: np.ndarray, dp: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return p + quat_rotate(q, dp), quat_normalize(quat_multiply(q, dq))
+def _compose(p: tuple, q: tuple, dp: tuple, dq: tuple) -> tuple[tuple, tuple]:
+    """(p, q) ∘ (dp, dq) on plain float tuples: ``p + R(q) dp``, ``q ⊗ dq`` (normalised)."""
+    x, y, z, w = q
+    dx, dy, dz = dp
+    tx, ty, tz = 2.0 * (y * dz - z * dy), 2.0 * (z * dx - x * dz), 2.0 * (x * dy - y * dx)
+    position = (
+        p[0] + dx + w * tx + (y * tz - z * ty),
+        p[1] + dy + w * ty + (z * tx - x * tz),
+        p[2] + dz + w * tz + (x * ty - y * tx),
+    )
+    rx, ry, rz, rw = dq
+    qx = w * rx + x * rw + y * rz - z * ry
+    qy = w * ry - x * rz + y * rw + z * rx
+    qz = w * rz + x * ry - y * rx + z * rw
+    qw = w * rw - x * rx - y * ry - z * rz
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    return position, (qx / n, qy / n, qz / n, qw / n)
 
 
 def duty_cycled_insertion(
@@ -490,9 +508,9 @@ def duty_cycled_insertion(
         raise InvalidInputError(f"curvature must be <= max_curvature={kmax}, got {kappa}")
     duty = max(0.0, 1.0 - kappa / kmax)
 
-    p = pose.position.copy()
-    q = quat_normalize(quat_multiply(pose.quaternion, quat_about_x(theta)))
-    trace = [np.concatenate([pose.position, pose.quaternion])] if samples else None
+    p = tuple(float(v) for v in pose.position)
+    q = tuple(float(v) for v in quat_normalize(quat_multiply(pose.quaternion, quat_about_x(theta))))
+    trace = [tuple(pose.position) + tuple(pose.quaternion)] if samples else None
 
     if duty == 0.0 or length == 0.0:
         n_periods, straight, spinning = 1, length, 0.0
@@ -502,9 +520,8 @@ def duty_cycled_insertion(
         straight = (1.0 - duty) * length / n_periods
         spinning = duty * length / n_periods
 
-    zero = np.zeros(())
-    dp_straight, dq_straight = move_arrays(np.zeros(3), IDENTITY, zero, np.array(straight), np.array(kmax))
-    omega_spin = np.array([2.0 * math.pi / spinning, 0.0, kmax]) if spinning > 0 else None
+    dp_straight, dq_straight = _screw_step((0.0, 0.0, kmax), straight)  # a plain arc is a screw without spin
+    omega_spin = (2.0 * math.pi / spinning, 0.0, kmax) if spinning > 0 else None
     if omega_spin is not None:
         dp_spin, dq_spin = _screw_step(omega_spin, spinning)
         if samples:
@@ -514,16 +531,16 @@ def duty_cycled_insertion(
         if straight > 0.0:
             p, q = _compose(p, q, dp_straight, dq_straight)
             if samples:
-                trace.append(np.concatenate([p, q]))
+                trace.append(p + q)
         if omega_spin is not None:
             if samples:
                 for dps, dqs in sub:
                     ps, qs = _compose(p, q, dps, dqs)
-                    trace.append(np.concatenate([ps, qs]))
+                    trace.append(ps + qs)
             p, q = _compose(p, q, dp_spin, dq_spin)
             if samples:
-                trace.append(np.concatenate([p, q]))
-    end = Pose(p, q)
+                trace.append(p + q)
+    end = Pose._trusted(np.array(p), np.array(q))
     if samples:
         return end, np.array(trace)
     return end

@@ -17,7 +17,7 @@ import numpy as np
 
 from ._validation import as_array, as_float
 from .errors import PathError
-from .kinematics import Pose, Triplet, move_arrays, triplets_arrays
+from .kinematics import Pose, Triplet, _move_scalar, move_arrays, triplets_arrays
 from .rotations import quat_conjugate, quat_multiply, quat_normalize, quat_rotate, slerp
 
 __all__ = ["Path", "NearestPoint"]
@@ -272,6 +272,30 @@ class Path:
             return self.pose(i)
         p, q = move_arrays(self._positions[i], self._quaternions[i], self._theta[i], ds, self._curvatures[i])
         return Pose(p, quat_normalize(q))
+
+    def frames_at(self, arc_lengths: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The moving arc frame at arc lengths (M,) in mm (clamped to ``[0, length]``).
+
+        Unlike :meth:`point_at`, the orientation includes the segment's bevel rotation, so its body
+        y-axis is the bending direction of the arc through that point (for a straight segment it
+        is the rolled stored frame).
+
+        Returns
+        -------
+        positions : ndarray (M, 3), mm
+        quaternions : ndarray (M, 4)
+            Arc frames; body x is the path tangent, body y the bending direction.
+        curvatures : ndarray (M,), 1/mm
+            Curvature of the segment containing each point.
+        """
+        s = np.clip(as_array("arc_lengths", np.atleast_1d(arc_lengths), (None,), PathError), 0.0, self.length)
+        i = np.clip(np.searchsorted(self.arc_lengths, s, side="right") - 1, 0, len(self) - 2)
+        ds = s - self.arc_lengths[i]
+        if len(s) <= 8:  # controllers ask for a few points per step: the scalar kernel is 10x faster
+            rows = [_move_scalar(self._positions[j], self._quaternions[j], self._theta[j], d, self._curvatures[j]) for j, d in zip(i.tolist(), ds.tolist())]
+            return np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), self._curvatures[i].copy()
+        p, q = move_arrays(self._positions[i], self._quaternions[i], self._theta[i], ds, self._curvatures[i])
+        return p, quat_normalize(q), self._curvatures[i].copy()
 
     # ----------------------------------------------------------------------------- files
     def to_csv(self, file: str | FilePath | None = None) -> str:

@@ -170,3 +170,34 @@ def scene_figure(scene: Scene, title: str | None = None, paths: Sequence[Any] = 
     fig.suptitle(title or f"scene {scene.name!r}: {len(scene.obstacles)} obstacles", fontsize=12)
     fig.tight_layout()
     return fig
+
+
+def plot_trial(ax: Any, trial: Any, *, measurements: bool = True, planned: bool = True) -> list[Any]:
+    """Draw a closed-loop :class:`~needle_opt.sim.Trial` in 3D (like the paper's Figs. 6–7).
+
+    The planned path is black, the true trajectory orange, the EKF estimate blue and the measured
+    tip positions grey dots. Returns the legend handles.
+    """
+    handles = []
+    if planned:
+        handles.append(plot_path(ax, trial.path, color="black", lw=1.5, ls="--", label="planned path"))
+    (true_line,) = ax.plot(*trial.trace.T, color="tab:orange", lw=2.0, label="true needle")
+    (est_line,) = ax.plot(*trial.estimated_poses[:, :3].T, color="tab:blue", lw=1.2, label="EKF estimate")
+    handles += [true_line, est_line]
+    if measurements:
+        seen = trial.measurements[np.all(np.isfinite(trial.measurements), axis=1)]
+        handles.append(ax.scatter(*seen.T, s=4, color="0.45", alpha=0.6, label="measured tip (σ noise)"))
+    target = ax.scatter(*trial.target, s=60, marker="*", color="red", label="target")
+    handles.append(target)
+    return handles
+
+
+def plot_tracking_error(ax: Any, trial: Any, *, label: str = "", color: Any = None) -> list[Any]:
+    """True (solid) and EKF-estimated (dashed) distance to the path against inserted length (mm)."""
+    prefix = f"{label}: " if label else ""
+    (a,) = ax.plot(trial.inserted, trial.errors, color=color, lw=1.8, label=f"{prefix}true error")
+    (b,) = ax.plot(trial.inserted, trial.estimated_errors, color=a.get_color(), lw=1.0, ls="--", label=f"{prefix}estimated error")
+    ax.set_xlabel("insertion depth (mm)")
+    ax.set_ylabel("distance to planned path (mm)")
+    ax.grid(alpha=0.3)
+    return [a, b]

@@ -1,0 +1,68 @@
+"""Closed-loop benchmark: EKF step, look-ahead controller step, plant step and one full trial.
+
+Run: ``python benchmarks/closed_loop.py [--trials 20]``. Prints medians; never fails on time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import fmt, per_call  # noqa: E402
+
+from mpc import LookAheadController  # noqa: E402
+from needle_opt import dbs_scene  # noqa: E402
+from needle_opt.estimation import NeedleEKF  # noqa: E402
+from needle_opt.plant import NeedlePlant, PlantOptions  # noqa: E402
+from needle_opt.reference_paths import dbs_path  # noqa: E402
+from needle_opt.sim import simulate  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--trials", type=int, default=20)
+    args = parser.parse_args()
+    scene, path = dbs_scene(), dbs_path("A")
+    entry = path.entry
+
+    ekf = NeedleEKF(entry)
+    z = entry.position + 0.3
+    predict = per_call(lambda: ekf.predict(0.3, 1.0, 0.02), number=2000)
+    ekf = NeedleEKF(entry)
+    update = per_call(lambda: ekf.update(z), number=2000)
+
+    controller = LookAheadController(lookahead=6.0)
+    controller.reset(path)
+    estimate = NeedleEKF(path.pose(20)).estimate
+    control = per_call(lambda: controller.step(estimate, 20.0), number=2000)
+
+    plants = {m: NeedlePlant(entry, 1 / 25, PlantOptions(model=m), np.random.default_rng(0)) for m in ("ideal", "duty_cycled")}
+    plant_times = {m: per_call(lambda p=p: p.execute(0.3, 0.02, 1.0, samples=True), number=2000) for m, p in plants.items()}
+
+    walls, steps, medians = [], [], []
+    for seed in range(args.trials):
+        t0 = time.perf_counter()
+        trial = simulate(scene, path, controller, rng=np.random.default_rng(seed))
+        walls.append(time.perf_counter() - t0)
+        steps.append(trial.metrics.steps)
+        medians.append(trial.metrics.controller_seconds)
+
+    print("closed loop on dbs path A (κmax = 1/25, ds = 1 mm, σ = 1 mm), medians:")
+    print(f"  EKF predict (arc model + analytic Jacobians) {fmt(predict)}")
+    print(f"  EKF update (gated, filterpy)                 {fmt(update)}")
+    print(f"  look-ahead controller step (L = 6)           {fmt(control)}")
+    print(f"  plant step, ideal arc (+ samples)            {fmt(plant_times['ideal'])}")
+    print(f"  plant step, literal duty cycling (+ samples) {fmt(plant_times['duty_cycled'])}")
+    print(f"  controller step inside trials                {fmt(statistics.median(medians))}")
+    print(f"  one full trial ({statistics.median(steps):.0f} steps)               {fmt(statistics.median(walls))}"
+          f"  ({fmt(statistics.median(walls) / statistics.median(steps)).strip()} per step)")
+
+
+if __name__ == "__main__":
+    main()

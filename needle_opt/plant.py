@@ -1,0 +1,147 @@
+"""The true needle of the closed-loop simulator: how a command is really executed.
+
+Controllers and the EKF use the effective-curvature arc (:func:`~needle_opt.kinematics.move`). The
+plant can instead execute each command by literal duty cycling
+(:func:`~needle_opt.kinematics.duty_cycled_insertion`: straight stretches at the natural curvature,
+then spins), and can add seeded mismatch:
+
+* ``curvature_scale``: the true natural curvature is ``curvature_scale * max_curvature``, so every
+  commanded curvature comes out scaled (tissue stiffer or softer than modelled);
+* ``curvature_noise`` and ``roll_noise``: white noise per √mm on the curvature and on the bevel angle;
+* ``torsional_lag``: the tip angle follows the base angle through a backlash of this width (rad).
+  While the shaft keeps spinning one way, the bevel trails the commanded angle by the lag; after a
+  reversal the tip stands still until the backlash is taken up.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._validation import as_float
+from .errors import OptionsError
+from .kinematics import Pose, _move_scalar, duty_cycled_insertion
+
+__all__ = ["PlantOptions", "NeedlePlant"]
+
+_MODELS = ("duty_cycled", "ideal")
+
+
+@dataclass(frozen=True)
+class PlantOptions:
+    """How the simulated true needle executes commands.
+
+    Attributes
+    ----------
+    model : {"duty_cycled", "ideal"}
+        Literal duty-cycled insertion (default) or the ideal effective-curvature arc.
+    spin_length : float
+        Insertion length during one full spin of the literal duty cycle, mm.
+    curvature_scale : float
+        True natural curvature / modelled ``max_curvature`` (1.2 = 20 % more curvature), > 0.
+    curvature_noise : float
+        Standard deviation of the curvature error, (1/mm)/√mm.
+    roll_noise : float
+        Standard deviation of the bevel angle error, rad/√mm.
+    torsional_lag : float
+        Backlash between the base and the tip angle, rad (>= 0).
+    """
+
+    model: str = "duty_cycled"
+    spin_length: float = 1.0
+    curvature_scale: float = 1.0
+    curvature_noise: float = 0.0
+    roll_noise: float = 0.0
+    torsional_lag: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.model not in _MODELS:
+            raise OptionsError(f"model must be one of {_MODELS}, got {self.model!r}")
+        as_float("spin_length", self.spin_length, OptionsError, positive=True)
+        as_float("curvature_scale", self.curvature_scale, OptionsError, positive=True)
+        as_float("curvature_noise", self.curvature_noise, OptionsError, nonnegative=True)
+        as_float("roll_noise", self.roll_noise, OptionsError, nonnegative=True)
+        as_float("torsional_lag", self.torsional_lag, OptionsError, nonnegative=True, high=math.pi)
+
+
+class NeedlePlant:
+    """The true tip state, advanced command by command.
+
+    Parameters
+    ----------
+    pose : Pose
+        True initial tip pose.
+    max_curvature : float
+        Modelled natural curvature the controller assumes, 1/mm.
+    options : PlantOptions
+    rng : numpy.random.Generator
+        Source of the process noise (drawn on every step, so the stream is the same whatever the
+        commands are).
+    """
+
+    def __init__(self, pose: Pose, max_curvature: float, options: PlantOptions, rng: np.random.Generator) -> None:
+        self.pose = pose
+        self.max_curvature = float(max_curvature)
+        self.options = options
+        self._rng = rng
+        self._offset = 0.0  # tip angle minus base angle, in [-lag, lag]
+
+    def _follow(self, base_step: float) -> float:
+        """Tip rotation for a base rotation of ``base_step`` through the backlash."""
+        lag = self.options.torsional_lag
+        old = self._offset
+        self._offset = min(max(old - base_step, -lag), lag)
+        return base_step + self._offset - old
+
+    def execute(self, theta: float, curvature: float, length: float, samples: bool = False):
+        """Execute one command; returns the new true pose and optionally the sampled motion.
+
+        Parameters
+        ----------
+        theta, curvature, length : float
+            Commanded bevel rotation (rad), effective curvature (1/mm, in [0, max_curvature]) and
+            insertion length (mm).
+        samples : bool
+            Also return positions (M, 3) along the motion, start included, for collision checks.
+        """
+        o = self.options
+        noise = self._rng.standard_normal(2)  # drawn every step: same stream for every controller
+        root = math.sqrt(length)
+        true_kmax = o.curvature_scale * self.max_curvature
+        kappa = min(o.curvature_scale * curvature + o.curvature_noise * root * noise[0], true_kmax)
+        roll = self._follow(theta) + o.roll_noise * root * noise[1]
+        flip = kappa < 0.0  # bending the other way: turn the bevel half a turn and back
+        if flip:
+            kappa, roll = -kappa, roll + math.pi
+        spins = kappa < true_kmax and length > 0.0
+        start = self.pose
+        if o.model == "ideal":
+            p, q = _move_scalar(start.position, start.quaternion, roll, length, kappa)
+            end = Pose._trusted(p, q)
+            trace = _arc_samples(start, roll, length, kappa) if samples else None
+        else:
+            result = duty_cycled_insertion(start, roll, kappa, length, true_kmax, o.spin_length, samples=samples)
+            end, trace = (result[0], result[1][:, :3]) if samples else (result, None)
+        if flip:
+            p, q = _move_scalar(end.position, end.quaternion, -math.pi, 0.0, 0.0)
+            end = Pose._trusted(p, q)
+        if spins and o.torsional_lag > 0.0:
+            # the spin drives the base forward: the tip ends up trailing by the full lag; the
+            # take-up acts at the end of the step (the literal plant has one period per ~mm)
+            take_up = -o.torsional_lag - self._offset
+            self._offset = -o.torsional_lag
+            p, q = _move_scalar(end.position, end.quaternion, take_up, 0.0, 0.0)
+            end = Pose._trusted(p, q)
+        self.pose = end
+        return (end, trace) if samples else end
+
+
+def _arc_samples(start: Pose, theta: float, length: float, curvature: float, spacing: float = 0.25) -> np.ndarray:
+    n = max(1, math.ceil(length / spacing))
+    points = [start.position]
+    for k in range(1, n + 1):
+        p, _ = _move_scalar(start.position, start.quaternion, theta, length * k / n, curvature)
+        points.append(p)
+    return np.array(points)

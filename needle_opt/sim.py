@@ -1,0 +1,443 @@
+"""One closed-loop simulator for every controller: sense → update → control → actuate → predict.
+
+The true needle (:class:`~needle_opt.plant.NeedlePlant`) starts at a seeded deviation from the
+planned entry pose and executes each command literally (duty cycling) or ideally, with optional
+mismatch. The imager (:class:`~needle_opt.sensor.TipSensor`) reports noisy tip positions, which
+:class:`~needle_opt.estimation.NeedleEKF` turns into a pose estimate. The controller sees only that
+estimate and the inserted length.
+
+The controller is any object with ``name``, ``reset(path)`` and
+``step(estimate, inserted_length) -> Command``. This module never imports a controller package
+(see :mod:`mpc.base`). The controller owns the step length ``ds``, as in Alg. 2. The simulator
+executes the commanded length, clipped so that the insertion ends at the target depth.
+
+The insertion stops when the estimated tip reaches the end of the path ("reached depth"), the true
+needle touches an obstacle ("collision"; the trial is then never "reached"), leaves the workspace,
+the controller reports a lost estimate ("estimate lost"), or the insertion exceeds
+``max_insertion_factor`` times the path length.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from ._validation import as_float
+from .command import FALLBACK, OK, STOP_STATUSES, Command
+from .errors import InvalidInputError, OptionsError
+from .estimation import EKFOptions, NeedleEKF
+from .kinematics import Pose
+from .path import Path
+from .plant import NeedlePlant, PlantOptions
+from .rotations import quat_from_rotvec, quat_multiply, quat_normalize
+from .scene import Scene
+from .sensor import SensorOptions, TipSensor
+
+__all__ = ["SimConfig", "TrialMetrics", "Trial", "simulate"]
+
+REACHED_DEPTH = "reached depth"
+COLLISION = "collision"
+LEFT_WORKSPACE = "left workspace"
+ESTIMATE_LOST = "estimate lost"
+INSERTION_LIMIT = "insertion limit"
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Settings of one closed-loop trial.
+
+    Attributes
+    ----------
+    max_curvature : float
+        Modelled natural curvature of the needle, 1/mm (the plant's true value is this times
+        ``plant.curvature_scale``).
+    plant : PlantOptions
+        How the true needle executes commands (duty cycling, mismatch).
+    sensor : SensorOptions
+        Imaging noise, dropped frames, outliers.
+    ekf : EKFOptions
+        The filter's noise model.
+    matched_filter : bool
+        Give the EKF the true measurement noise and initial-deviation spreads below (the usual,
+        calibrated case). False uses ``ekf`` exactly as given.
+    initial_position_sigma : float
+        Standard deviation of the true entry position around the planned one, per axis, mm.
+    initial_heading_sigma : float
+        Standard deviation of the true insertion direction (rotations about body y and z), rad.
+    initial_roll_sigma : float
+        Standard deviation of the true bevel roll, rad.
+    target_tolerance : float
+        A trial is ``reached`` when it ends at depth without collision within this distance of
+        the target, mm.
+    max_insertion_factor : float
+        Safety stop: never insert more than this times the path length.
+    collision_spacing : float
+        Spacing of the collision samples along the true motion, mm. A sampled check can miss a
+        graze shallower than about ``spacing² / (8 R)`` on an obstacle of radius ``R``.
+    """
+
+    max_curvature: float = 1.0 / 25.0
+    plant: PlantOptions = field(default_factory=PlantOptions)
+    sensor: SensorOptions = field(default_factory=SensorOptions)
+    ekf: EKFOptions = field(default_factory=EKFOptions)
+    matched_filter: bool = True
+    initial_position_sigma: float = 1.0
+    initial_heading_sigma: float = 0.05
+    initial_roll_sigma: float = 0.05
+    target_tolerance: float = 2.0
+    max_insertion_factor: float = 1.5
+    collision_spacing: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name, kind in (("plant", PlantOptions), ("sensor", SensorOptions), ("ekf", EKFOptions)):
+            if not isinstance(getattr(self, name), kind):
+                raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        if not isinstance(self.matched_filter, bool):
+            raise OptionsError(f"matched_filter must be a bool, got {self.matched_filter!r}")
+        as_float("max_curvature", self.max_curvature, OptionsError, positive=True)
+        for name in ("initial_position_sigma", "initial_heading_sigma", "initial_roll_sigma"):
+            as_float(name, getattr(self, name), OptionsError, nonnegative=True)
+        as_float("target_tolerance", self.target_tolerance, OptionsError, positive=True)
+        as_float("max_insertion_factor", self.max_insertion_factor, OptionsError, low=1.0)
+        as_float("collision_spacing", self.collision_spacing, OptionsError, positive=True)
+
+    def filter_options(self) -> EKFOptions:
+        """The EKF options the simulator uses (matched to the sensor and the initial spread)."""
+        if not self.matched_filter:
+            return self.ekf
+        return replace(
+            self.ekf,
+            measurement_sigma=max(self.sensor.noise, 1e-3),
+            initial_position_sigma=max(self.initial_position_sigma, 1e-3),
+            initial_heading_sigma=max(self.initial_heading_sigma, 1e-4),
+            initial_roll_sigma=max(self.initial_roll_sigma, 1e-4),
+        )
+
+
+@dataclass(frozen=True)
+class TrialMetrics:
+    """Scalar outcome of a trial; distances in mm, times in s.
+
+    ``mean_error`` is the paper's "avg. pos. error along path (true)": the true tip's distance
+    to the nearest path point, averaged over the steps of the insertion. ``mean_error_estimated``
+    is the same for the EKF estimate. ``final_error`` is the distance of the true tip from the
+    target at the end, ``max_error`` the largest true distance to the path. ``min_clearance`` is
+    the closest approach of the needle surface to an obstacle (negative = inside).
+    """
+
+    mean_error: float
+    mean_error_estimated: float
+    final_error: float
+    max_error: float
+    min_clearance: float
+    collided: bool
+    reached: bool
+    stop_reason: str
+    steps: int
+    inserted_length: float
+    controller_seconds: float
+    controller_seconds_max: float
+    dropped_frames: int
+    outliers: int
+    rejected_measurements: int
+    fallbacks: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True, eq=False)
+class Trial:
+    """Time series and metrics of one closed-loop insertion.
+
+    Arrays have one row per sensing instant ``k = 0..K`` (``K`` = ``metrics.steps``), except the
+    per-step arrays (``commands``, ``controller_times``, ``command_status``) with ``K`` rows.
+
+    Attributes
+    ----------
+    inserted : ndarray (K+1,)
+        Inserted length at each instant, mm.
+    true_poses, estimated_poses : ndarray (K+1, 7)
+        ``[p, q]`` of the true tip and of the EKF estimate (after the measurement update).
+    covariances : ndarray (K+1, 6, 6)
+        EKF error covariance at each instant.
+    measurements : ndarray (K+1, 3)
+        Measured tip positions, NaN for a dropped frame.
+    measurement_status : ndarray (K+1,) of str
+        ``"accepted"``, ``"rejected"`` (gated) or ``"dropped"``; ``"none"`` for a final row taken
+        after a stop without sensing.
+    injected_outliers : ndarray (K+1,) of bool
+        Frames the sensor replaced by a spurious detection.
+    commands : ndarray (K, 3)
+        Executed ``[theta, curvature, length]`` (length after clipping at the target depth).
+    command_status : tuple of str
+    controller_times : ndarray (K,)
+        Wall time of each ``controller.step``, s.
+    trace : ndarray (M, 3)
+        Densely sampled true tip trajectory, mm.
+    """
+
+    controller: str
+    path: Path
+    target: np.ndarray
+    inserted: np.ndarray
+    true_poses: np.ndarray
+    estimated_poses: np.ndarray
+    covariances: np.ndarray
+    measurements: np.ndarray
+    measurement_status: np.ndarray
+    injected_outliers: np.ndarray
+    commands: np.ndarray
+    command_status: tuple[str, ...]
+    controller_times: np.ndarray
+    trace: np.ndarray
+    metrics: TrialMetrics
+
+    @property
+    def errors(self) -> np.ndarray:
+        """True distance to the path at each instant (K+1,), mm."""
+        return self.path.distances(self.true_poses[:, :3])[1]
+
+    @property
+    def estimated_errors(self) -> np.ndarray:
+        """Estimated distance to the path at each instant (K+1,), mm."""
+        return self.path.distances(self.estimated_poses[:, :3])[1]
+
+
+def _check_controller(controller: Any) -> str:
+    for attr in ("reset", "step"):
+        if not callable(getattr(controller, attr, None)):
+            raise InvalidInputError(
+                f"controller must have reset(path) and step(estimate, inserted_length); "
+                f"{type(controller).__name__} has no {attr}()"
+            )
+    return str(getattr(controller, "name", type(controller).__name__))
+
+
+def _perturbed_entry(entry: Pose, config: SimConfig, rng: np.random.Generator) -> Pose:
+    z = rng.standard_normal(6)
+    dp = z[:3] * config.initial_position_sigma
+    dphi = np.array([z[3] * config.initial_roll_sigma, z[4] * config.initial_heading_sigma, z[5] * config.initial_heading_sigma])
+    q = quat_normalize(quat_multiply(entry.quaternion, quat_from_rotvec(dphi)))
+    return Pose._trusted(entry.position + dp, q)
+
+
+def _remaining(path: Path, position: np.ndarray, end_tangent: np.ndarray) -> float:
+    """Insertion left to the target depth, judged from a tip position (mm; < 0 past the end)."""
+    s, _ = path.distances(position[None])
+    if s[0] < path.length - 1e-9:
+        return float(path.length - s[0])
+    return float(np.dot(path.end.position - position, end_tangent))
+
+
+def _densify(points: np.ndarray, spacing: float) -> np.ndarray:
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    pieces = [points[:1]]
+    for a, b, d in zip(points[:-1], points[1:], steps):
+        n = max(1, math.ceil(d / spacing))
+        t = np.arange(1, n + 1)[:, None] / n
+        pieces.append(a + t * (b - a))
+    return np.vstack(pieces)
+
+
+class _ClearanceTracker:
+    """Running minimum of the exact needle clearance along the true motion.
+
+    Signed distances are 1-Lipschitz: an obstacle last measured at distance ``d`` from a reference
+    point is at least ``d - |p - r|`` from any point ``p``. Obstacles whose bound cannot lower the
+    running minimum (or reach the needle) are skipped, so far structures are re-evaluated only every
+    few steps.
+    """
+
+    def __init__(self, scene: Scene) -> None:
+        self.obstacles = scene.obstacles
+        self.radius = scene.needle_radius
+        self.references = np.zeros((len(self.obstacles), 3))
+        self.distances = np.full(len(self.obstacles), -np.inf)  # -inf: never evaluated
+        self.minimum = math.inf
+
+    def add(self, points: np.ndarray) -> bool:
+        """Fold in samples (M, 3); returns True when any of them puts the needle inside an obstacle."""
+        if not self.obstacles:
+            return False
+        reach = np.sqrt(np.max(np.sum((points[None, :, :] - self.references[:, None, :]) ** 2, axis=2), axis=1))
+        bound = self.distances - reach - self.radius
+        hit = False
+        for i in np.flatnonzero(bound < max(self.minimum, 0.0)):
+            sdf = self.obstacles[i]._sdf(points)
+            clearance = float(np.min(sdf)) - self.radius
+            hit = hit or clearance < 0.0
+            self.minimum = min(self.minimum, clearance)
+            self.references[i] = points[-1]
+            self.distances[i] = sdf[-1]
+        return hit
+
+
+def _validate_command(command: Any, name: str, kmax: float) -> Command:
+    try:
+        theta, curvature, length = (float(command[0]), float(command[1]), float(command[2]))
+    except (TypeError, ValueError, IndexError):
+        raise InvalidInputError(f"controller {name!r} must return a Command(theta, curvature, length), got {command!r}") from None
+    status = getattr(command, "status", OK)
+    if status in STOP_STATUSES:
+        return Command(0.0, 0.0, 0.0, status)
+    if not (math.isfinite(theta) and math.isfinite(curvature) and math.isfinite(length)):
+        raise InvalidInputError(f"controller {name!r} returned a non-finite command {command!r}")
+    if curvature < 0.0 or curvature > kmax * (1.0 + 1e-9):
+        raise InvalidInputError(f"controller {name!r} returned curvature {curvature} outside [0, {kmax}]")
+    if length <= 0.0:
+        raise InvalidInputError(f"controller {name!r} returned a non-positive length {length}")
+    return Command(theta, min(curvature, kmax), length, status)
+
+
+def simulate(scene: Scene, path: Path, controller: Any, config: SimConfig | None = None, *, rng: np.random.Generator) -> Trial:
+    """Run one closed-loop insertion along ``path`` with ``controller``.
+
+    Parameters
+    ----------
+    scene : Scene
+        Obstacles and workspace the true needle is checked against.
+    path : Path
+        Reference path, entry → target (forward).
+    controller : object
+        Has ``name``, ``reset(path)`` and ``step(estimate: PoseEstimate, inserted_length: float)
+        -> Command``.
+    config : SimConfig, optional
+    rng : numpy.random.Generator
+        Seeds the initial deviation, the sensor noise and the plant noise (three independent
+        child streams, so every controller run with the same seed sees the same entry error and
+        the same noise sequence).
+
+    Returns
+    -------
+    Trial
+    """
+    if not isinstance(scene, Scene):
+        raise InvalidInputError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
+    if not isinstance(path, Path):
+        raise InvalidInputError(f"path must be a needle_opt.Path, got {type(path).__name__}")
+    if config is None:
+        config = SimConfig()
+    elif not isinstance(config, SimConfig):
+        raise OptionsError(f"config must be a SimConfig, got {type(config).__name__}")
+    if not isinstance(rng, np.random.Generator):
+        raise InvalidInputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    name = _check_controller(controller)
+
+    init_rng, sensor_rng, plant_rng = rng.spawn(3)
+    kmax = config.max_curvature
+    plant = NeedlePlant(_perturbed_entry(path.entry, config, init_rng), kmax, config.plant, plant_rng)
+    sensor = TipSensor(config.sensor, sensor_rng)
+    ekf = NeedleEKF(path.entry, config.filter_options())
+    controller.reset(path)
+    end_tangent = path.end.tangent
+    limit = config.max_insertion_factor * path.length
+
+    inserted = 0.0
+    rows_inserted, true_rows, est_rows, cov_rows = [], [], [], []
+    meas_rows, meas_status, outlier_rows = [], [], []
+    commands, statuses, times = [], [], []
+    trace = [plant.pose.position[None]]
+    clearance = _ClearanceTracker(scene)
+    clearance.add(trace[0])
+    collided = False
+    finishing = False
+    stop_reason = ""
+
+    def record(measured: np.ndarray | None, status: str, outlier: bool) -> None:
+        estimate = ekf.estimate
+        rows_inserted.append(inserted)
+        true_rows.append(plant.pose.as_vector())
+        est_rows.append(estimate.as_vector())
+        cov_rows.append(estimate.covariance)
+        meas_rows.append(measured if measured is not None else np.full(3, np.nan))
+        meas_status.append(status)
+        outlier_rows.append(outlier)
+
+    while True:
+        measurement = sensor.measure(plant.pose.position)
+        update = ekf.update(measurement.position)
+        status = "dropped" if measurement.position is None else ("accepted" if update.accepted else "rejected")
+        record(measurement.position, status, measurement.outlier)
+        if finishing:
+            stop_reason = REACHED_DEPTH
+            break
+        estimate = ekf.estimate
+        remaining = _remaining(path, estimate.position, end_tangent)
+        if remaining <= 1e-6:
+            stop_reason = REACHED_DEPTH
+            break
+        t0 = time.perf_counter()
+        raw = controller.step(estimate, inserted)
+        times.append(time.perf_counter() - t0)
+        command = _validate_command(raw, name, kmax)
+        if command.status in STOP_STATUSES:
+            times.pop()
+            stop_reason = ESTIMATE_LOST
+            break
+        length = min(command.length, remaining)
+        finishing = remaining <= command.length
+        _, motion = plant.execute(command.theta, command.curvature, length, samples=True)
+        dense = _densify(motion, config.collision_spacing)
+        trace.append(dense[1:])
+        commands.append((command.theta, command.curvature, length))
+        statuses.append(command.status)
+        inserted += length
+        ekf.predict(command.theta, length, command.curvature)
+        if clearance.add(dense):
+            collided, stop_reason = True, COLLISION
+        elif not np.all(scene.in_workspace(dense)):
+            stop_reason = LEFT_WORKSPACE
+        elif inserted > limit:
+            stop_reason = INSERTION_LIMIT
+        if stop_reason:
+            record(None, "none", False)
+            break
+
+    trace_points = np.vstack(trace)
+    true_poses = np.array(true_rows)
+    estimated = np.array(est_rows)
+    _, err_true = path.distances(true_poses[:, :3])
+    _, err_est = path.distances(estimated[:, :3])
+    target = path.end.position.copy()
+    final_error = float(np.linalg.norm(true_poses[-1, :3] - target))
+    times_arr = np.array(times)
+    metrics = TrialMetrics(
+        mean_error=float(np.mean(err_true)),
+        mean_error_estimated=float(np.mean(err_est)),
+        final_error=final_error,
+        max_error=float(np.max(err_true)),
+        min_clearance=clearance.minimum,
+        collided=collided,
+        reached=(stop_reason == REACHED_DEPTH and not collided and final_error <= config.target_tolerance),
+        stop_reason=stop_reason,
+        steps=len(commands),
+        inserted_length=float(inserted),
+        controller_seconds=float(np.median(times_arr)) if times else math.nan,
+        controller_seconds_max=float(np.max(times_arr)) if times else math.nan,
+        dropped_frames=sum(s == "dropped" for s in meas_status),
+        outliers=int(np.sum(outlier_rows)),
+        rejected_measurements=sum(s == "rejected" for s in meas_status),
+        fallbacks=sum(s == FALLBACK for s in statuses),
+    )
+    return Trial(
+        controller=name,
+        path=path,
+        target=target,
+        inserted=np.array(rows_inserted),
+        true_poses=true_poses,
+        estimated_poses=estimated,
+        covariances=np.array(cov_rows),
+        measurements=np.array(meas_rows),
+        measurement_status=np.array(meas_status),
+        injected_outliers=np.array(outlier_rows, dtype=bool),
+        commands=np.array(commands).reshape(-1, 3),
+        command_status=tuple(statuses),
+        controller_times=times_arr,
+        trace=trace_points,
+        metrics=metrics,
+    )
