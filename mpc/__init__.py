@@ -5,5 +5,6 @@ Every controller satisfies :class:`mpc.base.Controller` and runs in :func:`needl
 
 from .base import Command, Controller
 from .lookahead import LookAheadController
+from .receding import MPCWeights, RecedingHorizonController
 
-__all__ = ["Command", "Controller", "LookAheadController"]
+__all__ = ["Command", "Controller", "LookAheadController", "MPCWeights", "RecedingHorizonController"]

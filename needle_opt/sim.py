@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_float
+from ._validation import as_array, as_float
 from .command import FALLBACK, OK, STOP_STATUSES, Command
 from .errors import InvalidInputError, OptionsError
 from .estimation import EKFOptions, NeedleEKF
@@ -70,6 +70,9 @@ class SimConfig:
         Standard deviation of the true insertion direction (rotations about body y and z), rad.
     initial_roll_sigma : float
         Standard deviation of the true bevel roll, rad.
+    entry_offset : tuple of 6 floats
+        A deterministic disturbance added to the random one: ``[dx, dy, dz]`` (world, mm) and a
+        rotation vector ``[roll, about y, about z]`` (body, rad). The filter is not told about it.
     target_tolerance : float
         A trial is ``reached`` when it ends at depth without collision within this distance of
         the target, mm.
@@ -88,6 +91,7 @@ class SimConfig:
     initial_position_sigma: float = 1.0
     initial_heading_sigma: float = 0.05
     initial_roll_sigma: float = 0.05
+    entry_offset: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     target_tolerance: float = 2.0
     max_insertion_factor: float = 1.5
     collision_spacing: float = 0.25
@@ -101,6 +105,8 @@ class SimConfig:
         as_float("max_curvature", self.max_curvature, OptionsError, positive=True)
         for name in ("initial_position_sigma", "initial_heading_sigma", "initial_roll_sigma"):
             as_float(name, getattr(self, name), OptionsError, nonnegative=True)
+        offset = as_array("entry_offset", self.entry_offset, (6,), OptionsError)
+        object.__setattr__(self, "entry_offset", tuple(float(v) for v in offset))
         as_float("target_tolerance", self.target_tolerance, OptionsError, positive=True)
         as_float("max_insertion_factor", self.max_insertion_factor, OptionsError, low=1.0)
         as_float("collision_spacing", self.collision_spacing, OptionsError, positive=True)
@@ -220,8 +226,9 @@ def _check_controller(controller: Any) -> str:
 
 def _perturbed_entry(entry: Pose, config: SimConfig, rng: np.random.Generator) -> Pose:
     z = rng.standard_normal(6)
-    dp = z[:3] * config.initial_position_sigma
-    dphi = np.array([z[3] * config.initial_roll_sigma, z[4] * config.initial_heading_sigma, z[5] * config.initial_heading_sigma])
+    offset = np.array(config.entry_offset)
+    dp = z[:3] * config.initial_position_sigma + offset[:3]
+    dphi = np.array([z[3] * config.initial_roll_sigma, z[4] * config.initial_heading_sigma, z[5] * config.initial_heading_sigma]) + offset[3:]
     q = quat_normalize(quat_multiply(entry.quaternion, quat_from_rotvec(dphi)))
     return Pose._trusted(entry.position + dp, q)
 

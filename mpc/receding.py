@@ -1,0 +1,354 @@
+r"""Receding-horizon (model predictive) path following with CasADi, built once and warm-started.
+
+Each step the controller predicts ``horizon`` duty-cycle steps of ``ds`` mm from the estimated tip
+pose with the exact arc model. It then chooses the curvature vectors :math:`u_k = (u_y, u_z)`
+(body y–z plane of the roll-free frame, :math:`|u_k| \le \kappa_{max}`). The problem is
+
+.. math::
+
+    \min_{u, \sigma} \sum_{k=1}^{N} w^{pos}_k \|p_k - r_k\|^2 + w_h \|t_k - \tau_k\|^2
+      + w_s \frac{\|u_{k-1} - u_{k-2}\|^2}{\kappa_{max}^2}
+      + w^{term}_k \|(I - t_e t_e^T)(p_k - p_{target})\|^2 + \rho\,(\sigma_k + \sigma_k^2)
+
+    \text{s.t.}\quad d_i(p_k) + \sigma_k \ge r_{needle} + m, \quad \sigma_k \ge 0, \quad
+    \|u_k\|^2 \le \kappa_{max}^2 .
+
+Here :math:`r_k, \tau_k` are the path point and tangent at the matching insertion depth
+(``s + k ds``, with ``s`` the estimate's progress along the path). :math:`d_i` are the exact
+signed distances of the scene's obstacles (:mod:`needle_opt.casadi_geometry`). The terminal term
+pulls the lateral offset of the step that reaches the target depth to zero. The slack
+:math:`\sigma` keeps the problem feasible when a noisy estimate already sits inside the margin; its
+exact L1 penalty makes it zero whenever the margin can be kept.
+
+A curvature *vector* has no bevel-angle wrap-around and no singularity at zero curvature; the
+command is ``theta = atan2(u_z, u_y)``, ``curvature = |u|``. The roll-free frame does not rotate
+about its own x-axis, so ``u_0`` is expressed in the estimate's body frame.
+
+The default solver is CasADi's ``sqpmethod`` with the ``qrqp`` active-set QP solver (Hessian
+regularised to stay convex). ``solver="ipopt"`` is the alternative. Every solve is warm-started
+from the previous solution shifted by one step, multipliers included. A failed solve falls back
+to the shifted previous plan and returns status ``"fallback"``, which the simulator counts.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, fields
+
+import casadi as ca
+import numpy as np
+
+from needle_opt._validation import as_float, as_int
+from needle_opt.casadi_geometry import signed_distance
+from needle_opt.command import FALLBACK, LOST, OK, Command
+from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt.kinematics import Pose
+from needle_opt.path import Path
+from needle_opt.rotations import quat_to_matrix
+from needle_opt.scene import Scene
+from needle_opt.smoothing import _segment
+
+from .base import check_estimate, check_gain, estimate_is_lost, reference_path
+
+__all__ = ["MPCWeights", "RecedingHorizonController"]
+
+_SOLVERS = ("sqpmethod", "ipopt")
+
+
+@dataclass(frozen=True)
+class MPCWeights:
+    """Cost weights of :class:`RecedingHorizonController` (see the module docstring).
+
+    Attributes
+    ----------
+    position : float
+        Position error to the reference point, per mm².
+    heading : float
+        Squared tangent error ``|t - τ|²`` (≈ rad² for small errors).
+    smoothness : float
+        Control change per step, relative to κmax (also against the last applied control).
+    terminal : float
+        Lateral offset from the target line at the target depth, per mm².
+    slack : float
+        Penalty ρ on violating the clearance margin, per mm (linear) and mm² (quadratic).
+    """
+
+    position: float = 1.0
+    heading: float = 20.0
+    smoothness: float = 0.5
+    terminal: float = 10.0
+    slack: float = 1000.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            as_float(f"weights.{f.name}", getattr(self, f.name), OptionsError, nonnegative=True)
+
+
+#: Sharpness (1/mm) of the soft minimum over obstacle distances; it under-estimates the nearest
+#: distance by at most ln(#obstacles)/sharpness (0.6 mm for 11), so the constraint is conservative.
+_SOFTMIN_SHARPNESS = 4.0
+
+
+def _soft_min(values, sharpness: float):
+    """Smooth lower bound of ``min(values)``: ``m - ln(sum exp(-b (v - m))) / b`` with ``m = min``.
+
+    Shifting by the hard minimum keeps the exponentials in range; the expression is still smooth
+    (the identity holds for any shift).
+    """
+    hard = values[0]
+    for v in values[1:]:
+        hard = ca.fmin(hard, v)
+    total = 0
+    for v in values:
+        total += ca.exp(-sharpness * (v - hard))
+    return hard - ca.log(total) / sharpness
+
+
+class RecedingHorizonController:
+    """Receding-horizon needle steering controller (CasADi NMPC).
+
+    Parameters
+    ----------
+    max_curvature : float
+        Natural curvature of the needle, 1/mm (|u| <= this).
+    horizon : int
+        Number of predicted steps N (>= 1).
+    step_length : float
+        Duty-cycle step ``ds``, mm (each command inserts this much).
+    weights : MPCWeights
+    scene : Scene, optional
+        Obstacles whose clearance is constrained; ``None`` for an unconstrained tracker.
+    clearance_margin : float
+        Needle-surface clearance the predicted tip must keep from every obstacle, mm.
+    solver : {"sqpmethod", "ipopt"}
+        ``sqpmethod`` with ``qrqp`` (default) or IPOPT.
+    max_iterations : int
+        SQP (or IPOPT) iteration limit per control step.
+    lost_position_sigma : float
+        Refuse to steer (status ``"lost"``) when the estimate's 1-sigma position uncertainty
+        exceeds this, mm.
+
+    Attributes
+    ----------
+    builds : int
+        Class-wide count of NLP constructions (the problem is built once per controller).
+    solves, fallbacks : int
+        Solves and failed solves since the last :meth:`reset`.
+    last_solve_seconds : float
+        Wall time of the last solve, s.
+    last_iterations : int
+        SQP (or IPOPT) iterations of the last solve.
+    """
+
+    builds = 0
+
+    def __init__(
+        self,
+        max_curvature: float = 1.0 / 25.0,
+        horizon: int = 10,
+        *,
+        step_length: float = 1.0,
+        weights: MPCWeights | None = None,
+        scene: Scene | None = None,
+        clearance_margin: float = 0.5,
+        solver: str = "sqpmethod",
+        max_iterations: int = 20,
+        lost_position_sigma: float = 5.0,
+    ) -> None:
+        self.max_curvature = check_gain("max_curvature", max_curvature, positive=True)
+        self.horizon = as_int("horizon", horizon, OptionsError, low=1)
+        self.step_length = check_gain("step_length", step_length, positive=True)
+        self.weights = MPCWeights() if weights is None else weights
+        if not isinstance(self.weights, MPCWeights):
+            raise OptionsError(f"weights must be MPCWeights, got {type(self.weights).__name__}")
+        if scene is not None and not isinstance(scene, Scene):
+            raise OptionsError(f"scene must be a needle_opt.Scene or None, got {type(scene).__name__}")
+        self.scene = scene
+        self.clearance_margin = check_gain("clearance_margin", clearance_margin)
+        if solver not in _SOLVERS:
+            raise OptionsError(f"solver must be one of {_SOLVERS}, got {solver!r}")
+        self.solver = solver
+        self.max_iterations = as_int("max_iterations", max_iterations, OptionsError, low=1)
+        self.lost_position_sigma = check_gain("lost_position_sigma", lost_position_sigma, positive=True)
+        self._build()
+        self._path: Path | None = None
+        self.solves = self.fallbacks = 0
+        self.last_solve_seconds = math.nan
+        self.last_iterations = 0
+
+    # ------------------------------------------------------------------------------ problem
+    def _build(self) -> None:
+        RecedingHorizonController.builds += 1
+        n, ds, kmax, w = self.horizon, self.step_length, self.max_curvature, self.weights
+        obstacles = self.scene.obstacles if self.scene is not None else ()
+        need = (self.scene.needle_radius if self.scene is not None else 0.0) + self.clearance_margin
+
+        V = ca.SX.sym("V", 2, n)  # curvature vectors scaled by kmax: O(1) variables condition the QPs
+        U = kmax * V
+        sigma = ca.SX.sym("sigma", n)
+        p0 = ca.SX.sym("p0", 3)
+        r0 = ca.SX.sym("R0", 9)
+        u_last = ca.SX.sym("u_last", 2)
+        refs = ca.SX.sym("refs", 3, n)
+        tangents = ca.SX.sym("tangents", 3, n)
+        w_pos = ca.SX.sym("w_pos", n)
+        w_term = ca.SX.sym("w_term", n)
+        target = ca.SX.sym("target", 3)
+        end_tangent = ca.SX.sym("end_tangent", 3)
+
+        p, rot = p0, ca.reshape(r0, 3, 3)
+        cost = 0
+        g, lbg, ubg = [], [], []
+        previous = u_last  # scaled by kmax, like V
+        projector = ca.SX.eye(3) - end_tangent @ end_tangent.T
+        for k in range(n):
+            rel_r, rel_p = _segment(U[:, k], ds)
+            p = p + rot @ rel_p
+            rot = rot @ rel_r
+            e = p - refs[:, k]
+            cost += w_pos[k] * w.position * ca.sumsqr(e)
+            cost += w_pos[k] * w.heading * ca.sumsqr(rot[:, 0] - tangents[:, k])
+            cost += w.smoothness * ca.sumsqr(V[:, k] - previous)
+            cost += w_term[k] * w.terminal * ca.sumsqr(projector @ (p - target))
+            cost += w.slack * (sigma[k] + sigma[k] ** 2)
+            previous = V[:, k]
+            g.append(ca.sumsqr(V[:, k]))
+            lbg.append(-ca.inf)  # not 0: at u = 0 that bound would be active with a zero gradient
+            ubg.append(1.0)
+            if obstacles:
+                g.append(_soft_min([signed_distance(o, p) for o in obstacles], _SOFTMIN_SHARPNESS) + sigma[k])
+                lbg.append(need)
+                ubg.append(ca.inf)
+        x = ca.vertcat(ca.reshape(V, -1, 1), sigma)
+        params = ca.vertcat(p0, r0, u_last, ca.reshape(refs, -1, 1), ca.reshape(tangents, -1, 1), w_pos, w_term, target, end_tangent)
+        problem = {"x": x, "f": cost, "g": ca.vertcat(*g), "p": params}
+        if self.solver == "sqpmethod":
+            options = {
+                "qpsol": "qrqp",
+                "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
+                "convexify_strategy": "none",
+                "max_iter": self.max_iterations,
+                "print_header": False,
+                "print_iteration": False,
+                "print_status": False,
+                "print_time": False,
+                "error_on_fail": False,
+                "tol_du": 1e-6,
+                "tol_pr": 1e-8,
+            }
+        else:
+            options = {
+                "ipopt.print_level": 0,
+                "ipopt.sb": "yes",
+                "print_time": False,
+                "ipopt.max_iter": 10 * self.max_iterations,
+                "ipopt.warm_start_init_point": "yes",
+                "error_on_fail": False,
+            }
+        self._solver = ca.nlpsol("needle_mpc", self.solver, problem, options)
+        self._n_x = x.shape[0]
+        self._block = 2 if obstacles else 1  # constraints per step
+        self._lbg = np.array(lbg)
+        self._ubg = np.array(ubg)
+        # no box on V: |v|^2 <= 1 already bounds it, and a box bound active together with the
+        # circle at (1, 0) would make the active constraint gradients parallel (SQP stalls)
+        self._lbx = np.concatenate([np.full(2 * n, -np.inf), np.zeros(n)])
+        self._ubx = np.full(3 * n, np.inf)
+
+    # ------------------------------------------------------------------------------ protocol
+    @property
+    def name(self) -> str:
+        return f"MPC N={self.horizon}"
+
+    def __repr__(self) -> str:
+        return (
+            f"RecedingHorizonController(max_curvature={self.max_curvature:g}, horizon={self.horizon}, "
+            f"step_length={self.step_length:g}, solver={self.solver!r}, obstacles={self._block - 1})"
+        )
+
+    def reset(self, path: Path) -> None:
+        """Start following ``path``; clears the warm start and the solve counters."""
+        self._path = reference_path(path, 0.5)
+        self._x = np.zeros(self._n_x)
+        self._lam_x = np.zeros(self._n_x)
+        self._lam_g = np.zeros(self._lbg.size)
+        self._u_last = np.zeros(2)
+        self._warm = False
+        self.solves = self.fallbacks = 0
+
+    def _reference(self, position: np.ndarray) -> tuple[np.ndarray, ...]:
+        path, n, ds = self._path, self.horizon, self.step_length
+        s0 = path.nearest(position).arc_length
+        depth = s0 + ds * np.arange(1, n + 1)
+        points, quats, _ = path.frames_at(depth)
+        tangents = quat_to_matrix(quats)[:, :, 0]
+        end = path.end
+        beyond = depth > path.length
+        points[beyond] = end.position + np.outer(depth[beyond] - path.length, end.tangent)  # straight extension
+        w_pos = np.where(depth <= path.length + 0.5 * ds, 1.0, 0.0)
+        w_term = np.zeros(n)
+        reach = np.flatnonzero(depth >= path.length - 0.5 * ds)
+        if reach.size:
+            w_term[reach[0]] = 1.0
+        return points, tangents, w_pos, w_term, end.position, end.tangent
+
+    def _shift(self, values: np.ndarray, block: int, count: int) -> np.ndarray:
+        """Drop the first of ``count`` blocks of ``block`` entries and repeat the last one."""
+        head = values[: block * count].reshape(count, block)
+        shifted = np.vstack([head[1:], head[-1:]]).ravel()
+        return np.concatenate([shifted, values[block * count :]])
+
+    def step(self, estimate: Pose, inserted_length: float = 0.0) -> Command:
+        """Solve the horizon problem from ``estimate`` and return its first step."""
+        if self._path is None:
+            raise InvalidInputError("call reset(path) before step()")
+        check_estimate(estimate)
+        if estimate_is_lost(estimate, self.lost_position_sigma):
+            return Command(0.0, 0.0, 0.0, LOST)
+        n = self.horizon
+        refs, tangents, w_pos, w_term, target, end_tangent = self._reference(estimate.position)
+        rot = quat_to_matrix(estimate.quaternion)
+        params = np.concatenate(
+            [estimate.position, rot.ravel(order="F"), self._u_last, refs.ravel(), tangents.ravel(), w_pos, w_term, target, end_tangent]
+        )
+        if self._warm:
+            x0 = self._x.copy()
+            x0[: 2 * n] = self._shift(x0[: 2 * n], 2, n)[: 2 * n]
+            x0[2 * n :] = 0.0
+            lam_x0 = self._lam_x.copy()
+            lam_x0[: 2 * n] = self._shift(lam_x0[: 2 * n], 2, n)[: 2 * n]
+            lam_g0 = self._shift(self._lam_g, self._block, n)
+        else:
+            x0, lam_x0, lam_g0 = self._x, self._lam_x, self._lam_g
+        t0 = time.perf_counter()
+        solution = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg, lam_x0=lam_x0, lam_g0=lam_g0)
+        self.last_solve_seconds = time.perf_counter() - t0
+        self.solves += 1
+        stats = self._solver.stats()
+        self.last_iterations = int(stats.get("iter_count", -1))
+        x = np.array(solution["x"]).ravel()
+        status = OK
+        if not stats["success"] or not np.all(np.isfinite(x)):
+            self.fallbacks += 1
+            status = FALLBACK
+            # the shifted previous plan (or a straight step before the first good solve)
+            x = x0.copy() if self._warm else np.zeros(self._n_x)
+        else:
+            self._lam_x = np.array(solution["lam_x"]).ravel()
+            self._lam_g = np.array(solution["lam_g"]).ravel()
+            self._warm = True
+        u = self.max_curvature * x[:2]
+        magnitude = math.hypot(u[0], u[1])
+        theta = math.atan2(u[1], u[0]) if magnitude >= 1e-12 else 0.0
+        # The needle rolls by theta before bending, so the next body frame is the predicted
+        # roll-free frame rolled by theta: express the stored plan (and the applied control) in it.
+        c, s_ = math.cos(theta), math.sin(theta)
+        plan = x.copy()
+        u_plan = plan[: 2 * n].reshape(n, 2)
+        plan[: 2 * n] = np.column_stack([c * u_plan[:, 0] + s_ * u_plan[:, 1], -s_ * u_plan[:, 0] + c * u_plan[:, 1]]).ravel()
+        self._x = plan
+        self._u_last = np.array([magnitude / self.max_curvature, 0.0])
+        if magnitude < 1e-12:
+            return Command(0.0, 0.0, self.step_length, status)
+        return Command(theta, min(magnitude, self.max_curvature), self.step_length, status)
