@@ -198,7 +198,7 @@ class RecedingHorizonController:
         end_tangent = ca.SX.sym("end_tangent", 3)
 
         p, rot = p0, ca.reshape(r0, 3, 3)
-        cost = 0
+        residuals = []  # the cost is sum(residuals**2) + slack * sum(sigma)
         g, lbg, ubg = [], [], []
         previous = u_last  # scaled by kmax, like V
         projector = ca.SX.eye(3) - end_tangent @ end_tangent.T
@@ -206,12 +206,13 @@ class RecedingHorizonController:
             rel_r, rel_p = _segment(U[:, k], ds)
             p = p + rot @ rel_p
             rot = rot @ rel_r
-            e = p - refs[:, k]
-            cost += w_pos[k] * w.position * ca.sumsqr(e)
-            cost += w_pos[k] * w.heading * ca.sumsqr(rot[:, 0] - tangents[:, k])
-            cost += w.smoothness * ca.sumsqr(V[:, k] - previous)
-            cost += w_term[k] * w.terminal * ca.sumsqr(projector @ (p - target))
-            cost += w.slack * (sigma[k] + sigma[k] ** 2)
+            residuals += [
+                ca.sqrt(w_pos[k] * w.position) * (p - refs[:, k]),
+                ca.sqrt(w_pos[k] * w.heading) * (rot[:, 0] - tangents[:, k]),
+                math.sqrt(w.smoothness) * (V[:, k] - previous),
+                ca.sqrt(w_term[k] * w.terminal) * (projector @ (p - target)),
+                math.sqrt(w.slack) * sigma[k],
+            ]
             previous = V[:, k]
             g.append(ca.sumsqr(V[:, k]))
             lbg.append(-ca.inf)  # not 0: at u = 0 that bound would be active with a zero gradient
@@ -221,10 +222,24 @@ class RecedingHorizonController:
                 lbg.append(need)
                 ubg.append(ca.inf)
         x = ca.vertcat(ca.reshape(V, -1, 1), sigma)
+        r = ca.vertcat(*residuals)
+        cost = ca.sumsqr(r) + w.slack * ca.sum1(sigma)
         params = ca.vertcat(p0, r0, u_last, ca.reshape(refs, -1, 1), ca.reshape(tangents, -1, 1), w_pos, w_term, target, end_tangent)
         problem = {"x": x, "f": cost, "g": ca.vertcat(*g), "p": params}
+        # Gauss-Newton Hessian 2 J^T J of the least-squares cost: always positive semi-definite (so
+        # the QPs stay convex without regularisation) and free of the obstacle distances' second
+        # derivatives, which made the exact Hessian the most expensive part of a step.
+        # The curvature of the |v|^2 <= 1 constraints (2 I per step, times its multiplier) is added
+        # exactly: without it, steps that saturate the needle converge only linearly.
+        jac = ca.jacobian(r, x)
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", len(g))
+        circle_rows = [k * (2 if obstacles else 1) for k in range(n)]  # index of |v_k|^2 in g
+        diagonal = ca.vertcat(*[2.0 * ca.fmax(lam_g[i], 0.0) * ca.DM.ones(2) for i in circle_rows], ca.DM.zeros(n))
+        hessian = lam_f * 2.0 * (jac.T @ jac) + ca.diag(diagonal)
+        gauss_newton = ca.Function("hess_lag", [x, params, lam_f, lam_g], [hessian], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
         if self.solver == "sqpmethod":
             options = {
+                "hess_lag": gauss_newton,
                 "qpsol": "qrqp",
                 "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
                 "convexify_strategy": "none",
@@ -234,7 +249,7 @@ class RecedingHorizonController:
                 "print_status": False,
                 "print_time": False,
                 "error_on_fail": False,
-                "tol_du": 1e-6,
+                "tol_du": 1e-5,
                 "tol_pr": 1e-8,
             }
         else:

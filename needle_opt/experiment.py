@@ -1,0 +1,300 @@
+"""Run many seeded trials over a grid of conditions: parallel, resumable, optionally on Dask.
+
+A *trial function* ``fn(condition: dict, rng: numpy.random.Generator) -> dict`` runs one trial of
+one condition and returns its metrics (JSON-serialisable scalars). :func:`run_experiment` runs
+``trials`` of them for every condition:
+
+* **Deterministic seeds.** Trial ``t`` of a condition draws from
+  ``SeedSequence(seed).spawn(groups)[g].spawn(trials)[t]``. ``g`` indexes the distinct values of
+  the condition's ``pair_by`` keys, so conditions that differ only in other keys (say, the
+  controller) get the *same* seeds: a paired comparison. Results do not depend on the worker count,
+  the engine or the order in which trials finish.
+* **Resumable.** Each finished trial is appended to a JSON-lines file at once. A restarted run
+  reads the file, keeps the finished trials (dropping a torn last line left by a kill) and runs
+  only the missing ones. An interrupted study therefore neither redoes nor loses work.
+* **Parallel.** ``workers`` processes (default: all cores) through
+  :class:`concurrent.futures.ProcessPoolExecutor`, or a Dask distributed cluster
+  (``scheduler="local"`` starts a local one, any other string is a scheduler address). Dask is the
+  optional extra ``needle-opt[dask]``.
+* A tqdm progress bar appears when stderr is a terminal; the runner never prints otherwise.
+
+The returned records are sorted by condition and trial, so they are identical however they ran.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path as FilePath
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from ._validation import as_int
+from .errors import InvalidInputError, OptionsError
+
+__all__ = ["TrialSpec", "run_experiment", "trial_specs", "load_records", "summarise"]
+
+TrialFunction = Callable[[dict, np.random.Generator], Mapping[str, Any]]
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial to run: its condition, index, and the seed it will use."""
+
+    condition_index: int
+    condition: dict
+    trial: int
+    entropy: int
+    spawn_key: tuple[int, ...]
+
+    @property
+    def key(self) -> str:
+        """Stable identity of the trial (used to resume); context keys (``_name``) are left out."""
+        return json.dumps([_public(self.condition), self.trial], sort_keys=True, default=_jsonable)
+
+    def generator(self) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence(self.entropy, spawn_key=self.spawn_key))
+
+
+def _public(condition: Mapping[str, Any]) -> dict:
+    """The condition without its context keys (names starting with ``_``)."""
+    return {k: v for k, v in condition.items() if not k.startswith("_")}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, (np.bool_,)):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"value {value!r} of type {type(value).__name__} is not JSON-serialisable")
+
+
+def trial_specs(conditions: Sequence[Mapping[str, Any]], trials: int, seed: int, pair_by: Sequence[str] | None = None) -> list[TrialSpec]:
+    """All trials of a grid, with their seeds (see the module docstring).
+
+    ``pair_by=None`` gives every condition its own seeds; ``pair_by=[]`` gives all conditions the
+    same ones.
+    """
+    trials = as_int("trials", trials, OptionsError, low=1)
+    seed = as_int("seed", seed, OptionsError, low=0)
+    conditions = [dict(c) for c in conditions]
+    if not conditions:
+        raise OptionsError("conditions must not be empty")
+    groups: dict[str, int] = {}
+    specs = []
+    for index, condition in enumerate(conditions):
+        if pair_by is None:
+            group_key = str(index)
+        else:
+            missing = [k for k in pair_by if k not in condition]
+            if missing:
+                raise OptionsError(f"pair_by key(s) {missing} missing from condition {condition}")
+            group_key = json.dumps([condition[k] for k in pair_by], sort_keys=True, default=_jsonable)
+        # (context keys are passed to the trial function but are not part of its identity)
+        group = groups.setdefault(group_key, len(groups))
+        for t in range(trials):
+            specs.append(TrialSpec(index, condition, t, seed, (group, t)))
+    keys = [s.key for s in specs]
+    if len(set(keys)) != len(keys):
+        raise OptionsError("conditions must be distinct")
+    return specs
+
+
+def load_records(file: str | FilePath) -> list[dict]:
+    """Records of a results file; a torn or malformed last line (from a kill) is dropped."""
+    records, _ = _read(FilePath(file))
+    return records
+
+
+def _read(file: FilePath) -> tuple[list[dict], int]:
+    """Parsed records and the byte length of the valid prefix of ``file``."""
+    if not file.exists():
+        return [], 0
+    data = file.read_bytes()
+    records, good = [], 0
+    position = 0
+    for line in data.splitlines(keepends=True):
+        position += len(line)
+        if not line.endswith(b"\n"):
+            break  # torn write
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            break
+        if not isinstance(record, dict) or "_key" not in record:
+            break
+        records.append(record)
+        good = position
+    return records, good
+
+
+def _run_one(fn: TrialFunction, spec: TrialSpec) -> dict:
+    result = fn(dict(spec.condition), spec.generator())
+    if not isinstance(result, Mapping):
+        raise InvalidInputError(f"trial function must return a mapping of metrics, got {type(result).__name__}")
+    record = {**_public(spec.condition), "trial": spec.trial, **dict(result)}
+    record["_key"] = spec.key
+    record["_condition_index"] = spec.condition_index
+    return record
+
+
+def _progress(total: int, initial: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, disable=not sys.stderr.isatty(), leave=False)
+
+
+def run_experiment(
+    fn: TrialFunction,
+    conditions: Sequence[Mapping[str, Any]],
+    *,
+    trials: int,
+    seed: int,
+    results: str | FilePath,
+    pair_by: Sequence[str] | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    description: str = "trials",
+) -> list[dict]:
+    """Run ``trials`` seeded trials of ``fn`` for every condition; resume from ``results``.
+
+    Parameters
+    ----------
+    fn : callable
+        ``fn(condition, rng) -> dict`` of metrics; must be importable (a module-level function) so
+        worker processes can run it.
+    conditions : sequence of dict
+        The grid cells; JSON-serialisable values. Keys starting with ``_`` are *context* (say, a
+        data directory): passed to ``fn`` but not part of a trial's identity or its record.
+    trials : int
+        Trials per condition (>= 1).
+    seed : int
+        Study seed (>= 0).
+    results : path
+        JSON-lines file the records are appended to (created if missing).
+    pair_by : sequence of str, optional
+        Condition keys that alone determine the trial seeds (see the module docstring); by
+        default every condition has its own.
+    workers : int, optional
+        Processes; default all cores; ``1`` runs in this process.
+    scheduler : str, optional
+        ``"local"`` for a local Dask cluster of ``workers`` processes, or a Dask scheduler address.
+    description : str
+        Label of the progress bar.
+
+    Returns
+    -------
+    list of dict
+        One record per trial: the condition's keys, ``trial``, the metrics, ``_key`` and
+        ``_condition_index``; sorted by condition and trial.
+    """
+    if not callable(fn):
+        raise InvalidInputError(f"fn must be callable, got {type(fn).__name__}")
+    specs = trial_specs(conditions, trials, seed, pair_by)
+    if workers is None:
+        workers = os.cpu_count() or 1
+    workers = as_int("workers", workers, OptionsError, low=1)
+    file = FilePath(results)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    existing, good = _read(file)
+    if file.exists() and good < file.stat().st_size:
+        with file.open("r+b") as handle:  # cut a torn last line before appending
+            handle.truncate(good)
+    wanted = {s.key for s in specs}
+    done = {r["_key"]: r for r in existing if r["_key"] in wanted}
+    todo = [s for s in specs if s.key not in done]
+
+    bar = _progress(len(specs), len(done), description)
+    with file.open("a") as out:
+
+        def store(record: dict) -> None:
+            out.write(json.dumps(record, default=_jsonable) + "\n")
+            out.flush()
+            done[record["_key"]] = record
+            bar.update(1)
+
+        try:
+            if not todo:
+                pass
+            elif scheduler is not None:
+                _run_dask(fn, todo, workers, scheduler, store)
+            elif workers == 1:
+                for spec in todo:
+                    store(_run_one(fn, spec))
+            else:
+                _run_pool(fn, todo, workers, store)
+        finally:
+            bar.close()
+    order = {s.key: i for i, s in enumerate(specs)}
+    return sorted((done[k] for k in wanted), key=lambda r: order[r["_key"]])
+
+
+def _run_pool(fn: TrialFunction, todo: Iterable[TrialSpec], workers: int, store: Callable[[dict], None]) -> None:
+    todo = list(todo)
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        # keep a bounded queue so an interrupt leaves little unfinished work behind
+        pending = set()
+        queue = iter(todo)
+        limit = 4 * workers
+        for spec in queue:
+            pending.add(pool.submit(_run_one, fn, spec))
+            if len(pending) >= limit:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    store(future.result())
+        for future in _drain(pending):
+            store(future.result())
+
+
+def _drain(pending):
+    while pending:
+        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+        yield from finished
+
+
+def _run_dask(fn: TrialFunction, todo: Sequence[TrialSpec], workers: int, scheduler: str, store: Callable[[dict], None]) -> None:
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:  # pragma: no cover - depends on the optional extra
+        raise OptionsError("scheduler needs Dask: pip install 'needle-opt[dask]'") from None
+    cluster = None
+    if scheduler == "local":
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+    else:
+        client = Client(scheduler)
+    try:
+        futures = client.map(_run_one, [fn] * len(todo), list(todo), pure=False)
+        for future in as_completed(futures):
+            store(future.result())
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def summarise(records: Sequence[Mapping[str, Any]], by: Sequence[str], metrics: Sequence[str]) -> list[dict]:
+    """Mean, sd and count of ``metrics`` per group of ``by`` keys (NaNs ignored), in first-seen order."""
+    groups: dict[tuple, list[Mapping[str, Any]]] = {}
+    for record in records:
+        groups.setdefault(tuple(record[k] for k in by), []).append(record)
+    rows = []
+    for key, members in groups.items():
+        row = dict(zip(by, key))
+        row["n"] = len(members)
+        for metric in metrics:
+            values = np.array([float(m[metric]) for m in members], dtype=float)
+            values = values[np.isfinite(values)]
+            row[f"{metric}_mean"] = float(values.mean()) if values.size else math.nan
+            row[f"{metric}_sd"] = float(values.std(ddof=1)) if values.size > 1 else math.nan
+        rows.append(row)
+    return rows

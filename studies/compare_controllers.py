@@ -1,0 +1,257 @@
+"""Compare the look-ahead controller (L = 0 and L = 6) with the receding-horizon MPC, nominal and under faults.
+
+Paths: the reference paths A and B and ``--targets`` random targets from the DBS target region
+(planned by the RRT and smoothed with fixed seeds, written to ``OUT/paths``). Conditions:
+
+=============  ==========================================================
+nominal        σ = 1 mm imaging, literal duty-cycled plant
+kmax-20%       the needle bends 20 % less than modelled
+kmax+20%       the needle bends 20 % more than modelled
+lag 30deg      30° torsional backlash between base and tip
+outliers 5%    5 % spurious detections (σ = 15 mm around the tip)
+dropout 20%    20 % of the frames missing
+ideal plant    the effective-curvature arc instead of literal duty cycling
+=============  ==========================================================
+
+Every controller sees the same seeds (entry deviation, imaging and plant noise) per path,
+condition and trial. Runs on :func:`needle_opt.experiment.run_experiment`: parallel
+(``--workers``), resumable (``OUT/controllers.jsonl``), optionally on Dask (``--scheduler``).
+Writes ``controllers.csv`` (per trial), ``controllers.md`` (mean ± sd per cell),
+``controllers_final_error.png`` (box plots), ``controllers_examples.png`` (trajectories).
+
+Run: ``python studies/compare_controllers.py [--trials 20] [--targets 20] [--workers N] [--out results]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from studies._common import markdown_table, out_dir, write_csv
+
+CONTROLLERS = ("look-ahead L=0", "look-ahead L=6", "MPC")
+FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "outliers 5%", "dropout 20%", "ideal plant")
+METRICS = ("mean_error", "final_error", "max_error", "min_clearance", "controller_seconds")
+STUDY_SEED = 6
+
+
+def sim_config(fault: str):
+    from needle_opt.plant import PlantOptions
+    from needle_opt.sensor import SensorOptions
+    from needle_opt.sim import SimConfig
+
+    return {
+        "nominal": SimConfig(),
+        "kmax-20%": SimConfig(plant=PlantOptions(curvature_scale=0.8)),
+        "kmax+20%": SimConfig(plant=PlantOptions(curvature_scale=1.2)),
+        "lag 30deg": SimConfig(plant=PlantOptions(torsional_lag=math.radians(30.0))),
+        "outliers 5%": SimConfig(sensor=SensorOptions(outlier_probability=0.05)),
+        "dropout 20%": SimConfig(sensor=SensorOptions(dropout_probability=0.2)),
+        "ideal plant": SimConfig(plant=PlantOptions(model="ideal")),
+    }[fault]
+
+
+@functools.lru_cache(maxsize=None)
+def _controller(name: str):
+    """One controller per worker process (the MPC's NLP is built once and reused for every trial)."""
+    from mpc import LookAheadController, RecedingHorizonController
+    from needle_opt import dbs_scene
+
+    if name == "MPC":
+        return RecedingHorizonController(scene=dbs_scene())
+    return LookAheadController(lookahead=float(name.split("=")[1]))
+
+
+@functools.lru_cache(maxsize=None)
+def _path(directory: str, name: str):
+    from needle_opt import Path as NeedlePath
+
+    return NeedlePath.from_csv(Path(directory) / f"{name}.csv")
+
+
+@functools.lru_cache(maxsize=None)
+def _scene():
+    from needle_opt import dbs_scene
+
+    return dbs_scene()
+
+
+def run_trial(condition: dict, rng: np.random.Generator) -> dict:
+    """One closed-loop insertion of ``condition`` (controller, path, fault)."""
+    from needle_opt.sim import simulate
+
+    trial = simulate(_scene(), _path(condition["_paths"], condition["path"]), _controller(condition["controller"]), sim_config(condition["fault"]), rng=rng)
+    return trial.metrics.as_dict()
+
+
+def prepare_paths(directory: Path, targets: int) -> list[str]:
+    """Write the reference paths and ``targets`` planned + smoothed random-target paths to ``directory``."""
+    from needle_opt import dbs_scene
+    from needle_opt.reference_paths import dbs_path
+    from needle_opt.smoothing import smooth
+    from rrt import RRTOptions, RRTPlanner
+
+    directory.mkdir(parents=True, exist_ok=True)
+    names = []
+    for name in ("A", "B"):
+        dbs_path(name).to_csv(directory / f"{name}.csv")
+        names.append(name)
+    scene = dbs_scene()
+    rng = np.random.default_rng(STUDY_SEED)
+    index = 0
+    while len(names) < 2 + targets:
+        name = f"T{index:02d}"
+        index += 1
+        file = directory / f"{name}.csv"
+        if file.exists():
+            names.append(name)
+            continue
+        target_scene = scene.with_target(scene.sample_target(rng))
+        plan = RRTPlanner(target_scene, RRTOptions()).plan(np.random.default_rng([STUDY_SEED, index]))
+        if not plan.success:
+            continue
+        result = smooth(plan.path, target_scene)
+        path = result.path if result.success else plan.path  # the verified seed if smoothing failed
+        path.to_csv(file)
+        names.append(name)
+    return names
+
+
+def summary(records: list[dict]) -> list[dict]:
+    rows = []
+    for fault in FAULTS:
+        for group, members in (("A+B", ("A", "B")), ("random targets", None)):
+            for controller in CONTROLLERS:
+                cell = [
+                    r for r in records
+                    if r["fault"] == fault and r["controller"] == controller and ((r["path"] in members) if members else r["path"].startswith("T"))
+                ]
+                if not cell:
+                    continue
+
+                def stat(key, scale=1.0, digits=2):
+                    v = np.array([r[key] for r in cell], dtype=float) * scale
+                    v = v[np.isfinite(v)]
+                    return f"{v.mean():.{digits}f} ± {v.std(ddof=1):.{digits}f}" if v.size > 1 else "n/a"
+
+                rows.append({
+                    "condition": fault,
+                    "paths": group,
+                    "controller": controller,
+                    "trials": len(cell),
+                    "mean error (mm)": stat("mean_error"),
+                    "final error (mm)": stat("final_error"),
+                    "max error (mm)": stat("max_error"),
+                    "collisions": sum(bool(r["collided"]) for r in cell),
+                    "reached": f"{100.0 * np.mean([bool(r['reached']) for r in cell]):.0f} %",
+                    "fallbacks/trial": f"{np.mean([r['fallbacks'] for r in cell]):.2f}",
+                    "step time (ms)": f"{1e3 * np.median([r['controller_seconds'] for r in cell]):.2f}",
+                })
+    return rows
+
+
+def figures(records: list[dict], paths_dir: Path, out: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    colors = {"look-ahead L=0": "tab:gray", "look-ahead L=6": "tab:blue", "MPC": "tab:orange"}
+    fig, ax = plt.subplots(figsize=(14, 5.2))
+    positions, data, facecolors = [], [], []
+    for i, fault in enumerate(FAULTS):
+        for j, controller in enumerate(CONTROLLERS):
+            values = [r["final_error"] for r in records if r["fault"] == fault and r["controller"] == controller]
+            positions.append(i * (len(CONTROLLERS) + 1) + j)
+            data.append(values)
+            facecolors.append(colors[controller])
+    box = ax.boxplot(data, positions=positions, widths=0.8, patch_artist=True, showfliers=True, flierprops={"markersize": 2})
+    for patch, color in zip(box["boxes"], facecolors):
+        patch.set_facecolor(color)
+        patch.set_alpha(0.75)
+    ax.set_xticks([i * (len(CONTROLLERS) + 1) + 1 for i in range(len(FAULTS))], FAULTS)
+    ax.set_ylabel("final tip error to target (mm)")
+    ax.axhline(2.0, color="red", lw=0.8, ls=":", label="2 mm (reached)")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colors[c], alpha=0.75) for c in CONTROLLERS]
+    ax.legend(handles + [ax.lines[-1]], list(CONTROLLERS) + ["2 mm tolerance"], fontsize=8, loc="upper left")
+    ax.set_title("Final error per controller and condition (all paths, same seeds per controller)", fontsize=11)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "controllers_final_error.png", dpi=130)
+    plt.close(fig)
+
+    # example trajectories: path A under torsional lag, one trial, each controller
+    from needle_opt import dbs_scene
+    from needle_opt.plotting import plot_scene, plot_tracking_error, set_equal_3d
+    from needle_opt.sim import simulate
+
+    from needle_opt.experiment import trial_specs
+
+    fig = plt.figure(figsize=(14, 5.6))
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    ax2 = fig.add_subplot(1, 2, 2)
+    scene = dbs_scene()
+    path = _path(str(paths_dir), "A")
+    plot_scene(ax3, scene, legend=False, alpha=0.1)
+    ax3.plot(*path.positions.T, color="black", ls="--", lw=1.5, label="planned path A")
+    fault = "lag 30deg"
+    for controller in CONTROLLERS:
+        condition = {"controller": controller, "path": "A", "fault": fault}
+        spec = next(s for s in trial_specs([condition], 1, STUDY_SEED, pair_by=["path", "fault"]))
+        trial = simulate(scene, path, _controller(controller), sim_config(fault), rng=spec.generator())
+        ax3.plot(*trial.trace.T, color=colors[controller], lw=1.8, label=f"{controller} (true)")
+        plot_tracking_error(ax2, trial, label=controller, color=colors[controller])
+    lo, hi = path.positions.min(axis=0) - 8.0, path.positions.max(axis=0) + 8.0
+    set_equal_3d(ax3, lo, hi)
+    ax3.view_init(elev=18, azim=-70)
+    ax3.legend(fontsize=8, loc="upper left")
+    ax3.set_title("path A, 30° torsional lag: true trajectories", fontsize=10)
+    ax2.legend(fontsize=7, ncol=2)
+    ax2.set_title("distance to the plan along the insertion (solid true, dashed EKF)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "controllers_examples.png", dpi=130)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=20, help="trials per controller, path and condition")
+    parser.add_argument("--targets", type=int, default=20, help="random DBS targets besides paths A and B")
+    parser.add_argument("--faults", default=",".join(FAULTS), help="comma-separated subset of the conditions")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
+    parser.add_argument("--out", default="results")
+    args = parser.parse_args(argv)
+    from needle_opt.experiment import run_experiment
+
+    faults = [f.strip() for f in args.faults.split(",") if f.strip()]
+    unknown = sorted(set(faults) - set(FAULTS))
+    if unknown:
+        parser.error(f"unknown condition(s) {unknown}; choose from {list(FAULTS)}")
+    out = out_dir(args.out)
+    start = time.perf_counter()
+    paths_dir = out / "paths"
+    names = prepare_paths(paths_dir, args.targets)
+    conditions = [
+        {"controller": c, "path": p, "fault": f, "_paths": str(paths_dir.resolve())}
+        for f in faults for p in names for c in CONTROLLERS
+    ]
+    records = run_experiment(
+        run_trial, conditions, trials=args.trials, seed=STUDY_SEED, results=out / "controllers.jsonl",
+        pair_by=["path", "fault"], workers=args.workers, scheduler=args.scheduler, description="controllers",
+    )
+    write_csv(out / "controllers.csv", [{k: v for k, v in r.items() if not k.startswith("_")} for r in records])
+    rows = summary(records)
+    text = "# Controller comparison\n\n" + markdown_table(rows)
+    text += f"\n{args.trials} trials per controller, path and condition; {len(names)} paths (A, B and {len(names) - 2} random targets).\n"
+    (out / "controllers.md").write_text(text)
+    figures(records, paths_dir, out)
+    print(text)
+    print(f"wrote {out}/controllers.csv, controllers.md, controllers_final_error.png, controllers_examples.png")
+    print(f"study time {time.perf_counter() - start:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
