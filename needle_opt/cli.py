@@ -93,8 +93,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     scene = _load(None)
     print("needle-opt demo on the embedded DBS scene (Kocher's point -> subthalamic nucleus)")
     _print_summary(scene)
-    figure = _write_scene_figure(scene, out / "scene.png", "DBS scene: Kocher's point -> subthalamic nucleus")
-    print(f"wrote {figure}")
+    written = [_write_scene_figure(scene, out / "scene.png", "DBS scene: Kocher's point -> subthalamic nucleus")]
     result, options = _plan(scene, _PLAN_DEFAULTS)
     _print_plan(result, options)
     if not result.success:
@@ -115,13 +114,88 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"smoothing failed ({smoothed.message}); keeping the RRT plan")
     final = smoothed  # the seed itself when smoothing failed
     write_plan_csv(out / "plan.csv", final.entry, final.triplets, options.max_curvature, notes=f"scene: {scene.name}; seed 0; {'smoothed' if smoothed.success else 'RRT'}")
-    print(f"wrote {out / 'plan.csv'} (entry pose + triplets with duty cycles)")
-    figure = _write_scene_figure(
-        scene, out / "plan.png", "DBS scene: RRT seed and smoothed plan (both verified)", paths=[result.path, final.path], labels=["RRT seed", "smoothed"]
+    written.append(out / "plan.csv")
+    written.append(
+        _write_scene_figure(
+            scene, out / "plan.png", "DBS scene: RRT seed and smoothed plan (both verified)", paths=[result.path, final.path], labels=["RRT seed", "smoothed"]
+        )
     )
-    print(f"wrote {figure}")
+    trials = _demo_closed_loop(scene, final.path, options.max_curvature, args.trials, out, written)
+    table = _summary_table(trials)
+    (out / "summary.md").write_text(
+        f"# needle-opt demo: closed loop on the smoothed DBS plan\n\n{args.trials} trials per controller, sigma = 1 mm imaging, "
+        "literal duty-cycled plant, EKF; the same seeds for both controllers.\n\n" + table
+    )
+    written.append(out / "summary.md")
+    print(table)
+    print("wrote " + ", ".join(str(w) for w in written))
     print(f"done in {time.perf_counter() - start:.1f} s")
     return 0
+
+
+def _demo_closed_loop(scene, path, max_curvature: float, trials: int, out: FilePath, written: list) -> dict:
+    """Follow ``path`` with the look-ahead controller and the MPC; write the tracking figures."""
+    import numpy as np
+
+    from mpc import LookAheadController, RecedingHorizonController
+
+    from .sim import simulate
+
+    controllers = {
+        "look-ahead L=6": LookAheadController(max_curvature, lookahead=6.0),
+        "MPC N=10": RecedingHorizonController(max_curvature, scene=scene),
+    }
+    results = {}
+    for name, controller in controllers.items():
+        results[name] = [simulate(scene, path, controller, rng=np.random.default_rng([2026, k])) for k in range(trials)]
+        m = results[name][0].metrics
+        print(f"{name}: trial 0 mean error {m.mean_error:.2f} mm, final error {m.final_error:.2f} mm, {m.steps} steps")
+    _figure_backend()
+    import matplotlib.pyplot as plt
+
+    from .plotting import plot_scene, plot_tracking_error, plot_trial, set_equal_3d
+
+    fig = plt.figure(figsize=(14, 5.8))
+    for k, (name, runs) in enumerate(results.items()):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        plot_scene(ax, scene, legend=False, alpha=0.1)
+        handles = plot_trial(ax, runs[0])
+        set_equal_3d(ax, runs[0].trace.min(axis=0) - 6.0, runs[0].trace.max(axis=0) + 6.0)
+        ax.view_init(elev=18, azim=-70)
+        ax.legend(handles=handles, fontsize=7, loc="upper left")
+        ax.set_title(f"{name}: trial 0", fontsize=10)
+    fig.suptitle("Closed loop on the smoothed plan: planned (black), true needle (orange), EKF estimate (blue)", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(out / "tracking.png", dpi=130)
+    plt.close(fig)
+    written.append(out / "tracking.png")
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for (name, runs), color in zip(results.items(), ("tab:blue", "tab:orange")):
+        plot_tracking_error(ax, runs[0], label=name, color=color)
+    ax.legend(fontsize=8)
+    ax.set_title("distance to the plan along the insertion (trial 0, same noise for both)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "error_along_depth.png", dpi=130)
+    plt.close(fig)
+    written.append(out / "error_along_depth.png")
+    return results
+
+
+def _summary_table(results: dict) -> str:
+    import numpy as np
+
+    lines = ["| controller | trials | mean error (mm) | final error (mm) | max error (mm) | min clearance (mm) | reached | step time (ms) |", "|---|---|---|---|---|---|---|---|"]
+    for name, runs in results.items():
+        m = [t.metrics for t in runs]
+
+        def stat(key):
+            v = np.array([getattr(x, key) for x in m])
+            return f"{v.mean():.2f} ± {v.std(ddof=1):.2f}" if len(v) > 1 else f"{v.mean():.2f}"
+
+        reached = sum(x.reached for x in m)
+        step = 1e3 * float(np.median([x.controller_seconds for x in m]))
+        lines.append(f"| {name} | {len(m)} | {stat('mean_error')} | {stat('final_error')} | {stat('max_error')} | {stat('min_clearance')} | {reached}/{len(m)} | {step:.2f} |")
+    return "\n".join(lines) + "\n"
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -136,6 +210,136 @@ def cmd_plan(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}")
     if args.plot:
         print(f"wrote {_write_plan_figure(scene, result, FilePath(args.plot), f'{scene.name}: verified RRT plan (seed {args.seed})')}")
+    return 0
+
+
+def _read_path(args: argparse.Namespace, scene):
+    """The reference path of ``simulate``/``smooth``: a plan CSV, a path CSV or reference A/B."""
+    from .path import Path
+    from .plan_io import read_plan_csv
+
+    if getattr(args, "plan", None):
+        entry, triplets, _ = read_plan_csv(args.plan)
+        return Path.from_triplets(entry, triplets).interpolate(1.0), f"plan {args.plan}"
+    if getattr(args, "path", None):
+        return Path.from_csv(args.path), f"path {args.path}"
+    from .reference_paths import dbs_path
+
+    return dbs_path(args.reference), f"reference path {args.reference}"
+
+
+def cmd_smooth(args: argparse.Namespace) -> int:
+    from .plan_io import read_plan_csv, write_plan_csv
+    from .smoothing import SmoothingOptions, smooth
+
+    scene = _load(args.scene)
+    entry, triplets, kmax = read_plan_csv(args.plan)
+    from .path import Path
+
+    seed = Path.from_triplets(entry, triplets).interpolate(1.0)
+    options = SmoothingOptions(max_curvature=args.max_curvature or kmax, clearance_margin=args.margin)
+    result = smooth(seed, scene, options)
+    if not result.success:
+        print(f"smoothing failed: {result.message}")
+        return 1
+    print(
+        f"smoothed in {result.seconds:.2f} s: length {result.length:.1f} mm, max curvature {result.max_curvature:.4f} 1/mm, "
+        f"min needle clearance {result.min_clearance:.2f} mm; verified"
+    )
+    write_plan_csv(args.out, result.entry, result.triplets, options.max_curvature, notes=f"scene: {scene.name}; smoothed from {args.plan}")
+    print(f"wrote {args.out}")
+    if args.plot:
+        print(f"wrote {_write_scene_figure(scene, FilePath(args.plot), f'{scene.name}: seed and smoothed plan', [seed, result.path], ['seed', 'smoothed'])}")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from mpc import LookAheadController, RecedingHorizonController
+
+    from .plant import PlantOptions
+    from .sensor import SensorOptions
+    from .sim import SimConfig, simulate
+
+    scene = _load(args.scene)
+    path, source = _read_path(args, scene)
+    config = SimConfig(
+        max_curvature=args.max_curvature,
+        plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
+        sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
+    )
+    if args.controller == "mpc":
+        controller = RecedingHorizonController(args.max_curvature, horizon=args.horizon, scene=scene)
+    else:
+        controller = LookAheadController(args.max_curvature, lookahead=args.lookahead)
+    trials = [simulate(scene, path, controller, config, rng=np.random.default_rng([args.seed, k])) for k in range(args.trials)]
+    print(f"{controller.name} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
+    print(_summary_table({controller.name: trials}), end="")
+    out = FilePath(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    first = trials[0]
+    rows = np.column_stack([first.inserted, first.true_poses, first.estimated_poses, first.measurements, first.errors, first.estimated_errors])
+    header = (
+        "# needle-opt closed-loop trial 0; lengths in mm, quaternions [qx, qy, qz, qw]\n"
+        "inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
+        "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
+    )
+    np.savetxt(out / "trial.csv", rows, delimiter=",", header=header, comments="", fmt="%.10g")
+    import csv
+
+    with (out / "metrics.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["trial", *first.metrics.as_dict()])
+        writer.writeheader()
+        for k, t in enumerate(trials):
+            writer.writerow({"trial": k, **t.metrics.as_dict()})
+    _figure_backend()
+    import matplotlib.pyplot as plt
+
+    from .plotting import plot_scene, plot_tracking_error, plot_trial, set_equal_3d
+
+    fig = plt.figure(figsize=(13, 5.6))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    plot_scene(ax, scene, legend=False, alpha=0.1)
+    handles = plot_trial(ax, first)
+    set_equal_3d(ax, first.trace.min(axis=0) - 6.0, first.trace.max(axis=0) + 6.0)
+    ax.view_init(elev=18, azim=-70)
+    ax.legend(handles=handles, fontsize=7, loc="upper left")
+    ax2 = fig.add_subplot(1, 2, 2)
+    plot_tracking_error(ax2, first)
+    ax2.legend(fontsize=8)
+    fig.suptitle(f"{controller.name} on {source}: trial 0", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(out / "trial.png", dpi=130)
+    plt.close(fig)
+    print(f"wrote {out / 'trial.csv'} (trial 0 time series), {out / 'metrics.csv'}, {out / 'trial.png'}")
+    return 0
+
+
+STUDIES = {
+    "table1": "studies.table1_planner",
+    "table2": "studies.table2_lookahead",
+    "controllers": "studies.compare_controllers",
+    "smoothing": "studies.smoothing_effect",
+}
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    import importlib
+
+    try:
+        module = importlib.import_module(STUDIES[args.name])
+    except ModuleNotFoundError as exc:
+        raise InvalidInputError(f"study {args.name!r} needs the studies package of a source install ({exc})") from None
+    argv = ["--out", args.out]
+    if args.trials is not None:
+        argv += ["--trials", str(args.trials)]
+    if args.workers is not None:
+        argv += ["--workers", str(args.workers)]
+    if args.scheduler is not None:
+        argv += ["--scheduler", args.scheduler]
+    _figure_backend()
+    module.main(argv + list(args.extra))
     return 0
 
 
@@ -157,6 +361,16 @@ def _positive(text: str) -> float:
     value = float(text)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
     return value
 
 
@@ -182,6 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the main job on the embedded DBS scene", description="Run the main job on the embedded DBS scene and write its figures.")
     demo.add_argument("--out", default="needle-opt-demo", help="output directory (default: %(default)s)")
+    demo.add_argument("--trials", type=_count, default=5, help="closed-loop trials per controller (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
 
     plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write the entry pose and forward triplets (with duty cycles) as CSV.")
@@ -190,6 +405,53 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--out", default="plan.csv", help="output plan CSV (default: %(default)s)")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
     plan.set_defaults(func=cmd_plan)
+
+    smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan CSV (e.g. from 'plan') under curvature and clearance constraints; writes a verified plan CSV.")
+    smooth.add_argument("plan", help="input plan CSV")
+    smooth.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
+    smooth.add_argument("--max-curvature", type=_positive, default=None, help="kmax in 1/mm (default: the plan's)")
+    smooth.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
+    smooth.add_argument("--out", default="smoothed.csv", help="output plan CSV (default: %(default)s)")
+    smooth.add_argument("--plot", default=None, help="also write a PNG figure of seed and smoothed plan")
+    smooth.set_defaults(func=cmd_smooth)
+
+    simulate = sub.add_parser(
+        "simulate",
+        help="follow a path in closed loop (EKF + controller)",
+        description="Follow a path with the look-ahead controller or the MPC, fed by the EKF on noisy tip positions; writes the trial time series, metrics and a figure.",
+    )
+    source = simulate.add_mutually_exclusive_group()
+    source.add_argument("--plan", default=None, help="plan CSV to follow")
+    source.add_argument("--path", default=None, help="path CSV to follow")
+    source.add_argument("--reference", choices=["A", "B"], default="A", help="shipped DBS reference path (default: %(default)s)")
+    simulate.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
+    simulate.add_argument("--controller", choices=["lookahead", "mpc"], default="lookahead", help="controller (default: %(default)s)")
+    simulate.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
+    simulate.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
+    simulate.add_argument("--max-curvature", type=_positive, default=1 / 25, help="kmax in 1/mm (default: 1/25)")
+    simulate.add_argument("--noise", type=float, default=1.0, help="imaging noise sigma per axis in mm (default: %(default)s)")
+    simulate.add_argument("--dropout", type=float, default=0.0, help="probability of a missing frame (default: %(default)s)")
+    simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
+    simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
+    simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
+    simulate.add_argument("--torsional-lag", type=float, default=0.0, help="base-to-tip backlash in degrees (default: %(default)s)")
+    simulate.add_argument("--trials", type=_count, default=1, help="number of trials (default: %(default)s)")
+    simulate.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
+    simulate.set_defaults(func=cmd_simulate)
+
+    study = sub.add_parser(
+        "study",
+        help="run a study (tables and figures)",
+        description="Run a study: table1 (planner), table2 (look-ahead), controllers (look-ahead vs MPC under faults), smoothing. "
+        "Trials run in parallel and resume from OUT/*.jsonl after an interruption. Extra arguments after '--' go to the study.",
+    )
+    study.add_argument("name", choices=sorted(STUDIES), help="which study")
+    study.add_argument("--trials", type=_count, default=None, help="trials per cell (default: the study's)")
+    study.add_argument("--workers", type=_count, default=None, help="processes (default: all cores)")
+    study.add_argument("--scheduler", default=None, help="'local' for a local Dask cluster, or a scheduler address")
+    study.add_argument("--out", default="results", help="output directory (default: %(default)s)")
+    study.set_defaults(func=cmd_study)
 
     scene = sub.add_parser("scene", help="inspect scene files", description="Inspect and validate scene TOML files.")
     scene_sub = scene.add_subparsers(dest="scene_command", metavar="ACTION", required=True)
@@ -205,7 +467,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra: list[str] = []
+    if "--" in argv:  # everything after "--" goes to the study script
+        cut = argv.index("--")
+        argv, extra = argv[:cut], argv[cut + 1 :]
     args = parser.parse_args(argv)
+    if extra and args.command != "study":
+        parser.error(f"arguments after '--' are only for 'study': {' '.join(extra)}")
+    args.extra = extra
     try:
         return int(args.func(args))
     except InvalidInputError as exc:

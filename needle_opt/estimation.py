@@ -78,16 +78,22 @@ class EKFOptions:
     gate_probability : float
         Measurements whose Mahalanobis distance exceeds the chi-square(3) quantile of this
         probability are rejected as outliers (``1`` disables gating).
+
+    The default process noise is deliberately generous: the true needle is never exactly the arc
+    model. It was measured with the look-ahead controller on 4 random DBS targets × 5 trials, against
+    a third of it (the first default). On the nominal literal duty-cycled plant the mean true error
+    rises from 0.57 to 0.61 mm. With the needle bending 20 % more than modelled, the final error
+    falls from 1.18 to 0.81 mm; under a 30° torsional lag, from 0.66 to 0.58 mm.
     """
 
     measurement_sigma: float = 1.0
     initial_position_sigma: float = 1.0
     initial_heading_sigma: float = 0.05
     initial_roll_sigma: float = 0.05
-    roll_noise: float = 0.02
-    curvature_noise: float = 0.001
-    position_noise: float = 0.01
-    rotation_noise: float = 0.002
+    roll_noise: float = 0.06
+    curvature_noise: float = 0.003
+    position_noise: float = 0.03
+    rotation_noise: float = 0.006
     gate_probability: float = 0.9999
 
     def __post_init__(self) -> None:

@@ -8,7 +8,9 @@ Writes to ``--out`` (default results/):
 * ``smoothing_ablation.csv/.md``: smoothing success from a straight-line seed, a single-arc seed and
   the RRT seed over the same random targets (the TrajOpt-style ablation).
 
-Run: ``python studies/smoothing_effect.py [--targets 20] [--out results]``.
+Targets run on :func:`needle_opt.experiment.run_experiment` (parallel, resumable: ``OUT/smoothing.jsonl``).
+
+Run: ``python studies/smoothing_effect.py [--targets 20] [--workers N] [--out results]``.
 """
 
 from __future__ import annotations
@@ -20,44 +22,58 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import markdown_table, out_dir, progress, write_csv  # noqa: E402
+from studies._common import markdown_table, out_dir, write_csv
 
-from needle_opt import dbs_scene  # noqa: E402
-from needle_opt.plan_metrics import plan_metrics  # noqa: E402
-from needle_opt.smoothing import SmoothingOptions, arc_seed, smooth, straight_seed  # noqa: E402
-from rrt import RRTOptions, RRTPlanner  # noqa: E402
+from needle_opt import dbs_scene
+from needle_opt.plan_metrics import plan_metrics
+from needle_opt.smoothing import SmoothingOptions, arc_seed, smooth, straight_seed
+from rrt import RRTOptions, RRTPlanner
 
 KEYS = ("length_mm", "max_curvature_per_mm", "min_clearance_mm", "curvature_variation_per_mm", "reorientations")
 
 
-def run(n_targets: int, seed: int):
+def plan_and_smooth(rng: np.random.Generator):
+    """A random STN target, its RRT plan and the smoothed plan (all from ``rng``)."""
     base = dbs_scene()
-    rng = np.random.default_rng(seed)
+    scene = base.with_target(base.sample_target(rng))
+    plan = RRTPlanner(scene, RRTOptions()).plan(rng)
+    smoothed = smooth(plan.path, scene, SmoothingOptions()) if plan.success else None
+    return scene, plan, smoothed
+
+
+def target_trial(condition: dict, rng: np.random.Generator) -> dict:
+    """Effect of smoothing on one random target, and the seed ablation on the same target."""
     options = SmoothingOptions()
-    effect, ablation, examples = [], [], []
-    for i in progress(range(n_targets), n_targets, "targets"):
-        scene = base.with_target(base.sample_target(rng))
-        plan = RRTPlanner(scene, RRTOptions()).plan(np.random.default_rng([seed, i]))
-        if not plan.success:
-            effect.append({"target": i, "rrt_success": False})
-            continue
-        smoothed = smooth(plan.path, scene, options)
-        row = {"target": i, "rrt_success": True, "smoothing_success": smoothed.success, "rrt_seconds": plan.seconds, "smoothing_seconds": smoothed.seconds}
-        before = plan_metrics(scene, plan.entry, plan.triplets, options.max_curvature)
-        after = plan_metrics(scene, smoothed.entry, smoothed.triplets, options.max_curvature)
-        for key in KEYS:
-            row[f"{key}_rrt"] = before[key]
-            row[f"{key}_smoothed"] = after[key]
-        effect.append(row)
-        if len(examples) < 3 and smoothed.success:
-            examples.append((scene, plan, smoothed))
-        ablation_row = {"target": i}
-        for name, seed_path in (("straight", straight_seed(scene)), ("single_arc", arc_seed(scene)), ("rrt", plan.path)):
-            result = smooth(seed_path, scene, options)
-            ablation_row[f"{name}_success"] = result.success
-            ablation_row[f"{name}_seconds"] = result.seconds
-        ablation.append(ablation_row)
+    scene, plan, smoothed = plan_and_smooth(rng)
+    if not plan.success:
+        return {"rrt_success": False}
+    row = {"rrt_success": True, "smoothing_success": smoothed.success, "rrt_seconds": plan.seconds, "smoothing_seconds": smoothed.seconds}
+    before = plan_metrics(scene, plan.entry, plan.triplets, options.max_curvature)
+    after = plan_metrics(scene, smoothed.entry, smoothed.triplets, options.max_curvature)
+    for key in KEYS:
+        row[f"{key}_rrt"] = before[key]
+        row[f"{key}_smoothed"] = after[key]
+    seeds = (("straight", straight_seed(scene)), ("single_arc", arc_seed(scene)), ("rrt", plan.path)) if condition["ablation"] else ()
+    for name, seed_path in seeds:
+        result = smooth(seed_path, scene, options)
+        row[f"seed_{name}_success"] = result.success
+        row[f"seed_{name}_seconds"] = result.seconds
+    return row
+
+
+def run(n_targets: int, seed: int, out: Path, workers=None, scheduler=None, ablation: bool = True):
+    from needle_opt.experiment import run_experiment, trial_specs
+
+    grid = [{"study": "smoothing", "ablation": ablation}]
+    records = run_experiment(target_trial, grid, trials=n_targets, seed=seed, results=out / "smoothing.jsonl", workers=workers, scheduler=scheduler, description="targets")
+    effect = [{"target": r["trial"], **{k: v for k, v in r.items() if not k.startswith("_") and k not in ("study", "trial", "ablation")}} for r in records]
+    ablation = [{"target": r["target"], **{k[len("seed_"):]: v for k, v in r.items() if k.startswith("seed_")}} for r in effect if r.get("rrt_success")]
+    examples = []
+    for spec in trial_specs(grid, n_targets, seed):  # re-run the first smoothed target for the figure
+        record = effect[spec.trial]
+        if record.get("smoothing_success"):
+            examples.append(plan_and_smooth(spec.generator()))
+            break
     return effect, ablation, examples
 
 
@@ -96,12 +112,15 @@ def figure(examples, out: Path) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--targets", type=int, default=20, help="random STN targets (default 20)")
+    parser.add_argument("--trials", "--targets", dest="targets", type=int, default=20, help="random STN targets (default 20)")
     parser.add_argument("--seed", type=int, default=2026)
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
+    parser.add_argument("--no-ablation", action="store_true", help="skip the seed ablation (straight and single-arc seeds are slow)")
     parser.add_argument("--out", default="results")
     args = parser.parse_args(argv)
     out = out_dir(args.out)
-    effect, ablation, examples = run(args.targets, args.seed)
+    effect, ablation, examples = run(args.targets, args.seed, out, args.workers, args.scheduler, ablation=not args.no_ablation)
     rows = [r for r in effect if r.get("rrt_success")]
     write_csv(out / "smoothing_effect.csv", rows)
     summary = []
@@ -115,21 +134,22 @@ def main(argv=None) -> int:
         )
     summary.append({"metric (median)": "seconds", "RRT seed": statistics.median(r["rrt_seconds"] for r in rows), "smoothed": statistics.median(r["smoothing_seconds"] for r in rows)})
     text = f"Smoothing effect over {len(rows)} random STN targets (smoothing success {sum(r['smoothing_success'] for r in rows)}/{len(rows)}):\n\n" + markdown_table(summary)
-    write_csv(out / "smoothing_ablation.csv", ablation)
-    ab = [
-        {
-            "seed": name,
-            "smoothing_success_pct": 100.0 * sum(r[f"{name}_success"] for r in ablation) / len(ablation),
-            "median_seconds": statistics.median(r[f"{name}_seconds"] for r in ablation),
-        }
-        for name in ("straight", "single_arc", "rrt")
-    ]
-    text += "\nSeed ablation (same targets):\n\n" + markdown_table(ab)
+    if not args.no_ablation and ablation:
+        write_csv(out / "smoothing_ablation.csv", ablation)
+        ab = [
+            {
+                "seed": name,
+                "smoothing_success_pct": 100.0 * sum(r[f"{name}_success"] for r in ablation) / len(ablation),
+                "median_seconds": statistics.median(r[f"{name}_seconds"] for r in ablation),
+            }
+            for name in ("straight", "single_arc", "rrt")
+        ]
+        text += "\nSeed ablation (same targets):\n\n" + markdown_table(ab)
     (out / "smoothing_effect.md").write_text(text)
     print(text)
     if examples:
         figure(examples, out)
-    print(f"wrote {out}/smoothing_effect.csv, smoothing_effect.md, smoothing_ablation.csv, smoothing_effect.png")
+    print(f"wrote {out}/smoothing_effect.csv, smoothing_effect.md{'' if args.no_ablation else ', smoothing_ablation.csv'}, smoothing_effect.png")
     return 0
 
 

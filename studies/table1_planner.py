@@ -6,23 +6,26 @@ target region; both variants see the same targets and seeds. Writes to ``--out``
 ``fig4_tree.png`` (searched tree and the interpolated path with orientation frames, like Fig. 4),
 ``sweep_bias_length.csv/.png`` (success and time against lambda and L: the greedy-bias effect).
 
-Run: ``python studies/table1_planner.py [--trials 20] [--out results]``.
+Trials run on :func:`needle_opt.experiment.run_experiment` (parallel, resumable: ``OUT/table1.jsonl``,
+``OUT/sweep.jsonl``); planning times are measured inside each worker.
+
+Run: ``python studies/table1_planner.py [--trials 20] [--workers N] [--out results]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import markdown_table, out_dir, progress, write_csv  # noqa: E402
+from studies._common import markdown_table, out_dir, write_csv
 
-from needle_opt import dbs_scene  # noqa: E402
-from rrt import RRTOptions, RRTPlanner  # noqa: E402
+from needle_opt import dbs_scene
+from rrt import RRTOptions, RRTPlanner
 
 #: The paper's Table 1: (trials, kmax, lambda, avg iterations, avg CPU time s, success %).
 PAPER_ROWS = [
@@ -33,43 +36,58 @@ PAPER_ROWS = [
     (20, 1 / 30, 0.0, 267, 211, 40),
 ]
 #: The paper variant needs a "relatively large segment length" (Sec. 4); K bounds its failures.
-PAPER_VARIANT = dict(variant="paper", segment_length=20.0, max_iterations=5000)
-IMPROVED_VARIANT = dict(variant="improved")
+VARIANTS = {
+    "paper Alg. 1 (ours)": dict(variant="paper", segment_length=20.0, max_iterations=5000),
+    "needle-opt": dict(variant="improved"),
+}
+STUDY_SEED = 1
 
 
-def trial_targets(scene, trials: int, seed: int) -> list[np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return [scene.sample_target(rng) for _ in range(trials)]
+@functools.lru_cache(maxsize=None)
+def _scene():
+    return dbs_scene()
 
 
-def run_row(scene, targets, kmax, bias, settings, seed) -> list:
-    results = []
-    for i, target in enumerate(targets):
-        planner = RRTPlanner(scene.with_target(target), RRTOptions(max_curvature=kmax, goal_bias=bias, **settings))
-        results.append(planner.plan(np.random.default_rng([seed, i])))
-    return results
+def plan_trial(condition: dict, rng: np.random.Generator) -> dict:
+    """Draw a random STN target with ``rng``, then plan to it with the same ``rng``.
+
+    Conditions paired by ``row`` (or all sweep cells) therefore share targets and seeds.
+    """
+    scene = _scene()
+    target = scene.sample_target(rng)
+    settings = dict(condition["settings"])
+    options = RRTOptions(max_curvature=condition["kmax"], goal_bias=condition["lambda"], **settings)
+    result = RRTPlanner(scene.with_target(target), options).plan(rng)
+    return {"success": result.success, "seconds": result.seconds, "samples": result.iterations, "tree_nodes": result.tree_size, "message": result.message}
 
 
 def summarise(results) -> dict:
-    ok = [r for r in results if r.success]
-    times = [r.seconds for r in results]
+    ok = [r for r in results if r["success"]]
+    times = [r["seconds"] for r in results]
     return {
         "success_rate_pct": 100.0 * len(ok) / len(results),
-        "avg_tree_nodes": statistics.mean(r.tree_size for r in ok) if ok else float("nan"),
-        "avg_samples": statistics.mean(r.iterations for r in ok) if ok else float("nan"),
-        "avg_cpu_time_s": statistics.mean(r.seconds for r in ok) if ok else float("nan"),
+        "avg_tree_nodes": statistics.mean(r["tree_nodes"] for r in ok) if ok else float("nan"),
+        "avg_samples": statistics.mean(r["samples"] for r in ok) if ok else float("nan"),
+        "avg_cpu_time_s": statistics.mean(r["seconds"] for r in ok) if ok else float("nan"),
         "median_time_s": statistics.median(times),
         "p95_time_s": float(np.percentile(times, 95)),
     }
 
 
-def table1(scene, trials: int, out: Path) -> list[dict]:
+def table1(scene, trials: int, out: Path, workers=None, scheduler=None) -> list[dict]:
+    from needle_opt.experiment import run_experiment
+
+    grid = [
+        {"row": index + 1, "planner": name, "kmax": kmax, "lambda": bias, "settings": settings}
+        for index, (_, kmax, bias, *_rest) in enumerate(PAPER_ROWS)
+        for name, settings in VARIANTS.items()
+    ]
+    records = run_experiment(plan_trial, grid, trials=trials, seed=STUDY_SEED, results=out / "table1.jsonl", pair_by=["row"], workers=workers, scheduler=scheduler, description="table 1")
     rows = []
-    for index, (paper_trials, kmax, bias, p_iter, p_time, p_success) in enumerate(progress(PAPER_ROWS, len(PAPER_ROWS), "table 1")):
-        targets = trial_targets(scene, trials, seed=100 + index)
-        for name, settings in (("paper Alg. 1 (ours)", PAPER_VARIANT), ("needle-opt", IMPROVED_VARIANT)):
-            summary = summarise(run_row(scene, targets, kmax, bias, settings, seed=index))
-            rows.append({"row": index + 1, "planner": name, "trials": trials, "kmax_per_mm": f"1/{round(1 / kmax)}", "lambda": bias, **summary})
+    for index, (paper_trials, kmax, bias, p_iter, p_time, p_success) in enumerate(PAPER_ROWS):
+        for name in VARIANTS:
+            cell = [r for r in records if r["row"] == index + 1 and r["planner"] == name]
+            rows.append({"row": index + 1, "planner": name, "trials": trials, "kmax_per_mm": f"1/{round(1 / kmax)}", "lambda": bias, **summarise(cell)})
         rows.append(
             {
                 "row": index + 1,
@@ -93,19 +111,23 @@ def table1(scene, trials: int, out: Path) -> list[dict]:
     return rows
 
 
-def sweep(scene, trials: int, out: Path) -> list[dict]:
+def sweep(scene, trials: int, out: Path, workers=None, scheduler=None) -> list[dict]:
     """Success and time against the goal bias lambda and the segment length L (improved variant)."""
     import matplotlib.pyplot as plt
 
-    rows = []
+    from needle_opt.experiment import run_experiment
+
     biases = (0.0, 0.1, 0.3, 0.6, 0.9, 1.0)
     lengths = (3.0, 5.0, 10.0)
-    targets = trial_targets(scene, trials, seed=999)
-    grid = [(b, length) for length in lengths for b in biases]
-    for b, length in progress(grid, len(grid), "bias/length sweep"):
-        settings = dict(variant="improved", segment_length=length, max_iterations=3000)
-        summary = summarise(run_row(scene, targets, 1 / 25, b, settings, seed=7))
-        rows.append({"lambda": b, "segment_length_mm": length, **summary})
+    grid = [
+        {"lambda": b, "segment_length_mm": length, "kmax": 1 / 25, "settings": dict(variant="improved", segment_length=length, max_iterations=3000)}
+        for length in lengths for b in biases
+    ]
+    records = run_experiment(plan_trial, grid, trials=trials, seed=STUDY_SEED + 1, results=out / "sweep.jsonl", pair_by=[], workers=workers, scheduler=scheduler, description="bias/length sweep")
+    rows = []
+    for cell in grid:
+        members = [r for r in records if r["lambda"] == cell["lambda"] and r["segment_length_mm"] == cell["segment_length_mm"]]
+        rows.append({"lambda": cell["lambda"], "segment_length_mm": cell["segment_length_mm"], **summarise(members)})
     write_csv(out / "sweep_bias_length.csv", rows)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for length in lengths:
@@ -174,13 +196,15 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trials", type=int, default=20, help="trials per row (default 20, as the paper)")
     parser.add_argument("--sweep-trials", type=int, default=20, help="trials per cell of the bias/length sweep")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     args = parser.parse_args(argv)
     out = out_dir(args.out)
     scene = dbs_scene()
-    rows = table1(scene, args.trials, out)
+    rows = table1(scene, args.trials, out, args.workers, args.scheduler)
     print(markdown_table(rows, ["row", "planner", "trials", "kmax_per_mm", "lambda", "avg_tree_nodes", "avg_cpu_time_s", "success_rate_pct", "median_time_s", "p95_time_s"]))
-    sweep_rows = sweep(scene, args.sweep_trials, out)
+    sweep_rows = sweep(scene, args.sweep_trials, out, args.workers, args.scheduler)
     print(markdown_table(sweep_rows, ["lambda", "segment_length_mm", "success_rate_pct", "median_time_s", "p95_time_s"]))
     figures(scene, out)
     print(f"wrote {out}/table1.csv, table1.md, sweep_bias_length.csv/.png, fig3_paths.png, fig4_tree.png")

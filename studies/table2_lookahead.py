@@ -14,25 +14,21 @@ beside the paper's numbers), ``fig6_lookdown.png`` / ``fig7_lookahead.png`` (tru
 planned trajectories, like the paper's Figs. 6–7), ``table2_error_along_depth.png`` and
 ``table2_summary.png``.
 
-Run: ``python studies/table2_lookahead.py [--trials 20] [--out results]``.
+Runs on :func:`needle_opt.experiment.run_experiment` (parallel, resumable: ``OUT/table2.jsonl``).
+
+Run: ``python studies/table2_lookahead.py [--trials 20] [--workers N] [--out results]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
+import functools
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import markdown_table, out_dir, progress, write_csv  # noqa: E402
-
-from mpc import LookAheadController  # noqa: E402
-from needle_opt import dbs_scene  # noqa: E402
-from needle_opt.reference_paths import dbs_path  # noqa: E402
-from needle_opt.sim import SimConfig, simulate  # noqa: E402
+from studies._common import markdown_table, out_dir, write_csv
 
 LOOKAHEADS = (0.0, 3.0, 6.0, 9.0)
 #: The paper's Table 2: (path, L) -> ((true mean, sd), (estimated mean, sd), (final mean, sd)), mm.
@@ -50,24 +46,47 @@ CONTROLLERS = {"needle-opt": {}, "Alg. 2 literal": {"feedforward": False}}
 STUDY_SEED = 2
 
 
-def trial_seed(path: str, index: int) -> np.random.Generator:
-    """Seed of trial ``index`` on ``path``: the same for every L and controller (paired comparison)."""
-    return np.random.default_rng([STUDY_SEED, ord(path), index])
+@functools.lru_cache(maxsize=None)
+def _setup(path_name: str):
+    from needle_opt import dbs_scene
+    from needle_opt.reference_paths import dbs_path
+
+    return dbs_scene(), dbs_path(path_name)
 
 
-def run(trials: int) -> tuple[list[dict], dict]:
-    scene, config = dbs_scene(), SimConfig()
-    rows, examples = [], {}
-    cells = [(c, p, L) for c in CONTROLLERS for p in ("A", "B") for L in LOOKAHEADS]
-    for controller_name, path_name, lookahead in progress(cells, len(cells), "table 2"):
-        path = dbs_path(path_name)
-        controller = LookAheadController(lookahead=lookahead, **CONTROLLERS[controller_name])
-        for index in range(trials):
-            trial = simulate(scene, path, controller, config, rng=trial_seed(path_name, index))
-            rows.append({"controller": controller_name, "path": path_name, "lookahead_mm": lookahead, "trial": index, **trial.metrics.as_dict()})
-            if index == 0 and path_name == "A" and controller_name == "needle-opt":
-                examples[lookahead] = trial
-    return rows, examples
+def make_trial(condition: dict, rng: np.random.Generator):
+    """The closed-loop trial of one Table 2 cell (controller variant, path, look-ahead)."""
+    from mpc import LookAheadController
+    from needle_opt.sim import SimConfig, simulate
+
+    scene, path = _setup(condition["path"])
+    controller = LookAheadController(lookahead=condition["lookahead_mm"], **CONTROLLERS[condition["controller"]])
+    return simulate(scene, path, controller, SimConfig(), rng=rng)
+
+
+def run_trial(condition: dict, rng: np.random.Generator) -> dict:
+    return make_trial(condition, rng).metrics.as_dict()
+
+
+def conditions() -> list[dict]:
+    return [{"controller": c, "path": p, "lookahead_mm": L} for c in CONTROLLERS for p in ("A", "B") for L in LOOKAHEADS]
+
+
+def run(trials: int, out: Path, workers=None, scheduler=None) -> tuple[list[dict], dict]:
+    """All Table 2 trials (paired seeds per path: every L and controller sees the same noise)."""
+    from needle_opt.experiment import run_experiment, trial_specs
+
+    grid = conditions()
+    rows = run_experiment(
+        run_trial, grid, trials=trials, seed=STUDY_SEED, results=out / "table2.jsonl", pair_by=["path"],
+        workers=workers, scheduler=scheduler, description="table 2",
+    )
+    examples = {}
+    for spec in trial_specs(grid, trials, STUDY_SEED, pair_by=["path"]):
+        c = spec.condition
+        if spec.trial == 0 and c["path"] == "A" and c["controller"] == "needle-opt":
+            examples[c["lookahead_mm"]] = make_trial(c, spec.generator())  # re-run exactly trial 0
+    return [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows], examples
 
 
 def _stat(values) -> str:
@@ -154,19 +173,23 @@ def figures(scene, rows, examples, out: Path) -> None:
     plt.close(fig)
 
 
-def main() -> None:
+def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument("--trials", type=int, default=20, help="trials per cell (default 20, as the paper)")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--out", default="results")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     out = out_dir(args.out)
     start = time.perf_counter()
-    rows, examples = run(args.trials)
+    rows, examples = run(args.trials, out, args.workers, args.scheduler)
     write_csv(out / "table2.csv", rows)
     table = summary_rows(rows)
     text = "# Table 2: path following at various look-ahead distances\n\n" + markdown_table(table)
     text += f"\n{args.trials} trials per cell, σ = 1 mm, κmax = 1/25, literal duty-cycled plant; paired seeds across L.\n"
     (out / "table2.md").write_text(text)
+    from needle_opt import dbs_scene
+
     figures(dbs_scene(), rows, examples, out)
     print(text)
     print(f"wrote {out}/table2.csv, table2.md, fig6_lookdown.png, fig7_lookahead.png, table2_error_along_depth.png, table2_summary.png")

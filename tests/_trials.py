@@ -2,8 +2,6 @@
 
 import time
 
-import numpy as np
-
 
 def noisy(condition, rng):
     time.sleep(condition.get("sleep", 0.0))

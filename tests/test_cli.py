@@ -13,11 +13,14 @@ def test_help_lists_subcommands(capsys):
         main(["--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    for command in ("demo", "scene"):
+    for command in ("demo", "plan", "smooth", "simulate", "study", "scene"):
         assert command in out
 
 
-@pytest.mark.parametrize("argv", [["demo", "--help"], ["plan", "--help"], ["scene", "show", "--help"], ["scene", "check", "--help"]])
+@pytest.mark.parametrize(
+    "argv",
+    [["demo", "--help"], ["plan", "--help"], ["smooth", "--help"], ["simulate", "--help"], ["study", "--help"], ["scene", "show", "--help"], ["scene", "check", "--help"]],
+)
 def test_subcommand_help(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
@@ -30,11 +33,13 @@ def test_demo_writes_figure_and_plan(tmp_path, capsys):
     from needle_opt.plan_io import read_plan_csv
     from needle_opt.verify import verify_plan
 
-    assert main(["demo", "--out", str(tmp_path)]) == 0
+    assert main(["demo", "--out", str(tmp_path), "--trials", "2"]) == 0
     out = capsys.readouterr().out
     assert "11 obstacles" in out and "blocked" in out and "verified" in out and "smoothed" in out
-    assert (tmp_path / "scene.png").stat().st_size > 20000
-    assert (tmp_path / "plan.png").stat().st_size > 20000
+    for figure in ("scene.png", "plan.png", "tracking.png", "error_along_depth.png"):
+        assert (tmp_path / figure).stat().st_size > 20000
+    summary = (tmp_path / "summary.md").read_text()
+    assert "look-ahead L=6" in summary and "MPC N=10" in summary and "2/2" in summary
     entry, triplets, kmax = read_plan_csv(tmp_path / "plan.csv")
     assert verify_plan(dbs_scene(), entry, triplets, max_curvature=kmax, margin=1.0).ok
 
@@ -82,3 +87,72 @@ def test_console_script_entry_point(tmp_path):
     result = subprocess.run([sys.executable, "-m", "needle_opt", "scene", "check", str(tmp_path / "nope.toml")], capture_output=True, text=True)
     assert result.returncode == 2
     assert "Traceback" not in result.stderr and "cannot read scene file" in result.stderr
+
+
+def test_smooth_command_reads_a_plan_and_writes_a_verified_one(tmp_path, capsys):
+    from needle_opt import dbs_scene
+    from needle_opt.plan_io import read_plan_csv
+    from needle_opt.verify import verify_plan
+
+    plan = tmp_path / "p.csv"
+    assert main(["plan", "--seed", "1", "--out", str(plan)]) == 0
+    out = tmp_path / "s.csv"
+    assert main(["smooth", str(plan), "--out", str(out), "--plot", str(tmp_path / "s.png")]) == 0
+    assert "verified" in capsys.readouterr().out
+    entry, triplets, kmax = read_plan_csv(out)
+    assert verify_plan(dbs_scene(), entry, triplets, max_curvature=kmax, margin=1.0, target_tolerance=0.2).ok
+    assert (tmp_path / "s.png").exists()
+
+
+@pytest.mark.parametrize("controller", ["lookahead", "mpc"])
+def test_simulate_command(tmp_path, capsys, controller):
+    import numpy as np
+
+    out = tmp_path / controller
+    argv = ["simulate", "--controller", controller, "--reference", "B", "--trials", "2", "--dropout", "0.1", "--out", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "mean error" in text and "2/2" in text
+    series = np.loadtxt(out / "trial.csv", delimiter=",", skiprows=2)
+    assert series.shape[1] == 20 and series.shape[0] > 60
+    assert "inserted_mm" in (out / "trial.csv").read_text().splitlines()[1]
+    assert (out / "metrics.csv").read_text().count("\n") == 3
+    assert (out / "trial.png").exists()
+
+
+def test_simulate_follows_a_plan_file(tmp_path, capsys):
+    plan = tmp_path / "p.csv"
+    assert main(["plan", "--seed", "2", "--out", str(plan)]) == 0
+    assert main(["simulate", "--plan", str(plan), "--out", str(tmp_path / "sim")]) == 0
+    assert "reached depth" in (tmp_path / "sim" / "metrics.csv").read_text()
+
+
+@pytest.mark.parametrize(
+    "argv, files",
+    [
+        (["table2", "--trials", "1", "--workers", "2"], ["table2.md", "fig7_lookahead.png", "table2.jsonl"]),
+        (["controllers", "--trials", "1", "--workers", "2", "--", "--targets", "0", "--faults", "nominal,dropout 20%"], ["controllers.md", "controllers_final_error.png"]),
+        (["smoothing", "--trials", "1", "--workers", "1", "--", "--no-ablation"], ["smoothing_effect.md", "smoothing_effect.png"]),
+        (["table1", "--trials", "1", "--workers", "2", "--", "--sweep-trials", "1"], ["table1.md", "sweep_bias_length.png", "fig3_paths.png"]),
+    ],
+)
+def test_study_command_runs_each_study_on_a_small_case(tmp_path, capsys, argv, files):
+    assert main(["study", *argv[:1], "--out", str(tmp_path), *argv[1:]]) == 0
+    for name in files:
+        assert (tmp_path / name).exists(), name
+
+
+def test_bad_inputs_to_new_commands_exit_2(tmp_path, capsys):
+    assert main(["smooth", str(tmp_path / "missing.csv")]) == 2
+    assert "missing.csv" in capsys.readouterr().err
+    assert main(["simulate", "--path", str(tmp_path / "missing.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "missing.csv" in err
+    assert main(["simulate", "--noise", "-1"]) == 2
+    assert "noise" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", "--trials", "0"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["plan", "--", "--extra"])
+    assert exc.value.code == 2

@@ -77,7 +77,10 @@ def test_nees_is_inside_the_95_percent_chi_square_band():
 
 
 def test_filter_converges_from_a_wrong_heading_and_roll():
-    options = EKFOptions(initial_heading_sigma=0.25, initial_roll_sigma=0.8)
+    # the plant is the ideal arc, so the filter may trust its model (low process noise)
+    options = EKFOptions(
+        initial_heading_sigma=0.25, initial_roll_sigma=0.8, roll_noise=0.02, curvature_noise=0.001, position_noise=0.01, rotation_noise=0.002
+    )
     offset = np.array([1.0, -1.0, 0.5, 0.6, 0.15, -0.12])  # 0.6 rad roll, 11 deg heading error
     initial_heading = math.hypot(0.15, 0.12)
     headings = []
