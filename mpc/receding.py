@@ -39,7 +39,7 @@ from dataclasses import dataclass, fields
 import casadi as ca
 import numpy as np
 
-from needle_opt._validation import as_float, as_int
+from needle_opt._validation import as_float, as_int, strict_options
 from needle_opt.casadi_geometry import signed_distance
 from needle_opt.command import FALLBACK, LOST, OK, Command
 from needle_opt.errors import InvalidInputError, OptionsError
@@ -56,6 +56,7 @@ __all__ = ["MPCWeights", "RecedingHorizonController"]
 _SOLVERS = ("sqpmethod", "ipopt")
 
 
+@strict_options
 @dataclass(frozen=True)
 class MPCWeights:
     """Cost weights of :class:`RecedingHorizonController` (see the module docstring).

@@ -4,7 +4,7 @@ Units: mm, rad, 1/mm, s. Quaternions are scalar-last ``[x, y, z, w]`` (Hamilton 
 the needle body frame (x = insertion, y = bevel bending direction, z = x × y) to world coordinates.
 """
 
-from .errors import InvalidInputError, OptionsError, PathError, PlanningError, ScenarioError
+from .errors import InvalidInputError, OptionsError, PathError, PlanningError, ScenarioError, UnknownOptionError
 from .kinematics import (
     Pose,
     Triplet,
@@ -26,6 +26,7 @@ __version__ = "0.1.0"
 __all__ = [
     "InvalidInputError",
     "OptionsError",
+    "UnknownOptionError",
     "PathError",
     "PlanningError",
     "ScenarioError",

@@ -76,3 +76,28 @@ def as_int(name: str, value: Any, error: type[InvalidInputError] = InvalidInputE
     if low is not None and number < low:
         raise error(f"{name} must be >= {low}, got {_fmt(value)}")
     return number
+
+
+def strict_options(cls):
+    """Class decorator for option dataclasses: an unknown keyword raises
+    :class:`~needle_opt.errors.UnknownOptionError` naming it and the allowed ones."""
+    import dataclasses
+    import difflib
+    import functools
+
+    from .errors import UnknownOptionError
+
+    init = cls.__init__
+    allowed = [f.name for f in dataclasses.fields(cls) if f.init]
+
+    @functools.wraps(init)
+    def __init__(self, *args, **kwargs):
+        unknown = [k for k in kwargs if k not in allowed]
+        if unknown:
+            hints = {k: difflib.get_close_matches(k, allowed, n=1) for k in unknown}
+            text = ", ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
+            raise UnknownOptionError(f"{cls.__name__} has no option {text}; options are: {', '.join(allowed)}")
+        init(self, *args, **kwargs)
+
+    cls.__init__ = __init__
+    return cls

@@ -7,7 +7,7 @@ but result objects with ``success=False``.
 
 from __future__ import annotations
 
-__all__ = ["InvalidInputError", "ScenarioError", "PathError", "OptionsError", "PlanningError"]
+__all__ = ["InvalidInputError", "ScenarioError", "PathError", "OptionsError", "UnknownOptionError", "PlanningError"]
 
 
 class InvalidInputError(ValueError):
@@ -28,3 +28,7 @@ class OptionsError(InvalidInputError):
 
 class PlanningError(RuntimeError):
     """An internal inconsistency in a planner or solver (a bug, never an expected failure)."""
+
+
+class UnknownOptionError(OptionsError, TypeError):
+    """An options object got a keyword it does not have (also a :class:`TypeError`, as Python's own)."""

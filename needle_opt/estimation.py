@@ -37,7 +37,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-from ._validation import as_array, as_float
+from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
 from .kinematics import Pose, _move_scalar
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, quat_to_rotvec, quat_conjugate
@@ -53,6 +53,7 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+@strict_options
 @dataclass(frozen=True)
 class EKFOptions:
     """Noise model of :class:`NeedleEKF` (all standard deviations; 'per √mm' means variance per mm).

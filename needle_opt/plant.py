@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._validation import as_float
+from ._validation import as_float, strict_options
 from .errors import OptionsError
 from .kinematics import Pose, _move_scalar, duty_cycled_insertion
 
@@ -29,6 +29,7 @@ __all__ = ["PlantOptions", "NeedlePlant"]
 _MODELS = ("duty_cycled", "ideal")
 
 
+@strict_options
 @dataclass(frozen=True)
 class PlantOptions:
     """How the simulated true needle executes commands.

@@ -190,6 +190,18 @@ class _Revolved:
         """Exact signed distance (mm, negative inside) of points (..., 3)."""
         return self._sdf(_points(points))
 
+    def contains(self, points: Any, margin: float = 0.0) -> np.ndarray:
+        """Whether points (..., 3) lie inside the solid (by axial and radial coordinates, not
+        through the distance), with ``margin`` mm of depth on every side."""
+        p = _points(points)
+        rel = p - self.start
+        t = rel @ self.axis
+        rho = np.linalg.norm(rel - t[..., None] * self.axis, axis=-1)
+        allowed = self.start_radius + (self.end_radius - self.start_radius) * t / self.height
+        # the slanted side's normal is tilted: a margin measured along it shrinks the radius more
+        slope = math.hypot(1.0, (self.end_radius - self.start_radius) / self.height)
+        return (t >= margin) & (t <= self.height - margin) & (rho <= allowed - margin * slope)
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Exact axis-aligned bounding box of the two end discs (half-extent ``r sqrt(1 - a_i^2)``)."""
         spread = np.sqrt(np.maximum(0.0, 1.0 - self.axis**2))
@@ -465,7 +477,8 @@ def _check_keys(where: str, table: Any, allowed: set[str], required: set[str]) -
         raise ScenarioError(f"unknown key {unknown[0]!r} in {where} (allowed: {', '.join(sorted(allowed))})")
     missing = sorted(required - set(table))
     if missing:
-        raise ScenarioError(f"missing key {missing[0]!r} in {where}")
+        keys = ", ".join(repr(k) for k in missing)
+        raise ScenarioError(f"missing key{'s' if len(missing) > 1 else ''} {keys} in {where}")
 
 
 def _primitive(where: str, table: Any, allowed_types: tuple[str, ...]) -> Obstacle:

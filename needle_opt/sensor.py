@@ -7,12 +7,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._validation import as_float
+from ._validation import as_float, strict_options
 from .errors import OptionsError
 
 __all__ = ["SensorOptions", "Measurement", "TipSensor"]
 
 
+@strict_options
 @dataclass(frozen=True)
 class SensorOptions:
     """Tip position sensor.

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_array, as_float
+from ._validation import as_array, as_float, strict_options
 from .command import FALLBACK, OK, STOP_STATUSES, Command
 from .errors import InvalidInputError, OptionsError
 from .estimation import EKFOptions, NeedleEKF
@@ -46,6 +46,7 @@ ESTIMATE_LOST = "estimate lost"
 INSERTION_LIMIT = "insertion limit"
 
 
+@strict_options
 @dataclass(frozen=True)
 class SimConfig:
     """Settings of one closed-loop trial.

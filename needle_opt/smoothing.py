@@ -43,7 +43,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ._validation import as_float, as_int
+from ._validation import as_float, as_int, strict_options
 from .casadi_geometry import signed_distance
 from .errors import OptionsError, PathError, ScenarioError
 from .kinematics import Pose, Triplet, get_triplet, move_arrays, triplets_arrays
@@ -59,6 +59,7 @@ __all__ = ["SmoothingOptions", "SmoothingResult", "Smoother", "smooth", "straigh
 _SOLVERS = ("ipopt",)
 
 
+@strict_options
 @dataclass(frozen=True)
 class SmoothingOptions:
     """Settings of the smoother (frozen, validated).

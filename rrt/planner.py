@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from needle_opt._validation import as_array, as_float, as_int
+from needle_opt._validation import as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, ScenarioError
 from needle_opt.kinematics import Pose, Triplet, move_arrays, reachable_arrays, triplets_arrays
 from needle_opt.path import Path
@@ -53,6 +53,7 @@ _EX = np.array([1.0, 0.0, 0.0])
 _VARIANTS = ("improved", "paper")
 
 
+@strict_options
 @dataclass(frozen=True)
 class RRTOptions:
     """Settings of :class:`RRTPlanner` (all validated on construction).
