@@ -481,6 +481,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InvalidInputError as exc:
         print(f"needle-opt: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # an unreadable input or unwritable output: one line, not a traceback
+        print(f"needle-opt: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("needle-opt: interrupted", file=sys.stderr)
         return 130

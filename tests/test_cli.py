@@ -156,3 +156,14 @@ def test_bad_inputs_to_new_commands_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["plan", "--", "--extra"])
     assert exc.value.code == 2
+    capsys.readouterr()
+    assert main(["plan", "--goal-bias", "1.5", "--out", str(tmp_path / "p.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "goal_bias" in err and "1.5" in err
+    assert main(["simulate", "--dropout", "2", "--out", str(tmp_path / "x")]) == 2
+    assert "dropout_probability" in capsys.readouterr().err
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["scene", "show", "--out", str(blocker / "s.png")]) == 2  # a file in the way of the folder
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
