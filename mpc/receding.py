@@ -25,9 +25,11 @@ command is ``theta = atan2(u_z, u_y)``, ``curvature = |u|``. The roll-free frame
 about its own x-axis, so ``u_0`` is expressed in the estimate's body frame.
 
 The default solver is CasADi's ``sqpmethod`` with the ``qrqp`` active-set QP solver (Hessian
-regularised to stay convex). ``solver="ipopt"`` is the alternative. Every solve is warm-started
-from the previous solution shifted by one step, multipliers included. A failed solve falls back
-to the shifted previous plan and returns status ``"fallback"``, which the simulator counts.
+replaced by its Gauss–Newton approximation). ``solver="ipopt"`` is the alternative. Every solve is
+warm-started from the previous solution shifted by one step, multipliers included. A solve stopped
+by the iteration limit at a feasible iterate uses that iterate (counted in ``inexact``). A failed
+solve (infeasible, diverged, non-finite) falls back to the shifted previous plan and returns status
+``"fallback"``, which the simulator counts.
 """
 
 from __future__ import annotations
@@ -127,6 +129,10 @@ class RecedingHorizonController:
         Obstacles whose clearance is constrained; ``None`` for an unconstrained tracker.
     clearance_margin : float
         Needle-surface clearance the predicted tip must keep from every obstacle, mm.
+    uncertainty_factor : float
+        The margin grows by this many standard deviations of the estimate's position (largest
+        eigenvalue of its covariance), so the clearance holds for the true tip too, not only for
+        the estimate. Updated every step through the constraint bounds: no rebuild.
     solver : {"sqpmethod", "ipopt"}
         ``sqpmethod`` with ``qrqp`` (default) or IPOPT.
     max_iterations : int
@@ -139,8 +145,9 @@ class RecedingHorizonController:
     ----------
     builds : int
         Class-wide count of NLP constructions (the problem is built once per controller).
-    solves, fallbacks : int
-        Solves and failed solves since the last :meth:`reset`.
+    solves, fallbacks, inexact : int
+        Solves, failed solves (fallback to the shifted plan) and solves stopped by the iteration
+        limit at a feasible iterate (used as is) since the last :meth:`reset`.
     last_solve_seconds : float
         Wall time of the last solve, s.
     last_iterations : int
@@ -158,6 +165,7 @@ class RecedingHorizonController:
         weights: MPCWeights | None = None,
         scene: Scene | None = None,
         clearance_margin: float = 0.5,
+        uncertainty_factor: float = 2.0,
         solver: str = "sqpmethod",
         max_iterations: int = 20,
         lost_position_sigma: float = 5.0,
@@ -172,6 +180,7 @@ class RecedingHorizonController:
             raise OptionsError(f"scene must be a needle_opt.Scene or None, got {type(scene).__name__}")
         self.scene = scene
         self.clearance_margin = check_gain("clearance_margin", clearance_margin)
+        self.uncertainty_factor = check_gain("uncertainty_factor", uncertainty_factor)
         if solver not in _SOLVERS:
             raise OptionsError(f"solver must be one of {_SOLVERS}, got {solver!r}")
         self.solver = solver
@@ -179,7 +188,7 @@ class RecedingHorizonController:
         self.lost_position_sigma = check_gain("lost_position_sigma", lost_position_sigma, positive=True)
         self._build()
         self._path: Path | None = None
-        self.solves = self.fallbacks = 0
+        self.solves = self.fallbacks = self.inexact = 0
         self.last_solve_seconds = math.nan
         self.last_iterations = 0
 
@@ -275,6 +284,8 @@ class RecedingHorizonController:
         self._block = 2 if obstacles else 1  # constraints per step
         self._lbg = np.array(lbg)
         self._ubg = np.array(ubg)
+        self._need = need
+        self._clearance_rows = np.arange(1, len(lbg), 2) if obstacles else np.zeros(0, dtype=int)
         # no box on V: |v|^2 <= 1 already bounds it, and a box bound active together with the
         # circle at (1, 0) would make the active constraint gradients parallel (SQP stalls)
         self._lbx = np.concatenate([np.full(2 * n, -np.inf), np.zeros(n)])
@@ -299,7 +310,7 @@ class RecedingHorizonController:
         self._lam_g = np.zeros(self._lbg.size)
         self._u_last = np.zeros(2)
         self._warm = False
-        self.solves = self.fallbacks = 0
+        self.solves = self.fallbacks = self.inexact = 0
 
     def _reference(self, position: np.ndarray) -> tuple[np.ndarray, ...]:
         path, n, ds = self._path, self.horizon, self.step_length
@@ -316,6 +327,13 @@ class RecedingHorizonController:
         if reach.size:
             w_term[reach[0]] = 1.0
         return points, tangents, w_pos, w_term, end.position, end.tangent
+
+    def _usable(self, x: np.ndarray, g: np.ndarray, lbg: np.ndarray, tolerance: float = 1e-4) -> bool:
+        """Whether an unconverged iterate is finite and feasible (bounds and constraints)."""
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(g))):
+            return False
+        violation = max(np.max(lbg - g, initial=0.0), np.max(g - self._ubg, initial=0.0), np.max(self._lbx - x, initial=0.0))
+        return violation <= tolerance
 
     def _shift(self, values: np.ndarray, block: int, count: int) -> np.ndarray:
         """Drop the first of ``count`` blocks of ``block`` entries and repeat the last one."""
@@ -345,20 +363,30 @@ class RecedingHorizonController:
             lam_g0 = self._shift(self._lam_g, self._block, n)
         else:
             x0, lam_x0, lam_g0 = self._x, self._lam_x, self._lam_g
+        lbg = self._lbg
+        covariance = getattr(estimate, "covariance", None)
+        if self.uncertainty_factor > 0.0 and covariance is not None and self._clearance_rows.size:
+            sigma = math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(covariance)[:3, :3])[-1]), 0.0))
+            lbg = self._lbg.copy()
+            lbg[self._clearance_rows] = self._need + self.uncertainty_factor * sigma
         t0 = time.perf_counter()
-        solution = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg, lam_x0=lam_x0, lam_g0=lam_g0)
+        solution = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=lbg, ubg=self._ubg, lam_x0=lam_x0, lam_g0=lam_g0)
         self.last_solve_seconds = time.perf_counter() - t0
         self.solves += 1
         stats = self._solver.stats()
         self.last_iterations = int(stats.get("iter_count", -1))
         x = np.array(solution["x"]).ravel()
         status = OK
-        if not stats["success"] or not np.all(np.isfinite(x)):
+        if not stats["success"] and self._usable(x, np.array(solution["g"]).ravel(), lbg):
+            # the iteration limit hit a feasible iterate (typically converging linearly while a
+            # clearance slack is active): in a real-time loop it beats the shifted old plan
+            self.inexact += 1
+        elif not stats["success"] or not np.all(np.isfinite(x)):
             self.fallbacks += 1
             status = FALLBACK
             # the shifted previous plan (or a straight step before the first good solve)
             x = x0.copy() if self._warm else np.zeros(self._n_x)
-        else:
+        if status == OK:
             self._lam_x = np.array(solution["lam_x"]).ravel()
             self._lam_g = np.array(solution["lam_g"]).ravel()
             self._warm = True
