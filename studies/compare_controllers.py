@@ -171,6 +171,12 @@ def figures(records: list[dict], paths_dir: Path, out: Path) -> None:
     for patch, color in zip(box["boxes"], facecolors):
         patch.set_facecolor(color)
         patch.set_alpha(0.75)
+    top = 5.0  # collided trials stop far from the target; show them as counts above the axis
+    ax.set_ylim(0.0, top)
+    for x, values in zip(positions, data):
+        beyond = sum(v > top for v in values)
+        if beyond:
+            ax.annotate(f"{beyond} > {top:g}", (x, top), xytext=(0, -12), textcoords="offset points", ha="center", fontsize=7, color="darkred")
     ax.set_xticks([i * (len(CONTROLLERS) + 1) + 1 for i in range(len(FAULTS))], FAULTS)
     ax.set_ylabel("final tip error to target (mm)")
     ax.axhline(2.0, color="red", lw=0.8, ls=":", label="2 mm (reached)")
