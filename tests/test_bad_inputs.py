@@ -2,7 +2,6 @@
 and the bad value; none surfaces as a TypeError, IndexError, ZeroDivisionError or solver crash.
 The CLI turns the same errors into one line with exit code 2."""
 
-
 import numpy as np
 import pytest
 
