@@ -12,8 +12,9 @@ The controller is any object with ``name``, ``reset(path)`` and
 executes the commanded length, clipped so that the insertion ends at the target depth.
 
 The insertion stops when the estimated tip reaches the end of the path ("reached depth"), the true
-needle touches an obstacle ("collision"; the trial is then never "reached"), leaves the workspace,
-the controller reports a lost estimate ("estimate lost"), or the insertion exceeds
+needle touches an obstacle ("collision": found on samples every ``collision_spacing`` mm of the
+true motion, the trial stops at the end of that step and is never "reached"), leaves the
+workspace, the controller reports a lost estimate ("estimate lost"), or the insertion exceeds
 ``max_insertion_factor`` times the path length.
 """
 
