@@ -10,12 +10,15 @@ pose with the exact arc model. It then chooses the curvature vectors :math:`u_k 
       + w_s \frac{\|u_{k-1} - u_{k-2}\|^2}{\kappa_{max}^2}
       + w^{term}_k \|(I - t_e t_e^T)(p_k - p_{target})\|^2 + \rho\,(\sigma_k + \sigma_k^2)
 
-    \text{s.t.}\quad d_i(p_k) + \sigma_k \ge r_{needle} + m, \quad \sigma_k \ge 0, \quad
-    \|u_k\|^2 \le \kappa_{max}^2 .
+    \text{s.t.}\quad \operatorname{softmin}_i d_i(p_k) + \sigma_k \ge r_{needle} + m + c\,\sigma_p,
+    \quad \sigma_k \ge 0, \quad \|u_k\|^2 \le \kappa_{max}^2 .
 
 Here :math:`r_k, \tau_k` are the path point and tangent at the matching insertion depth
 (``s + k ds``, with ``s`` the estimate's progress along the path). :math:`d_i` are the exact
-signed distances of the scene's obstacles (:mod:`needle_opt.casadi_geometry`). The terminal term
+signed distances of the scene's obstacles (:mod:`needle_opt.casadi_geometry`). Their soft minimum
+is a smooth lower bound of the nearest distance (at most 0.6 mm below it), so there is one
+constraint per step. The margin :math:`m` is widened by ``uncertainty_factor`` :math:`c` times the
+estimate's position sigma :math:`\sigma_p` through the constraint bounds each step. The terminal term
 pulls the lateral offset of the step that reaches the target depth to zero. The slack
 :math:`\sigma` keeps the problem feasible when a noisy estimate already sits inside the margin; its
 exact L1 penalty makes it zero whenever the margin can be kept.
