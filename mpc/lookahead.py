@@ -41,6 +41,7 @@ import math
 import numpy as np
 
 from needle_opt.command import LOST, Command
+from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.kinematics import Pose
 from needle_opt.path import Path
 from needle_opt.rotations import quat_to_matrix
@@ -104,8 +105,6 @@ class LookAheadController:
         self.k1 = check_gain("k1", k1)
         self.k2 = check_gain("k2", k2)
         if not isinstance(feedforward, bool):
-            from needle_opt.errors import OptionsError
-
             raise OptionsError(f"feedforward must be a bool, got {feedforward!r}")
         self.feedforward = feedforward
         self.lost_position_sigma = check_gain("lost_position_sigma", lost_position_sigma, positive=True)
@@ -130,8 +129,6 @@ class LookAheadController:
         """Next command from the estimated tip pose (``inserted_length`` is not needed by this law)."""
         path = self._path
         if path is None:
-            from needle_opt.errors import InvalidInputError
-
             raise InvalidInputError("call reset(path) before step()")
         check_estimate(estimate)
         if estimate_is_lost(estimate, self.lost_position_sigma):
