@@ -6,6 +6,7 @@ imports this package.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -16,7 +17,7 @@ from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.kinematics import Pose
 from needle_opt.path import Path
 
-__all__ = ["Controller", "Command", "OK", "FALLBACK", "LOST", "estimate_is_lost", "reference_path", "check_gain"]
+__all__ = ["Controller", "Command", "OK", "FALLBACK", "LOST", "estimate_is_lost", "reference_path", "check_gain", "bevel_rotation"]
 
 
 @runtime_checkable
@@ -59,6 +60,13 @@ def reference_path(path: Any, spacing: float) -> Path:
     if np.max(path.segment_lengths) > spacing * (1.0 + 1e-9):
         return path.interpolate(spacing)
     return path
+
+
+def bevel_rotation(theta: float, one_way: bool) -> float:
+    """The commanded bevel rotation: the shortest one in (-pi, pi], or the same rotation turned
+    the way duty cycling spins the shaft, in [0, 2 pi). One-way commands never reverse the shaft,
+    so torsional backlash between base and tip (a dead band on every reversal) never acts."""
+    return theta % (2.0 * math.pi) if one_way else theta
 
 
 def check_gain(name: str, value: Any, *, positive: bool = False) -> float:

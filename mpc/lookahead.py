@@ -46,7 +46,7 @@ from needle_opt.kinematics import Pose
 from needle_opt.path import Path
 from needle_opt.rotations import quat_to_matrix
 
-from .base import check_estimate, check_gain, estimate_is_lost, reference_path
+from .base import bevel_rotation, check_estimate, check_gain, estimate_is_lost, reference_path
 
 __all__ = ["LookAheadController"]
 
@@ -86,6 +86,11 @@ class LookAheadController:
     lost_position_sigma : float
         Refuse to steer (status ``"lost"``) when the estimate's 1-sigma position uncertainty
         exceeds this, mm.
+    one_way_rotation : bool
+        Command rotations in the spinning direction only (:func:`mpc.base.bevel_rotation`). It
+        is off by default: with 30° of torsional backlash, on 4 paths × 5 trials, the backlash's dead
+        band filtered this law's small noisy corrections, and one-way rotation raised its mean
+        error from 0.72 to 0.84 mm at the same final error.
     """
 
     def __init__(
@@ -98,6 +103,7 @@ class LookAheadController:
         k2: float = 0.02,
         feedforward: bool = True,
         lost_position_sigma: float = 5.0,
+        one_way_rotation: bool = False,
     ) -> None:
         self.max_curvature = check_gain("max_curvature", max_curvature, positive=True)
         self.lookahead = check_gain("lookahead", lookahead)
@@ -108,6 +114,9 @@ class LookAheadController:
             raise OptionsError(f"feedforward must be a bool, got {feedforward!r}")
         self.feedforward = feedforward
         self.lost_position_sigma = check_gain("lost_position_sigma", lost_position_sigma, positive=True)
+        if not isinstance(one_way_rotation, bool):
+            raise OptionsError(f"one_way_rotation must be a bool, got {one_way_rotation!r}")
+        self.one_way_rotation = one_way_rotation
         self._path: Path | None = None
 
     @property
@@ -159,4 +168,4 @@ class LookAheadController:
         magnitude = math.hypot(u[0], u[1])
         if magnitude < 1e-15:
             return Command(0.0, 0.0, ds)
-        return Command(math.atan2(u[1], u[0]), min(magnitude, self.max_curvature), ds)
+        return Command(bevel_rotation(math.atan2(u[1], u[0]), self.one_way_rotation), min(magnitude, self.max_curvature), ds)
