@@ -17,7 +17,7 @@ from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.kinematics import Pose
 from needle_opt.path import Path
 
-__all__ = ["Controller", "Command", "OK", "FALLBACK", "LOST", "estimate_is_lost", "reference_path", "check_gain", "bevel_rotation"]
+__all__ = ["Controller", "Command", "OK", "FALLBACK", "LOST", "estimate_is_lost", "reference_path", "check_gain", "bevel_rotation", "position_sigma"]
 
 
 @runtime_checkable
@@ -37,16 +37,23 @@ class Controller(Protocol):
     def step(self, estimate: Pose, inserted_length: float) -> Command: ...
 
 
+def position_sigma(estimate: Pose) -> float | None:
+    """Largest 1-sigma position uncertainty (mm) of an estimate carrying a covariance, ``inf`` for
+    a non-finite covariance, ``None`` for a plain :class:`Pose`."""
+    covariance = getattr(estimate, "covariance", None)
+    if covariance is None:
+        return None
+    block = np.asarray(covariance)[:3, :3]
+    if not np.all(np.isfinite(block)):
+        return math.inf
+    return math.sqrt(max(float(np.linalg.eigvalsh(block)[-1]), 0.0))
+
+
 def estimate_is_lost(estimate: Pose, max_position_sigma: float) -> bool:
     """True when the estimate's covariance says the tip position is not known to within
     ``max_position_sigma`` mm (1 sigma, worst direction), or the covariance is not finite."""
-    covariance = getattr(estimate, "covariance", None)
-    if covariance is None:
-        return False
-    block = np.asarray(covariance)[:3, :3]
-    if not np.all(np.isfinite(block)):
-        return True
-    return float(np.linalg.eigvalsh(block)[-1]) > max_position_sigma**2
+    sigma = position_sigma(estimate)
+    return sigma is not None and sigma > max_position_sigma
 
 
 def reference_path(path: Any, spacing: float) -> Path:

@@ -54,7 +54,7 @@ from needle_opt.rotations import quat_to_matrix
 from needle_opt.scene import Scene
 from needle_opt.smoothing import _segment
 
-from .base import bevel_rotation, check_estimate, check_gain, estimate_is_lost, reference_path
+from .base import bevel_rotation, check_estimate, check_gain, estimate_is_lost, position_sigma, reference_path
 
 __all__ = ["MPCWeights", "RecedingHorizonController"]
 
@@ -376,9 +376,8 @@ class RecedingHorizonController:
         else:
             x0, lam_x0, lam_g0 = self._x, self._lam_x, self._lam_g
         lbg = self._lbg
-        covariance = getattr(estimate, "covariance", None)
-        if self.uncertainty_factor > 0.0 and covariance is not None and self._clearance_rows.size:
-            sigma = math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(covariance)[:3, :3])[-1]), 0.0))
+        sigma = position_sigma(estimate)  # finite here: a non-finite covariance is "lost" above
+        if self.uncertainty_factor > 0.0 and sigma is not None and self._clearance_rows.size:
             lbg = self._lbg.copy()
             lbg[self._clearance_rows] = self._need + self.uncertainty_factor * sigma
         t0 = time.perf_counter()

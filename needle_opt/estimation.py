@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -155,17 +155,12 @@ class PoseEstimate(Pose):
         return float(math.sqrt(max(self.covariance[3, 3], 0.0)))
 
 
-class UpdateResult(tuple):
+class UpdateResult(NamedTuple):
     """``(accepted, mahalanobis)`` of one measurement update; ``accepted`` is False for a missing or
     gated measurement, ``mahalanobis`` is NaN when there was no measurement."""
 
-    __slots__ = ()
-
-    def __new__(cls, accepted: bool, mahalanobis: float) -> "UpdateResult":
-        return tuple.__new__(cls, (accepted, mahalanobis))
-
-    accepted = property(lambda self: self[0])
-    mahalanobis = property(lambda self: self[1])
+    accepted: bool
+    mahalanobis: float
 
 
 def pose_error(estimate: Pose, truth: Pose) -> np.ndarray:

@@ -223,14 +223,12 @@ def run_experiment(
             bar.update(1)
 
         try:
-            if not todo:
-                pass
-            elif scheduler is not None:
+            if todo and scheduler is not None:
                 _run_dask(fn, todo, workers, scheduler, store)
-            elif workers == 1:
+            elif todo and workers == 1:
                 for spec in todo:
                     store(_run_one(fn, spec))
-            else:
+            elif todo:
                 _run_pool(fn, todo, workers, store)
         finally:
             bar.close()
@@ -239,13 +237,11 @@ def run_experiment(
 
 
 def _run_pool(fn: TrialFunction, todo: Iterable[TrialSpec], workers: int, store: Callable[[dict], None]) -> None:
-    todo = list(todo)
     with ProcessPoolExecutor(max_workers=workers) as pool:
         # keep a bounded queue so an interrupt leaves little unfinished work behind
         pending = set()
-        queue = iter(todo)
         limit = 4 * workers
-        for spec in queue:
+        for spec in todo:
             pending.add(pool.submit(_run_one, fn, spec))
             if len(pending) >= limit:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
