@@ -1,0 +1,237 @@
+"""Plan: what a planner or the smoother returns and the robot runs — entry pose, forward triplets,
+the needle, the target and the scene it was planned in, in one value.
+
+Files: :meth:`Plan.save` / :func:`load_plan` write and read a self-contained, versioned TOML file
+(needle, scene inline, target, entry, triplets with duty cycles) that round-trips bit for bit;
+:meth:`Plan.to_csv` writes the robot's table (per step: bevel roll, length, curvature, duty cycle,
+spin length and the expected tip pose, with units in the header).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import tomllib
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path as FilePath
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from . import _toml
+from ._validation import as_array
+from .errors import PathError
+from .kinematics import Pose, Triplet, duty_cycle_from_curvature, move_arrays
+from .needle import MAX_NEEDLE_LENGTH, Needle, check_needle
+from .path import Path
+from .scene import Scene, read_text_file, scene_from_dict
+
+__all__ = ["Plan", "load_plan", "PLAN_FORMAT", "PLAN_VERSION"]
+
+PLAN_FORMAT = "needle-opt plan"
+PLAN_VERSION = 1
+_CURVATURE_SLACK = 1e-9  # relative: solver round-off at the κmax bound
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """A forward insertion plan.
+
+    Attributes
+    ----------
+    entry : Pose
+        Entry pose (position mm, body-to-world quaternion).
+    triplets : tuple of Triplet
+        Forward steps ``(theta rad, length mm > 0, curvature 1/mm in [0, needle.max_curvature])``;
+        ``theta`` is the bevel roll relative to the previous step's frame, about the body x axis
+        (right-handed: positive turns body y towards body z).
+    needle : Needle
+        The needle it was planned for.
+    target : ndarray, shape (3,)
+        The point it was planned to reach, mm (may differ from ``scene.target`` after a re-target).
+    scene : Scene
+        The anatomy it was planned in.
+    """
+
+    entry: Pose
+    triplets: tuple[Triplet, ...]
+    needle: Needle
+    target: np.ndarray
+    scene: Scene
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.entry, Pose):
+            raise PathError(f"plan entry must be a needle_opt.Pose, got {type(self.entry).__name__}")
+        check_needle(self.needle, "plan needle")
+        if not isinstance(self.scene, Scene):
+            raise PathError(f"plan scene must be a needle_opt.Scene, got {type(self.scene).__name__}")
+        raw = list(self.triplets) if not isinstance(self.triplets, np.ndarray) else self.triplets
+        controls = as_array("plan triplets", raw, (None, 3), PathError)
+        if controls.shape[0] == 0:
+            raise PathError("a plan needs at least one triplet")
+        bad = np.flatnonzero(controls[:, 1] <= 0)
+        if bad.size:
+            raise PathError(f"plan triplet {int(bad[0]) + 1} length must be > 0 mm, got {controls[bad[0], 1]!r}")
+        kmax = self.needle.max_curvature
+        bad = np.flatnonzero((controls[:, 2] < 0) | (controls[:, 2] > kmax * (1 + _CURVATURE_SLACK)))
+        if bad.size:
+            raise PathError(f"plan triplet {int(bad[0]) + 1} curvature must be in [0, needle max_curvature {kmax:.6g}] 1/mm, got {controls[bad[0], 2]!r}")
+        if float(controls[:, 1].sum()) > MAX_NEEDLE_LENGTH:
+            raise PathError(f"plan length {controls[:, 1].sum():.6g} mm exceeds the {MAX_NEEDLE_LENGTH:g} mm any needle has")
+        object.__setattr__(self, "triplets", tuple(Triplet(float(t), float(s), float(k)) for t, s, k in controls))
+        target = as_array("plan target", self.target, (3,), PathError)
+        target.setflags(write=False)
+        object.__setattr__(self, "target", target)
+
+    # ----------------------------------------------------------------------------- construction
+    @classmethod
+    def from_path(cls, path: Path, needle: Needle, scene: Scene, target: Any = None) -> "Plan":
+        """The plan that replays ``path`` (its entry and per-segment triplets); ``target``
+        defaults to the scene's."""
+        if not isinstance(path, Path):
+            raise PathError(f"path must be a needle_opt.Path, got {type(path).__name__}")
+        triplets = [Triplet(t, s, min(max(k, 0.0), needle.max_curvature)) for t, s, k in path.triplets() if s > 0]
+        return cls(path.entry, tuple(triplets), needle, scene.target if target is None else target, scene)
+
+    # ----------------------------------------------------------------------------- geometry
+    @cached_property
+    def _poses(self) -> tuple[np.ndarray, np.ndarray]:
+        p, q = self.entry.position, self.entry.quaternion
+        positions, quaternions = [p], [q]
+        for theta, length, curvature in self.triplets:
+            p, q = move_arrays(p, q, theta, length, curvature)
+            positions.append(p)
+            quaternions.append(q)
+        return np.array(positions), np.array(quaternions)
+
+    def path(self, spacing: float | None = None) -> Path:
+        """The planned poses (one per triplet end), or resampled every ``spacing`` mm along the exact arcs."""
+        positions, quaternions = self._poses
+        path = Path(positions, quaternions)
+        return path if spacing is None else path.interpolate(spacing)
+
+    @property
+    def end(self) -> Pose:
+        """The planned tip pose at the end of the last triplet."""
+        positions, quaternions = self._poses
+        return Pose(positions[-1], quaternions[-1])
+
+    @property
+    def length(self) -> float:
+        """Total insertion length, mm."""
+        return float(sum(t.length for t in self.triplets))
+
+    @property
+    def end_error(self) -> float:
+        """Distance from the planned end to the target, mm."""
+        return float(np.linalg.norm(self._poses[0][-1] - self.target))
+
+    @property
+    def duty_cycles(self) -> np.ndarray:
+        """Duty cycle of each step (eq. 3: ``1 - curvature / max_curvature``), shape (n,)."""
+        kmax = self.needle.max_curvature
+        return np.array([duty_cycle_from_curvature(min(t.curvature, kmax), kmax) for t in self.triplets])
+
+    def with_scene(self, scene: Scene) -> "Plan":
+        """The same motion in another (e.g. reloaded) scene."""
+        return Plan(self.entry, self.triplets, self.needle, self.target, scene)
+
+    # ----------------------------------------------------------------------------- files
+    def to_dict(self, base_dir: FilePath | None = None) -> dict[str, Any]:
+        theta, length, curvature = (list(map(float, c)) for c in zip(*self.triplets))
+        return {
+            "format": PLAN_FORMAT,
+            "version": PLAN_VERSION,
+            "units": "mm, rad, 1/mm; quaternion [qx, qy, qz, qw] body-to-world; theta = bevel roll about body x relative to the previous step",
+            "target": self.target.tolist(),
+            "scene_digest": self.scene.digest,
+            "needle": self.needle.to_dict(),
+            "entry": {"position": self.entry.position.tolist(), "quaternion": self.entry.quaternion.tolist()},
+            "steps": {"theta_rad": theta, "length_mm": length, "curvature_per_mm": curvature, "duty_cycle": self.duty_cycles.tolist()},
+            "scene": self.scene.to_dict(base_dir),
+        }
+
+    def to_toml(self, base_dir: FilePath | None = None) -> str:
+        """The plan file's text (see :meth:`save`)."""
+        return _toml.dumps(self.to_dict(base_dir))
+
+    def save(self, file: str | FilePath) -> str:
+        """Write the self-contained plan file (TOML) and return its text; :func:`load_plan` reads it."""
+        text = self.to_toml(FilePath(file).resolve().parent)
+        FilePath(file).write_text(text, encoding="utf-8")
+        return text
+
+    def to_csv(self, file: str | FilePath | None = None) -> str:
+        """The robot's table: per step the relative bevel roll, insertion length, curvature, duty
+        cycle, spin length and the expected tip pose at the step's end. Returns the text."""
+        positions, quaternions = self._poses
+        buf = io.StringIO()
+        buf.write("# needle-opt plan table v2 (the plan file itself is the TOML written by Plan.save)\n")
+        buf.write("# roll_rad: bevel roll before the step about the tip's body x (insertion) axis, relative to the previous step's frame, right-handed\n")
+        buf.write(f"# needle: {self.needle.describe()}; target_mm: {','.join(repr(float(v)) for v in self.target)}\n")
+        buf.write("# entry: x_mm,y_mm,z_mm,qx,qy,qz,qw = " + ",".join(repr(float(v)) for v in self.entry.as_vector()) + "\n")
+        buf.write("step,roll_rad,length_mm,curvature_per_mm,duty_cycle,spin_length_mm,tip_x_mm,tip_y_mm,tip_z_mm,tip_qx,tip_qy,tip_qz,tip_qw\n")
+        for i, ((theta, length, curvature), dc) in enumerate(zip(self.triplets, self.duty_cycles), start=1):
+            row = [theta, length, curvature, dc, self.needle.spin_length, *positions[i], *quaternions[i]]
+            buf.write(f"{i}," + ",".join(repr(float(v)) for v in row) + "\n")
+        text = buf.getvalue()
+        if file is not None:
+            FilePath(file).write_text(text, encoding="utf-8")
+        return text
+
+    def __repr__(self) -> str:
+        return f"Plan({len(self.triplets)} steps, {self.length:.1f} mm, end error {self.end_error:.3g} mm, scene {self.scene.name!r} {self.scene.digest[:8]})"
+
+
+def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = None) -> Plan:
+    """Build a :class:`Plan` from the plan file's plain data."""
+    if not isinstance(data, dict):
+        raise PathError(f"{where} must be a table")
+    if data.get("format") != PLAN_FORMAT:
+        raise PathError(f"{where} is not a needle-opt plan file (format = {data.get('format')!r}, expected {PLAN_FORMAT!r})")
+    version = data.get("version")
+    if version != PLAN_VERSION:
+        raise PathError(f"{where} has plan format version {version!r}; this needle-opt reads version {PLAN_VERSION}")
+    allowed = {"format", "version", "units", "target", "scene_digest", "needle", "entry", "steps", "scene"}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise PathError(f"unknown key {unknown[0]!r} in {where} (allowed: {', '.join(sorted(allowed))})")
+    for key in ("target", "needle", "entry", "steps", "scene"):
+        if key not in data:
+            raise PathError(f"missing key {key!r} in {where}")
+    needle = Needle.from_dict(data["needle"], f"{where} [needle]")
+    scene = scene_from_dict(data["scene"], base_dir)
+    entry_t = data["entry"]
+    if not isinstance(entry_t, dict) or set(entry_t) != {"position", "quaternion"}:
+        raise PathError(f"{where} [entry] must have exactly 'position' and 'quaternion'")
+    entry = Pose(as_array(f"{where} entry position", entry_t["position"], (3,), PathError), as_array(f"{where} entry quaternion", entry_t["quaternion"], (4,), PathError))
+    steps = data["steps"]
+    columns = ("theta_rad", "length_mm", "curvature_per_mm")
+    if not isinstance(steps, dict) or any(c not in steps for c in columns):
+        raise PathError(f"{where} [steps] must have {', '.join(columns)}")
+    arrays = [as_array(f"{where} steps {c}", steps[c], (None,), PathError) for c in columns]
+    if len({a.shape[0] for a in arrays}) != 1:
+        raise PathError(f"{where} [steps] columns have different lengths: " + ", ".join(f"{c} {a.shape[0]}" for c, a in zip(columns, arrays)))
+    plan = Plan(entry, tuple(zip(*(a.tolist() for a in arrays))), needle, data["target"], scene)
+    digest = data.get("scene_digest")
+    if digest is not None and digest != scene.digest:
+        raise PathError(f"{where}: the inline scene's digest {scene.digest[:12]} does not match the recorded scene_digest {str(digest)[:12]} (the file was edited)")
+    return plan
+
+
+def load_plan(file: str | FilePath) -> Plan:
+    """Read a plan file written by :meth:`Plan.save` (an old CSV plan is refused with a clear message)."""
+    text = read_text_file(file, "plan file", PathError)
+    if text.lstrip().startswith("# needle-opt plan v1"):
+        raise PathError(
+            f"plan file {str(file)!r} is an old CSV plan (v1) without its scene and needle; re-plan with "
+            "`needle-opt plan --out plan.toml` (or build one with needle_opt.Plan.from_path)"
+        )
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise PathError(f"plan file {str(file)!r} is not valid TOML: {exc}") from None
+    except RecursionError:
+        raise PathError(f"plan file {str(file)!r} is not valid TOML: nested too deeply") from None
+    return plan_from_dict(data, f"plan file {str(file)!r}", FilePath(file).resolve().parent)
