@@ -15,7 +15,7 @@ unit speed (:math:`|p'(s)| = 1`), so :math:`c` is 1-Lipschitz in :math:`s` and o
 
     \min_{[a, b]} c \;\ge\; \tfrac{1}{2}\,(c(a) + c(b)) - \tfrac{1}{2}\,(b - a).
 
-Intervals whose bound could still hide a smaller value (or a sign change) are bisected; the rest
+Intervals whose bound could still hide a smaller value (or a sign change) are subdivided; the rest
 are settled. What comes out is a *lower bound* of the true minimum (never above it), within the
 judge's ``tolerance`` of it where the minimum matters (the running minimum of the trial, or a
 verdict on contact). Kinds with an approximate distance (``Shape.distance_error > 0``) have that
@@ -52,9 +52,12 @@ __all__ = ["Bound", "Verdict", "ClearanceJudge", "certified_minimum"]
 INITIAL_SPACING = 1.0
 #: A centre line this close (mm) to a workspace wall from inside counts as inside.
 WORKSPACE_TOLERANCE = 1e-6
-#: Bisection depth limit: intervals narrower than ``length * 2**-MAX_LEVELS`` are settled as they are
+#: Depth limit: intervals narrower than ``length * 2**-MAX_LEVELS`` are settled as they are
 #: (their bound stays valid; only reached in degenerate exact-contact cases).
 MAX_LEVELS = 48
+#: Each interval that needs refining is cut into this many parts per round.
+SPLIT = 4
+_FRACTIONS = np.linspace(0.0, 1.0, SPLIT + 1)[None, :]
 
 
 @dataclass(frozen=True)
@@ -91,7 +94,7 @@ def certified_minimum(
     """Branch-and-bound on ``g(s) = f(motion.positions(s))``, assumed below a 1-Lipschitz function
     of ``s`` that it bounds (``g <= c`` with ``c`` 1-Lipschitz; equality for exact distances).
 
-    An interval ``[a, b]`` is bisected while its bound ``(g(a) + g(b))/2 - (b - a)/2`` is below
+    An interval ``[a, b]`` is cut (into :data:`SPLIT` parts) while its bound ``(g(a) + g(b))/2 - (b - a)/2`` is below
     ``min(cap, upper) - tolerance`` (it may hide a smaller minimum: ``cap`` is the minimum already
     known from elsewhere, so intervals that cannot improve it stay coarse), or below ``sign_floor``
     as long as no value below ``sign_ceiling`` has been evaluated (a sign question still open).
@@ -137,14 +140,17 @@ def certified_minimum(
         a, b, fa, fb = a[refine], b[refine], fa[refine], fb[refine]
         if not a.size:
             break
-        mid = 0.5 * (a + b)
-        fm = f(motion.positions(mid))
-        evaluations += fm.size
-        k = int(np.argmin(fm))
-        if fm[k] < upper:
-            upper, at = float(fm[k]), float(mid[k])
-        a, b = np.concatenate([a, mid]), np.concatenate([mid, b])
-        fa, fb = np.concatenate([fa, fm]), np.concatenate([fm, fb])
+        # split each open interval into SPLIT parts at once: fewer, larger vectorised calls
+        grid = a[:, None] + (b - a)[:, None] * _FRACTIONS  # (n, SPLIT + 1), ends included
+        inner = grid[:, 1:-1]
+        fi = f(motion.positions(inner.ravel())).reshape(inner.shape)
+        evaluations += fi.size
+        k = int(np.argmin(fi))
+        if fi.flat[k] < upper:
+            upper, at = float(fi.flat[k]), float(inner.flat[k])
+        values = np.concatenate([fa[:, None], fi, fb[:, None]], axis=1)
+        a, b = grid[:, :-1].ravel(), grid[:, 1:].ravel()
+        fa, fb = values[:, :-1].ravel(), values[:, 1:].ravel()
     return Bound(min(settled, upper), upper, at, evaluations)
 
 
@@ -201,56 +207,79 @@ class ClearanceJudge:
         self.tolerance = float(tolerance)
         self._errors = np.array([o.distance_error for o in self.obstacles], dtype=float)
         self._groups = group_by_kind(self.obstacles)
+        self._kinds = list(self._groups)
+        self._kind_of = np.empty(len(self.obstacles), dtype=int)
+        for number, idx in enumerate(self._groups.values()):
+            self._kind_of[idx] = number
+        # Last exact (conservative) clearance of each obstacle and where it was taken: a signed
+        # distance is 1-Lipschitz, so it bounds the clearance anywhere else at no cost.
+        self._references = np.zeros((len(self.obstacles), 3))
+        self._known = np.full(len(self.obstacles), -np.inf)
         self.minimum = math.inf
         self._upper = math.inf  # smallest clearance actually evaluated (>= the true minimum)
         self.evaluations = 0
 
-    def _clearance_function(self, keep: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-        parts = []
-        for cls, idx in self._groups.items():
-            selected = idx[keep[idx]]
-            if selected.size:
-                parts.append((cls, [self.obstacles[i] for i in selected], self._errors[selected]))
+    def _by_kind(self, selected: np.ndarray):
+        """(class, shapes, positions in ``selected``) for each kind among the obstacles ``selected``."""
+        kinds = self._kind_of[selected]
+        for number in np.unique(kinds):
+            where = np.flatnonzero(kinds == number)
+            yield self._kinds[number], [self.obstacles[i] for i in selected[where]], where
+
+    def _clearance_function(self, selected: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """Conservative shaft clearance (N,) at points (N, 3) to the obstacles ``selected``."""
+        parts = [(cls, shapes, self._errors[selected[where]][None, :]) for cls, shapes, where in self._by_kind(selected)]
         radius = self.radius
 
         def clearance(points: np.ndarray) -> np.ndarray:
-            out = np.full(points.shape[0], np.inf)
+            out = None
             for cls, shapes, errors in parts:
-                out = np.minimum(out, np.min(cls.batch_sdf(shapes, points) - errors, axis=1))
+                part = np.min(cls.batch_sdf(shapes, points) - errors, axis=1)
+                out = part if out is None else np.minimum(out, part)
             return out - radius
 
         return clearance
 
-    def _all_clearances(self, point: np.ndarray) -> np.ndarray:
-        out = np.empty(len(self.obstacles))
-        for cls, idx in self._groups.items():
-            out[idx] = cls.batch_sdf([self.obstacles[i] for i in idx], point[None])[0]
-        return out - self._errors - self.radius
+    def _near(self, middle: np.ndarray, half: float, threshold: float) -> np.ndarray:
+        """Obstacles that may come below ``threshold`` within ``half`` mm of ``middle``."""
+        bound = self._known - np.linalg.norm(self._references - middle, axis=1) - half
+        candidates = np.flatnonzero(bound < threshold)
+        if candidates.size:
+            fresh = self._clearance_each(candidates, middle)
+            self._references[candidates] = middle
+            self._known[candidates] = fresh
+            self.evaluations += 1
+            candidates = candidates[fresh - half < threshold]
+        return candidates
+
+    def _clearance_each(self, selected: np.ndarray, point: np.ndarray) -> np.ndarray:
+        out = np.empty(selected.size)
+        for cls, shapes, where in self._by_kind(selected):
+            out[where] = cls.batch_sdf(shapes, point[None])[0]
+        return out - self._errors[selected] - self.radius
 
     def check(self, motion: Motion) -> Verdict:
         """Judge one executed command's motion; updates :attr:`minimum`."""
-        workspace = certified_minimum(
-            motion,
-            lambda p: -self.workspace._sdf(p),
-            tolerance=math.inf,
-            sign_floor=-WORKSPACE_TOLERANCE,
-            sign_ceiling=0.0,
-        )
-        self.evaluations += workspace.evaluations
-        left = workspace.upper < 0.0
-        if not self.obstacles:
-            return Verdict(False, left, math.inf, 0.0)
         half = 0.5 * motion.length
         middle = motion.positions(np.array([half]))[0]
         # every point of the motion is within half its length of the middle (unit speed)
-        reach = self._all_clearances(middle) - half
-        self.evaluations += 1
-        keep = reach < max(self._upper - self.tolerance, 0.0)
-        if not keep.any():
+        left = False
+        if -float(self.workspace._sdf(middle[None])[0]) - half < WORKSPACE_TOLERANCE:
+            workspace = certified_minimum(
+                motion,
+                lambda p: -self.workspace._sdf(p),
+                tolerance=math.inf,
+                sign_floor=-WORKSPACE_TOLERANCE,
+                sign_ceiling=0.0,
+            )
+            self.evaluations += workspace.evaluations
+            left = workspace.upper < 0.0
+        near = self._near(middle, half, max(self._upper - self.tolerance, 0.0)) if self.obstacles else ()
+        if not len(near):
             return Verdict(False, left, math.inf, 0.0)
         bound = certified_minimum(
             motion,
-            self._clearance_function(keep),
+            self._clearance_function(near),
             tolerance=self.tolerance,
             cap=self._upper,
             sign_floor=0.0,

@@ -111,8 +111,12 @@ class Motion:
         s = np.asarray(s, dtype=float)
         if self.lengths.size == 0:
             return np.broadcast_to(self.start, s.shape + (3,)).copy()
-        piece = np.clip(np.searchsorted(self._offsets, s, side="right") - 1, 0, self.lengths.size - 1)
-        local = np.clip(s - self._offsets[piece], 0.0, self.lengths[piece])
+        if self.lengths.size == 1:
+            piece = np.zeros(s.shape, dtype=int)
+        else:
+            piece = np.minimum(np.searchsorted(self._offsets, s, side="right") - 1, self.lengths.size - 1)
+            piece = np.maximum(piece, 0)
+        local = np.minimum(np.maximum(s - self._offsets[piece], 0.0), self.lengths[piece])
         body = screw_displacements(self.twists[piece], local)
         return self.origins[piece] + np.einsum("nij,nj->ni", self.rotations[piece], body)
 
