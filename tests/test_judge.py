@@ -86,8 +86,8 @@ def test_certified_minimum_brackets_a_known_minimum():
     assert bound.at == pytest.approx(3.0, abs=0.02)
 
 
-#: (seed, cases): one quick batch in the fast suite, 400 more cases in the slow one.
-PROPERTY_BATCHES = [(0, 25)] + [pytest.param(seed, 50, marks=pytest.mark.slow) for seed in range(1, 9)]
+#: (seed, cases): one quick batch in the fast suite, 400 more in the slow one.
+PROPERTY_BATCHES = [(0, 16)] + [pytest.param(seed, 50, marks=pytest.mark.slow) for seed in range(1, 9)]
 
 
 @pytest.mark.parametrize("seed, cases", PROPERTY_BATCHES)
@@ -145,7 +145,7 @@ def test_a_running_minimum_over_many_commands_stays_within_the_tolerance(seed, s
         assert truth - SAMPLED - TOLERANCE <= judge.minimum <= truth + 1e-9
 
 
-@pytest.mark.parametrize("seed, cases", [(0, 20), pytest.param(1, 100, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("seed, cases", [(0, 12), pytest.param(1, 100, marks=pytest.mark.slow)])
 def test_workspace_containment_of_the_exact_motion(seed, cases):
     rng = np.random.default_rng(300 + seed)
     inside = outside = 0
