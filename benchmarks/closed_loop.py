@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import fmt, per_call  # noqa: E402
 
 from mpc import LookAheadController  # noqa: E402
-from needle_opt import dbs_scene  # noqa: E402
+from needle_opt import Needle, dbs_scene  # noqa: E402
 from needle_opt.estimation import NeedleEKF  # noqa: E402
 from needle_opt.plant import NeedlePlant, PlantOptions  # noqa: E402
 from needle_opt.reference_paths import dbs_path  # noqa: E402
@@ -42,8 +42,8 @@ def main() -> None:
     estimate = NeedleEKF(path.pose(20)).estimate
     control = per_call(lambda: controller.step(estimate, 20.0), number=2000)
 
-    plants = {m: NeedlePlant(entry, 1 / 25, PlantOptions(model=m), np.random.default_rng(0)) for m in ("ideal", "duty_cycled")}
-    plant_times = {m: per_call(lambda p=p: p.execute(0.3, 0.02, 1.0, samples=True), number=2000) for m, p in plants.items()}
+    plants = {m: NeedlePlant(entry, Needle(), PlantOptions(model=m), np.random.default_rng(0)) for m in ("ideal", "duty_cycled")}
+    plant_times = {m: per_call(lambda p=p: p.execute(0.3, 1.0, 0.02, samples=True), number=2000) for m, p in plants.items()}
 
     walls, steps, medians = [], [], []
     for seed in range(args.trials):

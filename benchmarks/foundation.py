@@ -31,7 +31,7 @@ def main() -> None:
         ("get_triplets (1000 points)", per_call(lambda: get_triplets(pose, points), 500)),
         ("Scene.clearance (1000 points, 11 obstacles)", per_call(lambda: scene.clearance(points), 300)),
         ("Scene.arc_is_free (10 mm arc, free)", per_call(lambda: scene.arc_is_free(free_pose, arc), 1000)),
-        ("duty_cycled_insertion (2 mm step, 1 mm spin)", per_call(lambda: duty_cycled_insertion(pose, 0.3, 0.02, 2.0, 1 / 25, 1.0), 2000)),
+        ("duty_cycled_insertion (2 mm step, 1 mm spin)", per_call(lambda: duty_cycled_insertion(pose, 0.3, 2.0, 0.02, 1 / 25, 1.0), 2000)),
     ]
     print("needle-opt foundation benchmark (median per call)")
     for name, seconds in rows:
@@ -40,7 +40,7 @@ def main() -> None:
     print("\nliteral duty cycling vs the effective-curvature arc (10 mm at kappa = kmax/2, kmax = 1/25):")
     ideal = move(Pose([0, 0, 0]), 0.0, 10.0, 0.02)
     for spin in (2.0, 1.0, 0.5, 0.1):
-        end = duty_cycled_insertion(Pose([0, 0, 0]), 0.0, 0.02, 10.0, 1 / 25, spin)
+        end = duty_cycled_insertion(Pose([0, 0, 0]), 0.0, 10.0, 0.02, 1 / 25, spin)
         dev = np.linalg.norm(end.position - ideal.position)
         print(f"  spin length {spin:4.1f} mm: end-point deviation {dev:.4f} mm ({100 * dev / 10:.2f} % of the insertion)")
 

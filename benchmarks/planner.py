@@ -12,12 +12,12 @@ import pstats
 
 import numpy as np
 
-from needle_opt import dbs_scene
+from needle_opt import Needle, dbs_scene
 from rrt import RRTOptions, RRTPlanner
 
 
 def run(variant: str, seeds: int, **overrides) -> dict:
-    planner = RRTPlanner(dbs_scene(), RRTOptions(variant=variant, **overrides))
+    planner = RRTPlanner(dbs_scene(), Needle(), RRTOptions(variant=variant, **overrides))
     planner.plan(np.random.default_rng(10_000))  # warm-up: builds the fcl scene once
     results = [planner.plan(np.random.default_rng(seed)) for seed in range(seeds)]
     ok = [r for r in results if r.success]
@@ -41,7 +41,7 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="print where the improved planner spends its time")
     args = parser.parse_args()
     print("planner benchmark on dbs_scene(), kmax = 1/25 mm^-1, lambda = 0.1, margin 1 mm")
-    rows = [run("improved", args.seeds), run("paper", args.paper_seeds, segment_length=20.0, max_iterations=5000, max_curvature=1 / 25)]
+    rows = [run("improved", args.seeds), run("paper", args.paper_seeds, segment_length=20.0, max_iterations=5000)]
     print(f"{'variant':<9} {'seeds':>5} {'success':>8} {'median':>9} {'p95':>9} {'iters':>7} {'nodes':>6} {'length':>8}")
     for r in rows:
         print(
@@ -50,7 +50,7 @@ def main() -> None:
         )
     print("(paper variant: L = 20 mm, K = 5000 samples; the paper reports 40-80 % success in 59-211 s)")
     if args.profile:
-        planner = RRTPlanner(dbs_scene(), RRTOptions())
+        planner = RRTPlanner(dbs_scene(), Needle(), RRTOptions())
         profiler = cProfile.Profile()
         profiler.enable()
         for seed in range(args.seeds):

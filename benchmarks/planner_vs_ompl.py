@@ -34,7 +34,7 @@ import time
 
 import numpy as np
 
-from needle_opt import Pose, dbs_scene
+from needle_opt import Needle, Pose, dbs_scene
 from needle_opt.kinematics import move_arrays, triplets_arrays
 from needle_opt.rotations import quat_about_x, quat_about_z, quat_multiply, quat_rotate
 from needle_opt.verify import verify_plan
@@ -48,7 +48,7 @@ MAX_STEPS = 5  # longest control duration: 5 mm (our segment length)
 
 
 def ours(runs: int, budget: float) -> dict:
-    planner = RRTPlanner(dbs_scene(), RRTOptions(max_curvature=KMAX, clearance_margin=MARGIN, time_limit=budget))
+    planner = RRTPlanner(dbs_scene(), Needle(max_curvature=KMAX), RRTOptions(clearance_margin=MARGIN, time_limit=budget))
     results = [planner.plan(np.random.default_rng(seed)) for seed in range(runs)]
     times = [r.seconds for r in results if r.success]
     return {"name": "needle-opt RRT", "found": len(times), "verified": len(times), "runs": runs, "times": times}
@@ -74,7 +74,7 @@ def ompl_peer(planner_name: str, runs: int, budget: float) -> dict:
 
     ou.setLogLevel(ou.LogLevel.LOG_NONE) if hasattr(ou.LogLevel, "LOG_NONE") else None
     scene = dbs_scene()
-    need = scene.needle_radius + MARGIN + 0.5 * STEP
+    need = Needle().radius + MARGIN + 0.5 * STEP
     to_target = (scene.target - scene.entry_center) / np.linalg.norm(scene.target - scene.entry_center)
     ex = np.array([1.0, 0.0, 0.0])
 
@@ -197,7 +197,7 @@ def _verify_backward(scene, positions: list[np.ndarray], q_last: np.ndarray):
         triplets.append(t)
         p, q = move_arrays(p, q, *t)
     to_target = scene.target - scene.entry_center
-    return verify_plan(scene, entry, triplets, max_curvature=KMAX, margin=MARGIN, entry_direction=to_target / np.linalg.norm(to_target), entry_cone=CONE)
+    return verify_plan(scene, entry, triplets, needle=Needle(max_curvature=KMAX), margin=MARGIN, entry_direction=to_target / np.linalg.norm(to_target), entry_cone=CONE)
 
 
 def main() -> None:

@@ -1,10 +1,10 @@
 """Needle path-following controllers: the look-ahead P-controller (Alg. 2) and a receding-horizon MPC.
 
-Every controller satisfies :class:`mpc.base.Controller` and runs in :func:`needle_opt.sim.simulate`.
+Every controller satisfies :class:`needle_opt.interfaces.Controller` and runs in :func:`needle_opt.sim.simulate`.
 """
 
 from .base import Command, Controller
-from .lookahead import LookAheadController
-from .receding import MPCWeights, RecedingHorizonController
+from .lookahead import LookAheadController, LookAheadOptions
+from .receding import MPCWeights, RecedingHorizonController, RecedingHorizonOptions
 
-__all__ = ["Command", "Controller", "LookAheadController", "MPCWeights", "RecedingHorizonController"]
+__all__ = ["Command", "Controller", "LookAheadController", "LookAheadOptions", "MPCWeights", "RecedingHorizonController", "RecedingHorizonOptions"]

@@ -7,34 +7,69 @@ imports this package.
 from __future__ import annotations
 
 import math
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
 from needle_opt._validation import as_float
-from needle_opt.command import FALLBACK, LOST, OK, Command
 from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt.interfaces import FALLBACK, LOST, OK, Command, Controller
 from needle_opt.kinematics import Pose
+from needle_opt.needle import Needle, check_needle
 from needle_opt.path import Path
+from needle_opt.plan import Plan
 
-__all__ = ["Controller", "Command", "OK", "FALLBACK", "LOST", "estimate_is_lost", "reference_path", "check_gain", "bevel_rotation", "position_sigma"]
+__all__ = [
+    "Controller",
+    "Command",
+    "OK",
+    "FALLBACK",
+    "LOST",
+    "NeedleSteering",
+    "estimate_is_lost",
+    "reference_path",
+    "check_gain",
+    "bevel_rotation",
+    "position_sigma",
+]
 
 
-@runtime_checkable
-class Controller(Protocol):
-    """What the closed-loop simulator needs from a controller.
+class NeedleSteering:
+    """The needle a controller steers: given at construction, or adopted from the plan at reset.
 
-    ``reset(path)`` is called once per insertion with the forward reference path.
-    ``step(estimate, inserted_length)`` gets the current tip estimate (a :class:`Pose`, normally
-    a :class:`~needle_opt.estimation.PoseEstimate` carrying its covariance) and the inserted
-    length in mm. It returns the next :class:`Command`.
+    A controller constructed with ``needle=None`` takes the needle of each :class:`~needle_opt.Plan`
+    it is reset with (``Needle()`` for a bare path); one constructed with a needle refuses a plan
+    made for another (an :class:`OptionsError` naming both values).
     """
 
-    name: str
+    needle: Needle | None
 
-    def reset(self, path: Path) -> None: ...
+    def _init_needle(self, needle: Needle | None) -> None:
+        self._needle_given = needle is not None
+        self.needle = None if needle is None else check_needle(needle)
 
-    def step(self, estimate: Pose, inserted_length: float) -> Command: ...
+    def _adopt(self, plan_or_path: Any, spacing: float) -> Path:
+        """The reference path of ``plan_or_path`` at ``spacing`` mm; sets :attr:`needle`."""
+        if isinstance(plan_or_path, Plan):
+            wanted = plan_or_path.needle
+            path = plan_or_path.path()
+        elif isinstance(plan_or_path, Path):
+            wanted = self.needle if self._needle_given else Needle()
+            path = plan_or_path
+        else:
+            raise InvalidInputError(f"reset needs a plan or path (needle_opt.Plan or Path), got {type(plan_or_path).__name__}")
+        if self._needle_given and wanted != self.needle:
+            raise OptionsError(
+                f"{type(self).__name__} was built for needle kappa_max {self.needle.max_curvature:.6g} 1/mm, radius {self.needle.radius:g} mm, "
+                f"but the plan is for kappa_max {wanted.max_curvature:.6g} 1/mm, radius {wanted.radius:g} mm"
+            )
+        if wanted != self.needle:
+            self.needle = wanted
+            self._needle_changed()
+        return reference_path(path, spacing)
+
+    def _needle_changed(self) -> None:
+        """Hook: the needle was (re)adopted (the MPC rebuilds its NLP)."""
 
 
 def position_sigma(estimate: Pose) -> float | None:
@@ -62,8 +97,10 @@ def reference_path(path: Any, spacing: float) -> Path:
     Nearest-point queries work on the chords between poses, so a dense path keeps them exact to
     the sagitta ``kappa spacing^2 / 8``.
     """
+    if isinstance(path, Plan):
+        path = path.path()
     if not isinstance(path, Path):
-        raise InvalidInputError(f"path must be a needle_opt.Path, got {type(path).__name__}")
+        raise InvalidInputError(f"path must be a needle_opt.Path or Plan, got {type(path).__name__}")
     if np.max(path.segment_lengths) > spacing * (1.0 + 1e-9):
         return path.interpolate(spacing)
     return path

@@ -40,15 +40,21 @@ import math
 
 import numpy as np
 
-from needle_opt.command import LOST, Command
+from dataclasses import dataclass, replace
+from typing import Any
+
+from needle_opt._validation import strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt.interfaces import LOST, Command
 from needle_opt.kinematics import Pose
+from needle_opt.needle import Needle
 from needle_opt.path import Path
+from needle_opt.plan import Plan
 from needle_opt.rotations import quat_to_matrix
 
-from .base import bevel_rotation, check_estimate, check_gain, estimate_is_lost, reference_path
+from .base import NeedleSteering, bevel_rotation, check_estimate, check_gain, estimate_is_lost
 
-__all__ = ["LookAheadController"]
+__all__ = ["LookAheadController", "LookAheadOptions"]
 
 _MAX_HEADING = math.radians(80.0)  # keeps tan() of the heading error finite
 
@@ -65,13 +71,13 @@ def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx / (1.0 + c)
 
 
-class LookAheadController:
-    """Look-ahead proportional path follower (paper Alg. 2).
+@strict_options
+@dataclass(frozen=True)
+class LookAheadOptions:
+    """Settings of :class:`LookAheadController`.
 
-    Parameters
+    Attributes
     ----------
-    max_curvature : float
-        Natural curvature of the needle, 1/mm; commands are saturated at it.
     lookahead : float
         Look-ahead distance ``L`` along the path, mm (0 = look-down controller).
     step_length : float
@@ -87,37 +93,61 @@ class LookAheadController:
         Refuse to steer (status ``"lost"``) when the estimate's 1-sigma position uncertainty
         exceeds this, mm.
     one_way_rotation : bool
-        Command rotations in the spinning direction only (:func:`mpc.base.bevel_rotation`). It
-        is off by default: with 30° of torsional backlash, on 4 paths × 5 trials, the backlash's dead
-        band filtered this law's small noisy corrections, and one-way rotation raised its mean
-        error from 0.72 to 0.84 mm at the same final error.
+        Command rotations in the spinning direction only (:func:`mpc.base.bevel_rotation`). Off by
+        default: the backlash's dead band filters this law's small noisy corrections (see the README).
     """
 
-    def __init__(
-        self,
-        max_curvature: float = 1.0 / 25.0,
-        lookahead: float = 6.0,
-        *,
-        step_length: float = 1.0,
-        k1: float = 0.03,
-        k2: float = 0.02,
-        feedforward: bool = True,
-        lost_position_sigma: float = 5.0,
-        one_way_rotation: bool = False,
-    ) -> None:
-        self.max_curvature = check_gain("max_curvature", max_curvature, positive=True)
-        self.lookahead = check_gain("lookahead", lookahead)
-        self.step_length = check_gain("step_length", step_length, positive=True)
-        self.k1 = check_gain("k1", k1)
-        self.k2 = check_gain("k2", k2)
-        if not isinstance(feedforward, bool):
-            raise OptionsError(f"feedforward must be a bool, got {feedforward!r}")
-        self.feedforward = feedforward
-        self.lost_position_sigma = check_gain("lost_position_sigma", lost_position_sigma, positive=True)
-        if not isinstance(one_way_rotation, bool):
-            raise OptionsError(f"one_way_rotation must be a bool, got {one_way_rotation!r}")
-        self.one_way_rotation = one_way_rotation
+    lookahead: float = 6.0
+    step_length: float = 1.0
+    k1: float = 0.03
+    k2: float = 0.02
+    feedforward: bool = True
+    lost_position_sigma: float = 5.0
+    one_way_rotation: bool = False
+
+    def __post_init__(self) -> None:
+        check_gain("lookahead", self.lookahead)
+        check_gain("step_length", self.step_length, positive=True)
+        check_gain("k1", self.k1)
+        check_gain("k2", self.k2)
+        check_gain("lost_position_sigma", self.lost_position_sigma, positive=True)
+        for name in ("feedforward", "one_way_rotation"):
+            if not isinstance(getattr(self, name), bool):
+                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r}")
+
+
+class LookAheadController(NeedleSteering):
+    """Look-ahead proportional path follower (paper Alg. 2).
+
+    Parameters
+    ----------
+    options : LookAheadOptions, optional
+        Settings; keyword ``settings`` override single fields (``LookAheadController(lookahead=0)``).
+    needle : Needle, optional
+        The needle (commands saturate at its κmax); ``None`` adopts the plan's at :meth:`reset`.
+    """
+
+    def __init__(self, options: LookAheadOptions | None = None, *, needle: Needle | None = None, **settings: Any) -> None:
+        if options is None:
+            options = LookAheadOptions(**settings)
+        elif not isinstance(options, LookAheadOptions):
+            raise OptionsError(f"options must be LookAheadOptions, got {type(options).__name__}")
+        elif settings:
+            options = replace(options, **settings)
+        self.options = options
+        self.lookahead = float(options.lookahead)
+        self.step_length = float(options.step_length)
+        self.k1, self.k2 = float(options.k1), float(options.k2)
+        self.feedforward = options.feedforward
+        self.lost_position_sigma = float(options.lost_position_sigma)
+        self.one_way_rotation = options.one_way_rotation
+        self._init_needle(needle)
         self._path: Path | None = None
+
+    @property
+    def max_curvature(self) -> float:
+        """κmax of the steered needle, 1/mm."""
+        return (self.needle or Needle()).max_curvature
 
     @property
     def name(self) -> str:
@@ -130,9 +160,9 @@ class LookAheadController:
             f"step_length={self.step_length:g}, k1={self.k1:g}, k2={self.k2:g}, feedforward={self.feedforward})"
         )
 
-    def reset(self, path: Path) -> None:
-        """Start following ``path`` (interpolated to <= 0.5 mm spacing for exact nearest points)."""
-        self._path = reference_path(path, 0.5)
+    def reset(self, plan_or_path: Plan | Path) -> None:
+        """Start following a plan or path (interpolated to <= 0.5 mm spacing for exact nearest points)."""
+        self._path = self._adopt(plan_or_path, 0.5)
 
     def step(self, estimate: Pose, inserted_length: float = 0.0) -> Command:
         """Next command from the estimated tip pose (``inserted_length`` is not needed by this law)."""
@@ -167,5 +197,5 @@ class LookAheadController:
             u = u + self.k2 * math.tan(heading_error) * h[1:] / lateral  # K_h along h_ra
         magnitude = math.hypot(u[0], u[1])
         if magnitude < 1e-15:
-            return Command(0.0, 0.0, ds)
-        return Command(bevel_rotation(math.atan2(u[1], u[0]), self.one_way_rotation), min(magnitude, self.max_curvature), ds)
+            return Command(0.0, ds, 0.0)
+        return Command(bevel_rotation(math.atan2(u[1], u[0]), self.one_way_rotation), ds, min(magnitude, self.max_curvature))

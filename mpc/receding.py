@@ -15,7 +15,7 @@ pose with the exact arc model. It then chooses the curvature vectors :math:`u_k 
 
 Here :math:`r_k, \tau_k` are the path point and tangent at the matching insertion depth
 (``s + k ds``, with ``s`` the estimate's progress along the path). :math:`d_i` are the exact
-signed distances of the scene's obstacles (:mod:`needle_opt.casadi_geometry`). Their soft minimum
+signed distances of the scene's obstacles (each shape's ``casadi_distance``). Their soft minimum
 is a smooth lower bound of the nearest distance (at most 0.6 mm below it), so there is one
 constraint per step. The margin :math:`m` is widened by ``uncertainty_factor`` :math:`c` times the
 estimate's position sigma :math:`\sigma_p` through the constraint bounds each step. The terminal term
@@ -39,22 +39,24 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from needle_opt._validation import as_float, as_int, strict_options
-from needle_opt.casadi_geometry import signed_distance
-from needle_opt.command import FALLBACK, LOST, OK, Command
 from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt.interfaces import FALLBACK, LOST, OK, Command
 from needle_opt.kinematics import Pose
+from needle_opt.needle import Needle
 from needle_opt.path import Path
+from needle_opt.plan import Plan
 from needle_opt.rotations import quat_to_matrix
 from needle_opt.scene import Scene
 from needle_opt.smoothing import _segment
 
-from .base import bevel_rotation, check_estimate, check_gain, estimate_is_lost, position_sigma, reference_path
+from .base import NeedleSteering, bevel_rotation, check_estimate, check_gain, estimate_is_lost, position_sigma
 
 __all__ = ["MPCWeights", "RecedingHorizonController"]
 
@@ -116,20 +118,18 @@ def _soft_min(values, sharpness: float):
     return hard - ca.log(total) / sharpness
 
 
-class RecedingHorizonController:
-    """Receding-horizon needle steering controller (CasADi NMPC).
+@strict_options
+@dataclass(frozen=True)
+class RecedingHorizonOptions:
+    """Settings of :class:`RecedingHorizonController`.
 
-    Parameters
+    Attributes
     ----------
-    max_curvature : float
-        Natural curvature of the needle, 1/mm (|u| <= this).
     horizon : int
         Number of predicted steps N (>= 1).
     step_length : float
         Duty-cycle step ``ds``, mm (each command inserts this much).
     weights : MPCWeights
-    scene : Scene, optional
-        Obstacles whose clearance is constrained; ``None`` for an unconstrained tracker.
     clearance_margin : float
         Needle-surface clearance the predicted tip must keep from every obstacle, mm.
     uncertainty_factor : float
@@ -149,6 +149,47 @@ class RecedingHorizonController:
         torsional backlash, on 4 paths × 5 trials, it cut the MPC's mean / final error from
         0.95 / 0.82 to 0.76 / 0.50 mm.
 
+    """
+
+    horizon: int = 10
+    step_length: float = 1.0
+    weights: MPCWeights = field(default_factory=MPCWeights)
+    clearance_margin: float = 0.5
+    uncertainty_factor: float = 2.0
+    solver: str = "sqpmethod"
+    max_iterations: int = 20
+    lost_position_sigma: float = 5.0
+    one_way_rotation: bool = True
+
+    def __post_init__(self) -> None:
+        as_int("horizon", self.horizon, OptionsError, low=1)
+        check_gain("step_length", self.step_length, positive=True)
+        if not isinstance(self.weights, MPCWeights):
+            raise OptionsError(f"weights must be MPCWeights, got {type(self.weights).__name__}")
+        check_gain("clearance_margin", self.clearance_margin)
+        check_gain("uncertainty_factor", self.uncertainty_factor)
+        if self.solver not in _SOLVERS:
+            raise OptionsError(f"solver must be one of {_SOLVERS}, got {self.solver!r}")
+        as_int("max_iterations", self.max_iterations, OptionsError, low=1)
+        check_gain("lost_position_sigma", self.lost_position_sigma, positive=True)
+        if not isinstance(self.one_way_rotation, bool):
+            raise OptionsError(f"one_way_rotation must be a bool, got {self.one_way_rotation!r}")
+
+
+class RecedingHorizonController(NeedleSteering):
+    """Receding-horizon needle steering controller (CasADi NMPC).
+
+    Parameters
+    ----------
+    options : RecedingHorizonOptions, optional
+        Settings; keyword ``settings`` override single fields (``RecedingHorizonController(horizon=5)``).
+    needle : Needle, optional
+        The needle (|u| <= its κmax; clearance from its radius). ``None`` adopts the plan's at
+        :meth:`reset` (the NLP is built then, and rebuilt only if a later plan has another needle).
+    scene : Scene, optional
+        Obstacles whose clearance is constrained; ``None`` for an unconstrained tracker. A plan
+        made in another scene is refused at :meth:`reset`.
+
     Attributes
     ----------
     builds : int
@@ -164,52 +205,48 @@ class RecedingHorizonController:
 
     builds = 0
 
-    def __init__(
-        self,
-        max_curvature: float = 1.0 / 25.0,
-        horizon: int = 10,
-        *,
-        step_length: float = 1.0,
-        weights: MPCWeights | None = None,
-        scene: Scene | None = None,
-        clearance_margin: float = 0.5,
-        uncertainty_factor: float = 2.0,
-        solver: str = "sqpmethod",
-        max_iterations: int = 20,
-        lost_position_sigma: float = 5.0,
-        one_way_rotation: bool = True,
-    ) -> None:
-        self.max_curvature = check_gain("max_curvature", max_curvature, positive=True)
-        self.horizon = as_int("horizon", horizon, OptionsError, low=1)
-        self.step_length = check_gain("step_length", step_length, positive=True)
-        self.weights = MPCWeights() if weights is None else weights
-        if not isinstance(self.weights, MPCWeights):
-            raise OptionsError(f"weights must be MPCWeights, got {type(self.weights).__name__}")
+    def __init__(self, options: RecedingHorizonOptions | None = None, *, needle: Needle | None = None, scene: Scene | None = None, **settings: Any) -> None:
+        if options is None:
+            options = RecedingHorizonOptions(**settings)
+        elif not isinstance(options, RecedingHorizonOptions):
+            raise OptionsError(f"options must be RecedingHorizonOptions, got {type(options).__name__}")
+        elif settings:
+            options = replace(options, **settings)
         if scene is not None and not isinstance(scene, Scene):
             raise OptionsError(f"scene must be a needle_opt.Scene or None, got {type(scene).__name__}")
+        self.options = options
         self.scene = scene
-        self.clearance_margin = check_gain("clearance_margin", clearance_margin)
-        self.uncertainty_factor = check_gain("uncertainty_factor", uncertainty_factor)
-        if solver not in _SOLVERS:
-            raise OptionsError(f"solver must be one of {_SOLVERS}, got {solver!r}")
-        self.solver = solver
-        self.max_iterations = as_int("max_iterations", max_iterations, OptionsError, low=1)
-        self.lost_position_sigma = check_gain("lost_position_sigma", lost_position_sigma, positive=True)
-        if not isinstance(one_way_rotation, bool):
-            raise OptionsError(f"one_way_rotation must be a bool, got {one_way_rotation!r}")
-        self.one_way_rotation = one_way_rotation
-        self._build()
+        self.horizon = int(options.horizon)
+        self.step_length = float(options.step_length)
+        self.weights = options.weights
+        self.clearance_margin = float(options.clearance_margin)
+        self.uncertainty_factor = float(options.uncertainty_factor)
+        self.solver = options.solver
+        self.max_iterations = int(options.max_iterations)
+        self.lost_position_sigma = float(options.lost_position_sigma)
+        self.one_way_rotation = options.one_way_rotation
+        self._init_needle(needle)
+        if self.needle is not None:
+            self._build()
         self._path: Path | None = None
         self.solves = self.fallbacks = self.inexact = 0
         self.last_solve_seconds = math.nan
         self.last_iterations = 0
+
+    @property
+    def max_curvature(self) -> float:
+        """κmax of the steered needle, 1/mm."""
+        return (self.needle or Needle()).max_curvature
+
+    def _needle_changed(self) -> None:
+        self._build()
 
     # ------------------------------------------------------------------------------ problem
     def _build(self) -> None:
         RecedingHorizonController.builds += 1
         n, ds, kmax, w = self.horizon, self.step_length, self.max_curvature, self.weights
         obstacles = self.scene.obstacles if self.scene is not None else ()
-        need = (self.scene.needle_radius if self.scene is not None else 0.0) + self.clearance_margin
+        need = self.needle.radius + self.clearance_margin
 
         V = ca.SX.sym("V", 2, n)  # curvature vectors scaled by kmax: O(1) variables condition the QPs
         U = kmax * V
@@ -246,7 +283,7 @@ class RecedingHorizonController:
             lbg.append(-ca.inf)  # not 0: at u = 0 that bound would be active with a zero gradient
             ubg.append(1.0)
             if obstacles:
-                g.append(_soft_min([signed_distance(o, p) for o in obstacles], _SOFTMIN_SHARPNESS) + sigma[k])
+                g.append(_soft_min([o.casadi_distance(p) for o in obstacles], _SOFTMIN_SHARPNESS) + sigma[k])
                 lbg.append(need)
                 ubg.append(ca.inf)
         x = ca.vertcat(ca.reshape(V, -1, 1), sigma)
@@ -314,9 +351,14 @@ class RecedingHorizonController:
             f"step_length={self.step_length:g}, solver={self.solver!r}, obstacles={self._block - 1})"
         )
 
-    def reset(self, path: Path) -> None:
-        """Start following ``path``; clears the warm start and the solve counters."""
-        self._path = reference_path(path, 0.5)
+    def reset(self, plan_or_path: Plan | Path) -> None:
+        """Start following a plan or path; clears the warm start and the solve counters."""
+        if isinstance(plan_or_path, Plan) and self.scene is not None and plan_or_path.scene.anatomy_digest != self.scene.anatomy_digest:
+            raise OptionsError(
+                f"the MPC constrains clearance in scene {self.scene.name!r} ({self.scene.anatomy_digest[:12]}) but the plan was made in "
+                f"{plan_or_path.scene.name!r} ({plan_or_path.scene.anatomy_digest[:12]})"
+            )
+        self._path = self._adopt(plan_or_path, 0.5)
         self._x = np.zeros(self._n_x)
         self._lam_x = np.zeros(self._n_x)
         self._lam_g = np.zeros(self._lbg.size)
@@ -413,5 +455,5 @@ class RecedingHorizonController:
         self._x = plan
         self._u_last = np.array([magnitude / self.max_curvature, 0.0])
         if magnitude < 1e-12:
-            return Command(0.0, 0.0, self.step_length, status)
-        return Command(bevel_rotation(theta, self.one_way_rotation), min(magnitude, self.max_curvature), self.step_length, status)
+            return Command(0.0, self.step_length, 0.0, status)
+        return Command(bevel_rotation(theta, self.one_way_rotation), self.step_length, min(magnitude, self.max_curvature), status)

@@ -2,9 +2,14 @@
 
 Units: mm, rad, 1/mm, s. Quaternions are scalar-last ``[x, y, z, w]`` (Hamilton product) and map
 the needle body frame (x = insertion, y = bevel bending direction, z = x × y) to world coordinates.
+
+The everyday API::
+
+    from needle_opt import Needle, dbs_scene, smooth, simulate, SimConfig, load_plan
 """
 
 from .errors import InvalidInputError, OptionsError, PathError, PlanningError, ScenarioError, UnknownOptionError
+from .interfaces import Command, Controller, DeadReckoningEstimator, Estimator
 from .kinematics import (
     Pose,
     Triplet,
@@ -18,10 +23,14 @@ from .kinematics import (
     move_many,
     reachable_many,
 )
+from .needle import Needle
 from .path import NearestPoint, Path
+from .plan import Plan, load_plan
 from .scene import Box, Cylinder, Scene, Sphere, TruncatedCone, dbs_scene, load_scene
+from .sim import SimConfig, Trial, simulate
+from .smoothing import SmoothingOptions, smooth
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "InvalidInputError",
@@ -30,6 +39,10 @@ __all__ = [
     "PathError",
     "PlanningError",
     "ScenarioError",
+    "Command",
+    "Controller",
+    "Estimator",
+    "DeadReckoningEstimator",
     "Pose",
     "Triplet",
     "move",
@@ -41,8 +54,11 @@ __all__ = [
     "curvature_from_duty_cycle",
     "duty_cycle_from_curvature",
     "duty_cycled_insertion",
+    "Needle",
     "Path",
     "NearestPoint",
+    "Plan",
+    "load_plan",
     "Box",
     "Sphere",
     "Cylinder",
@@ -50,4 +66,9 @@ __all__ = [
     "Scene",
     "load_scene",
     "dbs_scene",
+    "SimConfig",
+    "Trial",
+    "simulate",
+    "SmoothingOptions",
+    "smooth",
 ]

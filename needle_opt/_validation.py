@@ -78,6 +78,9 @@ def as_int(name: str, value: Any, error: type[InvalidInputError] = InvalidInputE
     return number
 
 
+_NEEDLE_FIELDS = ("max_curvature", "radius", "needle_radius", "spin_length")
+
+
 def strict_options(cls):
     """Class decorator for option dataclasses: an unknown keyword raises
     :class:`~needle_opt.errors.UnknownOptionError` naming it and the allowed ones."""
@@ -96,7 +99,9 @@ def strict_options(cls):
         if unknown:
             hints = {k: difflib.get_close_matches(k, allowed, n=1) for k in unknown}
             text = ", ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
-            raise UnknownOptionError(f"{cls.__name__} has no option {text}; options are: {', '.join(allowed)}")
+            needle = [k for k in unknown if k in _NEEDLE_FIELDS]
+            where = f" ({', '.join(needle)}: the needle's parameters live in needle_opt.Needle)" if needle else ""
+            raise UnknownOptionError(f"{cls.__name__} has no option {text}{where}; options are: {', '.join(allowed)}")
         init(self, *args, **kwargs)
 
     cls.__init__ = __init__

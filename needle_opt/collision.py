@@ -21,7 +21,7 @@ from .rotations import cross
 
 if TYPE_CHECKING:  # pragma: no cover
     from .path import Path
-    from .scene import Obstacle, Scene
+    from .shapes import Box, Shape
 
 __all__ = ["CollisionChecker", "arc_samples", "sagitta"]
 
@@ -57,13 +57,8 @@ def arc_samples(position: np.ndarray, quaternion: np.ndarray, theta: float, leng
     return points, float(sagitta(length / n, curvature))
 
 
-def _rotation_z_to(direction: np.ndarray) -> np.ndarray:
-    """A rotation matrix whose third column is the unit vector along ``direction``."""
-    return _rotations_z_to(direction[None], np.linalg.norm(direction)[None])[0]
-
-
 def _rotations_z_to(directions: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """Vectorised :func:`_rotation_z_to` for directions (n, 3) with norms ``lengths`` (n,)."""
+    """Rotation matrices whose third column is the unit vector of each direction (n, 3) with norms ``lengths`` (n,)."""
     z = directions / np.where(lengths > 0, lengths, 1.0)[:, None]
     z[lengths <= 0] = (0.0, 0.0, 1.0)
     use_x = np.abs(z[:, 0]) < 0.9
@@ -73,60 +68,29 @@ def _rotations_z_to(directions: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.stack([x, cross(z, x), z], axis=-1)
 
 
-def _frustum_convex(start: np.ndarray, end: np.ndarray, r0: float, r1: float, sides: int = CONE_SIDES) -> fcl.Convex:
-    """Convex polyhedron circumscribing a truncated cone (polygon edges tangent to the end circles)."""
-    axis = end - start
-    rot = _rotation_z_to(axis)
-    grow = 1.0 / math.cos(math.pi / sides)
-    angles = 2.0 * math.pi * np.arange(sides) / sides
-    ring = np.column_stack([np.cos(angles), np.sin(angles), np.zeros(sides)])
-    bottom = start + (ring * r0 * grow) @ rot.T
-    top = end + (ring * r1 * grow) @ rot.T
-    vertices = np.vstack([bottom, top])
-    faces: list[int] = []
-    # fcl expects each face as [count, i0, i1, ...] with outward (counter-clockwise) winding.
-    faces += [sides] + list(range(sides - 1, -1, -1))
-    faces += [sides] + list(range(sides, 2 * sides))
-    for i in range(sides):
-        j = (i + 1) % sides
-        faces += [4, i, j, sides + j, sides + i]
-    return fcl.Convex(vertices, 2 + sides, faces)
-
-
-def _fcl_object(obstacle: "Obstacle") -> fcl.CollisionObject:
-    kind = obstacle.kind
-    if kind == "sphere":
-        return fcl.CollisionObject(fcl.Sphere(obstacle.radius), fcl.Transform(obstacle.center))
-    if kind == "box":
-        return fcl.CollisionObject(fcl.Box(*obstacle.size), fcl.Transform(obstacle.center))
-    if kind == "cylinder":
-        mid = 0.5 * (obstacle.start + obstacle.end)
-        return fcl.CollisionObject(fcl.Cylinder(obstacle.radius, obstacle.height), fcl.Transform(_rotation_z_to(obstacle.axis), mid))
-    if kind == "truncated_cone":
-        geom = _frustum_convex(obstacle.start, obstacle.end, obstacle.start_radius, obstacle.end_radius)
-        return fcl.CollisionObject(geom, fcl.Transform())
-    raise TypeError(f"unsupported obstacle kind {kind!r}")  # unreachable: Scene validates kinds
-
-
 class CollisionChecker:
     """Conservative swept-needle checks of one scene (python-fcl broad phase + narrow phase).
 
     Parameters
     ----------
-    scene : Scene
-        The scene; its obstacles are registered once in a dynamic AABB tree.
+    workspace : Box
+        The box the needle's centre line must stay in.
+    obstacles : tuple of Shape
+        Registered once in a dynamic AABB tree (kinds without an fcl object are judged by their
+        exact distances alone).
     """
 
-    def __init__(self, scene: "Scene") -> None:
-        self.scene = scene
-        self._objects = [_fcl_object(o) for o in scene.obstacles]
+    def __init__(self, workspace: "Box", obstacles: "tuple[Shape, ...]") -> None:
+        self.workspace = workspace
+        self.obstacles = tuple(obstacles)
+        self._objects = [o for o in (s.fcl_object() for s in self.obstacles) if o is not None]
         self._manager = fcl.DynamicAABBTreeCollisionManager()
         if self._objects:
             self._manager.registerObjects(self._objects)
             self._manager.setup()
         self._request = fcl.CollisionRequest()
         # bounding spheres (of the AABBs) let the exact pre-check skip far obstacles
-        boxes = [o.bounds() for o in scene.obstacles]
+        boxes = [o.bounds() for o in self.obstacles]
         self._sphere_centers = np.array([0.5 * (lo + hi) for lo, hi in boxes]).reshape(-1, 3)
         self._sphere_radii = np.array([0.5 * np.linalg.norm(hi - lo) for lo, hi in boxes])
 
@@ -147,8 +111,8 @@ class CollisionChecker:
                 return True
         return False
 
-    def arc_is_free(self, pose: Pose, triplet: Triplet | tuple[float, float, float], margin: float = 0.0, method: str = "hybrid") -> bool:
-        """Whether the needle tube (radius + ``margin``) along the arc ``triplet`` from ``pose`` is free.
+    def arc_is_free(self, pose: Pose, triplet: Triplet | tuple[float, float, float], radius: float, margin: float = 0.0, method: str = "hybrid") -> bool:
+        """Whether the needle tube (``radius`` + ``margin``, mm) along the arc ``triplet`` from ``pose`` is free.
 
         Also requires the centre line to stay inside the workspace.
 
@@ -159,30 +123,30 @@ class CollisionChecker:
         Both are conservative: neither ever calls a colliding arc free.
         """
         theta, length, curvature = (float(v) for v in triplet)
-        return self.arc_free_arrays(pose.position, pose.quaternion, theta, length, curvature, margin, method)
+        return self.arc_free_arrays(pose.position, pose.quaternion, theta, length, curvature, radius + margin, method)
 
     def arc_free_arrays(
-        self, position: np.ndarray, quaternion: np.ndarray, theta: float, length: float, curvature: float, margin: float, method: str = "hybrid"
+        self, position: np.ndarray, quaternion: np.ndarray, theta: float, length: float, curvature: float, need: float, method: str = "hybrid"
     ) -> bool:
-        """:meth:`arc_is_free` on raw arrays (no validation; for planners' inner loops)."""
+        """:meth:`arc_is_free` on raw arrays (no validation; for planners' inner loops); ``need`` is
+        the needle radius plus the margin, mm."""
         if method == "hybrid":
-            verdict = self._exact_verdict(position, quaternion, theta, length, curvature, margin)
+            verdict = self._exact_verdict(position, quaternion, theta, length, curvature, need)
             if verdict is not None:
                 return verdict
         elif method != "fcl":
             raise ValueError(f"method must be 'hybrid' or 'fcl', got {method!r}")
         points, sag = arc_samples(position, quaternion, theta, length, curvature)
-        return self._points_free(points, sag, margin)
+        return self._points_free(points, sag, need)
 
-    def _exact_verdict(self, position, quaternion, theta, length, curvature, margin) -> bool | None:
+    def _exact_verdict(self, position, quaternion, theta, length, curvature, need) -> bool | None:
         n = max(1, math.ceil(length / EXACT_STEP))
         s = np.linspace(0.0, length, n + 1)
         points, _ = move_arrays(position, quaternion, theta, s, curvature)
         half = 0.5 * length / n
-        inside = -self.scene.workspace._sdf(points)
+        inside = -self.workspace._sdf(points)
         if np.any(inside < 0.0):
             return False
-        need = self.scene.needle_radius + margin
         # An obstacle whose bounding sphere is farther than need + half from the samples' bounding
         # sphere cannot change the verdict: its clearance already exceeds the pass threshold.
         center = 0.5 * (points.min(axis=0) + points.max(axis=0))
@@ -191,21 +155,25 @@ class CollisionChecker:
         near = np.flatnonzero(gap < need + half)
         clearance = np.full(points.shape[0], np.inf)
         for i in near:
-            clearance = np.minimum(clearance, self.scene.obstacles[i]._sdf(points))
+            obstacle = self.obstacles[i]
+            clearance = np.minimum(clearance, obstacle._sdf(points) - obstacle.distance_error)
         if np.any(clearance < need):
             return False
         if clearance.min() >= need + half and inside.min() >= half:
             return True
         return None
 
-    def _points_free(self, points: np.ndarray, sag: float, margin: float) -> bool:
-        if not np.all(self.scene.workspace.contains(points, margin=sag)):
+    def _points_free(self, points: np.ndarray, sag: float, need: float) -> bool:
+        if not np.all(self.workspace.contains(points, margin=sag)):
             return False
-        return not self.capsules_collide(points, self.scene.needle_radius + margin + sag)
+        if len(self._objects) < len(self.obstacles):
+            # some kinds have no fcl object: only the certified exact verdict can pass the arc
+            return False
+        return not self.capsules_collide(points, need + sag)
 
-    def path_is_free(self, path: "Path", margin: float = 0.0, method: str = "hybrid") -> bool:
+    def path_is_free(self, path: "Path", radius: float, margin: float = 0.0, method: str = "hybrid") -> bool:
         """Whether every arc of ``path`` (pose ``i`` to position ``i + 1``) is free."""
         for i, (theta, length, curvature) in enumerate(path.triplets()):
-            if not self.arc_free_arrays(path.positions[i], path.quaternions[i], theta, length, curvature, margin, method):
+            if not self.arc_free_arrays(path.positions[i], path.quaternions[i], theta, length, curvature, radius + margin, method):
                 return False
         return True

@@ -40,6 +40,7 @@ from scipy.stats import chi2
 from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
 from .kinematics import Pose, _move_scalar
+from .needle import MAX_NEEDLE_LENGTH
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, quat_to_rotvec, quat_conjugate
 
 __all__ = ["EKFOptions", "PoseEstimate", "UpdateResult", "NeedleEKF", "pose_error"]
@@ -223,7 +224,11 @@ class NeedleEKF:
     >>> ekf = NeedleEKF(path.entry)                       # doctest: +SKIP
     >>> ekf.update(measured_tip)                          # doctest: +SKIP
     >>> command = controller.step(ekf.estimate, 0.0)      # doctest: +SKIP
-    >>> ekf.predict(command.theta, command.length, command.curvature)  # doctest: +SKIP
+    >>> ekf.predict(command)                              # doctest: +SKIP
+
+    It satisfies the :class:`~needle_opt.interfaces.Estimator` protocol: ``reset(pose)``,
+    ``predict(command)``, ``update(measurement)`` each return the current :class:`PoseEstimate`;
+    :attr:`last_update` says whether the last measurement was fused or gated out.
     """
 
     def __init__(self, initial: Pose, options: EKFOptions | None = None, initial_covariance: Any = None) -> None:
@@ -240,8 +245,10 @@ class NeedleEKF:
         self.reset(initial, initial_covariance)
 
     # ------------------------------------------------------------------ state
-    def reset(self, pose: Pose, covariance: Any = None) -> None:
-        """Restart from ``pose`` with ``covariance`` (6, 6) or the options' prior."""
+    def reset(self, pose: Pose, covariance: Any = None) -> PoseEstimate:
+        """Restart from ``pose`` with ``covariance`` (6, 6) or the options' prior; returns the estimate."""
+        if not isinstance(pose, Pose):
+            raise InvalidInputError(f"pose must be a needle_opt.Pose, got {type(pose).__name__}")
         if covariance is None:
             cov = self.options.initial_covariance()
         else:
@@ -252,6 +259,8 @@ class NeedleEKF:
         self._q = np.array(pose.quaternion, dtype=float)
         self._filter.x = np.zeros((6, 1))
         self._filter.P = cov.copy()
+        self.last_update = UpdateResult(False, math.nan)
+        return self.estimate
 
     @property
     def covariance(self) -> np.ndarray:
@@ -269,14 +278,24 @@ class NeedleEKF:
         return float(e @ np.linalg.solve(self._filter.P, e))
 
     # ------------------------------------------------------------------ filter steps
-    def predict(self, theta: float, length: float, curvature: float) -> None:
-        """Propagate the commanded step (rad, mm >= 0, 1/mm >= 0) through the arc model."""
-        theta = float(theta)
-        length = float(length)
-        curvature = float(curvature)
-        if not (math.isfinite(theta) and math.isfinite(length) and math.isfinite(curvature)) or length < 0 or curvature < 0:
+    def predict(self, command: Any, length: float | None = None, curvature: float | None = None) -> PoseEstimate:
+        """Propagate an executed step through the arc model and return the estimate.
+
+        ``command`` is a :class:`~needle_opt.interfaces.Command` (anything with ``theta``, ``length``,
+        ``curvature``), or the bevel rotation ``theta`` (rad) followed by ``length`` (mm, in
+        ``[0, MAX_NEEDLE_LENGTH]``) and ``curvature`` (1/mm, >= 0): the one order (theta, length, curvature).
+        """
+        if length is None and curvature is None and hasattr(command, "theta"):
+            theta, length, curvature = command.theta, command.length, command.curvature
+        else:
+            theta = command
+        try:
+            theta, length, curvature = float(theta), float(length), float(curvature)
+        except (TypeError, ValueError):
+            raise InvalidInputError(f"predict needs numbers (theta, length, curvature), got {command!r:.60}, {length!r:.30}, {curvature!r:.30}") from None
+        if not (math.isfinite(theta) and math.isfinite(length) and math.isfinite(curvature)) or not 0 <= length <= MAX_NEEDLE_LENGTH or not 0 <= curvature <= 1.0:
             raise InvalidInputError(
-                f"predict needs finite theta, length >= 0 and curvature >= 0, got {theta}, {length}, {curvature}"
+                f"predict needs finite theta, length in [0, {MAX_NEEDLE_LENGTH:g}] mm and curvature in [0, 1] 1/mm, got {theta}, {length}, {curvature}"
             )
         o = self.options
         F, G = motion_jacobians(self._q, theta, length, curvature)
@@ -289,13 +308,18 @@ class NeedleEKF:
         P = self._filter.P
         self._filter.P = 0.5 * (P + P.T)
         self._p, self._q = _move_scalar(self._p, self._q, theta, length, curvature)
+        return self.estimate
 
-    def update(self, measurement: Any) -> UpdateResult:
+    def update(self, measurement: Any) -> PoseEstimate:
         """Fuse a measured tip position (3,) in mm; ``None`` (a missing frame) is predict-only.
 
         The measurement is rejected (and the state left unchanged) when its squared Mahalanobis
-        distance exceeds the chi-square(3) gate.
+        distance exceeds the chi-square(3) gate; :attr:`last_update` records which. Returns the estimate.
         """
+        self.last_update = self._update(measurement)
+        return self.estimate
+
+    def _update(self, measurement: Any) -> UpdateResult:
         if measurement is None:
             return UpdateResult(False, math.nan)
         z = as_array("measurement", measurement, (3,))

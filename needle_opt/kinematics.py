@@ -26,6 +26,7 @@ import numpy as np
 
 from ._validation import as_array, as_float
 from .errors import InvalidInputError
+from .needle import MAX_NEEDLE_LENGTH
 from .rotations import (
     IDENTITY,
     quat_about_x,
@@ -455,8 +456,8 @@ def _compose(p: tuple, q: tuple, dp: tuple, dq: tuple) -> tuple[tuple, tuple]:
 def duty_cycled_insertion(
     pose: Pose,
     theta: float,
-    curvature: float,
     length: float,
+    curvature: float,
     max_curvature: float,
     spin_length: float,
     *,
@@ -480,10 +481,10 @@ def duty_cycled_insertion(
         Start pose.
     theta : float
         Bevel rotation before the insertion, rad.
+    length : float
+        Total insertion length, mm (>= 0, <= ``MAX_NEEDLE_LENGTH``).
     curvature : float
         Commanded effective curvature, 1/mm, in ``[0, max_curvature]``.
-    length : float
-        Total insertion length, mm (>= 0).
     max_curvature : float
         Natural curvature of the needle without rotation, 1/mm (> 0).
     spin_length : float
@@ -502,7 +503,7 @@ def duty_cycled_insertion(
     theta = as_float("theta", theta)
     kmax = as_float("max_curvature", max_curvature, positive=True)
     kappa = as_float("curvature", curvature, nonnegative=True)
-    length = as_float("length", length, nonnegative=True)
+    length = as_float("length", length, nonnegative=True, high=MAX_NEEDLE_LENGTH)
     spin = as_float("spin_length", spin_length, positive=True)
     if kappa > kmax * (1.0 + 1e-12):
         raise InvalidInputError(f"curvature must be <= max_curvature={kmax}, got {kappa}")

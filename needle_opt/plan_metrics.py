@@ -3,20 +3,15 @@
 from __future__ import annotations
 
 import math
-from typing import Sequence
-
 import numpy as np
 
-from .kinematics import Pose, Triplet
 from .verify import replay
 
 __all__ = ["plan_metrics"]
 
 
-def plan_metrics(
-    scene, entry: Pose, triplets: Sequence[Triplet], max_curvature: float, rotation_threshold: float = math.radians(5.0)
-) -> dict[str, float]:
-    """Length, curvature and clearance figures of a plan.
+def plan_metrics(plan, rotation_threshold: float = math.radians(5.0)) -> dict[str, float]:
+    """Length, curvature and clearance figures of a :class:`~needle_opt.plan.Plan`.
 
     Returns
     -------
@@ -27,10 +22,11 @@ def plan_metrics(
         1/mm); ``reorientations``: the number of bevel rotations larger than ``rotation_threshold``
         rad before arcs that actually bend (curvature > 5 % of ``max_curvature``).
     """
-    controls = np.asarray([tuple(t) for t in triplets], dtype=float).reshape(-1, 3)
+    scene, max_curvature = plan.scene, plan.needle.max_curvature
+    controls = np.asarray([tuple(t) for t in plan.triplets], dtype=float).reshape(-1, 3)
     theta, length, kappa = controls.T
-    dense = replay(entry, controls, spacing=0.1)
-    clearance = float(scene.clearance(dense).min() - scene.needle_radius) if scene.obstacles else math.inf
+    dense = replay(plan.entry, controls, spacing=0.1)
+    clearance = float(scene.clearance(dense).min() - plan.needle.radius) if scene.obstacles else math.inf
     # arc k bends along its rolled y axis: u_k = (kappa_k, 0); arc k+1 is rolled by theta_{k+1} from it
     variation = float(np.sum(np.abs(kappa[1:] * np.exp(1j * theta[1:]) - kappa[:-1]))) if len(kappa) > 1 else 0.0
     wrapped = np.abs(np.angle(np.exp(1j * theta)))

@@ -23,6 +23,7 @@ import numpy as np
 from ._validation import as_float, strict_options
 from .errors import OptionsError
 from .kinematics import Pose, _move_scalar, duty_cycled_insertion
+from .needle import Needle, check_needle
 
 __all__ = ["PlantOptions", "NeedlePlant"]
 
@@ -37,9 +38,8 @@ class PlantOptions:
     Attributes
     ----------
     model : {"duty_cycled", "ideal"}
-        Literal duty-cycled insertion (default) or the ideal effective-curvature arc.
-    spin_length : float
-        Insertion length during one full spin of the literal duty cycle, mm.
+        Literal duty-cycled insertion (default; one full spin per ``needle.spin_length`` mm) or the
+        ideal effective-curvature arc.
     curvature_scale : float
         True natural curvature / modelled ``max_curvature`` (1.2 = 20 % more curvature), > 0.
     curvature_noise : float
@@ -51,7 +51,6 @@ class PlantOptions:
     """
 
     model: str = "duty_cycled"
-    spin_length: float = 1.0
     curvature_scale: float = 1.0
     curvature_noise: float = 0.0
     roll_noise: float = 0.0
@@ -60,7 +59,6 @@ class PlantOptions:
     def __post_init__(self) -> None:
         if self.model not in _MODELS:
             raise OptionsError(f"model must be one of {_MODELS}, got {self.model!r}")
-        as_float("spin_length", self.spin_length, OptionsError, positive=True)
         as_float("curvature_scale", self.curvature_scale, OptionsError, positive=True)
         as_float("curvature_noise", self.curvature_noise, OptionsError, nonnegative=True)
         as_float("roll_noise", self.roll_noise, OptionsError, nonnegative=True)
@@ -74,17 +72,18 @@ class NeedlePlant:
     ----------
     pose : Pose
         True initial tip pose.
-    max_curvature : float
-        Modelled natural curvature the controller assumes, 1/mm.
+    needle : Needle
+        The modelled needle (κmax the controller assumes; spin length of the duty cycle).
     options : PlantOptions
     rng : numpy.random.Generator
         Source of the process noise (drawn on every step, so the stream is the same whatever the
         commands are).
     """
 
-    def __init__(self, pose: Pose, max_curvature: float, options: PlantOptions, rng: np.random.Generator) -> None:
+    def __init__(self, pose: Pose, needle: Needle, options: PlantOptions, rng: np.random.Generator) -> None:
         self.pose = pose
-        self.max_curvature = float(max_curvature)
+        self.needle = check_needle(needle)
+        self.max_curvature = needle.max_curvature
         self.options = options
         self._rng = rng
         self._offset = 0.0  # tip angle minus base angle, in [-lag, lag]
@@ -96,14 +95,14 @@ class NeedlePlant:
         self._offset = min(max(old - base_step, -lag), lag)
         return base_step + self._offset - old
 
-    def execute(self, theta: float, curvature: float, length: float, samples: bool = False):
+    def execute(self, theta: float, length: float, curvature: float, samples: bool = False):
         """Execute one command; returns the new true pose and optionally the sampled motion.
 
         Parameters
         ----------
-        theta, curvature, length : float
-            Commanded bevel rotation (rad), effective curvature (1/mm, in [0, max_curvature]) and
-            insertion length (mm).
+        theta, length, curvature : float
+            Commanded bevel rotation (rad), insertion length (mm) and effective curvature (1/mm, in
+            [0, max_curvature]).
         samples : bool
             Also return positions (M, 3) along the motion, start included, for collision checks.
         """
@@ -123,7 +122,7 @@ class NeedlePlant:
             end = Pose._trusted(p, q)
             trace = _arc_samples(start, roll, length, kappa) if samples else None
         else:
-            result = duty_cycled_insertion(start, roll, kappa, length, true_kmax, o.spin_length, samples=samples)
+            result = duty_cycled_insertion(start, roll, length, kappa, true_kmax, self.needle.spin_length, samples=samples)
             end, trace = (result[0], result[1][:, :3]) if samples else (result, None)
         if flip:
             p, q = _move_scalar(end.position, end.quaternion, -math.pi, 0.0, 0.0)

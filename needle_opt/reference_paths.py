@@ -14,7 +14,7 @@ from importlib import resources
 from .errors import InvalidInputError
 from .path import Path
 
-__all__ = ["SEEDS", "dbs_path", "reference_file"]
+__all__ = ["SEEDS", "dbs_path", "dbs_plan", "reference_file"]
 
 #: RRT seeds (``numpy.random.default_rng(seed)``) of the shipped paths.
 SEEDS = {"A": 1, "B": 4}
@@ -34,3 +34,13 @@ def dbs_path(name: str) -> Path:
     """
     with resources.as_file(reference_file(name)) as file:
         return Path.from_csv(file)
+
+
+def dbs_plan(name: str) -> "Plan":
+    """Reference path ``"A"`` or ``"B"`` as a :class:`~needle_opt.plan.Plan` in :func:`dbs_scene`
+    for the default :class:`~needle_opt.needle.Needle` (the one it was planned for)."""
+    from .needle import Needle
+    from .plan import Plan
+    from .scene import dbs_scene
+
+    return Plan.from_path(dbs_path(name), Needle(), dbs_scene())

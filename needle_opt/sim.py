@@ -6,9 +6,10 @@ mismatch. The imager (:class:`~needle_opt.sensor.TipSensor`) reports noisy tip p
 :class:`~needle_opt.estimation.NeedleEKF` turns into a pose estimate. The controller sees only that
 estimate and the inserted length.
 
-The controller is any object with ``name``, ``reset(path)`` and
-``step(estimate, inserted_length) -> Command``. This module never imports a controller package
-(see :mod:`mpc.base`). The controller owns the step length ``ds``, as in Alg. 2. The simulator
+The controller is any object satisfying :class:`~needle_opt.interfaces.Controller` (``name``,
+``reset(plan_or_path)``, ``step(estimate, inserted_length) -> Command``); the estimator any object
+satisfying :class:`~needle_opt.interfaces.Estimator` (the EKF by default). This module never imports
+a controller package. The controller owns the step length ``ds``, as in Alg. 2. The simulator
 executes the commanded length, clipped so that the insertion ends at the target depth.
 
 The insertion stops when the estimated tip reaches the end of the path ("reached depth"), the true
@@ -28,11 +29,13 @@ from typing import Any
 import numpy as np
 
 from ._validation import as_array, as_float, strict_options
-from .command import FALLBACK, OK, STOP_STATUSES, Command
 from .errors import InvalidInputError, OptionsError
 from .estimation import EKFOptions, NeedleEKF
+from .interfaces import FALLBACK, OK, STOP_STATUSES, Command
 from .kinematics import Pose
+from .needle import Needle, check_same_needle
 from .path import Path
+from .plan import Plan
 from .plant import NeedlePlant, PlantOptions
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize
 from .scene import Scene
@@ -54,9 +57,10 @@ class SimConfig:
 
     Attributes
     ----------
-    max_curvature : float
-        Modelled natural curvature of the needle, 1/mm (the plant's true value is this times
-        ``plant.curvature_scale``).
+    needle : Needle or None
+        The modelled needle (the plant's true κmax is ``needle.max_curvature * plant.curvature_scale``).
+        ``None`` (default) takes the plan's needle (``Needle()`` for a bare path); a needle that
+        differs from the plan's or the controller's is an :class:`OptionsError` naming both.
     plant : PlantOptions
         How the true needle executes commands (duty cycling, mismatch).
     sensor : SensorOptions
@@ -85,7 +89,7 @@ class SimConfig:
         graze shallower than about ``spacing² / (8 R)`` on an obstacle of radius ``R``.
     """
 
-    max_curvature: float = 1.0 / 25.0
+    needle: Needle | None = None
     plant: PlantOptions = field(default_factory=PlantOptions)
     sensor: SensorOptions = field(default_factory=SensorOptions)
     ekf: EKFOptions = field(default_factory=EKFOptions)
@@ -104,7 +108,8 @@ class SimConfig:
                 raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         if not isinstance(self.matched_filter, bool):
             raise OptionsError(f"matched_filter must be a bool, got {self.matched_filter!r}")
-        as_float("max_curvature", self.max_curvature, OptionsError, positive=True)
+        if self.needle is not None and not isinstance(self.needle, Needle):
+            raise OptionsError(f"needle must be a needle_opt.Needle or None, got {type(self.needle).__name__}")
         for name in ("initial_position_sigma", "initial_heading_sigma", "initial_roll_sigma"):
             as_float(name, getattr(self, name), OptionsError, nonnegative=True)
         offset = as_array("entry_offset", self.entry_offset, (6,), OptionsError)
@@ -181,7 +186,7 @@ class Trial:
     injected_outliers : ndarray (K+1,) of bool
         Frames the sensor replaced by a spurious detection.
     commands : ndarray (K, 3)
-        Executed ``[theta, curvature, length]`` (length after clipping at the target depth).
+        Executed ``[theta, length, curvature]`` (length after clipping at the target depth).
     command_status : tuple of str
     controller_times : ndarray (K,)
         Wall time of each ``controller.step``, s.
@@ -192,6 +197,7 @@ class Trial:
     controller: str
     path: Path
     target: np.ndarray
+    needle: Needle
     inserted: np.ndarray
     true_poses: np.ndarray
     estimated_poses: np.ndarray
@@ -216,14 +222,10 @@ class Trial:
         return self.path.distances(self.estimated_poses[:, :3])[1]
 
 
-def _check_controller(controller: Any) -> str:
-    for attr in ("reset", "step"):
-        if not callable(getattr(controller, attr, None)):
-            raise InvalidInputError(
-                f"controller must have reset(path) and step(estimate, inserted_length); "
-                f"{type(controller).__name__} has no {attr}()"
-            )
-    return str(getattr(controller, "name", type(controller).__name__))
+def _check_protocol(obj: Any, what: str, methods: tuple[str, ...], signature: str) -> None:
+    for attr in methods:
+        if not callable(getattr(obj, attr, None)):
+            raise InvalidInputError(f"{what} must have {signature}; {type(obj).__name__} has no {attr}()")
 
 
 def _perturbed_entry(entry: Pose, config: SimConfig, rng: np.random.Generator) -> Pose:
@@ -262,9 +264,9 @@ class _ClearanceTracker:
     few steps.
     """
 
-    def __init__(self, scene: Scene) -> None:
+    def __init__(self, scene: Scene, radius: float) -> None:
         self.obstacles = scene.obstacles
-        self.radius = scene.needle_radius
+        self.radius = radius
         self.references = np.zeros((len(self.obstacles), 3))
         self.distances = np.full(len(self.obstacles), -np.inf)  # -inf: never evaluated
         self.minimum = math.inf
@@ -287,10 +289,12 @@ class _ClearanceTracker:
 
 
 def _validate_command(command: Any, name: str, kmax: float) -> Command:
+    if not isinstance(command, Command):
+        raise InvalidInputError(f"controller {name!r} must return a needle_opt.interfaces.Command(theta, length, curvature), got {command!r:.80}")
     try:
-        theta, curvature, length = (float(command[0]), float(command[1]), float(command[2]))
-    except (TypeError, ValueError, IndexError):
-        raise InvalidInputError(f"controller {name!r} must return a Command(theta, curvature, length), got {command!r}") from None
+        theta, length, curvature = (float(command.theta), float(command.length), float(command.curvature))
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"controller {name!r} must return a Command(theta, length, curvature) of numbers, got {command!r:.80}") from None
     status = getattr(command, "status", OK)
     if status in STOP_STATUSES:
         return Command(0.0, 0.0, 0.0, status)
@@ -300,49 +304,91 @@ def _validate_command(command: Any, name: str, kmax: float) -> Command:
         raise InvalidInputError(f"controller {name!r} returned curvature {curvature} outside [0, {kmax}]")
     if length <= 0.0:
         raise InvalidInputError(f"controller {name!r} returned a non-positive length {length}")
-    return Command(theta, min(curvature, kmax), length, status)
+    return Command(theta, length, min(curvature, kmax), status)
 
 
-def simulate(scene: Scene, path: Path, controller: Any, config: SimConfig | None = None, *, rng: np.random.Generator) -> Trial:
-    """Run one closed-loop insertion along ``path`` with ``controller``.
+def _resolve(scene: Scene | None, plan: Plan | Path, config: SimConfig) -> tuple[Scene, Path, Needle, np.ndarray, Plan | Path]:
+    """Scene, reference path, needle and target of a trial, with every mismatch refused."""
+    if isinstance(plan, Plan):
+        if scene is None:
+            scene = plan.scene
+        elif not isinstance(scene, Scene):
+            raise InvalidInputError(f"scene must be a needle_opt.Scene or None, got {type(scene).__name__}")
+        elif scene.digest != plan.scene.digest:
+            raise OptionsError(
+                f"the plan was made in scene {plan.scene.name!r} ({plan.scene.digest[:12]}) but simulate got scene "
+                f"{scene.name!r} ({scene.digest[:12]}); pass scene=None, or plan.with_scene(scene) on purpose"
+            )
+        needle = plan.needle
+        if config.needle is not None:
+            check_same_needle(config.needle, "SimConfig.needle", needle, "the plan")
+        return scene, plan.path(), needle, plan.target.copy(), plan
+    if isinstance(plan, Path):
+        if not isinstance(scene, Scene):
+            raise InvalidInputError(f"scene must be a needle_opt.Scene when simulating a bare Path, got {type(scene).__name__}")
+        return scene, plan, config.needle or Needle(), scene.target.copy(), plan
+    raise InvalidInputError(f"plan must be a plan or path (needle_opt.Plan or Path), got {type(plan).__name__}")
+
+
+def simulate(
+    scene: Scene | None,
+    plan: Plan | Path,
+    controller: Any,
+    config: SimConfig | None = None,
+    *,
+    rng: np.random.Generator,
+    estimator: Any = None,
+) -> Trial:
+    """Run one closed-loop insertion along ``plan`` with ``controller``.
 
     Parameters
     ----------
-    scene : Scene
-        Obstacles and workspace the true needle is checked against.
-    path : Path
-        Reference path, entry → target (forward).
-    controller : object
-        Has ``name``, ``reset(path)`` and ``step(estimate: PoseEstimate, inserted_length: float)
-        -> Command``.
+    scene : Scene or None
+        Obstacles and workspace the true needle is checked against; ``None`` takes the plan's
+        scene. A scene whose :attr:`~needle_opt.Scene.digest` differs from the plan's is refused.
+    plan : Plan or Path
+        The plan (entry, triplets, needle, target) to follow, or a bare forward reference path
+        (then ``scene`` is required, the needle is ``config.needle`` or ``Needle()``, and the target
+        is ``scene.target``).
+    controller : Controller
+        Has ``name``, ``reset(plan_or_path)`` and ``step(estimate, inserted_length) -> Command``; a
+        ``needle`` attribute, when present, must equal the trial's needle.
     config : SimConfig, optional
     rng : numpy.random.Generator
         Seeds the initial deviation, the sensor noise and the plant noise (three independent
         child streams, so every controller run with the same seed sees the same entry error and
         the same noise sequence).
+    estimator : Estimator, optional
+        ``reset(entry_pose)``, ``predict(command)``, ``update(measurement or None) -> Pose``;
+        default: :class:`~needle_opt.estimation.NeedleEKF` with ``config.filter_options()``.
 
     Returns
     -------
     Trial
     """
-    if not isinstance(scene, Scene):
-        raise InvalidInputError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
-    if not isinstance(path, Path):
-        raise InvalidInputError(f"path must be a needle_opt.Path, got {type(path).__name__}")
     if config is None:
         config = SimConfig()
     elif not isinstance(config, SimConfig):
         raise OptionsError(f"config must be a SimConfig, got {type(config).__name__}")
+    scene, path, needle, target, reference = _resolve(scene, plan, config)
     if not isinstance(rng, np.random.Generator):
         raise InvalidInputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-    name = _check_controller(controller)
+    _check_protocol(controller, "controller", ("reset", "step"), "reset(plan_or_path) and step(estimate, inserted_length)")
+    name = str(getattr(controller, "name", type(controller).__name__))
+    controller_needle = getattr(controller, "needle", None)
+    if controller_needle is not None:
+        check_same_needle(controller_needle, f"controller {name!r}", needle, "the simulation")
+    if estimator is None:
+        estimator = NeedleEKF(path.entry, config.filter_options())
+    else:
+        _check_protocol(estimator, "estimator", ("reset", "predict", "update"), "reset(entry_pose), predict(command) and update(measurement)")
 
     init_rng, sensor_rng, plant_rng = rng.spawn(3)
-    kmax = config.max_curvature
-    plant = NeedlePlant(_perturbed_entry(path.entry, config, init_rng), kmax, config.plant, plant_rng)
+    kmax = needle.max_curvature
+    plant = NeedlePlant(_perturbed_entry(path.entry, config, init_rng), needle, config.plant, plant_rng)
     sensor = TipSensor(config.sensor, sensor_rng)
-    ekf = NeedleEKF(path.entry, config.filter_options())
-    controller.reset(path)
+    estimate = estimator.reset(path.entry)
+    controller.reset(reference)
     end_tangent = path.end.tangent
     limit = config.max_insertion_factor * path.length
 
@@ -351,31 +397,33 @@ def simulate(scene: Scene, path: Path, controller: Any, config: SimConfig | None
     meas_rows, meas_status, outlier_rows = [], [], []
     commands, statuses, times = [], [], []
     trace = [plant.pose.position[None]]
-    clearance = _ClearanceTracker(scene)
+    clearance = _ClearanceTracker(scene, needle.radius)
     clearance.add(trace[0])
     collided = False
     finishing = False
     stop_reason = ""
+    no_covariance = np.full((6, 6), np.nan)
 
     def record(measured: np.ndarray | None, status: str, outlier: bool) -> None:
-        estimate = ekf.estimate
         rows_inserted.append(inserted)
         true_rows.append(plant.pose.as_vector())
         est_rows.append(estimate.as_vector())
-        cov_rows.append(estimate.covariance)
+        covariance = getattr(estimate, "covariance", None)
+        cov_rows.append(no_covariance if covariance is None else covariance)
         meas_rows.append(measured if measured is not None else np.full(3, np.nan))
         meas_status.append(status)
         outlier_rows.append(outlier)
 
     while True:
         measurement = sensor.measure(plant.pose.position)
-        update = ekf.update(measurement.position)
-        status = "dropped" if measurement.position is None else ("accepted" if update.accepted else "rejected")
+        estimate = estimator.update(measurement.position)
+        last = getattr(estimator, "last_update", None)
+        accepted = True if last is None else bool(last.accepted)
+        status = "dropped" if measurement.position is None else ("accepted" if accepted else "rejected")
         record(measurement.position, status, measurement.outlier)
         if finishing:
             stop_reason = REACHED_DEPTH
             break
-        estimate = ekf.estimate
         remaining = _remaining(path, estimate.position, end_tangent)
         if remaining <= 1e-6:
             stop_reason = REACHED_DEPTH
@@ -390,13 +438,13 @@ def simulate(scene: Scene, path: Path, controller: Any, config: SimConfig | None
             break
         length = min(command.length, remaining)
         finishing = remaining <= command.length
-        _, motion = plant.execute(command.theta, command.curvature, length, samples=True)
+        _, motion = plant.execute(command.theta, length, command.curvature, samples=True)
         dense = _densify(motion, config.collision_spacing)
         trace.append(dense[1:])
-        commands.append((command.theta, command.curvature, length))
+        commands.append((command.theta, length, command.curvature))
         statuses.append(command.status)
         inserted += length
-        ekf.predict(command.theta, length, command.curvature)
+        estimate = estimator.predict(command._replace(length=length))
         if clearance.add(dense):
             collided, stop_reason = True, COLLISION
         elif not np.all(scene.in_workspace(dense)):
@@ -412,7 +460,6 @@ def simulate(scene: Scene, path: Path, controller: Any, config: SimConfig | None
     estimated = np.array(est_rows)
     _, err_true = path.distances(true_poses[:, :3])
     _, err_est = path.distances(estimated[:, :3])
-    target = path.end.position.copy()
     final_error = float(np.linalg.norm(true_poses[-1, :3] - target))
     times_arr = np.array(times)
     metrics = TrialMetrics(
@@ -437,6 +484,7 @@ def simulate(scene: Scene, path: Path, controller: Any, config: SimConfig | None
         controller=name,
         path=path,
         target=target,
+        needle=needle,
         inserted=np.array(rows_inserted),
         true_poses=true_poses,
         estimated_poses=estimated,

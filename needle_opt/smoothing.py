@@ -19,7 +19,7 @@ with :math:`s_1 = \sin a / a`, :math:`c_1 = (1 - \cos a)/a^2`, :math:`c_2 = (a -
 Multiple shooting: positions and rotation matrices of every node are decision variables tied by
 these equalities; the entry orientation is a free unit quaternion (the relaxed entry).
 
-Constraints: ``|u_k| <= kmax``; exact signed clearance (:mod:`needle_opt.casadi_geometry`) >= needle
+Constraints: ``|u_k| <= kmax``; exact signed clearance (each shape's ``casadi_distance``) >= needle
 radius + margin at every node and at ``intermediate_points`` points inside every arc; the first
 position in the entry zone, its heading within the entry cone (optional); the last position at the
 target; nodes inside the workspace. Objective (named weights in :class:`SmoothingOptions`): total
@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 import time
-import weakref
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,10 +44,11 @@ import casadi as ca
 import numpy as np
 
 from ._validation import as_float, as_int, strict_options
-from .casadi_geometry import signed_distance
 from .errors import OptionsError, PathError, ScenarioError
 from .kinematics import Pose, Triplet, get_triplet, move_arrays, triplets_arrays
+from .needle import Needle, check_needle, check_same_needle
 from .path import Path
+from .plan import Plan
 from .rotations import quat_about_x, quat_multiply, quat_to_matrix
 from .scene import Box, Scene, Sphere
 from .verify import Verification, verify_plan
@@ -66,8 +67,6 @@ class SmoothingOptions:
 
     Attributes
     ----------
-    max_curvature : float
-        κmax, 1/mm (> 0).
     clearance_margin : float
         Required gap between needle surface and obstacles, mm (>= 0); the planner's default.
     segment_length : float
@@ -109,7 +108,6 @@ class SmoothingOptions:
         Spacing of the returned interpolated path, mm (> 0).
     """
 
-    max_curvature: float = 1.0 / 25.0
     clearance_margin: float = 1.0
     segment_length: float = 3.0
     target_tolerance: float = 0.1
@@ -130,13 +128,8 @@ class SmoothingOptions:
     def __post_init__(self) -> None:
         E = OptionsError
         set_ = object.__setattr__
-        set_(self, "max_curvature", as_float("max_curvature", self.max_curvature, E, positive=True))
         set_(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
         set_(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True))
-        if self.segment_length * self.max_curvature > 0.5:
-            raise OptionsError(
-                f"segment_length * max_curvature must be <= 0.5 (arc angle per segment), got {self.segment_length * self.max_curvature:.3g}"
-            )
         set_(self, "target_tolerance", as_float("target_tolerance", self.target_tolerance, E, positive=True))
         for name in ("weight_length", "weight_curvature_variation", "weight_bevel_rotation", "weight_clearance", "comfort_distance", "clearance_safety"):
             set_(self, name, as_float(name, getattr(self, name), E, nonnegative=True))
@@ -190,6 +183,7 @@ class SmoothingResult:
     seed: Path | None = None
     controls: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     constraint_violation: float = math.nan
+    plan: Plan | None = None
 
 
 # ------------------------------------------------------------------------------------- dynamics
@@ -253,6 +247,8 @@ class Smoother:
     n_segments : int
         Number of constant-curvature segments N (>= 2).
     options : SmoothingOptions
+    needle : Needle, optional
+        The needle (κmax bounds the curvature; clearance from its radius); default ``Needle()``.
 
     Attributes
     ----------
@@ -262,7 +258,7 @@ class Smoother:
 
     builds = 0
 
-    def __init__(self, scene: Scene, n_segments: int, options: SmoothingOptions | None = None) -> None:
+    def __init__(self, scene: Scene, n_segments: int, options: SmoothingOptions | None = None, *, needle: Needle | None = None) -> None:
         if not isinstance(scene, Scene):
             raise ScenarioError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
         self.options = options = SmoothingOptions() if options is None else options
@@ -270,9 +266,12 @@ class Smoother:
             raise OptionsError(f"options must be SmoothingOptions, got {type(options).__name__}")
         self.n = n = as_int("n_segments", n_segments, OptionsError, low=2)
         self.scene = scene
+        self.needle = needle = Needle() if needle is None else check_needle(needle)
         Smoother.builds += 1
-        kmax = options.max_curvature
-        need = scene.needle_radius + options.clearance_margin
+        kmax = needle.max_curvature
+        if options.segment_length * kmax > 0.5:
+            raise OptionsError(f"segment_length * needle max_curvature must be <= 0.5 (arc angle per segment), got {options.segment_length * kmax:.3g}")
+        need = needle.radius + options.clearance_margin
         comfort = need + options.comfort_distance
 
         P = ca.SX.sym("P", 3, n + 1)
@@ -304,7 +303,7 @@ class Smoother:
         hinge = 0
         for point in clearance_points:
             for obstacle in scene.obstacles:
-                d = signed_distance(obstacle, point)
+                d = obstacle.casadi_distance(point)
                 g.append(d)
                 lbg.append(need + options.clearance_safety)
                 ubg.append(ca.inf)
@@ -382,8 +381,8 @@ class Smoother:
         for k in range(n):
             u = _controls_from_pose(p, q, targets[k])
             kappa = float(np.linalg.norm(u))
-            if kappa > self.options.max_curvature:
-                u *= self.options.max_curvature / kappa
+            if kappa > self.needle.max_curvature:
+                u *= self.needle.max_curvature / kappa
             theta = math.atan2(u[1], u[0]) if kappa > 0 else 0.0
             # the NLP frames carry no roll: bend in direction theta without rotating the frame
             step_p, step_q = move_arrays(p, q, theta, h, float(np.linalg.norm(u)))
@@ -432,8 +431,9 @@ class Smoother:
             scene,
             entry,
             triplets,
-            max_curvature=options.max_curvature,
+            needle=self.needle,
             margin=options.clearance_margin,
+            target=target,
             target_tolerance=options.target_tolerance,
             entry_direction=self._entry_direction(),
             entry_cone=options.entry_cone,
@@ -458,6 +458,7 @@ class Smoother:
             seed,
             controls,
             violation,
+            Plan(entry, tuple(triplets), self.needle, target, scene),
         )
 
     def _fallback(self, seed, target, start_time, status, iterations, seed_objective, smoothed_objective):
@@ -466,7 +467,7 @@ class Smoother:
         def make(message: str) -> SmoothingResult:
             triplets = tuple(seed.triplets())
             verification = verify_plan(
-                scene, seed.entry, triplets, max_curvature=options.max_curvature, margin=options.clearance_margin, target_tolerance=options.target_tolerance
+                scene, seed.entry, triplets, needle=self.needle, margin=options.clearance_margin, target=target, target_tolerance=options.target_tolerance
             )
             return SmoothingResult(
                 False,
@@ -488,13 +489,17 @@ class Smoother:
         return make
 
 
-_CACHE: "weakref.WeakKeyDictionary[Scene, dict]" = weakref.WeakKeyDictionary()
+_CACHE: "OrderedDict[tuple, Smoother]" = OrderedDict()
+_CACHE_SIZE = 16
 
 
-def smooth(path: Path, scene: Scene, options: SmoothingOptions | None = None) -> SmoothingResult:
-    """Smooth a forward seed ``path`` (entry → target) in ``scene``; see the module docstring.
+def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: SmoothingOptions | None = None, *, needle: Needle | None = None) -> SmoothingResult:
+    """Smooth a seed (a :class:`~needle_opt.plan.Plan`, or a forward :class:`Path` entry → target); see the module docstring.
 
-    The NLP is cached per scene, segment count and options, so repeated calls re-solve it.
+    A plan brings its scene, needle and target (a ``scene`` or ``needle`` that contradicts it is an
+    :class:`OptionsError`); a bare path needs ``scene`` and smooths towards ``scene.target`` with
+    ``needle`` (default ``Needle()``). The NLP is cached by scene content, segment count, needle and
+    options, so repeated calls (also on an equal scene reloaded from TOML) re-solve it.
 
     Raises
     ------
@@ -505,18 +510,33 @@ def smooth(path: Path, scene: Scene, options: SmoothingOptions | None = None) ->
     options = SmoothingOptions() if options is None else options
     if not isinstance(options, SmoothingOptions):
         raise OptionsError(f"options must be SmoothingOptions, got {type(options).__name__}")
-    if not isinstance(scene, Scene):
-        raise ScenarioError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
-    if not isinstance(path, Path):
-        raise PathError(f"path must be a needle_opt.Path, got {type(path).__name__}")
+    if isinstance(plan_or_path, Plan):
+        plan = plan_or_path
+        if scene is not None and (not isinstance(scene, Scene) or scene.digest != plan.scene.digest):
+            name = scene.name if isinstance(scene, Scene) else type(scene).__name__
+            raise OptionsError(f"the plan was made in scene {plan.scene.name!r} ({plan.scene.digest[:12]}) but smooth got scene {name!r}; pass scene=None")
+        if needle is not None:
+            check_same_needle(needle, "smooth(needle=)", plan.needle, "the plan")
+        scene, needle, target, path = plan.scene, plan.needle, plan.target, plan.path()
+    elif isinstance(plan_or_path, Path):
+        if not isinstance(scene, Scene):
+            raise ScenarioError(f"scene must be a needle_opt.Scene when smoothing a bare Path, got {type(scene).__name__}")
+        needle = Needle() if needle is None else check_needle(needle)
+        target, path = scene.target, plan_or_path
+    else:
+        raise PathError(f"smooth needs a plan or path (needle_opt.Plan or Path), got {type(plan_or_path).__name__}")
     # N depends on the scene only (not on the seed's length: h is free), so one NLP serves all seeds
-    depth = float(np.linalg.norm(scene.target - scene.entry_center))
+    depth = float(np.linalg.norm(target - scene.entry_center))
     n = max(2, math.ceil(1.15 * depth / options.segment_length))
-    per_scene = _CACHE.setdefault(scene, {})
-    key = (n, options)
-    if key not in per_scene:
-        per_scene[key] = Smoother(scene, n, options)
-    return per_scene[key].solve(path)
+    key = (scene.digest, n, options, needle)
+    smoother = _CACHE.get(key)
+    if smoother is None:
+        smoother = _CACHE[key] = Smoother(scene, n, options, needle=needle)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    else:
+        _CACHE.move_to_end(key)
+    return smoother.solve(path, target)
 
 
 # ------------------------------------------------------------------------------------- seeds

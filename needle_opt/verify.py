@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from .kinematics import Pose, Triplet, move_arrays
+from .needle import Needle, check_needle
 from .path import Path
 
 __all__ = ["Verification", "verify_plan", "replay"]
@@ -69,8 +70,9 @@ def verify_plan(
     entry: Pose,
     triplets: Sequence[Triplet | Sequence[float]],
     *,
-    max_curvature: float,
+    needle: Needle,
     margin: float,
+    target: np.ndarray | None = None,
     target_tolerance: float = 1e-6,
     spacing: float = 0.1,
     entry_direction: np.ndarray | None = None,
@@ -80,10 +82,14 @@ def verify_plan(
 
     Checks: the entry lies in the entry zone (and its tangent within ``entry_cone`` rad of
     ``entry_direction`` if given); the replayed end lies within ``target_tolerance`` mm of the
-    target; every curvature is ``<= max_curvature``; the exact clearance of the centre line,
-    sampled every ``spacing`` mm, is ``>= needle_radius + margin`` and the samples stay inside the
-    workspace; and the python-fcl capsule check (conservative) finds no contact.
+    target (``target``, default ``scene.target``); every curvature is ``<= needle.max_curvature``;
+    the exact clearance of the centre line, sampled every ``spacing`` mm, is
+    ``>= needle.radius + margin`` and the samples stay inside the workspace; and the python-fcl
+    capsule check (conservative) finds no contact.
     """
+    check_needle(needle, "verify_plan needle")
+    max_curvature = needle.max_curvature
+    goal = scene.target if target is None else np.asarray(target, dtype=float)
     reasons: list[str] = []
     controls = np.asarray([tuple(t) for t in triplets], dtype=float).reshape(-1, 3)
     if controls.shape[0] == 0:
@@ -100,12 +106,12 @@ def verify_plan(
         if angle > entry_cone + 1e-9:
             reasons.append(f"entry heading is {math.degrees(angle):.2f} deg off entry_direction (limit {math.degrees(entry_cone):.2f} deg)")
     dense = replay(entry, controls, spacing)
-    end_error = float(np.linalg.norm(dense[-1] - scene.target))
+    end_error = float(np.linalg.norm(dense[-1] - goal))
     if end_error > target_tolerance:
         reasons.append(f"replayed end is {end_error:.3g} mm from the target (tolerance {target_tolerance:.3g} mm)")
-    need = scene.needle_radius + margin
-    clearance = scene.clearance(dense).min() if scene.obstacles else math.inf
-    min_clearance = float(clearance - scene.needle_radius)
+    need = needle.radius + margin
+    clearance = scene.clearance(dense).min() - scene.distance_error if scene.obstacles else math.inf
+    min_clearance = float(clearance - needle.radius)
     if clearance < need - 1e-9:
         reasons.append(f"needle clearance {min_clearance:.4f} mm is below the margin {margin:.4f} mm")
     if not np.all(scene.in_workspace(dense)):
@@ -114,6 +120,11 @@ def verify_plan(
         path = Path.from_triplets(entry, controls)
         # fcl inflates by the chord sagitta (<= 0.02 mm) and circumscribes cones (< 0.05 mm for
         # r <= 10 mm), so it checks a slightly looser margin: continuous, not sampled, evidence.
-        if not scene.path_is_free(path, margin=max(0.0, margin - 0.1), method="fcl"):
+        if not scene.path_is_free(path, margin=max(0.0, margin - 0.1), method="fcl", needle=needle):
             reasons.append("python-fcl swept check reports a contact")
     return Verification(not reasons, tuple(reasons), end_error, kmax, min_clearance, float(controls[:, 1].sum()))
+
+
+def verify(plan, margin: float, **kwargs) -> Verification:
+    """:func:`verify_plan` of a :class:`~needle_opt.plan.Plan` (its scene, needle and target)."""
+    return verify_plan(plan.scene, plan.entry, plan.triplets, needle=plan.needle, margin=margin, target=plan.target, **kwargs)

@@ -42,7 +42,9 @@ import numpy as np
 from needle_opt._validation import as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, ScenarioError
 from needle_opt.kinematics import Pose, Triplet, move_arrays, reachable_arrays, triplets_arrays
+from needle_opt.needle import Needle, check_needle
 from needle_opt.path import Path
+from needle_opt.plan import Plan
 from needle_opt.rotations import quat_about_z, quat_multiply, quat_rotate
 from needle_opt.scene import Box, Scene
 from needle_opt.verify import Verification, verify_plan
@@ -60,8 +62,6 @@ class RRTOptions:
 
     Attributes
     ----------
-    max_curvature : float
-        Largest needle curvature κmax, 1/mm (> 0). Default 1/25 (the paper's Figs. 6–7).
     segment_length : float
         Arc length L of one tree extension, mm (> 0).
     goal_bias : float
@@ -92,7 +92,6 @@ class RRTOptions:
         Padding of the improved variant's sampling box around entry zone and target, mm (>= 0).
     """
 
-    max_curvature: float = 1.0 / 25.0
     segment_length: float = 5.0
     goal_bias: float = 0.1
     max_iterations: int = 20000
@@ -108,7 +107,6 @@ class RRTOptions:
 
     def __post_init__(self) -> None:
         E = OptionsError
-        object.__setattr__(self, "max_curvature", as_float("max_curvature", self.max_curvature, E, positive=True))
         object.__setattr__(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True))
         object.__setattr__(self, "goal_bias", as_float("goal_bias", self.goal_bias, E, low=0.0, high=1.0))
         object.__setattr__(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
@@ -186,6 +184,8 @@ class PlanResult:
         The independent check of the solution.
     variant : str
         The algorithm that ran.
+    plan : Plan or None
+        The solution as a :class:`~needle_opt.plan.Plan` (entry, triplets, needle, target, scene).
     """
 
     success: bool
@@ -199,6 +199,7 @@ class PlanResult:
     path: Path | None = None
     verification: Verification | None = None
     variant: str = "improved"
+    plan: Plan | None = None
 
     @property
     def tree_size(self) -> int:
@@ -244,27 +245,33 @@ class RRTPlanner:
     Parameters
     ----------
     scene : Scene
+    needle : Needle
+        The needle (κmax bounds every arc; the radius sets the clearance).
     options : RRTOptions
 
     Examples
     --------
     >>> import numpy as np
-    >>> from needle_opt import dbs_scene
+    >>> from needle_opt import Needle, dbs_scene
     >>> from rrt import RRTPlanner, RRTOptions
-    >>> result = RRTPlanner(dbs_scene(), RRTOptions()).plan(np.random.default_rng(0))
+    >>> result = RRTPlanner(dbs_scene(), Needle(), RRTOptions()).plan(np.random.default_rng(0))
     >>> result.success
     True
     """
 
-    def __init__(self, scene: Scene, options: RRTOptions | None = None) -> None:
+    def __init__(self, scene: Scene, needle: Needle | None = None, options: RRTOptions | None = None) -> None:
         if not isinstance(scene, Scene):
             raise ScenarioError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
+        if isinstance(needle, RRTOptions) and options is None:  # RRTPlanner(scene, options): the default needle
+            needle, options = None, needle
+        self.needle = Needle() if needle is None else check_needle(needle)
         options = RRTOptions() if options is None else options
         if not isinstance(options, RRTOptions):
             raise OptionsError(f"options must be RRTOptions, got {type(options).__name__}")
         self.scene = scene
         self.options = options
         self._checker = scene.collision_checker
+        self._need = self.needle.radius + options.clearance_margin
         if options.variant == "paper":
             self._sampling = scene.workspace
         else:
@@ -295,7 +302,7 @@ class RRTPlanner:
         opts, scene = self.options, self.scene
         tree = _Growth()
         margin = opts.clearance_margin
-        need = scene.needle_radius + margin
+        need = self.needle.radius + margin
         target_clearance = float(scene.clearance(scene.target)) if scene.obstacles else math.inf
         if target_clearance < need:
             return PlanResult(
@@ -343,7 +350,7 @@ class RRTPlanner:
 
     # ---------------------------------------------------------------------------------- growth
     def _arc_free(self, p: np.ndarray, q: np.ndarray, theta: float, length: float, curvature: float) -> bool:
-        return self._checker.arc_free_arrays(p, q, theta, length, curvature, self.options.clearance_margin)
+        return self._checker.arc_free_arrays(p, q, theta, length, curvature, self._need)
 
     def _extend_paper(self, tree: _Growth, sample: np.ndarray) -> int:
         opts = self.options
@@ -355,7 +362,7 @@ class RRTPlanner:
         if dist < 1e-9:
             return -1
         new = p + direction * (opts.segment_length / dist)
-        if not reachable_arrays(p, q, new, opts.max_curvature):  # eq. (1) in the parent's frame
+        if not reachable_arrays(p, q, new, self.needle.max_curvature):  # eq. (1) in the parent's frame
             return -1
         theta, length, curvature = (float(v) for v in triplets_arrays(p, q, new))
         if not self._arc_free(p, q, theta, length, curvature):
@@ -369,14 +376,14 @@ class RRTPlanner:
         theta, length, curvature = triplets_arrays(tree.p[:n], tree.q[:n], sample)
         if free_root:  # the target's heading is free: a straight segment reaches any point
             theta[0], length[0], curvature[0] = 0.0, float(np.linalg.norm(sample - tree.p[0])), 0.0
-        feasible = (curvature <= opts.max_curvature) & np.isfinite(length) & (length > 1e-6)
+        feasible = (curvature <= self.needle.max_curvature) & np.isfinite(length) & (length > 1e-6)
         if np.any(feasible):
             parent = int(np.flatnonzero(feasible)[np.argmin(length[feasible])])
             step, kappa = min(opts.segment_length, float(length[parent])), float(curvature[parent])
         else:  # nobody reaches it: the Euclidean-nearest node turns towards it as hard as it can
             d = tree.p[:n] - sample
             parent = int(np.argmin(np.einsum("ij,ij->i", d, d)))
-            step, kappa = opts.segment_length, opts.max_curvature
+            step, kappa = opts.segment_length, self.needle.max_curvature
         th = float(theta[parent])  # 0 for the free root, whose frame is built to face the sample
         p = tree.p[parent]
         q = _looking_along(sample - p) if (free_root and parent == 0) else tree.q[parent]
@@ -405,7 +412,7 @@ class RRTPlanner:
         else:
             q = np.broadcast_to(tree.q[node], (len(candidates), 4))
             theta, length, curvature = triplets_arrays(p, tree.q[node], candidates)
-        ok = (curvature <= opts.max_curvature) & np.isfinite(length) & (length > 1e-6) & (curvature * length <= opts.max_arc_angle)
+        ok = (curvature <= self.needle.max_curvature) & np.isfinite(length) & (length > 1e-6) & (curvature * length <= opts.max_arc_angle)
         if self._entry_dir is not None and np.any(ok):
             _, q_end = move_arrays(p, q, theta, length, curvature)
             forward = -quat_rotate(q_end, _EX)
@@ -436,7 +443,7 @@ class RRTPlanner:
             scene,
             entry,
             triplets,
-            max_curvature=opts.max_curvature,
+            needle=self.needle,
             margin=opts.clearance_margin,
             entry_direction=self._entry_dir,
             entry_cone=opts.entry_cone,
@@ -458,4 +465,5 @@ class RRTPlanner:
             )
         path = Path.from_triplets(entry, triplets).interpolate(opts.path_spacing, method="arc")
         message = f"reached the entry zone after {iterations} samples ({len(tree)} nodes, {len(triplets)} arcs, {verification.length:.1f} mm)"
-        return PlanResult(True, message, iterations, time.perf_counter() - start, tree, waypoints, entry, tuple(triplets), path, verification, opts.variant)
+        plan = Plan(entry, tuple(triplets), self.needle, scene.target, scene)
+        return PlanResult(True, message, iterations, time.perf_counter() - start, tree, waypoints, entry, tuple(triplets), path, verification, opts.variant, plan)

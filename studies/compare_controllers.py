@@ -68,10 +68,10 @@ def _controller(name: str):
 
 
 @functools.lru_cache(maxsize=None)
-def _path(directory: str, name: str):
-    from needle_opt import Path as NeedlePath
+def _plan(directory: str, name: str):
+    from needle_opt import load_plan
 
-    return NeedlePath.from_csv(Path(directory) / f"{name}.csv")
+    return load_plan(Path(directory) / f"{name}.toml")
 
 
 @functools.lru_cache(maxsize=None)
@@ -85,21 +85,21 @@ def run_trial(condition: dict, rng: np.random.Generator) -> dict:
     """One closed-loop insertion of ``condition`` (controller, path, fault)."""
     from needle_opt.sim import simulate
 
-    trial = simulate(_scene(), _path(condition["_paths"], condition["path"]), _controller(condition["controller"]), sim_config(condition["fault"]), rng=rng)
+    trial = simulate(None, _plan(condition["_paths"], condition["path"]), _controller(condition["controller"]), sim_config(condition["fault"]), rng=rng)
     return trial.metrics.as_dict()
 
 
 def prepare_paths(directory: Path, targets: int) -> list[str]:
-    """Write the reference paths and ``targets`` planned + smoothed random-target paths to ``directory``."""
-    from needle_opt import dbs_scene
-    from needle_opt.reference_paths import dbs_path
+    """Write the reference plans and ``targets`` planned + smoothed random-target plans to ``directory``."""
+    from needle_opt import Needle, dbs_scene
+    from needle_opt.reference_paths import dbs_plan
     from needle_opt.smoothing import smooth
     from rrt import RRTOptions, RRTPlanner
 
     directory.mkdir(parents=True, exist_ok=True)
     names = []
     for name in ("A", "B"):
-        dbs_path(name).to_csv(directory / f"{name}.csv")
+        dbs_plan(name).save(directory / f"{name}.toml")
         names.append(name)
     scene = dbs_scene()
     rng = np.random.default_rng(STUDY_SEED)
@@ -107,17 +107,16 @@ def prepare_paths(directory: Path, targets: int) -> list[str]:
     while len(names) < 2 + targets:
         name = f"T{index:02d}"
         index += 1
-        file = directory / f"{name}.csv"
+        file = directory / f"{name}.toml"
         if file.exists():
             names.append(name)
             continue
         target_scene = scene.with_target(scene.sample_target(rng))
-        plan = RRTPlanner(target_scene, RRTOptions()).plan(np.random.default_rng([STUDY_SEED, index]))
+        plan = RRTPlanner(target_scene, Needle(), RRTOptions()).plan(np.random.default_rng([STUDY_SEED, index]))
         if not plan.success:
             continue
-        result = smooth(plan.path, target_scene)
-        path = result.path if result.success else plan.path  # the verified seed if smoothing failed
-        path.to_csv(file)
+        result = smooth(plan.plan)
+        (result.plan if result.success else plan.plan).save(file)  # the verified seed if smoothing failed
         names.append(name)
     return names
 
@@ -190,7 +189,7 @@ def figures(records: list[dict], paths_dir: Path, out: Path) -> None:
 
     # example trajectories: path A under torsional lag, one trial, each controller
     from needle_opt import dbs_scene
-    from needle_opt.plotting import plot_scene, plot_tracking_error, set_equal_3d
+    from needle_opt.app.plotting import plot_scene, plot_tracking_error, set_equal_3d
     from needle_opt.sim import simulate
 
     from needle_opt.experiment import trial_specs
@@ -199,14 +198,15 @@ def figures(records: list[dict], paths_dir: Path, out: Path) -> None:
     ax3 = fig.add_subplot(1, 2, 1, projection="3d")
     ax2 = fig.add_subplot(1, 2, 2)
     scene = dbs_scene()
-    path = _path(str(paths_dir), "A")
+    plan = _plan(str(paths_dir), "A")
+    path = plan.path()
     plot_scene(ax3, scene, legend=False, alpha=0.1)
     ax3.plot(*path.positions.T, color="black", ls="--", lw=1.5, label="planned path A")
     fault = "lag 30deg"
     for controller in CONTROLLERS:
         condition = {"controller": controller, "path": "A", "fault": fault}
         spec = next(s for s in trial_specs([condition], 1, STUDY_SEED, pair_by=["path", "fault"]))
-        trial = simulate(scene, path, _controller(controller), sim_config(fault), rng=spec.generator())
+        trial = simulate(None, plan, _controller(controller), sim_config(fault), rng=spec.generator())
         ax3.plot(*trial.trace.T, color=colors[controller], lw=1.8, label=f"{controller} (true)")
         plot_tracking_error(ax2, trial, label=controller, color=colors[controller])
     lo, hi = path.positions.min(axis=0) - 8.0, path.positions.max(axis=0) + 8.0

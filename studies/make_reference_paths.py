@@ -12,16 +12,17 @@ import numpy as np
 
 from needle_opt import Path, dbs_scene
 from needle_opt.reference_paths import SEEDS, reference_file
+from needle_opt import Needle
 from needle_opt.smoothing import smooth
 from rrt import RRTOptions, RRTPlanner
 
 
 def build(name: str) -> Path:
     scene = dbs_scene()
-    plan = RRTPlanner(scene, RRTOptions()).plan(np.random.default_rng(SEEDS[name]))
+    plan = RRTPlanner(scene, Needle(), RRTOptions()).plan(np.random.default_rng(SEEDS[name]))
     if not plan.success:
         raise SystemExit(f"path {name}: planning failed: {plan.message}")
-    result = smooth(plan.path, scene)
+    result = smooth(plan.plan)
     if not result.success:
         raise SystemExit(f"path {name}: smoothing failed: {result.message}")
     return result.path

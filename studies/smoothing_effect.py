@@ -24,7 +24,7 @@ import numpy as np
 
 from studies._common import markdown_table, out_dir, write_csv
 
-from needle_opt import dbs_scene
+from needle_opt import Needle, dbs_scene
 from needle_opt.plan_metrics import plan_metrics
 from needle_opt.smoothing import SmoothingOptions, arc_seed, smooth, straight_seed
 from rrt import RRTOptions, RRTPlanner
@@ -36,8 +36,8 @@ def plan_and_smooth(rng: np.random.Generator):
     """A random STN target, its RRT plan and the smoothed plan (all from ``rng``)."""
     base = dbs_scene()
     scene = base.with_target(base.sample_target(rng))
-    plan = RRTPlanner(scene, RRTOptions()).plan(rng)
-    smoothed = smooth(plan.path, scene, SmoothingOptions()) if plan.success else None
+    plan = RRTPlanner(scene, Needle(), RRTOptions()).plan(rng)
+    smoothed = smooth(plan.plan, options=SmoothingOptions()) if plan.success else None
     return scene, plan, smoothed
 
 
@@ -48,8 +48,8 @@ def target_trial(condition: dict, rng: np.random.Generator) -> dict:
     if not plan.success:
         return {"rrt_success": False}
     row = {"rrt_success": True, "smoothing_success": smoothed.success, "rrt_seconds": plan.seconds, "smoothing_seconds": smoothed.seconds}
-    before = plan_metrics(scene, plan.entry, plan.triplets, options.max_curvature)
-    after = plan_metrics(scene, smoothed.entry, smoothed.triplets, options.max_curvature)
+    before = plan_metrics(plan.plan)
+    after = plan_metrics(smoothed.plan)
     for key in KEYS:
         row[f"{key}_rrt"] = before[key]
         row[f"{key}_smoothed"] = after[key]
@@ -80,7 +80,7 @@ def run(n_targets: int, seed: int, out: Path, workers=None, scheduler=None, abla
 def figure(examples, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from needle_opt.plotting import plot_path, plot_scene
+    from needle_opt.app.plotting import plot_path, plot_scene
 
     scene, plan, smoothed = examples[0]
     fig = plt.figure(figsize=(16, 5.2))
@@ -97,8 +97,8 @@ def figure(examples, out: Path) -> None:
         s = path.arc_lengths
         axk.step(s[:-1], path.curvatures, where="post", color=color, label=label)
         dense = path.interpolate(0.1)
-        axc.plot(dense.arc_lengths, scene.clearance(dense.positions) - scene.needle_radius, color=color, label=label)
-    axk.axhline(SmoothingOptions().max_curvature, color="k", ls="--", lw=0.8, label="κmax")
+        axc.plot(dense.arc_lengths, scene.clearance(dense.positions) - Needle().radius, color=color, label=label)
+    axk.axhline(Needle().max_curvature, color="k", ls="--", lw=0.8, label="κmax")
     axk.set(xlabel="inserted length (mm)", ylabel="curvature (1/mm)", title="curvature along the insertion")
     axc.axhline(SmoothingOptions().clearance_margin, color="k", ls="--", lw=0.8, label="margin")
     axc.set(xlabel="inserted length (mm)", ylabel="needle clearance (mm)", title="clearance along the insertion", ylim=(0, None))

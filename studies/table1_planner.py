@@ -24,7 +24,7 @@ import numpy as np
 
 from studies._common import markdown_table, out_dir, write_csv
 
-from needle_opt import dbs_scene
+from needle_opt import Needle, dbs_scene
 from rrt import RRTOptions, RRTPlanner
 
 #: The paper's Table 1: (trials, kmax, lambda, avg iterations, avg CPU time s, success %).
@@ -56,8 +56,8 @@ def plan_trial(condition: dict, rng: np.random.Generator) -> dict:
     scene = _scene()
     target = scene.sample_target(rng)
     settings = dict(condition["settings"])
-    options = RRTOptions(max_curvature=condition["kmax"], goal_bias=condition["lambda"], **settings)
-    result = RRTPlanner(scene.with_target(target), options).plan(rng)
+    options = RRTOptions(goal_bias=condition["lambda"], **settings)
+    result = RRTPlanner(scene.with_target(target), Needle(max_curvature=condition["kmax"]), options).plan(rng)
     return {"success": result.success, "seconds": result.seconds, "samples": result.iterations, "tree_nodes": result.tree_size, "message": result.message}
 
 
@@ -149,9 +149,9 @@ def sweep(scene, trials: int, out: Path, workers=None, scheduler=None) -> list[d
 def figures(scene, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from needle_opt.plotting import plot_path, plot_scene
+    from needle_opt.app.plotting import plot_path, plot_scene
 
-    planner = RRTPlanner(scene, RRTOptions())
+    planner = RRTPlanner(scene, Needle(), RRTOptions())
     rng = np.random.default_rng(3)
     paths, results = [], []
     while len(paths) < 8:

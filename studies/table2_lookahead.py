@@ -48,10 +48,10 @@ STUDY_SEED = 2
 
 @functools.lru_cache(maxsize=None)
 def _setup(path_name: str):
-    from needle_opt import dbs_scene
-    from needle_opt.reference_paths import dbs_path
+    from needle_opt.reference_paths import dbs_plan
 
-    return dbs_scene(), dbs_path(path_name)
+    plan = dbs_plan(path_name)
+    return plan.scene, plan
 
 
 def make_trial(condition: dict, rng: np.random.Generator):
@@ -59,9 +59,9 @@ def make_trial(condition: dict, rng: np.random.Generator):
     from mpc import LookAheadController
     from needle_opt.sim import SimConfig, simulate
 
-    scene, path = _setup(condition["path"])
+    _, plan = _setup(condition["path"])
     controller = LookAheadController(lookahead=condition["lookahead_mm"], **CONTROLLERS[condition["controller"]])
-    return simulate(scene, path, controller, SimConfig(), rng=rng)
+    return simulate(None, plan, controller, SimConfig(), rng=rng)
 
 
 def run_trial(condition: dict, rng: np.random.Generator) -> dict:
@@ -114,7 +114,7 @@ def summary_rows(rows: list[dict]) -> list[dict]:
 def figures(scene, rows, examples, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from needle_opt.plotting import plot_scene, plot_trial, plot_tracking_error, set_equal_3d
+    from needle_opt.app.plotting import plot_scene, plot_trial, plot_tracking_error, set_equal_3d
 
     for lookahead, file, title in ((0.0, "fig6_lookdown.png", "L = 0 (look-down)"), (6.0, "fig7_lookahead.png", "L = 6 mm (look-ahead)")):
         trial = examples[lookahead]

@@ -3,6 +3,8 @@ and the bad value; none surfaces as a TypeError, IndexError, ZeroDivisionError o
 The CLI turns the same errors into one line with exit code 2."""
 
 import numpy as np
+
+from needle_opt.needle import Needle
 import pytest
 
 from mpc import LookAheadController, MPCWeights, RecedingHorizonController
@@ -88,7 +90,7 @@ CASES = [
     ("is_reachable kmax 0", lambda: is_reachable(POSE, [5.0, 1.0, 0.0], 0.0), InvalidInputError, ["max_curvature", "0.0"]),
     ("duty cycle kmax negative", lambda: duty_cycle_from_curvature(0.01, -0.04), InvalidInputError, ["max_curvature", "-0.04"]),
     ("duty cycle curvature > kmax", lambda: duty_cycle_from_curvature(0.05, 0.04), InvalidInputError, ["curvature", "0.05"]),
-    ("duty-cycled spin length 0", lambda: duty_cycled_insertion(POSE, 0.0, 0.01, 1.0, 0.04, 0.0), InvalidInputError, ["spin_length", "0.0"]),
+    ("duty-cycled spin length 0", lambda: duty_cycled_insertion(POSE, 0.0, 1.0, 0.01, 0.04, 0.0), InvalidInputError, ["spin_length", "0.0"]),
     # --- primitives
     ("sphere radius 0", lambda: Sphere([0, 0, 0], 0.0), ScenarioError, ["radius", "0.0"]),
     ("sphere radius negative", lambda: Sphere([0, 0, 0], -2.0), ScenarioError, ["radius", "-2.0"]),
@@ -106,7 +108,7 @@ CASES = [
     ("target outside workspace", lambda: _scene(target=[200.0, 0.0, 0.0]), ScenarioError, ["target", "[200.0, 0.0, 0.0]", "outside the workspace"]),
     ("target NaN", lambda: _scene(target=[NAN, 0.0, 0.0]), ScenarioError, ["target", "nan"]),
     ("entry zone outside workspace", lambda: _scene(entry_zone=Sphere([0.0, 50.0, 0.0], 3.0)), ScenarioError, ["entry_zone", "workspace"]),
-    ("needle radius negative", lambda: _scene(needle_radius=-0.5), ScenarioError, ["needle_radius", "-0.5"]),
+    ("needle radius negative", lambda: Needle(radius=-0.5), OptionsError, ["radius", "-0.5"]),
     ("obstacle of wrong type", lambda: _scene(obstacles=("sphere",)), ScenarioError, ["obstacles[0]", "str"]),
     ("malformed TOML", lambda: _toml("target = [1, 2"), ScenarioError, ["malformed TOML"]),
     ("unknown TOML key", lambda: _toml(GOOD_TOML + "colour = 'red'\n"), ScenarioError, ["unknown key", "colour"]),
@@ -124,21 +126,22 @@ CASES = [
     ("path interpolate spacing 0", lambda: dbs_path("A").interpolate(0.0), PathError, ["spacing", "0.0"]),
     ("path point_at NaN", lambda: dbs_path("A").point_at(NAN), PathError, ["arc_length", "nan"]),
     # --- planner options
-    ("rrt kmax 0", lambda: RRTOptions(max_curvature=0.0), OptionsError, ["max_curvature", "0.0"]),
-    ("rrt kmax negative", lambda: RRTOptions(max_curvature=-0.04), OptionsError, ["max_curvature", "-0.04"]),
+    ("needle kmax 0", lambda: Needle(max_curvature=0.0), OptionsError, ["max_curvature", "0.0"]),
+    ("needle kmax negative", lambda: Needle(max_curvature=-0.04), OptionsError, ["max_curvature", "-0.04"]),
     ("rrt segment length 0", lambda: RRTOptions(segment_length=0.0), OptionsError, ["segment_length", "0.0"]),
     ("rrt segment length negative", lambda: RRTOptions(segment_length=-5.0), OptionsError, ["segment_length", "-5.0"]),
     ("rrt lambda > 1", lambda: RRTOptions(goal_bias=1.5), OptionsError, ["goal_bias", "1.5"]),
     ("rrt lambda < 0", lambda: RRTOptions(goal_bias=-0.1), OptionsError, ["goal_bias", "-0.1"]),
     ("rrt lambda NaN", lambda: RRTOptions(goal_bias=NAN), OptionsError, ["goal_bias", "nan"]),
     ("rrt unknown variant", lambda: RRTOptions(variant="fast"), OptionsError, ["variant", "fast"]),
-    ("rrt unknown option", lambda: RRTOptions(max_curvatur=0.04), UnknownOptionError, ["max_curvatur", "did you mean 'max_curvature'"]),
+    ("rrt unknown option", lambda: RRTOptions(goal_bais=0.1), UnknownOptionError, ["goal_bais", "did you mean 'goal_bias'"]),
+    ("rrt option that belongs to the needle", lambda: RRTOptions(max_curvature=0.04), UnknownOptionError, ["max_curvature", "needle_opt.Needle"]),
     ("sim unknown option", lambda: SimConfig(noise=2.0), UnknownOptionError, ["SimConfig", "'noise'"]),
     ("ekf unknown option", lambda: EKFOptions(sigma=1.0), UnknownOptionError, ["EKFOptions", "'sigma'"]),
     ("rrt scene not a scene", lambda: RRTPlanner("dbs"), InvalidInputError, ["scene", "str"]),
     ("rrt rng not a generator", lambda: RRTPlanner(dbs_scene()).plan(42), InvalidInputError, ["rng", "int"]),
     # --- smoothing options
-    ("smoothing kmax 0", lambda: SmoothingOptions(max_curvature=0.0), OptionsError, ["max_curvature", "0.0"]),
+    ("needle kmax above 1/mm", lambda: Needle(max_curvature=2.0), OptionsError, ["max_curvature", "2.0"]),
     ("smoothing segment length negative", lambda: SmoothingOptions(segment_length=-3.0), OptionsError, ["segment_length", "-3.0"]),
     ("smoothing seed not a path", lambda: smooth([[0, 0, 0]], dbs_scene()), PathError, ["path", "list"]),
     # --- estimation, sensor, plant, simulator
@@ -149,12 +152,12 @@ CASES = [
     ("ekf measurement NaN", lambda: NeedleEKF(POSE).update([0.0, NAN, 0.0]), InvalidInputError, ["measurement", "nan"]),
     ("plant negative curvature noise", lambda: PlantOptions(curvature_noise=-1e-3), OptionsError, ["curvature_noise", "-0.001"]),
     ("plant curvature scale 0", lambda: PlantOptions(curvature_scale=0.0), OptionsError, ["curvature_scale", "0.0"]),
-    ("sim kmax 0", lambda: SimConfig(max_curvature=0.0), OptionsError, ["max_curvature", "0.0"]),
+    ("sim needle not a Needle", lambda: SimConfig(needle=0.04), OptionsError, ["needle", "float"]),
     ("sim negative initial sigma", lambda: SimConfig(initial_position_sigma=-1.0), OptionsError, ["initial_position_sigma", "-1.0"]),
     ("sim entry offset shape", lambda: SimConfig(entry_offset=(1.0, 2.0)), OptionsError, ["entry_offset", "(6,)", "(2,)"]),
     ("simulate rng seed int", lambda: simulate(dbs_scene(), dbs_path("A"), LookAheadController(), rng=3), InvalidInputError, ["rng", "int"]),
     # --- controllers
-    ("lookahead kmax negative", lambda: LookAheadController(max_curvature=-0.04), OptionsError, ["max_curvature", "-0.04"]),
+    ("lookahead needle not a Needle", lambda: LookAheadController(needle=-0.04), OptionsError, ["needle", "float"]),
     ("lookahead negative L", lambda: LookAheadController(lookahead=-3.0), OptionsError, ["lookahead", "-3.0"]),
     ("mpc horizon 0", lambda: RecedingHorizonController(horizon=0), OptionsError, ["horizon", "0"]),
     ("mpc horizon negative", lambda: RecedingHorizonController(horizon=-5), OptionsError, ["horizon", "-5"]),

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from needle_opt.cli import main
+from needle_opt.app.cli import main
 
 
 def test_help_lists_subcommands(capsys):
@@ -29,9 +29,8 @@ def test_subcommand_help(argv, capsys):
 
 
 def test_demo_writes_figure_and_plan(tmp_path, capsys):
-    from needle_opt import dbs_scene
-    from needle_opt.plan_io import read_plan_csv
-    from needle_opt.verify import verify_plan
+    from needle_opt import dbs_scene, load_plan
+    from needle_opt.verify import verify
 
     assert main(["demo", "--out", str(tmp_path), "--trials", "2"]) == 0
     out = capsys.readouterr().out
@@ -40,23 +39,29 @@ def test_demo_writes_figure_and_plan(tmp_path, capsys):
         assert (tmp_path / figure).stat().st_size > 20000
     summary = (tmp_path / "summary.md").read_text()
     assert "look-ahead L=6" in summary and "MPC N=10" in summary and "2/2" in summary
-    entry, triplets, kmax = read_plan_csv(tmp_path / "plan.csv")
-    assert verify_plan(dbs_scene(), entry, triplets, max_curvature=kmax, margin=1.0).ok
+    plan = load_plan(tmp_path / "plan.toml")
+    assert plan.scene.digest == dbs_scene().digest and verify(plan, margin=1.0).ok
+    assert "duty_cycle" in (tmp_path / "plan.csv").read_text()
 
 
 def test_plan_command(tmp_path, capsys):
-    from needle_opt.plan_io import read_plan_csv
+    from needle_opt import load_plan
 
-    out = tmp_path / "p.csv"
-    assert main(["plan", "--seed", "3", "--out", str(out), "--plot", str(tmp_path / "p.png")]) == 0
-    text = out.read_text()
-    assert "duty_cycle" in text and "theta rad" in text
-    _, triplets, kmax = read_plan_csv(out)
-    assert kmax == 1 / 25 and len(triplets) >= 1
-    for row in text.splitlines():
-        if row[:1].isdigit():
-            step, theta, length, kappa, dc = (float(v) for v in row.split(","))
-            assert abs(dc - (1 - kappa / kmax)) < 1e-12  # eq. (3)
+    out = tmp_path / "p.toml"
+    table = tmp_path / "p.csv"
+    assert main(["plan", "--seed", "3", "--out", str(out), "--table", str(table), "--plot", str(tmp_path / "p.png")]) == 0
+    plan = load_plan(out)
+    kmax = plan.needle.max_curvature
+    assert kmax == 1 / 25 and len(plan.triplets) >= 1
+    text = table.read_text()
+    assert "roll_rad,length_mm,curvature_per_mm,duty_cycle,spin_length_mm" in text
+    rows = [row for row in text.splitlines() if row[:1].isdigit()]
+    assert len(rows) == len(plan.triplets)
+    for row, triplet in zip(rows, plan.triplets):
+        step, theta, length, kappa, dc, spin, *tip = (float(v) for v in row.split(","))
+        assert (theta, length, kappa) == tuple(triplet)  # bit-equal
+        assert abs(dc - (1 - kappa / kmax)) < 1e-12  # eq. (3)
+        assert spin == plan.needle.spin_length and len(tip) == 7
     assert (tmp_path / "p.png").exists()
     # argparse rejects a bad option value with exit code 2
     with pytest.raises(SystemExit) as exc:
@@ -90,17 +95,17 @@ def test_console_script_entry_point(tmp_path):
 
 
 def test_smooth_command_reads_a_plan_and_writes_a_verified_one(tmp_path, capsys):
-    from needle_opt import dbs_scene
-    from needle_opt.plan_io import read_plan_csv
-    from needle_opt.verify import verify_plan
+    from needle_opt import load_plan
+    from needle_opt.verify import verify
 
-    plan = tmp_path / "p.csv"
+    plan = tmp_path / "p.toml"
     assert main(["plan", "--seed", "1", "--out", str(plan)]) == 0
-    out = tmp_path / "s.csv"
+    out = tmp_path / "s.toml"
     assert main(["smooth", str(plan), "--out", str(out), "--plot", str(tmp_path / "s.png")]) == 0
     assert "verified" in capsys.readouterr().out
-    entry, triplets, kmax = read_plan_csv(out)
-    assert verify_plan(dbs_scene(), entry, triplets, max_curvature=kmax, margin=1.0, target_tolerance=0.2).ok
+    smoothed = load_plan(out)
+    assert smoothed.scene.digest == load_plan(plan).scene.digest
+    assert verify(smoothed, margin=1.0, target_tolerance=0.2).ok
     assert (tmp_path / "s.png").exists()
 
 
@@ -121,7 +126,7 @@ def test_simulate_command(tmp_path, capsys, controller):
 
 
 def test_simulate_follows_a_plan_file(tmp_path, capsys):
-    plan = tmp_path / "p.csv"
+    plan = tmp_path / "p.toml"
     assert main(["plan", "--seed", "2", "--out", str(plan)]) == 0
     assert main(["simulate", "--plan", str(plan), "--out", str(tmp_path / "sim")]) == 0
     assert "reached depth" in (tmp_path / "sim" / "metrics.csv").read_text()
@@ -143,9 +148,9 @@ def test_study_command_runs_each_study_on_a_small_case(tmp_path, capsys, argv, f
 
 
 def test_bad_inputs_to_new_commands_exit_2(tmp_path, capsys):
-    assert main(["smooth", str(tmp_path / "missing.csv")]) == 2
-    assert "missing.csv" in capsys.readouterr().err
-    assert main(["simulate", "--path", str(tmp_path / "missing.csv")]) == 2
+    assert main(["smooth", str(tmp_path / "missing.toml")]) == 2
+    assert "missing.toml" in capsys.readouterr().err
+    assert main(["simulate", "--path", str(tmp_path / "missing.csv"), "--scene", str(tmp_path / "missing.csv")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "missing.csv" in err
     assert main(["simulate", "--noise", "-1"]) == 2
@@ -157,7 +162,7 @@ def test_bad_inputs_to_new_commands_exit_2(tmp_path, capsys):
         main(["plan", "--", "--extra"])
     assert exc.value.code == 2
     capsys.readouterr()
-    assert main(["plan", "--goal-bias", "1.5", "--out", str(tmp_path / "p.csv")]) == 2
+    assert main(["plan", "--goal-bias", "1.5", "--out", str(tmp_path / "p.toml")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "goal_bias" in err and "1.5" in err
     assert main(["simulate", "--dropout", "2", "--out", str(tmp_path / "x")]) == 2
@@ -167,3 +172,108 @@ def test_bad_inputs_to_new_commands_exit_2(tmp_path, capsys):
     assert main(["scene", "show", "--out", str(blocker / "s.png")]) == 2  # a file in the way of the folder
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err
+
+
+# ------------------------------------------------------------------------------ plan files and their seams
+
+
+@pytest.fixture(scope="module")
+def liver(tmp_path_factory):
+    """A user's own scene (not DBS) and a plan made on it for a non-default needle."""
+    import numpy as np
+
+    from needle_opt import Box, Scene, Sphere
+
+    folder = tmp_path_factory.mktemp("liver")
+    scene = Scene(Box([-10, -40, -40], [110, 40, 40]), (Sphere([45.0, 0.0, 0.0], 6.0, name="vessel"),), Sphere([0, 0, 0], 5.0, name="entry"), [90.0, 3.0, -2.0], name="liver")
+    scene_file = folder / "liver.toml"
+    scene.to_toml(scene_file)
+    plan_file = folder / "p.toml"
+    assert main(["plan", "--scene", str(scene_file), "--max-curvature", "1/60", "--seed", "1", "--out", str(plan_file)]) == 0
+    return scene_file, plan_file
+
+
+def _one_line_error(capsys, *fragments):
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    for fragment in fragments:
+        assert fragment in err, (fragment, err)
+
+
+def test_plan_file_keeps_scene_and_needle(liver):
+    from needle_opt import load_plan, load_scene
+
+    scene_file, plan_file = liver
+    plan = load_plan(plan_file)
+    assert plan.needle.max_curvature == 1 / 60
+    assert plan.scene.digest == load_scene(scene_file).digest and plan.scene.name == "liver"
+
+
+def test_simulate_a_plan_file_uses_its_needle_and_scene(liver, tmp_path, capsys):
+    _, plan_file = liver
+    capsys.readouterr()
+    assert main(["simulate", "--plan", str(plan_file), "--trials", "1", "--out", str(tmp_path / "sim")]) == 0
+    out = capsys.readouterr().out
+    assert "1/1" in out  # reached in its own scene with its own needle
+
+
+def test_simulate_with_a_contradicting_kmax_exits_2_naming_both(liver, tmp_path, capsys):
+    _, plan_file = liver
+    capsys.readouterr()
+    assert main(["simulate", "--plan", str(plan_file), "--max-curvature", "1/25", "--out", str(tmp_path / "s")]) == 2
+    _one_line_error(capsys, "--max-curvature 0.04", "0.0166667")
+
+
+def test_simulate_with_a_contradicting_scene_exits_2_naming_both(liver, tmp_path, capsys):
+    from needle_opt import dbs_scene
+
+    _, plan_file = liver
+    dbs = tmp_path / "dbs.toml"
+    dbs_scene().to_toml(dbs)
+    capsys.readouterr()
+    assert main(["simulate", "--plan", str(plan_file), "--scene", str(dbs), "--out", str(tmp_path / "s")]) == 2
+    _one_line_error(capsys, "'dbs'", "'liver'")
+
+
+def test_smooth_stays_in_the_plan_scene_and_refuses_contradictions(liver, tmp_path, capsys):
+    from needle_opt import dbs_scene, load_plan
+
+    _, plan_file = liver
+    out = tmp_path / "s.toml"
+    assert main(["smooth", str(plan_file), "--out", str(out)]) == 0
+    smoothed = load_plan(out)
+    assert smoothed.scene.name == "liver" and smoothed.needle.max_curvature == 1 / 60
+    assert float(abs(smoothed.end.position - smoothed.scene.target).max()) < 0.2
+    dbs = tmp_path / "dbs.toml"
+    dbs_scene().to_toml(dbs)
+    capsys.readouterr()
+    assert main(["smooth", str(plan_file), "--scene", str(dbs), "--out", str(out)]) == 2
+    _one_line_error(capsys, "'dbs'", "'liver'")
+    assert main(["smooth", str(plan_file), "--max-curvature", "0.04", "--out", str(out)]) == 2
+    _one_line_error(capsys, "0.04", "0.0166667")
+
+
+def test_simulate_on_a_scene_without_a_plan_plans_on_that_scene(liver, tmp_path, capsys):
+    scene_file, _ = liver
+    capsys.readouterr()
+    assert main(["simulate", "--scene", str(scene_file), "--trials", "1", "--out", str(tmp_path / "s")]) == 0
+    out = capsys.readouterr().out
+    assert "planning one on" in out and "reference path" not in out
+    assert main(["simulate", "--scene", str(scene_file), "--reference", "A", "--out", str(tmp_path / "s")]) == 2
+    _one_line_error(capsys, "--reference A", "DBS")
+
+
+def test_a_path_file_needs_a_scene(tmp_path, capsys):
+    from needle_opt.reference_paths import dbs_path
+
+    file = tmp_path / "path.csv"
+    dbs_path("A").to_csv(file)
+    assert main(["simulate", "--path", str(file), "--out", str(tmp_path / "s")]) == 2
+    _one_line_error(capsys, "--scene")
+
+
+def test_old_csv_plans_are_refused_with_a_clear_message(tmp_path, capsys):
+    old = tmp_path / "old.csv"
+    old.write_text("# needle-opt plan v1\n# max_curvature_per_mm: 0.04\nstep,theta_rad,length_mm,curvature_per_mm,duty_cycle\n1,0,5,0,1\n")
+    assert main(["smooth", str(old)]) == 2
+    _one_line_error(capsys, "old CSV plan", "plan.toml")

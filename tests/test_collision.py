@@ -43,7 +43,7 @@ def test_fcl_agrees_with_exact_clearance_on_random_arcs(margin, method):
         theta, length, curvature = rng.uniform(-math.pi, math.pi), rng.uniform(0.5, 15.0), rng.uniform(0.0, 0.06)
         free = scene.arc_is_free(pose, (theta, length, curvature), margin=margin, method=method)
         clearance, inside, tol = _exact_min_clearance(scene, pose, theta, length, curvature)
-        need = scene.needle_radius + margin
+        need = 0.5 + margin  # Needle().radius
         chord_points, sag = arc_samples(pose.position, pose.quaternion, theta, length, curvature)
         if free:
             free_count += 1

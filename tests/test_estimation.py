@@ -3,6 +3,8 @@
 import math
 
 import numpy as np
+
+from needle_opt.needle import Needle
 import pytest
 from scipy.stats import chi2
 
@@ -48,14 +50,15 @@ def _run_filter(seed: int, options: EKFOptions, plant_options: PlantOptions, sen
     init_rng, plant_rng, sensor_rng, cmd_rng = rng.spawn(4)
     if truth_offset is None:
         truth_offset = np.linalg.cholesky(options.initial_covariance()) @ init_rng.standard_normal(6)
-    plant = NeedlePlant(_perturb(start, truth_offset), 0.04, plant_options, plant_rng)
+    plant = NeedlePlant(_perturb(start, truth_offset), Needle(max_curvature=0.04), plant_options, plant_rng)
     sensor = TipSensor(sensor_options, sensor_rng)
     ekf = NeedleEKF(start, options)
     nees, results = [], []
     for theta, length, kappa in _twisting_commands(steps, cmd_rng):
-        results.append(ekf.update(sensor.measure(plant.pose.position).position))
+        ekf.update(sensor.measure(plant.pose.position).position)
+        results.append(ekf.last_update)
         nees.append(ekf.nees(plant.pose))
-        plant.execute(theta, kappa, length)
+        plant.execute(theta, length, kappa)
         ekf.predict(theta, length, kappa)
     return np.array(nees), ekf, plant, results
 
@@ -102,7 +105,7 @@ def test_gating_rejects_injected_outliers():
     sensor = SensorOptions(outlier_probability=0.1, outlier_sigma=20.0)
     rng = np.random.default_rng(7)
     start = Pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
-    plant = NeedlePlant(start, 0.04, PlantOptions(model="ideal"), rng.spawn(1)[0])
+    plant = NeedlePlant(start, Needle(max_curvature=0.04), PlantOptions(model="ideal"), rng.spawn(1)[0])
     tip = TipSensor(sensor, np.random.default_rng(8))
     gated = NeedleEKF(start, EKFOptions())
     ungated = NeedleEKF(start, EKFOptions(gate_probability=1.0))
@@ -110,14 +113,15 @@ def test_gating_rejects_injected_outliers():
     errors_gated, errors_ungated = [], []
     for theta, length, kappa in _twisting_commands(150, np.random.default_rng(9)):
         m = tip.measure(plant.pose.position)
-        accepted = gated.update(m.position).accepted
+        gated.update(m.position)
+        accepted = gated.last_update.accepted
         ungated.update(m.position)
         outliers += m.outlier
         rejected_outliers += m.outlier and not accepted
         rejected_good += (not m.outlier) and not accepted
         errors_gated.append(np.linalg.norm(gated.estimate.position - plant.pose.position))
         errors_ungated.append(np.linalg.norm(ungated.estimate.position - plant.pose.position))
-        plant.execute(theta, kappa, length)
+        plant.execute(theta, length, kappa)
         gated.predict(theta, length, kappa)
         ungated.predict(theta, length, kappa)
     assert outliers >= 10
@@ -129,7 +133,8 @@ def test_gating_rejects_injected_outliers():
 def test_missing_frame_is_predict_only():
     ekf = NeedleEKF(Pose([0.0, 0.0, 0.0]))
     before = ekf.estimate
-    result = ekf.update(None)
+    ekf.update(None)
+    result = ekf.last_update
     assert not result.accepted and math.isnan(result.mahalanobis)
     np.testing.assert_array_equal(ekf.estimate.position, before.position)
     np.testing.assert_array_equal(ekf.covariance, before.covariance)

@@ -238,7 +238,7 @@ def _duty_cycle_reference(pose, theta, kappa, length, kmax, spin):
 
 def test_duty_cycled_insertion_matches_solve_ivp():
     pose = Pose([1, -2, 3], Rotation.from_rotvec([0.1, 0.2, -0.3]).as_quat())
-    end = duty_cycled_insertion(pose, 0.7, 0.025, 12.0, 1 / 25, 2.0)
+    end = duty_cycled_insertion(pose, 0.7, 12.0, 0.025, 1 / 25, 2.0)
     p_ref, q_ref = _duty_cycle_reference(pose, 0.7, 0.025, 12.0, 1 / 25, 2.0)
     assert np.linalg.norm(end.position - p_ref) < 1e-6
     assert quat_angle(end.quaternion, q_ref) < 1e-7
@@ -250,7 +250,7 @@ def test_duty_cycled_insertion_converges_to_effective_arc():
     ideal = move(pose, theta, length, kappa)
     errors = []
     for spin in (2.0, 0.5, 0.125, 0.03125):
-        end = duty_cycled_insertion(pose, theta, kappa, length, kmax, spin)
+        end = duty_cycled_insertion(pose, theta, length, kappa, kmax, spin)
         errors.append(np.linalg.norm(end.position - ideal.position))
     assert errors[-1] < 5e-3
     # first-order convergence: each 4x shorter spin cuts the error by ~4x
@@ -264,11 +264,11 @@ def test_duty_cycled_insertion_extremes_and_samples():
     pose = Pose([0, 0, 0])
     kmax = 1 / 20
     # DC = 0: plain arc at kmax
-    end = duty_cycled_insertion(pose, 0.2, kmax, 15.0, kmax, 1.0)
+    end = duty_cycled_insertion(pose, 0.2, 15.0, kmax, kmax, 1.0)
     np.testing.assert_allclose(end.position, move(pose, 0.2, 15.0, kmax).position, atol=1e-12)
     # DC = 1: only spinning. The screw axis tilts by kmax*spin/(2 pi) towards body z (the bevel
     # direction a quarter turn later), so the tip drifts sideways by that angle times the length.
-    end, samples = duty_cycled_insertion(pose, 0.0, 0.0, 10.0, kmax, 1.0, samples=True)
+    end, samples = duty_cycled_insertion(pose, 0.0, 10.0, 0.0, kmax, 1.0, samples=True)
     assert abs(end.position[0] - 10.0) < 0.01
     assert abs(end.position[1]) < 1e-6
     assert end.position[2] == pytest.approx(10.0 * kmax * 1.0 / (2 * math.pi), rel=0.02)
@@ -276,9 +276,9 @@ def test_duty_cycled_insertion_extremes_and_samples():
     np.testing.assert_allclose(samples[-1], end.as_vector())
     np.testing.assert_allclose(samples[0], pose.as_vector())
     with pytest.raises(InvalidInputError, match="spin_length"):
-        duty_cycled_insertion(pose, 0.0, 0.01, 10.0, kmax, 0.0)
+        duty_cycled_insertion(pose, 0.0, 10.0, 0.01, kmax, 0.0)
     with pytest.raises(InvalidInputError, match="curvature"):
-        duty_cycled_insertion(pose, 0.0, 0.06, 10.0, kmax, 1.0)
+        duty_cycled_insertion(pose, 0.0, 10.0, 0.06, kmax, 1.0)
 
 
 def test_pose_validation_and_helpers():

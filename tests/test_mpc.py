@@ -1,6 +1,8 @@
 """The receding-horizon controller: exact tracking, clearance constraints, one build, warm starts."""
 
 import numpy as np
+
+from needle_opt.needle import Needle
 import pytest
 
 from mpc import Controller, LookAheadController, MPCWeights, RecedingHorizonController
@@ -11,7 +13,7 @@ from needle_opt.reference_paths import dbs_path
 from needle_opt.sensor import SensorOptions
 from needle_opt.sim import SimConfig, simulate
 
-from .test_sim import NOISELESS, _arc_path, _open_scene
+from .test_sim import NOISELESS, _arc_path, _open, _open_scene
 
 ENTRY = Pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
 
@@ -23,7 +25,7 @@ def free_mpc():
 
 def test_mpc_tracks_a_constant_curvature_arc_exactly_without_noise(free_mpc):
     path = _arc_path(curvature=0.03)
-    trial = simulate(_open_scene(), path, free_mpc, NOISELESS, rng=np.random.default_rng(0))
+    trial = simulate(*_open(path), free_mpc, NOISELESS, rng=np.random.default_rng(0))
     m = trial.metrics
     assert m.reached and m.fallbacks == 0
     assert m.max_error < 0.05
@@ -84,7 +86,7 @@ def test_mpc_holds_its_margin_even_where_the_plan_is_closer():
 
 def test_problem_is_built_once_and_warm_started():
     scene, path = dbs_scene(), dbs_path("A")
-    mpc = RecedingHorizonController(scene=scene)
+    mpc = RecedingHorizonController(scene=scene, needle=Needle())  # a given needle: built here, once
     builds = RecedingHorizonController.builds
     iterations = []
     original = mpc.step
@@ -106,7 +108,7 @@ def test_problem_is_built_once_and_warm_started():
 def test_failed_solves_fall_back_to_the_shifted_plan_and_are_counted():
     mpc = RecedingHorizonController(max_iterations=3)  # too few for some of the solves
     config = SimConfig(plant=PlantOptions(model="ideal"))
-    trial = simulate(_open_scene(), _arc_path(), mpc, config, rng=np.random.default_rng(1))
+    trial = simulate(*_open(_arc_path()), mpc, config, rng=np.random.default_rng(1))
     assert trial.metrics.fallbacks > 0
     assert trial.metrics.fallbacks == mpc.fallbacks
     assert trial.metrics.stop_reason == "reached depth"

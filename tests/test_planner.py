@@ -3,6 +3,8 @@
 import math
 
 import numpy as np
+
+from needle_opt.needle import Needle
 import pytest
 
 from needle_opt import Box, OptionsError, Path, Scene, Sphere, dbs_scene, move
@@ -15,9 +17,9 @@ def independent_check(scene, result, options):
     assert result.success, result.message
     assert bool(scene.in_entry_zone(result.entry.position, tolerance=1e-9))
     pose = result.entry
-    need = scene.needle_radius + options.clearance_margin
+    need = 0.5 + options.clearance_margin  # Needle().radius
     for theta, length, curvature in result.triplets:
-        assert curvature <= options.max_curvature * (1 + 1e-9)
+        assert curvature <= result.plan.needle.max_curvature * (1 + 1e-9)
         assert length > 0
         arc = Path.from_triplets(pose, [(theta, length, curvature)]).interpolate(0.05, method="arc")
         assert scene.clearance(arc.positions).min() >= need - 1e-9
@@ -50,17 +52,18 @@ def test_dbs_plans_are_feasible(seed):
 @pytest.mark.parametrize("seed", range(8))
 def test_random_obstacle_fields(seed):
     scene = random_scene(np.random.default_rng(1000 + seed))
-    options = RRTOptions(max_curvature=1 / 30, time_limit=20.0)
-    result = RRTPlanner(scene, options).plan(np.random.default_rng(seed))
+    options = RRTOptions(time_limit=20.0)
+    result = RRTPlanner(scene, Needle(max_curvature=1 / 30), options).plan(np.random.default_rng(seed))
     independent_check(scene, result, options)
 
 
 def test_dbs_admits_curved_paths_at_kmax_1_30():
     """The straight line is blocked, yet the scene admits feasible arcs at kmax = 1/30 mm^-1."""
     scene = dbs_scene()
-    options = RRTOptions(max_curvature=1 / 30)
+    options = RRTOptions()
+    needle = Needle(max_curvature=1 / 30)
     for seed in range(5):
-        result = RRTPlanner(scene, options).plan(np.random.default_rng(seed))
+        result = RRTPlanner(scene, needle, options).plan(np.random.default_rng(seed))
         independent_check(scene, result, options)
         # the plan must bend or start off-centre, because the central straight line collides
         assert np.linalg.norm(result.entry.position - scene.entry_center) > 1e-3 or max(t.curvature for t in result.triplets) > 1e-6
@@ -113,10 +116,11 @@ def test_target_too_close_to_an_obstacle_is_not_reachable():
 
 def test_paper_variant_plans_are_feasible_when_found():
     scene = random_scene(np.random.default_rng(5), n_obstacles=4)
-    options = RRTOptions(variant="paper", segment_length=10.0, max_curvature=1 / 20, max_iterations=20000, goal_bias=0.2)
+    options = RRTOptions(variant="paper", segment_length=10.0, max_iterations=20000, goal_bias=0.2)
+    needle = Needle(max_curvature=1 / 20)
     found = 0
     for seed in range(4):
-        result = RRTPlanner(scene, options).plan(np.random.default_rng(seed))
+        result = RRTPlanner(scene, needle, options).plan(np.random.default_rng(seed))
         if result.success:
             found += 1
             independent_check(scene, result, options)
@@ -128,8 +132,6 @@ def test_paper_variant_plans_are_feasible_when_found():
 @pytest.mark.parametrize(
     "kwargs, name",
     [
-        (dict(max_curvature=0.0), "max_curvature"),
-        (dict(max_curvature=-0.1), "max_curvature"),
         (dict(segment_length=0.0), "segment_length"),
         (dict(goal_bias=1.5), "goal_bias"),
         (dict(goal_bias=-0.1), "goal_bias"),

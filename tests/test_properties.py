@@ -6,12 +6,14 @@ import math
 
 import fcl
 import numpy as np
+
+from needle_opt.needle import Needle
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from needle_opt import Box, Cylinder, Path, Pose, ScenarioError, Sphere, TruncatedCone, dbs_scene
-from needle_opt.collision import _fcl_object
+
 from needle_opt.verify import verify_plan
 
 coord = st.floats(-20.0, 20.0, allow_nan=False)
@@ -38,13 +40,13 @@ def primitives(draw):
 
 def _fcl_distance(obstacle, p: np.ndarray) -> float:
     probe = fcl.CollisionObject(fcl.Sphere(1e-9), fcl.Transform(p))
-    return float(fcl.distance(_fcl_object(obstacle), probe, fcl.DistanceRequest(), fcl.DistanceResult()))
+    return float(fcl.distance(obstacle.fcl_object(), probe, fcl.DistanceRequest(), fcl.DistanceResult()))
 
 
 def _fcl_collides(obstacle, p: np.ndarray, radius: float) -> bool:
     probe = fcl.CollisionObject(fcl.Sphere(radius), fcl.Transform(p))
     result = fcl.CollisionResult()
-    fcl.collide(_fcl_object(obstacle), probe, fcl.CollisionRequest(), result)
+    fcl.collide(obstacle.fcl_object(), probe, fcl.CollisionRequest(), result)
     return bool(result.is_collision)
 
 
@@ -89,7 +91,7 @@ ENTRY = Pose.looking_along(SCENE.entry_center, SCENE.target - SCENE.entry_center
 
 def _true_min_clearance(path: Path) -> float:
     dense = path.interpolate(0.01)
-    return float(np.min(SCENE.clearance(dense.positions))) - SCENE.needle_radius
+    return float(np.min(SCENE.clearance(dense.positions))) - 0.5
 
 
 @settings(max_examples=120, deadline=None)
@@ -105,7 +107,7 @@ def test_verification_never_accepts_a_colliding_path(controls, margin):
         scene = SCENE.with_target(path.end.position)
     except ScenarioError:
         assume(False)  # the end lies outside the workspace or inside a structure: no such plan
-    check = verify_plan(scene, ENTRY, path.triplets(), max_curvature=1 / 25, margin=margin)
+    check = verify_plan(scene, ENTRY, path.triplets(), needle=Needle(), margin=margin)
     clearance = _true_min_clearance(path)
     inside = bool(np.all(scene.in_workspace(path.interpolate(0.1).positions)))
     if check.ok:

@@ -111,6 +111,13 @@ def _scene(**overrides):
     return Scene(**data)
 
 
+def test_scene_toml_with_a_needle_radius_is_refused_with_the_new_home():
+    data = dbs_scene().to_dict()
+    data["needle_radius"] = 0.5
+    with pytest.raises(ScenarioError, match="no longer part of a scene.*Needle"):
+        scene_from_dict(data)
+
+
 def test_scene_clearance_is_min_over_obstacles():
     scene = _scene(obstacles=(Sphere([25, 0, 0], 5.0), Cylinder([25, 10, -5], [25, 10, 5], 1.0)))
     pts = np.array([[25, 0, 0], [25, 7, 0], [0, 0, 0]])
@@ -126,8 +133,6 @@ def test_scene_clearance_is_min_over_obstacles():
         (dict(target=[70, 0, 0]), "outside the workspace"),
         (dict(target=[50, np.nan, 0]), "target must be finite"),
         (dict(entry_zone=Sphere([-9, 0, 0], 3.0)), "entry_zone must lie inside"),
-        (dict(needle_radius=0.0), "needle_radius must be > 0"),
-        (dict(needle_radius=-1), "needle_radius"),
         (dict(workspace=Sphere([0, 0, 0], 100)), "workspace must be a Box"),
         (dict(obstacles=("ball",)), r"obstacles\[0\]"),
         (dict(target_region=Box([50, -5, -5], [80, 5, 5])), "target_region must lie inside"),
@@ -213,13 +218,13 @@ def test_dbs_scene_matches_the_paper_setup():
     assert 70 <= depth <= 80
     # the straight line from the entry-zone centre to the target collides
     line = np.linspace(scene.entry_center, scene.target, 3000)
-    assert scene.clearance(line).min() < scene.needle_radius
+    assert scene.clearance(line).min() < 0.5
     # but the entry zone itself is clear, and the target region has room for random targets
     assert scene.clearance(scene.entry_zone.sample(np.random.default_rng(0), 5000)).min() > 5.0
     rng = np.random.default_rng(1)
     targets = np.array([scene.sample_target(rng) for _ in range(50)])
     assert np.all(scene.target_region.contains(targets))
-    assert np.all(scene.clearance(targets) >= scene.needle_radius + 1.0)
+    assert np.all(scene.clearance(targets) >= 0.5 + 1.0)
 
 
 def test_summary_and_with_target():

@@ -3,11 +3,13 @@
 import math
 
 import numpy as np
+
+from needle_opt.needle import Needle
 import pytest
 
 from mpc import Controller, LookAheadController
 from needle_opt import Box, InvalidInputError, OptionsError, Path, Pose, Scene, Sphere, dbs_scene, move
-from needle_opt.command import Command
+from needle_opt.interfaces import Command
 from needle_opt.plant import NeedlePlant, PlantOptions
 from needle_opt.reference_paths import dbs_path
 from needle_opt.sensor import SensorOptions
@@ -24,13 +26,18 @@ NOISELESS = SimConfig(
 )
 
 
-def _open_scene(obstacles=()):
+def _open_scene(obstacles=(), target=(50.0, 0.0, 0.0)):
     return Scene(
         workspace=Box([-20.0, -60.0, -60.0], [120.0, 60.0, 60.0]),
         obstacles=tuple(obstacles),
         entry_zone=Sphere([0.0, 0.0, 0.0], 3.0),
-        target=[50.0, 0.0, 0.0],
+        target=target,
     )
+
+
+def _open(path, obstacles=()):
+    """(scene, path) for :func:`simulate`: an open scene whose target is the path's end."""
+    return _open_scene(obstacles, path.end.position), path
 
 
 def _arc_path(curvature=0.02, length=60.0, theta=0.4):
@@ -41,7 +48,7 @@ def _arc_path(curvature=0.02, length=60.0, theta=0.4):
 @pytest.mark.parametrize("lookahead", [0.0, 3.0, 6.0, 9.0])
 def test_lookahead_tracks_a_constant_curvature_arc_exactly_without_noise(lookahead):
     path = _arc_path()
-    trial = simulate(_open_scene(), path, LookAheadController(lookahead=lookahead), NOISELESS, rng=np.random.default_rng(0))
+    trial = simulate(*_open(path), LookAheadController(lookahead=lookahead), NOISELESS, rng=np.random.default_rng(0))
     m = trial.metrics
     assert m.reached and not m.collided
     assert m.max_error < 0.05
@@ -52,7 +59,7 @@ def test_lookahead_tracks_a_constant_curvature_arc_exactly_without_noise(lookahe
 def test_literal_alg2_has_the_p_controller_steady_state_error_on_a_curve():
     # Without feed-forward a pure P-law needs an error to command curvature: it lags on the arc.
     path = _arc_path(curvature=0.03)
-    literal = simulate(_open_scene(), path, LookAheadController(lookahead=0.0, feedforward=False), NOISELESS, rng=np.random.default_rng(0))
+    literal = simulate(*_open(path), LookAheadController(lookahead=0.0, feedforward=False), NOISELESS, rng=np.random.default_rng(0))
     assert literal.metrics.mean_error > 0.3
 
 
@@ -60,7 +67,7 @@ def test_duty_cycled_plant_tracks_nearly_as_well_as_the_ideal_one():
     config = SimConfig(
         sensor=SensorOptions(noise=0.0), initial_position_sigma=0.0, initial_heading_sigma=0.0, initial_roll_sigma=0.0
     )
-    trial = simulate(_open_scene(), _arc_path(), LookAheadController(), config, rng=np.random.default_rng(0))
+    trial = simulate(*_open(_arc_path()), LookAheadController(), config, rng=np.random.default_rng(0))
     assert trial.metrics.max_error < 0.1  # the realism gap, about 0.01 mm per mm, corrected by feedback
     assert trial.metrics.final_error < 0.1
 
@@ -148,14 +155,14 @@ def test_trial_time_series_are_consistent():
     assert trial.true_poses.shape == (k + 1, 7) and trial.estimated_poses.shape == (k + 1, 7)
     assert trial.commands.shape == (k, 3) and trial.controller_times.shape == (k,)
     assert trial.covariances.shape == (k + 1, 6, 6)
-    np.testing.assert_allclose(np.diff(trial.inserted), trial.commands[:, 2])
+    np.testing.assert_allclose(np.diff(trial.inserted), trial.commands[:, 1])
     assert m.stop_reason == "reached depth" and m.reached
     # metrics recomputed independently from the series
     d_true = np.array([path.nearest(p).distance for p in trial.true_poses[:, :3]])
     assert m.mean_error == pytest.approx(d_true.mean(), rel=1e-9)
     assert m.max_error == pytest.approx(d_true.max(), rel=1e-9)
     assert m.final_error == pytest.approx(np.linalg.norm(trial.true_poses[-1, :3] - path.end.position))
-    assert m.min_clearance == pytest.approx(float(np.min(scene.clearance(trial.trace))) - scene.needle_radius, abs=1e-9)
+    assert m.min_clearance == pytest.approx(float(np.min(scene.clearance(trial.trace))) - 0.5, abs=1e-9)
     assert m.min_clearance > 0.0
     assert m.controller_seconds > 0.0
 
@@ -223,17 +230,17 @@ def test_simulate_rejects_bad_arguments():
 
 # ---------------------------------------------------------------------------- plant mismatch models
 def test_ideal_plant_with_curvature_scale_bends_more():
-    plant = NeedlePlant(ENTRY, 0.04, PlantOptions(model="ideal", curvature_scale=1.2), np.random.default_rng(0))
-    end = plant.execute(0.3, 0.02, 5.0)
+    plant = NeedlePlant(ENTRY, Needle(max_curvature=0.04), PlantOptions(model="ideal", curvature_scale=1.2), np.random.default_rng(0))
+    end = plant.execute(0.3, 5.0, 0.02)
     expected = move(ENTRY, 0.3, 5.0, 0.024)
     np.testing.assert_allclose(end.position, expected.position, atol=1e-12)
 
 
 def test_negative_curvature_noise_bends_the_other_way_without_changing_the_roll():
-    plant = NeedlePlant(ENTRY, 0.04, PlantOptions(model="ideal", curvature_noise=1.0), np.random.default_rng(1))
+    plant = NeedlePlant(ENTRY, Needle(max_curvature=0.04), PlantOptions(model="ideal", curvature_noise=1.0), np.random.default_rng(1))
     rng = np.random.default_rng(1)
     noise = rng.standard_normal(2)[0] * math.sqrt(2.0)
-    end = plant.execute(0.0, 0.0, 2.0)
+    end = plant.execute(0.0, 2.0, 0.0)
     expected = move(ENTRY, 0.0 if noise > 0 else math.pi, 2.0, min(abs(noise), 0.04))
     np.testing.assert_allclose(end.position, expected.position, atol=1e-12)
     # the frame's roll is restored: body y stays in the x-y plane
@@ -242,20 +249,20 @@ def test_negative_curvature_noise_bends_the_other_way_without_changing_the_roll(
 
 def test_torsional_lag_is_a_backlash_between_base_and_tip():
     lag = math.radians(30.0)
-    plant = NeedlePlant(ENTRY, 0.04, PlantOptions(model="ideal", torsional_lag=lag), np.random.default_rng(0))
+    plant = NeedlePlant(ENTRY, Needle(max_curvature=0.04), PlantOptions(model="ideal", torsional_lag=lag), np.random.default_rng(0))
     # at full curvature there is no spin; a rotation inside the dead band does not reach the tip
-    plant.execute(0.4, 0.04, 1.0)
+    plant.execute(0.4, 1.0, 0.04)
     np.testing.assert_allclose(plant.pose.position, move(ENTRY, 0.0, 1.0, 0.04).position, atol=1e-12)
     # the next 0.4 rad first take up the remaining backlash (lag - 0.4), then turn the tip
     before = plant.pose
-    plant.execute(0.4, 0.04, 1.0)
+    plant.execute(0.4, 1.0, 0.04)
     np.testing.assert_allclose(plant.pose.position, move(before, 0.8 - lag, 1.0, 0.04).position, atol=1e-12)
     # spinning (duty cycle > 0) leaves the tip trailing the base by the lag
-    plant.execute(0.0, 0.02, 1.0)
+    plant.execute(0.0, 1.0, 0.02)
     assert plant._offset == pytest.approx(-lag)
     # a reverse rotation smaller than twice the lag does not move the tip at all
     before = plant.pose
-    plant.execute(-0.5, 0.04, 1.0)
+    plant.execute(-0.5, 1.0, 0.04)
     np.testing.assert_allclose(plant.pose.position, move(before, 0.0, 1.0, 0.04).position, atol=1e-12)
 
 
@@ -263,7 +270,7 @@ def test_reference_paths_are_feasible_in_the_dbs_scene():
     scene = dbs_scene()
     for name in ("A", "B"):
         path = dbs_path(name)
-        check = verify_plan(scene, path.entry, path.triplets(), max_curvature=1 / 25, margin=1.0, target_tolerance=0.2)
+        check = verify_plan(scene, path.entry, path.triplets(), needle=Needle(), margin=1.0, target_tolerance=0.2)
         assert check.ok, check.reasons
         assert np.linalg.norm(path.end.position - scene.target) < 0.2
     a, b = dbs_path("A"), dbs_path("B")

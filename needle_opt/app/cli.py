@@ -8,7 +8,7 @@ import time
 from pathlib import Path as FilePath
 from typing import Sequence
 
-from .errors import InvalidInputError
+from ..errors import InvalidInputError
 
 
 def _figure_backend() -> None:
@@ -18,7 +18,7 @@ def _figure_backend() -> None:
 
 
 def _load(scene_file: str | None):
-    from .scene import dbs_scene, load_scene
+    from ..scene import dbs_scene, load_scene
 
     return dbs_scene() if scene_file is None else load_scene(scene_file)
 
@@ -52,30 +52,42 @@ def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=()
     return out
 
 
-def _plan(scene, args: argparse.Namespace):
+def _needle(args: argparse.Namespace):
+    """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``)."""
+    from ..needle import Needle
+
+    defaults = Needle()
+    return Needle(
+        max_curvature=defaults.max_curvature if getattr(args, "max_curvature", None) is None else args.max_curvature,
+        radius=defaults.radius if getattr(args, "needle_radius", None) is None else args.needle_radius,
+        spin_length=defaults.spin_length if getattr(args, "spin_length", None) is None else args.spin_length,
+    )
+
+
+def _plan(scene, args: argparse.Namespace, needle=None):
     import numpy as np
 
     from rrt import RRTOptions, RRTPlanner
 
+    needle = _needle(args) if needle is None else needle
     options = RRTOptions(
-        max_curvature=args.max_curvature,
         goal_bias=args.goal_bias,
         segment_length=args.segment_length,
         clearance_margin=args.margin,
         variant=args.variant,
         time_limit=args.time_limit,
     )
-    return RRTPlanner(scene, options).plan(np.random.default_rng(args.seed)), options
+    return RRTPlanner(scene, needle, options).plan(np.random.default_rng(args.seed)), needle
 
 
-def _print_plan(result, options) -> None:
+def _print_plan(result, needle) -> None:
     if not result.success:
         print(f"no plan: {result.message} ({result.seconds:.3f} s)")
         return
     v = result.verification
     print(
         f"plan: {len(result.triplets)} arcs, {v.length:.1f} mm, max curvature {v.max_curvature:.4f} 1/mm "
-        f"(limit {options.max_curvature:.4f}), min needle clearance {v.min_clearance:.2f} mm, "
+        f"(limit {needle.max_curvature:.4f}), min needle clearance {v.min_clearance:.2f} mm, "
         f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} samples; verified"
     )
 
@@ -84,9 +96,26 @@ def _write_plan_figure(scene, result, out: FilePath, title: str) -> FilePath:
     return _write_scene_figure(scene, out, title, paths=[result.path], labels=["RRT plan"])
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    from .plan_io import write_plan_csv
+def _load_plan_checked(args: argparse.Namespace):
+    """The plan file of ``smooth`` / ``simulate --plan``; a contradicting ``--scene`` or needle option is an error."""
+    from ..errors import OptionsError
+    from ..plan import load_plan
 
+    plan = load_plan(args.plan)
+    if getattr(args, "scene", None) is not None:
+        scene = _load(args.scene)
+        if scene.digest != plan.scene.digest:
+            raise OptionsError(
+                f"--scene {args.scene} ({scene.name!r}, digest {scene.digest[:12]}) contradicts the scene inside {args.plan} "
+                f"({plan.scene.name!r}, digest {plan.scene.digest[:12]}); drop --scene to use the plan's"
+            )
+    for option, field, value in (("--max-curvature", "max_curvature", getattr(args, "max_curvature", None)), ("--needle-radius", "radius", getattr(args, "needle_radius", None)), ("--spin-length", "spin_length", getattr(args, "spin_length", None))):
+        if value is not None and value != getattr(plan.needle, field):
+            raise OptionsError(f"{option} {value:.6g} contradicts the plan's needle {field} {getattr(plan.needle, field):.6g} in {args.plan}; drop {option} to use the plan's")
+    return plan
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -94,15 +123,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print("needle-opt demo on the embedded DBS scene (Kocher's point -> subthalamic nucleus)")
     _print_summary(scene)
     written = [_write_scene_figure(scene, out / "scene.png", "DBS scene: Kocher's point -> subthalamic nucleus")]
-    result, options = _plan(scene, _PLAN_DEFAULTS)
-    _print_plan(result, options)
+    result, needle = _plan(scene, _PLAN_DEFAULTS)
+    _print_plan(result, needle)
     if not result.success:
         print(f"done in {time.perf_counter() - start:.1f} s")
         return 1
-    from .smoothing import SmoothingOptions, smooth
+    from ..smoothing import SmoothingOptions, smooth
 
     smoothing_start = time.perf_counter()
-    smoothed = smooth(result.path, scene, SmoothingOptions(max_curvature=options.max_curvature, clearance_margin=options.clearance_margin))
+    smoothed = smooth(result.plan, options=SmoothingOptions(clearance_margin=_PLAN_DEFAULTS.margin))
     total = time.perf_counter() - smoothing_start
     if smoothed.success:
         print(
@@ -113,14 +142,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     else:
         print(f"smoothing failed ({smoothed.message}); keeping the RRT plan")
     final = smoothed  # the seed itself when smoothing failed
-    write_plan_csv(out / "plan.csv", final.entry, final.triplets, options.max_curvature, notes=f"scene: {scene.name}; seed 0; {'smoothed' if smoothed.success else 'RRT'}")
-    written.append(out / "plan.csv")
+    plan = smoothed.plan if smoothed.success else result.plan
+    plan.save(out / "plan.toml")
+    plan.to_csv(out / "plan.csv")
+    written += [out / "plan.toml", out / "plan.csv"]
     written.append(
         _write_scene_figure(
             scene, out / "plan.png", "DBS scene: RRT seed and smoothed plan (both verified)", paths=[result.path, final.path], labels=["RRT seed", "smoothed"]
         )
     )
-    trials = _demo_closed_loop(scene, final.path, options.max_curvature, args.trials, out, written)
+    trials = _demo_closed_loop(plan, args.trials, out, written)
     table = _summary_table(trials)
     (out / "summary.md").write_text(
         f"# needle-opt demo: closed loop on the smoothed DBS plan\n\n{args.trials} trials per controller, sigma = 1 mm imaging, "
@@ -133,21 +164,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _demo_closed_loop(scene, path, max_curvature: float, trials: int, out: FilePath, written: list) -> dict:
-    """Follow ``path`` with the look-ahead controller and the MPC; write the tracking figures."""
+def _demo_closed_loop(plan, trials: int, out: FilePath, written: list) -> dict:
+    """Follow ``plan`` with the look-ahead controller and the MPC; write the tracking figures."""
     import numpy as np
 
     from mpc import LookAheadController, RecedingHorizonController
 
-    from .sim import simulate
+    from ..sim import simulate
 
+    scene = plan.scene
     controllers = {
-        "look-ahead L=6": LookAheadController(max_curvature, lookahead=6.0),
-        "MPC N=10": RecedingHorizonController(max_curvature, scene=scene),
+        "look-ahead L=6": LookAheadController(lookahead=6.0, needle=plan.needle),
+        "MPC N=10": RecedingHorizonController(needle=plan.needle, scene=scene),
     }
     results = {}
     for name, controller in controllers.items():
-        results[name] = [simulate(scene, path, controller, rng=np.random.default_rng([2026, k])) for k in range(trials)]
+        results[name] = [simulate(None, plan, controller, rng=np.random.default_rng([2026, k])) for k in range(trials)]
         m = results[name][0].metrics
         print(f"{name}: trial 0 mean error {m.mean_error:.2f} mm, final error {m.final_error:.2f} mm, {m.steps} steps")
     _figure_backend()
@@ -199,46 +231,26 @@ def _summary_table(results: dict) -> str:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from .plan_io import write_plan_csv
-
     scene = _load(args.scene)
-    result, options = _plan(scene, args)
-    _print_plan(result, options)
+    result, needle = _plan(scene, args)
+    _print_plan(result, needle)
     if not result.success:
         return 1
-    write_plan_csv(args.out, result.entry, result.triplets, options.max_curvature, notes=f"scene: {scene.name}; seed {args.seed}; variant {args.variant}")
-    print(f"wrote {args.out}")
+    result.plan.save(args.out)
+    print(f"wrote {args.out} (plan file: needle, scene, target, entry, triplets)")
+    if args.table:
+        result.plan.to_csv(args.table)
+        print(f"wrote {args.table} (the robot's step table)")
     if args.plot:
         print(f"wrote {_write_plan_figure(scene, result, FilePath(args.plot), f'{scene.name}: verified RRT plan (seed {args.seed})')}")
     return 0
 
 
-def _read_path(args: argparse.Namespace, scene):
-    """The reference path of ``simulate``/``smooth``: a plan CSV, a path CSV or reference A/B."""
-    from .path import Path
-    from .plan_io import read_plan_csv
-
-    if getattr(args, "plan", None):
-        entry, triplets, _ = read_plan_csv(args.plan)
-        return Path.from_triplets(entry, triplets).interpolate(1.0), f"plan {args.plan}"
-    if getattr(args, "path", None):
-        return Path.from_csv(args.path), f"path {args.path}"
-    from .reference_paths import dbs_path
-
-    return dbs_path(args.reference), f"reference path {args.reference}"
-
-
 def cmd_smooth(args: argparse.Namespace) -> int:
-    from .plan_io import read_plan_csv, write_plan_csv
-    from .smoothing import SmoothingOptions, smooth
+    from ..smoothing import SmoothingOptions, smooth
 
-    scene = _load(args.scene)
-    entry, triplets, kmax = read_plan_csv(args.plan)
-    from .path import Path
-
-    seed = Path.from_triplets(entry, triplets).interpolate(1.0)
-    options = SmoothingOptions(max_curvature=args.max_curvature or kmax, clearance_margin=args.margin)
-    result = smooth(seed, scene, options)
+    plan = _load_plan_checked(args)
+    result = smooth(plan, options=SmoothingOptions(clearance_margin=args.margin))
     if not result.success:
         print(f"smoothing failed: {result.message}")
         return 1
@@ -246,11 +258,42 @@ def cmd_smooth(args: argparse.Namespace) -> int:
         f"smoothed in {result.seconds:.2f} s: length {result.length:.1f} mm, max curvature {result.max_curvature:.4f} 1/mm, "
         f"min needle clearance {result.min_clearance:.2f} mm; verified"
     )
-    write_plan_csv(args.out, result.entry, result.triplets, options.max_curvature, notes=f"scene: {scene.name}; smoothed from {args.plan}")
+    result.plan.save(args.out)
     print(f"wrote {args.out}")
     if args.plot:
-        print(f"wrote {_write_scene_figure(scene, FilePath(args.plot), f'{scene.name}: seed and smoothed plan', [seed, result.path], ['seed', 'smoothed'])}")
+        print(f"wrote {_write_scene_figure(plan.scene, FilePath(args.plot), f'{plan.scene.name}: seed and smoothed plan', [plan.path(1.0), result.path], ['seed', 'smoothed'])}")
     return 0
+
+
+def _simulation_plan(args: argparse.Namespace):
+    """What ``simulate`` follows: a plan file, a path file in ``--scene``, the DBS reference path, or a plan made on ``--scene``."""
+    from ..errors import OptionsError
+    from ..path import Path
+    from ..plan import Plan
+    from ..smoothing import smooth
+
+    if args.plan:
+        return _load_plan_checked(args), f"plan {args.plan}"
+    if args.path:
+        if args.scene is None:
+            raise OptionsError(f"a path file carries no scene: pass --scene with --path {args.path}")
+        return Plan.from_path(Path.from_csv(args.path), _needle(args), _load(args.scene)), f"path {args.path}"
+    if args.reference is not None or args.scene is None:
+        from ..reference_paths import dbs_plan
+
+        if args.scene is not None:
+            raise OptionsError(f"--reference {args.reference} is a path in the embedded DBS scene, not in --scene {args.scene}")
+        plan = dbs_plan(args.reference or "A")
+        if _needle(args) != plan.needle:
+            raise OptionsError(f"the DBS reference paths were planned for kappa_max {plan.needle.max_curvature:.6g} 1/mm and radius {plan.needle.radius:g} mm; plan your own with --scene")
+        return plan, f"reference path {args.reference or 'A'}"
+    scene = _load(args.scene)
+    print(f"no plan given: planning one on {args.scene} (RRT seed {args.seed}, then smoothing)")
+    result, needle = _plan(scene, argparse.Namespace(**{**vars(_PLAN_DEFAULTS), "seed": args.seed, "margin": _PLAN_DEFAULTS.margin}), _needle(args))
+    if not result.success:
+        raise OptionsError(f"no plan could be made on {args.scene}: {result.message}")
+    smoothed = smooth(result.plan)
+    return (smoothed.plan if smoothed.success else result.plan), f"a new plan on {args.scene}"
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -258,22 +301,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     from mpc import LookAheadController, RecedingHorizonController
 
-    from .plant import PlantOptions
-    from .sensor import SensorOptions
-    from .sim import SimConfig, simulate
+    from ..plant import PlantOptions
+    from ..sensor import SensorOptions
+    from ..sim import SimConfig, simulate
 
-    scene = _load(args.scene)
-    path, source = _read_path(args, scene)
+    plan, source = _simulation_plan(args)
+    scene, path = plan.scene, plan.path()
     config = SimConfig(
-        max_curvature=args.max_curvature,
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
     )
     if args.controller == "mpc":
-        controller = RecedingHorizonController(args.max_curvature, horizon=args.horizon, scene=scene)
+        controller = RecedingHorizonController(horizon=args.horizon, needle=plan.needle, scene=scene)
     else:
-        controller = LookAheadController(args.max_curvature, lookahead=args.lookahead)
-    trials = [simulate(scene, path, controller, config, rng=np.random.default_rng([args.seed, k])) for k in range(args.trials)]
+        controller = LookAheadController(lookahead=args.lookahead, needle=plan.needle)
+    trials = [simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k])) for k in range(args.trials)]
     print(f"{controller.name} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
     print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
@@ -357,8 +399,22 @@ def cmd_scene_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _number(text: str) -> float:
+    """A real number, also written as a fraction (``1/25``)."""
+    import math
+    from fractions import Fraction
+
+    try:
+        value = float(Fraction(text.strip())) if "/" in text else float(text)
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"must be a number or a fraction like 1/25, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
 def _positive(text: str) -> float:
-    value = float(text)
+    value = _number(text)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
     return value
@@ -374,9 +430,16 @@ def _count(text: str) -> int:
     return value
 
 
+def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False) -> None:
+    where = "the plan's" if from_plan else "needle_opt.Needle()'s"
+    parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 (default: {where}, 1/25)")
+    parser.add_argument("--needle-radius", type=_positive, default=None, help=f"needle radius in mm (default: {where}, 0.5)")
+    parser.add_argument("--spin-length", type=_positive, default=None, help=f"insertion per full duty-cycle spin in mm (default: {where}, 1)")
+
+
 def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
-    parser.add_argument("--max-curvature", type=_positive, default=1 / 25, help="kmax in 1/mm (default: 1/25)")
+    _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
     parser.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
@@ -384,7 +447,7 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-limit", type=_positive, default=30.0, help="planning time budget in s (default: %(default)s)")
 
 
-_PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=1 / 25, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
+_PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -399,19 +462,20 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--trials", type=_count, default=5, help="closed-loop trials per controller (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
 
-    plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write the entry pose and forward triplets (with duty cycles) as CSV.")
+    plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write a self-contained plan file (TOML: needle, scene, target, entry, triplets with duty cycles).")
     plan.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
     _add_plan_options(plan)
-    plan.add_argument("--out", default="plan.csv", help="output plan CSV (default: %(default)s)")
+    plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
+    plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
     plan.set_defaults(func=cmd_plan)
 
-    smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan CSV (e.g. from 'plan') under curvature and clearance constraints; writes a verified plan CSV.")
-    smooth.add_argument("plan", help="input plan CSV")
-    smooth.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
-    smooth.add_argument("--max-curvature", type=_positive, default=None, help="kmax in 1/mm (default: the plan's)")
+    smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
+    smooth.add_argument("plan", help="input plan file (TOML)")
+    smooth.add_argument("--scene", default=None, help="must match the plan's scene when given")
+    _add_needle_options(smooth, from_plan=True)
     smooth.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
-    smooth.add_argument("--out", default="smoothed.csv", help="output plan CSV (default: %(default)s)")
+    smooth.add_argument("--out", default="smoothed.toml", help="output plan file (default: %(default)s)")
     smooth.add_argument("--plot", default=None, help="also write a PNG figure of seed and smoothed plan")
     smooth.set_defaults(func=cmd_smooth)
 
@@ -421,14 +485,14 @@ def build_parser() -> argparse.ArgumentParser:
         description="Follow a path with the look-ahead controller or the MPC, fed by the EKF on noisy tip positions; writes the trial time series, metrics and a figure.",
     )
     source = simulate.add_mutually_exclusive_group()
-    source.add_argument("--plan", default=None, help="plan CSV to follow")
-    source.add_argument("--path", default=None, help="path CSV to follow")
-    source.add_argument("--reference", choices=["A", "B"], default="A", help="shipped DBS reference path (default: %(default)s)")
-    simulate.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
+    source.add_argument("--plan", default=None, help="plan file (TOML) to follow, in its own scene with its own needle")
+    source.add_argument("--path", default=None, help="path CSV to follow (needs --scene)")
+    source.add_argument("--reference", choices=["A", "B"], default=None, help="shipped DBS reference path (default without --scene: A)")
+    simulate.add_argument("--scene", default=None, help="scene TOML file; without --plan/--path a plan is made on it (default: the embedded DBS scene)")
     simulate.add_argument("--controller", choices=["lookahead", "mpc"], default="lookahead", help="controller (default: %(default)s)")
     simulate.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
     simulate.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
-    simulate.add_argument("--max-curvature", type=_positive, default=1 / 25, help="kmax in 1/mm (default: 1/25)")
+    _add_needle_options(simulate, from_plan=True)
     simulate.add_argument("--noise", type=float, default=1.0, help="imaging noise sigma per axis in mm (default: %(default)s)")
     simulate.add_argument("--dropout", type=float, default=0.0, help="probability of a missing frame (default: %(default)s)")
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")

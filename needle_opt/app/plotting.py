@@ -8,7 +8,7 @@ import numpy as np
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from .scene import Box, Scene
+from ..scene import Box, Scene
 
 __all__ = ["plot_scene", "plot_path", "scene_figure", "set_equal_3d"]
 
@@ -140,7 +140,7 @@ def plot_path(ax: Any, path: Any, *, frames: int = 0, frame_length: float = 4.0,
     positions = np.asarray(getattr(path, "positions", path), dtype=float)
     (line,) = ax.plot(*positions.T, **({"lw": 2.0} | line_kwargs))
     if frames and hasattr(path, "quaternions"):
-        from .rotations import quat_to_matrix
+        from ..rotations import quat_to_matrix
 
         idx = np.unique(np.linspace(0, len(positions) - 1, frames).round().astype(int))
         rot = quat_to_matrix(path.quaternions[idx])
