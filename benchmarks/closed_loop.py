@@ -43,7 +43,7 @@ def main() -> None:
     control = per_call(lambda: controller.step(estimate, 20.0), number=2000)
 
     plants = {m: NeedlePlant(entry, Needle(), PlantOptions(model=m), np.random.default_rng(0)) for m in ("ideal", "duty_cycled")}
-    plant_times = {m: per_call(lambda p=p: p.execute(0.3, 1.0, 0.02, samples=True), number=2000) for m, p in plants.items()}
+    plant_times = {m: per_call(lambda p=p: p.execute(0.3, 1.0, 0.02, motion=True), number=2000) for m, p in plants.items()}
 
     walls, steps, medians = [], [], []
     for seed in range(args.trials):

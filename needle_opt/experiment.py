@@ -10,8 +10,16 @@ one condition and returns its metrics (JSON-serialisable scalars). :func:`run_ex
   controller) get the *same* seeds: a paired comparison. Results do not depend on the worker count,
   the engine or the order in which trials finish.
 * **Resumable.** Each finished trial is appended to a JSON-lines file at once. A restarted run
-  reads the file, keeps the finished trials (dropping a torn last line left by a kill) and runs
-  only the missing ones. An interrupted study therefore neither redoes nor loses work.
+  reads the file, keeps every finished trial and runs only the missing ones. Damaged lines
+  (a torn last line left by a kill, garbled bytes anywhere) are moved to ``<results>.bad`` with a
+  logged warning (:mod:`needle_opt.results_file`), and their trials run again. An interrupted study
+  therefore neither redoes nor loses work.
+* **One writer.** A run holds a lock on its results file; a second run on the same file fails at
+  once with :class:`~needle_opt.results_file.ResultsBusyError` instead of interleaving records.
+* **Clean stops.** SIGINT and SIGTERM stop the run: finished trials are already on disk, queued
+  ones are cancelled, pool workers are terminated (none is left orphaned), and
+  :class:`ExperimentInterrupted` is raised (the CLI turns it into one line and exit status
+  128 + signal number).
 * **Parallel.** ``workers`` processes (default: all cores) through
   :class:`concurrent.futures.ProcessPoolExecutor`, or a Dask distributed cluster
   (``scheduler="local"`` starts a local one, any other string is a scheduler address). Dask is the
@@ -23,10 +31,14 @@ The returned records are sorted by condition and trial, so they are identical ho
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import json
 import math
 import os
+import signal
 import sys
+import threading
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path as FilePath
@@ -34,10 +46,11 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from . import results_file
 from ._validation import as_int
 from .errors import InvalidInputError, OptionsError
 
-__all__ = ["TrialSpec", "run_experiment", "trial_specs", "load_records", "summarise"]
+__all__ = ["TrialSpec", "ExperimentInterrupted", "run_experiment", "trial_specs", "load_records", "summarise"]
 
 TrialFunction = Callable[[dict, np.random.Generator], Mapping[str, Any]]
 
@@ -110,31 +123,75 @@ def trial_specs(conditions: Sequence[Mapping[str, Any]], trials: int, seed: int,
 
 
 def load_records(file: str | FilePath) -> list[dict]:
-    """Records of a results file; a torn or malformed last line (from a kill) is dropped."""
-    records, _ = _read(FilePath(file))
-    return records
+    """Good records of a results file, in file order; damaged lines are skipped (see
+    :func:`needle_opt.results_file.read`; the file is not modified)."""
+    return results_file.read(file).records
 
 
-def _read(file: FilePath) -> tuple[list[dict], int]:
-    """Parsed records and the byte length of the valid prefix of ``file``."""
-    if not file.exists():
-        return [], 0
-    data = file.read_bytes()
-    records, good = [], 0
-    position = 0
-    for line in data.splitlines(keepends=True):
-        position += len(line)
-        if not line.endswith(b"\n"):
-            break  # torn write
+class ExperimentInterrupted(KeyboardInterrupt):
+    """A run stopped by SIGINT or SIGTERM. Finished trials are saved; running again resumes.
+
+    Attributes
+    ----------
+    signal_number : int
+    done, total : int
+        Trials saved in the results file and trials of the run.
+    results : str
+        The results file.
+    """
+
+    def __init__(self, signal_number: int, done: int, total: int, results: str) -> None:
+        self.signal_number, self.done, self.total, self.results = signal_number, done, total, results
+        name = signal.Signals(signal_number).name
+        super().__init__(f"stopped by {name}: {done} of {total} trials saved in {results}; run again to resume")
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+class _Stop(BaseException):
+    """Raised in the main thread by the signal handler (internal)."""
+
+    def __init__(self, signal_number: int) -> None:
+        super().__init__(signal_number)
+        self.signal_number = signal_number
+
+
+class _Signals:
+    """SIGINT/SIGTERM become :class:`_Stop` in the main thread, but never in the middle of writing
+    a record (the stop is deferred to the end of the write, so no line is torn by a signal)."""
+
+    def __init__(self) -> None:
+        self.writing = False
+        self.deferred: int | None = None
+
+    def handler(self, signal_number: int, _frame: Any) -> None:
+        if self.writing:
+            self.deferred = signal_number
+        else:
+            raise _Stop(signal_number)
+
+    @contextlib.contextmanager
+    def installed(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield  # signal handlers can only be installed from the main thread
+            return
+        previous = {sig: signal.signal(sig, self.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            break
-        if not isinstance(record, dict) or "_key" not in record:
-            break
-        records.append(record)
-        good = position
-    return records, good
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    @contextlib.contextmanager
+    def writing_record(self):
+        self.writing = True
+        try:
+            yield
+        finally:
+            self.writing = False
+        if self.deferred is not None:
+            raise _Stop(self.deferred)
 
 
 def _run_one(fn: TrialFunction, spec: TrialSpec) -> dict:
@@ -205,56 +262,83 @@ def run_experiment(
     workers = as_int("workers", workers, OptionsError, low=1)
     file = FilePath(results)
     file.parent.mkdir(parents=True, exist_ok=True)
-    existing, good = _read(file)
-    if file.exists() and good < file.stat().st_size:
-        with file.open("r+b") as handle:  # cut a torn last line before appending
-            handle.truncate(good)
-    wanted = {s.key for s in specs}
-    done = {r["_key"]: r for r in existing if r["_key"] in wanted}
-    todo = [s for s in specs if s.key not in done]
-
-    bar = _progress(len(specs), len(done), description)
-    with file.open("a") as out:
-
-        def store(record: dict) -> None:
-            out.write(json.dumps(record, default=_jsonable) + "\n")
-            out.flush()
-            done[record["_key"]] = record
-            bar.update(1)
-
+    signals = _Signals()
+    with results_file.lock(file), signals.installed():
+        existing = results_file.repair(file).records
+        wanted = {s.key for s in specs}
+        done = {r["_key"]: r for r in existing if r["_key"] in wanted}
+        todo = [s for s in specs if s.key not in done]
+        bar = _progress(len(specs), len(done), description)
         try:
-            if todo and scheduler is not None:
-                _run_dask(fn, todo, workers, scheduler, store)
-            elif todo and workers == 1:
-                for spec in todo:
-                    store(_run_one(fn, spec))
-            elif todo:
-                _run_pool(fn, todo, workers, store)
+            with file.open("a") as out:
+
+                def store(record: dict) -> None:
+                    with signals.writing_record():
+                        out.write(json.dumps(record, default=_jsonable) + "\n")
+                        out.flush()
+                        done[record["_key"]] = record
+                    bar.update(1)
+
+                if todo and scheduler is not None:
+                    _run_dask(fn, todo, workers, scheduler, store)
+                elif todo and workers == 1:
+                    for spec in todo:
+                        store(_run_one(fn, spec))
+                elif todo:
+                    _run_pool(fn, todo, workers, store)
+        except _Stop as stop:
+            raise ExperimentInterrupted(stop.signal_number, sum(k in wanted for k in done), len(specs), str(file)) from None
         finally:
             bar.close()
     order = {s.key: i for i, s in enumerate(specs)}
     return sorted((done[k] for k in wanted), key=lambda r: order[r["_key"]])
 
 
+def _worker_init() -> None:
+    """Pool workers leave stopping to the parent: ignore SIGINT (a terminal sends it to the whole
+    process group), die on SIGTERM, and on Linux get SIGTERM when the parent dies (even by SIGKILL)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # pragma: no cover - exotic libc
+            pass
+
+
 def _run_pool(fn: TrialFunction, todo: Iterable[TrialSpec], workers: int, store: Callable[[dict], None]) -> None:
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init)
+    unstored: set = set()
+    try:
         # keep a bounded queue so an interrupt leaves little unfinished work behind
-        pending = set()
-        limit = 4 * workers
         for spec in todo:
-            pending.add(pool.submit(_run_one, fn, spec))
-            if len(pending) >= limit:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    store(future.result())
-        for future in _drain(pending):
-            store(future.result())
+            unstored.add(pool.submit(_run_one, fn, spec))
+            if len(unstored) >= 4 * workers:
+                _store_finished(unstored, store)
+        while unstored:
+            _store_finished(unstored, store)
+    except BaseException:
+        # a stop or a failed trial: save what already finished, cancel the queue and end the
+        # workers now (not after their current trials; none may outlive this process)
+        processes = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join()
+        for future in unstored:
+            if future.done() and not future.cancelled() and future.exception() is None:
+                store(future.result())
+        raise
+    pool.shutdown(wait=True)
 
 
-def _drain(pending):
-    while pending:
-        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-        yield from finished
+def _store_finished(unstored: set, store: Callable[[dict], None]) -> None:
+    """Wait for at least one future of ``unstored``, then store (and remove) every finished one."""
+    wait(unstored, return_when=FIRST_COMPLETED)
+    for future in [f for f in unstored if f.done()]:
+        unstored.discard(future)
+        store(future.result())
 
 
 def _run_dask(fn: TrialFunction, todo: Sequence[TrialSpec], workers: int, scheduler: str, store: Callable[[dict], None]) -> None:

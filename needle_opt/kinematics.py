@@ -507,41 +507,57 @@ def duty_cycled_insertion(
     spin = as_float("spin_length", spin_length, positive=True)
     if kappa > kmax * (1.0 + 1e-12):
         raise InvalidInputError(f"curvature must be <= max_curvature={kmax}, got {kappa}")
-    duty = max(0.0, 1.0 - kappa / kmax)
+    pieces, p, q = duty_cycle_stretches(pose.position, pose.quaternion, theta, length, kappa, kmax, spin)
+    end = Pose._trusted(np.array(p), np.array(q))
+    if not samples:
+        return end
+    trace = [tuple(pose.position) + tuple(pose.quaternion)]
+    for k, (p0, q0, twist, piece) in enumerate(pieces):
+        if twist[0] != 0.0:  # inside a spin: the tip path is a helix, not a chord
+            for j in range(1, samples_per_spin):
+                ps, qs = _compose(p0, q0, *_screw_step(twist, piece * j / samples_per_spin))
+                trace.append(ps + qs)
+        nxt = pieces[k + 1][:2] if k + 1 < len(pieces) else (p, q)
+        trace.append(tuple(nxt[0]) + tuple(nxt[1]))
+    return end, np.array(trace)
 
-    p = tuple(float(v) for v in pose.position)
-    q = tuple(float(v) for v in quat_normalize(quat_multiply(pose.quaternion, quat_about_x(theta))))
-    trace = [tuple(pose.position) + tuple(pose.quaternion)] if samples else None
 
+def duty_cycle_stretches(
+    position: np.ndarray, quaternion: np.ndarray, theta: float, length: float, curvature: float, max_curvature: float, spin_length: float
+) -> tuple[list[tuple[tuple, tuple, tuple, float]], tuple, tuple]:
+    """The stretches of the literal duty cycle (trusted inputs; model in :func:`duty_cycled_insertion`).
+
+    Returns
+    -------
+    pieces : list of (position, quaternion, twist, length)
+        Start pose (plain float tuples), body angular velocity (rad/mm) and arc length (mm) of every
+        stretch in order: per period a bend of ``(1 - DC) length / n`` at ``max_curvature``, twist
+        ``(0, 0, max_curvature)``, then a spin of ``DC length / n``, twist ``(2 pi / spin, 0, max_curvature)``.
+    position, quaternion : tuple
+        The end pose, composed stretch by stretch.
+    """
+    duty = max(0.0, 1.0 - curvature / max_curvature)
+    p = tuple(float(v) for v in position)
+    q = tuple(float(v) for v in quat_normalize(quat_multiply(quaternion, quat_about_x(theta))))
     if duty == 0.0 or length == 0.0:
         n_periods, straight, spinning = 1, length, 0.0
     else:
-        period = spin / duty
+        period = spin_length / duty
         n_periods = max(1, math.ceil(length / period - 1e-9))
         straight = (1.0 - duty) * length / n_periods
         spinning = duty * length / n_periods
-
-    dp_straight, dq_straight = _screw_step((0.0, 0.0, kmax), straight)  # a plain arc is a screw without spin
-    omega_spin = (2.0 * math.pi / spinning, 0.0, kmax) if spinning > 0 else None
-    if omega_spin is not None:
-        dp_spin, dq_spin = _screw_step(omega_spin, spinning)
-        if samples:
-            sub = [_screw_step(omega_spin, spinning * k / samples_per_spin) for k in range(1, samples_per_spin)]
-
+    bend = (0.0, 0.0, float(max_curvature))  # a plain arc is a screw without spin
+    dp_bend, dq_bend = _screw_step(bend, straight)
+    spin = (2.0 * math.pi / spinning, 0.0, float(max_curvature)) if spinning > 0.0 else None
+    if spin is not None:
+        dp_spin, dq_spin = _screw_step(spin, spinning)
+    pieces = []
     for _ in range(n_periods):
         if straight > 0.0:
-            p, q = _compose(p, q, dp_straight, dq_straight)
-            if samples:
-                trace.append(p + q)
-        if omega_spin is not None:
-            if samples:
-                for dps, dqs in sub:
-                    ps, qs = _compose(p, q, dps, dqs)
-                    trace.append(ps + qs)
+            pieces.append((p, q, bend, straight))
+            p, q = _compose(p, q, dp_bend, dq_bend)
+        if spin is not None:
+            pieces.append((p, q, spin, spinning))
             p, q = _compose(p, q, dp_spin, dq_spin)
-            if samples:
-                trace.append(p + q)
-    end = Pose._trusted(np.array(p), np.array(q))
-    if samples:
-        return end, np.array(trace)
-    return end
+    return pieces, p, q
+

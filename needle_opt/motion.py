@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kinematics import Pose, _compose, _screw_step
+from .kinematics import Pose, duty_cycle_stretches
 from .rotations import quat_about_x, quat_multiply, quat_normalize, quat_to_matrix
 
 __all__ = ["Motion", "screw_displacements"]
@@ -142,6 +142,11 @@ class Motion:
         return cls(origins, rotations, twists, lengths, np.array(start, dtype=float))
 
     @classmethod
+    def still(cls, position: np.ndarray) -> "Motion":
+        """No motion: the tip at ``position`` (3,) (a zero-length command, or the start of a trial)."""
+        return cls._from_pieces(position, [])
+
+    @classmethod
     def arc(cls, pose: Pose, theta: float, length: float, curvature: float) -> "Motion":
         """The motion of :func:`~needle_opt.kinematics.move` (roll ``theta``, then one arc)."""
         q = quat_normalize(quat_multiply(pose.quaternion, quat_about_x(theta)))
@@ -152,35 +157,8 @@ class Motion:
     def duty_cycled(
         cls, pose: Pose, theta: float, length: float, curvature: float, max_curvature: float, spin_length: float
     ) -> tuple["Motion", Pose]:
-        """The literal duty-cycled motion and its end pose (trusted inputs; see
-        :func:`~needle_opt.kinematics.duty_cycled_insertion` for the model).
-
-        ``length`` is split into ``n = ceil(length / period)`` equal periods, ``period =
-        spin_length / DC`` with ``DC = 1 - curvature / max_curvature``; each is a bend of
-        ``(1 - DC) length / n`` at ``max_curvature`` then a spin of ``DC length / n`` (one full turn).
-        The end pose is composed exactly as the plant composes it.
-        """
-        duty = max(0.0, 1.0 - curvature / max_curvature)
-        p = tuple(float(v) for v in pose.position)
-        q = tuple(float(v) for v in quat_normalize(quat_multiply(pose.quaternion, quat_about_x(theta))))
-        if duty == 0.0 or length == 0.0:
-            n_periods, straight, spinning = 1, length, 0.0
-        else:
-            period = spin_length / duty
-            n_periods = max(1, math.ceil(length / period - 1e-9))
-            straight = (1.0 - duty) * length / n_periods
-            spinning = duty * length / n_periods
-        bend_twist = (0.0, 0.0, float(max_curvature))
-        spin_twist = (2.0 * math.pi / spinning, 0.0, float(max_curvature)) if spinning > 0.0 else None
-        dp_bend, dq_bend = _screw_step(bend_twist, straight)
-        if spin_twist is not None:
-            dp_spin, dq_spin = _screw_step(spin_twist, spinning)
-        pieces = []
-        for _ in range(n_periods):
-            if straight > 0.0:
-                pieces.append((p, q, bend_twist, straight))
-                p, q = _compose(p, q, dp_bend, dq_bend)
-            if spin_twist is not None:
-                pieces.append((p, q, spin_twist, spinning))
-                p, q = _compose(p, q, dp_spin, dq_spin)
+        """The literal duty-cycled motion and its end pose (trusted inputs; the model and its
+        stretches are :func:`~needle_opt.kinematics.duty_cycled_insertion` and
+        :func:`~needle_opt.kinematics.duty_cycle_stretches`: the very pieces the plant composes)."""
+        pieces, p, q = duty_cycle_stretches(pose.position, pose.quaternion, theta, length, curvature, max_curvature, spin_length)
         return cls._from_pieces(pose.position, pieces), Pose._trusted(np.array(p), np.array(q))

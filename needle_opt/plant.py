@@ -2,7 +2,7 @@
 
 Controllers and the EKF use the effective-curvature arc (:func:`~needle_opt.kinematics.move`). The
 plant can instead execute each command by literal duty cycling
-(:func:`~needle_opt.kinematics.duty_cycled_insertion`: straight stretches at the natural curvature,
+(:func:`~needle_opt.kinematics.duty_cycled_insertion`: stretches at the natural curvature,
 then spins), and can add seeded mismatch:
 
 * ``curvature_scale``: the true natural curvature is ``curvature_scale * max_curvature``, so every
@@ -22,7 +22,8 @@ import numpy as np
 
 from ._validation import as_float, strict_options
 from .errors import OptionsError
-from .kinematics import Pose, _move_scalar, duty_cycled_insertion
+from .kinematics import Pose, _move_scalar
+from .motion import Motion
 from .needle import Needle, check_needle
 
 __all__ = ["PlantOptions", "NeedlePlant"]
@@ -95,22 +96,26 @@ class NeedlePlant:
         self._offset = min(max(old - base_step, -lag), lag)
         return base_step + self._offset - old
 
-    def execute(self, theta: float, length: float, curvature: float, samples: bool = False):
-        """Execute one command; returns the new true pose and optionally the sampled motion.
+    def execute(self, theta: float, length: float, curvature: float, motion: bool = False):
+        """Execute one command; returns the new true pose and optionally the motion it executed.
 
         Parameters
         ----------
         theta, length, curvature : float
             Commanded bevel rotation (rad), insertion length (mm) and effective curvature (1/mm, in
             [0, max_curvature]).
-        samples : bool
-            Also return positions (M, 3) along the motion, start included, for collision checks.
+        motion : bool
+            Also return the executed tip motion (:class:`~needle_opt.motion.Motion`: exact at any
+            arc length, the same pieces this plant composed), for the judge.
+
+        Curvature noise saturates at the true natural curvature in either bending direction: a
+        bevel cannot bend more than it does without rotation.
         """
         o = self.options
         noise = self._rng.standard_normal(2)  # drawn every step: same stream for every controller
         root = math.sqrt(length)
         true_kmax = o.curvature_scale * self.max_curvature
-        kappa = min(o.curvature_scale * curvature + o.curvature_noise * root * noise[0], true_kmax)
+        kappa = min(max(o.curvature_scale * curvature + o.curvature_noise * root * noise[0], -true_kmax), true_kmax)
         roll = self._follow(theta) + o.roll_noise * root * noise[1]
         flip = kappa < 0.0  # bending the other way: turn the bevel half a turn and back
         if flip:
@@ -120,10 +125,9 @@ class NeedlePlant:
         if o.model == "ideal":
             p, q = _move_scalar(start.position, start.quaternion, roll, length, kappa)
             end = Pose._trusted(p, q)
-            trace = _arc_samples(start, roll, length, kappa) if samples else None
+            executed = Motion.arc(start, roll, length, kappa) if motion else None
         else:
-            result = duty_cycled_insertion(start, roll, length, kappa, true_kmax, self.needle.spin_length, samples=samples)
-            end, trace = (result[0], result[1][:, :3]) if samples else (result, None)
+            executed, end = Motion.duty_cycled(start, roll, length, kappa, true_kmax, self.needle.spin_length)
         if flip:
             p, q = _move_scalar(end.position, end.quaternion, -math.pi, 0.0, 0.0)
             end = Pose._trusted(p, q)
@@ -135,13 +139,4 @@ class NeedlePlant:
             p, q = _move_scalar(end.position, end.quaternion, take_up, 0.0, 0.0)
             end = Pose._trusted(p, q)
         self.pose = end
-        return (end, trace) if samples else end
-
-
-def _arc_samples(start: Pose, theta: float, length: float, curvature: float, spacing: float = 0.25) -> np.ndarray:
-    n = max(1, math.ceil(length / spacing))
-    points = [start.position]
-    for k in range(1, n + 1):
-        p, _ = _move_scalar(start.position, start.quaternion, theta, length * k / n, curvature)
-        points.append(p)
-    return np.array(points)
+        return (end, executed) if motion else end

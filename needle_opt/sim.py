@@ -13,10 +13,14 @@ a controller package. The controller owns the step length ``ds``, as in Alg. 2. 
 executes the commanded length, clipped so that the insertion ends at the target depth.
 
 The insertion stops when the estimated tip reaches the end of the path ("reached depth"), the true
-needle touches an obstacle ("collision": found on samples every ``collision_spacing`` mm of the
-true motion, the trial stops at the end of that step and is never "reached"), leaves the
-workspace, the controller reports a lost estimate ("estimate lost"), or the insertion exceeds
-``max_insertion_factor`` times the path length.
+needle touches an obstacle ("collision"), leaves the workspace, the controller reports a lost
+estimate ("estimate lost"), or the insertion exceeds ``max_insertion_factor`` times the path
+length. Collisions and the workspace are judged by :class:`~needle_opt.judge.ClearanceJudge` on the
+*exact* motion the plant executed (arcs and duty-cycle helices, every point of every stretch, not
+samples): a collision stops the trial at the end of that step and is never "reached", and
+``min_clearance`` is a certified lower bound of the true closest approach, at most
+``clearance_tolerance`` below it. "Reached" and the final error are measured against the plan's
+target (``scene.target`` for a bare path), not the path's end.
 """
 
 from __future__ import annotations
@@ -32,7 +36,9 @@ from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
 from .estimation import EKFOptions, NeedleEKF
 from .interfaces import FALLBACK, OK, STOP_STATUSES, Command
+from .judge import ClearanceJudge
 from .kinematics import Pose
+from .motion import Motion
 from .needle import Needle, check_same_needle
 from .path import Path
 from .plan import Plan
@@ -84,9 +90,11 @@ class SimConfig:
         the target, mm.
     max_insertion_factor : float
         Safety stop: never insert more than this times the path length.
-    collision_spacing : float
-        Spacing of the collision samples along the true motion, mm. A sampled check can miss a
-        graze shallower than about ``spacing² / (8 R)`` on an obstacle of radius ``R``.
+    clearance_tolerance : float
+        Accuracy of the collision judge, mm (> 0, <= 0.005): ``min_clearance`` is never above the
+        true minimum and at most this below it; contact closer than this counts as a collision.
+    trace_spacing : float
+        Spacing of the points of :attr:`Trial.trace` (display only; the judge does not sample), mm.
     """
 
     needle: Needle | None = None
@@ -100,7 +108,8 @@ class SimConfig:
     entry_offset: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     target_tolerance: float = 2.0
     max_insertion_factor: float = 1.5
-    collision_spacing: float = 0.25
+    clearance_tolerance: float = 1e-3
+    trace_spacing: float = 0.25
 
     def __post_init__(self) -> None:
         for name, kind in (("plant", PlantOptions), ("sensor", SensorOptions), ("ekf", EKFOptions)):
@@ -116,7 +125,8 @@ class SimConfig:
         object.__setattr__(self, "entry_offset", tuple(float(v) for v in offset))
         as_float("target_tolerance", self.target_tolerance, OptionsError, positive=True)
         as_float("max_insertion_factor", self.max_insertion_factor, OptionsError, low=1.0)
-        as_float("collision_spacing", self.collision_spacing, OptionsError, positive=True)
+        as_float("clearance_tolerance", self.clearance_tolerance, OptionsError, positive=True, high=0.005)
+        as_float("trace_spacing", self.trace_spacing, OptionsError, positive=True)
 
     def filter_options(self) -> EKFOptions:
         """The EKF options the simulator uses (matched to the sensor and the initial spread)."""
@@ -139,7 +149,9 @@ class TrialMetrics:
     to the nearest path point, averaged over the steps of the insertion. ``mean_error_estimated``
     is the same for the EKF estimate. ``final_error`` is the distance of the true tip from the
     target at the end, ``max_error`` the largest true distance to the path. ``min_clearance`` is
-    the closest approach of the needle surface to an obstacle (negative = inside).
+    the closest approach of the needle surface to an obstacle over the exact executed motion
+    (negative = inside): a certified lower bound, at most ``SimConfig.clearance_tolerance`` below
+    the truth (``inf`` without obstacles).
     """
 
     mean_error: float
@@ -191,7 +203,7 @@ class Trial:
     controller_times : ndarray (K,)
         Wall time of each ``controller.step``, s.
     trace : ndarray (M, 3)
-        Densely sampled true tip trajectory, mm.
+        True tip trajectory sampled every ``SimConfig.trace_spacing`` mm (for display), mm.
     """
 
     controller: str
@@ -243,49 +255,6 @@ def _remaining(path: Path, position: np.ndarray, end_tangent: np.ndarray) -> flo
     if s[0] < path.length - 1e-9:
         return float(path.length - s[0])
     return float(np.dot(path.end.position - position, end_tangent))
-
-
-def _densify(points: np.ndarray, spacing: float) -> np.ndarray:
-    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    pieces = [points[:1]]
-    for a, b, d in zip(points[:-1], points[1:], steps):
-        n = max(1, math.ceil(d / spacing))
-        t = np.arange(1, n + 1)[:, None] / n
-        pieces.append(a + t * (b - a))
-    return np.vstack(pieces)
-
-
-class _ClearanceTracker:
-    """Running minimum of the exact needle clearance along the true motion.
-
-    Signed distances are 1-Lipschitz: an obstacle last measured at distance ``d`` from a reference
-    point is at least ``d - |p - r|`` from any point ``p``. Obstacles whose bound cannot lower the
-    running minimum (or reach the needle) are skipped, so far structures are re-evaluated only every
-    few steps.
-    """
-
-    def __init__(self, scene: Scene, radius: float) -> None:
-        self.obstacles = scene.obstacles
-        self.radius = radius
-        self.references = np.zeros((len(self.obstacles), 3))
-        self.distances = np.full(len(self.obstacles), -np.inf)  # -inf: never evaluated
-        self.minimum = math.inf
-
-    def add(self, points: np.ndarray) -> bool:
-        """Fold in samples (M, 3); returns True when any of them puts the needle inside an obstacle."""
-        if not self.obstacles:
-            return False
-        reach = np.sqrt(np.max(np.sum((points[None, :, :] - self.references[:, None, :]) ** 2, axis=2), axis=1))
-        bound = self.distances - reach - self.radius
-        hit = False
-        for i in np.flatnonzero(bound < max(self.minimum, 0.0)):
-            sdf = self.obstacles[i]._sdf(points)
-            clearance = float(np.min(sdf)) - self.radius
-            hit = hit or clearance < 0.0
-            self.minimum = min(self.minimum, clearance)
-            self.references[i] = points[-1]
-            self.distances[i] = sdf[-1]
-        return hit
 
 
 def _validate_command(command: Any, name: str, kmax: float) -> Command:
@@ -371,6 +340,11 @@ def simulate(
     elif not isinstance(config, SimConfig):
         raise OptionsError(f"config must be a SimConfig, got {type(config).__name__}")
     scene, path, needle, target, reference = _resolve(scene, plan, config)
+    if not bool(scene.in_entry_zone(path.entry.position, tolerance=1e-6)):
+        raise InvalidInputError(
+            f"the path starts at {np.round(path.entry.position, 4).tolist()}, outside the entry zone of scene {scene.name!r} "
+            f"(distance {float(scene.entry_zone.distance(path.entry.position[None])[0]):.4g} mm); a needle can only enter there"
+        )
     if not isinstance(rng, np.random.Generator):
         raise InvalidInputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     _check_protocol(controller, "controller", ("reset", "step"), "reset(plan_or_path) and step(estimate, inserted_length)")
@@ -397,11 +371,10 @@ def simulate(
     meas_rows, meas_status, outlier_rows = [], [], []
     commands, statuses, times = [], [], []
     trace = [plant.pose.position[None]]
-    clearance = _ClearanceTracker(scene, needle.radius)
-    clearance.add(trace[0])
-    collided = False
+    judge = ClearanceJudge(scene.workspace, scene.obstacles, needle.radius, config.clearance_tolerance)
+    collided = judge.check(Motion.still(plant.pose.position)).collided  # an entry inside an obstacle
     finishing = False
-    stop_reason = ""
+    stop_reason = COLLISION if collided else ""
     no_covariance = np.full((6, 6), np.nan)
 
     def record(measured: np.ndarray | None, status: str, outlier: bool) -> None:
@@ -421,6 +394,8 @@ def simulate(
         accepted = True if last is None else bool(last.accepted)
         status = "dropped" if measurement.position is None else ("accepted" if accepted else "rejected")
         record(measurement.position, status, measurement.outlier)
+        if collided:
+            break
         if finishing:
             stop_reason = REACHED_DEPTH
             break
@@ -438,16 +413,16 @@ def simulate(
             break
         length = min(command.length, remaining)
         finishing = remaining <= command.length
-        _, motion = plant.execute(command.theta, length, command.curvature, samples=True)
-        dense = _densify(motion, config.collision_spacing)
-        trace.append(dense[1:])
+        _, executed = plant.execute(command.theta, length, command.curvature, motion=True)
+        trace.append(executed.sample(config.trace_spacing)[1:])
         commands.append((command.theta, length, command.curvature))
         statuses.append(command.status)
         inserted += length
         estimate = estimator.predict(command._replace(length=length))
-        if clearance.add(dense):
+        verdict = judge.check(executed)
+        if verdict.collided:
             collided, stop_reason = True, COLLISION
-        elif not np.all(scene.in_workspace(dense)):
+        elif verdict.left_workspace:
             stop_reason = LEFT_WORKSPACE
         elif inserted > limit:
             stop_reason = INSERTION_LIMIT
@@ -467,7 +442,7 @@ def simulate(
         mean_error_estimated=float(np.mean(err_est)),
         final_error=final_error,
         max_error=float(np.max(err_true)),
-        min_clearance=clearance.minimum,
+        min_clearance=judge.minimum,
         collided=collided,
         reached=(stop_reason == REACHED_DEPTH and not collided and final_error <= config.target_tolerance),
         stop_reason=stop_reason,

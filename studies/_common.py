@@ -43,3 +43,20 @@ def progress(iterable: Iterable, total: int, desc: str):
     from tqdm import tqdm
 
     return tqdm(iterable, total=total, desc=desc, disable=not sys.stderr.isatty(), leave=False)
+
+
+def run_script(main) -> None:
+    """Run a study's ``main()`` as a script: a stop by SIGINT/SIGTERM (finished trials are saved) or
+    bad input ends with one line on stderr and a non-zero exit status, not a traceback."""
+    from needle_opt.errors import InvalidInputError
+    from needle_opt.experiment import ExperimentInterrupted
+
+    name = Path(sys.argv[0]).name
+    try:
+        sys.exit(main())
+    except ExperimentInterrupted as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        sys.exit(128 + exc.signal_number)
+    except InvalidInputError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        sys.exit(2)

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir, write_csv
+from studies._common import markdown_table, out_dir, run_script, write_csv
 
 CONTROLLERS = ("look-ahead L=0", "look-ahead L=6", "MPC")
 FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "outliers 5%", "dropout 20%", "ideal plant")
@@ -260,4 +260,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

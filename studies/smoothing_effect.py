@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir, write_csv
+from studies._common import markdown_table, out_dir, run_script, write_csv
 
 from needle_opt import Needle, dbs_scene
 from needle_opt.plan_metrics import plan_metrics
@@ -154,4 +153,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_script(main)

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir, write_csv
+from studies._common import markdown_table, out_dir, run_script, write_csv
 
 LOOKAHEADS = (0.0, 3.0, 6.0, 9.0)
 #: The paper's Table 2: (path, L) -> ((true mean, sd), (estimated mean, sd), (final mean, sd)), mm.
@@ -197,4 +197,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -162,7 +162,10 @@ def test_trial_time_series_are_consistent():
     assert m.mean_error == pytest.approx(d_true.mean(), rel=1e-9)
     assert m.max_error == pytest.approx(d_true.max(), rel=1e-9)
     assert m.final_error == pytest.approx(np.linalg.norm(trial.true_poses[-1, :3] - path.end.position))
-    assert m.min_clearance == pytest.approx(float(np.min(scene.clearance(trial.trace))) - 0.5, abs=1e-9)
+    # the judge's certified bound: never above the (sampled) truth, within tolerance + half the
+    # trace spacing below the sampled minimum (which is itself at most spacing / 2 above the truth)
+    sampled = float(np.min(scene.clearance(trial.trace))) - 0.5
+    assert sampled - 0.125 - 1e-3 <= m.min_clearance <= sampled + 1e-9
     assert m.min_clearance > 0.0
     assert m.controller_seconds > 0.0
 

@@ -9,6 +9,7 @@ from pathlib import Path as FilePath
 from typing import Sequence
 
 from ..errors import InvalidInputError
+from ..experiment import ExperimentInterrupted
 
 
 def _figure_backend() -> None:
@@ -548,6 +549,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:  # an unreadable input or unwritable output: one line, not a traceback
         print(f"needle-opt: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), file=sys.stderr)
         return 2
+    except ExperimentInterrupted as exc:  # SIGINT/SIGTERM during a study: finished trials are saved
+        print(f"needle-opt: {exc}", file=sys.stderr)
+        return 128 + exc.signal_number
     except KeyboardInterrupt:
         print("needle-opt: interrupted", file=sys.stderr)
         return 130
