@@ -28,10 +28,8 @@ Gains (defaults ``k1 = 0.03`` 1/mm at ``ds = 1`` mm, ``k2 = 0.02`` 1/mm): the li
 κmax = 1/25, and damping ratio :math:`\zeta = (k_2 + k_1 L/ds) / (2\omega_n)` = 0.06 at L = 0 (the
 oscillating look-down law of the paper's Fig. 6), 0.32 at L = 3, 0.58 at L = 6 and 0.84 at L = 9.
 The heading gain is small on purpose: the heading is the least certain part of a position-only
-EKF estimate, and the look-ahead supplies the damping from positions. The gains were picked from a
-grid k1 ∈ {0.015, 0.03, 0.05} × k2 ∈ {0.02, 0.05, 0.1}, run on 5 random DBS targets × 8 noisy
-trials (not on the Table 2 paths). At L = 6 they are within 5 % of the grid's best mean error
-(0.63 vs 0.60 mm), without the 1.2 mm look-down error of the stiffest setting.
+EKF estimate, and the look-ahead supplies the damping from positions. The gains came from a grid
+search on random DBS targets, not on the Table 2 paths (README, "How the defaults were chosen").
 """
 
 from __future__ import annotations

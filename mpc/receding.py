@@ -81,10 +81,8 @@ class MPCWeights:
     slack : float
         Penalty ρ on violating the clearance margin, per mm (linear) and mm² (quadratic).
 
-    The defaults come from a 3 × 3 grid (heading ∈ {5, 20, 60}, smoothness ∈ {0.1, 0.5, 2}) on five
-    random DBS targets × 6 noisy trials, not on the reference paths. The mean error varied only
-    from 0.63 to 0.74 mm: at σ = 1 mm imaging it is set by the estimate, not by the weights. The
-    weakest smoothing and a moderate heading weight were best.
+    The defaults came from a grid search on random DBS targets, not on the reference paths (see
+    the README, "How the defaults were chosen").
     """
 
     position: float = 1.0
@@ -145,9 +143,8 @@ class RecedingHorizonOptions:
         exceeds this, mm.
     one_way_rotation : bool
         Command every bevel rotation in the spinning direction, in [0, 2π) (see
-        :func:`mpc.base.bevel_rotation`). It is the same motion for an ideal shaft. With 30° of
-        torsional backlash, on 4 paths × 5 trials, it cut the MPC's mean / final error from
-        0.95 / 0.82 to 0.76 / 0.50 mm.
+        :func:`mpc.base.bevel_rotation`). It is the same motion for an ideal shaft; under
+        torsional backlash it removes the dead band of every reversal (see the README).
 
     """
 

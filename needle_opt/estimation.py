@@ -82,10 +82,7 @@ class EKFOptions:
         probability are rejected as outliers (``1`` disables gating).
 
     The default process noise is deliberately generous: the true needle is never exactly the arc
-    model. It was measured with the look-ahead controller on 4 random DBS targets × 5 trials, against
-    a third of it (the first default). On the nominal literal duty-cycled plant the mean true error
-    rises from 0.57 to 0.61 mm. With the needle bending 20 % more than modelled, the final error
-    falls from 1.18 to 0.81 mm; under a 30° torsional lag, from 0.66 to 0.58 mm.
+    model (the measurements behind the defaults are in the README, "How the defaults were chosen").
     """
 
     measurement_sigma: float = 1.0
