@@ -72,11 +72,11 @@ class Plan:
             raise PathError("a plan needs at least one triplet")
         bad = np.flatnonzero(controls[:, 1] <= 0)
         if bad.size:
-            raise PathError(f"plan triplet {int(bad[0]) + 1} length must be > 0 mm, got {controls[bad[0], 1]!r}")
+            raise PathError(f"plan triplet {int(bad[0]) + 1} length must be > 0 mm, got {float(controls[bad[0], 1])!r}")
         kmax = self.needle.max_curvature
         bad = np.flatnonzero((controls[:, 2] < 0) | (controls[:, 2] > kmax * (1 + _CURVATURE_SLACK)))
         if bad.size:
-            raise PathError(f"plan triplet {int(bad[0]) + 1} curvature must be in [0, needle max_curvature {kmax:.6g}] 1/mm, got {controls[bad[0], 2]!r}")
+            raise PathError(f"plan triplet {int(bad[0]) + 1} curvature must be in [0, needle max_curvature {kmax:.6g}] 1/mm, got {float(controls[bad[0], 2])!r}")
         if float(controls[:, 1].sum()) > MAX_NEEDLE_LENGTH:
             raise PathError(f"plan length {controls[:, 1].sum():.6g} mm exceeds the {MAX_NEEDLE_LENGTH:g} mm any needle has")
         object.__setattr__(self, "triplets", tuple(Triplet(float(t), float(s), float(k)) for t, s, k in controls))
@@ -91,7 +91,9 @@ class Plan:
         defaults to the scene's."""
         if not isinstance(path, Path):
             raise PathError(f"path must be a needle_opt.Path, got {type(path).__name__}")
-        triplets = [Triplet(t, s, min(max(k, 0.0), needle.max_curvature)) for t, s, k in path.triplets() if s > 0]
+        # round-off at the bound is tolerated by Plan's validation; a path that bends more than the
+        # needle can is refused there (never clamped into a different motion)
+        triplets = [Triplet(t, s, k) for t, s, k in path.triplets() if s > 0]
         return cls(path.entry, tuple(triplets), needle, scene.target if target is None else target, scene)
 
     # ----------------------------------------------------------------------------- geometry
