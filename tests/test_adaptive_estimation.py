@@ -1,0 +1,236 @@
+"""The needle-learning EKF: Jacobians against the plant by finite differences, the backlash inverse,
+NEES consistency on the matched model (Monte Carlo, chi-square bands), convergence of the
+curvature scale and the lag, and the Estimator protocol."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from needle_opt import InvalidInputError, OptionsError, Pose
+from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleEstimate, backlash, base_rotation_for
+from needle_opt.estimation import EKFOptions, PoseEstimate, pose_error
+from needle_opt.interfaces import Estimator
+from needle_opt.needle import Needle
+from needle_opt.plant import NeedlePlant, PlantOptions
+from needle_opt.rotations import quat_from_rotvec, quat_multiply
+from needle_opt.sensor import SensorOptions, TipSensor
+
+from .conftest import random_pose
+
+NEEDLE = Needle()
+KMAX = NEEDLE.max_curvature
+
+
+def _perturb(pose: Pose, dx: np.ndarray) -> Pose:
+    return Pose(pose.position + dx[:3], quat_multiply(pose.quaternion, quat_from_rotvec(dx[3:6])))
+
+
+def _plant(pose: Pose, scale: float, lag: float, offset: float, rng=None, **noise) -> NeedlePlant:
+    plant = NeedlePlant(pose, KMAX, PlantOptions(model="ideal", curvature_scale=scale, torsional_lag=lag, **noise), rng or np.random.default_rng(0))
+    plant._offset = offset  # the backlash state the filter believes in
+    return plant
+
+
+@pytest.mark.parametrize(
+    "theta, curvature, offset",
+    [
+        (0.9, 0.02, 0.0),  # first rotation: takes up the backlash, then spins
+        (-0.9, 0.02, -0.3),  # reversal beyond the dead band
+        (-0.2, 0.03, -0.3),  # reversal inside the dead band: the tip stands still
+        (0.4, 0.02, -0.3),  # steady one-way rotation
+        (0.5, KMAX, 0.1),  # full bevel: no spin, no take-up
+        (-0.05, KMAX, 0.25),  # inside the band, no spin
+    ],
+)
+def test_jacobian_matches_the_plant_by_finite_differences(rng, theta, curvature, offset):
+    """F of one step, column by column, against the true plant perturbed in each error direction."""
+    scale, lag, length = 1.1, 0.3, 2.0
+    for _ in range(3):
+        pose = random_pose(rng)
+        ekf = AdaptiveNeedleEKF(NEEDLE, AdaptiveOptions())
+        ekf.reset(pose)
+        ekf._scale, ekf._lag, ekf._offset = scale, lag, offset
+        ekf._offset_slope = 1.0 if offset == lag else (-1.0 if offset == -lag else 0.0)
+        slope = ekf._offset_slope
+        ekf.predict((theta, length, curvature))
+        end = ekf.estimate
+        F = ekf._filter.F
+        eps = 1e-6
+        for j in range(8):
+            d = eps * np.eye(8)[j]
+            plant = _plant(_perturb(pose, d), scale + d[6], lag + d[7], offset + slope * d[7])
+            plant.execute(theta, curvature, length)
+            numeric = np.concatenate([pose_error(end, plant.pose), [d[6], d[7]]]) / eps
+            np.testing.assert_allclose(F[:, j], numeric, atol=2e-5, err_msg=f"column {j}")
+        # the nominal step is the plant's own step
+        plant = _plant(pose, scale, lag, offset)
+        plant.execute(theta, curvature, length)
+        np.testing.assert_allclose(pose_error(end, plant.pose), 0.0, atol=1e-10)
+        assert ekf._offset == pytest.approx(plant._offset, abs=1e-12)
+
+
+def test_base_rotation_for_inverts_the_backlash(rng):
+    for _ in range(200):
+        lag = rng.uniform(0.0, 0.8)
+        offset = rng.uniform(-lag, lag)
+        tip = rng.uniform(-math.pi, math.pi)
+        estimate = NeedleEstimate([0.0, 0.0, 0.0], torsional_lag=lag, roll_offset=offset)
+        for one_way in (False, True):
+            theta = base_rotation_for(tip, estimate, one_way)
+            achieved, _ = backlash(theta, offset, lag)
+            assert math.remainder(achieved - tip, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+            if one_way:
+                assert theta >= 0.0
+    # without a lag estimate it is today's rule
+    assert base_rotation_for(-0.5, Pose([0.0, 0.0, 0.0]), False) == -0.5
+    assert base_rotation_for(-0.5, Pose([0.0, 0.0, 0.0]), True) == pytest.approx(2 * math.pi - 0.5)
+
+
+def _commands(n: int, rng: np.random.Generator):
+    """A curving insertion with rotations both ways (so the backlash acts) at partial curvature."""
+    return [(rng.uniform(-1.2, 1.2), 1.0, rng.uniform(0.25, 0.8) * KMAX) for _ in range(n)]
+
+
+def _run(seed: int, options: AdaptiveOptions, steps: int, plant_noise: dict, truth=None):
+    rng = np.random.default_rng(seed)
+    init_rng, plant_rng, sensor_rng, cmd_rng = rng.spawn(4)
+    start = Pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
+    if truth is None:  # drawn from the filter's prior: the matched model
+        draw = np.linalg.cholesky(options.initial_covariance()) @ init_rng.standard_normal(8)
+        truth = (draw[:6], options.initial_scale + draw[6], options.initial_lag + draw[7])
+    offset, scale, lag = truth
+    plant = NeedlePlant(_perturb(start, offset), KMAX, PlantOptions(model="ideal", curvature_scale=scale, torsional_lag=lag, **plant_noise), plant_rng)
+    sensor = TipSensor(SensorOptions(), sensor_rng)
+    ekf = AdaptiveNeedleEKF(NEEDLE, options)
+    ekf.reset(start)
+    nees, history = [], []
+    for command in _commands(steps, cmd_rng):
+        estimate = ekf.update(sensor.measure(plant.pose.position).position)
+        nees.append(ekf.nees(plant.pose, scale, plant.options.torsional_lag))
+        history.append((estimate.curvature_scale, estimate.torsional_lag, estimate.curvature_scale_sigma, estimate.torsional_lag_sigma))
+        theta, length, kappa = command
+        plant.execute(theta, kappa, length)
+        ekf.predict(command)
+    return np.array(nees), np.array(history), ekf, plant
+
+
+MATCHED = AdaptiveOptions(
+    pose=EKFOptions(roll_noise=0.02, curvature_noise=0.001, position_noise=0.0, rotation_noise=0.0),
+    initial_scale_sigma=0.1,
+    initial_lag=0.35,
+    initial_lag_sigma=0.08,  # keeps every drawn lag positive (4.4 sigma)
+    scale_noise=0.0,
+    lag_noise=0.0,
+)
+
+
+def test_nees_is_inside_the_95_percent_chi_square_band():
+    # the truth is the filter's model: ideal arcs, a backlash, a curvature scale drawn from the
+    # prior, white bevel-angle and curvature noise, sigma = 1 mm imaging
+    runs = 40
+    noise = {"roll_noise": 0.02, "curvature_noise": 0.001}
+    nees = np.array([_run(seed, MATCHED, 60, noise)[0] for seed in range(runs)])
+    average = nees.mean(axis=0)
+    low, high = chi2.ppf([0.025, 0.975], 8 * runs) / runs
+    inside = np.mean((average > low) & (average < high))
+    assert inside >= 0.9, f"only {inside:.0%} of time steps inside [{low:.2f}, {high:.2f}]: {np.round(average, 2)}"
+    overall = nees.mean()
+    band = chi2.ppf([0.025, 0.975], 8 * nees.size / 10) / (nees.size / 10)  # ~10 effective samples per run
+    assert band[0] < overall < band[1], overall
+
+
+def test_plain_ekf_is_inconsistent_where_the_adaptive_one_is_not():
+    """On a 20 % stiffer needle with 30 degrees of lag (not drawn from the prior: 1 and 1.3 sigma
+    away) the 6-state filter is overconfident by an order of magnitude, the 8-state one is not
+    (measured: NEES per degree of freedom 22 vs 2.2 over the last 20 mm of 60)."""
+    from needle_opt.estimation import NeedleEKF
+
+    runs, steps = 20, 60
+    plain_nees, adaptive_nees = [], []
+    options = AdaptiveOptions(pose=MATCHED.pose, initial_scale_sigma=0.2, initial_lag=0.0, initial_lag_sigma=0.4, scale_noise=0.0, lag_noise=0.0)
+    for seed in range(runs):
+        rng = np.random.default_rng(100 + seed)
+        truth = (np.zeros(6), 1.2, math.radians(30.0))
+        adaptive_nees.append(_run(100 + seed, options, steps, {}, truth)[0][-20:].mean())
+        plant_rng, sensor_rng, cmd_rng = rng.spawn(3)
+        start = Pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
+        plant = NeedlePlant(start, KMAX, PlantOptions(model="ideal", curvature_scale=1.2, torsional_lag=math.radians(30.0)), plant_rng)
+        sensor = TipSensor(SensorOptions(), sensor_rng)
+        ekf = NeedleEKF(start, MATCHED.pose)
+        values = []
+        for theta, length, kappa in _commands(steps, cmd_rng):
+            ekf.update(sensor.measure(plant.pose.position).position)
+            values.append(ekf.nees(plant.pose))
+            plant.execute(theta, kappa, length)
+            ekf.predict(theta, length, kappa)
+        plain_nees.append(np.mean(values[-20:]))
+    plain_per_dof, adaptive_per_dof = np.mean(plain_nees) / 6, np.mean(adaptive_nees) / 8
+    assert plain_per_dof > 10.0
+    assert adaptive_per_dof < 3.0 and adaptive_per_dof < plain_per_dof / 5
+
+
+def test_curvature_scale_and_lag_converge():
+    # 20 % stiffer needle, 30 degrees of lag, the default priors (no lag expected): both are learnt
+    # within 80 mm, within their sigmas; the posterior mean still leans towards the prior a little
+    # (measured over 8 seeds: scale 1.144, sigma 0.08; lag 0.36 rad, sigma 0.18)
+    options = AdaptiveOptions(
+        pose=EKFOptions(roll_noise=0.02, curvature_noise=0.001, position_noise=0.01, rotation_noise=0.002), scale_noise=0.003, lag_noise=0.001
+    )
+    lag = math.radians(30.0)
+    finals = []
+    for seed in range(8):
+        _, history, ekf, plant = _run(seed, options, 80, {}, (np.zeros(6), 1.2, lag))
+        estimate = ekf.estimate
+        finals.append((estimate.curvature_scale, estimate.curvature_scale_sigma, estimate.torsional_lag))
+        assert abs(estimate.curvature_scale - 1.2) < 3 * estimate.curvature_scale_sigma
+        assert abs(estimate.torsional_lag - lag) < 3 * estimate.torsional_lag_sigma
+        assert np.linalg.norm(estimate.position - plant.pose.position) < 1.5
+    finals = np.array(finals)
+    assert 1.1 < finals[:, 0].mean() < 1.25  # from the prior's 1.0
+    assert finals[:, 1].mean() < 0.5 * options.initial_scale_sigma
+    assert 0.25 < finals[:, 2].mean() < 0.7  # from the prior's 0
+
+
+def test_is_an_estimator_and_hands_out_needle_estimates():
+    ekf = AdaptiveNeedleEKF(NEEDLE)
+    assert isinstance(ekf, Estimator)
+    estimate = ekf.reset(Pose([1.0, 2.0, 3.0]))
+    assert isinstance(estimate, NeedleEstimate) and isinstance(estimate, PoseEstimate)
+    assert estimate.covariance.shape == (6, 6) and estimate.state_covariance.shape == (8, 8)
+    assert estimate.curvature_scale == 1.0 and estimate.torsional_lag == 0.0
+    assert estimate.effective_max_curvature == pytest.approx(KMAX)
+    assert estimate.curvature_scale_sigma == pytest.approx(AdaptiveOptions().initial_scale_sigma)
+    moved = ekf.predict((0.0, 5.0, 0.02))
+    assert moved.position[0] > 1.0
+    same = ekf.update(None)
+    assert not ekf.last_update.accepted and math.isnan(ekf.last_update.mahalanobis)
+    np.testing.assert_array_equal(same.position, moved.position)
+    ekf.update(moved.position + 0.1)
+    assert ekf.last_update.accepted
+    with pytest.raises(ValueError):
+        ekf.estimate.state_covariance[0, 0] = 1.0  # read-only
+
+
+def test_bad_inputs_raise_named_errors():
+    with pytest.raises(OptionsError, match="needle"):
+        AdaptiveNeedleEKF(0.04)
+    with pytest.raises(OptionsError, match="initial_scale_sigma"):
+        AdaptiveOptions(initial_scale_sigma=-1.0)
+    with pytest.raises(OptionsError, match="pose"):
+        AdaptiveOptions(pose={})
+    with pytest.raises(OptionsError, match="options"):
+        AdaptiveNeedleEKF(NEEDLE, EKFOptions())
+    ekf = AdaptiveNeedleEKF(NEEDLE)
+    with pytest.raises(InvalidInputError, match="reset"):
+        ekf.predict((0.0, 1.0, 0.0))
+    ekf.reset(Pose([0.0, 0.0, 0.0]))
+    with pytest.raises(InvalidInputError, match="command"):
+        ekf.predict((0.0, -1.0, 0.0))
+    with pytest.raises(InvalidInputError, match="command"):
+        ekf.predict("abc")
+    with pytest.raises(InvalidInputError, match="measurement"):
+        ekf.update([0.0, np.nan, 0.0])
+    with pytest.raises(InvalidInputError, match="covariance"):
+        ekf.reset(Pose([0.0, 0.0, 0.0]), -np.eye(8))
