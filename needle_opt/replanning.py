@@ -1,0 +1,177 @@
+"""When the closed loop replans, and what a replanner must provide.
+
+The core never imports a planner (:mod:`rrt` stands on the core, not the other way round), so the
+simulator takes any object satisfying :class:`Replanner` (``rrt.ArcReplanner`` is the shipped one)
+and decides *when* to call it with :func:`replan_reason`:
+
+* **the target left the reachable set**: from the estimated tip, the one arc to the target needs
+  more than ``(1 - curvature_reserve)`` of the needle's curvature (its *estimated* curvature when
+  the estimate carries a curvature scale), points backwards, or is longer than the insertion still
+  allowed;
+* **the rest of the plan lost its clearance**: the needle steering back onto the plan passes within
+  the tip's distance from the plan of the plan's points, so the plan ahead keeps its margin only if
+  ``clearance_ahead - deviation >= radius + margin + c σ_p`` (σ_p the estimate's position sigma).
+
+The checks are closed forms plus one suffix minimum over the plan's precomputed clearances, so
+they cost microseconds per step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from ._validation import as_float, as_int, strict_options
+from .errors import OptionsError
+from .kinematics import Pose
+
+__all__ = ["ReplanResult", "Replanner", "ReplanPolicy", "replan_reason", "TARGET_OUT_OF_REACH", "CLEARANCE_LOST"]
+
+TARGET_OUT_OF_REACH = "target out of reach"
+CLEARANCE_LOST = "plan clearance lost"
+
+
+@dataclass(frozen=True)
+class ReplanResult:
+    """Outcome of one :meth:`Replanner.replan`.
+
+    Attributes
+    ----------
+    success : bool
+    message : str
+        How the plan was found, or why not.
+    plan : Plan or None
+        The new plan (entry = the estimated tip pose) when ``success``.
+    seconds : float
+        Wall time of the replan, s.
+    """
+
+    success: bool
+    message: str
+    plan: Any
+    seconds: float
+
+
+@runtime_checkable
+class Replanner(Protocol):
+    """What the simulator needs to replan: ``replan(estimate, remaining_length, plan, rng)``.
+
+    ``estimate`` is the current tip estimate (a :class:`Pose`, possibly carrying a covariance and a
+    curvature scale), ``remaining_length`` the insertion still allowed (mm), ``plan`` the plan being
+    followed (its scene, needle and target are the ones to plan for), ``rng`` the source of any
+    randomness. Returns a :class:`ReplanResult`.
+    """
+
+    def replan(self, estimate: Pose, remaining_length: float, plan: Any, rng: np.random.Generator) -> ReplanResult: ...
+
+
+@strict_options
+@dataclass(frozen=True)
+class ReplanPolicy:
+    """When the simulator asks its replanner for a new plan (``SimConfig.replan_policy``).
+
+    Attributes
+    ----------
+    clearance_margin : float
+        Needle-surface clearance the rest of the plan must keep for the true tip, mm.
+    uncertainty_factor : float
+        The margin grows by this many position sigmas of the estimate.
+    curvature_reserve : float
+        The target counts as out of reach when its arc needs more than ``1 - curvature_reserve`` of
+        the needle's (estimated) curvature, in [0, 1).
+    min_target_distance : float
+        Closer than this to the target (mm) nothing is replanned: no new plan could do better
+        than the controller's last steps.
+    cooldown : float
+        Insertion between two replans, mm (so a plan is given time to be followed).
+    max_replans : int
+        Largest number of replans in one insertion.
+    """
+
+    clearance_margin: float = 0.25
+    uncertainty_factor: float = 1.0
+    curvature_reserve: float = 0.05
+    min_target_distance: float = 8.0
+    cooldown: float = 4.0
+    max_replans: int = 6
+
+    def __post_init__(self) -> None:
+        as_float("clearance_margin", self.clearance_margin, OptionsError, nonnegative=True)
+        as_float("uncertainty_factor", self.uncertainty_factor, OptionsError, nonnegative=True)
+        as_float("curvature_reserve", self.curvature_reserve, OptionsError, low=0.0, high=0.99)
+        as_float("min_target_distance", self.min_target_distance, OptionsError, nonnegative=True)
+        as_float("cooldown", self.cooldown, OptionsError, nonnegative=True)
+        as_int("max_replans", self.max_replans, OptionsError, low=0)
+
+
+def position_sigma(estimate: Pose) -> float:
+    """Largest 1-sigma position uncertainty of an estimate (0 for a plain :class:`Pose`), mm."""
+    covariance = getattr(estimate, "covariance", None)
+    if covariance is None:
+        return 0.0
+    block = np.asarray(covariance)[:3, :3]
+    if not np.all(np.isfinite(block)):
+        return math.inf
+    return math.sqrt(max(float(np.linalg.eigvalsh(block)[-1]), 0.0))
+
+
+def _arc_to(pose: Pose, target: np.ndarray) -> tuple[float, float, float]:
+    """``(x, needed curvature, arc length)`` of the one arc from ``pose`` to ``target``."""
+    body = pose.to_body(target[None])[0]
+    x, rho = float(body[0]), math.hypot(float(body[1]), float(body[2]))
+    distance2 = x * x + rho * rho
+    needed = 2.0 * rho / distance2 if distance2 > 0.0 else 0.0
+    arc = distance2 * math.atan2(rho, x) / rho if rho > 1e-12 else x
+    return x, needed, arc
+
+
+def replan_reason(
+    estimate: Pose,
+    planned: Pose,
+    target: np.ndarray,
+    remaining_length: float,
+    max_curvature: float,
+    deviation: float,
+    clearance_ahead: float,
+    needle_radius: float,
+    policy: ReplanPolicy,
+) -> str | None:
+    """Why the loop should replan now (:data:`TARGET_OUT_OF_REACH`, :data:`CLEARANCE_LOST`), or None.
+
+    Parameters
+    ----------
+    estimate : Pose
+        Tip estimate (its ``curvature_scale``, if any, scales ``max_curvature``).
+    planned : Pose
+        The plan's pose nearest to the estimate. Where the plan itself reaches the target only
+        through more than one arc (an S-bend), the one-arc reach test says nothing and is skipped.
+    target : ndarray (3,)
+        Target, mm.
+    remaining_length : float
+        Insertion still allowed, mm.
+    max_curvature : float
+        The needle's nominal κmax, 1/mm.
+    deviation : float
+        Distance of the estimated tip from the plan, mm.
+    clearance_ahead : float
+        Smallest centre-line clearance (signed distance) of the plan's points ahead of the tip, mm.
+    needle_radius : float
+        mm.
+    policy : ReplanPolicy
+    """
+    target = np.asarray(target, dtype=float)
+    if float(np.linalg.norm(target - estimate.position)) < policy.min_target_distance:
+        return None
+    x, needed, arc = _arc_to(estimate, target)
+    kappa = max_curvature * float(getattr(estimate, "curvature_scale", 1.0)) * (1.0 - policy.curvature_reserve)
+    if x <= 0.0 or needed > kappa or arc > remaining_length:
+        plan_x, plan_needed, _ = _arc_to(planned, target)
+        if plan_x > 0.0 and plan_needed <= max_curvature:
+            return TARGET_OUT_OF_REACH
+    sigma = position_sigma(estimate)
+    if clearance_ahead - deviation < needle_radius + policy.clearance_margin + policy.uncertainty_factor * sigma:
+        return CLEARANCE_LOST
+    return None
