@@ -19,6 +19,7 @@ they cost microseconds per step.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -28,7 +29,7 @@ from ._validation import as_float, as_int, strict_options
 from .errors import OptionsError
 from .kinematics import Pose
 
-__all__ = ["ReplanResult", "Replanner", "ReplanPolicy", "replan_reason", "TARGET_OUT_OF_REACH", "CLEARANCE_LOST"]
+__all__ = ["ReplanResult", "Replanner", "ReplanPolicy", "ReplanSession", "replan_reason", "TARGET_OUT_OF_REACH", "CLEARANCE_LOST"]
 
 TARGET_OUT_OF_REACH = "target out of reach"
 CLEARANCE_LOST = "plan clearance lost"
@@ -175,3 +176,75 @@ def replan_reason(
     if clearance_ahead - deviation < needle_radius + policy.clearance_margin + policy.uncertainty_factor * sigma:
         return CLEARANCE_LOST
     return None
+
+
+class ReplanSession:
+    """The simulator's replanning bookkeeping for one insertion (kept out of the loop's body).
+
+    Parameters
+    ----------
+    replanner : Replanner
+    policy : ReplanPolicy
+    plan : Plan
+        The plan the insertion starts with.
+    rng : numpy.random.Generator
+        Passed to every :meth:`Replanner.replan`.
+
+    Attributes
+    ----------
+    plan : Plan
+        The plan being followed now.
+    history : list of (float, Plan)
+        Inserted length (mm) at which each new plan was adopted, and the plan.
+    seconds : list of float
+        Wall time of every replan call, successful or not, s.
+    failures : int
+        Replan calls that returned no plan.
+    """
+
+    _SPACING = 0.5  # mm between the plan points whose clearance is precomputed
+
+    def __init__(self, replanner: Replanner, policy: ReplanPolicy, plan: Any, rng: np.random.Generator) -> None:
+        self.replanner = replanner
+        self.policy = policy
+        self.rng = rng
+        self.history: list[tuple[float, Any]] = []
+        self.seconds: list[float] = []
+        self.failures = 0
+        self._last = -math.inf
+        self._adopt(plan)
+
+    def _adopt(self, plan: Any) -> None:
+        self.plan = plan
+        self.path = plan.path(self._SPACING)
+        scene = plan.scene
+        if scene.obstacles:
+            clearance = np.asarray(scene.clearance(self.path.positions), dtype=float)
+        else:
+            clearance = np.full(len(self.path), math.inf)
+        self._ahead = np.minimum.accumulate(clearance[::-1])[::-1]  # min over the rest of the plan
+
+    def step(self, estimate: Pose, inserted: float, budget: float) -> Any:
+        """Replan if :func:`replan_reason` says so (and the cooldown and count allow it); returns the
+        new plan to follow, or None to keep the current one."""
+        if len(self.history) >= self.policy.max_replans or inserted - self._last < self.policy.cooldown:
+            return None
+        nearest = self.path.nearest(estimate.position)
+        index = min(int(np.searchsorted(self.path.arc_lengths, nearest.arc_length)), len(self._ahead) - 1)
+        planned = self.path.point_at(nearest.arc_length)
+        needle = self.plan.needle
+        reason = replan_reason(
+            estimate, planned, self.plan.target, budget, needle.max_curvature, nearest.distance, float(self._ahead[index]), needle.radius, self.policy
+        )
+        if reason is None:
+            return None
+        self._last = inserted
+        t0 = time.perf_counter()
+        result = self.replanner.replan(estimate, budget, self.plan, self.rng)
+        self.seconds.append(time.perf_counter() - t0)
+        if not getattr(result, "success", False) or result.plan is None:
+            self.failures += 1
+            return None
+        self._adopt(result.plan)
+        self.history.append((inserted, result.plan))
+        return result.plan

@@ -1,0 +1,192 @@
+"""How fast the needle-learning filter finds the needle: curvature-scale and roll-bias estimates
+along the insertion, in the closed loop (MPC, paths A and B, σ = 1 mm imaging, literal duty-cycled
+plant).
+
+Conditions (the true needle): κmax −20 %, κmax +20 %, 30° torsional lag, and a tissue boundary
+(curvature scale 1.0, then 0.8 from half the path length on). Per trial the *convergence depth*
+is the insertion after which the scale estimate stays within ±0.05 of the truth (for the
+boundary: after the boundary, within ±0.05 of the new scale), and for the lag after which the
+roll-bias estimate stays within 0.1 rad (5.7°) of the true one.
+
+Writes ``OUT/adaptive_convergence.md`` (medians and 90th percentiles, mm) and
+``docs/figures/adaptive_convergence.png`` (or ``--figure``).
+
+Run: ``python studies/adaptive_convergence.py [--trials 10] [--out results]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from studies._common import markdown_table, out_dir
+
+CONDITIONS = ("kmax-20%", "kmax+20%", "lag 30deg", "boundary 1.0->0.8")
+STUDY_SEED = 17
+SCALE_TOLERANCE = 0.05
+ROLL_TOLERANCE = 0.1
+
+
+class RecordingEstimator:
+    """Wraps an estimator and records the needle parameters after every measurement update."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.rows: list[tuple[float, float, float, float, float]] = []
+
+    def reset(self, entry_pose):
+        self.rows = []
+        return self.inner.reset(entry_pose)
+
+    def predict(self, command):
+        return self.inner.predict(command)
+
+    def update(self, measurement):
+        estimate = self.inner.update(measurement)
+        self.last_update = self.inner.last_update
+        self.rows.append((estimate.curvature_scale, estimate.curvature_scale_sigma, estimate.roll_offset, estimate.torsional_lag, estimate.torsional_lag_sigma))
+        return estimate
+
+
+def plant_options(condition: str, length: float):
+    from needle_opt.plant import PlantOptions
+
+    return {
+        "kmax-20%": PlantOptions(curvature_scale=0.8),
+        "kmax+20%": PlantOptions(curvature_scale=1.2),
+        "lag 30deg": PlantOptions(torsional_lag=math.radians(30.0)),
+        "boundary 1.0->0.8": PlantOptions(boundary_depth=0.5 * length, boundary_scale=0.8),
+    }[condition]
+
+
+def true_scale(condition: str, inserted: np.ndarray, length: float) -> np.ndarray:
+    if condition == "kmax-20%":
+        return np.full(inserted.shape, 0.8)
+    if condition == "kmax+20%":
+        return np.full(inserted.shape, 1.2)
+    if condition == "boundary 1.0->0.8":
+        return np.where(inserted < 0.5 * length, 1.0, 0.8)
+    return np.ones(inserted.shape)
+
+
+def settled_after(inserted: np.ndarray, ok: np.ndarray, start: float = 0.0) -> float:
+    """Insertion (mm, from ``start``) after which ``ok`` holds to the end; NaN if it never does."""
+    keep = inserted >= start
+    inserted, ok = inserted[keep], ok[keep]
+    if not ok[-1]:
+        return math.nan
+    bad = np.flatnonzero(~ok)
+    return float(inserted[bad[-1] + 1] - start) if bad.size else 0.0
+
+
+def run(trials: int):
+    from mpc import RecedingHorizonController
+    from needle_opt import dbs_scene
+    from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions
+    from needle_opt.reference_paths import dbs_plan
+    from needle_opt.sim import SimConfig, simulate
+
+    controller = RecedingHorizonController(scene=dbs_scene())
+    runs = {c: [] for c in CONDITIONS}
+    for condition in CONDITIONS:
+        for k, name in enumerate(("A", "B")):
+            plan = dbs_plan(name)
+            config = SimConfig(plant=plant_options(condition, plan.length))
+            for t in range(trials):
+                estimator = RecordingEstimator(AdaptiveNeedleEKF(plan.needle, AdaptiveOptions(pose=config.filter_options())))
+                trial = simulate(None, plan, controller, config, rng=np.random.default_rng([STUDY_SEED, k, t]), estimator=estimator)
+                rows = np.array(estimator.rows)
+                inserted = trial.inserted[: len(rows)]
+                runs[condition].append({"inserted": inserted, "rows": rows, "length": plan.length, "final_error": trial.metrics.final_error})
+    return runs
+
+
+def convergence(runs) -> list[dict]:
+    table = []
+    for condition, members in runs.items():
+        depths = []
+        for r in members:
+            inserted, rows, length = r["inserted"], r["rows"], r["length"]
+            if condition == "lag 30deg":
+                # after the first spin the tip trails the base by the whole lag: roll bias = -lag
+                ok = np.abs(rows[:, 2] + math.radians(30.0)) <= ROLL_TOLERANCE
+                depths.append(settled_after(inserted, ok))
+            else:
+                ok = np.abs(rows[:, 0] - true_scale(condition, inserted, length)) <= SCALE_TOLERANCE
+                depths.append(settled_after(inserted, ok, 0.5 * length if condition.startswith("boundary") else 0.0))
+        depths = np.array(depths)
+        settled = depths[np.isfinite(depths)]
+        what = "roll bias within 0.1 rad" if condition == "lag 30deg" else "scale within ±0.05" + (" (after the boundary)" if condition.startswith("boundary") else "")
+        table.append({
+            "condition": condition,
+            "criterion": what,
+            "trials": len(depths),
+            "settled": f"{settled.size}/{len(depths)}",
+            "median (mm)": f"{np.median(settled):.1f}" if settled.size else "n/a",
+            "90th pct (mm)": f"{np.percentile(settled, 90):.1f}" if settled.size else "n/a",
+            "final error (mm)": f"{np.mean([r['final_error'] for r in members]):.2f}",
+        })
+    return table
+
+
+def figure(runs, file: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
+    grid = np.arange(0.0, 71.0, 1.0)
+    colors = {"kmax-20%": "tab:blue", "kmax+20%": "tab:red", "boundary 1.0->0.8": "tab:green", "lag 30deg": "tab:purple"}
+    ax = axes[0]
+    for condition in ("kmax-20%", "kmax+20%", "boundary 1.0->0.8"):
+        curves = np.array([np.interp(grid, r["inserted"], r["rows"][:, 0], right=np.nan) for r in runs[condition]])
+        sigmas = np.array([np.interp(grid, r["inserted"], r["rows"][:, 1], right=np.nan) for r in runs[condition]])
+        mean = np.nanmean(curves, axis=0)
+        ax.plot(grid, mean, color=colors[condition], lw=2, label=f"{condition}: estimate (mean of {len(curves)})")
+        ax.fill_between(grid, mean - np.nanmean(sigmas, axis=0), mean + np.nanmean(sigmas, axis=0), color=colors[condition], alpha=0.15)
+        truth = true_scale(condition, grid, float(np.mean([r["length"] for r in runs[condition]])))
+        ax.plot(grid, truth, color=colors[condition], ls="--", lw=1)
+    ax.set_xlabel("inserted length (mm)")
+    ax.set_ylabel("curvature scale (true / nominal κmax)")
+    ax.set_title("curvature scale: estimate ± filter σ (band), truth dashed", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    condition = "lag 30deg"
+    curves = np.array([np.interp(grid, r["inserted"], np.degrees(r["rows"][:, 2]), right=np.nan) for r in runs[condition]])
+    for c in curves:
+        ax.plot(grid, c, color=colors[condition], lw=0.6, alpha=0.35)
+    ax.plot(grid, np.nanmean(curves, axis=0), color=colors[condition], lw=2, label=f"roll-bias estimate (mean of {len(curves)}; thin: trials)")
+    ax.axhline(-30.0, color="black", ls="--", lw=1, label="truth after the first spin (−30°)")
+    lags = np.array([np.interp(grid, r["inserted"], np.degrees(r["rows"][:, 3]), right=np.nan) for r in runs[condition]])
+    ax.plot(grid, np.nanmean(lags, axis=0), color="tab:gray", lw=1.5, label="lag estimate (mean)")
+    ax.set_xlabel("inserted length (mm)")
+    ax.set_ylabel("degrees")
+    ax.set_title("30° torsional lag: roll bias of the bevel (tip − base angle)", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.suptitle("Needle-learning EKF in the closed loop (MPC, paths A and B, σ = 1 mm imaging)", fontsize=11)
+    fig.tight_layout()
+    file.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(file, dpi=130)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=10, help="trials per path and condition")
+    parser.add_argument("--out", default="results")
+    parser.add_argument("--figure", default=str(Path(__file__).resolve().parent.parent / "docs" / "figures" / "adaptive_convergence.png"))
+    args = parser.parse_args(argv)
+    out = out_dir(args.out)
+    runs = run(args.trials)
+    table = markdown_table(convergence(runs))
+    (out / "adaptive_convergence.md").write_text(table + "\n")
+    figure(runs, Path(args.figure))
+    print(table)
+    print(f"figure: {args.figure}")
+
+
+if __name__ == "__main__":
+    main()
