@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from needle_opt._validation import as_float
+from needle_opt.adaptive_estimation import base_rotation_for
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import FALLBACK, LOST, OK, Command, Controller
 from needle_opt.kinematics import Pose
@@ -30,6 +31,7 @@ __all__ = [
     "reference_path",
     "check_gain",
     "bevel_rotation",
+    "steer",
     "position_sigma",
 ]
 
@@ -111,6 +113,25 @@ def bevel_rotation(theta: float, one_way: bool) -> float:
     the way duty cycling spins the shaft, in [0, 2 pi). One-way commands never reverse the shaft,
     so torsional backlash between base and tip (a dead band on every reversal) never acts."""
     return theta % (2.0 * math.pi) if one_way else theta
+
+
+def steer(u: np.ndarray, estimate: Pose, max_curvature: float, one_way: bool) -> tuple[float, float]:
+    """``(theta, curvature)`` of the command that makes the tip bend by the curvature vector ``u``
+    (2,) (1/mm, in the estimate's body y-z plane).
+
+    With an estimate that knows the needle (a :class:`~needle_opt.adaptive_estimation.NeedleEstimate`:
+    ``curvature_scale`` s and a torsional lag) the command undoes both: curvature ``|u| / s`` (capped
+    at κmax, so the needle's real reach is ``s κmax``) and the base rotation that turns the tip by
+    ``atan2(u_z, u_y)`` through the estimated backlash. A plain :class:`Pose` or
+    :class:`~needle_opt.estimation.PoseEstimate` gets today's command: ``min(|u|, κmax)`` and
+    :func:`bevel_rotation`.
+    """
+    magnitude = math.hypot(u[0], u[1])
+    angle = math.atan2(u[1], u[0])
+    scale = getattr(estimate, "curvature_scale", None)
+    if scale is None:
+        return bevel_rotation(angle, one_way), min(magnitude, max_curvature)
+    return base_rotation_for(angle, estimate, one_way), min(magnitude / scale, max_curvature)
 
 
 def check_gain(name: str, value: Any, *, positive: bool = False) -> float:

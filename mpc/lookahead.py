@@ -50,7 +50,7 @@ from needle_opt.path import Path
 from needle_opt.plan import Plan
 from needle_opt.rotations import quat_to_matrix
 
-from .base import NeedleSteering, bevel_rotation, check_estimate, check_gain, estimate_is_lost
+from .base import NeedleSteering, check_estimate, check_gain, estimate_is_lost, steer
 
 __all__ = ["LookAheadController", "LookAheadOptions"]
 
@@ -196,4 +196,5 @@ class LookAheadController(NeedleSteering):
         magnitude = math.hypot(u[0], u[1])
         if magnitude < 1e-15:
             return Command(0.0, ds, 0.0)
-        return Command(bevel_rotation(math.atan2(u[1], u[0]), self.one_way_rotation), ds, min(magnitude, self.max_curvature))
+        theta, curvature = steer(u, estimate, self.max_curvature, self.one_way_rotation)
+        return Command(theta, ds, curvature)

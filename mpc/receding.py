@@ -56,7 +56,7 @@ from needle_opt.rotations import quat_to_matrix
 from needle_opt.scene import Scene
 from needle_opt.smoothing import _segment
 
-from .base import NeedleSteering, bevel_rotation, check_estimate, check_gain, estimate_is_lost, position_sigma
+from .base import NeedleSteering, check_estimate, check_gain, estimate_is_lost, position_sigma, steer
 
 __all__ = ["MPCWeights", "RecedingHorizonController"]
 
@@ -379,11 +379,11 @@ class RecedingHorizonController(NeedleSteering):
             w_term[reach[0]] = 1.0
         return points, tangents, w_pos, w_term, end.position, end.tangent
 
-    def _usable(self, x: np.ndarray, g: np.ndarray, lbg: np.ndarray, tolerance: float = 1e-4) -> bool:
+    def _usable(self, x: np.ndarray, g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray, tolerance: float = 1e-4) -> bool:
         """Whether an unconverged iterate is finite and feasible (bounds and constraints)."""
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(g))):
             return False
-        violation = max(np.max(lbg - g, initial=0.0), np.max(g - self._ubg, initial=0.0), np.max(self._lbx - x, initial=0.0))
+        violation = max(np.max(lbg - g, initial=0.0), np.max(g - ubg, initial=0.0), np.max(self._lbx - x, initial=0.0))
         return violation <= tolerance
 
     def _shift(self, values: np.ndarray, block: int, count: int) -> np.ndarray:
@@ -419,15 +419,22 @@ class RecedingHorizonController(NeedleSteering):
         if self.uncertainty_factor > 0.0 and sigma is not None and self._clearance_rows.size:
             lbg = self._lbg.copy()
             lbg[self._clearance_rows] = self._need + self.uncertainty_factor * sigma
+        ubg = self._ubg
+        scale = getattr(estimate, "curvature_scale", None)
+        if scale is not None:
+            # an estimated curvature scale s moves the reach of the true curvature vectors to
+            # |u| <= s kmax: only the bounds of the |v|^2 rows change, never the problem
+            ubg = self._ubg.copy()
+            ubg[:: self._block] = scale * scale
         t0 = time.perf_counter()
-        solution = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=lbg, ubg=self._ubg, lam_x0=lam_x0, lam_g0=lam_g0)
+        solution = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=lbg, ubg=ubg, lam_x0=lam_x0, lam_g0=lam_g0)
         self.last_solve_seconds = time.perf_counter() - t0
         self.solves += 1
         stats = self._solver.stats()
         self.last_iterations = int(stats.get("iter_count", -1))
         x = np.array(solution["x"]).ravel()
         status = OK
-        if not stats["success"] and self._usable(x, np.array(solution["g"]).ravel(), lbg):
+        if not stats["success"] and self._usable(x, np.array(solution["g"]).ravel(), lbg, ubg):
             # the iteration limit hit a feasible iterate (typically converging linearly while a
             # clearance slack is active): in a real-time loop it beats the shifted old plan
             self.inexact += 1
@@ -440,9 +447,9 @@ class RecedingHorizonController(NeedleSteering):
             self._lam_x = np.array(solution["lam_x"]).ravel()
             self._lam_g = np.array(solution["lam_g"]).ravel()
             self._warm = True
-        u = self.max_curvature * x[:2]
+        u = self.max_curvature * x[:2]  # the true curvature vector of the first step
         magnitude = math.hypot(u[0], u[1])
-        theta = math.atan2(u[1], u[0]) if magnitude >= 1e-12 else 0.0
+        theta = math.atan2(u[1], u[0]) if magnitude >= 1e-12 else 0.0  # tip rotation
         # The needle rolls by theta before bending, so the next body frame is the predicted
         # roll-free frame rolled by theta: express the stored plan (and the applied control) in it.
         c, s_ = math.cos(theta), math.sin(theta)
@@ -453,4 +460,5 @@ class RecedingHorizonController(NeedleSteering):
         self._u_last = np.array([magnitude / self.max_curvature, 0.0])
         if magnitude < 1e-12:
             return Command(0.0, self.step_length, 0.0, status)
-        return Command(bevel_rotation(theta, self.one_way_rotation), self.step_length, min(magnitude, self.max_curvature), status)
+        command_theta, curvature = steer(u, estimate, self.max_curvature, self.one_way_rotation)
+        return Command(command_theta, self.step_length, curvature, status)

@@ -150,15 +150,15 @@ class NeedleEstimate(PoseEstimate):
         Estimated backlash half-width between base and tip angle, rad.
     roll_offset : float
         Estimated tip-minus-base angle now (the roll bias), rad, in ``[-lag, lag]``.
-    max_curvature : float
-        The needle's nominal κmax, 1/mm.
+    needle : Needle or None
+        The needle whose behaviour this is (its nominal κmax scales :attr:`effective_max_curvature`).
     """
 
     state_covariance: np.ndarray = field(default_factory=lambda: np.zeros((_DIM, _DIM)))
     curvature_scale: float = 1.0
     torsional_lag: float = 0.0
     roll_offset: float = 0.0
-    max_curvature: float = 1.0
+    needle: Needle | None = None
 
     @property
     def curvature_scale_sigma(self) -> float:
@@ -172,8 +172,8 @@ class NeedleEstimate(PoseEstimate):
 
     @property
     def effective_max_curvature(self) -> float:
-        """The curvature the needle really reaches at full bevel (``s κmax``), 1/mm."""
-        return self.curvature_scale * self.max_curvature
+        """The curvature the needle really reaches at full bevel (``s κmax``), 1/mm (NaN without a needle)."""
+        return self.curvature_scale * self.needle.max_curvature if self.needle is not None else math.nan
 
 
 def backlash(theta: float, offset: float, lag: float) -> tuple[float, float]:
@@ -321,7 +321,7 @@ class AdaptiveNeedleEKF:
         object.__setattr__(estimate, "curvature_scale", self._scale)
         object.__setattr__(estimate, "torsional_lag", self._lag)
         object.__setattr__(estimate, "roll_offset", self._offset)
-        object.__setattr__(estimate, "max_curvature", self.needle.max_curvature)
+        object.__setattr__(estimate, "needle", self.needle)
         return estimate
 
     @property

@@ -1,5 +1,6 @@
 """What the closed loop is made of: the :class:`Command` a controller returns, and the
-:class:`Controller` and :class:`Estimator` protocols the simulator depends on (never on a class).
+:class:`Controller`, :class:`Estimator` and :class:`Replanner` protocols the simulator depends on
+(never on a class).
 
 One argument order everywhere: ``(theta, length, curvature)`` — as :class:`~needle_opt.Triplet`
 and :func:`~needle_opt.kinematics.move`.
@@ -7,6 +8,7 @@ and :func:`~needle_opt.kinematics.move`.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
@@ -22,6 +24,8 @@ __all__ = [
     "Controller",
     "Estimator",
     "DeadReckoningEstimator",
+    "Replanner",
+    "ReplanResult",
 ]
 
 OK = "ok"
@@ -102,3 +106,37 @@ class DeadReckoningEstimator:
 
     def update(self, measurement: np.ndarray | None) -> Pose:
         return self._pose
+
+
+@dataclass(frozen=True)
+class ReplanResult:
+    """Outcome of one :meth:`Replanner.replan`.
+
+    Attributes
+    ----------
+    success : bool
+    message : str
+        How the plan was found, or why not.
+    plan : Plan or None
+        The new plan (entry = the estimated tip pose) when ``success``.
+    seconds : float
+        Wall time of the replan, s.
+    """
+
+    success: bool
+    message: str
+    plan: Any
+    seconds: float
+
+
+@runtime_checkable
+class Replanner(Protocol):
+    """What the simulator needs to replan: ``replan(estimate, remaining_length, plan, rng)``.
+
+    ``estimate`` is the current tip estimate (a :class:`Pose`, possibly carrying a covariance and a
+    curvature scale), ``remaining_length`` the insertion still allowed (mm), ``plan`` the plan being
+    followed (its scene, needle and target are the ones to plan for), ``rng`` the source of any
+    randomness. Returns a :class:`ReplanResult`.
+    """
+
+    def replan(self, estimate: Pose, remaining_length: float, plan: Any, rng: np.random.Generator) -> ReplanResult: ...

@@ -46,6 +46,11 @@ class PlantOptions:
         Standard deviation of the curvature error, (1/mm)/√mm.
     roll_noise : float
         Standard deviation of the bevel angle error, rad/√mm.
+    boundary_depth : float
+        Inserted length at which the needle enters a second tissue, mm (``inf``: one tissue).
+    boundary_scale : float
+        Curvature scale beyond ``boundary_depth`` (replaces ``curvature_scale`` from the first
+        step that starts past the boundary), > 0.
     torsional_lag : float
         Backlash between the base and the tip angle, rad (>= 0).
     """
@@ -55,6 +60,8 @@ class PlantOptions:
     curvature_noise: float = 0.0
     roll_noise: float = 0.0
     torsional_lag: float = 0.0
+    boundary_depth: float = math.inf
+    boundary_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.model not in _MODELS:
@@ -63,6 +70,9 @@ class PlantOptions:
         as_float("curvature_noise", self.curvature_noise, OptionsError, nonnegative=True)
         as_float("roll_noise", self.roll_noise, OptionsError, nonnegative=True)
         as_float("torsional_lag", self.torsional_lag, OptionsError, nonnegative=True, high=math.pi)
+        if not (isinstance(self.boundary_depth, (int, float)) and not isinstance(self.boundary_depth, bool) and self.boundary_depth > 0.0):
+            raise OptionsError(f"boundary_depth must be a positive number of mm (inf: no boundary), got {self.boundary_depth!r}")
+        as_float("boundary_scale", self.boundary_scale, OptionsError, positive=True)
 
 
 class NeedlePlant:
@@ -87,6 +97,7 @@ class NeedlePlant:
         self.options = options
         self._rng = rng
         self._offset = 0.0  # tip angle minus base angle, in [-lag, lag]
+        self.inserted = 0.0  # mm, decides which side of a tissue boundary the tip is on
 
     def _follow(self, base_step: float) -> float:
         """Tip rotation for a base rotation of ``base_step`` through the backlash."""
@@ -109,8 +120,10 @@ class NeedlePlant:
         o = self.options
         noise = self._rng.standard_normal(2)  # drawn every step: same stream for every controller
         root = math.sqrt(length)
-        true_kmax = o.curvature_scale * self.max_curvature
-        kappa = min(o.curvature_scale * curvature + o.curvature_noise * root * noise[0], true_kmax)
+        scale = o.curvature_scale if self.inserted < o.boundary_depth else o.boundary_scale
+        true_kmax = scale * self.max_curvature
+        kappa = min(scale * curvature + o.curvature_noise * root * noise[0], true_kmax)
+        self.inserted += length
         roll = self._follow(theta) + o.roll_noise * root * noise[1]
         flip = kappa < 0.0  # bending the other way: turn the bevel half a turn and back
         if flip:

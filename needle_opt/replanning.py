@@ -21,52 +21,19 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
 from ._validation import as_float, as_int, strict_options
 from .errors import OptionsError
+from .interfaces import Replanner, ReplanResult
 from .kinematics import Pose
 
 __all__ = ["ReplanResult", "Replanner", "ReplanPolicy", "ReplanSession", "replan_reason", "TARGET_OUT_OF_REACH", "CLEARANCE_LOST"]
 
 TARGET_OUT_OF_REACH = "target out of reach"
 CLEARANCE_LOST = "plan clearance lost"
-
-
-@dataclass(frozen=True)
-class ReplanResult:
-    """Outcome of one :meth:`Replanner.replan`.
-
-    Attributes
-    ----------
-    success : bool
-    message : str
-        How the plan was found, or why not.
-    plan : Plan or None
-        The new plan (entry = the estimated tip pose) when ``success``.
-    seconds : float
-        Wall time of the replan, s.
-    """
-
-    success: bool
-    message: str
-    plan: Any
-    seconds: float
-
-
-@runtime_checkable
-class Replanner(Protocol):
-    """What the simulator needs to replan: ``replan(estimate, remaining_length, plan, rng)``.
-
-    ``estimate`` is the current tip estimate (a :class:`Pose`, possibly carrying a covariance and a
-    curvature scale), ``remaining_length`` the insertion still allowed (mm), ``plan`` the plan being
-    followed (its scene, needle and target are the ones to plan for), ``rng`` the source of any
-    randomness. Returns a :class:`ReplanResult`.
-    """
-
-    def replan(self, estimate: Pose, remaining_length: float, plan: Any, rng: np.random.Generator) -> ReplanResult: ...
 
 
 @strict_options

@@ -30,6 +30,7 @@ import numpy as np
 
 from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
+from .adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions
 from .estimation import EKFOptions, NeedleEKF
 from .interfaces import FALLBACK, OK, STOP_STATUSES, Command
 from .kinematics import Pose
@@ -38,6 +39,7 @@ from .path import Path
 from .plan import Plan
 from .plant import NeedlePlant, PlantOptions
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize
+from .replanning import ReplanPolicy, ReplanSession
 from .scene import Scene
 from .sensor import SensorOptions, TipSensor
 
@@ -84,6 +86,21 @@ class SimConfig:
         the target, mm.
     max_insertion_factor : float
         Safety stop: never insert more than this times the path length.
+    adaptive : bool
+        Estimate the needle too: the default estimator becomes
+        :class:`~needle_opt.adaptive_estimation.AdaptiveNeedleEKF` (pose, curvature scale,
+        torsional lag), whose :class:`~needle_opt.adaptive_estimation.NeedleEstimate` lets the
+        controllers use the estimated κ and roll. False: the plain pose EKF, exactly as before.
+    needle_filter : AdaptiveOptions
+        Priors and random walks of the needle parameters (its ``pose`` part is replaced by
+        :meth:`filter_options`, as for the plain EKF).
+    replan : bool
+        Replan from the estimate inside the loop when the target leaves the tip's reach or the rest
+        of the plan loses its clearance (:mod:`needle_opt.replanning`); needs
+        ``simulate(..., replanner=...)`` (``rrt.ArcReplanner()``), since the core never imports a
+        planner. False: follow the one plan, exactly as before.
+    replan_policy : ReplanPolicy
+        When to replan (margins, cooldown, largest number of replans).
     collision_spacing : float
         Spacing of the collision samples along the true motion, mm. A sampled check can miss a
         graze shallower than about ``spacing² / (8 R)`` on an obstacle of radius ``R``.
@@ -101,8 +118,18 @@ class SimConfig:
     target_tolerance: float = 2.0
     max_insertion_factor: float = 1.5
     collision_spacing: float = 0.25
+    adaptive: bool = False
+    needle_filter: AdaptiveOptions = field(default_factory=AdaptiveOptions)
+    replan: bool = False
+    replan_policy: ReplanPolicy = field(default_factory=ReplanPolicy)
 
     def __post_init__(self) -> None:
+        for name, kind in (("needle_filter", AdaptiveOptions), ("replan_policy", ReplanPolicy)):
+            if not isinstance(getattr(self, name), kind):
+                raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        for name in ("adaptive", "replan"):
+            if not isinstance(getattr(self, name), bool):
+                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name, kind in (("plant", PlantOptions), ("sensor", SensorOptions), ("ekf", EKFOptions)):
             if not isinstance(getattr(self, name), kind):
                 raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
@@ -117,6 +144,10 @@ class SimConfig:
         as_float("target_tolerance", self.target_tolerance, OptionsError, positive=True)
         as_float("max_insertion_factor", self.max_insertion_factor, OptionsError, low=1.0)
         as_float("collision_spacing", self.collision_spacing, OptionsError, positive=True)
+
+    def needle_filter_options(self) -> AdaptiveOptions:
+        """The needle-learning filter's options (``needle_filter`` with :meth:`filter_options`)."""
+        return replace(self.needle_filter, pose=self.filter_options())
 
     def filter_options(self) -> EKFOptions:
         """The EKF options the simulator uses (matched to the sensor and the initial spread)."""
@@ -139,7 +170,11 @@ class TrialMetrics:
     to the nearest path point, averaged over the steps of the insertion. ``mean_error_estimated``
     is the same for the EKF estimate. ``final_error`` is the distance of the true tip from the
     target at the end, ``max_error`` the largest true distance to the path. ``min_clearance`` is
-    the closest approach of the needle surface to an obstacle (negative = inside).
+    the closest approach of the needle surface to an obstacle (negative = inside). With replanning
+    the path errors are measured against the plan being followed at each instant; ``replans``
+    counts adopted new plans, ``replan_failures`` replanner calls without one, and
+    ``replan_seconds`` / ``replan_seconds_max`` are the median and largest wall time of a replanner
+    call (0 when there was none).
     """
 
     mean_error: float
@@ -158,6 +193,10 @@ class TrialMetrics:
     outliers: int
     rejected_measurements: int
     fallbacks: int
+    replans: int = 0
+    replan_failures: int = 0
+    replan_seconds: float = 0.0
+    replan_seconds_max: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -192,6 +231,8 @@ class Trial:
         Wall time of each ``controller.step``, s.
     trace : ndarray (M, 3)
         Densely sampled true tip trajectory, mm.
+    replanned : tuple of (float, Plan)
+        Inserted length (mm) at which each replanned plan was adopted, and the plan.
     """
 
     controller: str
@@ -210,6 +251,7 @@ class Trial:
     controller_times: np.ndarray
     trace: np.ndarray
     metrics: TrialMetrics
+    replanned: tuple = ()
 
     @property
     def errors(self) -> np.ndarray:
@@ -338,6 +380,7 @@ def simulate(
     *,
     rng: np.random.Generator,
     estimator: Any = None,
+    replanner: Any = None,
 ) -> Trial:
     """Run one closed-loop insertion along ``plan`` with ``controller``.
 
@@ -362,6 +405,10 @@ def simulate(
         ``reset(entry_pose)``, ``predict(command)``, ``update(measurement or None) -> Pose``;
         default: :class:`~needle_opt.estimation.NeedleEKF` with ``config.filter_options()``.
 
+    replanner : Replanner, optional
+        ``replan(estimate, remaining_length, plan, rng) -> ReplanResult`` (``rrt.ArcReplanner``);
+        required when ``config.replan``, unused otherwise.
+
     Returns
     -------
     Trial
@@ -378,12 +425,23 @@ def simulate(
     controller_needle = getattr(controller, "needle", None)
     if controller_needle is not None:
         check_same_needle(controller_needle, f"controller {name!r}", needle, "the simulation")
-    if estimator is None:
+    if config.replan and replanner is None:
+        raise OptionsError("SimConfig(replan=True) needs simulate(..., replanner=...): the core never imports a planner; pass rrt.ArcReplanner()")
+    if config.replan:
+        _check_protocol(replanner, "replanner", ("replan",), "replan(estimate, remaining_length, plan, rng)")
+    if estimator is None and config.adaptive:
+        estimator = AdaptiveNeedleEKF(needle, config.needle_filter_options())
+    elif estimator is None:
         estimator = NeedleEKF(path.entry, config.filter_options())
     else:
         _check_protocol(estimator, "estimator", ("reset", "predict", "update"), "reset(entry_pose), predict(command) and update(measurement)")
 
     init_rng, sensor_rng, plant_rng = rng.spawn(3)
+    session = None
+    if config.replan:  # a fourth stream, spawned after the others: they stay what they were
+        start_plan = reference if isinstance(reference, Plan) else Plan.from_path(path, needle, scene)
+        session = ReplanSession(replanner, config.replan_policy, start_plan, rng.spawn(1)[0])
+    segments = [(0, path)]  # (first row, reference path) of every plan followed
     kmax = needle.max_curvature
     plant = NeedlePlant(_perturbed_entry(path.entry, config, init_rng), needle, config.plant, plant_rng)
     sensor = TipSensor(config.sensor, sensor_rng)
@@ -428,6 +486,13 @@ def simulate(
         if remaining <= 1e-6:
             stop_reason = REACHED_DEPTH
             break
+        new_plan = session.step(estimate, inserted, limit - inserted) if session is not None else None
+        if new_plan is not None:
+            path = new_plan.path(0.5)  # a replanned arc can be long: exact distances need its samples
+            end_tangent = path.end.tangent
+            segments.append((len(true_rows) - 1, path))
+            controller.reset(new_plan)
+            remaining = _remaining(path, estimate.position, end_tangent)
         t0 = time.perf_counter()
         raw = controller.step(estimate, inserted)
         times.append(time.perf_counter() - t0)
@@ -458,8 +523,13 @@ def simulate(
     trace_points = np.vstack(trace)
     true_poses = np.array(true_rows)
     estimated = np.array(est_rows)
-    _, err_true = path.distances(true_poses[:, :3])
-    _, err_est = path.distances(estimated[:, :3])
+    if len(segments) == 1:
+        _, err_true = path.distances(true_poses[:, :3])
+        _, err_est = path.distances(estimated[:, :3])
+    else:  # each instant against the plan followed then
+        bounds = [start for start, _ in segments[1:]] + [len(true_poses)]
+        err_true = np.concatenate([p.distances(true_poses[a:b, :3])[1] for (a, p), b in zip(segments, bounds)])
+        err_est = np.concatenate([p.distances(estimated[a:b, :3])[1] for (a, p), b in zip(segments, bounds)])
     final_error = float(np.linalg.norm(true_poses[-1, :3] - target))
     times_arr = np.array(times)
     metrics = TrialMetrics(
@@ -479,6 +549,7 @@ def simulate(
         outliers=int(np.sum(outlier_rows)),
         rejected_measurements=sum(s == "rejected" for s in meas_status),
         fallbacks=sum(s == FALLBACK for s in statuses),
+        **(_replan_metrics(session) if session is not None else {}),
     )
     return Trial(
         controller=name,
@@ -497,4 +568,15 @@ def simulate(
         controller_times=times_arr,
         trace=trace_points,
         metrics=metrics,
+        replanned=tuple(session.history) if session is not None else (),
     )
+
+
+def _replan_metrics(session: ReplanSession) -> dict[str, Any]:
+    seconds = np.array(session.seconds)
+    return {
+        "replans": len(session.history),
+        "replan_failures": session.failures,
+        "replan_seconds": float(np.median(seconds)) if seconds.size else 0.0,
+        "replan_seconds_max": float(np.max(seconds)) if seconds.size else 0.0,
+    }

@@ -33,7 +33,7 @@ import numpy as np
 
 from needle_opt._validation import as_float, as_int, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
-from needle_opt.replanning import ReplanResult
+from needle_opt.interfaces import ReplanResult
 from needle_opt.kinematics import Pose, Triplet, move_arrays, triplets_arrays
 from needle_opt.plan import Plan
 

@@ -28,7 +28,7 @@ def _perturb(pose: Pose, dx: np.ndarray) -> Pose:
 
 
 def _plant(pose: Pose, scale: float, lag: float, offset: float, rng=None, **noise) -> NeedlePlant:
-    plant = NeedlePlant(pose, KMAX, PlantOptions(model="ideal", curvature_scale=scale, torsional_lag=lag, **noise), rng or np.random.default_rng(0))
+    plant = NeedlePlant(pose, NEEDLE, PlantOptions(model="ideal", curvature_scale=scale, torsional_lag=lag, **noise), rng or np.random.default_rng(0))
     plant._offset = offset  # the backlash state the filter believes in
     return plant
 
@@ -61,12 +61,12 @@ def test_jacobian_matches_the_plant_by_finite_differences(rng, theta, curvature,
         for j in range(8):
             d = eps * np.eye(8)[j]
             plant = _plant(_perturb(pose, d), scale + d[6], lag + d[7], offset + slope * d[7])
-            plant.execute(theta, curvature, length)
+            plant.execute(theta, length, curvature)
             numeric = np.concatenate([pose_error(end, plant.pose), [d[6], d[7]]]) / eps
             np.testing.assert_allclose(F[:, j], numeric, atol=2e-5, err_msg=f"column {j}")
         # the nominal step is the plant's own step
         plant = _plant(pose, scale, lag, offset)
-        plant.execute(theta, curvature, length)
+        plant.execute(theta, length, curvature)
         np.testing.assert_allclose(pose_error(end, plant.pose), 0.0, atol=1e-10)
         assert ekf._offset == pytest.approx(plant._offset, abs=1e-12)
 
@@ -101,7 +101,7 @@ def _run(seed: int, options: AdaptiveOptions, steps: int, plant_noise: dict, tru
         draw = np.linalg.cholesky(options.initial_covariance()) @ init_rng.standard_normal(8)
         truth = (draw[:6], options.initial_scale + draw[6], options.initial_lag + draw[7])
     offset, scale, lag = truth
-    plant = NeedlePlant(_perturb(start, offset), KMAX, PlantOptions(model="ideal", curvature_scale=scale, torsional_lag=lag, **plant_noise), plant_rng)
+    plant = NeedlePlant(_perturb(start, offset), NEEDLE, PlantOptions(model="ideal", curvature_scale=scale, torsional_lag=lag, **plant_noise), plant_rng)
     sensor = TipSensor(SensorOptions(), sensor_rng)
     ekf = AdaptiveNeedleEKF(NEEDLE, options)
     ekf.reset(start)
@@ -111,7 +111,7 @@ def _run(seed: int, options: AdaptiveOptions, steps: int, plant_noise: dict, tru
         nees.append(ekf.nees(plant.pose, scale, plant.options.torsional_lag))
         history.append((estimate.curvature_scale, estimate.torsional_lag, estimate.curvature_scale_sigma, estimate.torsional_lag_sigma))
         theta, length, kappa = command
-        plant.execute(theta, kappa, length)
+        plant.execute(theta, length, kappa)
         ekf.predict(command)
     return np.array(nees), np.array(history), ekf, plant
 
@@ -156,14 +156,14 @@ def test_plain_ekf_is_inconsistent_where_the_adaptive_one_is_not():
         adaptive_nees.append(_run(100 + seed, options, steps, {}, truth)[0][-20:].mean())
         plant_rng, sensor_rng, cmd_rng = rng.spawn(3)
         start = Pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
-        plant = NeedlePlant(start, KMAX, PlantOptions(model="ideal", curvature_scale=1.2, torsional_lag=math.radians(30.0)), plant_rng)
+        plant = NeedlePlant(start, NEEDLE, PlantOptions(model="ideal", curvature_scale=1.2, torsional_lag=math.radians(30.0)), plant_rng)
         sensor = TipSensor(SensorOptions(), sensor_rng)
         ekf = NeedleEKF(start, MATCHED.pose)
         values = []
         for theta, length, kappa in _commands(steps, cmd_rng):
             ekf.update(sensor.measure(plant.pose.position).position)
             values.append(ekf.nees(plant.pose))
-            plant.execute(theta, kappa, length)
+            plant.execute(theta, length, kappa)
             ekf.predict(theta, length, kappa)
         plain_nees.append(np.mean(values[-20:]))
     plain_per_dof, adaptive_per_dof = np.mean(plain_nees) / 6, np.mean(adaptive_nees) / 8

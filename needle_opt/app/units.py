@@ -28,6 +28,8 @@ COLUMN_NAMES: dict[str, str] = {
     "seconds": "time_s",
     "controller_seconds": "controller_time_s",
     "controller_seconds_max": "controller_time_max_s",
+    "replan_seconds": "replan_time_s",
+    "replan_seconds_max": "replan_time_max_s",
 }
 
 #: Tokens of a column name (split at ``_``) that state a unit.
@@ -38,7 +40,7 @@ DIMENSIONLESS = frozenset(
     {
         "trial", "row", "steps", "trials", "samples", "tree_nodes", "avg_tree_nodes", "avg_samples",
         "dropped_frames", "outliers", "rejected_measurements", "fallbacks", "reorientations",
-        "collided", "reached", "success", "rrt_success", "smoothing_success", "lambda", "replans",
+        "collided", "reached", "success", "rrt_success", "smoothing_success", "lambda", "replans", "replan_failures",
         "duty_cycle", "horizon", "targets", "iterations", "inexact",
     }
 )
