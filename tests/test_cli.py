@@ -13,13 +13,13 @@ def test_help_lists_subcommands(capsys):
         main(["--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    for command in ("demo", "plan", "smooth", "simulate", "study", "scene"):
+    for command in ("demo", "plan", "smooth", "simulate", "study", "view", "scene"):
         assert command in out
 
 
 @pytest.mark.parametrize(
     "argv",
-    [["demo", "--help"], ["plan", "--help"], ["smooth", "--help"], ["simulate", "--help"], ["study", "--help"], ["scene", "show", "--help"], ["scene", "check", "--help"]],
+    [["demo", "--help"], ["plan", "--help"], ["smooth", "--help"], ["simulate", "--help"], ["study", "--help"], ["view", "--help"], ["scene", "show", "--help"], ["scene", "check", "--help"]],
 )
 def test_subcommand_help(argv, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -42,6 +42,8 @@ def test_demo_writes_figure_and_plan(tmp_path, capsys):
     plan = load_plan(tmp_path / "plan.toml")
     assert plan.scene.digest == dbs_scene().digest and verify(plan, margin=1.0).ok
     assert "duty_cycle" in (tmp_path / "plan.csv").read_text()
+    view = (tmp_path / "view.html").read_text()
+    assert "RRT seed" in view and "look-ahead L=6: trial 0" in view and "MPC N=10: trial 0" in view
 
 
 def test_plan_command(tmp_path, capsys):

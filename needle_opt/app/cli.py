@@ -8,6 +8,7 @@ import time
 from pathlib import Path as FilePath
 from typing import Sequence
 
+from .. import __version__
 from ..errors import InvalidInputError
 
 
@@ -152,6 +153,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         )
     )
     trials = _demo_closed_loop(plan, args.trials, out, written)
+    from .view import track, view
+
+    shown = [track(runs[0], f"{name}: trial 0") for name, runs in trials.items()]
+    written.append(view(plan, trials=shown, seed_path=result.plan, out=out / "view.html"))
     table = _summary_table(trials)
     (out / "summary.md").write_text(
         f"# needle-opt demo: closed loop on the smoothed DBS plan\n\n{args.trials} trials per controller, sigma = 1 mm imaging, "
@@ -385,6 +390,14 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from .view import view
+
+    out = view(args.source, trials=args.trials, seed_path=args.seed_plan, out=args.out)
+    print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
+    return 0
+
+
 def cmd_scene_show(args: argparse.Namespace) -> int:
     scene = _load(args.file)
     figure = _write_scene_figure(scene, FilePath(args.out))
@@ -455,6 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="needle-opt",
         description="Plan, smooth and follow curved paths for bevel-tip steerable needles (units: mm, rad, 1/mm).",
     )
+    parser.add_argument("--version", action="version", version=f"needle-opt {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     demo = sub.add_parser("demo", help="run the main job on the embedded DBS scene", description="Run the main job on the embedded DBS scene and write its figures.")
@@ -516,6 +530,19 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--scheduler", default=None, help="'local' for a local Dask cluster, or a scheduler address")
     study.add_argument("--out", default="results", help="output directory (default: %(default)s)")
     study.set_defaults(func=cmd_study)
+
+    view = sub.add_parser(
+        "view",
+        help="write an interactive 3D view (one HTML file)",
+        description="Write one self-contained HTML file (opens offline in any browser): the scene's obstacles (named on hover), "
+        "entry zone and target, the plan as a tube of the needle's radius, an optional RRT seed, and the true and estimated "
+        "tip trajectories of simulated trials; every item toggles from the legend.",
+    )
+    view.add_argument("source", metavar="PLAN_OR_SCENE", help="a plan file (from 'plan' or 'smooth') or a scene TOML file")
+    view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' output directory or its trials CSV")
+    view.add_argument("--seed-plan", metavar="PLAN", default=None, help="the RRT seed plan file the plan was smoothed from (drawn dashed)")
+    view.add_argument("--out", default="view.html", help="output HTML file (default: %(default)s)")
+    view.set_defaults(func=cmd_view)
 
     scene = sub.add_parser("scene", help="inspect scene files", description="Inspect and validate scene TOML files.")
     scene_sub = scene.add_subparsers(dest="scene_command", metavar="ACTION", required=True)

@@ -25,7 +25,7 @@ from ..rotations import quat_to_matrix
 from ..scene import Scene, load_scene
 from .colors import ROLE, obstacle_color
 
-__all__ = ["view", "view_figure", "view_html", "load_trials", "TrialTrack"]
+__all__ = ["view", "view_figure", "view_html", "load_trials", "track", "TrialTrack"]
 
 #: Spacing (mm) at which plans and seeds are resampled along their exact arcs for display.
 DISPLAY_SPACING = 0.5
@@ -96,20 +96,23 @@ def _points(name: str, value: Any) -> np.ndarray:
     return a[np.all(np.isfinite(a), axis=1)]
 
 
-def _track_of(trial: Any, index: int) -> TrialTrack:
+def track(trial: Any, name: str, where: str = "trial") -> TrialTrack:
+    """What the viewer draws of a closed-loop :class:`~needle_opt.sim.Trial` (or anything with
+    ``true_poses`` (N, 7), optionally ``trace`` (M, 3) and ``estimated_poses`` (N, 7)), labelled ``name``."""
     if isinstance(trial, TrialTrack):
         return trial
     if not hasattr(trial, "true_poses"):
-        raise InvalidInputError(f"trials[{index}] must be a closed-loop Trial (with true_poses), got {type(trial).__name__}")
+        raise InvalidInputError(f"{where} must be a closed-loop Trial (with true_poses), got {type(trial).__name__}")
     # The dense trace follows the true needle between sensing instants; fall back to the poses.
     trace = getattr(trial, "trace", None)
-    true = _points(f"trials[{index}] trace", trace if trace is not None and len(trace) else trial.true_poses)
+    true = _points(f"{where} trace", trace if trace is not None and len(trace) else trial.true_poses)
     estimated = getattr(trial, "estimated_poses", None)
-    label = f"trial {index}"
+    return TrialTrack(name, true, None if estimated is None else _points(f"{where} estimated_poses", estimated))
+
+
+def _track_of(trial: Any, index: int) -> TrialTrack:
     controller = getattr(trial, "controller", "")
-    if controller:
-        label = f"{controller}: {label}"
-    return TrialTrack(label, true, None if estimated is None else _points(f"trials[{index}] estimated_poses", estimated))
+    return track(trial, f"{controller}: trial {index}" if controller else f"trial {index}", f"trials[{index}]")
 
 
 def load_trials(file: str | os.PathLike) -> list[TrialTrack]:
