@@ -34,6 +34,7 @@ import numpy as np
 
 from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
+from .adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions
 from .estimation import EKFOptions, NeedleEKF
 from .interfaces import FALLBACK, OK, STOP_STATUSES, Command
 from .judge import ClearanceJudge
@@ -44,6 +45,7 @@ from .path import Path
 from .plan import Plan
 from .plant import NeedlePlant, PlantOptions
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize
+from .replanning import ReplanPolicy, ReplanSession
 from .scene import Scene
 from .sensor import SensorOptions, TipSensor
 
@@ -90,6 +92,21 @@ class SimConfig:
         the target, mm.
     max_insertion_factor : float
         Safety stop: never insert more than this times the path length.
+    adaptive : bool
+        Estimate the needle too: the default estimator becomes
+        :class:`~needle_opt.adaptive_estimation.AdaptiveNeedleEKF` (pose, curvature scale,
+        torsional lag), whose :class:`~needle_opt.adaptive_estimation.NeedleEstimate` lets the
+        controllers use the estimated κ and roll. False: the plain pose EKF, exactly as before.
+    needle_filter : AdaptiveOptions
+        Priors and random walks of the needle parameters (its ``pose`` part is replaced by
+        :meth:`filter_options`, as for the plain EKF).
+    replan : bool
+        Replan from the estimate inside the loop when the target leaves the tip's reach or the rest
+        of the plan loses its clearance (:mod:`needle_opt.replanning`); needs
+        ``simulate(..., replanner=...)`` (``rrt.ArcReplanner()``), since the core never imports a
+        planner. False: follow the one plan, exactly as before.
+    replan_policy : ReplanPolicy
+        When to replan (margins, cooldown, largest number of replans).
     clearance_tolerance : float
         Accuracy of the collision judge, mm (> 0, <= 0.005): ``min_clearance`` is never above the
         true minimum and at most this below it; contact closer than this counts as a collision.
@@ -110,8 +127,18 @@ class SimConfig:
     max_insertion_factor: float = 1.5
     clearance_tolerance: float = 1e-3
     trace_spacing: float = 0.25
+    adaptive: bool = False
+    needle_filter: AdaptiveOptions = field(default_factory=AdaptiveOptions)
+    replan: bool = False
+    replan_policy: ReplanPolicy = field(default_factory=ReplanPolicy)
 
     def __post_init__(self) -> None:
+        for name, kind in (("needle_filter", AdaptiveOptions), ("replan_policy", ReplanPolicy)):
+            if not isinstance(getattr(self, name), kind):
+                raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        for name in ("adaptive", "replan"):
+            if not isinstance(getattr(self, name), bool):
+                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name, kind in (("plant", PlantOptions), ("sensor", SensorOptions), ("ekf", EKFOptions)):
             if not isinstance(getattr(self, name), kind):
                 raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
@@ -127,6 +154,10 @@ class SimConfig:
         as_float("max_insertion_factor", self.max_insertion_factor, OptionsError, low=1.0)
         as_float("clearance_tolerance", self.clearance_tolerance, OptionsError, positive=True, high=0.005)
         as_float("trace_spacing", self.trace_spacing, OptionsError, positive=True)
+
+    def needle_filter_options(self) -> AdaptiveOptions:
+        """The needle-learning filter's options (``needle_filter`` with :meth:`filter_options`)."""
+        return replace(self.needle_filter, pose=self.filter_options())
 
     def filter_options(self) -> EKFOptions:
         """The EKF options the simulator uses (matched to the sensor and the initial spread)."""
@@ -151,7 +182,11 @@ class TrialMetrics:
     target at the end, ``max_error`` the largest true distance to the path. ``min_clearance`` is
     the closest approach of the needle surface to an obstacle over the exact executed motion
     (negative = inside): a certified lower bound, at most ``SimConfig.clearance_tolerance`` below
-    the truth (``inf`` without obstacles).
+    the truth (``inf`` without obstacles). With replanning
+    the path errors are measured against the plan being followed at each instant; ``replans``
+    counts adopted new plans, ``replan_failures`` replanner calls without one, and
+    ``replan_seconds`` / ``replan_seconds_max`` are the median and largest wall time of a replanner
+    call (0 when there was none).
     """
 
     mean_error: float
@@ -170,6 +205,10 @@ class TrialMetrics:
     outliers: int
     rejected_measurements: int
     fallbacks: int
+    replans: int = 0
+    replan_failures: int = 0
+    replan_seconds: float = 0.0
+    replan_seconds_max: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -204,6 +243,8 @@ class Trial:
         Wall time of each ``controller.step``, s.
     trace : ndarray (M, 3)
         True tip trajectory sampled every ``SimConfig.trace_spacing`` mm (for display), mm.
+    replanned : tuple of (float, Plan)
+        Inserted length (mm) at which each replanned plan was adopted, and the plan.
     """
 
     controller: str
@@ -222,6 +263,7 @@ class Trial:
     controller_times: np.ndarray
     trace: np.ndarray
     metrics: TrialMetrics
+    replanned: tuple = ()
 
     @property
     def errors(self) -> np.ndarray:
@@ -307,6 +349,7 @@ def simulate(
     *,
     rng: np.random.Generator,
     estimator: Any = None,
+    replanner: Any = None,
 ) -> Trial:
     """Run one closed-loop insertion along ``plan`` with ``controller``.
 
@@ -331,6 +374,10 @@ def simulate(
         ``reset(entry_pose)``, ``predict(command)``, ``update(measurement or None) -> Pose``;
         default: :class:`~needle_opt.estimation.NeedleEKF` with ``config.filter_options()``.
 
+    replanner : Replanner, optional
+        ``replan(estimate, remaining_length, plan, rng) -> ReplanResult`` (``rrt.ArcReplanner``);
+        required when ``config.replan``, unused otherwise.
+
     Returns
     -------
     Trial
@@ -352,12 +399,23 @@ def simulate(
     controller_needle = getattr(controller, "needle", None)
     if controller_needle is not None:
         check_same_needle(controller_needle, f"controller {name!r}", needle, "the simulation")
-    if estimator is None:
+    if config.replan and replanner is None:
+        raise OptionsError("SimConfig(replan=True) needs simulate(..., replanner=...): the core never imports a planner; pass rrt.ArcReplanner()")
+    if config.replan:
+        _check_protocol(replanner, "replanner", ("replan",), "replan(estimate, remaining_length, plan, rng)")
+    if estimator is None and config.adaptive:
+        estimator = AdaptiveNeedleEKF(needle, config.needle_filter_options())
+    elif estimator is None:
         estimator = NeedleEKF(path.entry, config.filter_options())
     else:
         _check_protocol(estimator, "estimator", ("reset", "predict", "update"), "reset(entry_pose), predict(command) and update(measurement)")
 
     init_rng, sensor_rng, plant_rng = rng.spawn(3)
+    session = None
+    if config.replan:  # a fourth stream, spawned after the others: they stay what they were
+        start_plan = reference if isinstance(reference, Plan) else Plan.from_path(path, needle, scene)
+        session = ReplanSession(replanner, config.replan_policy, start_plan, rng.spawn(1)[0])
+    segments = [(0, path)]  # (first row, reference path) of every plan followed
     kmax = needle.max_curvature
     plant = NeedlePlant(_perturbed_entry(path.entry, config, init_rng), needle, config.plant, plant_rng)
     sensor = TipSensor(config.sensor, sensor_rng)
@@ -403,6 +461,13 @@ def simulate(
         if remaining <= 1e-6:
             stop_reason = REACHED_DEPTH
             break
+        new_plan = session.step(estimate, inserted, limit - inserted) if session is not None else None
+        if new_plan is not None:
+            path = new_plan.path(0.5)  # a replanned arc can be long: exact distances need its samples
+            end_tangent = path.end.tangent
+            segments.append((len(true_rows) - 1, path))
+            controller.reset(new_plan)
+            remaining = _remaining(path, estimate.position, end_tangent)
         t0 = time.perf_counter()
         raw = controller.step(estimate, inserted)
         times.append(time.perf_counter() - t0)
@@ -433,8 +498,13 @@ def simulate(
     trace_points = np.vstack(trace)
     true_poses = np.array(true_rows)
     estimated = np.array(est_rows)
-    _, err_true = path.distances(true_poses[:, :3])
-    _, err_est = path.distances(estimated[:, :3])
+    if len(segments) == 1:
+        _, err_true = path.distances(true_poses[:, :3])
+        _, err_est = path.distances(estimated[:, :3])
+    else:  # each instant against the plan followed then
+        bounds = [start for start, _ in segments[1:]] + [len(true_poses)]
+        err_true = np.concatenate([p.distances(true_poses[a:b, :3])[1] for (a, p), b in zip(segments, bounds)])
+        err_est = np.concatenate([p.distances(estimated[a:b, :3])[1] for (a, p), b in zip(segments, bounds)])
     final_error = float(np.linalg.norm(true_poses[-1, :3] - target))
     times_arr = np.array(times)
     metrics = TrialMetrics(
@@ -454,6 +524,7 @@ def simulate(
         outliers=int(np.sum(outlier_rows)),
         rejected_measurements=sum(s == "rejected" for s in meas_status),
         fallbacks=sum(s == FALLBACK for s in statuses),
+        **(_replan_metrics(session) if session is not None else {}),
     )
     return Trial(
         controller=name,
@@ -472,4 +543,15 @@ def simulate(
         controller_times=times_arr,
         trace=trace_points,
         metrics=metrics,
+        replanned=tuple(session.history) if session is not None else (),
     )
+
+
+def _replan_metrics(session: ReplanSession) -> dict[str, Any]:
+    seconds = np.array(session.seconds)
+    return {
+        "replans": len(session.history),
+        "replan_failures": session.failures,
+        "replan_seconds": float(np.median(seconds)) if seconds.size else 0.0,
+        "replan_seconds_max": float(np.max(seconds)) if seconds.size else 0.0,
+    }
