@@ -16,7 +16,10 @@ from typing import TYPE_CHECKING
 import fcl
 import numpy as np
 
+from ._validation import as_float
+from .errors import InvalidInputError
 from .kinematics import Pose, Triplet, move_arrays
+from .needle import MAX_CURVATURE, MAX_NEEDLE_LENGTH
 from .rotations import cross
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -33,6 +36,32 @@ SAGITTA_TOLERANCE = 0.02
 CONE_SIDES = 32
 #: Sample spacing (mm) of the exact-clearance pre-check in ``method="hybrid"``.
 EXACT_STEP = 0.5
+_METHODS = ("hybrid", "fcl")
+
+
+def _check_request(radius: float, margin: float, method: str) -> float:
+    """Validated ``radius + margin`` (mm) of a public check."""
+    if method not in _METHODS:
+        raise InvalidInputError(f"method must be one of {_METHODS}, got {method!r:.80}")
+    radius = as_float("needle radius", radius, positive=True)
+    margin = as_float("margin", margin, nonnegative=True, high=100.0)
+    return radius + margin
+
+
+def _check_arc(pose: Pose, triplet) -> tuple[float, float, float]:
+    """Validated ``(theta, length, curvature)``: every accepted arc is checked soundly (a negative
+    length or curvature would sample another arc than the needle's; NaN would pass every test)."""
+    if not isinstance(pose, Pose):
+        raise InvalidInputError(f"pose must be a needle_opt.Pose, got {type(pose).__name__}")
+    try:
+        theta, length, curvature = triplet
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"triplet must be (theta, length, curvature), got {triplet!r:.80}") from None
+    return (
+        as_float("theta", theta),
+        as_float("length", length, nonnegative=True, high=MAX_NEEDLE_LENGTH),
+        as_float("curvature", curvature, nonnegative=True, high=MAX_CURVATURE),
+    )
 
 
 def sagitta(chord_arc_length: np.ndarray | float, curvature: np.ndarray | float) -> np.ndarray:
@@ -121,9 +150,17 @@ class CollisionChecker:
         radius + margin is a certain collision, and a minimum above radius + margin + step/2 is a
         certain pass (signed distances are 1-Lipschitz); only arcs in that thin band go to fcl.
         Both are conservative: neither ever calls a colliding arc free.
+
+        Raises
+        ------
+        InvalidInputError
+            For a non-finite, negative or longer-than-any-needle length (``MAX_NEEDLE_LENGTH``), a
+            curvature outside ``[0, MAX_CURVATURE]``, a non-finite roll, a negative margin or an
+            unknown method (the message names the field).
         """
-        theta, length, curvature = (float(v) for v in triplet)
-        return self.arc_free_arrays(pose.position, pose.quaternion, theta, length, curvature, radius + margin, method)
+        need = _check_request(radius, margin, method)
+        theta, length, curvature = _check_arc(pose, triplet)
+        return self.arc_free_arrays(pose.position, pose.quaternion, theta, length, curvature, need, method)
 
     def arc_free_arrays(
         self, position: np.ndarray, quaternion: np.ndarray, theta: float, length: float, curvature: float, need: float, method: str = "hybrid"
@@ -173,7 +210,8 @@ class CollisionChecker:
 
     def path_is_free(self, path: "Path", radius: float, margin: float = 0.0, method: str = "hybrid") -> bool:
         """Whether every arc of ``path`` (pose ``i`` to position ``i + 1``) is free."""
+        need = _check_request(radius, margin, method)
         for i, (theta, length, curvature) in enumerate(path.triplets()):
-            if not self.arc_free_arrays(path.positions[i], path.quaternions[i], theta, length, curvature, radius + margin, method):
+            if not self.arc_free_arrays(path.positions[i], path.quaternions[i], theta, length, curvature, need, method):
                 return False
         return True

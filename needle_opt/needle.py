@@ -13,10 +13,12 @@ from typing import Any
 from ._validation import as_float
 from .errors import OptionsError
 
-__all__ = ["Needle", "check_needle", "check_same_needle", "MAX_NEEDLE_LENGTH"]
+__all__ = ["Needle", "check_needle", "check_same_needle", "MAX_NEEDLE_LENGTH", "MAX_CURVATURE"]
 
 #: Longest insertion (mm) any needle-opt function accepts: a needle is not a kilometre long.
 MAX_NEEDLE_LENGTH = 2000.0
+#: Largest natural curvature (1/mm) of any needle: a radius of curvature below 1 mm is not a needle.
+MAX_CURVATURE = 1.0
 
 
 @dataclass(frozen=True)
@@ -39,7 +41,7 @@ class Needle:
     spin_length: float = 1.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "max_curvature", as_float("needle max_curvature", self.max_curvature, OptionsError, positive=True, high=1.0))
+        object.__setattr__(self, "max_curvature", as_float("needle max_curvature", self.max_curvature, OptionsError, positive=True, high=MAX_CURVATURE))
         object.__setattr__(self, "radius", as_float("needle radius", self.radius, OptionsError, positive=True, high=5.0))
         object.__setattr__(self, "spin_length", as_float("needle spin_length", self.spin_length, OptionsError, positive=True, high=100.0))
 

@@ -149,3 +149,48 @@ def test_curvature_noise_no_longer_aborts_trials():
     for seed in range(4):
         m = simulate(dbs_scene(), dbs_path("A"), LookAheadController(), config, rng=np.random.default_rng(seed)).metrics
         assert m.steps > 10
+
+
+# ---------------------------------------------------------------------------- Scene.arc_is_free
+ARC_SCENE = Scene(Box([-50.0] * 3, [50.0] * 3), (Sphere([-10.0, 0.0, 0.0], 2.0),), Sphere([0.0, 0.0, 0.0], 3.0), [20.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    "triplet, field",
+    [
+        ((0.0, -12.0, 0.0), "length"),  # would sample the arc backwards through the sphere
+        ((0.0, math.nan, 0.0), "length"),
+        ((0.0, math.inf, 0.0), "length"),
+        ((0.0, 1e12, 0.0), "length"),
+        ((0.0, 5.0, -0.04), "curvature"),  # a negative sagitta would shrink the capsules
+        ((0.0, 5.0, 1e6), "curvature"),
+        ((math.nan, 5.0, 0.01), "theta"),
+        ((0.0, 5.0), "triplet"),
+    ],
+)
+def test_arc_is_free_rejects_what_it_cannot_check_soundly(triplet, field):
+    with pytest.raises(InvalidInputError, match=field):
+        ARC_SCENE.arc_is_free(ENTRY, triplet)
+
+
+@pytest.mark.parametrize("kwargs, field", [({"margin": -1.0}, "margin"), ({"margin": math.nan}, "margin"), ({"method": "exact"}, "method")])
+def test_arc_is_free_rejects_bad_margins_and_methods(kwargs, field):
+    with pytest.raises(InvalidInputError, match=field):
+        ARC_SCENE.arc_is_free(ENTRY, (0.0, 5.0, 0.0), **kwargs)
+
+
+def test_arc_is_free_agrees_with_the_dense_reference_on_accepted_arcs():
+    rng = np.random.default_rng(11)
+    colliding = 0
+    for _ in range(40):
+        theta, length, curvature = float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(0.0, 30.0)), float(rng.uniform(0.0, 0.1))
+        pose = Pose([0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0])  # facing -x, toward the sphere
+        dense = dense_positions(pose.position, pose.quaternion, theta, length, curvature)
+        clearance = float(np.min(ARC_SCENE.obstacles[0]._sdf(dense))) - 0.5
+        free = ARC_SCENE.arc_is_free(pose, (theta, length, curvature))
+        if clearance < 0.0 or np.any(np.abs(dense) > 50.0):
+            assert not free  # never calls a colliding arc free
+            colliding += 1
+        elif clearance > 0.05:
+            assert free
+    assert 5 <= colliding <= 35
