@@ -24,9 +24,11 @@ The returned records are sorted by condition and trial, so they are identical ho
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import sys
+import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path as FilePath
@@ -36,6 +38,8 @@ import numpy as np
 
 from ._validation import as_int
 from .errors import InvalidInputError, OptionsError
+
+_log = logging.getLogger(__name__)
 
 __all__ = ["TrialSpec", "run_experiment", "trial_specs", "load_records", "summarise"]
 
@@ -148,9 +152,30 @@ def _run_one(fn: TrialFunction, spec: TrialSpec) -> dict:
 
 
 def _progress(total: int, initial: int, desc: str):
-    from tqdm import tqdm
+    """A tqdm bar on a terminal; in a log (not a terminal), an INFO record at each tenth of the trials."""
+    if sys.stderr.isatty():
+        from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, desc=desc, disable=not sys.stderr.isatty(), leave=False)
+        return tqdm(total=total, initial=initial, desc=desc, leave=False)
+    return _LogProgress(total, initial, desc)
+
+
+class _LogProgress:
+    """The bar's ``update``/``close`` as log records on ``needle_opt.experiment`` (the CLI shows them)."""
+
+    def __init__(self, total: int, initial: int, desc: str) -> None:
+        self.total, self.done, self.desc = total, initial, desc
+        self.start = time.perf_counter()
+        self.marks = {max(1, round(total * k / 10)) for k in range(1, 11)}
+        _log.info("%s: %d/%d trials (%d done before)", desc, initial, total, initial)
+
+    def update(self, n: int = 1) -> None:
+        before, self.done = self.done, self.done + n
+        if any(before < m <= self.done for m in self.marks):
+            _log.info("%s: %d/%d trials (%.1f s)", self.desc, self.done, self.total, time.perf_counter() - self.start)
+
+    def close(self) -> None:
+        pass
 
 
 def run_experiment(

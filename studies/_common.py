@@ -19,6 +19,10 @@ def out_dir(path: str | Path) -> Path:
 
 
 def write_csv(file: Path, rows: Sequence[dict[str, Any]]) -> None:
+    """Rows as CSV, each column named with its unit (``final_error_mm``; see needle_opt.app.units)."""
+    from needle_opt.app.units import with_units
+
+    rows = [with_units(r) for r in rows]
     with file.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()

@@ -7,10 +7,10 @@ Paths: the reference paths A and B and ``--targets`` random targets from the DBS
 nominal        σ = 1 mm imaging, literal duty-cycled plant
 kmax-20%       the needle bends 20 % less than modelled
 kmax+20%       the needle bends 20 % more than modelled
-lag 30deg      30° torsional backlash between base and tip
-outliers 5%    5 % spurious detections (σ = 15 mm around the tip)
-dropout 20%    20 % of the frames missing
-ideal plant    the effective-curvature arc instead of literal duty cycling
+lag-30deg      30° torsional backlash between base and tip
+outliers-5%    5 % spurious detections (σ = 15 mm around the tip)
+dropout-20%    20 % of the frames missing
+ideal-plant    the effective-curvature arc instead of literal duty cycling
 =============  ==========================================================
 
 Every controller sees the same seeds (entry deviation, imaging and plant noise) per path,
@@ -35,7 +35,7 @@ import numpy as np
 from studies._common import markdown_table, out_dir, write_csv
 
 CONTROLLERS = ("look-ahead L=0", "look-ahead L=6", "MPC")
-FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "outliers 5%", "dropout 20%", "ideal plant")
+FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag-30deg", "outliers-5%", "dropout-20%", "ideal-plant")
 METRICS = ("mean_error", "final_error", "max_error", "min_clearance", "controller_seconds")
 STUDY_SEED = 6
 
@@ -49,10 +49,10 @@ def sim_config(fault: str):
         "nominal": SimConfig(),
         "kmax-20%": SimConfig(plant=PlantOptions(curvature_scale=0.8)),
         "kmax+20%": SimConfig(plant=PlantOptions(curvature_scale=1.2)),
-        "lag 30deg": SimConfig(plant=PlantOptions(torsional_lag=math.radians(30.0))),
-        "outliers 5%": SimConfig(sensor=SensorOptions(outlier_probability=0.05)),
-        "dropout 20%": SimConfig(sensor=SensorOptions(dropout_probability=0.2)),
-        "ideal plant": SimConfig(plant=PlantOptions(model="ideal")),
+        "lag-30deg": SimConfig(plant=PlantOptions(torsional_lag=math.radians(30.0))),
+        "outliers-5%": SimConfig(sensor=SensorOptions(outlier_probability=0.05)),
+        "dropout-20%": SimConfig(sensor=SensorOptions(dropout_probability=0.2)),
+        "ideal-plant": SimConfig(plant=PlantOptions(model="ideal")),
     }[fault]
 
 
@@ -157,72 +157,67 @@ def summary(records: list[dict]) -> list[dict]:
 def figures(records: list[dict], paths_dir: Path, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    colors = {"look-ahead L=0": "tab:gray", "look-ahead L=6": "tab:blue", "MPC": "tab:orange"}
-    fig, ax = plt.subplots(figsize=(14, 5.2))
+    for fig, name in ((final_error_figure(records), "controllers_final_error.png"), (examples_figure(paths_dir), "controllers_examples.png")):
+        fig.savefig(out / name, dpi=130)
+        plt.close(fig)
+
+
+def final_error_figure(records: list[dict]):
+    """Box plots of the final error per condition and controller, for the conditions that were run."""
+    import matplotlib.pyplot as plt
+
+    from needle_opt.app.colors import controller_color
+    from needle_opt.app.plotting import SLIDE, legend_outside
+
+    # one group per condition that was run (no empty slots for conditions left out with --faults)
+    faults = [f for f in FAULTS if any(r["fault"] == f for r in records)]
+    fig, ax = plt.subplots(figsize=(SLIDE[0], SLIDE[1] * 0.62))
     positions, data, facecolors = [], [], []
-    for i, fault in enumerate(FAULTS):
+    for i, fault in enumerate(faults):
         for j, controller in enumerate(CONTROLLERS):
             values = [r["final_error"] for r in records if r["fault"] == fault and r["controller"] == controller]
             positions.append(i * (len(CONTROLLERS) + 1) + j)
             data.append(values)
-            facecolors.append(colors[controller])
-    box = ax.boxplot(data, positions=positions, widths=0.8, patch_artist=True, showfliers=True, flierprops={"markersize": 2})
+            facecolors.append(controller_color(controller))
+    box = ax.boxplot(data, positions=positions, widths=0.8, patch_artist=True, showfliers=True, flierprops={"markersize": 2}, medianprops={"color": "black"})
     for patch, color in zip(box["boxes"], facecolors):
         patch.set_facecolor(color)
-        patch.set_alpha(0.75)
     top = 5.0  # collided trials stop far from the target; show them as counts above the axis
     ax.set_ylim(0.0, top)
     for x, values in zip(positions, data):
         beyond = sum(v > top for v in values)
         if beyond:
             ax.annotate(f"{beyond} > {top:g}", (x, top), xytext=(0, -12), textcoords="offset points", ha="center", fontsize=7, color="darkred")
-    ax.set_xticks([i * (len(CONTROLLERS) + 1) + 1 for i in range(len(FAULTS))], FAULTS)
+    ax.set_xticks([i * (len(CONTROLLERS) + 1) + (len(CONTROLLERS) - 1) / 2 for i in range(len(faults))], faults)
+    ax.set_xlim(-1, len(faults) * (len(CONTROLLERS) + 1) - 1)
     ax.set_ylabel("final tip error to target (mm)")
-    ax.axhline(2.0, color="red", lw=0.8, ls=":", label="2 mm (reached)")
-    handles = [plt.Rectangle((0, 0), 1, 1, color=colors[c], alpha=0.75) for c in CONTROLLERS]
-    ax.legend(handles + [ax.lines[-1]], list(CONTROLLERS) + ["2 mm tolerance"], fontsize=8, loc="upper left")
+    tolerance = ax.axhline(2.0, color="black", lw=0.8, ls=":", label="2 mm (reached)")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=controller_color(c), label=c) for c in CONTROLLERS]
     ax.set_title("Final error per controller and condition (all paths, same seeds per controller)", fontsize=11)
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "controllers_final_error.png", dpi=130)
-    plt.close(fig)
+    legend_outside(fig, handles + [tolerance], right=0.85)
+    return fig
 
-    # example trajectories: path A under torsional lag, one trial, each controller
+
+def examples_figure(paths_dir: Path):
+    """Path A under torsional lag, trial 0 (the same seed) of each controller."""
     from needle_opt import dbs_scene
-    from needle_opt.app.plotting import plot_scene, plot_tracking_error, set_equal_3d
+    from needle_opt.app.plotting import trial_figure
+    from needle_opt.experiment import trial_specs
     from needle_opt.sim import simulate
 
-    from needle_opt.experiment import trial_specs
-
-    fig = plt.figure(figsize=(14, 5.6))
-    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
-    ax2 = fig.add_subplot(1, 2, 2)
-    scene = dbs_scene()
     plan = _plan(str(paths_dir), "A")
-    path = plan.path()
-    plot_scene(ax3, scene, legend=False, alpha=0.1)
-    ax3.plot(*path.positions.T, color="black", ls="--", lw=1.5, label="planned path A")
-    fault = "lag 30deg"
+    fault = "lag-30deg"
+    examples = []
     for controller in CONTROLLERS:
         condition = {"controller": controller, "path": "A", "fault": fault}
         spec = next(s for s in trial_specs([condition], 1, STUDY_SEED, pair_by=["path", "fault"]))
-        trial = simulate(None, plan, _controller(controller), sim_config(fault), rng=spec.generator())
-        ax3.plot(*trial.trace.T, color=colors[controller], lw=1.8, label=f"{controller} (true)")
-        plot_tracking_error(ax2, trial, label=controller, color=colors[controller])
-    lo, hi = path.positions.min(axis=0) - 8.0, path.positions.max(axis=0) + 8.0
-    set_equal_3d(ax3, lo, hi)
-    ax3.view_init(elev=18, azim=-70)
-    ax3.legend(fontsize=8, loc="upper left")
-    ax3.set_title("path A, 30° torsional lag: true trajectories", fontsize=10)
-    ax2.legend(fontsize=7, ncol=2)
-    ax2.set_title("distance to the plan along the insertion (solid true, dashed EKF)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out / "controllers_examples.png", dpi=130)
-    plt.close(fig)
+        examples.append((controller, simulate(None, plan, _controller(controller), sim_config(fault), rng=spec.generator())))
+    return trial_figure(dbs_scene(), examples, "Path A under 30° torsional lag, trial 0 of each controller (same seed)")
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv=None, prog=None) -> None:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trials", type=int, default=20, help="trials per controller, path and condition")
     parser.add_argument("--targets", type=int, default=20, help="random DBS targets besides paths A and B")
     parser.add_argument("--faults", default=",".join(FAULTS), help="comma-separated subset of the conditions")

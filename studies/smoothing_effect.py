@@ -80,38 +80,35 @@ def run(n_targets: int, seed: int, out: Path, workers=None, scheduler=None, abla
 def figure(examples, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from needle_opt.app.plotting import plot_path, plot_scene
+    from needle_opt.app.colors import ROLE
+    from needle_opt.app.plotting import SLIDE, legend_outside, plot_path, plot_projection
 
     scene, plan, smoothed = examples[0]
-    fig = plt.figure(figsize=(16, 5.2))
-    ax = fig.add_subplot(1, 3, 1, projection="3d")
-    plot_scene(ax, scene, alpha=0.15, legend=False)
-    plot_path(ax, plan.path, color="tab:orange", lw=1.8, label="RRT seed")
-    plot_path(ax, smoothed.path, color="tab:blue", lw=2.2, label="smoothed")
-    ax.legend(loc="upper left", fontsize=8)
-    ax.view_init(elev=20, azim=-70)
-    ax.set_title("paths in the DBS scene")
-    axk = fig.add_subplot(1, 3, 2)
-    axc = fig.add_subplot(1, 3, 3)
-    for label, path, color in (("RRT seed", plan.path, "tab:orange"), ("smoothed", smoothed.path, "tab:blue")):
+    fig, (ax, axk, axc) = plt.subplots(1, 3, figsize=(SLIDE[0], SLIDE[1] * 0.6), gridspec_kw={"wspace": 0.3})
+    handles = plot_projection(ax, scene, "xz", fade=True)
+    handles.append(plot_path(ax, plan.path, plane="xz", color=ROLE["seed"], ls="--", lw=1.8, label="RRT seed"))
+    handles.append(plot_path(ax, smoothed.path, plane="xz", color=ROLE["plan"], lw=2.2, label="smoothed plan"))
+    ax.set_title("paths in the DBS scene (side view, x–z)", fontsize=10)
+    for label, path, color in (("RRT seed", plan.path, ROLE["seed"]), ("smoothed plan", smoothed.path, ROLE["plan"])):
         s = path.arc_lengths
         axk.step(s[:-1], path.curvatures, where="post", color=color, label=label)
         dense = path.interpolate(0.1)
         axc.plot(dense.arc_lengths, scene.clearance(dense.positions) - Needle().radius, color=color, label=label)
-    axk.axhline(Needle().max_curvature, color="k", ls="--", lw=0.8, label="κmax")
-    axk.set(xlabel="inserted length (mm)", ylabel="curvature (1/mm)", title="curvature along the insertion")
-    axc.axhline(SmoothingOptions().clearance_margin, color="k", ls="--", lw=0.8, label="margin")
-    axc.set(xlabel="inserted length (mm)", ylabel="needle clearance (mm)", title="clearance along the insertion", ylim=(0, None))
+    handles.append(axk.axhline(Needle().max_curvature, color="k", ls="--", lw=0.8, label="κmax"))
+    axk.set(xlabel="inserted length (mm)", ylabel="curvature (1/mm)")
+    axk.set_title("curvature along the insertion", fontsize=10)
+    handles.append(axc.axhline(SmoothingOptions().clearance_margin, color="k", ls=":", lw=0.8, label="clearance margin"))
+    axc.set(xlabel="inserted length (mm)", ylabel="needle clearance (mm)", ylim=(0, None))
+    axc.set_title("clearance along the insertion", fontsize=10)
     for a in (axk, axc):
         a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.tight_layout(w_pad=4.0)
+    legend_outside(fig, handles, right=0.85)
     fig.savefig(out / "smoothing_effect.png", dpi=130)
     plt.close(fig)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv=None, prog=None) -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trials", "--targets", dest="targets", type=int, default=20, help="random STN targets (default 20)")
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")

@@ -149,7 +149,8 @@ def sweep(scene, trials: int, out: Path, workers=None, scheduler=None) -> list[d
 def figures(scene, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from needle_opt.app.plotting import plot_path, plot_scene
+    from needle_opt.app.colors import ROLE
+    from needle_opt.app.plotting import SLIDE, plot_path, plot_scene, scene_figure
 
     planner = RRTPlanner(scene, Needle(), RRTOptions())
     rng = np.random.default_rng(3)
@@ -159,31 +160,25 @@ def figures(scene, out: Path) -> None:
         if result.success:
             paths.append(result.path)
             results.append(result)
-    fig = plt.figure(figsize=(9, 7))
-    ax = fig.add_subplot(projection="3d")
-    plot_scene(ax, scene, alpha=0.18)
-    for i, path in enumerate(paths):
-        plot_path(ax, path, lw=1.8, label=f"path {i + 1}")
-    ax.view_init(elev=18, azim=-70)
-    ax.set_title("Eight feasible paths (cf. the paper's Fig. 3), κmax = 1/25 mm⁻¹")
-    fig.tight_layout()
+    shades = plt.get_cmap("tab10")(np.arange(len(paths)))
+    fig = scene_figure(scene, "Eight feasible paths (cf. the paper's Fig. 3), κmax = 1/25 mm⁻¹", paths, [f"path {i + 1}" for i in range(len(paths))], ["plan"] * len(paths), shades)
     fig.savefig(out / "fig3_paths.png", dpi=130)
     plt.close(fig)
 
     slowest = max(results, key=lambda r: r.tree_size)
-    fig = plt.figure(figsize=(13, 6))
+    fig = plt.figure(figsize=(SLIDE[0], SLIDE[1] * 0.8))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
-    plot_scene(ax, scene, alpha=0.12, legend=False)
+    plot_scene(ax, scene, alpha=0.12, fade=True)
     tree = slowest.tree
     for child, parent in enumerate(tree.parents):
         if parent >= 0:
             ax.plot(*np.stack([tree.positions[parent], tree.positions[child]]).T, color="0.35", lw=0.7)
     ax.scatter(*tree.positions.T, s=6, color="k")
-    plot_path(ax, slowest.waypoints, color="red", lw=2.0)
+    plot_path(ax, slowest.waypoints, color=ROLE["plan"], lw=2.0)
     ax.set_title(f"A: searched tree ({slowest.tree_size} nodes), grown from the target")
     ax2 = fig.add_subplot(1, 2, 2, projection="3d")
-    plot_scene(ax2, scene, alpha=0.12, legend=False)
-    plot_path(ax2, slowest.path, color="red", lw=1.5, frames=25, frame_length=3.0)
+    plot_scene(ax2, scene, alpha=0.12, fade=True)
+    plot_path(ax2, slowest.path, color=ROLE["plan"], lw=1.5, frames=25, frame_length=3.0)
     ax2.set_title(f"B: interpolated path ({len(slowest.path)} poses, 1 mm) with body frames")
     for a in (ax, ax2):
         a.view_init(elev=18, azim=-70)
@@ -192,14 +187,8 @@ def figures(scene, out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=20, help="trials per row (default 20, as the paper)")
-    parser.add_argument("--sweep-trials", type=int, default=20, help="trials per cell of the bias/length sweep")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
-    parser.add_argument("--out", default="results", help="output folder (default results/)")
-    args = parser.parse_args(argv)
+def main(argv=None, prog=None) -> int:
+    args = parse_args(argv, prog)
     out = out_dir(args.out)
     scene = dbs_scene()
     rows = table1(scene, args.trials, out, args.workers, args.scheduler)
@@ -209,6 +198,20 @@ def main(argv=None) -> int:
     figures(scene, out)
     print(f"wrote {out}/table1.csv, table1.md, sweep_bias_length.csv/.png, fig3_paths.png, fig4_tree.png")
     return 0
+
+
+def parse_args(argv=None, prog=None) -> argparse.Namespace:
+    """The study's options; ``--trials`` also sizes the sweep unless ``--sweep-trials`` is given."""
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=20, help="trials per row (default 20, as the paper)")
+    parser.add_argument("--sweep-trials", type=int, default=None, help="trials per cell of the bias/length sweep (default: --trials)")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
+    args = parser.parse_args(argv)
+    if args.sweep_trials is None:
+        args.sweep_trials = args.trials
+    return args
 
 
 if __name__ == "__main__":

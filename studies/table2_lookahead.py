@@ -114,48 +114,31 @@ def summary_rows(rows: list[dict]) -> list[dict]:
 def figures(scene, rows, examples, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from needle_opt.app.plotting import plot_scene, plot_trial, plot_tracking_error, set_equal_3d
+    from needle_opt.app.colors import controller_color
+    from needle_opt.app.plotting import SLIDE, legend_outside, plot_tracking_error, trial_figure
 
     for lookahead, file, title in ((0.0, "fig6_lookdown.png", "L = 0 (look-down)"), (6.0, "fig7_lookahead.png", "L = 6 mm (look-ahead)")):
-        trial = examples[lookahead]
-        m = trial.metrics
-        fig = plt.figure(figsize=(13, 5.8))
-        ax = fig.add_subplot(1, 2, 1, projection="3d")
-        plot_scene(ax, scene, legend=False, alpha=0.12)
-        handles = plot_trial(ax, trial)
-        lo = trial.trace.min(axis=0) - 6.0
-        hi = trial.trace.max(axis=0) + 6.0
-        set_equal_3d(ax, lo, hi)
-        ax.view_init(elev=18, azim=-70)
-        ax.legend(handles=handles, loc="upper left", fontsize=8)
-        ax.set_title("path A: planned, true and estimated tip", fontsize=10)
-        ax2 = fig.add_subplot(1, 2, 2)
-        plot_tracking_error(ax2, trial)
-        ax2.legend(fontsize=8)
-        ax2.set_title(
-            f"mean true error {m.mean_error:.2f} mm, estimated {m.mean_error_estimated:.2f} mm, final {m.final_error:.2f} mm",
-            fontsize=10,
-        )
-        fig.suptitle(f"Path following with the look-ahead controller, {title}; σ = 1 mm imaging, EKF", fontsize=12)
-        fig.tight_layout()
+        fig = trial_figure(scene, [(f"path A, {title}", examples[lookahead])], f"Path following with the look-ahead controller, {title}; σ = 1 mm imaging, EKF")
         fig.savefig(out / file, dpi=130)
         plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for lookahead in LOOKAHEADS:
-        plot_tracking_error(ax, examples[lookahead], label=f"L = {lookahead:g}")
-    ax.set_title("Path A, trial 0 (same noise for every L): distance to the plan along the insertion", fontsize=10)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
+    fig, ax = plt.subplots(figsize=(SLIDE[0], SLIDE[1] * 0.6))
+    handles = []
+    shades = plt.get_cmap("viridis")(np.linspace(0.0, 0.85, len(LOOKAHEADS)))
+    for lookahead, color in zip(LOOKAHEADS, shades):
+        handles += plot_tracking_error(ax, examples[lookahead], label=f"L = {lookahead:g} mm", color=color)
+    ax.set_title("Path A, trial 0 (same noise for every L): distance to the plan along the insertion (solid true, dotted estimated)", fontsize=11)
+    legend_outside(fig, handles, right=0.8)
     fig.savefig(out / "table2_error_along_depth.png", dpi=130)
     plt.close(fig)
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(SLIDE[0], SLIDE[1] * 0.65), sharey=True)
     width = 0.27
     x = np.arange(len(LOOKAHEADS))
     for ax, path_name in zip(axes, ("A", "B")):
-        series = [("paper", [PAPER[(path_name, L)][0] for L in LOOKAHEADS], "0.6")]
-        for name, color in zip(CONTROLLERS, ("tab:blue", "tab:orange")):
+        series = [("paper", [PAPER[(path_name, L)][0] for L in LOOKAHEADS], controller_color("paper"))]
+        for name in CONTROLLERS:
+            color = controller_color(name)
             values = []
             for L in LOOKAHEADS:
                 cell = [r["mean_error"] for r in rows if r["controller"] == name and r["path"] == path_name and r["lookahead_mm"] == L]
@@ -167,14 +150,13 @@ def figures(scene, rows, examples, out: Path) -> None:
         ax.set_title(f"path {path_name}: mean true tracking error (mean ± sd)", fontsize=10)
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("mm")
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
+    legend_outside(fig, axes[0].get_legend_handles_labels()[0], right=0.86)
     fig.savefig(out / "table2_summary.png", dpi=130)
     plt.close(fig)
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv=None, prog=None) -> None:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trials", type=int, default=20, help="trials per cell (default 20, as the paper)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")

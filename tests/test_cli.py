@@ -39,6 +39,9 @@ def test_demo_writes_figure_and_plan(tmp_path, capsys):
         assert (tmp_path / figure).stat().st_size > 20000
     summary = (tmp_path / "summary.md").read_text()
     assert "look-ahead L=6" in summary and "MPC N=10" in summary and "2/2" in summary
+    # the plan and scene facts, not only the controller table
+    for fact in ("## Scene", "11 obstacles", "digest", "kappa_max 0.04", "| RRT seed |", "| smoothed |", "collisions", "Wall time of the whole demo"):
+        assert fact in summary, fact
     plan = load_plan(tmp_path / "plan.toml")
     assert plan.scene.digest == dbs_scene().digest and verify(plan, margin=1.0).ok
     assert "duty_cycle" in (tmp_path / "plan.csv").read_text()
@@ -120,9 +123,9 @@ def test_simulate_command(tmp_path, capsys, controller):
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "mean error" in text and "2/2" in text
-    series = np.loadtxt(out / "trial.csv", delimiter=",", skiprows=2)
-    assert series.shape[1] == 20 and series.shape[0] > 60
-    assert "inserted_mm" in (out / "trial.csv").read_text().splitlines()[1]
+    series = np.loadtxt(out / "trials.csv", delimiter=",", skiprows=2)
+    assert series.shape[1] == 21 and series.shape[0] > 120 and set(series[:, 0]) == {0.0, 1.0}
+    assert "inserted_mm" in (out / "trials.csv").read_text().splitlines()[1]
     assert (out / "metrics.csv").read_text().count("\n") == 3
     assert (out / "trial.png").exists()
 
@@ -131,15 +134,15 @@ def test_simulate_follows_a_plan_file(tmp_path, capsys):
     plan = tmp_path / "p.toml"
     assert main(["plan", "--seed", "2", "--out", str(plan)]) == 0
     assert main(["simulate", "--plan", str(plan), "--out", str(tmp_path / "sim")]) == 0
-    assert "reached depth" in (tmp_path / "sim" / "metrics.csv").read_text()
+    assert "reached target" in (tmp_path / "sim" / "metrics.csv").read_text()
 
 
 @pytest.mark.parametrize(
     "argv, files",
     [
         (["table2", "--trials", "1", "--workers", "2"], ["table2.md", "fig7_lookahead.png", "table2.jsonl"]),
-        (["controllers", "--trials", "1", "--workers", "2", "--", "--targets", "0", "--faults", "nominal,dropout 20%"], ["controllers.md", "controllers_final_error.png"]),
-        (["smoothing", "--trials", "1", "--workers", "1", "--", "--no-ablation"], ["smoothing_effect.md", "smoothing_effect.png"]),
+        (["controllers", "--trials", "1", "--workers", "2", "--targets", "0", "--faults", "nominal,dropout-20%"], ["controllers.md", "controllers_final_error.png"]),
+        (["smoothing", "--trials", "1", "--workers", "1", "--no-ablation"], ["smoothing_effect.md", "smoothing_effect.png"]),
         (["table1", "--trials", "1", "--workers", "2", "--", "--sweep-trials", "1"], ["table1.md", "sweep_bias_length.png", "fig3_paths.png"]),
     ],
 )

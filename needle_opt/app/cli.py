@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path as FilePath
 from typing import Sequence
 
@@ -39,18 +38,22 @@ def _print_summary(scene) -> None:
     )
 
 
-def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=(), labels=()) -> FilePath:
-    """Save :func:`~needle_opt.plotting.scene_figure` (scene plus optional paths) as a PNG."""
-    _figure_backend()
+def _save_figure(fig, out: FilePath) -> FilePath:
+    """Write a matplotlib figure as a PNG (slide-sized figures at 130 dpi) and release it."""
     import matplotlib.pyplot as plt
 
-    from .plotting import scene_figure
-
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig = scene_figure(scene, title=title, paths=paths, labels=labels)
     fig.savefig(out, dpi=130)
     plt.close(fig)
     return out
+
+
+def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=(), labels=(), roles=()) -> FilePath:
+    """Save :func:`~needle_opt.app.plotting.scene_figure` (scene plus optional paths) as a PNG."""
+    _figure_backend()
+    from .plotting import scene_figure
+
+    return _save_figure(scene_figure(scene, title=title, paths=paths, labels=labels, roles=roles), out)
 
 
 def _needle(args: argparse.Namespace):
@@ -65,7 +68,8 @@ def _needle(args: argparse.Namespace):
     )
 
 
-def _plan(scene, args: argparse.Namespace, needle=None):
+def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
+    """Plan with the RRT (options validated first, so bad input fails before any progress line)."""
     import numpy as np
 
     from rrt import RRTOptions, RRTPlanner
@@ -78,7 +82,11 @@ def _plan(scene, args: argparse.Namespace, needle=None):
         variant=args.variant,
         time_limit=args.time_limit,
     )
-    return RRTPlanner(scene, needle, options).plan(np.random.default_rng(args.seed)), needle
+    planner = RRTPlanner(scene, needle, options)
+    if progress is None:
+        return planner.plan(np.random.default_rng(args.seed)), needle
+    with progress.stage(f"planning (RRT, up to {options.time_limit:g} s)"):
+        return planner.plan(np.random.default_rng(args.seed)), needle
 
 
 def _print_plan(result, needle) -> None:
@@ -94,7 +102,7 @@ def _print_plan(result, needle) -> None:
 
 
 def _write_plan_figure(scene, result, out: FilePath, title: str) -> FilePath:
-    return _write_scene_figure(scene, out, title, paths=[result.path], labels=["RRT plan"])
+    return _write_scene_figure(scene, out, title, paths=[result.path], labels=["RRT plan"], roles=["plan"])
 
 
 def _load_plan_checked(args: argparse.Namespace):
@@ -117,59 +125,99 @@ def _load_plan_checked(args: argparse.Namespace):
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    start = time.perf_counter()
+    progress = args.progress
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scene = _load(None)
     print("needle-opt demo on the embedded DBS scene (Kocher's point -> subthalamic nucleus)")
     _print_summary(scene)
-    written = [_write_scene_figure(scene, out / "scene.png", "DBS scene: Kocher's point -> subthalamic nucleus")]
-    result, needle = _plan(scene, _PLAN_DEFAULTS)
+    with progress.stage("scene figure"):
+        written = [_write_scene_figure(scene, out / "scene.png", "DBS scene: Kocher's point -> subthalamic nucleus")]
+    result, needle = _plan(scene, _PLAN_DEFAULTS, progress=progress)
     _print_plan(result, needle)
     if not result.success:
-        print(f"done in {time.perf_counter() - start:.1f} s")
+        print(progress.done())
         return 1
     from ..smoothing import SmoothingOptions, smooth
 
-    smoothing_start = time.perf_counter()
-    smoothed = smooth(result.plan, options=SmoothingOptions(clearance_margin=_PLAN_DEFAULTS.margin))
-    total = time.perf_counter() - smoothing_start
+    options = SmoothingOptions(clearance_margin=_PLAN_DEFAULTS.margin)
+    with progress.stage("smoothing (CasADi/IPOPT)"):
+        smoothed = smooth(result.plan, options=options)
+    wall = progress.stages["smoothing (CasADi/IPOPT)"]
     if smoothed.success:
         print(
-            f"smoothed (CasADi/IPOPT: {total:.1f} s incl. the one-off NLP build, solve {1e3 * smoothed.seconds:.0f} ms): {result.verification.length:.1f} -> "
+            f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {1e3 * smoothed.seconds:.0f} ms): {result.verification.length:.1f} -> "
             f"{smoothed.length:.1f} mm, max curvature {result.verification.max_curvature:.4f} -> {smoothed.max_curvature:.4f} 1/mm, "
             f"min clearance {result.verification.min_clearance:.2f} -> {smoothed.min_clearance:.2f} mm; verified"
         )
     else:
-        print(f"smoothing failed ({smoothed.message}); keeping the RRT plan")
+        print(f"smoothing failed after {wall:.1f} s ({smoothed.message}); keeping the RRT plan")
     final = smoothed  # the seed itself when smoothing failed
     plan = smoothed.plan if smoothed.success else result.plan
     plan.save(out / "plan.toml")
     plan.to_csv(out / "plan.csv")
     written += [out / "plan.toml", out / "plan.csv"]
-    written.append(
-        _write_scene_figure(
-            scene, out / "plan.png", "DBS scene: RRT seed and smoothed plan (both verified)", paths=[result.path, final.path], labels=["RRT seed", "smoothed"]
+    with progress.stage("plan figure"):
+        written.append(
+            _write_scene_figure(
+                scene, out / "plan.png", "DBS scene: RRT seed and smoothed plan (both verified)", paths=[result.path, final.path], labels=["RRT seed", "smoothed plan"], roles=["seed", "plan"]
+            )
         )
-    )
-    trials = _demo_closed_loop(plan, args.trials, out, written)
+    trials = _demo_closed_loop(plan, args.trials, out, written, progress)
     from .view import track, view
 
-    shown = [track(runs[0], f"{name}: trial 0") for name, runs in trials.items()]
-    written.append(view(plan, trials=shown, seed_path=result.plan, out=out / "view.html"))
+    with progress.stage("3D view"):
+        shown = [track(runs[0], f"{name}: trial 0") for name, runs in trials.items()]
+        written.append(view(plan, trials=shown, seed_path=result.plan, out=out / "view.html"))
     table = _summary_table(trials)
+    facts = _plan_facts(result, smoothed, plan, progress)
     (out / "summary.md").write_text(
-        f"# needle-opt demo: closed loop on the smoothed DBS plan\n\n{args.trials} trials per controller, sigma = 1 mm imaging, "
-        "literal duty-cycled plant, EKF; the same seeds for both controllers.\n\n" + table
+        "# needle-opt demo: closed loop on the smoothed DBS plan\n\n" + facts + f"\n## Closed loop\n\n{args.trials} trials per controller, sigma = 1 mm imaging, "
+        "literal duty-cycled plant, EKF; the same seeds for both controllers.\n\n" + table + f"\nWall time of the whole demo: {progress.elapsed:.1f} s.\n"
     )
     written.append(out / "summary.md")
     print(table)
     print("wrote " + ", ".join(str(w) for w in written))
-    print(f"done in {time.perf_counter() - start:.1f} s")
+    print(f"open {out / 'view.html'} in a browser to turn the scene, the plan and the trials in 3D")
+    print(progress.done())
     return 0
 
 
-def _demo_closed_loop(plan, trials: int, out: FilePath, written: list) -> dict:
+def _plan_facts(result, smoothed, plan, progress) -> str:
+    """The scene, needle and plan facts of ``summary.md`` (markdown)."""
+    scene = plan.scene
+    s = scene.summary()
+    v = result.verification
+    lines = [
+        "## Scene",
+        "",
+        f"- {s['name']!r}: {s['obstacles']} obstacles ({', '.join(s['obstacle_kinds'])}), digest {s['digest']}",
+        f"- entry zone: {scene.entry_zone.kind} centred at {scene.entry_center.round(2).tolist()} mm; target {scene.target.round(2).tolist()} mm "
+        f"(clearance {s['target_clearance_mm']:.2f} mm)",
+        f"- entry-to-target depth {s['entry_to_target_mm']:.2f} mm; the straight line is {'blocked' if s['straight_line_clearance_mm'] < 0 else 'free'} "
+        f"(closest structure: {s['straight_line_blocked_by']})",
+        "",
+        "## Needle and plan",
+        "",
+        f"- needle: {plan.needle.describe()}",
+        "",
+        "| | arcs | length (mm) | max curvature (1/mm) | min needle clearance (mm) | end error (mm) | wall time (s) |",
+        "|---|---|---|---|---|---|---|",
+        f"| RRT seed | {len(result.triplets)} | {v.length:.1f} | {v.max_curvature:.4f} | {v.min_clearance:.2f} | {result.plan.end_error:.3g} | {next((t for k, t in progress.stages.items() if k.startswith('planning')), float('nan')):.2f} |",
+    ]
+    if smoothed.success:
+        lines.append(
+            f"| smoothed | {len(smoothed.plan.triplets)} | {smoothed.length:.1f} | {smoothed.max_curvature:.4f} | {smoothed.min_clearance:.2f} | {smoothed.plan.end_error:.3g} | "
+            f"{progress.stages.get('smoothing (CasADi/IPOPT)', float('nan')):.2f} |"
+        )
+    else:
+        lines.append(f"| smoothing failed | | | | | | {progress.stages.get('smoothing (CasADi/IPOPT)', float('nan')):.2f} |")
+    lines.append("")
+    lines.append("Both rows verified independently (exact clearance along the replayed arcs, curvature within the needle's limit).")
+    return "\n".join(lines) + "\n"
+
+
+def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress) -> dict:
     """Follow ``plan`` with the look-ahead controller and the MPC; write the tracking figures."""
     import numpy as np
 
@@ -184,44 +232,48 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list) -> dict:
     }
     results = {}
     for name, controller in controllers.items():
-        results[name] = [simulate(None, plan, controller, rng=np.random.default_rng([2026, k])) for k in range(trials)]
+        results[name] = [simulate(None, plan, controller, rng=np.random.default_rng([2026, k])) for k in progress.iterate(range(trials), trials, f"closed loop, {name}")]
         m = results[name][0].metrics
         print(f"{name}: trial 0 mean error {m.mean_error:.2f} mm, final error {m.final_error:.2f} mm, {m.steps} steps")
     _figure_backend()
     import matplotlib.pyplot as plt
 
-    from .plotting import plot_scene, plot_tracking_error, plot_trial, set_equal_3d
+    from .colors import controller_color
+    from .plotting import SLIDE, legend_outside, plot_tracking_error, trial_figure
 
-    fig = plt.figure(figsize=(14, 5.8))
-    for k, (name, runs) in enumerate(results.items()):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        plot_scene(ax, scene, legend=False, alpha=0.1)
-        handles = plot_trial(ax, runs[0])
-        set_equal_3d(ax, runs[0].trace.min(axis=0) - 6.0, runs[0].trace.max(axis=0) + 6.0)
-        ax.view_init(elev=18, azim=-70)
-        ax.legend(handles=handles, fontsize=7, loc="upper left")
-        ax.set_title(f"{name}: trial 0", fontsize=10)
-    fig.suptitle("Closed loop on the smoothed plan: planned (black), true needle (orange), EKF estimate (blue)", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(out / "tracking.png", dpi=130)
-    plt.close(fig)
-    written.append(out / "tracking.png")
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for (name, runs), color in zip(results.items(), ("tab:blue", "tab:orange")):
-        plot_tracking_error(ax, runs[0], label=name, color=color)
-    ax.legend(fontsize=8)
-    ax.set_title("distance to the plan along the insertion (trial 0, same noise for both)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out / "error_along_depth.png", dpi=130)
-    plt.close(fig)
+    fig = trial_figure(scene, [(name, runs[0]) for name, runs in results.items()], "Closed loop on the smoothed plan: trial 0 of each controller (same noise)")
+    written.append(_save_figure(fig, out / "tracking.png"))
+    fig, ax = plt.subplots(figsize=(SLIDE[0], SLIDE[1] * 0.6))
+    handles = []
+    for name, runs in results.items():
+        handles += plot_tracking_error(ax, runs[0], label=name, color=controller_color(name))
+    ax.set_title("distance to the plan along the insertion (trial 0, same noise for both; solid true, dotted estimated)", fontsize=11)
+    legend_outside(fig, handles, right=0.78)
+    _save_figure(fig, out / "error_along_depth.png")
     written.append(out / "error_along_depth.png")
     return results
+
+
+def outcome(metrics) -> str:
+    """How a trial ended, in words that never call a miss a success."""
+    from ..sim import REACHED_DEPTH
+
+    if metrics.reached:
+        return "reached target"
+    if metrics.collided:
+        return "collision"
+    if metrics.stop_reason == REACHED_DEPTH:
+        return "missed target (end of plan)"
+    return metrics.stop_reason or "stopped"
 
 
 def _summary_table(results: dict) -> str:
     import numpy as np
 
-    lines = ["| controller | trials | mean error (mm) | final error (mm) | max error (mm) | min clearance (mm) | reached | step time (ms) |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| controller | trials | mean error (mm) | final error (mm) | max error (mm) | min clearance (mm) | reached | collisions | step time (ms) | how trials ended |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, runs in results.items():
         m = [t.metrics for t in runs]
 
@@ -230,16 +282,22 @@ def _summary_table(results: dict) -> str:
             return f"{v.mean():.2f} ± {v.std(ddof=1):.2f}" if len(v) > 1 else f"{v.mean():.2f}"
 
         reached = sum(x.reached for x in m)
+        collisions = sum(x.collided for x in m)
         step = 1e3 * float(np.median([x.controller_seconds for x in m]))
-        lines.append(f"| {name} | {len(m)} | {stat('mean_error')} | {stat('final_error')} | {stat('max_error')} | {stat('min_clearance')} | {reached}/{len(m)} | {step:.2f} |")
+        ends = {}
+        for x in m:
+            ends[outcome(x)] = ends.get(outcome(x), 0) + 1
+        ended = ", ".join(f"{count} {what}" for what, count in ends.items())
+        lines.append(f"| {name} | {len(m)} | {stat('mean_error')} | {stat('final_error')} | {stat('max_error')} | {stat('min_clearance')} | {reached}/{len(m)} | {collisions} | {step:.2f} | {ended} |")
     return "\n".join(lines) + "\n"
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
     scene = _load(args.scene)
-    result, needle = _plan(scene, args)
+    result, needle = _plan(scene, args, progress=args.progress)
     _print_plan(result, needle)
     if not result.success:
+        print(args.progress.done())
         return 1
     result.plan.save(args.out)
     print(f"wrote {args.out} (plan file: needle, scene, target, entry, triplets)")
@@ -248,6 +306,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print(f"wrote {args.table} (the robot's step table)")
     if args.plot:
         print(f"wrote {_write_plan_figure(scene, result, FilePath(args.plot), f'{scene.name}: verified RRT plan (seed {args.seed})')}")
+    print(args.progress.done())
     return 0
 
 
@@ -255,18 +314,23 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     from ..smoothing import SmoothingOptions, smooth
 
     plan = _load_plan_checked(args)
-    result = smooth(plan, options=SmoothingOptions(clearance_margin=args.margin))
+    stage, options = "smoothing (CasADi/IPOPT)", SmoothingOptions(clearance_margin=args.margin)
+    with args.progress.stage(stage):
+        result = smooth(plan, options=options)
+    wall = args.progress.stages[stage]
     if not result.success:
-        print(f"smoothing failed: {result.message}")
+        print(f"smoothing failed after {wall:.1f} s: {result.message}")
+        print(args.progress.done())
         return 1
     print(
-        f"smoothed in {result.seconds:.2f} s: length {result.length:.1f} mm, max curvature {result.max_curvature:.4f} 1/mm, "
-        f"min needle clearance {result.min_clearance:.2f} mm; verified"
+        f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {result.seconds:.2f} s): length {result.length:.1f} mm, "
+        f"max curvature {result.max_curvature:.4f} 1/mm, min needle clearance {result.min_clearance:.2f} mm; verified"
     )
     result.plan.save(args.out)
     print(f"wrote {args.out}")
     if args.plot:
-        print(f"wrote {_write_scene_figure(plan.scene, FilePath(args.plot), f'{plan.scene.name}: seed and smoothed plan', [plan.path(1.0), result.path], ['seed', 'smoothed'])}")
+        print(f"wrote {_write_scene_figure(plan.scene, FilePath(args.plot), f'{plan.scene.name}: seed and smoothed plan', [plan.path(1.0), result.path], ['seed', 'smoothed plan'], ['seed', 'plan'])}")
+    print(args.progress.done())
     return 0
 
 
@@ -294,10 +358,11 @@ def _simulation_plan(args: argparse.Namespace):
         return plan, f"reference path {args.reference or 'A'}"
     scene = _load(args.scene)
     print(f"no plan given: planning one on {args.scene} (RRT seed {args.seed}, then smoothing)")
-    result, needle = _plan(scene, argparse.Namespace(**{**vars(_PLAN_DEFAULTS), "seed": args.seed, "margin": _PLAN_DEFAULTS.margin}), _needle(args))
+    result, needle = _plan(scene, argparse.Namespace(**{**vars(_PLAN_DEFAULTS), "seed": args.seed, "margin": _PLAN_DEFAULTS.margin}), _needle(args), args.progress)
     if not result.success:
         raise OptionsError(f"no plan could be made on {args.scene}: {result.message}")
-    smoothed = smooth(result.plan)
+    with args.progress.stage("smoothing (CasADi/IPOPT)"):
+        smoothed = smooth(result.plan)
     return (smoothed.plan if smoothed.success else result.plan), f"a new plan on {args.scene}"
 
 
@@ -320,47 +385,51 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         controller = RecedingHorizonController(horizon=args.horizon, needle=plan.needle, scene=scene)
     else:
         controller = LookAheadController(lookahead=args.lookahead, needle=plan.needle)
-    trials = [simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k])) for k in range(args.trials)]
+    seeds = range(args.trials)
+    trials = [simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k])) for k in args.progress.iterate(seeds, args.trials, f"closed loop, {controller.name}")]
     print(f"{controller.name} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
     print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    first = trials[0]
-    rows = np.column_stack([first.inserted, first.true_poses, first.estimated_poses, first.measurements, first.errors, first.estimated_errors])
+    _write_trials_csv(out / "trials.csv", trials)
+    _write_metrics_csv(out / "metrics.csv", trials)
+    _figure_backend()
+    from .plotting import trial_figure
+
+    _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), out / "trial.png")
+    print(f"wrote {out / 'trials.csv'} (time series of every trial), {out / 'metrics.csv'}, {out / 'trial.png'}; "
+          f"see them in 3D: needle-opt view PLAN --trials {out}")
+    print(args.progress.done())
+    return 0
+
+
+def _write_trials_csv(file: FilePath, trials) -> None:
+    """Every trial's time series, one row per sensing instant, units in the header."""
+    import numpy as np
+
+    blocks = [
+        np.column_stack([np.full(len(t.inserted), k), t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors])
+        for k, t in enumerate(trials)
+    ]
     header = (
-        "# needle-opt closed-loop trial 0; lengths in mm, quaternions [qx, qy, qz, qw]\n"
-        "inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
+        "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame)\n"
+        "trial,inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
         "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
     )
-    np.savetxt(out / "trial.csv", rows, delimiter=",", header=header, comments="", fmt="%.10g")
+    np.savetxt(file, np.vstack(blocks), delimiter=",", header=header, comments="", fmt="%.10g")
+
+
+def _write_metrics_csv(file: FilePath, trials) -> None:
+    """One row of metrics per trial (units in the column names) and how it ended."""
     import csv
 
-    with (out / "metrics.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=["trial", *first.metrics.as_dict()])
+    from .units import with_units
+
+    rows = [with_units({"trial": k, **t.metrics.as_dict(), "outcome": outcome(t.metrics)}) for k, t in enumerate(trials)]
+    with file.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
-        for k, t in enumerate(trials):
-            writer.writerow({"trial": k, **t.metrics.as_dict()})
-    _figure_backend()
-    import matplotlib.pyplot as plt
-
-    from .plotting import plot_scene, plot_tracking_error, plot_trial, set_equal_3d
-
-    fig = plt.figure(figsize=(13, 5.6))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
-    plot_scene(ax, scene, legend=False, alpha=0.1)
-    handles = plot_trial(ax, first)
-    set_equal_3d(ax, first.trace.min(axis=0) - 6.0, first.trace.max(axis=0) + 6.0)
-    ax.view_init(elev=18, azim=-70)
-    ax.legend(handles=handles, fontsize=7, loc="upper left")
-    ax2 = fig.add_subplot(1, 2, 2)
-    plot_tracking_error(ax2, first)
-    ax2.legend(fontsize=8)
-    fig.suptitle(f"{controller.name} on {source}: trial 0", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(out / "trial.png", dpi=130)
-    plt.close(fig)
-    print(f"wrote {out / 'trial.csv'} (trial 0 time series), {out / 'metrics.csv'}, {out / 'trial.png'}")
-    return 0
+        writer.writerows(rows)
 
 
 STUDIES = {
@@ -371,23 +440,42 @@ STUDIES = {
 }
 
 
-def cmd_study(args: argparse.Namespace) -> int:
+STUDY_HELP = {
+    "table1": "planner success and time (the paper's Table 1) and a goal-bias / step-length sweep",
+    "table2": "look-ahead path following (the paper's Table 2)",
+    "controllers": "look-ahead law vs MPC, nominal and under faults",
+    "smoothing": "what smoothing changes in RRT plans (length, curvature, clearance)",
+}
+
+
+def run_study(name: str, argv: Sequence[str], progress) -> int:
+    """``needle-opt study NAME [options]``: the study parses its own options (``--help`` lists them)."""
     import importlib
+    import logging
 
     try:
-        module = importlib.import_module(STUDIES[args.name])
+        module = importlib.import_module(STUDIES[name])
     except ModuleNotFoundError as exc:
-        raise InvalidInputError(f"study {args.name!r} needs the studies package of a source install ({exc})") from None
-    argv = ["--out", args.out]
-    if args.trials is not None:
-        argv += ["--trials", str(args.trials)]
-    if args.workers is not None:
-        argv += ["--workers", str(args.workers)]
-    if args.scheduler is not None:
-        argv += ["--scheduler", args.scheduler]
+        raise InvalidInputError(f"study {name!r} needs the studies package of a source install ({exc})") from None
+    argv = [a for a in argv if a != "--"]  # 'study NAME -- OPTIONS' (the old form) still works
     _figure_backend()
-    module.main(argv + list(args.extra))
+    if not progress.live:  # in a log, the experiment runner reports each tenth of the trials
+        handler = logging.StreamHandler(progress.stream)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger = logging.getLogger("needle_opt.experiment")
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+    if {"-h", "--help"} & set(argv):  # just the study's own help
+        module.main(list(argv), prog=f"needle-opt study {name}")
+        return 0
+    with progress.stage(f"study {name}"):
+        module.main(list(argv), prog=f"needle-opt study {name}")
+    print(progress.done())
     return 0
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    return run_study(args.name, args.options, args.progress)
 
 
 def cmd_view(args: argparse.Namespace) -> int:
@@ -463,8 +551,15 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
 _PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``needle-opt plan: error: ...; see --help``), exit code 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="needle-opt",
         description="Plan, smooth and follow curved paths for bevel-tip steerable needles (units: mm, rad, 1/mm).",
     )
@@ -521,14 +616,12 @@ def build_parser() -> argparse.ArgumentParser:
     study = sub.add_parser(
         "study",
         help="run a study (tables and figures)",
-        description="Run a study: table1 (planner), table2 (look-ahead), controllers (look-ahead vs MPC under faults), smoothing. "
-        "Trials run in parallel and resume from OUT/*.jsonl after an interruption. Extra arguments after '--' go to the study.",
+        description="Run a study; `needle-opt study NAME --help` lists that study's own options (--trials, --workers, --scheduler, --out and more). "
+        "Trials run in parallel and resume from OUT/*.jsonl after an interruption.",
+        epilog="studies: " + "; ".join(f"{k}: {v}" for k, v in STUDY_HELP.items()),
     )
     study.add_argument("name", choices=sorted(STUDIES), help="which study")
-    study.add_argument("--trials", type=_count, default=None, help="trials per cell (default: the study's)")
-    study.add_argument("--workers", type=_count, default=None, help="processes (default: all cores)")
-    study.add_argument("--scheduler", default=None, help="'local' for a local Dask cluster, or a scheduler address")
-    study.add_argument("--out", default="results", help="output directory (default: %(default)s)")
+    study.add_argument("options", nargs=argparse.REMAINDER, help="the study's options (see needle-opt study NAME --help)")
     study.set_defaults(func=cmd_study)
 
     view = sub.add_parser(
@@ -557,17 +650,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    from .progress import Progress
+
     argv = list(sys.argv[1:] if argv is None else argv)
-    extra: list[str] = []
-    if "--" in argv:  # everything after "--" goes to the study script
-        cut = argv.index("--")
-        argv, extra = argv[:cut], argv[cut + 1 :]
-    args = parser.parse_args(argv)
-    if extra and args.command != "study":
-        parser.error(f"arguments after '--' are only for 'study': {' '.join(extra)}")
-    args.extra = extra
+    progress = Progress()  # the wall clock of the whole command starts here
     try:
+        if len(argv) >= 2 and argv[0] == "study" and argv[1] in STUDIES:
+            # the study owns its options (and their --help); nothing of them is parsed here
+            return run_study(argv[1], argv[2:], progress)
+        parser = build_parser()
+        if "--" in argv:
+            parser.error(f"arguments after '--' are only for 'study NAME': {' '.join(argv[argv.index('--') + 1:])}")
+        args = parser.parse_args(argv)
+        args.progress = progress
         return int(args.func(args))
     except InvalidInputError as exc:
         print(f"needle-opt: error: {exc}", file=sys.stderr)

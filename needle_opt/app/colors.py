@@ -17,7 +17,7 @@ ROLE: dict[str, str] = {
     "true": "#d55e00",  # the true needle tip: vermilion
     "estimated": "#009e73",  # the filter's estimate: bluish green
     "measured": "#7f7f7f",  # measured tip positions: grey
-    "obstacle": "#b07aa1",  # obstacles when drawn in one colour (faded context)
+    "obstacle": "#9a7fb0",  # obstacles when drawn in one colour (faded context)
     "entry_zone": "#2ca02c",  # where the insertion may start: green
     "target": "#cc0000",  # the target point: red
     "target_region": "#555555",  # the region random targets are drawn from
@@ -40,10 +40,13 @@ OBSTACLE_SHADES: tuple[str, ...] = (
     "#843c39",
 )
 
-#: Colour of each controller in comparisons (the same in every study figure).
+#: Colour of each controller in comparisons (the same in every study figure; none is a role colour).
 CONTROLLER: dict[str, str] = {
-    "lookahead": "#0072b2",
-    "mpc": "#d55e00",
+    "lookahead": "#56b4e9",  # look-ahead law (L > 0): sky blue
+    "lookdown": "#999999",  # look-ahead law with L = 0 ("look-down"): grey
+    "literal": "#8c564b",  # the paper's Alg. 2 taken literally: brown
+    "mpc": "#cc79a7",  # receding-horizon controller: reddish purple
+    "paper": "#cccccc",  # published numbers
 }
 
 
@@ -53,6 +56,14 @@ def obstacle_color(index: int) -> str:
 
 
 def controller_color(name: str) -> str:
-    """Colour of a controller by its name (``"look-ahead L=6"`` and ``"lookahead"`` share one)."""
-    key = "mpc" if "mpc" in name.lower() else "lookahead"
-    return CONTROLLER[key]
+    """Colour of a controller by its display name (``"MPC N=10"``, ``"look-ahead L=0"``, ...)."""
+    key = name.lower().replace(" ", "")
+    if "mpc" in key or "receding" in key:
+        return CONTROLLER["mpc"]
+    if "literal" in key:
+        return CONTROLLER["literal"]
+    if "paper" in key:
+        return CONTROLLER["paper"]
+    if key.endswith("l=0") or "l=0." in key or "l=0mm" in key:
+        return CONTROLLER["lookdown"]
+    return CONTROLLER["lookahead"]
