@@ -134,6 +134,7 @@ def test_scene_digest_is_content_not_identity(tmp_path):
     assert moved.digest != scene.digest and moved.anatomy_digest == scene.anatomy_digest
 
 
+@pytest.mark.slow
 def test_smoother_solve_on_a_moved_target_verifies_against_it_without_rebuild():
     scene = dbs_scene()
     seed = RRTPlanner(scene, Needle()).plan(np.random.default_rng(0))

@@ -28,6 +28,7 @@ def test_subcommand_help(argv, capsys):
     assert "usage" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_demo_writes_figure_and_plan(tmp_path, capsys):
     from needle_opt import dbs_scene, load_plan
     from needle_opt.verify import verify
@@ -49,6 +50,7 @@ def test_demo_writes_figure_and_plan(tmp_path, capsys):
     assert "RRT seed" in view and "look-ahead L=6: trial 0" in view and "MPC N=10: trial 0" in view
 
 
+@pytest.mark.slow
 def test_plan_command(tmp_path, capsys):
     from needle_opt import load_plan
 
@@ -74,6 +76,7 @@ def test_plan_command(tmp_path, capsys):
     assert exc.value.code == 2
 
 
+@pytest.mark.slow
 def test_scene_show_and_check(tmp_path, capsys):
     from needle_opt import dbs_scene
 
@@ -93,12 +96,14 @@ def test_bad_scene_is_one_line_exit_2(tmp_path, capsys):
     assert err.count("\n") == 1 and "unknown key 'bogus'" in err
 
 
+@pytest.mark.slow
 def test_console_script_entry_point(tmp_path):
     result = subprocess.run([sys.executable, "-m", "needle_opt", "scene", "check", str(tmp_path / "nope.toml")], capture_output=True, text=True)
     assert result.returncode == 2
     assert "Traceback" not in result.stderr and "cannot read scene file" in result.stderr
 
 
+@pytest.mark.slow
 def test_smooth_command_reads_a_plan_and_writes_a_verified_one(tmp_path, capsys):
     from needle_opt import load_plan
     from needle_opt.verify import verify
@@ -115,6 +120,7 @@ def test_smooth_command_reads_a_plan_and_writes_a_verified_one(tmp_path, capsys)
 
 
 @pytest.mark.parametrize("controller", ["lookahead", "mpc"])
+@pytest.mark.slow
 def test_simulate_command(tmp_path, capsys, controller):
     import numpy as np
 
@@ -146,6 +152,7 @@ def test_simulate_follows_a_plan_file(tmp_path, capsys):
         (["table1", "--trials", "1", "--workers", "2", "--", "--sweep-trials", "1"], ["table1.md", "sweep_bias_length.png", "fig3_paths.png"]),
     ],
 )
+@pytest.mark.slow
 def test_study_command_runs_each_study_on_a_small_case(tmp_path, capsys, argv, files):
     assert main(["study", *argv[:1], "--out", str(tmp_path), *argv[1:]]) == 0
     for name in files:
@@ -240,6 +247,7 @@ def test_simulate_with_a_contradicting_scene_exits_2_naming_both(liver, tmp_path
     _one_line_error(capsys, "'dbs'", "'liver'")
 
 
+@pytest.mark.slow
 def test_smooth_stays_in_the_plan_scene_and_refuses_contradictions(liver, tmp_path, capsys):
     from needle_opt import dbs_scene, load_plan
 
@@ -258,6 +266,7 @@ def test_smooth_stays_in_the_plan_scene_and_refuses_contradictions(liver, tmp_pa
     _one_line_error(capsys, "0.04", "0.0166667")
 
 
+@pytest.mark.slow
 def test_simulate_on_a_scene_without_a_plan_plans_on_that_scene(liver, tmp_path, capsys):
     scene_file, _ = liver
     capsys.readouterr()

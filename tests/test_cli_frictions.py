@@ -121,6 +121,7 @@ def test_a_trial_that_missed_the_target_never_reads_reached():
     assert "1 reached target, 1 missed target (end of plan), 1 collision" in row
 
 
+@pytest.mark.slow
 def test_simulate_csv_headers_carry_units(tmp_path, capsys):
     out = tmp_path / "sim"
     assert main(["simulate", "--reference", "A", "--trials", "1", "--out", str(out)]) == 0

@@ -54,3 +54,13 @@ def test_quiet_writes_nothing():
     assert list(progress.iterate([1, 2], 2, "y")) == [1, 2]
     assert stream.getvalue() == ""
     assert progress.done().startswith("done in ")
+
+
+def test_the_command_clock_starts_with_the_process():
+    import subprocess
+    import sys
+
+    code = "import time; time.sleep(1.0); from needle_opt.app.progress import process_age; print(process_age())"
+    age = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert age >= 1.0  # the sleep before the call is counted, not only what follows it
+    assert Progress(io.StringIO(), age=5.0).elapsed >= 5.0

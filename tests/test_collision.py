@@ -27,6 +27,7 @@ def test_sagitta_closed_form():
 
 @pytest.mark.parametrize("method", ["fcl", "hybrid"])
 @pytest.mark.parametrize("margin", [0.0, 1.0])
+@pytest.mark.slow
 def test_fcl_agrees_with_exact_clearance_on_random_arcs(margin, method):
     scene = dbs_scene()
     rng = np.random.default_rng(int(margin * 10) + 3)

@@ -33,6 +33,7 @@ def test_seeds_are_paired_by_the_chosen_keys_and_differ_otherwise():
     assert len(draws) == len(unpaired)
 
 
+@pytest.mark.slow
 def test_one_and_two_workers_give_identical_results(tmp_path):
     grid = [{"path": p, "lookahead": L} for p in ("A", "B") for L in (0.0, 6.0)]
     one = run_experiment(_trials.closed_loop, grid, trials=2, seed=3, results=tmp_path / "one.jsonl", pair_by=["path"], workers=1)
@@ -42,6 +43,7 @@ def test_one_and_two_workers_give_identical_results(tmp_path):
     assert len(one) == 8 and all(r["stop_reason"] == "reached depth" for r in one)
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_gives_the_same_results_as_the_process_pool(tmp_path):
     pytest.importorskip("dask.distributed")
     pool = run_experiment(_trials.noisy, GRID, trials=3, seed=11, results=tmp_path / "pool.jsonl", pair_by=["offset"], workers=2)
@@ -49,6 +51,7 @@ def test_dask_local_cluster_gives_the_same_results_as_the_process_pool(tmp_path)
     assert pool == dask
 
 
+@pytest.mark.slow
 def test_a_killed_study_resumes_with_exactly_the_trials_of_an_uninterrupted_run(tmp_path):
     grid = [dict(c, sleep=0.05) for c in GRID]
     clean = run_experiment(_trials.noisy, grid, trials=4, seed=5, results=tmp_path / "clean.jsonl", workers=1)

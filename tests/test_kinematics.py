@@ -178,6 +178,7 @@ def _reachable_brute_force(body, kmax, n_kappa=801, n_s=4001):
     return best
 
 
+@pytest.mark.slow
 def test_is_reachable_matches_brute_force():
     rng = np.random.default_rng(11)
     kmax = 1 / 25

@@ -84,6 +84,7 @@ def test_mpc_holds_its_margin_even_where_the_plan_is_closer():
     assert trial.metrics.final_error < 1.0
 
 
+@pytest.mark.slow
 def test_problem_is_built_once_and_warm_started():
     scene, path = dbs_scene(), dbs_path("A")
     mpc = RecedingHorizonController(scene=scene, needle=Needle())  # a given needle: built here, once
@@ -114,6 +115,7 @@ def test_failed_solves_fall_back_to_the_shifted_plan_and_are_counted():
     assert trial.metrics.stop_reason == "reached depth"
 
 
+@pytest.mark.slow
 def test_ipopt_and_sqpmethod_agree():
     path = dbs_path("A")
     estimate = NeedleEKF(Pose(path.pose(10).position + [0.0, 0.8, -0.5], path.pose(10).quaternion)).estimate
@@ -128,6 +130,7 @@ def test_ipopt_and_sqpmethod_agree():
     assert a.theta == pytest.approx(b.theta, abs=1e-3)
 
 
+@pytest.mark.slow
 def test_nominal_mpc_meets_the_accuracy_targets_on_the_reference_paths():
     scene = dbs_scene()
     mpc = RecedingHorizonController(scene=scene)

@@ -114,6 +114,7 @@ def test_target_too_close_to_an_obstacle_is_not_reachable():
     assert not result.success and "target not reachable" in result.message
 
 
+@pytest.mark.slow
 def test_paper_variant_plans_are_feasible_when_found():
     scene = random_scene(np.random.default_rng(5), n_obstacles=4)
     options = RRTOptions(variant="paper", segment_length=10.0, max_iterations=20000, goal_bias=0.2)

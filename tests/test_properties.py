@@ -101,6 +101,7 @@ def _true_min_clearance(path: Path) -> float:
     ),
     margin=st.floats(0.0, 2.0),
 )
+@pytest.mark.slow
 def test_verification_never_accepts_a_colliding_path(controls, margin):
     path = Path.from_triplets(ENTRY, controls)
     try:

@@ -14,6 +14,7 @@ def test_readme_has_examples():
 
 
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
+@pytest.mark.slow
 def test_readme_example_runs(index):
     # an exception (a renamed API, a wrong argument) fails the test
     exec(compile(BLOCKS[index], f"README.md block {index}", "exec"), {"__name__": "readme"})

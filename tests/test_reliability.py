@@ -19,6 +19,7 @@ from rrt import RRTOptions, RRTPlanner
 from .test_estimation import _run_filter
 
 
+@pytest.mark.slow
 def test_ekf_survives_30_percent_dropped_frames_and_10_percent_outliers():
     # matched noise model, then a hostile imager: 30 % of frames missing, 10 % spurious (15 mm)
     options = EKFOptions(roll_noise=0.03, curvature_noise=0.002, position_noise=0.0, rotation_noise=0.0)
@@ -75,6 +76,7 @@ def dbs_mpc():
 
 
 @pytest.mark.parametrize("fault", list(FAULTS))
+@pytest.mark.slow
 def test_both_controllers_reach_the_target_under_each_fault(fault, dbs_mpc):
     # a regression guard for the fault-injection study (studies/compare_controllers.py)
     scene, path = dbs_scene(), dbs_path("B")
@@ -85,6 +87,7 @@ def test_both_controllers_reach_the_target_under_each_fault(fault, dbs_mpc):
         assert np.mean([m.final_error for m in metrics]) < 2.0, (fault, controller.name)
 
 
+@pytest.mark.slow
 def test_same_seed_gives_bit_identical_plans_smoothing_and_trials(dbs_mpc):
     scene = dbs_scene()
     planner = RRTPlanner(scene, RRTOptions())

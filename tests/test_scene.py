@@ -68,6 +68,7 @@ PRIMITIVES = [
 
 
 @pytest.mark.parametrize("shape", PRIMITIVES, ids=lambda s: s.kind)
+@pytest.mark.slow
 def test_distance_matches_brute_force(shape):
     rng = np.random.default_rng(0)
     surface = _surface_samples(shape)

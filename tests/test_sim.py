@@ -72,6 +72,7 @@ def test_duty_cycled_plant_tracks_nearly_as_well_as_the_ideal_one():
     assert trial.metrics.final_error < 0.1
 
 
+@pytest.mark.slow
 def test_lookahead_beats_lookdown_on_the_reference_path_with_noise():
     # the paper's finding on path A, same seeds for both (the full study is studies/table2_lookahead.py)
     scene, path = dbs_scene(), dbs_path("A")

@@ -50,6 +50,7 @@ def test_casadi_distances_equal_numpy(seed):
     assert _self_check(scene, points) < 1e-9
 
 
+@pytest.mark.slow
 def test_single_arc_is_the_optimum_without_obstacles():
     """Point-like entry with a fixed heading and no obstacles: the zero-variation plan is the one arc."""
     heading = np.array([1.0, 0.0, 0.35]) / np.linalg.norm([1.0, 0.0, 0.35])
@@ -81,6 +82,7 @@ def test_sphere_blocking_the_straight_line():
 
 
 @pytest.mark.parametrize("seed", range(4))
+@pytest.mark.slow
 def test_rrt_seeds_on_the_dbs_scene(seed):
     scene = dbs_scene()
     plan = RRTPlanner(scene).plan(np.random.default_rng(seed))
@@ -93,6 +95,7 @@ def test_rrt_seeds_on_the_dbs_scene(seed):
     assert result.min_clearance >= plan.verification.min_clearance - 1e-6
 
 
+@pytest.mark.slow
 def test_the_nlp_is_built_once_and_reused():
     scene = dbs_scene()
     planner = RRTPlanner(scene)
@@ -104,6 +107,7 @@ def test_the_nlp_is_built_once_and_reused():
     assert Smoother.builds == builds
 
 
+@pytest.mark.slow
 def test_same_seed_same_result():
     scene = dbs_scene()
     path = RRTPlanner(scene).plan(np.random.default_rng(5)).path

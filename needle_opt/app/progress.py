@@ -10,13 +10,30 @@ command began.
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
 from contextlib import contextmanager
 from typing import Any, Iterable, Iterator, TextIO
 
-__all__ = ["Progress"]
+__all__ = ["Progress", "process_age"]
+
+
+def process_age() -> float:
+    """Seconds since this process started (interpreter start-up and imports included), 0 if unknown.
+
+    Read from ``/proc`` (Linux): a command's "done in" must count what the user waited for, and a
+    CLI spends seconds importing numpy, CasADi and matplotlib before ``main`` runs."""
+    try:
+        with open("/proc/self/stat") as handle:
+            # field 22 (starttime, clock ticks after boot); split after the ")" closing the command name
+            ticks = int(handle.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as handle:
+            uptime = float(handle.read().split()[0])
+        return max(0.0, uptime - ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0
 
 
 class Progress:
@@ -30,14 +47,16 @@ class Progress:
         Draw live tqdm bars (default: when ``stream`` is a terminal).
     quiet : bool
         Write nothing.
+    age : float
+        Seconds the command had already run when this object was made (see :func:`process_age`).
     """
 
-    def __init__(self, stream: TextIO | None = None, live: bool | None = None, quiet: bool = False) -> None:
+    def __init__(self, stream: TextIO | None = None, live: bool | None = None, quiet: bool = False, age: float = 0.0) -> None:
         self.stream = sys.stderr if stream is None else stream
         isatty = getattr(self.stream, "isatty", None)
         self.live = bool(isatty and isatty()) if live is None else bool(live)
         self.quiet = quiet
-        self.start = time.perf_counter()
+        self.start = time.perf_counter() - age
         #: Wall time (s) of each finished stage, by name, in order.
         self.stages: dict[str, float] = {}
 
