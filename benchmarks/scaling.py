@@ -1,0 +1,155 @@
+"""Scaling benchmark: planner success and time against obstacle count and hole width.
+
+Planner part (:func:`planner_scaling`): on scenes solvable by construction
+(:mod:`needle_opt.planted`: a feasible bent insertion is planted first, obstacles only outside its
+tube), the legacy improved search (``RRTPlanner``) and the fast search (``FastPlanner``: certified
+batched checks, bidirectional trees with biarc connections, extension up to the first contact)
+see the same scenes and seeds in one run, 10 s limit each. Every reported success is re-verified
+here with :func:`needle_opt.verify.verify_plan`. Also the DBS scene and the paper's Table 1 rows
+(random STN targets) for both.
+
+Run: ``OPENBLAS_NUM_THREADS=1 nice python benchmarks/scaling.py [--seeds 6] [--workers 2] [--cases crowded-200,walls-4mm]``.
+Prints tables; never fails on time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import math
+import os
+import statistics
+from concurrent.futures import ProcessPoolExecutor
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from needle_opt import dbs_scene  # noqa: E402
+from needle_opt.planted import crowded_scene, uniform_scene, walls_scene  # noqa: E402
+from needle_opt.verify import verify_plan  # noqa: E402
+from rrt import RRTOptions, RRTPlanner  # noqa: E402
+from rrt.fast import FastPlanner  # noqa: E402
+
+#: name -> scene generator (rng -> Scene).
+CASES = {
+    "crowded-10": lambda rng: crowded_scene(rng, 10).scene,
+    "crowded-50": lambda rng: crowded_scene(rng, 50).scene,
+    "crowded-200": lambda rng: crowded_scene(rng, 200).scene,
+    "crowded-500": lambda rng: crowded_scene(rng, 500).scene,
+    "uniform-500": lambda rng: uniform_scene(rng, 500).scene,
+    "walls-6mm": lambda rng: walls_scene(rng, 6.0).scene,
+    "walls-5mm": lambda rng: walls_scene(rng, 5.0).scene,
+    "walls-4mm": lambda rng: walls_scene(rng, 4.0).scene,
+    "walls-3.4mm": lambda rng: walls_scene(rng, 3.4).scene,
+    "walls-3.2mm": lambda rng: walls_scene(rng, 3.2).scene,
+    "dbs": lambda rng: dbs_scene(),
+}
+PLANNERS = {"before": RRTPlanner, "after": FastPlanner}
+#: The paper's Table 1 rows as (kmax, lambda).
+TABLE1_ROWS = [(1 / 20, 0.1), (1 / 20, 0.0), (1 / 25, 0.1), (1 / 30, 0.0), (1 / 30, 0.0)]
+SCENE_SEED = 1000
+
+
+def _planner(cls, scene, **options):
+    """Build ``cls`` for either planner signature (with or without a ``needle`` argument)."""
+    if "needle" in inspect.signature(cls.__init__).parameters:
+        from needle_opt import Needle
+
+        kmax = options.pop("max_curvature", None)
+        needle = Needle() if kmax is None else Needle(max_curvature=kmax)
+        return cls(scene, needle, RRTOptions(**options))
+    return cls(scene, RRTOptions(**options))
+
+
+def _verified(scene, result, planner) -> bool:
+    if not result.success:
+        return False
+    o = planner.options
+    kmax = getattr(o, "max_curvature", None) or planner.needle.max_curvature
+    check = verify_plan(scene, result.entry, result.triplets, max_curvature=kmax, margin=o.clearance_margin, entry_direction=planner._entry_dir, entry_cone=o.entry_cone)
+    return check.ok
+
+
+def _trial(job: tuple) -> dict:
+    """One (case, seed, planner) plan; the scene is rebuilt from its seed in the worker."""
+    case, seed, name, time_limit, extra = job
+    if case == "table1":
+        kmax, lam, row = extra
+        base = dbs_scene()
+        rng = np.random.default_rng(seed)
+        scene = base.with_target(base.sample_target(rng))
+        planner = _planner(PLANNERS[name], scene, max_curvature=kmax, goal_bias=lam)
+        result = planner.plan(rng)
+        case = f"table1 row {row}"
+    else:
+        scene = CASES[case](np.random.default_rng(SCENE_SEED + seed))
+        planner = _planner(PLANNERS[name], scene, time_limit=time_limit)
+        rng = np.random.default_rng(seed)
+        result = planner.plan(rng)
+    return {"case": case, "seed": seed, "planner": name, "success": _verified(scene, result, planner), "seconds": result.seconds, "iterations": result.iterations}
+
+
+def _summary(rows: list[dict]) -> list[dict]:
+    out = []
+    keys = []
+    for r in rows:
+        if (r["case"], r["planner"]) not in keys:
+            keys.append((r["case"], r["planner"]))
+    for case, name in keys:
+        sel = [r for r in rows if r["case"] == case and r["planner"] == name]
+        times = [r["seconds"] for r in sel]
+        ok = [r for r in sel if r["success"]]
+        out.append(
+            {
+                "case": case,
+                "planner": name,
+                "success": f"{len(ok)}/{len(sel)}",
+                "rate": len(ok) / len(sel),
+                "median_s": statistics.median(times),
+                "median_success_s": statistics.median([r["seconds"] for r in ok]) if ok else math.nan,
+                "max_s": max(times),
+            }
+        )
+    return out
+
+
+def planner_scaling(seeds: int = 6, cases: list[str] | None = None, time_limit: float = 10.0, workers: int = 1, dbs_seeds: int = 30, table1_trials: int = 20) -> list[dict]:
+    """Run every case for both planners on the same scenes and seeds; return one summary row per
+    (case, planner) with verified success count, median time (all trials) and max time, s."""
+    names = list(CASES) if cases is None else cases
+    jobs = []
+    for case in names:
+        n = dbs_seeds if case == "dbs" else seeds
+        jobs += [(case, seed, name, time_limit, None) for seed in range(n) for name in PLANNERS]
+    if cases is None or "table1" in names:
+        for row, (kmax, lam) in enumerate(TABLE1_ROWS, start=1):
+            jobs += [("table1", 1000 * row + t, name, None, (kmax, lam, row)) for t in range(table1_trials) for name in PLANNERS]
+    jobs = [j for j in jobs if j[0] in CASES or j[0] == "table1"]
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            rows = list(pool.map(_trial, jobs, chunksize=1))
+    else:
+        rows = [_trial(j) for j in jobs]
+    return _summary(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seeds", type=int, default=6)
+    parser.add_argument("--dbs-seeds", type=int, default=30)
+    parser.add_argument("--table1-trials", type=int, default=20)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--time-limit", type=float, default=10.0)
+    parser.add_argument("--cases", default=None, help="comma-separated subset of: " + ", ".join([*CASES, "table1"]))
+    args = parser.parse_args()
+    cases = None if args.cases is None else args.cases.split(",")
+    rows = planner_scaling(args.seeds, cases, args.time_limit, args.workers, args.dbs_seeds, args.table1_trials)
+    print(f"planner scaling ({args.time_limit:g} s limit; success = verified by needle_opt.verify.verify_plan)")
+    print(f"{'case':<16} {'planner':<7} {'success':>8} {'median':>9} {'med. ok':>9} {'max':>8}")
+    for r in rows:
+        print(f"{r['case']:<16} {r['planner']:<7} {r['success']:>8} {r['median_s']:>8.3f}s {r['median_success_s']:>8.3f}s {r['max_s']:>7.2f}s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,325 @@
+"""Batched, certified swept-needle checks and biarc connections for the planner's inner loop.
+
+:class:`ArcChecker` answers, for many arcs in one call, how long a prefix of each arc is *certainly*
+free: the needle centre line keeps ``need`` mm from every obstacle surface and stays inside the
+workspace. It needs no python-fcl: the clearance ``f(s)`` along an arc is 1-Lipschitz in arc length
+(signed distances are 1-Lipschitz and ``|p(s) - p(s')| <= |s - s'|``), so on an interval of length
+``h`` with end values ``f_a, f_b`` the minimum is at least ``(f_a + f_b - h) / 2``. Intervals that
+this bound cannot clear are subdivided (twice, 8× each) and refused if still uncertain, so a
+verdict of "free" is a proof, and "not free" is at worst 0.008 mm pessimistic. Obstacles far from an
+arc (bounding-sphere gap above the need plus a pad) are dropped with their gap as a certified lower
+bound; the rest are evaluated with one vectorised call per obstacle kind
+(:func:`needle_opt.shapes.distances_by_kind`), for all points of all arcs at once.
+
+:func:`biarcs` joins two poses (position + forward tangent) by two tangent-continuous circular arcs,
+the connection step between the planner's backward tree (from the target) and its forward tree
+(from the entry zone or a given start pose).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from needle_opt.kinematics import move_arrays
+from needle_opt.rotations import quat_to_matrix
+from needle_opt.shapes import frustum_sdf, group_by_kind
+
+__all__ = ["ArcChecker", "biarcs", "frames_along"]
+
+#: Sample spacing along an arc before refinement, mm.
+STEP = 0.5
+#: Subdivisions per refinement round and number of rounds (0.5 / 8 / 8 ≈ 0.008 mm at the end).
+SPLIT, ROUNDS = 8, 2
+#: Obstacles whose bounding sphere is farther than need + PAD from an arc are not evaluated, mm.
+PAD = 0.5
+#: Long arcs are checked in windows of this arc length (mm), doubling, stopping at the first contact:
+#: each window gets its own nearby obstacles, and a connection that collides early costs little.
+WINDOW = 5.0
+
+
+def _arc_points(frames: np.ndarray, position: np.ndarray, theta: np.ndarray, s: np.ndarray, curvature: np.ndarray) -> np.ndarray:
+    """Positions at arc lengths ``s`` along arcs given by start rotation matrices (k, 3, 3), mm.
+
+    The closed form of :func:`needle_opt.kinematics.move_arrays` without the orientation update
+    (the checker needs positions only)."""
+    phi = curvature * s
+    forward = s * np.sinc(phi / np.pi)
+    sideways = s * np.sin(0.5 * phi) * np.sinc(0.5 * phi / np.pi)
+    bend = np.cos(theta)[:, None] * frames[:, :, 1] + np.sin(theta)[:, None] * frames[:, :, 2]
+    return position + forward[:, None] * frames[:, :, 0] + sideways[:, None] * bend
+
+
+# Packed distance functions take points p (..., 3) and obstacle indices i broadcastable to p's
+# leading shape: ``sdf(p[:, None, :], idx[None, :])`` is the (N, k) table, ``sdf(p, idx)`` pairs.
+
+
+def _pack_spheres(shapes):
+    centers, radii = np.array([o.center for o in shapes]), np.array([o.radius for o in shapes])
+    return lambda p, i: np.linalg.norm(p - centers[i], axis=-1) - radii[i]
+
+
+def _pack_boxes(shapes):
+    centers, halves = np.array([o.center for o in shapes]), np.array([0.5 * o.size for o in shapes])
+
+    def sdf(p, i):
+        q = np.abs(p - centers[i]) - halves[i]
+        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(np.max(q, axis=-1), 0.0)
+
+    return sdf
+
+
+def _pack_revolved(shapes):
+    starts, axes = np.array([o.start for o in shapes]), np.array([o.axis for o in shapes])
+    heights = np.array([o.height for o in shapes])
+    r0, r1 = np.array([o.start_radius for o in shapes]), np.array([o.end_radius for o in shapes])
+    return lambda p, i: frustum_sdf(p, starts[i], axes[i], heights[i], r0[i], r1[i])
+
+
+def _pack_other(cls, members):
+    """Any other kind through its own ``_sdf`` / ``batch_sdf`` (no packing)."""
+
+    def sdf(p, i):
+        if p.ndim == 3:  # table (N, 1, 3) x (1, k)
+            return cls.batch_sdf([members[k] for k in i[0]], p[:, 0, :])
+        out = np.empty(p.shape[0])
+        for k in np.unique(i):
+            sel = i == k
+            out[sel] = members[k]._sdf(p[sel])
+        return out
+
+    return sdf
+
+
+#: Kinds whose parameters are packed into arrays once per scene (the planner evaluates small subsets
+#: of obstacles millions of times; ``Shape.batch_sdf`` rebuilds its arrays from the shape list on
+#: every call). Other kinds go through ``batch_sdf`` on the subset.
+_PACKERS = {"sphere": _pack_spheres, "box": _pack_boxes, "cylinder": _pack_revolved, "truncated_cone": _pack_revolved}
+
+
+class ArcChecker:
+    """Certified free prefixes of needle arcs in one scene.
+
+    Parameters
+    ----------
+    workspace : Box
+        The centre line must stay inside it.
+    obstacles : tuple of Shape
+    need : float
+        Required distance from the centre line to every obstacle surface, mm (needle radius +
+        clearance margin + the scene's distance error bound).
+    """
+
+    def __init__(self, workspace, obstacles, need: float) -> None:
+        self.workspace = workspace
+        self.obstacles = tuple(obstacles)
+        self.need = float(need)
+        boxes = [o.bounds() for o in self.obstacles]
+        self._centers = np.array([0.5 * (lo + hi) for lo, hi in boxes]).reshape(-1, 3)
+        self._radii = np.array([0.5 * np.linalg.norm(hi - lo) for lo, hi in boxes])
+        self._kind = np.empty(len(self.obstacles), dtype=int)  # kind group of each obstacle
+        self._local = np.empty(len(self.obstacles), dtype=int)  # index inside its group
+        self._sdfs = []
+        for g, (cls, idx) in enumerate(group_by_kind(self.obstacles).items()):
+            members = [self.obstacles[i] for i in idx]
+            packer = _PACKERS.get(cls.kind)
+            self._sdfs.append(_pack_other(cls, members) if packer is None else packer(members))
+            self._kind[idx], self._local[idx] = g, np.arange(idx.size)
+        self.evaluations = 0  # points evaluated (diagnostics)
+
+    # ------------------------------------------------------------------------------------------
+    def _values(self, points: np.ndarray, near: np.ndarray) -> np.ndarray:
+        """Lower bound of clearance − need (and of the workspace depth) at points (N, 3), mm."""
+        self.evaluations += points.shape[0]
+        f = -self.workspace._sdf(points)
+        if near.size:
+            kinds = self._kind[near]
+            for g in np.unique(kinds):
+                d = self._sdfs[g](points[:, None, :], self._local[near[kinds == g]][None, :])
+                f = np.minimum(f, d.min(axis=1) - self.need)
+        return f
+
+    def clearance_floor(self, points: np.ndarray) -> np.ndarray:
+        """Lower bound of clearance − need (and of the workspace depth) at scattered points (N, 3), mm.
+
+        Exact where it is below :data:`PAD`: each point is evaluated only against the obstacles whose
+        bounding sphere comes within need + PAD of it (pairs, one call per kind)."""
+        self.evaluations += points.shape[0]
+        f = -self.workspace._sdf(points)
+        if not self._radii.size:
+            return f
+        gap = np.linalg.norm(points[:, None, :] - self._centers[None], axis=-1) - self._radii[None] - self.need
+        close = gap < PAD
+        f = np.minimum(f, np.where(close, np.inf, gap).min(axis=1))
+        pi, oi = np.nonzero(close)
+        if pi.size:
+            kinds = self._kind[oi]
+            d = np.empty(pi.size)
+            for g in np.unique(kinds):
+                sel = kinds == g
+                d[sel] = self._sdfs[g](points[pi[sel]], self._local[oi[sel]])
+            np.minimum.at(f, pi, d - self.need)
+        return f
+
+    def free_lengths(self, position, quaternion, theta, length, curvature) -> np.ndarray:
+        """Certified free prefix length of each arc, mm (equal to ``length`` when the whole arc is free).
+
+        Arcs longer than :data:`WINDOW` are checked window by window (5, 10, 20, ... mm), each
+        against its own nearby obstacles, and dropped at their first uncertified interval.
+
+        Parameters
+        ----------
+        position : ndarray (m, 3)
+            Arc start positions, mm.
+        quaternion : ndarray (m, 4)
+            Start orientations (body x = direction of travel).
+        theta, length, curvature : ndarray (m,)
+            The arcs (rad, mm, 1/mm), as in :func:`needle_opt.kinematics.move_arrays`.
+        """
+        position = np.array(position, float).reshape(-1, 3)  # copies: windows advance them in place
+        quaternion = np.array(quaternion, float).reshape(-1, 4)
+        m = position.shape[0]
+        theta = np.broadcast_to(np.asarray(theta, float), (m,)).copy()
+        length = np.broadcast_to(np.asarray(length, float), (m,))
+        curvature = np.broadcast_to(np.asarray(curvature, float), (m,))
+        if length.max(initial=0.0) <= WINDOW:
+            return self._prefix(position, quaternion, theta, length, curvature)
+        out = np.zeros(m)
+        active = np.arange(m)
+        done, window = 0.0, WINDOW
+        while active.size:
+            piece = np.minimum(window, length[active] - done)
+            free = self._prefix(position[active], quaternion[active], theta[active], piece, curvature[active])
+            out[active] = done + free
+            go = (free >= piece - 1e-12) & (length[active] - done - piece > 1e-12)
+            active = active[go]
+            if not active.size:
+                break
+            # continue each surviving arc from its pose at the window's end (the roll is already applied)
+            position[active], quaternion[active] = move_arrays(position[active], quaternion[active], theta[active], piece[go], curvature[active])
+            theta[active] = 0.0
+            done += window
+            window *= 2.0
+        return np.minimum(out, length)
+
+    def _prefix(self, position, quaternion, theta, length, curvature) -> np.ndarray:
+        """:meth:`free_lengths` of arcs checked in one batch."""
+        m = position.shape[0]
+        n = np.maximum(1, np.ceil(length / STEP - 1e-12).astype(int))
+        h = length / n
+        arc = np.repeat(np.arange(m), n + 1)
+        first = np.concatenate([[0], np.cumsum(n + 1)[:-1]])
+        k = np.arange(arc.size) - first[arc]
+        s = k * h[arc]
+        frames = quat_to_matrix(quaternion)
+        points = _arc_points(frames[arc], position[arc], theta[arc], s, curvature[arc])
+        # every point of arc j lies within length_j / 2 of its middle point (1-Lipschitz in s)
+        mid = _arc_points(frames, position, theta, 0.5 * length, curvature)
+        floor = np.full(m, np.inf)
+        near = np.zeros(0, dtype=int)
+        if self._radii.size:
+            gap = np.linalg.norm(mid[:, None, :] - self._centers[None], axis=-1) - self._radii[None] - 0.5 * length[:, None] - self.need
+            close = gap < PAD
+            near = np.flatnonzero(close.any(axis=0))
+            far_gap = np.where(close, np.inf, gap)
+            floor = far_gap.min(axis=1)  # certified lower bound from the obstacles not evaluated
+        f = np.minimum(self._values(points, near), floor[arc])
+        # intervals [k, k + 1] of each arc
+        last = np.zeros(arc.size, dtype=bool)
+        last[first + n] = True
+        left = np.flatnonzero(~last)
+        fa, fb, ha = f[left], f[left + 1], h[arc[left]]
+        bad = (fa < 0.0) | (fb < 0.0)
+        unsure = ~bad & (fa + fb - ha < 0.0)
+        if np.any(unsure):
+            bad |= self._refine(left, unsure, arc, s, h, frames, position, theta, curvature, near, floor)
+        out = length.copy()
+        if np.any(bad):
+            starts = s[left[bad]]
+            np.minimum.at(out, arc[left[bad]], starts)
+        return out
+
+    def _refine(self, left, unsure, arc, s, h, frames, position, theta, curvature, near, floor) -> np.ndarray:
+        """Subdivide uncertain intervals; return which of ``left``'s intervals are not certified."""
+        ids = np.flatnonzero(unsure)  # indices into left
+        j = arc[left[ids]]
+        a, width = s[left[ids]], h[j]
+        not_ok = np.zeros(left.size, dtype=bool)
+        for _ in range(ROUNDS):
+            t = np.linspace(0.0, 1.0, SPLIT + 1)
+            sj = a[:, None] + width[:, None] * t[None]  # (u, SPLIT + 1)
+            jj = np.repeat(j, SPLIT + 1)
+            pts = _arc_points(frames[jj], position[jj], theta[jj], sj.ravel(), curvature[jj])
+            f = np.minimum(self._values(pts, near), floor[jj]).reshape(-1, SPLIT + 1)
+            fa, fb = f[:, :-1], f[:, 1:]
+            sub = (width / SPLIT)[:, None]
+            bad = (fa < 0.0) | (fb < 0.0)
+            unsure = ~bad & (fa + fb - sub < 0.0)
+            not_ok[ids[bad.any(axis=1)]] = True
+            keep = unsure & ~bad.any(axis=1)[:, None]
+            rows, cols = np.nonzero(keep)
+            if rows.size == 0:
+                return not_ok
+            ids, j = ids[rows], j[rows]
+            a = sj[rows, cols]
+            width = width[rows] / SPLIT
+        not_ok[ids] = True  # still uncertain after the last round: refuse (conservative)
+        return not_ok
+
+
+def biarcs(pa: np.ndarray, ta: np.ndarray, pb: np.ndarray, tb: np.ndarray, ratio: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joints of biarcs from (``pa``, tangent ``ta``) to (``pb``, tangent ``tb``), vectorised.
+
+    The biarc has control points ``q0 = pa + d1 ta`` and ``q1 = pb - d2 tb`` with ``d2 = ratio d1``
+    and ``|q1 - q0| = d1 + d2``; the first arc runs from ``pa`` to the joint ``q0 + d1 u``
+    (``u = (q1 - q0) / |q1 - q0|``) and leaves it along ``u``, the second ends at ``pb`` along ``tb``
+    (equal tangent lengths make each piece a circular arc).
+
+    Parameters
+    ----------
+    pa, ta, pb, tb : ndarray (k, 3)
+        Start and end positions (mm) and unit forward tangents.
+    ratio : float
+        ``d2 / d1`` (> 0); 1 is the symmetric biarc.
+
+    Returns
+    -------
+    joint : ndarray (k, 3)
+        Joint positions, mm (nan where no biarc with positive tangent lengths exists).
+    tangent : ndarray (k, 3)
+        Unit tangents at the joints.
+    d1 : ndarray (k,)
+        First tangent length, mm.
+    """
+    v = pb - pa
+    w = ta + ratio * tb
+    a = 2.0 * ratio * (np.einsum("ij,ij->i", ta, tb) - 1.0)
+    b = -2.0 * np.einsum("ij,ij->i", v, w)
+    c = np.einsum("ij,ij->i", v, v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disc = np.sqrt(np.maximum(b * b - 4.0 * a * c, 0.0))
+        # a <= 0 < c: exactly one positive root; for a -> 0 the stable form is 2c / (-b + disc)
+        d1 = 2.0 * c / (disc - b)
+        d1 = np.where(np.isfinite(d1) & (d1 > 0.0), d1, np.nan)
+        q0 = pa + d1[:, None] * ta
+        q1 = pb - (ratio * d1)[:, None] * tb
+        u = q1 - q0
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return q0 + d1[:, None] * u, u, d1
+
+
+def frames_along(directions: np.ndarray) -> np.ndarray:
+    """Unit quaternions (k, 4) whose body x is along each row of ``directions`` (k, 3) (roll
+    arbitrary): the shortest rotation from +x, or a half turn about z for -x."""
+    d = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    q = np.stack([np.zeros(d.shape[0]), -d[:, 2], d[:, 1], 1.0 + d[:, 0]], axis=-1)
+    norm = np.linalg.norm(q, axis=-1)
+    back = norm < 1e-9
+    q[back] = (0.0, 0.0, 1.0, 0.0)
+    norm[back] = 1.0
+    return q / norm[:, None]
+
+
+def turning_angle(ta: np.ndarray, tb: np.ndarray) -> np.ndarray:
+    """Angle between unit tangents (k, 3), rad."""
+    return np.arccos(np.clip(np.einsum("ij,ij->i", ta, tb), -1.0, 1.0))
+
