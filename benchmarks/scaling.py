@@ -2,8 +2,9 @@
 
 Planner part (:func:`planner_scaling`): on scenes solvable by construction
 (:mod:`needle_opt.planted`: a feasible bent insertion is planted first, obstacles only outside its
-tube), the legacy improved search (``RRTPlanner``) and the fast search (``FastPlanner``: certified
-batched checks, bidirectional trees with biarc connections, extension up to the first contact)
+tube), the previous improved search (``variant="legacy"``, "before") and today's
+(``variant="improved"``, "after": certified batched checks in batched rounds, bidirectional trees
+joined by biarcs, extension up to the first contact, retraction sampling into narrow passages)
 see the same scenes and seeds in one run, 10 s limit each. Every reported success is re-verified
 here with :func:`needle_opt.verify.verify_plan`. Also the DBS scene and the paper's Table 1 rows
 (random STN targets) for both.
@@ -15,7 +16,6 @@ Prints tables; never fails on time.
 from __future__ import annotations
 
 import argparse
-import inspect
 import math
 import os
 import statistics
@@ -25,11 +25,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from needle_opt import dbs_scene  # noqa: E402
+from needle_opt import Needle, dbs_scene  # noqa: E402
 from needle_opt.planted import crowded_scene, uniform_scene, walls_scene  # noqa: E402
 from needle_opt.verify import verify_plan  # noqa: E402
 from rrt import RRTOptions, RRTPlanner  # noqa: E402
-from rrt.fast import FastPlanner  # noqa: E402
 
 #: name -> scene generator (rng -> Scene).
 CASES = {
@@ -45,29 +44,23 @@ CASES = {
     "walls-3.2mm": lambda rng: walls_scene(rng, 3.2).scene,
     "dbs": lambda rng: dbs_scene(),
 }
-PLANNERS = {"before": RRTPlanner, "after": FastPlanner}
+#: label -> planner variant.
+PLANNERS = {"before": "legacy", "after": "improved"}
 #: The paper's Table 1 rows as (kmax, lambda).
 TABLE1_ROWS = [(1 / 20, 0.1), (1 / 20, 0.0), (1 / 25, 0.1), (1 / 30, 0.0), (1 / 30, 0.0)]
 SCENE_SEED = 1000
 
 
-def _planner(cls, scene, **options):
-    """Build ``cls`` for either planner signature (with or without a ``needle`` argument)."""
-    if "needle" in inspect.signature(cls.__init__).parameters:
-        from needle_opt import Needle
-
-        kmax = options.pop("max_curvature", None)
-        needle = Needle() if kmax is None else Needle(max_curvature=kmax)
-        return cls(scene, needle, RRTOptions(**options))
-    return cls(scene, RRTOptions(**options))
+def _planner(variant: str, scene, max_curvature: float = 1.0 / 25.0, **options) -> RRTPlanner:
+    return RRTPlanner(scene, Needle(max_curvature=max_curvature), RRTOptions(variant=variant, **options))
 
 
 def _verified(scene, result, planner) -> bool:
+    """Re-verify a reported success here, independently of the planner's own check."""
     if not result.success:
         return False
     o = planner.options
-    kmax = getattr(o, "max_curvature", None) or planner.needle.max_curvature
-    check = verify_plan(scene, result.entry, result.triplets, max_curvature=kmax, margin=o.clearance_margin, entry_direction=planner._entry_dir, entry_cone=o.entry_cone)
+    check = verify_plan(scene, result.entry, result.triplets, needle=planner.needle, margin=o.clearance_margin, entry_direction=planner._entry_dir, entry_cone=o.entry_cone)
     return check.ok
 
 

@@ -171,7 +171,7 @@ def crowded_scene(
     rng: np.random.Generator,
     n_obstacles: int = 200,
     depth: float = 80.0,
-    keep: float = 2.5,
+    keep: float = 3.0,
     crowd: float = 5.0,
     bend: float = 0.8,
     vessel_radius: tuple[float, float] = (0.5, 1.5),
@@ -239,7 +239,7 @@ def uniform_scene(rng: np.random.Generator, n_obstacles: int = 500, depth: float
     return _finish(f"uniform-{n_obstacles}", builder, obstacles, depth)
 
 
-def walls_scene(rng: np.random.Generator, hole_width: float = 4.0, thickness: float = 2.0, bend: float = 0.8) -> PlantedScene:
+def walls_scene(rng: np.random.Generator, hole_width: float = 4.0, thickness: float = 1.0, bend: float = 0.8) -> PlantedScene:
     """Two walls perpendicular to x sealing the whole workspace, each with one square hole of side
     ``hole_width`` mm centred where the planted path crosses it (heading exactly +x there).
 

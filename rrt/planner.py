@@ -6,7 +6,7 @@ A backward arc from a parent to a child is the same circle the needle follows fo
 child to the parent, so the solution is read off the tree, reversed, and replayed forward with the
 exact :func:`~needle_opt.kinematics.get_triplet`.
 
-Two variants (``RRTOptions.variant``):
+Three variants (``RRTOptions.variant``):
 
 ``"paper"``
     Alg. 1 as printed: Euclidean nearest node, a step of ``segment_length`` straight towards the
@@ -15,6 +15,15 @@ Two variants (``RRTOptions.variant``):
     are drawn in the whole workspace, or in the entry zone with probability ``goal_bias``.
 
 ``"improved"`` (default)
+    The search of :mod:`rrt.search`: the ``"legacy"`` ideas below, plus certified batched arc checks
+    (:class:`rrt.arcs.ArcChecker`, no python-fcl in the loop), samples processed in batched rounds,
+    extensions of up to ``1 + greedy`` segments kept up to their first contact, a second tree grown
+    forwards from the entry zone and joined to the backward tree by biarcs, and a share of samples
+    retracted into narrow passages (retraction + bridge test). ``plan(rng, start=pose)`` plans from
+    a given tip pose instead of the entry zone (replanning).
+
+``"legacy"``
+    The improved variant before the batched search (kept as the benchmarks' baseline).
     What made the paper's planner slow and unreliable is removed:
 
     * the needle heading at the target is free (the root joins its children by straight segments);
@@ -32,6 +41,7 @@ Every returned success is verified independently (:func:`needle_opt.verify.verif
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -46,13 +56,16 @@ from needle_opt.needle import Needle, check_needle
 from needle_opt.path import Path
 from needle_opt.plan import Plan
 from needle_opt.rotations import quat_about_z, quat_multiply, quat_rotate
-from needle_opt.scene import Box, Scene
+from needle_opt.scene import Box, Scene, Sphere
 from needle_opt.verify import Verification, verify_plan
+
+from .arcs import ArcChecker
+from .search import Search, SearchSettings
 
 __all__ = ["RRTOptions", "RRTPlanner", "PlanResult", "Tree"]
 
 _EX = np.array([1.0, 0.0, 0.0])
-_VARIANTS = ("improved", "paper")
+_VARIANTS = ("improved", "legacy", "paper")
 
 
 @strict_options
@@ -82,7 +95,7 @@ class RRTOptions:
         closing the gap with looping arcs. Default π/2.
     time_limit : float, optional
         Wall-clock budget, s (> 0).
-    variant : {"improved", "paper"}
+    variant : {"improved", "legacy", "paper"}
         Which algorithm to run (see the module docstring).
     path_spacing : float
         Arc-length spacing of the returned interpolated :class:`~needle_opt.path.Path`, mm (> 0).
@@ -90,6 +103,14 @@ class RRTOptions:
         Random entry-zone points tried by the improved variant's connection step (>= 0).
     sampling_padding : float
         Padding of the improved variant's sampling box around entry zone and target, mm (>= 0).
+    passage_bias : float
+        Improved variant: probability in [0, 1] that a sample is retracted into a narrow passage.
+    batch : int
+        Improved variant: samples per batched round (>= 1).
+    greedy : int
+        Improved variant: extra segments an extension may run towards its sample (>= 0).
+    bidirectional : bool
+        Improved variant: also grow a tree forwards from the entry zone, joined by biarcs.
     """
 
     segment_length: float = 5.0
@@ -104,6 +125,10 @@ class RRTOptions:
     path_spacing: float = 1.0
     connect_candidates: int = 16
     sampling_padding: float = 15.0
+    passage_bias: float = 0.5
+    batch: int = 16
+    greedy: int = 4
+    bidirectional: bool = True
 
     def __post_init__(self) -> None:
         E = OptionsError
@@ -114,6 +139,11 @@ class RRTOptions:
         object.__setattr__(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, positive=True))
         object.__setattr__(self, "connect_candidates", as_int("connect_candidates", self.connect_candidates, E, low=0))
         object.__setattr__(self, "sampling_padding", as_float("sampling_padding", self.sampling_padding, E, nonnegative=True))
+        object.__setattr__(self, "passage_bias", as_float("passage_bias", self.passage_bias, E, low=0.0, high=1.0))
+        object.__setattr__(self, "batch", as_int("batch", self.batch, E, low=1))
+        object.__setattr__(self, "greedy", as_int("greedy", self.greedy, E, low=0))
+        if not isinstance(self.bidirectional, bool):
+            raise OptionsError(f"bidirectional must be True or False, got {self.bidirectional!r}")
         if self.time_limit is not None:
             object.__setattr__(self, "time_limit", as_float("time_limit", self.time_limit, E, positive=True))
         if self.variant not in _VARIANTS:
@@ -286,18 +316,31 @@ class RRTPlanner:
             self._entry_dir = d / np.linalg.norm(d)
         else:
             self._entry_dir = np.array(options.entry_direction)
+        self._arcs: ArcChecker | None = None  # built on the first improved plan
 
     # ---------------------------------------------------------------------------------- public
-    def plan(self, rng: np.random.Generator) -> PlanResult:
+    def plan(self, rng: np.random.Generator, start: Pose | None = None) -> PlanResult:
         """Search for a feasible insertion; never raises for an expected failure.
 
         Parameters
         ----------
         rng : numpy.random.Generator
             Source of all randomness (same seed ⇒ same result).
+        start : Pose, optional
+            Improved variant only: plan from this forward tip pose (position mm, tangent = insertion
+            direction) instead of from the entry zone, e.g. the tip's current estimate when
+            replanning inside the closed loop. The entry cone does not apply; the plan's entry is
+            ``start``.
         """
         if not isinstance(rng, np.random.Generator):
             raise OptionsError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        if start is not None:
+            if not isinstance(start, Pose):
+                raise OptionsError(f"start must be a needle_opt.Pose, got {type(start).__name__}")
+            if self.options.variant != "improved":
+                raise OptionsError(f"start is supported by the improved variant only, got variant={self.options.variant!r}")
+        if self.options.variant == "improved":
+            return self._plan_search(rng, start)
         start = time.perf_counter()
         opts, scene = self.options, self.scene
         tree = _Growth()
@@ -425,28 +468,34 @@ class RRTPlanner:
 
     # ---------------------------------------------------------------------------------- result
     def _finish(self, tree: Tree, goal_node: int, iterations: int, start: float) -> PlanResult:
-        opts, scene = self.options, self.scene
         chain = [goal_node]
         while tree.parents[chain[-1]] >= 0:
             chain.append(int(tree.parents[chain[-1]]))
         waypoints = tree.positions[chain]  # entry ... target (forward order)
         # forward orientation at the entry: the backward frame turned by pi about z (x -> -x)
         q_entry = quat_multiply(tree.quaternions[goal_node], quat_about_z(math.pi))
-        entry = Pose(waypoints[0], q_entry)
+        message = f"reached the entry zone after {iterations} samples ({len(tree)} nodes"
+        return self._verified(tree, waypoints, Pose(waypoints[0], q_entry), iterations, start, message)
+
+    def _verified(self, tree: Tree, waypoints: np.ndarray, entry: Pose, iterations: int, start: float, message: str, from_pose: bool = False) -> PlanResult:
+        """Replay the waypoints forward from ``entry`` with exact arcs, verify, and build the result."""
+        opts, scene = self.options, self.scene
         triplets = []
         p, q = entry.position, entry.quaternion
         for point in waypoints[1:]:
             theta, length, curvature = (float(v) for v in triplets_arrays(p, q, point))
             triplets.append(Triplet(theta, length, curvature))
             p, q = move_arrays(p, q, theta, length, curvature)
+        # from a given pose the "entry zone" the verifier checks is that pose's position
+        check_scene = dataclasses.replace(scene, entry_zone=Sphere(entry.position, 1e-6, name="start")) if from_pose else scene
         verification = verify_plan(
-            scene,
+            check_scene,
             entry,
             triplets,
             needle=self.needle,
             margin=opts.clearance_margin,
-            entry_direction=self._entry_dir,
-            entry_cone=opts.entry_cone,
+            entry_direction=None if from_pose else self._entry_dir,
+            entry_cone=None if from_pose else opts.entry_cone,
         )
         seconds = time.perf_counter() - start
         if not verification.ok:
@@ -464,6 +513,45 @@ class RRTPlanner:
                 opts.variant,
             )
         path = Path.from_triplets(entry, triplets).interpolate(opts.path_spacing, method="arc")
-        message = f"reached the entry zone after {iterations} samples ({len(tree)} nodes, {len(triplets)} arcs, {verification.length:.1f} mm)"
+        message = f"{message}, {len(triplets)} arcs, {verification.length:.1f} mm)"
         plan = Plan(entry, tuple(triplets), self.needle, scene.target, scene)
         return PlanResult(True, message, iterations, time.perf_counter() - start, tree, waypoints, entry, tuple(triplets), path, verification, opts.variant, plan)
+
+    # ---------------------------------------------------------------------------------- improved
+    def _plan_search(self, rng: np.random.Generator, start: Pose | None) -> PlanResult:
+        t0 = time.perf_counter()
+        opts, scene = self.options, self.scene
+        empty = Tree(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, dtype=int))
+        for what, point in (("target", scene.target), ("start", None if start is None else start.position)):
+            clearance = float(scene.clearance(point)) if (point is not None and scene.obstacles) else math.inf
+            if clearance < self._need:
+                message = f"{what} not reachable: its clearance {clearance:.3f} mm is below needle radius + margin = {self._need:.3f} mm"
+                return PlanResult(False, message, 0, time.perf_counter() - t0, empty, variant=opts.variant)
+        if self._arcs is None:
+            self._arcs = ArcChecker(scene.workspace, scene.obstacles, self._need + scene.distance_error)
+        settings = SearchSettings(
+            max_curvature=self.needle.max_curvature,
+            segment_length=opts.segment_length,
+            goal_bias=opts.goal_bias,
+            max_iterations=opts.max_iterations,
+            time_limit=opts.time_limit,
+            max_arc_angle=opts.max_arc_angle,
+            connect_candidates=opts.connect_candidates,
+            entry_dir=None if start is not None else self._entry_dir,
+            entry_cos=math.cos(opts.entry_cone) if opts.entry_cone is not None else -1.0,
+            bidirectional=opts.bidirectional,
+            greedy=opts.greedy,
+            passage=opts.passage_bias,
+            batch=opts.batch,
+        )
+        sampling = self._sampling
+        if start is not None:  # the box must also cover the start
+            lo = np.maximum(np.minimum(sampling.lower, start.position - opts.sampling_padding), scene.workspace.lower)
+            hi = np.minimum(np.maximum(sampling.upper, start.position + opts.sampling_padding), scene.workspace.upper)
+            sampling = Box(lo, hi)
+        outcome = Search(scene, self._arcs, settings, sampling).run(rng, start=start, t0=t0)
+        tree = Tree(*outcome.backward)
+        if not outcome.found:
+            return PlanResult(False, outcome.message, outcome.iterations, time.perf_counter() - t0, tree, variant=opts.variant)
+        message = f"connected after {outcome.iterations} samples ({len(tree)} backward + {outcome.forward[0].shape[0]} forward nodes"
+        return self._verified(tree, outcome.waypoints, outcome.entry, outcome.iterations, t0, message, from_pose=start is not None)
