@@ -44,15 +44,19 @@ CASES = {
     "walls-3.2mm": lambda rng: walls_scene(rng, 3.2).scene,
     "dbs": lambda rng: dbs_scene(),
 }
-#: label -> planner variant.
-PLANNERS = {"before": "legacy", "after": "improved"}
+#: label -> (planner variant, option overrides).
+PLANNERS = {"before": ("legacy", {}), "after": ("improved", {})}
+#: Ablations of the improved search, run on the narrow-passage cases only.
+ABLATIONS = {"no-passage": ("improved", {"passage_bias": 0.0}), "one-tree": ("improved", {"bidirectional": False})}
+ABLATION_CASES = ("crowded-500", "walls-4mm", "walls-3.4mm")
 #: The paper's Table 1 rows as (kmax, lambda).
 TABLE1_ROWS = [(1 / 20, 0.1), (1 / 20, 0.0), (1 / 25, 0.1), (1 / 30, 0.0), (1 / 30, 0.0)]
 SCENE_SEED = 1000
 
 
-def _planner(variant: str, scene, max_curvature: float = 1.0 / 25.0, **options) -> RRTPlanner:
-    return RRTPlanner(scene, Needle(max_curvature=max_curvature), RRTOptions(variant=variant, **options))
+def _planner(label: str, scene, max_curvature: float = 1.0 / 25.0, **options) -> RRTPlanner:
+    variant, overrides = {**PLANNERS, **ABLATIONS}[label]
+    return RRTPlanner(scene, Needle(max_curvature=max_curvature), RRTOptions(variant=variant, **overrides, **options))
 
 
 def _verified(scene, result, planner) -> bool:
@@ -72,12 +76,12 @@ def _trial(job: tuple) -> dict:
         base = dbs_scene()
         rng = np.random.default_rng(seed)
         scene = base.with_target(base.sample_target(rng))
-        planner = _planner(PLANNERS[name], scene, max_curvature=kmax, goal_bias=lam)
+        planner = _planner(name, scene, max_curvature=kmax, goal_bias=lam)
         result = planner.plan(rng)
         case = f"table1 row {row}"
     else:
         scene = CASES[case](np.random.default_rng(SCENE_SEED + seed))
-        planner = _planner(PLANNERS[name], scene, time_limit=time_limit)
+        planner = _planner(name, scene, time_limit=time_limit)
         rng = np.random.default_rng(seed)
         result = planner.plan(rng)
     return {"case": case, "seed": seed, "planner": name, "success": _verified(scene, result, planner), "seconds": result.seconds, "iterations": result.iterations}
@@ -107,14 +111,18 @@ def _summary(rows: list[dict]) -> list[dict]:
     return out
 
 
-def planner_scaling(seeds: int = 6, cases: list[str] | None = None, time_limit: float = 10.0, workers: int = 1, dbs_seeds: int = 30, table1_trials: int = 20) -> list[dict]:
-    """Run every case for both planners on the same scenes and seeds; return one summary row per
-    (case, planner) with verified success count, median time (all trials) and max time, s."""
+def planner_scaling(
+    seeds: int = 6, cases: list[str] | None = None, time_limit: float = 10.0, workers: int = 1, dbs_seeds: int = 30, table1_trials: int = 20, ablations: bool = True
+) -> list[dict]:
+    """Run every case for both planners (and the ablations on the narrow-passage cases) on the same
+    scenes and seeds; return one summary row per (case, planner) with the verified success count,
+    median time of all trials, median time of the successes and max time, s."""
     names = list(CASES) if cases is None else cases
     jobs = []
     for case in names:
         n = dbs_seeds if case == "dbs" else seeds
-        jobs += [(case, seed, name, time_limit, None) for seed in range(n) for name in PLANNERS]
+        labels = [*PLANNERS, *ABLATIONS] if (ablations and case in ABLATION_CASES) else list(PLANNERS)
+        jobs += [(case, seed, name, time_limit, None) for seed in range(n) for name in labels]
     if cases is None or "table1" in names:
         for row, (kmax, lam) in enumerate(TABLE1_ROWS, start=1):
             jobs += [("table1", 1000 * row + t, name, None, (kmax, lam, row)) for t in range(table1_trials) for name in PLANNERS]
@@ -134,14 +142,15 @@ def main() -> None:
     parser.add_argument("--table1-trials", type=int, default=20)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--time-limit", type=float, default=10.0)
+    parser.add_argument("--no-ablations", action="store_true", help="skip the ablations of the improved search")
     parser.add_argument("--cases", default=None, help="comma-separated subset of: " + ", ".join([*CASES, "table1"]))
     args = parser.parse_args()
     cases = None if args.cases is None else args.cases.split(",")
-    rows = planner_scaling(args.seeds, cases, args.time_limit, args.workers, args.dbs_seeds, args.table1_trials)
+    rows = planner_scaling(args.seeds, cases, args.time_limit, args.workers, args.dbs_seeds, args.table1_trials, not args.no_ablations)
     print(f"planner scaling ({args.time_limit:g} s limit; success = verified by needle_opt.verify.verify_plan)")
-    print(f"{'case':<16} {'planner':<7} {'success':>8} {'median':>9} {'med. ok':>9} {'max':>8}")
+    print(f"{'case':<16} {'planner':<10} {'success':>8} {'median':>9} {'med. ok':>9} {'max':>8}")
     for r in rows:
-        print(f"{r['case']:<16} {r['planner']:<7} {r['success']:>8} {r['median_s']:>8.3f}s {r['median_success_s']:>8.3f}s {r['max_s']:>7.2f}s")
+        print(f"{r['case']:<16} {r['planner']:<10} {r['success']:>8} {r['median_s']:>8.3f}s {r['median_success_s']:>8.3f}s {r['max_s']:>7.2f}s")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """The improved planner's search: a backward tree from the target, a forward tree from the entry
-zone (or a given start pose), certified batched arc checks, extension up to the first contact,
-greedy repeated extension (RRT-Connect's CONNECT), one-arc connections into the entry zone and biarc
-connections between the trees.
+zone (or a given start pose), grown in alternating batched rounds (``batch`` samples extend a tree
+at once: parents for all samples × all nodes in one call, all arcs certified in one call), with
+extension up to the first contact, greedy repeated extension (RRT-Connect's CONNECT as one longer
+arc), one-arc connections into the entry zone, biarc connections between the trees, and a share of
+samples retracted into narrow passages.
 
 Node storage, steering and connection are written once for both trees: a tree stores poses whose
 body x is its *direction of growth* (backward tree: from the target towards the entry; forward
