@@ -126,6 +126,7 @@ MATCHED = AdaptiveOptions(
 )
 
 
+@pytest.mark.slow
 def test_nees_is_inside_the_95_percent_chi_square_band():
     # the truth is the filter's model: ideal arcs, a backlash, a curvature scale drawn from the
     # prior, white bevel-angle and curvature noise, sigma = 1 mm imaging
@@ -141,6 +142,7 @@ def test_nees_is_inside_the_95_percent_chi_square_band():
     assert band[0] < overall < band[1], overall
 
 
+@pytest.mark.slow
 def test_plain_ekf_is_inconsistent_where_the_adaptive_one_is_not():
     """On a 20 % stiffer needle with 30 degrees of lag (not drawn from the prior: 1 and 1.3 sigma
     away) the 6-state filter is overconfident by an order of magnitude, the 8-state one is not

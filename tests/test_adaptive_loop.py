@@ -30,6 +30,7 @@ def _arrays(trial):
 
 
 @pytest.mark.parametrize("make", [LookAheadController, lambda: RecedingHorizonController(scene=dbs_scene_cached())])
+@pytest.mark.slow
 def test_switches_off_are_todays_loop_bit_for_bit(make):
     """adaptive=False, replan=False (even with a replanner at hand) is the plain-EKF loop exactly:
     every array and every metric but the wall times. (The same 8 trials were also compared with

@@ -83,6 +83,7 @@ def _times(text: str) -> list[float]:
     return [float(t) for t in re.findall(r"done in ([0-9.]+) s", text)]
 
 
+@pytest.mark.slow
 def test_planning_and_smoothing_show_progress_and_honest_wall_times(tmp_path, capsys):
     plan = tmp_path / "p.toml"
     assert main(["plan", "--seed", "4", "--out", str(plan)]) == 0

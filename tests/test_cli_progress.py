@@ -60,7 +60,14 @@ def test_the_command_clock_starts_with_the_process():
     import subprocess
     import sys
 
-    code = "import time; time.sleep(1.0); from needle_opt.app.progress import process_age; print(process_age())"
+    # load progress.py on its own (stdlib only) so the child does not spend seconds importing numpy
+    from needle_opt.app import progress as module
+
+    code = (
+        "import importlib.util, time; time.sleep(1.0); "
+        f"spec = importlib.util.spec_from_file_location('p', {module.__file__!r}); m = importlib.util.module_from_spec(spec); "
+        "spec.loader.exec_module(m); print(m.process_age())"
+    )
     age = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
     assert age >= 1.0  # the sleep before the call is counted, not only what follows it
     assert Progress(io.StringIO(), age=5.0).elapsed >= 5.0

@@ -134,6 +134,7 @@ def test_narrow_passage_walls_are_crossed(hole):
     np.testing.assert_allclose(dense[-1], scene.target, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_crowded_scene_is_solved_and_verified():
     scene = crowded_scene(np.random.default_rng(1000), 200).scene
     planner = RRTPlanner(scene, Needle(), RRTOptions(max_iterations=40000))
