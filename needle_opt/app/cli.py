@@ -551,12 +551,6 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
 _PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
 
 
-def _is_console_script() -> bool:
-    """Whether this process is the ``needle-opt`` command (not a test or a notebook calling main)."""
-    name = FilePath(sys.argv[0]).name if sys.argv else ""
-    return name in ("needle-opt", "__main__.py")
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``needle-opt plan: error: ...; see --help``), exit code 2."""
 
@@ -658,9 +652,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     from .progress import Progress, process_age
 
+    # run as a program (`needle-opt`, `python -m needle_opt`: no argv given), the command's clock
+    # starts with the process, imports included; called from Python, it starts here
+    progress = Progress(age=process_age() if argv is None else 0.0)
     argv = list(sys.argv[1:] if argv is None else argv)
-    # the command's clock starts with the process (imports included) when run as `needle-opt`
-    progress = Progress(age=process_age() if __name__ == "__main__" or _is_console_script() else 0.0)
     try:
         if len(argv) >= 2 and argv[0] == "study" and argv[1] in STUDIES:
             # the study owns its options (and their --help); nothing of them is parsed here
