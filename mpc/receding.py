@@ -46,6 +46,7 @@ import casadi as ca
 import numpy as np
 
 from needle_opt._validation import as_float, as_int, strict_options
+from needle_opt.casadi_model import arc, distances, soft_min
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import FALLBACK, LOST, OK, Command
 from needle_opt.kinematics import Pose
@@ -54,7 +55,6 @@ from needle_opt.path import Path
 from needle_opt.plan import Plan
 from needle_opt.rotations import quat_to_matrix
 from needle_opt.scene import Scene
-from needle_opt.smoothing import _segment
 
 from .base import NeedleSteering, bevel_rotation, check_estimate, check_gain, estimate_is_lost, position_sigma
 
@@ -99,21 +99,6 @@ class MPCWeights:
 #: Sharpness (1/mm) of the soft minimum over obstacle distances; it under-estimates the nearest
 #: distance by at most ln(#obstacles)/sharpness (0.6 mm for 11), so the constraint is conservative.
 _SOFTMIN_SHARPNESS = 4.0
-
-
-def _soft_min(values, sharpness: float):
-    """Smooth lower bound of ``min(values)``: ``m - ln(sum exp(-b (v - m))) / b`` with ``m = min``.
-
-    Shifting by the hard minimum keeps the exponentials in range; the expression is still smooth
-    (the identity holds for any shift).
-    """
-    hard = values[0]
-    for v in values[1:]:
-        hard = ca.fmin(hard, v)
-    total = 0
-    for v in values:
-        total += ca.exp(-sharpness * (v - hard))
-    return hard - ca.log(total) / sharpness
 
 
 @strict_options
@@ -264,7 +249,7 @@ class RecedingHorizonController(NeedleSteering):
         previous = u_last  # scaled by kmax, like V
         projector = ca.SX.eye(3) - end_tangent @ end_tangent.T
         for k in range(n):
-            rel_r, rel_p = _segment(U[:, k], ds)
+            rel_r, rel_p = arc(U[:, k], ds)
             p = p + rot @ rel_p
             rot = rot @ rel_r
             # w_pos, w_term are 0/1 masks (steps before the target depth, the step reaching it)
@@ -280,7 +265,7 @@ class RecedingHorizonController(NeedleSteering):
             lbg.append(-ca.inf)  # not 0: at u = 0 that bound would be active with a zero gradient
             ubg.append(1.0)
             if obstacles:
-                g.append(_soft_min([o.casadi_distance(p) for o in obstacles], _SOFTMIN_SHARPNESS) + sigma[k])
+                g.append(soft_min(distances(obstacles, p), _SOFTMIN_SHARPNESS) + sigma[k])
                 lbg.append(need)
                 ubg.append(ca.inf)
         x = ca.vertcat(ca.reshape(V, -1, 1), sigma)

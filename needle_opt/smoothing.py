@@ -2,48 +2,70 @@ r"""CasADi trajectory smoothing: from a feasible seed (the RRT) to a locally opt
 
 The needle is ``N`` constant-curvature segments of a common length ``h`` (a decision variable, so
 the total length ``N h`` is free). Each segment's control is the bending-curvature vector
-``u = (u_y, u_z)`` in the body y–z plane: curvature ``|u| <= kmax`` towards body direction
-``(0, u_y, u_z)``, with no angle wrap-around and no singularity at zero curvature. Its body angular
-velocity is ``omega = (0, -u_z, u_y)`` (perpendicular to the tangent), so a segment is an exact
-circular arc:
+``u = (u_y, u_z)`` of a roll-free frame; a segment is an exact circular arc
+(:func:`needle_opt.casadi_model.arc`). Multiple shooting: positions and rotation matrices of every
+node are decision variables tied by the arc equalities; the entry orientation is a free unit
+quaternion (the relaxed entry).
 
-.. math::
+Constraints: ``|u_k| <= kmax`` (the controls are scaled by κmax so the variables are O(1)); the
+clearance of every node and of ``intermediate_points`` points inside every arc >= needle radius +
+margin; the first position in the entry zone, its heading within the entry cone (optional); the
+last position at the target; nodes inside the workspace. A point's clearance is the soft minimum
+(sharpness 8/mm, :func:`needle_opt.casadi_model.soft_min`) of its kept obstacles' exact signed
+distances (each shape's ``casadi_distance``): one row per point instead of one per obstacle, and a
+lower bound of the nearest distance (by at most ``ln(k)/8`` mm when ``k`` obstacles are equally
+near, ~0 when one is nearest), so the NLP is never less safe than the exact distance. Objective
+(named weights in :class:`SmoothingOptions`): total length, curvature variation between segments,
+bevel-rotation effort, and a squared hinge that pushes each point to ``comfort_distance`` mm beyond
+the margin.
 
-    R_{k+1} = R_k \left(I + s_1 [\phi] + c_1 [\phi]^2\right), \quad
-    p_{k+1} = p_k + h R_k \left(e_x + c_1 \phi \times e_x + c_2 \phi \times (\phi \times e_x)\right),
-    \quad \phi = h\,\omega,
+Built once per anatomy, re-solved per target
+    The NLP depends on the scene's anatomy (:attr:`~needle_opt.scene.Scene.anatomy_digest`: workspace,
+    entry zone, obstacles), the :class:`~needle_opt.needle.Needle`, the segment count and the
+    options; the target (and with it an ``entry_direction="target"`` cone axis) is an NLP parameter.
+    :func:`smooth` keeps a bounded module-level cache of :class:`Smoother` objects keyed by that
+    content, so ``scene.with_target(...)``, a scene reloaded from its TOML file, or a per-target
+    study scene re-solve the same NLP.
+Constraint set from where the obstacles are (pruning)
+    A (point, obstacle) pair matters only where the obstacle is near that part of the path. Every
+    pair has a *relaxation* parameter added to its distance: 0 keeps the pair, ``1e4`` mm drops it
+    from the point's soft minimum exactly (and a point with no kept obstacle has its row freed), so
+    one cached NLP serves every seed. For a seed, a pair is kept when the obstacle comes within
+    ``pruning_distance`` mm beyond the comfort distance of the seed anywhere within
+    ``pruning_window`` mm of arc length of that point, or its nearest approach to the seed lies in
+    that window. After a solve every pair is checked at the solution; pairs that a relaxation let
+    through are switched on and the NLP is re-solved, warm-started (at most ``pruning_rounds``
+    times), so pruning never changes what is accepted. (Relaxing pairs through a large offset on a
+    per-pair constraint row was tried first: the rows stay in IPOPT's linear algebra and their huge
+    slacks stalled its complementarity — 2–4 times slower than dropping them.)
+A barrier that cannot run away
+    IPOPT's adaptive barrier update occasionally ran away on unseen scenes (hundreds of iterations,
+    Hessian regularisation up to 5e11); the default ``barrier="monotone"`` (Fiacco–McCormick)
+    decreases the barrier parameter monotonically, from ``1e-2`` (the seed is nearly feasible).
+Warm start
+    Each solution (primal and dual) is remembered under the plan it produced (bounded). Smoothing
+    that plan again (e.g. after the target moved) starts from the stored primal–dual point with a
+    small initial barrier parameter: a warm re-solve of a few iterations.
 
-with :math:`s_1 = \sin a / a`, :math:`c_1 = (1 - \cos a)/a^2`, :math:`c_2 = (a - \sin a)/a^3`,
-:math:`a = h |u|`, evaluated as power series in :math:`a^2` (truncation below 1e-10 relative for
-``a <= 1``; the options keep ``h kmax <= 1``), so the dynamics are exact arcs, smooth at ``u = 0``.
-Multiple shooting: positions and rotation matrices of every node are decision variables tied by
-these equalities; the entry orientation is a free unit quaternion (the relaxed entry).
-
-Constraints: ``|u_k| <= kmax``; exact signed clearance (each shape's ``casadi_distance``) >= needle
-radius + margin at every node and at ``intermediate_points`` points inside every arc; the first
-position in the entry zone, its heading within the entry cone (optional); the last position at the
-target; nodes inside the workspace. Objective (named weights in :class:`SmoothingOptions`): total
-length, curvature variation between segments, bevel-rotation effort, and a squared hinge that pushes
-the needle to ``comfort_distance`` mm beyond the margin.
-
-The NLP is built once per scene, segment count and options (:class:`Smoother`) and re-solved with
-the target as a parameter; :func:`smooth` caches smoothers. Every result is verified independently
+Every result is verified independently against the target it was asked to reach
 (:func:`needle_opt.verify.verify_plan`): on a solver failure or a failed verification the result has
-``success=False``, the reason, and the seed as fallback path.
+``success=False``, the reason, and the seed as fallback.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from ._validation import as_float, as_int, strict_options
+from . import casadi_model as cm
+from ._validation import as_array, as_float, as_int, strict_options
 from .errors import OptionsError, PathError, ScenarioError
 from .kinematics import Pose, Triplet, get_triplet, move_arrays, triplets_arrays
 from .needle import Needle, check_needle, check_same_needle
@@ -53,30 +75,40 @@ from .rotations import quat_about_x, quat_multiply, quat_to_matrix
 from .scene import Box, Scene, Sphere
 from .verify import Verification, verify_plan
 
-__all__ = ["SmoothingOptions", "SmoothingResult", "Smoother", "smooth", "straight_seed", "arc_seed"]
+__all__ = ["SmoothingOptions", "SmoothingResult", "Smoother", "smooth", "straight_seed", "arc_seed", "clear_cache"]
 
 # sqpmethod + qrqp (fine for the small MPC) did not finish within 2 minutes on this NLP
 # (~500 variables, ~700 constraints), so IPOPT is the only choice offered here.
 _SOLVERS = ("ipopt",)
+_BARRIERS = ("monotone", "adaptive")
+#: Added to a relaxed pair's distance, mm: far beyond any scene, so the pair drops out.
+_RELAXED = 1.0e4
+#: Sharpness of the soft minimum over a point's kept obstacles, 1/mm: the NLP's clearance is at
+#: most ln(k)/8 mm below the exact nearest distance (k obstacles equally near; ~0 when one is nearest).
+_SHARPNESS = 8.0
+_GRAPHS = ("sx", "mx")
 
 
 @strict_options
 @dataclass(frozen=True)
 class SmoothingOptions:
-    """Settings of the smoother (frozen, validated).
+    """Settings of the smoother (frozen, validated). κmax and the needle radius come from the
+    :class:`~needle_opt.needle.Needle` the smoother is given.
 
     Attributes
     ----------
     clearance_margin : float
         Required gap between needle surface and obstacles, mm (>= 0); the planner's default.
     segment_length : float
-        Nominal segment length, mm (> 0): :func:`smooth` uses ``N = ceil(1.15 · entry-to-target
-        distance / segment_length)`` segments; the common length ``h`` is then optimised.
+        Nominal segment length, mm (> 0): ``N = ceil(1.15 · entry-to-target distance /
+        segment_length)`` segments; the common length ``h`` is then optimised. A cached NLP whose
+        ``N`` is within −10 %…+25 % of that is reused rather than building another.
     target_tolerance : float
         Largest accepted distance of the replayed end from the target, mm (> 0). The NLP itself
         imposes the end position as an equality.
     entry_direction : (3,) array, "target" or None
-        Reference insertion direction for ``entry_cone`` (``"target"``: entry-zone centre → target).
+        Reference insertion direction for ``entry_cone`` (``"target"``: entry-zone centre → target,
+        recomputed for every target).
     entry_cone : float or None
         Largest angle between the entry heading and ``entry_direction``, rad; ``None`` frees it.
     weight_length : float
@@ -84,24 +116,38 @@ class SmoothingOptions:
     weight_curvature_variation : float
         Cost of ``sum |u_{k+1} - u_k|^2 / kmax^2`` (abrupt changes of curvature or bevel angle).
     weight_bevel_rotation : float
-        Cost of ``sum (u_k × u_{k+1})^2 / kmax^4``: bevel re-orientations weighted by curvature
-        (turning the bevel of a nearly straight needle is cheap, as it should be).
+        Cost of ``sum (u_k × u_{k+1})^2 / kmax^4``: bevel re-orientations weighted by curvature.
     weight_clearance : float
-        Cost of ``sum max(0, radius + margin + comfort - distance)^2`` (mm²) over nodes × obstacles.
+        Cost of ``sum max(0, radius + margin + comfort - clearance)^2`` (mm²) over the clearance
+        points (each point's soft-min clearance).
     comfort_distance : float
         Clearance beyond the margin that the clearance term asks for, mm (>= 0).
     intermediate_points : int
         Clearance-constrained points inside each arc, besides its end nodes (>= 0).
     clearance_safety : float
-        Extra clearance imposed in the NLP, mm (>= 0). Between two constrained points ``s`` mm
-        apart an arc passing a convex obstacle at distance ``b`` from its nearest feature dips by
-        about ``(s/2)^2 / (2 b)`` (≈ 0.09 mm for 3 mm segments, one intermediate point and
-        b = 1.5 mm); the verification that follows catches any remainder.
+        Extra clearance imposed in the NLP, mm (>= 0): between two constrained points an arc passing
+        a convex obstacle dips by about ``(s/2)^2 / (2 b)``; the verification catches any remainder.
+    pruning_window : float or None
+        Arc-length window, mm (> 0), of the constraint-set pruning (module docstring); ``None``
+        keeps every (point, obstacle) pair.
+    pruning_distance : float
+        A pair is kept when the obstacle comes within this distance (mm, >= 0) *beyond* the needle
+        radius + margin + comfort of the seed inside the window.
+    pruning_rounds : int
+        Re-solves allowed to switch on pairs that the solution violates (>= 0).
+    barrier : {"monotone", "adaptive"}
+        IPOPT's barrier-parameter update (``mu_strategy``).
+    warm_start : bool
+        Re-solve from the stored primal–dual solution when the seed is a plan this smoother produced.
+    graph : {"sx", "mx"}
+        How the NLP is built: ``"sx"`` inlines every segment and clearance point into one SX graph
+        (the fastest solves); ``"mx"`` calls the segment and clearance Functions mapped over an MX
+        graph, which builds about 10x faster and solves about 1.8x slower (measured on 8-obstacle
+        scenes) — for many anatomies each smoothed once.
     solver : {"ipopt"}
-        CasADi NLP solver (IPOPT with MUMPS, silent). ``sqpmethod`` was tried and is not offered:
-        it did not finish within 2 minutes on this problem.
+        CasADi NLP solver (IPOPT with MUMPS, silent).
     max_iterations : int
-        Solver iteration limit (>= 1).
+        Solver iteration limit per solve (>= 1).
     tolerance : float
         Solver optimality tolerance (> 0).
     path_spacing : float
@@ -120,6 +166,12 @@ class SmoothingOptions:
     comfort_distance: float = 2.0
     intermediate_points: int = 1
     clearance_safety: float = 0.1
+    pruning_window: float | None = 10.0
+    pruning_distance: float = 2.0
+    pruning_rounds: int = 3
+    barrier: str = "monotone"
+    warm_start: bool = True
+    graph: str = "sx"
     solver: str = "ipopt"
     max_iterations: int = 300
     tolerance: float = 1e-7
@@ -131,20 +183,27 @@ class SmoothingOptions:
         set_(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
         set_(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True))
         set_(self, "target_tolerance", as_float("target_tolerance", self.target_tolerance, E, positive=True))
-        for name in ("weight_length", "weight_curvature_variation", "weight_bevel_rotation", "weight_clearance", "comfort_distance", "clearance_safety"):
+        for name in ("weight_length", "weight_curvature_variation", "weight_bevel_rotation", "weight_clearance", "comfort_distance", "clearance_safety", "pruning_distance"):
             set_(self, name, as_float(name, getattr(self, name), E, nonnegative=True))
+        if self.pruning_window is not None:
+            set_(self, "pruning_window", as_float("pruning_window", self.pruning_window, E, positive=True))
         set_(self, "intermediate_points", as_int("intermediate_points", self.intermediate_points, E, low=0))
+        set_(self, "pruning_rounds", as_int("pruning_rounds", self.pruning_rounds, E, low=0))
         set_(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
         set_(self, "tolerance", as_float("tolerance", self.tolerance, E, positive=True))
         set_(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, positive=True))
         if self.solver not in _SOLVERS:
             raise OptionsError(f"solver must be one of {', '.join(_SOLVERS)}, got {self.solver!r}")
+        if self.graph not in _GRAPHS:
+            raise OptionsError(f"graph must be one of {', '.join(_GRAPHS)}, got {self.graph!r}")
+        if self.barrier not in _BARRIERS:
+            raise OptionsError(f"barrier must be one of {', '.join(_BARRIERS)}, got {self.barrier!r}")
+        if not isinstance(self.warm_start, bool):
+            raise OptionsError(f"warm_start must be True or False, got {self.warm_start!r}")
         if isinstance(self.entry_direction, str):
             if self.entry_direction != "target":
                 raise OptionsError(f"entry_direction must be a (3,) vector, 'target' or None, got {self.entry_direction!r}")
         elif self.entry_direction is not None:
-            from ._validation import as_array
-
             d = as_array("entry_direction", self.entry_direction, (3,), E)
             if np.linalg.norm(d) < 1e-12:
                 raise OptionsError("entry_direction must be non-zero")
@@ -159,20 +218,24 @@ class SmoothingOptions:
 class SmoothingResult:
     """Outcome of :func:`smooth` / :meth:`Smoother.solve`.
 
-    ``path``, ``entry`` and ``triplets`` are the smoothed plan when ``success`` and the seed's
-    otherwise (the fallback). ``objective`` maps ``"seed"`` and ``"smoothed"`` to the NLP objective.
-    ``length`` (mm), ``max_curvature`` (1/mm) and ``min_clearance`` (needle surface to obstacle, mm)
-    describe the returned plan as measured by the independent verification. ``controls`` (N, 2) are
-    the optimal curvature vectors (1/mm) and ``constraint_violation`` the largest violation of the
-    NLP's constraint and variable bounds at the returned solver point.
+    ``plan`` and ``path`` are the smoothed plan (and its path sampled every ``path_spacing`` mm) when
+    ``success`` and the seed's otherwise (the fallback). ``objective`` maps ``"seed"`` and
+    ``"smoothed"`` to the NLP objective. ``length`` (mm), ``max_curvature`` (1/mm) and
+    ``min_clearance`` (needle surface to obstacle, mm) describe the returned plan as measured by the
+    independent verification. ``controls`` (N, 2) are the optimal curvature vectors (1/mm) and
+    ``constraint_violation`` the largest violation of the NLP's bounds at the returned solver point.
+    ``seconds`` is the solve time (seed preparation, solver, verification) and ``build_seconds``
+    the NLP construction this call paid for (0 when a cached NLP was reused). ``iterations`` counts
+    IPOPT iterations over all rounds; ``rounds`` the solves (1 + pruning re-solves); ``warm``
+    whether it started from a stored primal–dual solution; ``kept_pairs`` the fraction of
+    (point, obstacle) clearance constraints kept by pruning in the last round.
     """
 
     success: bool
     status: str
     message: str
+    plan: Plan
     path: Path
-    entry: Pose
-    triplets: tuple[Triplet, ...]
     length: float
     max_curvature: float
     min_clearance: float
@@ -180,54 +243,23 @@ class SmoothingResult:
     iterations: int
     seconds: float
     verification: Verification | None = None
-    seed: Path | None = None
+    seed: Plan | None = None
     controls: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     constraint_violation: float = math.nan
-    plan: Plan | None = None
+    build_seconds: float = 0.0
+    rounds: int = 0
+    warm: bool = False
+    kept_pairs: float = math.nan
 
+    @property
+    def entry(self) -> Pose:
+        """Entry pose of :attr:`plan`."""
+        return self.plan.entry
 
-# ------------------------------------------------------------------------------------- dynamics
-
-
-def _series(a2, coefficients):
-    out = coefficients[-1]
-    for c in coefficients[-2::-1]:
-        out = c + a2 * out
-    return out
-
-
-_S1 = [1.0 / math.factorial(2 * n + 1) * (-1) ** n for n in range(7)]
-_C1 = [1.0 / math.factorial(2 * n + 2) * (-1) ** n for n in range(7)]
-_C2 = [1.0 / math.factorial(2 * n + 3) * (-1) ** n for n in range(7)]
-
-
-def _skew(v):
-    return ca.vertcat(
-        ca.horzcat(0, -v[2], v[1]),
-        ca.horzcat(v[2], 0, -v[0]),
-        ca.horzcat(-v[1], v[0], 0),
-    )
-
-
-def _segment(u, s):
-    """Relative rotation (3x3) and displacement (3,) of an arc of length ``s`` with curvature vector ``u``."""
-    phi = s * ca.vertcat(0, -u[1], u[0])
-    a2 = ca.sumsqr(phi)
-    k = _skew(phi)
-    rotation = ca.DM.eye(3) + _series(a2, _S1) * k + _series(a2, _C1) * (k @ k)
-    ex = ca.DM([1.0, 0.0, 0.0])
-    c1 = ca.cross(phi, ex)
-    displacement = s * (ex + _series(a2, _C1) * c1 + _series(a2, _C2) * ca.cross(phi, c1))
-    return rotation, displacement
-
-
-def _quat_to_matrix_ca(q):
-    x, y, z, w = q[0], q[1], q[2], q[3]
-    return ca.vertcat(
-        ca.horzcat(1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
-        ca.horzcat(2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
-        ca.horzcat(2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
-    )
+    @property
+    def triplets(self) -> tuple[Triplet, ...]:
+        """Forward triplets of :attr:`plan`."""
+        return self.plan.triplets
 
 
 def _controls_from_pose(position, quaternion, point):
@@ -235,118 +267,157 @@ def _controls_from_pose(position, quaternion, point):
     return np.array([kappa * math.cos(theta), kappa * math.sin(theta)])
 
 
+def _plan_key(plan: Plan) -> bytes:
+    data = np.concatenate([plan.entry.as_vector(), np.asarray(plan.triplets, dtype=float).ravel()])
+    return hashlib.sha256(data.tobytes()).digest()
+
+
 # ------------------------------------------------------------------------------------- smoother
 
 
+def _segment_function(kmax: float, m: int) -> ca.Function:
+    """SX Function of one segment: (p_k, p_k+1, R_k, R_k+1 (9, column-major), v_k, h) -> the 12
+    shooting residuals and the ``m - 1`` inner clearance points (3, m - 1)."""
+    p, p_next = ca.SX.sym("p", 3), ca.SX.sym("p_next", 3)
+    r, r_next = ca.SX.sym("r", 9), ca.SX.sym("r_next", 9)
+    v, h = ca.SX.sym("v", 2), ca.SX.sym("h")
+    frame = ca.reshape(r, 3, 3)
+    rel_r, rel_p = cm.arc(kmax * v, h)
+    residual = ca.vertcat(p_next - (p + frame @ rel_p), ca.reshape(ca.reshape(r_next, 3, 3) - frame @ rel_r, 9, 1))
+    inner = [p + frame @ cm.arc(kmax * v, h * j / m)[1] for j in range(1, m)]
+    return ca.Function("segment", [p, p_next, r, r_next, v, h], [residual, ca.horzcat(*inner) if inner else ca.SX(3, 0)])
+
+
+def _clearance_function(obstacles) -> ca.Function:
+    """SX Function (point (3,), relaxation (J,)) -> soft minimum of the relaxed signed distances (mm).
+
+    Relaxed pairs carry +1e4 mm: their exponentials underflow to exactly 0, so they drop out of the
+    value and the derivatives."""
+    p, relax = ca.SX.sym("p", 3), ca.SX.sym("relax", len(obstacles))
+    shifted = ca.vertcat(*cm.distances(obstacles, p)) + relax
+    return ca.Function("clearance", [p, relax], [cm.soft_min([shifted[j] for j in range(len(obstacles))], _SHARPNESS)])
+
+
+
 class Smoother:
-    """The smoothing NLP for one scene, segment count and option set, built once and re-solved.
+    """The smoothing NLP for one anatomy, needle, segment count and option set; re-solved per target.
 
     Parameters
     ----------
     scene : Scene
+        Only its anatomy (workspace, entry zone, obstacles) enters the NLP; the target is a
+        parameter of every :meth:`solve`.
     n_segments : int
         Number of constant-curvature segments N (>= 2).
     options : SmoothingOptions
     needle : Needle, optional
-        The needle (κmax bounds the curvature; clearance from its radius); default ``Needle()``.
+        κmax bounds the curvature, the radius enters the clearance; default ``Needle()``.
 
     Attributes
     ----------
     builds : int
         Class-wide count of NLP constructions (tests use it to prove reuse).
+    build_seconds : float
+        Time this NLP took to build, s.
     """
 
     builds = 0
 
     def __init__(self, scene: Scene, n_segments: int, options: SmoothingOptions | None = None, *, needle: Needle | None = None) -> None:
+        start_time = time.perf_counter()
         if not isinstance(scene, Scene):
             raise ScenarioError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
+        self.needle = needle = Needle() if needle is None else check_needle(needle, "smoother needle")
         self.options = options = SmoothingOptions() if options is None else options
         if not isinstance(options, SmoothingOptions):
             raise OptionsError(f"options must be SmoothingOptions, got {type(options).__name__}")
+        if options.segment_length * needle.max_curvature > 0.5:
+            raise OptionsError(f"segment_length * needle max_curvature must be <= 0.5 (arc angle per segment), got {options.segment_length * needle.max_curvature:.3g}")
         self.n = n = as_int("n_segments", n_segments, OptionsError, low=2)
-        self.scene = scene
-        self.needle = needle = Needle() if needle is None else check_needle(needle)
+        self.scene = scene  # the anatomy; its target is never used
+        self.anatomy_digest = scene.anatomy_digest
         Smoother.builds += 1
         kmax = needle.max_curvature
-        if options.segment_length * kmax > 0.5:
-            raise OptionsError(f"segment_length * needle max_curvature must be <= 0.5 (arc angle per segment), got {options.segment_length * kmax:.3g}")
         need = needle.radius + options.clearance_margin
         comfort = need + options.comfort_distance
+        obstacles = scene.obstacles
+        m = options.intermediate_points + 1  # clearance points per segment
+        self.n_points = n_points = n * m + 1
+        self._need = need + options.clearance_safety
 
-        P = ca.SX.sym("P", 3, n + 1)
-        Rs = ca.SX.sym("R", 9, n)  # rotation matrices of nodes 1..N, column-major
-        q0 = ca.SX.sym("q0", 4)
-        U = ca.SX.sym("U", 2, n)
-        h = ca.SX.sym("h")
-        target = ca.SX.sym("target", 3)
-        rotations = [_quat_to_matrix_ca(q0)] + [ca.reshape(Rs[:, k], 3, 3) for k in range(n)]
+        # "sx": one SX graph (the segment and clearance Functions inlined); "mx": an MX graph over
+        # the mapped Functions (see SmoothingOptions.graph)
+        _SYM = ca.MX.sym if options.graph == "mx" else ca.SX.sym
+        P = _SYM("P", 3, n + 1)
+        Rs = _SYM("R", 9, n)  # rotation matrices of nodes 1..N, column-major
+        q0 = _SYM("q0", 4)
+        V = _SYM("V", 2, n)  # curvature vectors in units of kmax: O(1) variables (better conditioned)
+        h = _SYM("h")
+        target = _SYM("target", 3)
+        relax = _SYM("relax", n_points * len(obstacles))  # point-major: pair (i, j) at i * J + j
+        frames = ca.horzcat(ca.reshape(cm.quat_to_matrix(q0), 9, 1), Rs)  # (9, n + 1)
 
-        g, lbg, ubg = [], [], []
-        clearance_points = [P[:, 0]]
+        segment = _segment_function(kmax, m).map(n)
+        residuals, inner = segment(P[:, :n], P[:, 1:], frames[:, :n], frames[:, 1:], V, ca.repmat(h, 1, n))
+        g, lbg, ubg = [ca.reshape(residuals, -1, 1)], [0.0] * (12 * n), [0.0] * (12 * n)
+        columns = [P[:, 0]]
         for k in range(n):
-            rel_r, rel_p = _segment(U[:, k], h)
-            g += [P[:, k + 1] - (P[:, k] + rotations[k] @ rel_p), ca.reshape(rotations[k + 1] - rotations[k] @ rel_r, 9, 1)]
-            lbg += [0.0] * 12
-            ubg += [0.0] * 12
-            for j in range(1, options.intermediate_points + 1):
-                _, mid = _segment(U[:, k], h * j / (options.intermediate_points + 1))
-                clearance_points.append(P[:, k] + rotations[k] @ mid)
-            clearance_points.append(P[:, k + 1])
+            if m > 1:
+                columns.append(inner[:, k * (m - 1) : (k + 1) * (m - 1)])
+            columns.append(P[:, k + 1])
+        points = ca.horzcat(*columns)  # (3, n_points): node, inner points, node, ...
         g.append(ca.sumsqr(q0))
         lbg.append(1.0)
         ubg.append(1.0)
-        for k in range(n):  # |u| <= kmax, a hair inside so solver tolerance never exceeds it
-            g.append(ca.sumsqr(U[:, k]))
-            lbg.append(0.0)
-            ubg.append((kmax * (1.0 - 1e-7)) ** 2)
+        # |u| <= kmax, a hair inside so solver tolerance never exceeds it
+        g.append(ca.sum1(V * V).T)
+        lbg += [0.0] * n
+        ubg += [(1.0 - 1e-7) ** 2] * n
+        self._first_clearance_row = len(lbg)
         hinge = 0
-        for point in clearance_points:
-            for obstacle in scene.obstacles:
-                d = obstacle.casadi_distance(point)
-                g.append(d)
-                lbg.append(need + options.clearance_safety)
-                ubg.append(ca.inf)
-                hinge += ca.fmax(0.0, comfort - d) ** 2
+        if obstacles:
+            clearance = _clearance_function(obstacles).map(n_points)
+            d = clearance(points, ca.reshape(relax, len(obstacles), n_points)).T  # (n_points,)
+            g.append(d)
+            lbg += [self._need] * n_points
+            ubg += [ca.inf] * n_points
+            hinge = ca.sumsqr(ca.fmax(0.0, comfort - d))
         zone = scene.entry_zone
         if isinstance(zone, Sphere):
             g.append(ca.sumsqr(P[:, 0] - ca.DM(zone.center)))
             lbg.append(0.0)
             ubg.append(zone.radius**2 * (1.0 - 1e-9))
-        entry_dir = self._entry_direction()
-        if entry_dir is not None:
-            g.append(ca.dot(rotations[0][:, 0], ca.DM(entry_dir)))
+        self._cone_axis = None
+        if options.entry_cone is not None:
+            if options.entry_direction == "target":
+                axis = (target - ca.DM(scene.entry_center)) / ca.norm_2(target - ca.DM(scene.entry_center))
+            else:
+                axis = ca.DM(options.entry_direction)
+            g.append(ca.dot(frames[0:3, 0], axis))
             lbg.append(math.cos(options.entry_cone) + 1e-9)
             ubg.append(1.0)
         g.append(P[:, n] - target)
         lbg += [0.0] * 3
         ubg += [0.0] * 3
 
-        variation = sum(ca.sumsqr(U[:, k + 1] - U[:, k]) for k in range(n - 1)) / kmax**2
-        rotation = sum((U[0, k] * U[1, k + 1] - U[1, k] * U[0, k + 1]) ** 2 for k in range(n - 1)) / kmax**4
+        variation = ca.sumsqr(V[:, 1:] - V[:, :-1])
+        rotation = ca.sumsqr(V[0, :-1] * V[1, 1:] - V[1, :-1] * V[0, 1:])
         objective = (
             options.weight_length * n * h
             + options.weight_curvature_variation * variation
             + options.weight_bevel_rotation * rotation
             + options.weight_clearance * hinge
         )
-        x = ca.vertcat(ca.reshape(P, -1, 1), ca.reshape(Rs, -1, 1), q0, ca.reshape(U, -1, 1), h)
+        x = ca.vertcat(ca.reshape(P, -1, 1), ca.reshape(Rs, -1, 1), q0, ca.reshape(V, -1, 1), h)
         self._sizes = (3 * (n + 1), 9 * n, 4, 2 * n, 1)
-        problem = {"x": x, "f": objective, "g": ca.vertcat(*g), "p": target}
-        solver_options = {
-            "ipopt.print_level": 0,
-            "ipopt.sb": "yes",
-            "print_time": False,
-            "ipopt.max_iter": options.max_iterations,
-            "ipopt.tol": options.tolerance,
-            "ipopt.constr_viol_tol": 1e-9,  # verification demands the bounds, not IPOPT's 1e-4 default
-            "ipopt.bound_relax_factor": 0.0,
-            "ipopt.mu_strategy": "adaptive",
-        }
-        self._solver = ca.nlpsol("needle_smoother", options.solver, problem, solver_options)
-        self._objective = ca.Function("objective", [x, target], [objective])
-        self._lbg = np.array(lbg)
-        self._ubg = np.array(ubg)
+        params = ca.vertcat(target, relax)
+        self._problem = {"x": x, "f": objective, "g": ca.vertcat(*g), "p": params}
+        self._solver = ca.nlpsol("needle_smoother", options.solver, self._problem, self._solver_options(warm=False))
+        self._warm_solver: Any = None
+        self._objective = ca.Function("objective", [x, params], [objective])
+        self._points = ca.Function("clearance_points", [x], [points])
+        self._lbg = np.array(lbg, dtype=float)
+        self._ubg = np.array(ubg, dtype=float)
         lbx = np.full(x.shape[0], -np.inf)
         ubx = np.full(x.shape[0], np.inf)
         lo, hi = scene.workspace.lower, scene.workspace.upper
@@ -358,20 +429,42 @@ class Smoother:
         h_index = x.shape[0] - 1
         lbx[h_index], ubx[h_index] = 0.05, 0.5 / kmax
         self._lbx, self._ubx = lbx, ubx
+        self._states: OrderedDict[bytes, tuple] = OrderedDict()
+        self.build_seconds = time.perf_counter() - start_time
 
-    def _entry_direction(self) -> np.ndarray | None:
-        options, scene = self.options, self.scene
-        if options.entry_cone is None:
-            return None
-        if options.entry_direction == "target":
-            d = scene.target - scene.entry_center
-            return d / np.linalg.norm(d)
-        return np.array(options.entry_direction)
+    def _solver_options(self, warm: bool) -> dict:
+        options = self.options
+        solver_options = {
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "print_time": False,
+            "error_on_fail": False,
+            "calc_lam_p": False,
+            "ipopt.max_iter": options.max_iterations,
+            "ipopt.tol": options.tolerance,
+            "ipopt.constr_viol_tol": 1e-9,  # verification demands the bounds, not IPOPT's 1e-4 default
+            "ipopt.bound_relax_factor": 0.0,
+            "ipopt.mu_strategy": options.barrier,
+            # the seed is feasible or nearly so: start the barrier at 1e-2 rather than 0.1
+            "ipopt.mu_init": 1e-2,
+        }
+        if warm:
+            # start close to the central path of the previous solution: small barrier, tiny pushes
+            solver_options.update(
+                {
+                    "ipopt.warm_start_init_point": "yes",
+                    "ipopt.mu_init": 1e-4,
+                    "ipopt.warm_start_bound_push": 1e-6,
+                    "ipopt.warm_start_slack_bound_push": 1e-6,
+                    "ipopt.warm_start_mult_bound_push": 1e-6,
+                }
+            )
+        return solver_options
 
-    # --------------------------------------------------------------------------------- warm start
+    # --------------------------------------------------------------------------------- seeds
     def initial_guess(self, seed: Path) -> np.ndarray:
         """Decision vector from a seed path: N + 1 poses at equal arc length, exact arcs between."""
-        n = self.n
+        n, kmax = self.n, self.needle.max_curvature
         h = seed.length / n
         start = seed.point_at(0.0)
         p, q = start.position, start.quaternion
@@ -381,8 +474,8 @@ class Smoother:
         for k in range(n):
             u = _controls_from_pose(p, q, targets[k])
             kappa = float(np.linalg.norm(u))
-            if kappa > self.needle.max_curvature:
-                u *= self.needle.max_curvature / kappa
+            if kappa > kmax:
+                u *= kmax / kappa
             theta = math.atan2(u[1], u[0]) if kappa > 0 else 0.0
             # the NLP frames carry no roll: bend in direction theta without rotating the frame
             step_p, step_q = move_arrays(p, q, theta, h, float(np.linalg.norm(u)))
@@ -391,152 +484,322 @@ class Smoother:
             positions.append(p)
             matrices.append(quat_to_matrix(q).reshape(-1, order="F"))
             controls.append(u)
-        return np.concatenate([np.ravel(np.array(positions)), np.ravel(np.array(matrices)), start.quaternion, np.ravel(np.array(controls)), [h]])
+        return np.concatenate([np.ravel(np.array(positions)), np.ravel(np.array(matrices)), start.quaternion, np.ravel(np.array(controls)) / kmax, [h]])
+
+    def relaxation(self, x: np.ndarray) -> np.ndarray:
+        """Pruning parameters for the clearance points of decision vector ``x``: 0 keeps a
+        (point, obstacle) pair, a large offset relaxes it (point-major, shape (n_points · J,))."""
+        n_obstacles = len(self.scene.obstacles)
+        keep = np.ones((self.n_points, n_obstacles), dtype=bool)
+        window = self.options.pruning_window
+        if window is not None and n_obstacles:
+            points = np.array(self._points(x)).T  # (n_points, 3)
+            distance = self.scene.obstacle_distances(points)  # (n_points, J)
+            s = np.arange(self.n_points) * (x[-1] / (self.options.intermediate_points + 1))
+            near = distance <= self._need + self.options.comfort_distance + self.options.pruning_distance
+            near[np.argmin(distance, axis=0), np.arange(n_obstacles)] = True  # each obstacle's nearest approach
+            within = np.abs(s[:, None] - s[None, :]) <= window  # (point, point) arc-length window
+            keep = (within.astype(np.int32) @ near.astype(np.int32)) > 0
+        return np.where(keep, 0.0, _RELAXED).ravel()
 
     # --------------------------------------------------------------------------------- solve
-    def solve(self, seed: Path, target: np.ndarray | None = None) -> SmoothingResult:
-        """Smooth ``seed`` (a forward :class:`~needle_opt.path.Path`) towards ``target`` (default: the scene's)."""
+    def solve(self, seed: Plan | Path, target: Any = None) -> SmoothingResult:
+        """Smooth ``seed`` towards ``target`` (3,) mm and verify the result against that target.
+
+        ``seed`` is a forward :class:`~needle_opt.path.Path` or :class:`~needle_opt.plan.Plan`
+        (entry → near the target). ``target`` defaults to the plan's target (for a Plan) or the
+        scene's. A plan this smoother produced is re-solved warm from its stored solution.
+        """
         start_time = time.perf_counter()
-        if not isinstance(seed, Path):
-            raise PathError(f"seed must be a needle_opt.Path, got {type(seed).__name__}")
-        scene, options = self.scene, self.options
-        target = scene.target if target is None else np.asarray(target, dtype=float)
-        x0 = self.initial_guess(seed)
-        seed_objective = float(self._objective(x0, target))
-        result = self._solver(x0=x0, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg, p=target)
-        stats = self._solver.stats()
+        options = self.options
+        if isinstance(seed, Plan):
+            check_same_needle(seed.needle, "the seed plan", self.needle, "the smoother")
+            # the result lives in the plan's scene when it is this anatomy (e.g. a re-targeted copy)
+            scene = seed.scene if seed.scene.anatomy_digest == self.anatomy_digest else self.scene
+            target = seed.target if target is None else target
+            seed_plan = seed
+        elif isinstance(seed, Path):
+            scene = self.scene
+            target = scene.target if target is None else target
+            seed_plan = None
+        else:
+            raise PathError(f"seed must be a needle_opt.Plan or Path, got {type(seed).__name__}")
+        target = as_array("target", target, (3,), ScenarioError)
+        if seed_plan is None:
+            seed_path = seed
+            seed_plan = Plan.from_path(seed, self.needle, scene, target)  # validates the seed's curvature
+        else:
+            seed_plan = Plan(seed_plan.entry, seed_plan.triplets, self.needle, target, scene)
+            seed_path = seed_plan.path()
+        state = self._states.get(_plan_key(seed_plan)) if options.warm_start else None
+        warm = state is not None
+        if warm:
+            x0, lam_x0, lam_g0, relax = state
+        else:
+            x0 = self.initial_guess(seed_path)
+            lam_x0 = lam_g0 = None
+            relax = self.relaxation(x0)
+        params = np.concatenate([target, relax])
+        seed_objective = float(self._objective(x0, params))
+        iterations, rounds = 0, 0
+        while True:
+            rounds += 1
+            solver = self._solver
+            arguments = dict(x0=x0, lbx=self._lbx, ubx=self._ubx, lbg=self._lower(relax), ubg=self._ubg, p=params)
+            if lam_x0 is not None:
+                solver = self._warm()
+                arguments.update(lam_x0=lam_x0, lam_g0=lam_g0)
+            out = solver(**arguments)
+            stats = solver.stats()
+            iterations += int(stats.get("iter_count", 0))
+            x = np.array(out["x"]).ravel()
+            if not stats.get("success", False) or rounds > options.pruning_rounds:
+                break
+            # pairs the relaxation let through: switch them on (with their window) and re-solve warm
+            violated = self._violated_relaxed_pairs(x, relax)
+            if not violated.any():
+                break
+            relax = np.minimum(relax, self.relaxation(x))
+            relax[violated] = 0.0
+            params = np.concatenate([target, relax])
+            x0, lam_x0, lam_g0 = x, np.array(out["lam_x"]).ravel(), np.array(out["lam_g"]).ravel()
         status = str(stats.get("return_status", "unknown"))
-        iterations = int(stats.get("iter_count", -1))
-        x = np.array(result["x"]).ravel()
-        smoothed_objective = float(result["f"])
-        g = np.array(result["g"]).ravel()
+        smoothed_objective = float(out["f"])
+        g = np.array(out["g"]).ravel()
         violation = float(
-            max(np.max(np.maximum(self._lbg - g, 0.0)), np.max(np.maximum(g - self._ubg, 0.0)), np.max(np.maximum(self._lbx - x, 0.0)), np.max(np.maximum(x - self._ubx, 0.0)))
+            max(np.max(np.maximum(self._lower(relax) - g, 0.0)), np.max(np.maximum(g - self._ubg, 0.0)), np.max(np.maximum(self._lbx - x, 0.0)), np.max(np.maximum(x - self._ubx, 0.0)))
         )
-        fallback = self._fallback(seed, target, start_time, status, iterations, seed_objective, smoothed_objective)
+        kept = float(np.mean(relax == 0.0)) if relax.size else 1.0
+        common = dict(iterations=iterations, rounds=rounds, warm=warm, kept_pairs=kept, status=status, start_time=start_time,
+                      objective={"seed": seed_objective, "smoothed": smoothed_objective})
         if not stats.get("success", False):
-            return fallback(f"solver did not converge: {status}")
+            return self._fallback(seed_plan, seed_path, target, f"solver did not converge: {status}", **common)
+        if self._violated_relaxed_pairs(x, relax).any():
+            return self._fallback(seed_plan, seed_path, target, f"pruned constraints still violated after {rounds} rounds", **common)
         n = self.n
         sizes = np.cumsum((0,) + self._sizes)
         positions = x[sizes[0] : sizes[1]].reshape(n + 1, 3)
         q0 = x[sizes[2] : sizes[3]]
-        controls = x[sizes[3] : sizes[4]].reshape(n, 2)
+        controls = self.needle.max_curvature * x[sizes[3] : sizes[4]].reshape(n, 2)
         entry = Pose(positions[0], q0 / np.linalg.norm(q0))
         triplets, pose = [], entry
         for point in positions[1:-1].tolist() + [target.tolist()]:
             t = get_triplet(pose, point)
             triplets.append(t)
             pose = Pose(*move_arrays(pose.position, pose.quaternion, *t))
-        verification = verify_plan(
-            scene,
-            entry,
-            triplets,
-            needle=self.needle,
-            margin=options.clearance_margin,
-            target=target,
-            target_tolerance=options.target_tolerance,
-            entry_direction=self._entry_direction(),
-            entry_cone=options.entry_cone,
-        )
+        verification = self._verify(entry, triplets, target)
         if not verification.ok:
-            return fallback("smoothed plan failed verification: " + "; ".join(verification.reasons))
-        path = Path.from_triplets(entry, triplets).interpolate(options.path_spacing, method="arc")
+            return self._fallback(seed_plan, seed_path, target, "smoothed plan failed verification: " + "; ".join(verification.reasons), **common)
+        plan = Plan(entry, tuple(triplets), self.needle, target, scene)
+        if options.warm_start:
+            self._remember(plan, x, np.array(out["lam_x"]).ravel(), np.array(out["lam_g"]).ravel(), relax)
+        path = plan.path(options.path_spacing)
         return SmoothingResult(
             True,
             status,
-            f"smoothed in {iterations} iterations: length {verification.length:.1f} mm, objective {seed_objective:.3g} -> {smoothed_objective:.3g}",
+            f"smoothed in {iterations} iterations ({rounds} round{'s' if rounds > 1 else ''}{', warm' if warm else ''}): "
+            f"length {verification.length:.1f} mm, objective {seed_objective:.3g} -> {smoothed_objective:.3g}",
+            plan,
             path,
-            entry,
-            tuple(triplets),
             verification.length,
             verification.max_curvature,
             verification.min_clearance,
-            {"seed": seed_objective, "smoothed": smoothed_objective},
+            common["objective"],
             iterations,
             time.perf_counter() - start_time,
             verification,
-            seed,
+            seed_plan,
             controls,
             violation,
-            Plan(entry, tuple(triplets), self.needle, target, scene),
+            0.0,
+            rounds,
+            warm,
+            kept,
         )
 
-    def _fallback(self, seed, target, start_time, status, iterations, seed_objective, smoothed_objective):
-        scene, options = self.scene, self.options
+    def _lower(self, relax: np.ndarray) -> np.ndarray:
+        """Constraint lower bounds with the rows of points whose every obstacle is relaxed freed
+        (-inf): such a row is constant, and a huge finite slack would stall IPOPT's complementarity."""
+        lbg = self._lbg
+        if relax.size:
+            free = np.all(relax.reshape(self.n_points, -1) > 0.0, axis=1)
+            if free.any():
+                lbg = lbg.copy()
+                lbg[self._first_clearance_row + np.flatnonzero(free)] = -np.inf
+        return lbg
 
-        def make(message: str) -> SmoothingResult:
-            triplets = tuple(seed.triplets())
-            verification = verify_plan(
-                scene, seed.entry, triplets, needle=self.needle, margin=options.clearance_margin, target=target, target_tolerance=options.target_tolerance
-            )
-            return SmoothingResult(
-                False,
-                status,
-                message + " (the seed is returned as the fallback)",
-                seed,
-                seed.entry,
-                triplets,
-                verification.length,
-                verification.max_curvature,
-                verification.min_clearance,
-                {"seed": seed_objective, "smoothed": smoothed_objective},
-                iterations,
-                time.perf_counter() - start_time,
-                verification,
-                seed,
-            )
+    def _warm(self):
+        if self._warm_solver is None:  # built on the first warm solve (a second nlpsol of the same problem)
+            self._warm_solver = ca.nlpsol("needle_smoother_warm", self.options.solver, self._problem, self._solver_options(warm=True))
+        return self._warm_solver
 
-        return make
+    def _violated_relaxed_pairs(self, x: np.ndarray, relax: np.ndarray) -> np.ndarray:
+        """Relaxed pairs whose true distance at ``x`` is below the NLP's clearance bound (mask like ``relax``)."""
+        if not self.scene.obstacles:
+            return np.zeros(0, dtype=bool)
+        points = np.array(self._points(x)).T
+        distance = self.scene.obstacle_distances(points).ravel()
+        return (relax > 0.0) & (distance < self._need - 1e-9)
+
+    def _remember(self, plan: Plan, x, lam_x, lam_g, relax) -> None:
+        key = _plan_key(plan)
+        self._states[key] = (x, lam_x, lam_g, relax)
+        self._states.move_to_end(key)
+        while len(self._states) > _STATES_PER_SMOOTHER:
+            self._states.popitem(last=False)
+
+    def _verify(self, entry: Pose, triplets, target: np.ndarray) -> Verification:
+        options = self.options
+        return verify_plan(
+            self.scene,
+            entry,
+            triplets,
+            needle=self.needle,
+            target=target,
+            margin=options.clearance_margin,
+            target_tolerance=options.target_tolerance,
+            entry_direction=self._entry_direction(target),
+            entry_cone=options.entry_cone,
+        )
+
+    def _entry_direction(self, target: np.ndarray) -> np.ndarray | None:
+        options = self.options
+        if options.entry_cone is None:
+            return None
+        if options.entry_direction == "target":
+            d = target - self.scene.entry_center
+            return d / np.linalg.norm(d)
+        return np.array(options.entry_direction)
+
+    def _fallback(self, seed_plan: Plan, seed_path: Path, target, message, *, iterations, rounds, warm, kept_pairs, status, start_time, objective) -> SmoothingResult:
+        options = self.options
+        verification = verify_plan(
+            seed_plan.scene, seed_plan.entry, seed_plan.triplets, needle=self.needle, target=target, margin=options.clearance_margin, target_tolerance=options.target_tolerance
+        )
+        return SmoothingResult(
+            False,
+            status,
+            message + " (the seed is returned as the fallback)",
+            seed_plan,
+            seed_path,
+            verification.length,
+            verification.max_curvature,
+            verification.min_clearance,
+            objective,
+            iterations,
+            time.perf_counter() - start_time,
+            verification,
+            seed_plan,
+            rounds=rounds,
+            warm=warm,
+            kept_pairs=kept_pairs,
+        )
 
 
+# ------------------------------------------------------------------------------------- cache
+
+#: Smoothers kept by :func:`smooth` (each holds an IPOPT instance of a few MB).
+CACHE_SIZE = 16
+_STATES_PER_SMOOTHER = 32
 _CACHE: "OrderedDict[tuple, Smoother]" = OrderedDict()
-_CACHE_SIZE = 16
+
+
+def clear_cache() -> None:
+    """Forget every cached :class:`Smoother` (and their stored warm starts)."""
+    _CACHE.clear()
+
+
+def _segments(scene: Scene, target: np.ndarray, options: SmoothingOptions) -> int:
+    depth = float(np.linalg.norm(target - scene.entry_center))
+    return max(2, math.ceil(1.15 * depth / options.segment_length))
+
+
+def smoother_for(scene: Scene, needle: Needle, target: Any = None, options: SmoothingOptions | None = None, *, seed: Plan | None = None) -> tuple[Smoother, float]:
+    """The cached :class:`Smoother` for this anatomy, needle and options (built on a miss).
+
+    Returns the smoother and the build time paid by this call (s, 0 on a hit). A cached NLP whose
+    segment count is within −10 %…+25 % of the one ``target`` asks for is reused (``h`` is free, so
+    any count in that range discretises the path well); one that holds a warm start for ``seed``
+    (a plan it produced) wins.
+    """
+    options = SmoothingOptions() if options is None else options
+    target = scene.target if target is None else np.asarray(target, dtype=float)
+    wanted = _segments(scene, target, options)
+    base = (scene.anatomy_digest, needle, options)
+    candidates = [key[-1] for key in _CACHE if key[:-1] == base and math.ceil(0.9 * wanted) <= key[-1] <= math.ceil(1.25 * wanted)]
+    warm = [c for c in candidates if seed is not None and _plan_key(seed) in _CACHE[base + (c,)]._states]
+    if warm:
+        n = warm[0]
+    elif candidates:
+        n = min(candidates, key=lambda c: (abs(c - wanted), c))
+    else:
+        n = wanted
+    key = base + (n,)
+    smoother = _CACHE.get(key)
+    built = 0.0
+    if smoother is None:
+        smoother = _CACHE[key] = Smoother(scene, n, options, needle=needle)
+        built = smoother.build_seconds
+    _CACHE.move_to_end(key)
+    while len(_CACHE) > CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return smoother, built
 
 
 def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: SmoothingOptions | None = None, *, needle: Needle | None = None) -> SmoothingResult:
-    """Smooth a seed (a :class:`~needle_opt.plan.Plan`, or a forward :class:`Path` entry → target); see the module docstring.
+    """Smooth a forward seed (entry → target); see the module docstring.
 
-    A plan brings its scene, needle and target (a ``scene`` or ``needle`` that contradicts it is an
-    :class:`OptionsError`); a bare path needs ``scene`` and smooths towards ``scene.target`` with
-    ``needle`` (default ``Needle()``). The NLP is cached by scene content, segment count, needle and
-    options, so repeated calls (also on an equal scene reloaded from TOML) re-solve it.
+    Parameters
+    ----------
+    plan_or_path : Plan or Path
+        A :class:`~needle_opt.plan.Plan` (its scene, needle and target are used) or a bare forward
+        :class:`~needle_opt.path.Path` (then ``scene`` is required and the target is
+        ``scene.target``).
+    scene : Scene, optional
+        Required with a Path. With a Plan: a scene of the same anatomy (``anatomy_digest``) to
+        re-target the plan to ``scene.target`` (e.g. ``scene.with_target(...)`` or the scene reloaded
+        from its TOML file); another anatomy is an :class:`OptionsError`.
+    options : SmoothingOptions, optional
+    needle : Needle, optional
+        With a Path, the needle (default ``Needle()``); with a Plan it must equal the plan's needle.
+
+    The NLP is cached by anatomy, needle, segment count and options (:func:`smoother_for`), so
+    repeated calls, re-targeted scenes and equal scenes reloaded from TOML re-solve it; smoothing
+    a plan this function returned (e.g. re-targeted) is a warm re-solve.
 
     Raises
     ------
     PathError, ScenarioError, OptionsError
-        For a malformed seed, scene or options (bad input). An infeasible or failed smoothing is
-        not an exception: it returns ``success=False`` with the reason and the seed as fallback.
+        For a malformed seed, scene, needle or options (bad input). An infeasible or failed
+        smoothing is not an exception: it returns ``success=False`` with the reason and the seed as
+        fallback.
     """
     options = SmoothingOptions() if options is None else options
     if not isinstance(options, SmoothingOptions):
         raise OptionsError(f"options must be SmoothingOptions, got {type(options).__name__}")
     if isinstance(plan_or_path, Plan):
         plan = plan_or_path
-        if scene is not None and (not isinstance(scene, Scene) or scene.digest != plan.scene.digest):
-            name = scene.name if isinstance(scene, Scene) else type(scene).__name__
-            raise OptionsError(f"the plan was made in scene {plan.scene.name!r} ({plan.scene.digest[:12]}) but smooth got scene {name!r}; pass scene=None")
         if needle is not None:
-            check_same_needle(needle, "smooth(needle=)", plan.needle, "the plan")
-        scene, needle, target, path = plan.scene, plan.needle, plan.target, plan.path()
+            check_same_needle(check_needle(needle), "smooth(needle=)", plan.needle, "the plan")
+        if scene is None:
+            seed = plan
+        else:
+            if not isinstance(scene, Scene) or scene.anatomy_digest != plan.scene.anatomy_digest:
+                name = f"{scene.name!r} ({scene.anatomy_digest[:12]})" if isinstance(scene, Scene) else type(scene).__name__
+                raise OptionsError(
+                    f"the plan was made in the anatomy of scene {plan.scene.name!r} ({plan.scene.anatomy_digest[:12]}) but smooth got scene {name}; "
+                    "pass scene=None, or a scene with the same anatomy (e.g. scene.with_target(...)) to re-target the plan"
+                )
+            seed = Plan(plan.entry, plan.triplets, plan.needle, scene.target, scene)
     elif isinstance(plan_or_path, Path):
         if not isinstance(scene, Scene):
             raise ScenarioError(f"scene must be a needle_opt.Scene when smoothing a bare Path, got {type(scene).__name__}")
-        needle = Needle() if needle is None else check_needle(needle)
-        target, path = scene.target, plan_or_path
+        seed = Plan.from_path(plan_or_path, Needle() if needle is None else check_needle(needle), scene)
     else:
         raise PathError(f"smooth needs a plan or path (needle_opt.Plan or Path), got {type(plan_or_path).__name__}")
-    # N depends on the scene only (not on the seed's length: h is free), so one NLP serves all seeds
-    depth = float(np.linalg.norm(target - scene.entry_center))
-    n = max(2, math.ceil(1.15 * depth / options.segment_length))
-    key = (scene.digest, n, options, needle)
-    smoother = _CACHE.get(key)
-    if smoother is None:
-        smoother = _CACHE[key] = Smoother(scene, n, options, needle=needle)
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    else:
-        _CACHE.move_to_end(key)
-    return smoother.solve(path, target)
+    smoother, built = smoother_for(seed.scene, seed.needle, seed.target, options, seed=seed)
+    result = smoother.solve(seed)
+    return replace(result, build_seconds=built) if built else result
 
 
 # ------------------------------------------------------------------------------------- seeds
@@ -561,9 +824,8 @@ def arc_seed(scene: Scene, bend: float = math.radians(15.0), direction: np.ndarr
         if scene.obstacles:
             d = scene.obstacle_distances(line)
             i, j = np.unravel_index(np.argmin(d), d.shape)
-            closest = scene.obstacles[j]
-            center = closest.center if hasattr(closest, "center") else 0.5 * (closest.start + closest.end)
-            direction = line[i] - center
+            lo, hi = scene.obstacles[j].bounds()
+            direction = line[i] - 0.5 * (lo + hi)
         else:
             direction = np.array([0.0, 0.0, 1.0])
     side = np.asarray(direction, float) - np.dot(direction, axis) * axis

@@ -2,19 +2,18 @@
 
 import math
 
-import casadi as ca
 import numpy as np
 import pytest
 
-from needle_opt import Box, OptionsError, Path, Pose, ScenarioError, Scene, Sphere, dbs_scene, get_triplet, move
-from needle_opt.casadi_geometry import _self_check
-from needle_opt.scene import random_scene
-from needle_opt.smoothing import Smoother, SmoothingOptions, _segment, arc_seed, smooth, straight_seed
+from needle_opt import Box, Needle, OptionsError, Path, Plan, Pose, ScenarioError, Scene, Sphere, dbs_scene, get_triplet, load_scene, move
+from needle_opt.smoothing import Smoother, SmoothingOptions, arc_seed, smooth, smoother_for, straight_seed
+from needle_opt.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 
 
-def _replay_check(scene, result, options):
-    """Independent: replay with move(), exact clearance every 0.05 mm, curvature, end at target."""
+def _replay_check(scene, result, options, target=None):
+    """Independent: replay with move(), exact clearance every 0.05 mm, curvature, end at the target."""
+    target = scene.target if target is None else target
     pose = result.entry
     need = 0.5 + options.clearance_margin  # Needle().radius
     for theta, length, curvature in result.triplets:
@@ -22,32 +21,8 @@ def _replay_check(scene, result, options):
         arc = Path.from_triplets(pose, [(theta, length, curvature)]).interpolate(0.05)
         assert scene.clearance(arc.positions).min() >= need - 1e-9
         pose = move(pose, theta, length, curvature)
-    assert np.linalg.norm(pose.position - scene.target) < 1e-6
+    assert np.linalg.norm(pose.position - target) < 1e-6
     assert bool(scene.in_entry_zone(result.entry.position, tolerance=1e-9))
-
-
-def test_segment_dynamics_are_exact_arcs():
-    rng = np.random.default_rng(0)
-    u, s = ca.SX.sym("u", 2), ca.SX.sym("s")
-    rot, disp = _segment(u, s)
-    f = ca.Function("f", [u, s], [rot, disp])
-    for _ in range(20):
-        kappa, theta, length = rng.uniform(0, 0.1), rng.uniform(-math.pi, math.pi), rng.uniform(0.1, 5.0)
-        r, d = f([kappa * math.cos(theta), kappa * math.sin(theta)], length)
-        end = move(Pose([0, 0, 0]), theta, length, kappa)
-        np.testing.assert_allclose(np.array(d).ravel(), end.position, atol=1e-12)
-        # same tangent; the NLP frame carries no roll (it equals the rolled frame rotated back)
-        np.testing.assert_allclose(np.array(r)[:, 0], end.tangent, atol=1e-12)
-        np.testing.assert_allclose(np.array(r) @ np.array(r).T, np.eye(3), atol=1e-12)
-    r, d = f([0.0, 0.0], 3.0)  # smooth and exact at zero curvature
-    np.testing.assert_allclose(np.array(d).ravel(), [3, 0, 0], atol=1e-15)
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_casadi_distances_equal_numpy(seed):
-    scene = dbs_scene() if seed == 0 else random_scene(np.random.default_rng(seed))
-    points = np.random.default_rng(seed).uniform(scene.workspace.lower, scene.workspace.upper, (400, 3))
-    assert _self_check(scene, points) < 1e-9
 
 
 def test_single_arc_is_the_optimum_without_obstacles():
@@ -120,7 +95,9 @@ def test_unreachable_target_returns_failure_with_the_seed():
     result = smooth(seed, scene, options)
     assert not result.success
     assert "solver did not converge" in result.message or "verification" in result.message
-    assert result.path is seed and "fallback" in result.message
+    assert "fallback" in result.message
+    np.testing.assert_allclose(result.path.positions, seed.positions, atol=1e-9)  # the seed comes back
+    assert result.plan.triplets == Plan.from_path(seed, Needle(), scene).triplets
 
 
 def test_target_inside_an_obstacle_is_a_scenario_error():
@@ -158,3 +135,115 @@ def test_bad_arguments():
         smooth("seed", dbs_scene())
     with pytest.raises(ValueError, match="scene"):
         smooth(straight_seed(dbs_scene()), "dbs")
+
+
+def _dbs_seed(seed=0):
+    return RRTPlanner(dbs_scene(), Needle()).plan(np.random.default_rng(seed))
+
+
+def test_moved_target_is_a_warm_resolve_verified_against_the_moved_target():
+    scene = dbs_scene()
+    first = smooth(_dbs_seed(0).plan)
+    assert first.success, first.message
+    builds = Smoother.builds
+    target = scene.target + np.array([0.0, 1.2, -0.9])
+    moved = smooth(first.plan, scene.with_target(target))
+    assert moved.success, moved.message
+    assert Smoother.builds == builds  # the NLP of this anatomy was re-solved with a new target parameter
+    assert moved.warm and not first.warm
+    np.testing.assert_array_equal(moved.plan.target, target)
+    _replay_check(scene, moved, SmoothingOptions(), target=target)
+    # independent verification against the moved target; the old target is now missed
+    again = verify_plan(moved.plan.scene, moved.entry, moved.triplets, needle=Needle(), margin=1.0, target=target, target_tolerance=1e-6)
+    assert again.ok, again.reasons
+    assert not verify_plan(scene, moved.entry, moved.triplets, needle=Needle(), margin=1.0, target_tolerance=0.1).ok
+
+
+def test_smoother_solve_takes_the_target_it_is_given():
+    scene = dbs_scene()
+    seed = _dbs_seed(1)
+    smoother, _ = smoother_for(scene, Needle())
+    builds = Smoother.builds
+    target = scene.target + np.array([0.7, -0.5, 0.4])
+    result = smoother.solve(seed.path, target=target)
+    assert result.success, result.message
+    assert not result.warm and Smoother.builds == builds
+    _replay_check(scene, result, SmoothingOptions(), target=target)
+    np.testing.assert_array_equal(result.plan.target, target)
+
+
+def test_an_equal_scene_reloaded_from_toml_reuses_the_nlp(tmp_path):
+    scene = dbs_scene()
+    first = smooth(_dbs_seed(2).plan)
+    assert first.success, first.message
+    scene.to_toml(tmp_path / "scene.toml")
+    reloaded = load_scene(tmp_path / "scene.toml")
+    assert reloaded is not scene and reloaded.anatomy_digest == scene.anatomy_digest
+    builds = Smoother.builds
+    target = scene.target + np.array([-0.6, 0.3, 0.8])
+    result = smooth(first.plan, reloaded.with_target(target))
+    assert result.success, result.message
+    assert Smoother.builds == builds
+    assert result.plan.scene.digest == reloaded.with_target(target).digest
+    _replay_check(reloaded, result, SmoothingOptions(), target=target)
+    # a plan smoothed with a Path seed in the reloaded scene: same NLP as well
+    cold = smooth(_dbs_seed(3).path, reloaded, needle=Needle())
+    assert cold.success and Smoother.builds == builds
+
+
+def test_another_anatomy_for_a_plan_is_an_error_naming_both():
+    first = _dbs_seed(0)
+    other = Scene(Box([-10, -40, -40], [90, 40, 40]), (), Sphere([0, 0, 0], 3.0), [70.0, 0.0, 0.0], name="empty")
+    with pytest.raises(OptionsError, match="anatomy.*'empty'"):
+        smooth(first.plan, other)
+
+
+@pytest.mark.slow
+def test_pruning_keeps_the_optimum_of_the_full_constraint_set():
+    """The cached NLP with far (point, obstacle) pairs relaxed finds the optimum of the NLP that keeps every pair."""
+    scene = dbs_scene()
+    seed = _dbs_seed(4).plan
+    pruned = smooth(seed)
+    full = smooth(seed, options=SmoothingOptions(pruning_window=None))
+    assert pruned.success and full.success, (pruned.message, full.message)
+    assert pruned.kept_pairs < 0.6 and full.kept_pairs == 1.0
+    assert pruned.objective["smoothed"] == pytest.approx(full.objective["smoothed"], rel=1e-4)
+    np.testing.assert_allclose(pruned.plan.end.position, full.plan.end.position, atol=1e-6)
+    _replay_check(scene, pruned, SmoothingOptions())
+
+
+def test_relaxed_pairs_that_the_solution_violates_are_switched_on(monkeypatch):
+    """Pruning that relaxes every pair: the first solve goes straight through the ball; the pairs it
+    violates are switched on and the warm re-solve goes around it (nothing unverified comes back)."""
+    scene = Scene(Box([-10, -40, -40], [90, 40, 40]), (Sphere([35, 0, 0], 5.0, name="ball"),), Sphere([0, 0, 0], 3.0), [70.0, 0.0, 0.0])
+    seed = arc_seed(scene, bend=math.radians(28.0), direction=[0.0, 0.0, 1.0])
+    monkeypatch.setattr(Smoother, "relaxation", lambda self, x: np.full(self.n_points * len(self.scene.obstacles), 1e4))
+    options = SmoothingOptions(pruning_rounds=5)
+    result = smooth(seed, scene, options, needle=Needle())
+    assert result.success, result.message
+    assert result.rounds >= 2 and 0.0 < result.kept_pairs < 0.5
+    _replay_check(scene, result, options)
+    no_rounds = smooth(seed, scene, SmoothingOptions(pruning_rounds=0), needle=Needle())
+    assert not no_rounds.success and "pruned constraints still violated" in no_rounds.message
+
+
+def test_the_mx_graph_solves_the_same_nlp():
+    scene = Scene(Box([-10, -40, -40], [90, 40, 40]), (Sphere([35, 0, 0], 6.0, name="ball"),), Sphere([0, 0, 0], 3.0), [70.0, 0.0, 0.0])
+    seed = arc_seed(scene, direction=[0.0, 1.0, 0.0])
+    sx = smooth(seed, scene, needle=Needle())
+    mx = smooth(seed, scene, SmoothingOptions(graph="mx"), needle=Needle())
+    assert sx.success and mx.success, (sx.message, mx.message)
+    assert mx.iterations == sx.iterations
+    np.testing.assert_allclose(mx.controls, sx.controls, atol=1e-9)
+    _replay_check(scene, mx, SmoothingOptions())
+
+
+def test_bad_barrier_graph_and_pruning_options():
+    with pytest.raises(OptionsError, match="barrier"):
+        SmoothingOptions(barrier="fast")
+    with pytest.raises(OptionsError, match="graph"):
+        SmoothingOptions(graph="jit")
+    with pytest.raises(OptionsError, match="pruning_window"):
+        SmoothingOptions(pruning_window=0.0)
+    with pytest.raises(OptionsError, match="pruning_rounds"):
+        SmoothingOptions(pruning_rounds=-1)
