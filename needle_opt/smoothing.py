@@ -338,23 +338,50 @@ class Smoother:
         self.anatomy_digest = scene.anatomy_digest
         Smoother.builds += 1
         kmax = needle.max_curvature
-        need = needle.radius + options.clearance_margin
-        comfort = need + options.comfort_distance
-        obstacles = scene.obstacles
-        m = options.intermediate_points + 1  # clearance points per segment
-        self.n_points = n_points = n * m + 1
-        self._need = need + options.clearance_safety
+        self.n_points = n * (options.intermediate_points + 1) + 1  # clearance points: nodes and inner points
+        self._need = needle.radius + options.clearance_margin + options.clearance_safety
 
-        # "sx": one SX graph (the segment and clearance Functions inlined); "mx": an MX graph over
-        # the mapped Functions (see SmoothingOptions.graph)
-        _SYM = ca.MX.sym if options.graph == "mx" else ca.SX.sym
-        P = _SYM("P", 3, n + 1)
-        Rs = _SYM("R", 9, n)  # rotation matrices of nodes 1..N, column-major
-        q0 = _SYM("q0", 4)
-        V = _SYM("V", 2, n)  # curvature vectors in units of kmax: O(1) variables (better conditioned)
-        h = _SYM("h")
-        target = _SYM("target", 3)
-        relax = _SYM("relax", n_points * len(obstacles))  # point-major: pair (i, j) at i * J + j
+        self._problem, points, objective, lbg, ubg = self._graph(ca.MX.sym if options.graph == "mx" else ca.SX.sym)
+        x, params = self._problem["x"], self._problem["p"]
+        self._sizes = (3 * (n + 1), 9 * n, 4, 2 * n, 1)
+        self._solver = ca.nlpsol("needle_smoother", options.solver, self._problem, self._solver_options(warm=False))
+        self._warm_solver: Any = None
+        self._objective = ca.Function("objective", [x, params], [objective])
+        self._points = ca.Function("clearance_points", [x], [points])
+        zone = scene.entry_zone
+        self._lbg = np.array(lbg, dtype=float)
+        self._ubg = np.array(ubg, dtype=float)
+        lbx = np.full(x.shape[0], -np.inf)
+        ubx = np.full(x.shape[0], np.inf)
+        lo, hi = scene.workspace.lower, scene.workspace.upper
+        for k in range(n + 1):
+            lbx[3 * k : 3 * k + 3] = lo
+            ubx[3 * k : 3 * k + 3] = hi
+        if isinstance(zone, Box):
+            lbx[0:3], ubx[0:3] = zone.lower, zone.upper
+        h_index = x.shape[0] - 1
+        lbx[h_index], ubx[h_index] = 0.05, 0.5 / kmax
+        self._lbx, self._ubx = lbx, ubx
+        self._states: OrderedDict[bytes, tuple] = OrderedDict()
+        self.build_seconds = time.perf_counter() - start_time
+
+    def _graph(self, sym) -> tuple[dict, Any, Any, list, list]:
+        """The NLP in SX (``sym = ca.SX.sym``: the segment and clearance Functions inlined into one
+        graph) or MX (``ca.MX.sym``: the Functions mapped in a thin MX graph). Returns the problem
+        dict, the clearance points (3, n_points), the objective and the constraint bounds."""
+        options, scene, n = self.options, self.scene, self.n
+        kmax = self.needle.max_curvature
+        comfort = self.needle.radius + options.clearance_margin + options.comfort_distance
+        obstacles = scene.obstacles
+        m = options.intermediate_points + 1
+        n_points = self.n_points
+        P = sym("P", 3, n + 1)
+        Rs = sym("R", 9, n)  # rotation matrices of nodes 1..N, column-major
+        q0 = sym("q0", 4)
+        V = sym("V", 2, n)  # curvature vectors in units of kmax: O(1) variables (better conditioned)
+        h = sym("h")
+        target = sym("target", 3)
+        relax = sym("relax", n_points * len(obstacles))  # point-major: pair (i, j) at i * J + j
         frames = ca.horzcat(ca.reshape(cm.quat_to_matrix(q0), 9, 1), Rs)  # (9, n + 1)
 
         segment = _segment_function(kmax, m).map(n)
@@ -373,7 +400,7 @@ class Smoother:
         g.append(ca.sum1(V * V).T)
         lbg += [0.0] * n
         ubg += [(1.0 - 1e-7) ** 2] * n
-        self._first_clearance_row = len(lbg)
+        self._first_clearance_row = len(lbg)  # the same in every graph of this smoother
         hinge = 0
         if obstacles:
             clearance = _clearance_function(obstacles).map(n_points)
@@ -387,7 +414,6 @@ class Smoother:
             g.append(ca.sumsqr(P[:, 0] - ca.DM(zone.center)))
             lbg.append(0.0)
             ubg.append(zone.radius**2 * (1.0 - 1e-9))
-        self._cone_axis = None
         if options.entry_cone is not None:
             if options.entry_direction == "target":
                 axis = (target - ca.DM(scene.entry_center)) / ca.norm_2(target - ca.DM(scene.entry_center))
@@ -409,28 +435,8 @@ class Smoother:
             + options.weight_clearance * hinge
         )
         x = ca.vertcat(ca.reshape(P, -1, 1), ca.reshape(Rs, -1, 1), q0, ca.reshape(V, -1, 1), h)
-        self._sizes = (3 * (n + 1), 9 * n, 4, 2 * n, 1)
-        params = ca.vertcat(target, relax)
-        self._problem = {"x": x, "f": objective, "g": ca.vertcat(*g), "p": params}
-        self._solver = ca.nlpsol("needle_smoother", options.solver, self._problem, self._solver_options(warm=False))
-        self._warm_solver: Any = None
-        self._objective = ca.Function("objective", [x, params], [objective])
-        self._points = ca.Function("clearance_points", [x], [points])
-        self._lbg = np.array(lbg, dtype=float)
-        self._ubg = np.array(ubg, dtype=float)
-        lbx = np.full(x.shape[0], -np.inf)
-        ubx = np.full(x.shape[0], np.inf)
-        lo, hi = scene.workspace.lower, scene.workspace.upper
-        for k in range(n + 1):
-            lbx[3 * k : 3 * k + 3] = lo
-            ubx[3 * k : 3 * k + 3] = hi
-        if isinstance(zone, Box):
-            lbx[0:3], ubx[0:3] = zone.lower, zone.upper
-        h_index = x.shape[0] - 1
-        lbx[h_index], ubx[h_index] = 0.05, 0.5 / kmax
-        self._lbx, self._ubx = lbx, ubx
-        self._states: OrderedDict[bytes, tuple] = OrderedDict()
-        self.build_seconds = time.perf_counter() - start_time
+        problem = {"x": x, "f": objective, "g": ca.vertcat(*g), "p": ca.vertcat(target, relax)}
+        return problem, points, objective, lbg, ubg
 
     def _solver_options(self, warm: bool) -> dict:
         options = self.options
@@ -629,8 +635,11 @@ class Smoother:
         return lbg
 
     def _warm(self):
-        if self._warm_solver is None:  # built on the first warm solve (a second nlpsol of the same problem)
-            self._warm_solver = ca.nlpsol("needle_smoother_warm", self.options.solver, self._problem, self._solver_options(warm=True))
+        if self._warm_solver is None:
+            # built on the first warm solve, from the MX graph: a few iterations do not need the SX
+            # graph's speed, and its nlpsol builds ~10x faster (same NLP, same variable layout)
+            problem = self._problem if self.options.graph == "mx" else self._graph(ca.MX.sym)[0]
+            self._warm_solver = ca.nlpsol("needle_smoother_warm", self.options.solver, problem, self._solver_options(warm=True))
         return self._warm_solver
 
     def _violated_relaxed_pairs(self, x: np.ndarray, relax: np.ndarray) -> np.ndarray:

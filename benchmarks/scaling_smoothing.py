@@ -1,8 +1,9 @@
-"""Scaling benchmark: smoothing on unseen random scenes that are solvable by construction.
+"""Scaling benchmark, smoothing part (the planner part is benchmarks/scaling.py): smoothing on unseen
+random scenes that are solvable by construction.
 
 Run (prints tables, never fails on time)::
 
-    OPENBLAS_NUM_THREADS=1 python benchmarks/scaling.py smoothing [--scenes 8] [--seeds 5] [--before REF]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/scaling_smoothing.py smoothing [--scenes 8] [--seeds 5] [--before REF]
 
 ``smoothing``: ``--scenes`` random 8-obstacle scenes, each built around a *planted* feasible curved
 path (three arcs at 30–70 % of κmax) with the obstacles placed outside its tube (needle radius +
@@ -252,6 +253,7 @@ def _run_worker(kind: str, job: dict, tree: FilePath) -> dict:
 def _extract(ref: str, into: FilePath) -> FilePath:
     """The tree of git revision ``ref`` of this repository, extracted into ``into``."""
     archive = subprocess.run(["git", "-C", str(REPO), "archive", ref], check=True, capture_output=True).stdout
+    into.mkdir(parents=True, exist_ok=True)
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
     return into
 
