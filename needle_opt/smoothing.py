@@ -298,7 +298,6 @@ def _clearance_function(obstacles) -> ca.Function:
     return ca.Function("clearance", [p, relax], [cm.soft_min([shifted[j] for j in range(len(obstacles))], _SHARPNESS)])
 
 
-
 class Smoother:
     """The smoothing NLP for one anatomy, needle, segment count and option set; re-solved per target.
 
