@@ -162,7 +162,7 @@ class RecedingHorizonOptions:
     one_way_rotation: bool = True
 
     def __post_init__(self) -> None:
-        as_int("horizon", self.horizon, OptionsError, low=1)
+        as_int("horizon", self.horizon, OptionsError, low=1, high=200)
         check_gain("step_length", self.step_length, positive=True)
         if not isinstance(self.weights, MPCWeights):
             raise OptionsError(f"weights must be MPCWeights, got {type(self.weights).__name__}")

@@ -10,9 +10,37 @@ import numpy as np
 from .errors import InvalidInputError
 
 
+#: Largest magnitude (mm, rad, 1/mm) any array entry may have at the public boundary: 1 km. Larger
+#: finite values are typing mistakes that would overflow squared distances, not anatomy.
+MAX_COORDINATE = 1e6
+
+_REAL_TYPES = (int, float, np.integer, np.floating)
+
+
 def _fmt(value: Any) -> str:
-    text = repr(value)
+    """A one-line, at most 80-character rendering of a bad value for an error message."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    elif isinstance(value, np.ndarray) and value.size <= 24:
+        value = value.tolist()
+    text = " ".join(repr(value).split())  # numpy reprs span lines; messages are one line
     return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _non_real(value: Any) -> Any:
+    """The first entry of ``value`` that is not a real number (bools, strings, complex, None), or
+    ``None`` when all are real. numpy would turn ``True`` into 1.0 and ``"1"`` into 1.0 silently."""
+    if isinstance(value, np.ndarray) and value.dtype.kind in "iuf":
+        return None
+    if isinstance(value, (str, bytes)):
+        return value
+    if isinstance(value, np.ndarray) and value.dtype.kind != "O":
+        return value.flat[0] if value.size else None
+    entries = np.asarray(value, dtype=object)  # keeps Python objects as they are (ragged input raises)
+    for entry in entries.flat:
+        if isinstance(entry, (bool, np.bool_)) or not isinstance(entry, _REAL_TYPES):
+            return entry
+    return None
 
 
 def as_array(
@@ -21,20 +49,55 @@ def as_array(
     shape: tuple[int | None, ...],
     error: type[InvalidInputError] = InvalidInputError,
     finite: bool = True,
+    limit: float | None = MAX_COORDINATE,
 ) -> np.ndarray:
-    """Return ``value`` as a float64 array of ``shape`` (``None`` = any size), or raise ``error``.
+    """Return ``value`` as a new float64 array of ``shape`` (``None`` = any size), or raise ``error``.
 
-    The message names the field, the expected shape and the bad value.
+    Entries must be real numbers: booleans, strings, complex numbers and ``None`` are refused (as
+    :func:`as_float` refuses them), never silently converted. With ``finite`` the entries must be
+    finite and, unless ``limit`` is ``None``, at most ``limit`` in magnitude (default
+    :data:`MAX_COORDINATE`). The message names the field, the expected shape and the bad value.
     """
     try:
-        array = np.array(value, dtype=np.float64)
+        bad = _non_real(value)
     except (TypeError, ValueError):
+        raise error(f"{name} must be numeric with shape {_shape_text(shape)}, got {_fmt(value)}") from None
+    if bad is not None or (isinstance(value, np.ndarray) and value.dtype.kind not in "iufO"):
+        what = f" ({_fmt(bad)} is a {type(bad).__name__})" if bad is not None and bad is not value else ""
+        raise error(f"{name} must be numeric (real numbers, no booleans, strings or complex) with shape {_shape_text(shape)}, got {_fmt(value)}{what}")
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
         raise error(f"{name} must be numeric with shape {_shape_text(shape)}, got {_fmt(value)}") from None
     if array.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, array.shape)):
         raise error(f"{name} must have shape {_shape_text(shape)}, got shape {array.shape}: {_fmt(value)}")
     if finite and not np.all(np.isfinite(array)):
         raise error(f"{name} must be finite, got {_fmt(value)}")
+    if finite and limit is not None and array.size and float(np.max(np.abs(array))) > limit:
+        raise error(f"{name} entries must be within +-{limit:g}, got {_fmt(value)}")
     return array
+
+
+def as_points(name: str, value: Any, error: type[InvalidInputError] = InvalidInputError) -> np.ndarray:
+    """``value`` as a float array of points, shape (..., 3), or ``error`` naming ``name``
+    (booleans, strings and complex numbers are refused, not converted; no copy for float arrays)."""
+    try:
+        if _non_real(value) is not None:
+            raise ValueError
+        p = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise error(f"{name} must be numeric with shape (..., 3), got {_fmt(value)}") from None
+    if p.shape[-1:] != (3,):
+        raise error(f"{name} must have shape (..., 3), got {p.shape}")
+    return p
+
+
+def frozen(array: np.ndarray) -> np.ndarray:
+    """A read-only view of a private copy of ``array``: ``setflags(write=True)`` on it raises,
+    because its base is read-only too (a plain read-only array can simply be made writable again)."""
+    base = np.array(array, dtype=np.float64)
+    base.setflags(write=False)
+    return base.view()
 
 
 def _shape_text(shape: tuple[int | None, ...]) -> str:
@@ -52,9 +115,12 @@ def as_float(
     high: float | None = None,
 ) -> float:
     """Return ``value`` as a finite float satisfying the given bounds, or raise ``error`` naming it."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, _REAL_TYPES):
         raise error(f"{name} must be a real number, got {_fmt(value)}")
-    number = float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # a Python int beyond the float range
+        raise error(f"{name} must be finite, got {_fmt(value)}") from None
     if not math.isfinite(number):
         raise error(f"{name} must be finite, got {_fmt(value)}")
     if positive and not number > 0.0:
@@ -68,13 +134,15 @@ def as_float(
     return number
 
 
-def as_int(name: str, value: Any, error: type[InvalidInputError] = InvalidInputError, *, low: int | None = None) -> int:
-    """Return ``value`` as an int (no bools, no fractional floats) ``>= low``, or raise ``error``."""
+def as_int(name: str, value: Any, error: type[InvalidInputError] = InvalidInputError, *, low: int | None = None, high: int | None = None) -> int:
+    """Return ``value`` as an int (no bools, no fractional floats) in ``[low, high]``, or raise ``error``."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise error(f"{name} must be an integer, got {_fmt(value)}")
     number = int(value)
     if low is not None and number < low:
         raise error(f"{name} must be >= {low}, got {_fmt(value)}")
+    if high is not None and number > high:
+        raise error(f"{name} must be <= {high}, got {_fmt(value)}")
     return number
 
 

@@ -39,8 +39,7 @@ from scipy.stats import chi2
 
 from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
-from .kinematics import Pose, _move_scalar
-from .needle import MAX_NEEDLE_LENGTH
+from .kinematics import Pose, _move_scalar, check_controls
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, quat_to_rotvec, quat_conjugate
 
 __all__ = ["EKFOptions", "PoseEstimate", "UpdateResult", "NeedleEKF", "pose_error"]
@@ -289,14 +288,8 @@ class NeedleEKF:
             theta, length, curvature = command.theta, command.length, command.curvature
         else:
             theta = command
-        try:
-            theta, length, curvature = float(theta), float(length), float(curvature)
-        except (TypeError, ValueError):
-            raise InvalidInputError(f"predict needs numbers (theta, length, curvature), got {command!r:.60}, {length!r:.30}, {curvature!r:.30}") from None
-        if not (math.isfinite(theta) and math.isfinite(length) and math.isfinite(curvature)) or not 0 <= length <= MAX_NEEDLE_LENGTH or not 0 <= curvature <= 1.0:
-            raise InvalidInputError(
-                f"predict needs finite theta, length in [0, {MAX_NEEDLE_LENGTH:g}] mm and curvature in [0, 1] 1/mm, got {theta}, {length}, {curvature}"
-            )
+        # real numbers within the physics (no bools, strings, complex; length <= MAX_NEEDLE_LENGTH)
+        theta, length, curvature = check_controls(theta, length, curvature, where="predict ")
         o = self.options
         F, G = motion_jacobians(self._q, theta, length, curvature)
         Q = G @ np.diag([o.roll_noise**2 * length, o.curvature_noise**2 * length]) @ G.T

@@ -37,6 +37,9 @@ import numpy as np
 from ._validation import as_int
 from .errors import InvalidInputError, OptionsError
 
+#: Most trials one experiment may hold (a typing mistake of 10^9 trials must fail now, not hang).
+MAX_TRIALS = 1_000_000
+
 __all__ = ["TrialSpec", "run_experiment", "trial_specs", "load_records", "summarise"]
 
 TrialFunction = Callable[[dict, np.random.Generator], Mapping[str, Any]]
@@ -84,11 +87,21 @@ def trial_specs(conditions: Sequence[Mapping[str, Any]], trials: int, seed: int,
     ``pair_by=None`` gives every condition its own seeds; ``pair_by=[]`` gives all conditions the
     same ones.
     """
-    trials = as_int("trials", trials, OptionsError, low=1)
+    trials = as_int("trials", trials, OptionsError, low=1, high=MAX_TRIALS)
     seed = as_int("seed", seed, OptionsError, low=0)
+    if isinstance(conditions, (str, bytes, Mapping)) or not hasattr(conditions, "__iter__"):
+        raise OptionsError(f"conditions must be a sequence of mappings (dicts), got {type(conditions).__name__}")
+    conditions = list(conditions)
+    for i, c in enumerate(conditions):
+        if not isinstance(c, Mapping):
+            raise OptionsError(f"conditions[{i}] must be a mapping (dict), got {type(c).__name__}")
     conditions = [dict(c) for c in conditions]
     if not conditions:
         raise OptionsError("conditions must not be empty")
+    if pair_by is not None and (isinstance(pair_by, (str, bytes)) or not all(isinstance(k, str) for k in pair_by)):
+        raise OptionsError(f"pair_by must be a list of condition keys, got {pair_by!r:.60}")
+    if len(conditions) * trials > MAX_TRIALS:
+        raise OptionsError(f"{len(conditions)} conditions x {trials} trials = {len(conditions) * trials} trials; at most {MAX_TRIALS}")
     groups: dict[str, int] = {}
     specs = []
     for index, condition in enumerate(conditions):

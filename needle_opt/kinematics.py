@@ -24,9 +24,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ._validation import as_array, as_float
+from ._validation import MAX_COORDINATE, as_array, as_float, as_int, as_points, frozen
 from .errors import InvalidInputError
-from .needle import MAX_NEEDLE_LENGTH
+from .needle import MAX_CURVATURE, MAX_NEEDLE_LENGTH, MIN_SPIN_LENGTH
 from .rotations import (
     IDENTITY,
     quat_about_x,
@@ -68,7 +68,8 @@ class Pose:
         Orientation, scalar-last. A near-unit quaternion (norm within 1e-3 of 1) is normalised;
         a zero, non-finite or clearly non-unit one raises :class:`InvalidInputError`.
 
-    The arrays are stored read-only, so a pose can be shared safely.
+    The arrays are stored read-only (views of read-only copies, so ``setflags(write=True)``
+    raises too), so a pose can be shared safely.
     """
 
     position: np.ndarray
@@ -88,16 +89,14 @@ class Pose:
 
     def _store(self, position: np.ndarray, quaternion: np.ndarray) -> None:
         """Freeze and attach the arrays (shared by the validating and the trusted constructor)."""
-        position.setflags(write=False)
-        quaternion.setflags(write=False)
-        object.__setattr__(self, "position", position)
-        object.__setattr__(self, "quaternion", quaternion)
+        object.__setattr__(self, "position", frozen(position))
+        object.__setattr__(self, "quaternion", frozen(quaternion))
 
     @classmethod
     def _trusted(cls, position: np.ndarray, quaternion: np.ndarray) -> "Pose":
         """Internal fast constructor for float64 arrays already known to be valid (unit quaternion)."""
         pose = object.__new__(cls)
-        pose._store(np.array(position, dtype=float), np.array(quaternion, dtype=float))
+        pose._store(position, quaternion)
         return pose
 
     @classmethod
@@ -164,7 +163,7 @@ class Pose:
 
     def to_body(self, points: Any) -> np.ndarray:
         """World points ``(..., 3)`` expressed in this pose's body frame (mm)."""
-        return (np.asarray(points, dtype=float) - self.position) @ self.rotation_matrix
+        return (as_points("points", points) - self.position) @ self.rotation_matrix
 
     def __repr__(self) -> str:
         p = ", ".join(f"{v:.6g}" for v in self.position)
@@ -252,6 +251,20 @@ def _check_pose(pose: Any) -> Pose:
     return pose
 
 
+def check_controls(
+    theta: Any, length: Any, curvature: Any, where: str = "", max_length: float = MAX_NEEDLE_LENGTH, max_curvature: float | None = MAX_CURVATURE
+) -> tuple[float, float, float]:
+    """One step's ``(theta, length, curvature)`` as floats within the physics, or
+    :class:`InvalidInputError` naming the field: finite ``theta`` (rad), ``length`` in
+    ``[0, max_length]`` mm (default ``MAX_NEEDLE_LENGTH``) and ``curvature`` in
+    ``[0, max_curvature]`` 1/mm (default ``MAX_CURVATURE``; ``None``: any finite curvature)."""
+    return (
+        as_float(f"{where}theta", theta),
+        as_float(f"{where}length", length, nonnegative=True, high=max_length),
+        as_float(f"{where}curvature", curvature, nonnegative=True, high=max_curvature),
+    )
+
+
 def move(pose: Pose, theta: float, length: float, curvature: float) -> Pose:
     """Rotate the tip by ``theta`` about body x, then insert an arc (exact closed form).
 
@@ -262,9 +275,11 @@ def move(pose: Pose, theta: float, length: float, curvature: float) -> Pose:
     theta : float
         Bevel rotation about the body x-axis before insertion, rad.
     length : float
-        Inserted arc length, mm (>= 0).
+        Inserted arc length, mm (in ``[0, MAX_COORDINATE]``, 1 km).
     curvature : float
-        Effective curvature, 1/mm (>= 0); 0 is a straight insertion.
+        Effective curvature, 1/mm (>= 0); 0 is a straight insertion. (The closed form holds
+        for any arc, such as :func:`get_triplet`'s to a point behind the tip, so this pure
+        function caps neither at a needle's: only typing mistakes are refused.)
 
     Returns
     -------
@@ -272,9 +287,7 @@ def move(pose: Pose, theta: float, length: float, curvature: float) -> Pose:
         End pose: orientation ``q ⊗ Rx(theta) ⊗ Rz(curvature · length)``.
     """
     _check_pose(pose)
-    theta = as_float("theta", theta)
-    length = as_float("length", length, nonnegative=True)
-    curvature = as_float("curvature", curvature, nonnegative=True)
+    theta, length, curvature = check_controls(theta, length, curvature, max_length=MAX_COORDINATE, max_curvature=None)
     p, q = _move_scalar(pose.position, pose.quaternion, theta, length, curvature)
     return Pose._trusted(p, q)
 
@@ -331,6 +344,9 @@ def move_many(pose: Pose, theta: Any, length: Any, curvature: Any) -> tuple[np.n
         raise InvalidInputError(f"length must be >= 0, got min {length.min()}")
     if np.any(curvature < 0):
         raise InvalidInputError(f"curvature must be >= 0, got min {curvature.min()}")
+    sizes = {a.shape[0] for a in (theta, length, curvature)} - {1}
+    if len(sizes) > 1:
+        raise InvalidInputError(f"theta, length and curvature must have the same length (or 1), got {theta.shape[0]}, {length.shape[0]}, {curvature.shape[0]}")
     return move_arrays(pose.position, pose.quaternion, theta, length, curvature)
 
 
@@ -488,11 +504,11 @@ def duty_cycled_insertion(
     max_curvature : float
         Natural curvature of the needle without rotation, 1/mm (> 0).
     spin_length : float
-        Insertion length over which one full spin happens, mm (> 0).
+        Insertion length over which one full spin happens, mm (>= ``MIN_SPIN_LENGTH``).
     samples : bool
         Also return the poses at every stretch boundary and ``samples_per_spin`` points per spin.
     samples_per_spin : int
-        Samples inside each spinning stretch when ``samples`` is true.
+        Samples inside each spinning stretch when ``samples`` is true (1 to 100).
 
     Returns
     -------
@@ -504,7 +520,8 @@ def duty_cycled_insertion(
     kmax = as_float("max_curvature", max_curvature, positive=True)
     kappa = as_float("curvature", curvature, nonnegative=True)
     length = as_float("length", length, nonnegative=True, high=MAX_NEEDLE_LENGTH)
-    spin = as_float("spin_length", spin_length, positive=True)
+    spin = as_float("spin_length", spin_length, low=MIN_SPIN_LENGTH)
+    samples_per_spin = as_int("samples_per_spin", samples_per_spin, low=1, high=100)
     if kappa > kmax * (1.0 + 1e-12):
         raise InvalidInputError(f"curvature must be <= max_curvature={kmax}, got {kappa}")
     duty = max(0.0, 1.0 - kappa / kmax)

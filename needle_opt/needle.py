@@ -13,10 +13,14 @@ from typing import Any
 from ._validation import as_float
 from .errors import OptionsError
 
-__all__ = ["Needle", "check_needle", "check_same_needle", "MAX_NEEDLE_LENGTH"]
+__all__ = ["Needle", "check_needle", "check_same_needle", "MAX_NEEDLE_LENGTH", "MAX_CURVATURE", "MIN_SPIN_LENGTH"]
 
 #: Longest insertion (mm) any needle-opt function accepts: a needle is not a kilometre long.
 MAX_NEEDLE_LENGTH = 2000.0
+#: Largest curvature (1/mm) any needle-opt function accepts: a radius of curvature of 1 mm.
+MAX_CURVATURE = 1.0
+#: Shortest duty-cycle spin (mm): below it a 2 m insertion would take more than 10^5 spins.
+MIN_SPIN_LENGTH = 0.01
 
 
 @dataclass(frozen=True)
@@ -31,7 +35,8 @@ class Needle:
     radius : float
         Shaft radius, mm (> 0, <= 5). Clearances are measured from the shaft's surface.
     spin_length : float
-        Insertion length over which the literal duty cycle spins the shaft one full turn, mm (> 0).
+        Insertion length over which the literal duty cycle spins the shaft one full turn, mm
+        (``MIN_SPIN_LENGTH`` = 0.01 to 100).
     """
 
     max_curvature: float = 1.0 / 25.0
@@ -39,9 +44,9 @@ class Needle:
     spin_length: float = 1.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "max_curvature", as_float("needle max_curvature", self.max_curvature, OptionsError, positive=True, high=1.0))
+        object.__setattr__(self, "max_curvature", as_float("needle max_curvature", self.max_curvature, OptionsError, positive=True, high=MAX_CURVATURE))
         object.__setattr__(self, "radius", as_float("needle radius", self.radius, OptionsError, positive=True, high=5.0))
-        object.__setattr__(self, "spin_length", as_float("needle spin_length", self.spin_length, OptionsError, positive=True, high=100.0))
+        object.__setattr__(self, "spin_length", as_float("needle spin_length", self.spin_length, OptionsError, low=MIN_SPIN_LENGTH, high=100.0))
 
     @property
     def min_radius_of_curvature(self) -> float:

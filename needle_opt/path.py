@@ -15,15 +15,20 @@ from typing import Any, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
-from ._validation import as_array, as_float
+from ._files import read_text_file
+from ._validation import as_array, as_float, frozen
 from .errors import PathError
 from .kinematics import Pose, Triplet, _move_scalar, move_arrays, triplets_arrays
+from .needle import MAX_NEEDLE_LENGTH
 from .rotations import quat_conjugate, quat_multiply, quat_normalize, quat_rotate, slerp
 
 __all__ = ["Path", "NearestPoint"]
 
 _CSV_COLUMNS = ["arc_length_mm", "x_mm", "y_mm", "z_mm", "qx", "qy", "qz", "qw"]
 _CSV_MAGIC = "# needle-opt path v1"
+#: Most poses :meth:`Path.interpolate` makes (10 µm spacing over a 2 m needle): a guard against a
+#: typing mistake allocating terabytes, far above any real use.
+MAX_POSES = 200_000
 
 
 class NearestPoint(NamedTuple):
@@ -60,8 +65,9 @@ class Path:
     Raises
     ------
     PathError
-        On wrong shapes, non-finite values, zero quaternions, repeated positions, or a position
-        that lies straight behind the previous tip (no arc reaches it).
+        On wrong shapes, non-finite values, zero quaternions, repeated positions, a position
+        that lies straight behind the previous tip (no arc reaches it), or a total arc length
+        above ``MAX_NEEDLE_LENGTH``.
     """
 
     def __init__(self, positions: Any, quaternions: Any) -> None:
@@ -79,14 +85,14 @@ class Path:
         steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
         if np.any(steps == 0.0):
             raise PathError(f"consecutive positions must differ, rows {int(np.argmin(steps))} and {int(np.argmin(steps)) + 1} coincide")
-        self._positions = positions
-        self._quaternions = quaternions / norms[:, None]
-        self._positions.setflags(write=False)
-        self._quaternions.setflags(write=False)
+        self._positions = frozen(positions)
+        self._quaternions = frozen(quaternions / norms[:, None])
         theta, length, curvature = triplets_arrays(self._positions[:-1], self._quaternions[:-1], self._positions[1:])
         if not np.all(np.isfinite(length)):
             bad = int(np.argmax(~np.isfinite(length)))
             raise PathError(f"position {bad + 1} lies straight behind pose {bad}; no arc joins them")
+        if float(length.sum()) > MAX_NEEDLE_LENGTH:
+            raise PathError(f"path length {float(length.sum()):.6g} mm exceeds the {MAX_NEEDLE_LENGTH:g} mm any needle has")
         # A straight segment has no bending plane; its bevel rotation is the roll between the stored
         # orientations, so that replaying triplets() reproduces them.
         straight = curvature == 0.0
@@ -100,6 +106,12 @@ class Path:
     @classmethod
     def from_poses(cls, poses: Sequence[Pose]) -> "Path":
         """Path through a sequence of :class:`Pose` objects."""
+        if isinstance(poses, (str, bytes, Pose)) or not hasattr(poses, "__iter__"):
+            raise PathError(f"poses must be a sequence of needle_opt.Pose, got {type(poses).__name__}")
+        poses = list(poses)
+        for i, pose in enumerate(poses):
+            if not isinstance(pose, Pose):
+                raise PathError(f"poses[{i}] must be a needle_opt.Pose, got {type(pose).__name__} (use Path(positions, quaternions) for arrays)")
         return cls([p.position for p in poses], [p.quaternion for p in poses])
 
     @classmethod
@@ -107,11 +119,15 @@ class Path:
         """Replay forward controls from ``entry``: one pose per triplet end (plus the entry)."""
         if not isinstance(entry, Pose):
             raise PathError(f"entry must be a Pose, got {type(entry).__name__}")
+        if isinstance(triplets, (str, bytes)):
+            raise PathError(f"triplets must be a sequence of (theta, length, curvature), got {triplets!r:.80}")
         controls = as_array("triplets", list(triplets), (None, 3), PathError)
         if np.any(controls[:, 1] <= 0):
             raise PathError("every triplet length must be > 0")
         if np.any(controls[:, 2] < 0):
             raise PathError("every triplet curvature must be >= 0")
+        if float(controls[:, 1].sum()) > MAX_NEEDLE_LENGTH:
+            raise PathError(f"triplets insert {float(controls[:, 1].sum()):.6g} mm, more than the {MAX_NEEDLE_LENGTH:g} mm any needle has")
         p, q = entry.position, entry.quaternion
         positions, quaternions = [p], [q]
         for theta, length, curvature in controls:
@@ -139,6 +155,8 @@ class Path:
 
     def pose(self, index: int) -> Pose:
         """The pose at ``index`` (negative indices count from the end)."""
+        if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)) or not -len(self) <= index < len(self):
+            raise PathError(f"index must be an integer in [{-len(self)}, {len(self) - 1}], got {index!r:.40}")
         return Pose(self._positions[index], self._quaternions[index])
 
     @property
@@ -214,6 +232,9 @@ class Path:
         spacing = as_float("spacing", spacing, PathError, positive=True)
         if method not in ("arc", "slerp"):
             raise PathError(f"method must be 'arc' or 'slerp', got {method!r}")
+        total = float(np.sum(np.ceil(self._segment_lengths / spacing)))
+        if total > MAX_POSES:
+            raise PathError(f"spacing {spacing:g} mm would make {total:.3g} poses along {self.length:.6g} mm (at most {MAX_POSES})")
         counts = np.maximum(1, np.ceil(self._segment_lengths / spacing - 1e-9)).astype(int)
         seg = np.repeat(np.arange(len(counts)), counts)
         frac = np.concatenate([np.arange(c) / c for c in counts])
@@ -313,18 +334,49 @@ class Path:
 
     @classmethod
     def from_csv(cls, file: str | FilePath) -> "Path":
-        """Read a path written by :meth:`to_csv` (the arc-length column is recomputed, not trusted)."""
+        """Read a path written by :meth:`to_csv` (UTF-8, a byte-order mark is accepted).
+
+        Every data row must hold exactly the eight comma-separated finite numbers of the header;
+        anything else raises :class:`PathError` naming the file and line. The arc-length column is
+        recomputed from the poses, not trusted.
+        """
+        where = f"path file {str(file)!r}"
+        text = read_text_file(file, "path file", PathError)
+        rows: list[list[float]] = []
+        header_seen = False
+        for number, line in enumerate(text.splitlines(), start=1):
+            if not line.strip() or line.startswith("#"):
+                continue
+            fields = [c.strip() for c in line.split(",")]
+            if not header_seen:
+                if fields != _CSV_COLUMNS:
+                    raise PathError(f"{where} must have the header {','.join(_CSV_COLUMNS)} (line {number}: {line[:60]!r})")
+                header_seen = True
+                continue
+            if len(fields) != len(_CSV_COLUMNS):
+                raise PathError(f"{where} line {number} has {len(fields)} comma-separated values, expected {len(_CSV_COLUMNS)} ({','.join(_CSV_COLUMNS)})")
+            try:
+                values = [float(c) for c in fields]
+            except ValueError:
+                bad = next(c for c in fields if not _is_float(c))
+                raise PathError(f"{where} line {number}: {bad[:40]!r} is not a number") from None
+            if not all(np.isfinite(values)):
+                raise PathError(f"{where} line {number} has a non-finite value: {line[:80]}")
+            rows.append(values)
+        if not header_seen:
+            raise PathError(f"{where} must have the header {','.join(_CSV_COLUMNS)} (it has no data lines)")
+        if len(rows) < 2:
+            raise PathError(f"{where} needs at least two pose rows, got {len(rows)}")
+        data = np.array(rows)
         try:
-            text = FilePath(file).read_text()
-        except OSError as exc:
-            raise PathError(f"cannot read path file {str(file)!r}: {exc.strerror}") from None
-        lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
-        if not lines or [c.strip() for c in lines[0].split(",")] != _CSV_COLUMNS:
-            raise PathError(f"path file {str(file)!r} must have the header {','.join(_CSV_COLUMNS)}")
-        try:
-            data = np.loadtxt(lines[1:], delimiter=",", ndmin=2)
-        except ValueError as exc:
-            raise PathError(f"path file {str(file)!r} has a malformed row: {exc}") from None
-        if data.shape[1] != len(_CSV_COLUMNS):
-            raise PathError(f"path file {str(file)!r} must have {len(_CSV_COLUMNS)} columns, got {data.shape[1]}")
-        return cls(data[:, 1:4], data[:, 4:8])
+            return cls(data[:, 1:4], data[:, 4:8])
+        except PathError as exc:
+            raise PathError(f"{where}: {exc}") from None
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

@@ -20,7 +20,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from . import _toml
-from ._validation import as_array
+from ._validation import as_array, frozen
 from .errors import PathError
 from .kinematics import Pose, Triplet, duty_cycle_from_curvature, move_arrays
 from .needle import MAX_NEEDLE_LENGTH, Needle, check_needle
@@ -80,9 +80,7 @@ class Plan:
         if float(controls[:, 1].sum()) > MAX_NEEDLE_LENGTH:
             raise PathError(f"plan length {controls[:, 1].sum():.6g} mm exceeds the {MAX_NEEDLE_LENGTH:g} mm any needle has")
         object.__setattr__(self, "triplets", tuple(Triplet(float(t), float(s), float(k)) for t, s, k in controls))
-        target = as_array("plan target", self.target, (3,), PathError)
-        target.setflags(write=False)
-        object.__setattr__(self, "target", target)
+        object.__setattr__(self, "target", frozen(as_array("plan target", self.target, (3,), PathError)))
 
     # ----------------------------------------------------------------------------- construction
     @classmethod
@@ -191,7 +189,7 @@ def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = N
     if data.get("format") != PLAN_FORMAT:
         raise PathError(f"{where} is not a needle-opt plan file (format = {data.get('format')!r}, expected {PLAN_FORMAT!r})")
     version = data.get("version")
-    if version != PLAN_VERSION:
+    if type(version) is not int or version != PLAN_VERSION:  # not True or 1.0, which equal 1
         raise PathError(f"{where} has plan format version {version!r}; this needle-opt reads version {PLAN_VERSION}")
     allowed = {"format", "version", "units", "target", "scene_digest", "needle", "entry", "steps", "scene"}
     unknown = sorted(set(data) - allowed)
@@ -210,14 +208,33 @@ def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = N
     columns = ("theta_rad", "length_mm", "curvature_per_mm")
     if not isinstance(steps, dict) or any(c not in steps for c in columns):
         raise PathError(f"{where} [steps] must have {', '.join(columns)}")
+    unknown = sorted(set(steps) - {*columns, "duty_cycle"})
+    if unknown:
+        raise PathError(f"unknown key {unknown[0]!r} in {where} [steps] (allowed: {', '.join(columns)}, duty_cycle)")
     arrays = [as_array(f"{where} steps {c}", steps[c], (None,), PathError) for c in columns]
+    if "duty_cycle" in steps:
+        arrays.append(as_array(f"{where} steps duty_cycle", steps["duty_cycle"], (None,), PathError))
     if len({a.shape[0] for a in arrays}) != 1:
-        raise PathError(f"{where} [steps] columns have different lengths: " + ", ".join(f"{c} {a.shape[0]}" for c, a in zip(columns, arrays)))
-    plan = Plan(entry, tuple(zip(*(a.tolist() for a in arrays))), needle, data["target"], scene)
+        names = [*columns, "duty_cycle"]
+        raise PathError(f"{where} [steps] columns have different lengths: " + ", ".join(f"{c} {a.shape[0]}" for c, a in zip(names, arrays)))
+    plan = Plan(entry, tuple(zip(*(a.tolist() for a in arrays[:3]))), needle, _target(where, data["target"]), scene)
+    if len(arrays) == 4:
+        # the robot runs the duty cycles: a column edited apart from the curvatures is a contradiction
+        off = np.flatnonzero(np.abs(arrays[3] - plan.duty_cycles) > 1e-9)
+        if off.size:
+            i = int(off[0])
+            raise PathError(
+                f"{where} step {i + 1}: duty_cycle {arrays[3][i]!r} contradicts curvature_per_mm {arrays[2][i]!r} "
+                f"(eq. 3 gives {plan.duty_cycles[i]!r} for max_curvature {needle.max_curvature!r})"
+            )
     digest = data.get("scene_digest")
     if digest is not None and digest != scene.digest:
         raise PathError(f"{where}: the inline scene's digest {scene.digest[:12]} does not match the recorded scene_digest {str(digest)[:12]} (the file was edited)")
     return plan
+
+
+def _target(where: str, value: Any) -> np.ndarray:
+    return as_array(f"{where} target", value, (3,), PathError)
 
 
 def load_plan(file: str | FilePath) -> Plan:

@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from . import _toml
-from ._validation import as_array
+from ._files import MAX_TEXT_FILE_BYTES, read_text_file
+from ._validation import MAX_COORDINATE, as_array, as_float, as_int, frozen
 from .errors import ScenarioError
 from .needle import Needle
 from .shapes import SHAPES, Box, Cylinder, Shape, Sphere, TruncatedCone, check_name, distances_by_kind, group_by_kind, points_array, shape_from_dict
@@ -43,13 +44,11 @@ __all__ = [
 
 Obstacle = Shape
 #: Largest scene file read (bytes): scene files are small; a huge one is a mistake, not anatomy.
-MAX_SCENE_FILE_BYTES = 20_000_000
+MAX_SCENE_FILE_BYTES = MAX_TEXT_FILE_BYTES
 
 
 def _vec(name: str, value: Any) -> np.ndarray:
-    v = as_array(name, value, (3,), ScenarioError)
-    v.setflags(write=False)
-    return v
+    return frozen(as_array(name, value, (3,), ScenarioError))
 
 
 _points = points_array
@@ -108,6 +107,16 @@ class Scene:
         for obstacle in obstacles:
             if float(obstacle._sdf(target[None])[0]) < 0.0:
                 raise ScenarioError(f"target {target.tolist()} lies inside obstacle {obstacle.label!r}")
+        center = self.entry_zone.center
+        if float(np.linalg.norm(target - center)) <= 1e-6:
+            raise ScenarioError(f"target {target.tolist()} coincides with the entry-zone centre {center.tolist()}: there is nothing to insert")
+        # Signed distances are 1-Lipschitz: an obstacle deeper than the zone's bounding radius at
+        # its centre contains the whole zone, and no insertion can ever start (say so now, not
+        # after a planner's time limit).
+        zone_radius = float(self.entry_zone.radius) if isinstance(self.entry_zone, Sphere) else 0.5 * float(np.linalg.norm(hi - lo))
+        for obstacle in obstacles:
+            if float(obstacle._sdf(center[None])[0]) + obstacle.distance_error + zone_radius < 0.0:
+                raise ScenarioError(f"entry_zone (centre {center.tolist()}, bounding radius {zone_radius:.6g} mm) lies entirely inside obstacle {obstacle.label!r}")
         if self.target_region is not None:
             if not isinstance(self.target_region, Box):
                 raise ScenarioError(f"target_region must be a Box or None, got {type(self.target_region).__name__}")
@@ -169,6 +178,8 @@ class Scene:
     def obstacle_distances(self, points: Any) -> np.ndarray:
         """Signed distance of points (M, 3) to each obstacle, shape (M, n_obstacles), mm."""
         p = _points(points)
+        if not np.all(np.isfinite(p)):
+            raise ScenarioError("points must be finite")
         if not self.obstacles:
             return np.zeros(p.shape[:-1] + (0,))
         flat = p.reshape(-1, 3)
@@ -176,11 +187,11 @@ class Scene:
 
     def in_workspace(self, points: Any, margin: float = 0.0) -> np.ndarray:
         """Whether points (..., 3) lie inside the workspace shrunk by ``margin`` mm."""
-        return self.workspace.contains(points, margin)
+        return self.workspace.contains(points, as_float("margin", margin, ScenarioError, low=-MAX_COORDINATE, high=MAX_COORDINATE))
 
     def in_entry_zone(self, points: Any, tolerance: float = 1e-9) -> np.ndarray:
         """Whether points (..., 3) lie inside the entry zone (within ``tolerance`` mm)."""
-        return self.entry_zone.distance(points) <= tolerance
+        return self.entry_zone.distance(points) <= as_float("tolerance", tolerance, ScenarioError, nonnegative=True, high=MAX_COORDINATE)
 
     @property
     def entry_center(self) -> np.ndarray:
@@ -200,13 +211,18 @@ class Scene:
 
         Conservative: never reports a colliding arc as free. See
         :meth:`~needle_opt.collision.CollisionChecker.arc_is_free` for ``method`` and the bound.
-        ``needle`` defaults to ``Needle()`` (radius 0.5 mm).
+        ``needle`` defaults to ``Needle()`` (radius 0.5 mm). ``triplet`` is ``(theta rad, length mm
+        in [0, MAX_NEEDLE_LENGTH], curvature 1/mm in [0, MAX_CURVATURE])``; ``margin`` is in mm (>= 0).
         """
-        return self.collision_checker.arc_is_free(pose, triplet, (needle or Needle()).radius, margin, method)
+        pose, triplet, margin, needle = _check_arc_query(pose, triplet, margin, method, needle)
+        return self.collision_checker.arc_is_free(pose, triplet, needle.radius, margin, method)
 
     def path_is_free(self, path, margin: float = 0.0, method: str = "hybrid", *, needle: Needle | None = None) -> bool:
         """Whether every arc of ``path`` is free (see :meth:`arc_is_free`)."""
-        return self.collision_checker.path_is_free(path, (needle or Needle()).radius, margin, method)
+        if not (hasattr(path, "triplets") and hasattr(path, "positions") and hasattr(path, "quaternions")):
+            raise ScenarioError(f"path must be a needle_opt.Path, got {type(path).__name__}")
+        _, _, margin, needle = _check_arc_query(None, None, margin, method, needle)
+        return self.collision_checker.path_is_free(path, needle.radius, margin, method)
 
     # ------------------------------------------------------------------------- variants / sampling
     def with_target(self, target: Any) -> "Scene":
@@ -218,7 +234,9 @@ class Scene:
         (default: a 0.5 mm needle radius plus the default 1 mm planning margin)."""
         if self.target_region is None:
             raise ScenarioError(f"scene {self.name!r} has no target_region to sample targets from")
-        need = float(min_clearance)
+        _check_rng(rng)
+        need = as_float("min_clearance", min_clearance, ScenarioError, high=MAX_COORDINATE)
+        max_tries = as_int("max_tries", max_tries, ScenarioError, low=1, high=1_000_000)
         for _ in range(max_tries):
             point = self.target_region.sample(rng)
             if float(self._clearance(point[None])[0]) >= need:
@@ -260,6 +278,35 @@ class Scene:
             "target_clearance_mm": float(self._clearance(self.target[None])[0]) if self.obstacles else math.inf,
             "digest": self.digest[:12],
         }
+
+
+def _check_arc_query(pose: Any, triplet: Any, margin: Any, method: Any, needle: Any) -> tuple[Any, Any, float, Needle]:
+    """Validate the arguments of :meth:`Scene.arc_is_free` / :meth:`Scene.path_is_free` once, at
+    the boundary (the checker's array-level methods trust their inputs)."""
+    from .kinematics import Pose, Triplet, check_controls
+
+    if pose is not None and not isinstance(pose, Pose):
+        raise ScenarioError(f"pose must be a needle_opt.Pose, got {type(pose).__name__}")
+    if triplet is not None:
+        if isinstance(triplet, (str, bytes)) or not hasattr(triplet, "__len__") or len(triplet) != 3:
+            raise ScenarioError(f"triplet must be (theta, length, curvature), got {triplet!r:.80}")
+        try:
+            triplet = Triplet(*check_controls(*triplet, where="triplet "))
+        except ValueError as exc:
+            raise ScenarioError(str(exc)) from None
+    margin = as_float("margin", margin, ScenarioError, nonnegative=True, high=1000.0)
+    if method not in ("hybrid", "fcl"):
+        raise ScenarioError(f"method must be 'hybrid' or 'fcl', got {method!r:.40}")
+    if needle is None:
+        needle = Needle()
+    elif not isinstance(needle, Needle):
+        raise ScenarioError(f"needle must be a needle_opt.Needle, got {type(needle).__name__}")
+    return pose, triplet, margin, needle
+
+
+def _check_rng(rng: Any) -> None:
+    if not isinstance(rng, np.random.Generator):
+        raise ScenarioError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
 
 
 def _hash(data: Any) -> str:
@@ -321,22 +368,6 @@ def scene_from_dict(data: dict[str, Any], base_dir: str | FilePath | None = None
     )
 
 
-def read_text_file(file: str | FilePath, what: str, error: type[Exception] = ScenarioError, max_bytes: int = MAX_SCENE_FILE_BYTES) -> str:
-    """Read a UTF-8 text file (a byte-order mark is accepted) or raise ``error`` in one line."""
-    path = FilePath(file)
-    try:
-        size = path.stat().st_size
-        if size > max_bytes:
-            raise error(f"{what} {str(file)!r} is {size} bytes; larger than the {max_bytes} bytes a {what} may have")
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise error(f"cannot read {what} {str(file)!r}: {exc.strerror or exc}") from None
-    try:
-        return raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise error(f"{what} {str(file)!r} is not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r})") from None
-
-
 def load_scene(file: str | FilePath) -> Scene:
     """Read a scene TOML file (see ``needle_opt/scenes/dbs.toml`` for the schema)."""
     text = read_text_file(file, "scene file")
@@ -367,10 +398,20 @@ def random_scene(
     ``x in [10, depth - 5]``, ``|y|, |z| <= spread``; any obstacle closer than ``keep_clear`` mm to the
     entry zone or the target is redrawn. Used by tests and studies as scenes unlike the DBS one.
     """
+    _check_rng(rng)
+    n_obstacles = as_int("n_obstacles", n_obstacles, ScenarioError, low=0, high=1000)
+    depth = as_float("depth", depth, ScenarioError, low=20.0, high=MAX_COORDINATE)
+    spread = as_float("spread", spread, ScenarioError, positive=True, high=MAX_COORDINATE)
+    entry_radius = as_float("entry_radius", entry_radius, ScenarioError, positive=True, high=MAX_COORDINATE)
+    keep_clear = as_float("keep_clear", keep_clear, ScenarioError, nonnegative=True, high=MAX_COORDINATE)
     target = np.array([depth, 0.0, 0.0])
     zone = Sphere([0.0, 0.0, 0.0], entry_radius, name="entry zone")
     obstacles: list[Obstacle] = []
+    draws = 0
     while len(obstacles) < n_obstacles:
+        draws += 1
+        if draws > 1000 * (n_obstacles + 1):  # the corridor cannot hold them: say so, do not spin
+            raise ScenarioError(f"random_scene placed only {len(obstacles)} of {n_obstacles} obstacles in {draws - 1} draws (spread {spread:g} mm, keep_clear {keep_clear:g} mm)")
         center = rng.uniform([10.0, -spread, -spread], [depth - 5.0, spread, spread])
         kind = rng.integers(3)
         radius = float(rng.uniform(2.0, 7.0))

@@ -33,7 +33,7 @@ import casadi as ca
 import fcl
 import numpy as np
 
-from ._validation import as_array, as_float
+from ._validation import MAX_COORDINATE, as_array, as_float, as_points, frozen
 from .errors import ScenarioError
 
 __all__ = ["Shape", "SHAPES", "Box", "Sphere", "Cylinder", "TruncatedCone", "shape_from_dict", "check_name"]
@@ -56,22 +56,13 @@ def check_name(where: str, name: Any) -> str:
 
 
 def _vec(name: str, value: Any) -> np.ndarray:
-    v = as_array(name, value, (3,), ScenarioError)
-    v.setflags(write=False)
-    return v
+    return frozen(as_array(name, value, (3,), ScenarioError))
 
 
 def points_array(points: Any) -> np.ndarray:
-    """Points as a float array of shape (..., 3); raises :class:`ScenarioError` otherwise."""
-    if isinstance(points, (str, bytes)) or (isinstance(points, np.ndarray) and points.dtype.kind not in "biuf"):
-        raise ScenarioError(f"points must be numeric with shape (..., 3), got {points!r:.80}")
-    try:
-        p = np.asarray(points, dtype=float)
-    except (TypeError, ValueError):
-        raise ScenarioError(f"points must be numeric with shape (..., 3), got {points!r:.80}") from None
-    if p.shape[-1:] != (3,):
-        raise ScenarioError(f"points must have shape (..., 3), got {p.shape}")
-    return p
+    """Points as a float array of shape (..., 3); raises :class:`ScenarioError` otherwise
+    (booleans, strings and complex numbers are refused, not converted)."""
+    return as_points("points", points, ScenarioError)
 
 
 def _label(name: str) -> str:
@@ -292,7 +283,7 @@ class Sphere(Shape):
     def __post_init__(self) -> None:
         check_name("sphere", self.name)
         object.__setattr__(self, "center", _vec(f"sphere{_label(self.name)} center", self.center))
-        object.__setattr__(self, "radius", as_float(f"sphere{_label(self.name)} radius", self.radius, ScenarioError, positive=True))
+        object.__setattr__(self, "radius", as_float(f"sphere{_label(self.name)} radius", self.radius, ScenarioError, positive=True, high=MAX_COORDINATE))
 
     def _sdf(self, p: np.ndarray) -> np.ndarray:
         return np.linalg.norm(p - self.center, axis=-1) - self.radius
@@ -503,8 +494,8 @@ class TruncatedCone(_Revolved):
         check_name(self.kind, self.name)
         label = f"{self.kind}{_label(self.name)}"
         self._check_axis(label)
-        object.__setattr__(self, "start_radius", as_float(f"{label} start_radius", self.start_radius, ScenarioError, positive=True))
-        object.__setattr__(self, "end_radius", as_float(f"{label} end_radius", self.end_radius, ScenarioError, positive=True))
+        object.__setattr__(self, "start_radius", as_float(f"{label} start_radius", self.start_radius, ScenarioError, positive=True, high=MAX_COORDINATE))
+        object.__setattr__(self, "end_radius", as_float(f"{label} end_radius", self.end_radius, ScenarioError, positive=True, high=MAX_COORDINATE))
 
     def fcl_object(self) -> fcl.CollisionObject:
         return fcl.CollisionObject(_frustum_convex(self.start, self.end, self.start_radius, self.end_radius), fcl.Transform())
@@ -531,7 +522,7 @@ class Cylinder(_Revolved):
         check_name(self.kind, self.name)
         label = f"{self.kind}{_label(self.name)}"
         self._check_axis(label)
-        object.__setattr__(self, "radius", as_float(f"{label} radius", self.radius, ScenarioError, positive=True))
+        object.__setattr__(self, "radius", as_float(f"{label} radius", self.radius, ScenarioError, positive=True, high=MAX_COORDINATE))
 
     @property
     def start_radius(self) -> float:

@@ -115,8 +115,8 @@ class SimConfig:
         offset = as_array("entry_offset", self.entry_offset, (6,), OptionsError)
         object.__setattr__(self, "entry_offset", tuple(float(v) for v in offset))
         as_float("target_tolerance", self.target_tolerance, OptionsError, positive=True)
-        as_float("max_insertion_factor", self.max_insertion_factor, OptionsError, low=1.0)
-        as_float("collision_spacing", self.collision_spacing, OptionsError, positive=True)
+        as_float("max_insertion_factor", self.max_insertion_factor, OptionsError, low=1.0, high=100.0)
+        as_float("collision_spacing", self.collision_spacing, OptionsError, low=1e-3, high=100.0)
 
     def filter_options(self) -> EKFOptions:
         """The EKF options the simulator uses (matched to the sensor and the initial spread)."""

@@ -46,7 +46,7 @@ import numpy as np
 from ._validation import as_float, as_int, strict_options
 from .errors import OptionsError, PathError, ScenarioError
 from .kinematics import Pose, Triplet, get_triplet, move_arrays, triplets_arrays
-from .needle import Needle, check_needle, check_same_needle
+from .needle import MAX_NEEDLE_LENGTH, Needle, check_needle, check_same_needle
 from .path import Path
 from .plan import Plan
 from .rotations import quat_about_x, quat_multiply, quat_to_matrix
@@ -129,14 +129,14 @@ class SmoothingOptions:
         E = OptionsError
         set_ = object.__setattr__
         set_(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
-        set_(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True))
+        set_(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True, high=MAX_NEEDLE_LENGTH))
         set_(self, "target_tolerance", as_float("target_tolerance", self.target_tolerance, E, positive=True))
         for name in ("weight_length", "weight_curvature_variation", "weight_bevel_rotation", "weight_clearance", "comfort_distance", "clearance_safety"):
             set_(self, name, as_float(name, getattr(self, name), E, nonnegative=True))
         set_(self, "intermediate_points", as_int("intermediate_points", self.intermediate_points, E, low=0))
         set_(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
         set_(self, "tolerance", as_float("tolerance", self.tolerance, E, positive=True))
-        set_(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, positive=True))
+        set_(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, low=1e-3, high=100.0))
         if self.solver not in _SOLVERS:
             raise OptionsError(f"solver must be one of {', '.join(_SOLVERS)}, got {self.solver!r}")
         if isinstance(self.entry_direction, str):

@@ -13,8 +13,11 @@ from typing import Sequence
 
 import numpy as np
 
+from ._validation import as_array, as_float
+from .collision import SAGITTA_TOLERANCE
+from .errors import InvalidInputError
 from .kinematics import Pose, Triplet, move_arrays
-from .needle import Needle, check_needle
+from .needle import MAX_NEEDLE_LENGTH, Needle, check_needle
 from .path import Path
 
 __all__ = ["Verification", "verify_plan", "replay"]
@@ -87,15 +90,40 @@ def verify_plan(
     ``>= needle.radius + margin`` and the samples stay inside the workspace; and the python-fcl
     capsule check (conservative) finds no contact.
     """
+    # Every limit is validated here: a NaN limit would make each comparison below false and the
+    # plan "pass" (verification must never report success on input it cannot judge).
     check_needle(needle, "verify_plan needle")
+    if not (hasattr(scene, "clearance") and hasattr(scene, "entry_zone") and hasattr(scene, "target")):
+        raise InvalidInputError(f"verify_plan scene must be a needle_opt.Scene, got {type(scene).__name__}")
+    if not isinstance(entry, Pose):
+        raise InvalidInputError(f"verify_plan entry must be a needle_opt.Pose, got {type(entry).__name__} (Pose.from_vector builds one from a 7-vector)")
+    margin = as_float("verify_plan margin", margin, nonnegative=True, high=1000.0)
+    target_tolerance = as_float("verify_plan target_tolerance", target_tolerance, nonnegative=True, high=1000.0)
+    spacing = as_float("verify_plan spacing", spacing, low=1e-3, high=100.0)
+    if entry_direction is not None or entry_cone is not None:
+        if entry_direction is None or entry_cone is None:
+            raise InvalidInputError("verify_plan entry_direction and entry_cone must be given together")
+        entry_direction = as_array("verify_plan entry_direction", entry_direction, (3,))
+        if float(np.linalg.norm(entry_direction)) < 1e-12:
+            raise InvalidInputError(f"verify_plan entry_direction must be non-zero, got {entry_direction.tolist()}")
+        entry_cone = as_float("verify_plan entry_cone", entry_cone, nonnegative=True, high=math.pi)
     max_curvature = needle.max_curvature
-    goal = scene.target if target is None else np.asarray(target, dtype=float)
+    goal = scene.target if target is None else as_array("verify_plan target", target, (3,))
     reasons: list[str] = []
-    controls = np.asarray([tuple(t) for t in triplets], dtype=float).reshape(-1, 3)
+    if isinstance(triplets, (str, bytes)):
+        raise InvalidInputError(f"verify_plan triplets must be a sequence of (theta, length, curvature), got {triplets!r:.60}")
+    try:
+        rows = [tuple(t) for t in triplets]
+    except TypeError:
+        raise InvalidInputError(f"verify_plan triplets must be a sequence of (theta, length, curvature), got {triplets!r:.60}") from None
+    controls = as_array("verify_plan triplets", rows, (None, 3), finite=False) if rows else np.zeros((0, 3))
     if controls.shape[0] == 0:
         return Verification(False, ("plan has no motion steps",), math.inf, 0.0, -math.inf, 0.0)
     if not np.all(np.isfinite(controls)) or np.any(controls[:, 1] <= 0) or np.any(controls[:, 2] < 0):
         return Verification(False, ("controls must be finite with length > 0 and curvature >= 0",), math.inf, math.nan, -math.inf, math.nan)
+    if float(controls[:, 1].sum()) > MAX_NEEDLE_LENGTH:
+        total = float(controls[:, 1].sum())
+        return Verification(False, (f"plan inserts {total:.6g} mm, more than the {MAX_NEEDLE_LENGTH:g} mm any needle has",), math.inf, float(controls[:, 2].max()), -math.inf, total)
     kmax = float(controls[:, 2].max())
     if kmax > max_curvature * (1.0 + 1e-9):
         reasons.append(f"curvature {kmax:.6g} 1/mm exceeds the limit {max_curvature:.6g} 1/mm")
@@ -114,15 +142,28 @@ def verify_plan(
     min_clearance = float(clearance - needle.radius)
     if clearance < need - 1e-9:
         reasons.append(f"needle clearance {min_clearance:.4f} mm is below the margin {margin:.4f} mm")
+    wall = _wall_note(scene, goal)
     if not np.all(scene.in_workspace(dense)):
-        reasons.append("the needle leaves the workspace")
+        reasons.append("the needle leaves the workspace" + wall)
     if not reasons:
         path = Path.from_triplets(entry, controls)
         # fcl inflates by the chord sagitta (<= 0.02 mm) and circumscribes cones (< 0.05 mm for
         # r <= 10 mm), so it checks a slightly looser margin: continuous, not sampled, evidence.
         if not scene.path_is_free(path, margin=max(0.0, margin - 0.1), method="fcl", needle=needle):
-            reasons.append("python-fcl swept check reports a contact")
+            if not np.all(scene.in_workspace(dense, margin=SAGITTA_TOLERANCE)):
+                # the swept check keeps each chord end a sagitta inside the box: this is the wall,
+                # not an obstacle
+                reasons.append(f"the needle comes within {SAGITTA_TOLERANCE:g} mm of the workspace wall, too close to certify it stays inside" + wall)
+            else:
+                reasons.append("python-fcl swept check reports a contact")
     return Verification(not reasons, tuple(reasons), end_error, kmax, min_clearance, float(controls[:, 1].sum()))
+
+
+def _wall_note(scene, goal: np.ndarray) -> str:
+    """`` (the target lies on the workspace wall)`` when it does (within 1e-6 mm), else ``""``."""
+    lower, upper = scene.workspace.lower, scene.workspace.upper
+    gap = float(min(np.min(goal - lower), np.min(upper - goal)))
+    return f" (the target {np.round(goal, 4).tolist()} lies on the workspace wall)" if gap <= 1e-6 else ""
 
 
 def verify(plan, margin: float, **kwargs) -> Verification:

@@ -42,7 +42,7 @@ import numpy as np
 from needle_opt._validation import as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, ScenarioError
 from needle_opt.kinematics import Pose, Triplet, move_arrays, reachable_arrays, triplets_arrays
-from needle_opt.needle import Needle, check_needle
+from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle
 from needle_opt.path import Path
 from needle_opt.plan import Plan
 from needle_opt.rotations import quat_about_z, quat_multiply, quat_rotate
@@ -107,11 +107,11 @@ class RRTOptions:
 
     def __post_init__(self) -> None:
         E = OptionsError
-        object.__setattr__(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True))
+        object.__setattr__(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True, high=MAX_NEEDLE_LENGTH))
         object.__setattr__(self, "goal_bias", as_float("goal_bias", self.goal_bias, E, low=0.0, high=1.0))
         object.__setattr__(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
         object.__setattr__(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
-        object.__setattr__(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, positive=True))
+        object.__setattr__(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, low=1e-3, high=100.0))
         object.__setattr__(self, "connect_candidates", as_int("connect_candidates", self.connect_candidates, E, low=0))
         object.__setattr__(self, "sampling_padding", as_float("sampling_padding", self.sampling_padding, E, nonnegative=True))
         if self.time_limit is not None:
@@ -308,6 +308,21 @@ class RRTPlanner:
             return PlanResult(
                 False,
                 f"target not reachable: its clearance {target_clearance:.3f} mm is below needle radius + margin = {need:.3f} mm",
+                0,
+                time.perf_counter() - start,
+                tree.freeze(),
+                variant=opts.variant,
+            )
+        # No entry point can be clear when the zone's centre is closer to an obstacle than
+        # need - R (clearances are 1-Lipschitz; R bounds the zone): say so now, not at the time limit.
+        lo_e, hi_e = scene.entry_zone.bounds()
+        zone_radius = getattr(scene.entry_zone, "radius", 0.5 * float(np.linalg.norm(hi_e - lo_e)))
+        entry_clearance = float(scene.clearance(scene.entry_center)) + scene.distance_error if scene.obstacles else math.inf
+        if entry_clearance + zone_radius < need:
+            return PlanResult(
+                False,
+                f"entry zone blocked: no point of it has clearance >= needle radius + margin = {need:.3f} mm "
+                f"(its centre's clearance is {entry_clearance:.3f} mm, its bounding radius {zone_radius:.3f} mm)",
                 0,
                 time.perf_counter() - start,
                 tree.freeze(),

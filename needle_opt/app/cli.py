@@ -38,6 +38,18 @@ def _print_summary(scene) -> None:
     )
 
 
+def _check_figure_file(file: str | None, option: str) -> None:
+    """Refuse a figure file whose extension matplotlib cannot write, before any work is done."""
+    if file is None:
+        return
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    suffix = FilePath(file).suffix.lower().lstrip(".")
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if suffix and suffix not in formats:
+        raise InvalidInputError(f"{option} {file}: cannot write a figure as .{suffix}; use one of {', '.join('.' + f for f in sorted(formats))}")
+
+
 def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=(), labels=()) -> FilePath:
     """Save :func:`~needle_opt.plotting.scene_figure` (scene plus optional paths) as a PNG."""
     _figure_backend()
@@ -231,6 +243,7 @@ def _summary_table(results: dict) -> str:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    _check_figure_file(args.plot, "--plot")
     scene = _load(args.scene)
     result, needle = _plan(scene, args)
     _print_plan(result, needle)
@@ -249,6 +262,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 def cmd_smooth(args: argparse.Namespace) -> int:
     from ..smoothing import SmoothingOptions, smooth
 
+    _check_figure_file(args.plot, "--plot")
     plan = _load_plan_checked(args)
     result = smooth(plan, options=SmoothingOptions(clearance_margin=args.margin))
     if not result.success:
@@ -305,6 +319,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from ..sensor import SensorOptions
     from ..sim import SimConfig, simulate
 
+    if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
+        raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     config = SimConfig(
@@ -386,6 +402,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_scene_show(args: argparse.Namespace) -> int:
+    _check_figure_file(args.out, "--out")
     scene = _load(args.file)
     figure = _write_scene_figure(scene, FilePath(args.out))
     print(f"wrote {figure}")
@@ -420,6 +437,17 @@ def _positive(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    """A random seed: an integer >= 0 (numpy's generators take no negative seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
+    return value
+
+
 def _count(text: str) -> int:
     try:
         value = int(text)
@@ -438,7 +466,7 @@ def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False
 
 
 def _add_plan_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
@@ -450,8 +478,15 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
 _PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (no multi-line usage block), still exit code 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="needle-opt",
         description="Plan, smooth and follow curved paths for bevel-tip steerable needles (units: mm, rad, 1/mm).",
     )
@@ -498,9 +533,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
-    simulate.add_argument("--torsional-lag", type=float, default=0.0, help="base-to-tip backlash in degrees (default: %(default)s)")
+    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
     simulate.add_argument("--trials", type=_count, default=1, help="number of trials (default: %(default)s)")
-    simulate.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
 
@@ -529,6 +564,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _error(message: str) -> None:
+    """One line on stderr, whatever the message holds (a value's repr can span lines)."""
+    print("needle-opt: error: " + " ".join(message.split()), file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -543,10 +583,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except InvalidInputError as exc:
-        print(f"needle-opt: error: {exc}", file=sys.stderr)
+        _error(str(exc))
         return 2
     except OSError as exc:  # an unreadable input or unwritable output: one line, not a traceback
-        print(f"needle-opt: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), file=sys.stderr)
+        _error(f"{exc.strerror or exc}: {exc.filename or ''}".rstrip(": "))
+        return 2
+    except (RecursionError, MemoryError) as exc:  # input too deep or too large to hold
+        _error(f"the input is too large or too deeply nested ({type(exc).__name__})")
         return 2
     except KeyboardInterrupt:
         print("needle-opt: interrupted", file=sys.stderr)

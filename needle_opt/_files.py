@@ -1,0 +1,30 @@
+"""Reading needle-opt's own text files (scenes, plans, paths): UTF-8, bounded size, one-line errors."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path as FilePath
+
+from .errors import ScenarioError
+
+#: Largest text file read (bytes): scene, plan and path files are small; a huge one is a mistake.
+MAX_TEXT_FILE_BYTES = 20_000_000
+
+
+def read_text_file(file: str | FilePath, what: str, error: type[Exception] = ScenarioError, max_bytes: int = MAX_TEXT_FILE_BYTES) -> str:
+    """Read a UTF-8 text file (a byte-order mark is accepted) or raise ``error`` in one line."""
+    if not isinstance(file, (str, os.PathLike)):
+        raise error(f"{what} must be a file name (str or path), got {type(file).__name__}")
+    path = FilePath(file)
+    try:
+        # read at most max_bytes + 1: a device such as /dev/zero reports size 0 and never ends
+        with path.open("rb") as handle:
+            raw = handle.read(max_bytes + 1)
+    except OSError as exc:
+        raise error(f"cannot read {what} {str(file)!r}: {exc.strerror or exc}") from None
+    if len(raw) > max_bytes:
+        raise error(f"{what} {str(file)!r} is larger than the {max_bytes} bytes a {what} may have")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise error(f"{what} {str(file)!r} is not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r})") from None
