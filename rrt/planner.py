@@ -356,21 +356,9 @@ class RRTPlanner:
                 tree.freeze(),
                 variant=opts.variant,
             )
-        # No entry point can be clear when the zone's centre is closer to an obstacle than
-        # need - R (clearances are 1-Lipschitz; R bounds the zone): say so now, not at the time limit.
-        lo_e, hi_e = scene.entry_zone.bounds()
-        zone_radius = getattr(scene.entry_zone, "radius", 0.5 * float(np.linalg.norm(hi_e - lo_e)))
-        entry_clearance = float(scene.clearance(scene.entry_center)) + scene.distance_error if scene.obstacles else math.inf
-        if entry_clearance + zone_radius < need:
-            return PlanResult(
-                False,
-                f"entry zone blocked: no point of it has clearance >= needle radius + margin = {need:.3f} mm "
-                f"(its centre's clearance is {entry_clearance:.3f} mm, its bounding radius {zone_radius:.3f} mm)",
-                0,
-                time.perf_counter() - start,
-                tree.freeze(),
-                variant=opts.variant,
-            )
+        blocked = self._entry_blocked()
+        if blocked:
+            return PlanResult(False, blocked, 0, time.perf_counter() - start, tree.freeze(), variant=opts.variant)
         paper = opts.variant == "paper"
         root_q = _looking_along(scene.entry_center - scene.target) if paper else np.array([0.0, 0.0, 0.0, 1.0])
         tree.add(scene.target.copy(), root_q, -1)
@@ -533,6 +521,23 @@ class RRTPlanner:
         return PlanResult(True, message, iterations, time.perf_counter() - start, tree, waypoints, entry, tuple(triplets), path, verification, opts.variant, plan)
 
     # ---------------------------------------------------------------------------------- improved
+    def _entry_blocked(self) -> str:
+        """Why no entry point can be clear, or ``""``. Clearances are 1-Lipschitz, so when the zone's
+        centre is closer than ``need - R`` to an obstacle (``R`` bounds the zone) every point of the
+        zone is too close: say so now, not at the time limit."""
+        scene = self.scene
+        if not scene.obstacles:
+            return ""
+        lo, hi = scene.entry_zone.bounds()
+        zone_radius = float(getattr(scene.entry_zone, "radius", 0.5 * float(np.linalg.norm(hi - lo))))
+        centre = float(scene.clearance(scene.entry_center)) + scene.distance_error
+        if centre + zone_radius >= self._need:
+            return ""
+        return (
+            f"entry zone blocked: no point of it has clearance >= needle radius + margin = {self._need:.3f} mm "
+            f"(its centre's clearance is {centre:.3f} mm, its bounding radius {zone_radius:.3f} mm)"
+        )
+
     def _plan_search(self, rng: np.random.Generator, start: Pose | None) -> PlanResult:
         t0 = time.perf_counter()
         opts, scene = self.options, self.scene
@@ -542,6 +547,9 @@ class RRTPlanner:
             if clearance < self._need:
                 message = f"{what} not reachable: its clearance {clearance:.3f} mm is below needle radius + margin = {self._need:.3f} mm"
                 return PlanResult(False, message, 0, time.perf_counter() - t0, empty, variant=opts.variant)
+        blocked = self._entry_blocked() if start is None else ""
+        if blocked:
+            return PlanResult(False, blocked, 0, time.perf_counter() - t0, empty, variant=opts.variant)
         if self._arcs is None:
             self._arcs = ArcChecker(scene.workspace, scene.obstacles, self._need + scene.distance_error)
         settings = SearchSettings(

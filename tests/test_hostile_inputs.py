@@ -583,9 +583,10 @@ def test_a_planner_whose_entry_zone_is_blocked_says_so_at_once():
     # a sphere of radius 2 at the centre of a zone of radius 3: the zone is not inside it (a valid
     # scene), but no entry point is farther than 1 mm from it, below radius + margin = 1.5 mm
     scene = Scene(W, (Sphere([0.0, 0.0, 0.0], 2.0, name="bone"),), Sphere([0.0, 0.0, 0.0], 3.0), [80.0, 0.0, 0.0])
-    result = RRTPlanner(scene, Needle(), RRTOptions(time_limit=60.0)).plan(np.random.default_rng(0))
-    assert not result.success and result.iterations == 0
-    assert "entry zone blocked" in result.message and "1.500" in result.message
+    for variant in ("improved", "legacy", "paper"):
+        result = RRTPlanner(scene, Needle(), RRTOptions(time_limit=60.0, variant=variant)).plan(np.random.default_rng(0))
+        assert not result.success and result.iterations == 0, variant
+        assert "entry zone blocked" in result.message and "1.500" in result.message, (variant, result.message)
     # a zone with a free part is not refused: the planner finds an entry there
     partly = Scene(W, (Sphere([0.0, 0.0, -4.2], 2.0, name="bone"),), Sphere([0.0, 0.0, 0.0], 3.0), [80.0, 0.0, 0.0])
     assert RRTPlanner(partly, Needle(), RRTOptions(time_limit=60.0)).plan(np.random.default_rng(0)).success
