@@ -37,7 +37,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-from ._validation import as_array, as_float, strict_options
+from ._validation import as_array, as_float, frozen, strict_options
 from .errors import InvalidInputError, OptionsError
 from .kinematics import Pose, _move_scalar, check_controls
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, quat_to_rotvec, quat_conjugate
@@ -124,16 +124,12 @@ class PoseEstimate(Pose):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        cov = as_array("covariance", self.covariance, (6, 6))
-        cov.setflags(write=False)
-        object.__setattr__(self, "covariance", cov)
+        object.__setattr__(self, "covariance", frozen(as_array("covariance", self.covariance, (6, 6))))
 
     @classmethod
     def _trusted_with(cls, position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray) -> "PoseEstimate":
         estimate = cls._trusted(position, quaternion)
-        cov = np.array(covariance, dtype=float)
-        cov.setflags(write=False)
-        object.__setattr__(estimate, "covariance", cov)
+        object.__setattr__(estimate, "covariance", frozen(covariance))
         return estimate
 
     @property

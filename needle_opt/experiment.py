@@ -215,7 +215,7 @@ def run_experiment(
     specs = trial_specs(conditions, trials, seed, pair_by)
     if workers is None:
         workers = os.cpu_count() or 1
-    workers = as_int("workers", workers, OptionsError, low=1)
+    workers = as_int("workers", workers, OptionsError, low=1, high=1024)
     file = FilePath(results)
     file.parent.mkdir(parents=True, exist_ok=True)
     existing, good = _read(file)

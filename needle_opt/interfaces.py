@@ -13,6 +13,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+from .errors import InvalidInputError
 from .kinematics import Pose, move
 
 __all__ = [
@@ -97,10 +98,16 @@ class DeadReckoningEstimator:
         self._pose: Pose | None = None
 
     def reset(self, entry_pose: Pose) -> Pose:
+        if not isinstance(entry_pose, Pose):
+            raise InvalidInputError(f"entry_pose must be a needle_opt.Pose, got {type(entry_pose).__name__}")
         self._pose = entry_pose
         return entry_pose
 
     def predict(self, command: Command) -> Pose:
+        if self._pose is None:
+            raise InvalidInputError("call reset(entry_pose) before predict()")
+        if not all(hasattr(command, f) for f in ("theta", "length", "curvature")):
+            raise InvalidInputError(f"command must be a Command (theta, length, curvature), got {type(command).__name__}")
         self._pose = move(self._pose, command.theta, command.length, command.curvature)
         return self._pose
 

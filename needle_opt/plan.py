@@ -32,6 +32,9 @@ __all__ = ["Plan", "load_plan", "PLAN_FORMAT", "PLAN_VERSION"]
 PLAN_FORMAT = "needle-opt plan"
 PLAN_VERSION = 1
 _CURVATURE_SLACK = 1e-9  # relative: solver round-off at the κmax bound
+#: Most steps a plan may have (0.02 mm steps over a 2 m needle): more is a damaged file, and
+#: replaying it would take minutes.
+MAX_PLAN_STEPS = 100_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,6 +73,8 @@ class Plan:
         controls = as_array("plan triplets", raw, (None, 3), PathError)
         if controls.shape[0] == 0:
             raise PathError("a plan needs at least one triplet")
+        if controls.shape[0] > MAX_PLAN_STEPS:
+            raise PathError(f"a plan has at most {MAX_PLAN_STEPS} steps, got {controls.shape[0]}")
         bad = np.flatnonzero(controls[:, 1] <= 0)
         if bad.size:
             raise PathError(f"plan triplet {int(bad[0]) + 1} length must be > 0 mm, got {float(controls[bad[0], 1])!r}")

@@ -548,6 +548,8 @@ class RRTPlanner:
                 message = f"{what} not reachable: its clearance {clearance:.3f} mm is below needle radius + margin = {self._need:.3f} mm"
                 return PlanResult(False, message, 0, time.perf_counter() - t0, empty, variant=opts.variant)
         blocked = self._entry_blocked() if start is None else ""
+        if start is not None and not bool(scene.workspace.contains(start.position)):
+            blocked = f"start {np.round(start.position, 4).tolist()} lies outside the workspace {scene.workspace.lower.tolist()}..{scene.workspace.upper.tolist()}"
         if blocked:
             return PlanResult(False, blocked, 0, time.perf_counter() - t0, empty, variant=opts.variant)
         if self._arcs is None:
@@ -575,6 +577,10 @@ class RRTPlanner:
         outcome = Search(scene, self._arcs, settings, sampling).run(rng, start=start, t0=t0)
         tree = Tree(*outcome.backward)
         if not outcome.found:
-            return PlanResult(False, outcome.message, outcome.iterations, time.perf_counter() - t0, tree, variant=opts.variant)
+            message = outcome.message
+            if float(-scene.workspace._sdf(scene.target[None])[0]) < 0.01:
+                # the certified arc checks need room inside the box: only a head-on approach can end there
+                message += f" (the target {np.round(scene.target, 4).tolist()} lies on the workspace wall; only an arc meeting the wall head-on can end there)"
+            return PlanResult(False, message, outcome.iterations, time.perf_counter() - t0, tree, variant=opts.variant)
         message = f"connected after {outcome.iterations} samples ({len(tree)} backward + {outcome.forward[0].shape[0]} forward nodes"
         return self._verified(tree, outcome.waypoints, outcome.entry, outcome.iterations, t0, message, from_pose=start is not None)

@@ -48,7 +48,8 @@ from needle_opt import (
 from needle_opt.app.cli import main
 from needle_opt.errors import InvalidInputError as BaseError
 from needle_opt.estimation import NeedleEKF
-from needle_opt.experiment import trial_specs
+from needle_opt.experiment import run_experiment, trial_specs
+from needle_opt.interfaces import Command, DeadReckoningEstimator
 from needle_opt.kinematics import duty_cycled_insertion, get_triplets, is_reachable, move_many
 from needle_opt.needle import MAX_NEEDLE_LENGTH
 from needle_opt.plan import plan_from_dict
@@ -76,6 +77,12 @@ def _verify(**changes):
     kwargs.update(changes)
     scene, entry, triplets = kwargs.pop("scene", SCENE), kwargs.pop("entry", P0), kwargs.pop("triplets", STRAIGHT)
     return verify_plan(scene, entry, triplets, **kwargs)
+
+
+def _dead_reckoning():
+    estimator = DeadReckoningEstimator()
+    estimator.reset(P0)
+    return estimator
 
 
 def _ekf_predict(*args):
@@ -200,6 +207,10 @@ API = [
     ("EKF update booleans", lambda: NeedleEKF(P0).update([True, True, True]), InvalidInputError, ["measurement", "bool"]),
     ("EKF update 1e300", lambda: NeedleEKF(P0).update([1e300, 0.0, 0.0]), InvalidInputError, ["measurement", "1e+300"]),
     ("EKF initial covariance strings", lambda: NeedleEKF(P0, initial_covariance=[["1"] * 6] * 6), InvalidInputError, ["initial_covariance"]),
+    ("dead reckoning reset a string", lambda: DeadReckoningEstimator().reset("pose"), InvalidInputError, ["entry_pose", "str"]),
+    ("dead reckoning predict a string", lambda: _dead_reckoning().predict("cmd"), InvalidInputError, ["command", "str"]),
+    ("dead reckoning predict 1e300 mm", lambda: _dead_reckoning().predict(Command(0.0, 1e300, 0.0)), InvalidInputError, ["length", "1e+300"]),
+    ("dead reckoning before reset", lambda: DeadReckoningEstimator().predict(Command(0.0, 1.0, 0.0)), InvalidInputError, ["reset"]),
     # paths
     ("Path.from_poses bare arrays", lambda: Path.from_poses([np.zeros(7), np.ones(7)]), PathError, ["poses[0]", "ndarray"]),
     ("Path.from_poses a string", lambda: Path.from_poses("ab"), PathError, ["poses", "str"]),
@@ -253,6 +264,8 @@ API = [
     ("trial_specs pair_by a string", lambda: trial_specs([{"a": 1}], 1, 0, pair_by="a"), OptionsError, ["pair_by", "'a'"]),
     ("trial_specs 1e9 trials (hung)", lambda: trial_specs([{"a": 1}], 10**9, 0), OptionsError, ["trials", "1000000000"]),
     ("trial_specs boolean trials", lambda: trial_specs([{"a": 1}], True, 0), OptionsError, ["trials", "True"]),
+    ("run_experiment 1e9 workers", lambda: run_experiment(lambda c, r: {}, [{"a": 1}], trials=1, seed=0, results="unused.jsonl", workers=10**9), OptionsError, ["workers", "1000000000"]),
+    ("Plan of 200001 steps", lambda: Plan(P0, [(0.0, 0.001, 0.0)] * 200_001, Needle(), [80.0, 0.0, 0.0], SCENE), PathError, ["steps", "200001"]),
     # file names that are not file names
     ("load_scene None", lambda: load_scene(None), ScenarioError, ["scene file", "NoneType"]),
     ("load_plan an int", lambda: load_plan(3), PathError, ["plan file", "int"]),
@@ -528,6 +541,8 @@ def test_frozen_arrays_cannot_be_made_writable_again():
         "Path.positions": path.positions,
         "Path.quaternions": path.quaternions,
         "Plan.target": plan.target,
+        "PoseEstimate.position": NeedleEKF(P0).estimate.position,
+        "PoseEstimate.covariance": NeedleEKF(P0).estimate.covariance,
     }
     for name, array in arrays.items():
         before = array.copy()
@@ -600,6 +615,14 @@ def test_verification_names_the_wall_not_fcl_for_a_target_on_it():
     assert not report.ok
     assert all("fcl" not in r for r in report.reasons), report.reasons
     assert any("workspace wall" in r for r in report.reasons), report.reasons
+
+
+def test_the_planner_names_the_wall_and_an_outside_start():
+    wall = Scene(W, (), E, [60.0, 10.0, 0.0])
+    result = RRTPlanner(wall, Needle(), RRTOptions(time_limit=0.3, max_iterations=200)).plan(np.random.default_rng(0))
+    assert not result.success and "workspace wall" in result.message and "fcl" not in result.message, result.message
+    outside = RRTPlanner(SCENE, Needle(), RRTOptions(time_limit=60.0)).plan(np.random.default_rng(0), start=Pose([200.0, 0.0, 0.0]))
+    assert not outside.success and outside.iterations == 0 and "outside the workspace" in outside.message
 
 
 def test_verification_never_passes_on_nan_even_through_numpy_scalars():
