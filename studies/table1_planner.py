@@ -129,7 +129,9 @@ def sweep(scene, trials: int, out: Path, workers=None, scheduler=None) -> list[d
         members = [r for r in records if r["lambda"] == cell["lambda"] and r["segment_length_mm"] == cell["segment_length_mm"]]
         rows.append({"lambda": cell["lambda"], "segment_length_mm": cell["segment_length_mm"], **summarise(members)})
     write_csv(out / "sweep_bias_length.csv", rows)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    from needle_opt.app.plotting import SLIDE, legend_outside
+
+    fig, axes = plt.subplots(1, 2, figsize=(SLIDE[0], SLIDE[1] * 0.6), gridspec_kw={"wspace": 0.25})
     for length in lengths:
         sel = [r for r in rows if r["segment_length_mm"] == length]
         axes[0].plot(biases, [r["success_rate_pct"] for r in sel], "o-", label=f"L = {length:g} mm")
@@ -138,9 +140,9 @@ def sweep(scene, trials: int, out: Path, workers=None, scheduler=None) -> list[d
     axes[1].set(xlabel="goal bias λ", ylabel="median wall time (ms)", title="planning time", yscale="log")
     for ax in axes:
         ax.grid(alpha=0.3)
-        ax.legend()
     fig.suptitle("needle-opt RRT on the DBS scene, κmax = 1/25 mm⁻¹: greedy bias and segment length")
-    fig.tight_layout()
+    fig.subplots_adjust(top=0.84)
+    legend_outside(fig, axes[0].get_lines(), right=0.87)
     fig.savefig(out / "sweep_bias_length.png", dpi=130)
     plt.close(fig)
     return rows
