@@ -39,6 +39,18 @@ def _print_summary(scene) -> None:
     )
 
 
+def _check_figure_file(file: str | None, option: str) -> None:
+    """Refuse a figure file whose extension matplotlib cannot write, before any work is done."""
+    if file is None:
+        return
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    suffix = FilePath(file).suffix.lower().lstrip(".")
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if suffix and suffix not in formats:
+        raise InvalidInputError(f"{option} {file}: cannot write a figure as .{suffix}; use one of {', '.join('.' + f for f in sorted(formats))}")
+
+
 def _save_figure(fig, out: FilePath) -> FilePath:
     """Write a matplotlib figure as a PNG (slide-sized figures at 130 dpi) and release it."""
     import matplotlib.pyplot as plt
@@ -294,6 +306,7 @@ def _summary_table(results: dict) -> str:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    _check_figure_file(args.plot, "--plot")
     scene = _load(args.scene)
     result, needle = _plan(scene, args, progress=args.progress)
     _print_plan(result, needle)
@@ -314,6 +327,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 def cmd_smooth(args: argparse.Namespace) -> int:
     from ..smoothing import SmoothingOptions, smooth
 
+    _check_figure_file(args.plot, "--plot")
     plan = _load_plan_checked(args)
     stage, options = "smoothing (CasADi/IPOPT)", SmoothingOptions(clearance_margin=args.margin)
     with args.progress.stage(stage):
@@ -376,6 +390,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from ..sensor import SensorOptions
     from ..sim import SimConfig, simulate
 
+    if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
+        raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     config = SimConfig(
@@ -488,6 +504,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_scene_show(args: argparse.Namespace) -> int:
+    _check_figure_file(args.out, "--out")
     scene = _load(args.file)
     figure = _write_scene_figure(scene, FilePath(args.out))
     print(f"wrote {figure}")
@@ -522,6 +539,17 @@ def _positive(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    """A random seed: an integer >= 0 (numpy's generators take no negative seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
+    return value
+
+
 def _count(text: str) -> int:
     try:
         value = int(text)
@@ -540,7 +568,7 @@ def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False
 
 
 def _add_plan_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
@@ -556,7 +584,7 @@ class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``needle-opt plan: error: ...; see --help``), exit code 2."""
 
     def error(self, message: str):  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -608,9 +636,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
-    simulate.add_argument("--torsional-lag", type=float, default=0.0, help="base-to-tip backlash in degrees (default: %(default)s)")
+    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
     simulate.add_argument("--trials", type=_count, default=1, help="number of trials (default: %(default)s)")
-    simulate.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
 
@@ -650,6 +678,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _error(message: str) -> None:
+    """One line on stderr, whatever the message holds (a value's repr can span lines)."""
+    print("needle-opt: error: " + " ".join(message.split()), file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from .progress import Progress, process_age
 
@@ -668,10 +701,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.progress = progress
         return int(args.func(args))
     except InvalidInputError as exc:
-        print(f"needle-opt: error: {exc}", file=sys.stderr)
+        _error(str(exc))
         return 2
     except OSError as exc:  # an unreadable input or unwritable output: one line, not a traceback
-        print(f"needle-opt: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), file=sys.stderr)
+        _error(f"{exc.strerror or exc}: {exc.filename or ''}".rstrip(": "))
+        return 2
+    except (RecursionError, MemoryError) as exc:  # input too deep or too large to hold
+        _error(f"the input is too large or too deeply nested ({type(exc).__name__})")
         return 2
     except ExperimentInterrupted as exc:  # SIGINT/SIGTERM during a study: finished trials are saved
         print(f"needle-opt: {exc}", file=sys.stderr)
