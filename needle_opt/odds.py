@@ -88,11 +88,16 @@ class SuccessEstimate:
     records: tuple[dict, ...] = field(repr=False)
 
 
+def _is_factory(controller: Any) -> bool:
+    """A class or a function returning a controller, not a controller instance."""
+    return isinstance(controller, type) or (callable(controller) and not callable(getattr(controller, "step", None)))
+
+
 def _trial(condition: dict, rng: np.random.Generator) -> dict:
     from .sim import simulate
 
     controller = condition["_controller"]
-    if not callable(getattr(controller, "step", None)):  # a factory: build once per process
+    if _is_factory(controller):  # build once per process
         token = condition["_token"]
         if token not in _BUILT:
             _BUILT[token] = controller()
@@ -154,7 +159,7 @@ def estimate_success(
         raise InvalidInputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     if not isinstance(config, SimConfig):
         raise OptionsError(f"config must be a SimConfig, got {type(config).__name__}")
-    if not callable(getattr(controller, "step", None)) and not callable(controller):
+    if not _is_factory(controller) and not callable(getattr(controller, "step", None)):
         raise InvalidInputError(f"controller must be a Controller or a factory returning one, got {type(controller).__name__}")
     seed = int(rng.integers(0, 2**62))
     condition = {

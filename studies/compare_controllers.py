@@ -13,6 +13,22 @@ dropout 20%    20 % of the frames missing
 ideal plant    the effective-curvature arc instead of literal duty cycling
 =============  ==========================================================
 
+``--adaptive`` runs the closed loop beyond the paper instead (issue 17): look-ahead L=6 and the MPC,
+each with the plain EKF (today's loop), the needle-learning EKF (``SimConfig(adaptive=True)``) and
+the needle-learning EKF with replanning (``adaptive=True, replan=True`` with
+``rrt.ArcReplanner``), under
+
+=================  ==========================================================
+nominal            as above
+kmax-20%           as above
+kmax+20%           as above
+lag 30deg          as above
+boundary           tissue boundary: curvature scale 1.0, then 0.8 from half the path length
+entry 3mm 5deg     the entry is 3 mm off (body y) and turned 5° (about body z), unknown to the filter
+=================  ==========================================================
+
+and writes ``adaptive.md`` / ``adaptive.csv`` (resumable ``adaptive.jsonl``).
+
 Every controller sees the same seeds (entry deviation, imaging and plant noise) per path,
 condition and trial. Runs on :func:`needle_opt.experiment.run_experiment`: parallel
 (``--workers``), resumable (``OUT/controllers.jsonl``), optionally on Dask (``--scheduler``).
@@ -38,9 +54,30 @@ CONTROLLERS = ("look-ahead L=0", "look-ahead L=6", "MPC")
 FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "outliers 5%", "dropout 20%", "ideal plant")
 METRICS = ("mean_error", "final_error", "max_error", "min_clearance", "controller_seconds")
 STUDY_SEED = 6
+ADAPTIVE_CONTROLLERS = ("look-ahead L=6", "MPC")
+ADAPTIVE_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "boundary", "entry 3mm 5deg")
+LOOPS = ("EKF", "adaptive", "adaptive+replan")
+REPLAN_FAULTS = ("nominal", "boundary", "entry 3mm 5deg")  # where replanning is compared (on/off)
 
 
-def sim_config(fault: str):
+def sim_config(fault: str, loop: str = "EKF", length: float = math.nan):
+    """The trial settings of ``fault`` for ``loop`` ("EKF": today's loop; "adaptive"; "adaptive+replan");
+    ``length`` is the plan's length (mm), where the tissue boundary lies at its half."""
+    from dataclasses import replace
+
+    from needle_opt.plant import PlantOptions
+    from needle_opt.sim import SimConfig
+
+    if fault == "boundary":
+        config = SimConfig(plant=PlantOptions(boundary_depth=0.5 * length, boundary_scale=0.8))
+    elif fault == "entry 3mm 5deg":
+        config = SimConfig(entry_offset=(0.0, 3.0, 0.0, 0.0, 0.0, math.radians(5.0)))
+    else:
+        config = _fault_config(fault)
+    return replace(config, adaptive=loop != "EKF", replan=loop == "adaptive+replan")
+
+
+def _fault_config(fault: str):
     from needle_opt.plant import PlantOptions
     from needle_opt.sensor import SensorOptions
     from needle_opt.sim import SimConfig
@@ -82,11 +119,88 @@ def _scene():
 
 
 def run_trial(condition: dict, rng: np.random.Generator) -> dict:
-    """One closed-loop insertion of ``condition`` (controller, path, fault)."""
+    """One closed-loop insertion of ``condition`` (controller, path, fault[, loop])."""
     from needle_opt.sim import simulate
 
-    trial = simulate(None, _plan(condition["_paths"], condition["path"]), _controller(condition["controller"]), sim_config(condition["fault"]), rng=rng)
+    plan = _plan(condition["_paths"], condition["path"])
+    config = sim_config(condition["fault"], condition.get("loop", "EKF"), plan.length)
+    trial = simulate(None, plan, _controller(condition["controller"]), config, rng=rng, replanner=_replanner() if config.replan else None)
     return trial.metrics.as_dict()
+
+
+@functools.lru_cache(maxsize=None)
+def _replanner():
+    from rrt.replan import ArcReplanner
+
+    return ArcReplanner()
+
+
+def adaptive_summary(records: list[dict]) -> list[dict]:
+    """One row per condition, controller and loop over all paths (mean ± sd, rates, replans)."""
+    rows = []
+    for fault in ADAPTIVE_FAULTS:
+        for controller in ADAPTIVE_CONTROLLERS:
+            for loop in LOOPS:
+                cell = [r for r in records if r["fault"] == fault and r["controller"] == controller and r["loop"] == loop]
+                if not cell:
+                    continue
+
+                def stat(key):
+                    v = np.array([r[key] for r in cell], dtype=float)
+                    return f"{v.mean():.2f} ± {v.std(ddof=1):.2f}"
+
+                replan_times = np.array([r["replan_seconds_max"] for r in cell if r["replans"] + r["replan_failures"] > 0])
+                medians = np.array([r["replan_seconds"] for r in cell if r["replans"] + r["replan_failures"] > 0])
+                rows.append({
+                    "condition": fault,
+                    "controller": controller,
+                    "loop": loop,
+                    "trials": len(cell),
+                    "mean error (mm)": stat("mean_error"),
+                    "final error (mm)": stat("final_error"),
+                    "reached": f"{100.0 * np.mean([bool(r['reached']) for r in cell]):.1f} %",
+                    "collisions": sum(bool(r["collided"]) for r in cell),
+                    "replans/trial": f"{np.mean([r['replans'] for r in cell]):.2f}",
+                    "replan time median / max (ms)": f"{1e3 * np.median(medians):.0f} / {1e3 * replan_times.max():.0f}" if replan_times.size else "–",
+                })
+    return rows
+
+
+def paired_wins(records: list[dict], loop: str = "adaptive") -> list[dict]:
+    """MPC vs look-ahead L=6 with the same loop, paired by path, fault and trial (same seeds)."""
+    rows = []
+    for fault in ADAPTIVE_FAULTS:
+        cells = {c: {(r["path"], r["trial"]): r for r in records if r["fault"] == fault and r["loop"] == loop and r["controller"] == c} for c in ADAPTIVE_CONTROLLERS}
+        keys = sorted(set(cells["MPC"]) & set(cells["look-ahead L=6"]))
+        if not keys:
+            continue
+        row = {"condition": fault, "loop": loop, "pairs": len(keys)}
+        for metric in ("mean_error", "final_error"):
+            d = np.array([cells["MPC"][k][metric] - cells["look-ahead L=6"][k][metric] for k in keys])
+            row[f"MPC − L=6 {metric.replace('_', ' ')} (mm)"] = f"{d.mean():+.3f} ± {1.96 * d.std(ddof=1) / math.sqrt(d.size):.3f}"
+            row[f"MPC better ({metric.split('_')[0]})"] = f"{100.0 * np.mean(d < 0):.0f} %"
+        rows.append(row)
+    return rows
+
+
+def run_adaptive(args, names: list[str], paths_dir: Path, out: Path) -> None:
+    from needle_opt.experiment import run_experiment
+
+    conditions = [
+        {"controller": c, "path": p, "fault": f, "loop": loop, "_paths": str(paths_dir.resolve())}
+        for f in ADAPTIVE_FAULTS for p in names for c in ADAPTIVE_CONTROLLERS for loop in LOOPS
+        if loop != "adaptive+replan" or f in REPLAN_FAULTS
+    ]
+    records = run_experiment(
+        run_trial, conditions, trials=args.trials, seed=STUDY_SEED, results=out / "adaptive.jsonl",
+        pair_by=["path", "fault"], workers=args.workers, scheduler=args.scheduler, description="adaptive",
+    )
+    write_csv(out / "adaptive.csv", [{k: v for k, v in r.items() if not k.startswith("_")} for r in records])
+    text = "# Closed loop beyond the paper: needle-learning EKF and replanning\n\n" + markdown_table(adaptive_summary(records))
+    text += "\n## MPC vs look-ahead L=6, paired seeds (difference ± 95 % CI)\n\n" + markdown_table(paired_wins(records))
+    text += f"\n{args.trials} trials per controller, loop, path and condition; {len(names)} paths (A, B and {len(names) - 2} random targets).\n"
+    (out / "adaptive.md").write_text(text)
+    print(text)
 
 
 def prepare_paths(directory: Path, targets: int) -> list[str]:
@@ -229,6 +343,7 @@ def main(argv=None) -> None:
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--out", default="results")
+    parser.add_argument("--adaptive", action="store_true", help="run the needle-learning / replanning comparison instead (see above)")
     args = parser.parse_args(argv)
     from needle_opt.experiment import run_experiment
 
@@ -240,6 +355,10 @@ def main(argv=None) -> None:
     start = time.perf_counter()
     paths_dir = out / "paths"
     names = prepare_paths(paths_dir, args.targets)
+    if args.adaptive:
+        run_adaptive(args, names, paths_dir, out)
+        print(f"wrote {out}/adaptive.csv, adaptive.md; study time {time.perf_counter() - start:.1f} s")
+        return
     conditions = [
         {"controller": c, "path": p, "fault": f, "_paths": str(paths_dir.resolve())}
         for f in faults for p in names for c in CONTROLLERS

@@ -248,7 +248,30 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print(f"wrote {args.table} (the robot's step table)")
     if args.plot:
         print(f"wrote {_write_plan_figure(scene, result, FilePath(args.plot), f'{scene.name}: verified RRT plan (seed {args.seed})')}")
+    if args.odds:
+        _print_odds(result.plan, args)
     return 0
+
+
+def _print_odds(plan, args: argparse.Namespace) -> None:
+    """Monte Carlo odds of the plan under the default fault model (σ = 1 mm imaging, 1 mm / 0.05 rad
+    entry spread, literal duty cycling), look-ahead L=6 or the MPC."""
+    import numpy as np
+
+    from mpc import LookAheadController, RecedingHorizonController
+
+    from ..odds import estimate_success
+    from ..sim import SimConfig
+
+    controller = RecedingHorizonController(needle=plan.needle, scene=plan.scene) if args.odds_controller == "mpc" else LookAheadController(needle=plan.needle)
+    odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
+    low, high = odds.interval
+    q = odds.final_error_quantiles
+    print(
+        f"odds ({controller.name}, {odds.n} trials): reached {odds.reached}/{odds.n} = {100 * odds.probability:.0f} % "
+        f"(95 % Wilson CI {100 * low:.0f}-{100 * high:.0f} %), {odds.collisions} collisions; final error median {q['q50']:.2f} mm "
+        f"(5-95 %: {q['q05']:.2f}-{q['q95']:.2f} mm, max {q['max']:.2f} mm)"
+    )
 
 
 def cmd_smooth(args: argparse.Namespace) -> int:
@@ -482,6 +505,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
+    plan.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions")
+    plan.add_argument("--odds-controller", choices=("lookahead", "mpc"), default="lookahead", help="controller of the --odds trials (default: %(default)s)")
     plan.set_defaults(func=cmd_plan)
 
     smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
