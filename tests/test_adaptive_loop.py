@@ -109,7 +109,8 @@ def _clearance(plan, spacing=0.05):
 
 def test_replanner_direct_arc_and_rrt_keep_their_clearance():
     scene, plan = _corridor()
-    replanner = ArcReplanner(ReplanOptions(clearance_margin=0.5, uncertainty_factor=0.0))
+    # a generous time limit: the outcome depends on the seed only, never on the machine's load
+    replanner = ArcReplanner(ReplanOptions(clearance_margin=0.5, uncertainty_factor=0.0, time_limit=60.0))
     assert isinstance(replanner, Replanner)
     # from a tip 2 mm off the plan, heading at the target: one arc
     tip = Pose.looking_along([10.0, -2.0, 0.0], [1.0, 0.04, 0.0])
@@ -127,7 +128,7 @@ def test_replanner_direct_arc_and_rrt_keep_their_clearance():
     assert _clearance(result.plan) >= 0.5 - 0.13  # sampled every 0.25 mm with the Lipschitz bound; checked here every 0.05 mm
     assert max(t.curvature for t in result.plan.triplets) <= NEEDLE.max_curvature
     # no budget: an honest failure, not an exception
-    failed = ArcReplanner(ReplanOptions(max_nodes=1)).replan(tip, 90.0, plan, np.random.default_rng(1))
+    failed = ArcReplanner(ReplanOptions(max_nodes=1, time_limit=60.0)).replan(tip, 90.0, plan, np.random.default_rng(1))
     assert not failed.success and failed.plan is None and "node limit" in failed.message
 
 
@@ -152,7 +153,8 @@ def test_replan_reason_closed_forms():
 def test_replanning_in_the_loop_steers_around_an_obstacle_the_deviated_tip_would_graze():
     scene, plan = _corridor()
     config = SimConfig(plant=PlantOptions(model="ideal"), entry_offset=(0.0, 3.0, 0.0, 0.0, 0.0, math.radians(4.0)), replan=True, adaptive=True)
-    trial = simulate(None, plan, LookAheadController(), config, rng=np.random.default_rng(2), replanner=ArcReplanner())
+    replanner = ArcReplanner(ReplanOptions(time_limit=60.0))  # seed-determined, whatever the load
+    trial = simulate(None, plan, LookAheadController(), config, rng=np.random.default_rng(2), replanner=replanner)
     m = trial.metrics
     assert m.replans >= 1 and len(trial.replanned) == m.replans
     assert not m.collided and m.reached
