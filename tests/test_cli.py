@@ -28,6 +28,7 @@ def test_subcommand_help(argv, capsys):
     assert "usage" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_demo_writes_figure_and_plan(tmp_path, capsys):
     from needle_opt import dbs_scene, load_plan
     from needle_opt.verify import verify
@@ -39,6 +40,9 @@ def test_demo_writes_figure_and_plan(tmp_path, capsys):
         assert (tmp_path / figure).stat().st_size > 20000
     summary = (tmp_path / "summary.md").read_text()
     assert "look-ahead L=6" in summary and "MPC N=10" in summary and "2/2" in summary
+    # the plan and scene facts, not only the controller table
+    for fact in ("## Scene", "11 obstacles", "digest", "kappa_max 0.04", "| RRT seed |", "| smoothed |", "collisions", "Wall time of the whole demo"):
+        assert fact in summary, fact
     plan = load_plan(tmp_path / "plan.toml")
     assert plan.scene.digest == dbs_scene().digest and verify(plan, margin=1.0).ok
     assert "duty_cycle" in (tmp_path / "plan.csv").read_text()
@@ -46,6 +50,7 @@ def test_demo_writes_figure_and_plan(tmp_path, capsys):
     assert "RRT seed" in view and "look-ahead L=6: trial 0" in view and "MPC N=10: trial 0" in view
 
 
+@pytest.mark.slow
 def test_plan_command(tmp_path, capsys):
     from needle_opt import load_plan
 
@@ -71,6 +76,7 @@ def test_plan_command(tmp_path, capsys):
     assert exc.value.code == 2
 
 
+@pytest.mark.slow
 def test_scene_show_and_check(tmp_path, capsys):
     from needle_opt import dbs_scene
 
@@ -90,12 +96,14 @@ def test_bad_scene_is_one_line_exit_2(tmp_path, capsys):
     assert err.count("\n") == 1 and "unknown key 'bogus'" in err
 
 
+@pytest.mark.slow
 def test_console_script_entry_point(tmp_path):
     result = subprocess.run([sys.executable, "-m", "needle_opt", "scene", "check", str(tmp_path / "nope.toml")], capture_output=True, text=True)
     assert result.returncode == 2
     assert "Traceback" not in result.stderr and "cannot read scene file" in result.stderr
 
 
+@pytest.mark.slow
 def test_smooth_command_reads_a_plan_and_writes_a_verified_one(tmp_path, capsys):
     from needle_opt import load_plan
     from needle_opt.verify import verify
@@ -112,6 +120,7 @@ def test_smooth_command_reads_a_plan_and_writes_a_verified_one(tmp_path, capsys)
 
 
 @pytest.mark.parametrize("controller", ["lookahead", "mpc"])
+@pytest.mark.slow
 def test_simulate_command(tmp_path, capsys, controller):
     import numpy as np
 
@@ -120,9 +129,9 @@ def test_simulate_command(tmp_path, capsys, controller):
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "mean error" in text and "2/2" in text
-    series = np.loadtxt(out / "trial.csv", delimiter=",", skiprows=2)
-    assert series.shape[1] == 20 and series.shape[0] > 60
-    assert "inserted_mm" in (out / "trial.csv").read_text().splitlines()[1]
+    series = np.loadtxt(out / "trials.csv", delimiter=",", skiprows=2)
+    assert series.shape[1] == 21 and series.shape[0] > 120 and set(series[:, 0]) == {0.0, 1.0}
+    assert "inserted_mm" in (out / "trials.csv").read_text().splitlines()[1]
     assert (out / "metrics.csv").read_text().count("\n") == 3
     assert (out / "trial.png").exists()
 
@@ -131,18 +140,19 @@ def test_simulate_follows_a_plan_file(tmp_path, capsys):
     plan = tmp_path / "p.toml"
     assert main(["plan", "--seed", "2", "--out", str(plan)]) == 0
     assert main(["simulate", "--plan", str(plan), "--out", str(tmp_path / "sim")]) == 0
-    assert "reached depth" in (tmp_path / "sim" / "metrics.csv").read_text()
+    assert "reached target" in (tmp_path / "sim" / "metrics.csv").read_text()
 
 
 @pytest.mark.parametrize(
     "argv, files",
     [
         (["table2", "--trials", "1", "--workers", "2"], ["table2.md", "fig7_lookahead.png", "table2.jsonl"]),
-        (["controllers", "--trials", "1", "--workers", "2", "--", "--targets", "0", "--faults", "nominal,dropout 20%"], ["controllers.md", "controllers_final_error.png"]),
-        (["smoothing", "--trials", "1", "--workers", "1", "--", "--no-ablation"], ["smoothing_effect.md", "smoothing_effect.png"]),
+        (["controllers", "--trials", "1", "--workers", "2", "--targets", "0", "--faults", "nominal,dropout-20%"], ["controllers.md", "controllers_final_error.png"]),
+        (["smoothing", "--trials", "1", "--workers", "1", "--no-ablation"], ["smoothing_effect.md", "smoothing_effect.png"]),
         (["table1", "--trials", "1", "--workers", "2", "--", "--sweep-trials", "1"], ["table1.md", "sweep_bias_length.png", "fig3_paths.png"]),
     ],
 )
+@pytest.mark.slow
 def test_study_command_runs_each_study_on_a_small_case(tmp_path, capsys, argv, files):
     assert main(["study", *argv[:1], "--out", str(tmp_path), *argv[1:]]) == 0
     for name in files:
@@ -237,6 +247,7 @@ def test_simulate_with_a_contradicting_scene_exits_2_naming_both(liver, tmp_path
     _one_line_error(capsys, "'dbs'", "'liver'")
 
 
+@pytest.mark.slow
 def test_smooth_stays_in_the_plan_scene_and_refuses_contradictions(liver, tmp_path, capsys):
     from needle_opt import dbs_scene, load_plan
 
@@ -255,6 +266,7 @@ def test_smooth_stays_in_the_plan_scene_and_refuses_contradictions(liver, tmp_pa
     _one_line_error(capsys, "0.04", "0.0166667")
 
 
+@pytest.mark.slow
 def test_simulate_on_a_scene_without_a_plan_plans_on_that_scene(liver, tmp_path, capsys):
     scene_file, _ = liver
     capsys.readouterr()
