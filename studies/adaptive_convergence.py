@@ -4,9 +4,9 @@ plant).
 
 Conditions (the true needle): κmax −20 %, κmax +20 %, 30° torsional lag, and a tissue boundary
 (curvature scale 1.0, then 0.8 from half the path length on). Per trial the *convergence depth*
-is the insertion after which the scale estimate stays within ±0.05 of the truth (for the
-boundary: after the boundary, within ±0.05 of the new scale), and for the lag after which the
-roll-bias estimate stays within 0.1 rad (5.7°) of the true one.
+is the insertion after which the scale estimate stays within ±0.1 (and ±0.05) of the truth (for
+the boundary: after the boundary, of the new scale), and for the lag after which the roll-bias
+estimate stays within 0.1 rad (5.7°) of the true one.
 
 Writes ``OUT/adaptive_convergence.md`` (medians and 90th percentiles, mm) and
 ``docs/figures/adaptive_convergence.png`` (or ``--figure``).
@@ -26,7 +26,7 @@ from studies._common import markdown_table, out_dir
 
 CONDITIONS = ("kmax-20%", "kmax+20%", "lag 30deg", "boundary 1.0->0.8")
 STUDY_SEED = 17
-SCALE_TOLERANCE = 0.05
+SCALE_TOLERANCES = (0.1, 0.05)
 ROLL_TOLERANCE = 0.1
 
 
@@ -107,28 +107,28 @@ def run(trials: int):
 def convergence(runs) -> list[dict]:
     table = []
     for condition, members in runs.items():
-        depths = []
-        for r in members:
-            inserted, rows, length = r["inserted"], r["rows"], r["length"]
-            if condition == "lag 30deg":
-                # after the first spin the tip trails the base by the whole lag: roll bias = -lag
-                ok = np.abs(rows[:, 2] + math.radians(30.0)) <= ROLL_TOLERANCE
-                depths.append(settled_after(inserted, ok))
-            else:
-                ok = np.abs(rows[:, 0] - true_scale(condition, inserted, length)) <= SCALE_TOLERANCE
-                depths.append(settled_after(inserted, ok, 0.5 * length if condition.startswith("boundary") else 0.0))
-        depths = np.array(depths)
-        settled = depths[np.isfinite(depths)]
-        what = "roll bias within 0.1 rad" if condition == "lag 30deg" else "scale within ±0.05" + (" (after the boundary)" if condition.startswith("boundary") else "")
-        table.append({
-            "condition": condition,
-            "criterion": what,
-            "trials": len(depths),
-            "settled": f"{settled.size}/{len(depths)}",
-            "median (mm)": f"{np.median(settled):.1f}" if settled.size else "n/a",
-            "90th pct (mm)": f"{np.percentile(settled, 90):.1f}" if settled.size else "n/a",
-            "final error (mm)": f"{np.mean([r['final_error'] for r in members]):.2f}",
-        })
+        criteria = [("roll bias within 0.1 rad", None)] if condition == "lag 30deg" else [(f"scale within ±{tol:g}", tol) for tol in SCALE_TOLERANCES]
+        for what, tol in criteria:
+            depths = []
+            for r in members:
+                inserted, rows, length = r["inserted"], r["rows"], r["length"]
+                if tol is None:
+                    # after the first spin the tip trails the base by the whole lag: roll bias = -lag
+                    ok = np.abs(rows[:, 2] + math.radians(30.0)) <= ROLL_TOLERANCE
+                    depths.append(settled_after(inserted, ok))
+                else:
+                    ok = np.abs(rows[:, 0] - true_scale(condition, inserted, length)) <= tol
+                    depths.append(settled_after(inserted, ok, 0.5 * length if condition.startswith("boundary") else 0.0))
+            depths = np.array(depths)
+            settled = depths[np.isfinite(depths)]
+            table.append({
+                "condition": condition,
+                "criterion": what + (" (after the boundary)" if condition.startswith("boundary") else ""),
+                "settled by the end": f"{settled.size}/{len(depths)}",
+                "median (mm)": f"{np.median(settled):.1f}" if settled.size else "n/a",
+                "90th pct (mm)": f"{np.percentile(settled, 90):.1f}" if settled.size else "n/a",
+                "final error (mm)": f"{np.mean([r['final_error'] for r in members]):.2f}",
+            })
     return table
 
 
