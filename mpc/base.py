@@ -120,7 +120,7 @@ def steer(u: np.ndarray, estimate: Pose, max_curvature: float, one_way: bool) ->
     (2,) (1/mm, in the estimate's body y-z plane).
 
     With an estimate that knows the needle (a :class:`~needle_opt.adaptive_estimation.NeedleEstimate`:
-    ``curvature_scale`` s and a torsional lag) the command undoes both: curvature ``|u| / s`` (capped
+    its certainty-weighted ``applied_curvature_scale`` s and lag) the command undoes both: curvature ``|u| / s`` (capped
     at κmax, so the needle's real reach is ``s κmax``) and the base rotation that turns the tip by
     ``atan2(u_z, u_y)`` through the estimated backlash. A plain :class:`Pose` or
     :class:`~needle_opt.estimation.PoseEstimate` gets today's command: ``min(|u|, κmax)`` and
@@ -128,7 +128,7 @@ def steer(u: np.ndarray, estimate: Pose, max_curvature: float, one_way: bool) ->
     """
     magnitude = math.hypot(u[0], u[1])
     angle = math.atan2(u[1], u[0])
-    scale = getattr(estimate, "curvature_scale", None)
+    scale = getattr(estimate, "applied_curvature_scale", None)
     if scale is None:
         return bevel_rotation(angle, one_way), min(magnitude, max_curvature)
     return base_rotation_for(angle, estimate, one_way), min(magnitude / scale, max_curvature)

@@ -53,15 +53,16 @@ from scipy.stats import chi2
 
 from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
-from .estimation import EKFOptions, PoseEstimate, UpdateResult, motion_jacobians, pose_error
+from .estimation import EKFOptions, NeedleEKF, PoseEstimate, UpdateResult, motion_jacobians, pose_error
 from .kinematics import Pose, _move_scalar
 from .needle import Needle, check_needle
-from .rotations import quat_from_rotvec, quat_multiply, quat_normalize
+from .rotations import quat_from_rotvec, quat_multiply, quat_normalize, slerp
 
 __all__ = [
     "AdaptiveOptions",
     "NeedleEstimate",
     "AdaptiveNeedleEKF",
+    "NeedleModelBank",
     "backlash",
     "base_rotation_for",
 ]
@@ -105,6 +106,18 @@ class AdaptiveOptions:
         Random walk of the lag, rad/√mm.
     min_scale : float
         The scale estimate is kept above this (a needle that does not bend is not steerable).
+    certainty_weighting : bool
+        Hand controllers the estimate shrunk towards the prior by its certainty (the
+        ``applied_*`` values of :class:`NeedleEstimate`): an early, noisy estimate moves the
+        commands little, a settled one fully. ``False``: controllers apply the raw estimate.
+    model_bank : bool
+        For the simulator's ``SimConfig(adaptive=True)``: run the learning filter inside a
+        :class:`NeedleModelBank` with the nominal 6-state EKF (``False``: the learning filter alone).
+    initial_model_probability : float
+        :class:`NeedleModelBank`: prior probability that the needle is not the nominal one.
+    switch_probability : float
+        :class:`NeedleModelBank`: probability per frame that the needle changes model (a
+        tissue boundary), which keeps either model from being ruled out for good.
     """
 
     pose: EKFOptions = field(default_factory=EKFOptions)
@@ -115,6 +128,10 @@ class AdaptiveOptions:
     scale_noise: float = 0.01
     lag_noise: float = 0.003
     min_scale: float = 0.2
+    certainty_weighting: bool = True
+    model_bank: bool = True
+    initial_model_probability: float = 0.5
+    switch_probability: float = 0.01
 
     def __post_init__(self) -> None:
         if not isinstance(self.pose, EKFOptions):
@@ -124,6 +141,11 @@ class AdaptiveOptions:
         as_float("min_scale", self.min_scale, OptionsError, positive=True, high=1.0)
         for name in ("initial_scale_sigma", "initial_lag_sigma", "scale_noise", "lag_noise"):
             as_float(name, getattr(self, name), OptionsError, nonnegative=True)
+        as_float("initial_model_probability", self.initial_model_probability, OptionsError, nonnegative=True, high=1.0)
+        as_float("switch_probability", self.switch_probability, OptionsError, nonnegative=True, high=0.5)
+        for name in ("certainty_weighting", "model_bank"):
+            if not isinstance(getattr(self, name), bool):
+                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r:.40}")
 
     def initial_covariance(self) -> np.ndarray:
         """Prior error covariance (8, 8): ``[δp, δφ, δs, δλ]``."""
@@ -152,6 +174,18 @@ class NeedleEstimate(PoseEstimate):
         Estimated tip-minus-base angle now (the roll bias), rad, in ``[-lag, lag]``.
     needle : Needle or None
         The needle whose behaviour this is (its nominal κmax scales :attr:`effective_max_curvature`).
+    prior_scale, prior_scale_sigma : float
+        Prior mean and standard deviation of the curvature scale; an infinite sigma (the default)
+        means no shrinkage: the applied scale is the estimate.
+    prior_lag, prior_lag_sigma : float
+        The same for the lag, rad.
+    model_weight : float
+        Posterior probability that the needle is not the nominal one (:class:`NeedleModelBank`;
+        1 for a lone :class:`AdaptiveNeedleEKF`). It multiplies both certainty weights.
+
+    Controllers use the ``applied_*`` values: the estimate shrunk towards the prior by the weight
+    ``w = max(0, 1 - σ² / σ_prior²)`` (0 while the posterior is as wide as the prior, 1 once
+    certain), so a correction is applied in proportion to how much the data have said.
     """
 
     state_covariance: np.ndarray = field(default_factory=lambda: np.zeros((_DIM, _DIM)))
@@ -159,6 +193,11 @@ class NeedleEstimate(PoseEstimate):
     torsional_lag: float = 0.0
     roll_offset: float = 0.0
     needle: Needle | None = None
+    prior_scale: float = 1.0
+    prior_scale_sigma: float = math.inf
+    prior_lag: float = 0.0
+    prior_lag_sigma: float = math.inf
+    model_weight: float = 1.0
 
     @property
     def curvature_scale_sigma(self) -> float:
@@ -174,6 +213,43 @@ class NeedleEstimate(PoseEstimate):
     def effective_max_curvature(self) -> float:
         """The curvature the needle really reaches at full bevel (``s κmax``), 1/mm (NaN without a needle)."""
         return self.curvature_scale * self.needle.max_curvature if self.needle is not None else math.nan
+
+    @property
+    def scale_weight(self) -> float:
+        """Certainty weight of the curvature scale in [0, 1]: ``max(0, 1 - σ² / σ_prior²)``."""
+        return self.model_weight * _certainty(self.state_covariance[_S, _S], self.prior_scale_sigma)
+
+    @property
+    def lag_weight(self) -> float:
+        """Certainty weight of the lag in [0, 1]."""
+        return self.model_weight * _certainty(self.state_covariance[_L, _L], self.prior_lag_sigma)
+
+    @property
+    def applied_curvature_scale(self) -> float:
+        """The curvature scale controllers use: the prior moved towards the estimate by :attr:`scale_weight`."""
+        return self.prior_scale + (self.curvature_scale - self.prior_scale) * self.scale_weight
+
+    @property
+    def applied_torsional_lag(self) -> float:
+        """The lag controllers use (rad): the prior moved towards the estimate by :attr:`lag_weight`."""
+        return max(self.prior_lag + (self.torsional_lag - self.prior_lag) * self.lag_weight, 0.0)
+
+    @property
+    def applied_roll_offset(self) -> float:
+        """The roll bias controllers use (rad): the estimated offset scaled with the applied lag
+        (the offset is a function of the lag, inside ``[-lag, lag]``)."""
+        lag = self.torsional_lag
+        if lag <= 0.0:
+            return 0.0
+        return self.roll_offset * min(self.applied_torsional_lag / lag, 1.0)
+
+
+def _certainty(variance: float, prior_sigma: float) -> float:
+    if not math.isfinite(prior_sigma):
+        return 1.0
+    if prior_sigma <= 0.0:
+        return 0.0  # a prior that is certain leaves nothing to learn
+    return min(max(1.0 - float(variance) / (prior_sigma * prior_sigma), 0.0), 1.0)
 
 
 def backlash(theta: float, offset: float, lag: float) -> tuple[float, float]:
@@ -205,12 +281,14 @@ def base_rotation_for(tip_rotation: float, estimate: Pose, one_way: bool) -> flo
     :func:`mpc.base.bevel_rotation`. With a :class:`NeedleEstimate` of lag ``λ`` and offset ``o``:
     a positive tip rotation needs ``tip + o + λ`` of base rotation (the backlash is taken up first),
     a negative one ``tip + o - λ``; ``|tip|`` below the dead band is not achievable and is rounded to
-    the nearer side. The result is exact for :func:`backlash` (tested round trip).
+    the nearer side. The result is exact for :func:`backlash` (tested round trip). ``λ`` and ``o``
+    are the estimate's certainty-weighted :attr:`~NeedleEstimate.applied_torsional_lag` and
+    :attr:`~NeedleEstimate.applied_roll_offset`.
     """
-    lag = getattr(estimate, "torsional_lag", None)
+    lag = getattr(estimate, "applied_torsional_lag", None)
     if lag is None:
         return tip_rotation % _TWO_PI if one_way else tip_rotation
-    offset = float(estimate.roll_offset)
+    offset = float(estimate.applied_roll_offset)
     if one_way:
         return (tip_rotation % _TWO_PI) + offset + lag
     tip = math.remainder(tip_rotation, _TWO_PI)
@@ -322,6 +400,12 @@ class AdaptiveNeedleEKF:
         object.__setattr__(estimate, "torsional_lag", self._lag)
         object.__setattr__(estimate, "roll_offset", self._offset)
         object.__setattr__(estimate, "needle", self.needle)
+        if self.options.certainty_weighting:
+            o = self.options
+            object.__setattr__(estimate, "prior_scale", float(o.initial_scale))
+            object.__setattr__(estimate, "prior_scale_sigma", float(o.initial_scale_sigma))
+            object.__setattr__(estimate, "prior_lag", float(o.initial_lag))
+            object.__setattr__(estimate, "prior_lag_sigma", float(o.initial_lag_sigma))
         return estimate
 
     @property
@@ -403,3 +487,105 @@ class AdaptiveNeedleEKF:
         P = reset @ self._filter.P @ reset.T
         self._filter.P = 0.5 * (P + P.T)
         self._filter.x = np.zeros((_DIM, 1))
+
+
+def _log_likelihood(estimate: PoseEstimate, sigma: float, z: np.ndarray) -> float:
+    """Log density of the measured position ``z`` under an estimate's predictive distribution."""
+    S = np.asarray(estimate.covariance)[:3, :3] + np.eye(3) * sigma**2
+    y = z - estimate.position
+    sign, logdet = np.linalg.slogdet(S)
+    return float(-0.5 * (y @ np.linalg.solve(S, y) + logdet + 3.0 * math.log(_TWO_PI)))
+
+
+class NeedleModelBank:
+    """Two models of the needle weighed by the data: the nominal needle (the plain 6-state
+    :class:`~needle_opt.estimation.NeedleEKF`) and the needle-learning :class:`AdaptiveNeedleEKF`,
+    an :class:`~needle_opt.interfaces.Estimator`.
+
+    Learning the scale and the lag costs pose accuracy while they are uncertain (the extra states
+    absorb part of every innovation), which a calibrated needle pays for nothing. The bank runs
+    both filters on the same commands and measurements and keeps the posterior probability ``μ``
+    of the learning model from their predictive likelihoods (a two-model bank with a Markov switch
+    probability, so that neither model is ever ruled out for good: a tissue boundary can still turn
+    the needle off-nominal). The estimate handed to controllers is the mixture: pose and covariance
+    moment-matched from both, and the needle's corrections weighted by ``μ``
+    (:attr:`NeedleEstimate.model_weight`).
+
+    Parameters
+    ----------
+    needle : Needle
+    options : AdaptiveOptions, optional
+        The learning filter's options; their ``pose`` options are the nominal filter's.
+    """
+
+    name = "needle model bank"
+
+    def __init__(self, needle: Needle, options: AdaptiveOptions | None = None) -> None:
+        self.learning = AdaptiveNeedleEKF(needle, options)
+        self.options = self.learning.options
+        self.needle = self.learning.needle
+        self.nominal: NeedleEKF | None = None
+        self.model_probability = math.nan
+        self.last_update = UpdateResult(False, math.nan)
+
+    def reset(self, entry_pose: Pose, covariance: Any = None) -> NeedleEstimate:
+        """Start an insertion at ``entry_pose`` (``covariance``: the learning filter's (8, 8) prior)."""
+        learnt = self.learning.reset(entry_pose, covariance)
+        self.nominal = NeedleEKF(entry_pose, self.options.pose, learnt.state_covariance[:6, :6])
+        self.model_probability = float(self.options.initial_model_probability)
+        self.last_update = UpdateResult(False, math.nan)
+        return self.estimate
+
+    def predict(self, command: Any) -> NeedleEstimate:
+        """Propagate both models through the executed command ``(theta, length, curvature)``."""
+        self.learning.predict(command)  # validates the command
+        self._require_started()
+        self.nominal.predict(float(command[0]), float(command[1]), float(command[2]))
+        return self.estimate
+
+    def update(self, measurement: Any) -> NeedleEstimate:
+        """Fuse a measured tip position (3,) mm into both models and reweigh them; ``None`` skips."""
+        self._require_started()
+        if measurement is None:
+            self.learning.update(None)
+            self.nominal.update(None)
+            self.last_update = UpdateResult(False, math.nan)
+            return self.estimate
+        z = as_array("measurement", measurement, (3,))
+        sigma = self.options.pose.measurement_sigma
+        log_learning = _log_likelihood(self.learning.estimate, sigma, z)
+        log_nominal = _log_likelihood(self.nominal.estimate, sigma, z)
+        self.learning.update(z)
+        self.nominal.update(z)
+        self.last_update = self.learning.last_update
+        if self.learning.last_update.accepted and self.nominal.last_update.accepted:
+            # a gated frame says nothing about which model is right
+            switch = self.options.switch_probability
+            prior = (1.0 - switch) * self.model_probability + switch * (1.0 - self.model_probability)
+            odds = math.exp(min(max(log_learning - log_nominal, -50.0), 50.0))
+            self.model_probability = prior * odds / (prior * odds + 1.0 - prior)
+        return self.estimate
+
+    @property
+    def estimate(self) -> NeedleEstimate:
+        """The mixture of both models (see the class docstring)."""
+        self._require_started()
+        learnt, nominal, mu = self.learning.estimate, self.nominal.estimate, self.model_probability
+        position = mu * learnt.position + (1.0 - mu) * nominal.position
+        quaternion = slerp(nominal.quaternion, learnt.quaternion, mu)
+        mean = Pose._trusted(position, quaternion)
+        cov = np.zeros((6, 6))
+        for weight, member in ((mu, learnt), (1.0 - mu, nominal)):
+            spread = pose_error(mean, member)
+            cov += weight * (np.asarray(member.covariance) + np.outer(spread, spread))
+        cov = 0.5 * (cov + cov.T)
+        estimate = NeedleEstimate._trusted_with(position, np.asarray(mean.quaternion), cov)
+        for name in ("state_covariance", "curvature_scale", "torsional_lag", "roll_offset", "needle",
+                     "prior_scale", "prior_scale_sigma", "prior_lag", "prior_lag_sigma"):
+            object.__setattr__(estimate, name, getattr(learnt, name))
+        object.__setattr__(estimate, "model_weight", float(mu))
+        return estimate
+
+    def _require_started(self) -> None:
+        if self.nominal is None:
+            raise InvalidInputError("call reset(entry_pose) before predict() or update()")

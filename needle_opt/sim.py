@@ -34,7 +34,7 @@ import numpy as np
 
 from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
-from .adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions
+from .adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleModelBank
 from .estimation import EKFOptions, NeedleEKF
 from .interfaces import FALLBACK, OK, STOP_STATUSES, Command
 from .judge import ClearanceJudge
@@ -94,8 +94,10 @@ class SimConfig:
         Safety stop: never insert more than this times the path length.
     adaptive : bool
         Estimate the needle too: the default estimator becomes
-        :class:`~needle_opt.adaptive_estimation.AdaptiveNeedleEKF` (pose, curvature scale,
-        torsional lag), whose :class:`~needle_opt.adaptive_estimation.NeedleEstimate` lets the
+        :class:`~needle_opt.adaptive_estimation.NeedleModelBank` (the nominal EKF and the
+        :class:`~needle_opt.adaptive_estimation.AdaptiveNeedleEKF` of pose, curvature scale and
+        torsional lag, weighed by the data; ``needle_filter.model_bank=False``: the learning
+        filter alone), whose :class:`~needle_opt.adaptive_estimation.NeedleEstimate` lets the
         controllers use the estimated κ and roll. False: the plain pose EKF, exactly as before.
     needle_filter : AdaptiveOptions
         Priors and random walks of the needle parameters (its ``pose`` part is replaced by
@@ -404,7 +406,8 @@ def simulate(
     if config.replan:
         _check_protocol(replanner, "replanner", ("replan",), "replan(estimate, remaining_length, plan, rng)")
     if estimator is None and config.adaptive:
-        estimator = AdaptiveNeedleEKF(needle, config.needle_filter_options())
+        filter_options = config.needle_filter_options()
+        estimator = (NeedleModelBank if filter_options.model_bank else AdaptiveNeedleEKF)(needle, filter_options)
     elif estimator is None:
         estimator = NeedleEKF(path.entry, config.filter_options())
     else:

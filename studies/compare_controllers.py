@@ -73,7 +73,7 @@ def sim_config(fault: str, loop: str = "EKF", length: float = math.nan):
     elif fault == "entry 3mm 5deg":
         config = SimConfig(entry_offset=(0.0, 3.0, 0.0, 0.0, 0.0, math.radians(5.0)))
     else:
-        config = _fault_config(fault)
+        config = _fault_config("lag-30deg" if fault == "lag 30deg" else fault)  # the adaptive study's name of the same fault
     return replace(config, adaptive=loop != "EKF", replan=loop == "adaptive+replan")
 
 

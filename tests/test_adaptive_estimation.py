@@ -12,6 +12,7 @@ from needle_opt import InvalidInputError, OptionsError, Pose
 from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleEstimate, backlash, base_rotation_for
 from needle_opt.estimation import EKFOptions, PoseEstimate, pose_error
 from needle_opt.interfaces import Estimator
+from mpc.base import steer
 from needle_opt.needle import Needle
 from needle_opt.plant import NeedlePlant, PlantOptions
 from needle_opt.rotations import quat_from_rotvec, quat_multiply
@@ -236,3 +237,140 @@ def test_bad_inputs_raise_named_errors():
         ekf.update([0.0, np.nan, 0.0])
     with pytest.raises(InvalidInputError, match="covariance"):
         ekf.reset(Pose([0.0, 0.0, 0.0]), -np.eye(8))
+
+
+def test_certainty_weighting_applies_nothing_at_the_prior_and_everything_when_certain():
+    """The applied correction is the estimate's shift from the prior times ``1 - σ²/σ_prior²``:
+    zero while the posterior is the prior, the full estimate once certain, half-way at half the variance."""
+    options = AdaptiveOptions(initial_scale_sigma=0.2, initial_lag_sigma=0.35)
+    ekf = AdaptiveNeedleEKF(NEEDLE, options)
+    ekf.reset(Pose([0.0, 0.0, 0.0]))
+    ekf._scale, ekf._lag, ekf._offset = 1.3, 0.4, -0.4  # an estimate far from the prior ...
+    at_prior = ekf.estimate  # ... with the prior's covariance: nothing learnt yet
+    assert at_prior.scale_weight == 0.0 and at_prior.lag_weight == 0.0
+    assert at_prior.applied_curvature_scale == 1.0 and at_prior.applied_torsional_lag == 0.0 and at_prior.applied_roll_offset == 0.0
+    u = np.array([0.01, -0.02])
+    for one_way in (False, True):  # exactly the plain EKF's command
+        assert steer(u, at_prior, KMAX, one_way) == steer(u, PoseEstimate([0.0, 0.0, 0.0]), KMAX, one_way)
+
+    def with_variance(fraction):
+        cov = np.zeros((8, 8))
+        cov[6, 6], cov[7, 7] = fraction * 0.2**2, fraction * 0.35**2
+        return NeedleEstimate([0.0, 0.0, 0.0], state_covariance=cov, curvature_scale=1.3, torsional_lag=0.4, roll_offset=-0.4,
+                              needle=NEEDLE, prior_scale=1.0, prior_scale_sigma=0.2, prior_lag=0.0, prior_lag_sigma=0.35)
+
+    certain = with_variance(0.0)
+    assert certain.applied_curvature_scale == 1.3 and certain.applied_torsional_lag == 0.4 and certain.applied_roll_offset == -0.4
+    assert steer(u, certain, KMAX, False)[1] == pytest.approx(math.hypot(0.01, 0.02) / 1.3, rel=1e-12)
+    half = with_variance(0.5)
+    assert half.scale_weight == pytest.approx(0.5) and half.applied_curvature_scale == pytest.approx(1.15)
+    assert half.applied_torsional_lag == pytest.approx(0.2) and half.applied_roll_offset == pytest.approx(-0.2)
+    wider = with_variance(1.5)  # a posterior wider than the prior (process noise) applies nothing
+    assert wider.scale_weight == 0.0 and wider.applied_curvature_scale == 1.0
+    # the round trip through the backlash holds for the applied lag and offset
+    theta = base_rotation_for(0.7, half, False)
+    assert backlash(theta, -0.2, 0.2)[0] == pytest.approx(0.7, abs=1e-12)
+    # switched off: the raw estimate, whatever the covariance
+    raw = AdaptiveNeedleEKF(NEEDLE, AdaptiveOptions(certainty_weighting=False))
+    raw.reset(Pose([0.0, 0.0, 0.0]))
+    raw._scale = 1.3
+    assert raw.estimate.applied_curvature_scale == 1.3 and raw.estimate.scale_weight == 1.0
+
+
+def test_certainty_weight_grows_as_the_filter_learns(rng):
+    """On a bending insertion the weight of the scale rises from 0 towards 1 and never leaves [0, 1]."""
+    start = Pose([0.0, 0.0, 0.0])
+    plant = NeedlePlant(start, NEEDLE, PlantOptions(model="ideal", curvature_scale=1.2), rng)
+    sensor = TipSensor(SensorOptions(noise=1.0), rng)
+    ekf = AdaptiveNeedleEKF(NEEDLE, AdaptiveOptions(pose=EKFOptions(measurement_sigma=1.0)))
+    ekf.reset(start)
+    weights = []
+    for k in range(60):
+        command = (0.3 if k % 10 == 0 else 0.0, 1.0, 0.6 * KMAX)
+        plant.execute(*command)
+        ekf.predict(command)
+        weights.append(ekf.update(sensor.measure(plant.pose.position).position).scale_weight)
+    weights = np.array(weights)
+    assert np.all((weights >= 0.0) & (weights <= 1.0))
+    assert weights[0] < 0.05 and weights[30] > weights[10] and weights[-1] > 0.75  # measured over 5 seeds: 0.86
+
+
+def _bank_run(seed, scale, lag, steps=60):
+    """Model probabilities of a NeedleModelBank on an ideal plant, with a plain EKF alongside."""
+    from needle_opt.adaptive_estimation import NeedleModelBank
+    from needle_opt.estimation import NeedleEKF
+
+    plant_rng, sensor_rng = np.random.default_rng(seed).spawn(2)
+    start = Pose([0.0, 0.0, 0.0])
+    plant = NeedlePlant(start, NEEDLE, PlantOptions(model="ideal", curvature_scale=scale, torsional_lag=lag), plant_rng)
+    sensor = TipSensor(SensorOptions(noise=1.0), sensor_rng)
+    options = AdaptiveOptions(pose=EKFOptions(measurement_sigma=1.0))
+    bank = NeedleModelBank(NEEDLE, options)
+    bank.reset(start)
+    plain = NeedleEKF(start, options.pose, bank.learning.estimate.state_covariance[:6, :6])
+    mu = []
+    for k in range(steps):
+        command = (2.0 if k % 8 == 0 else 0.0, 1.0, 0.6 * KMAX)
+        plant.execute(*command)
+        bank.predict(command)
+        plain.predict(*command)
+        z = sensor.measure(plant.pose.position).position
+        estimate = bank.update(z)
+        plain.update(z)
+        mu.append(estimate.model_weight)
+    return bank, plain, np.array(mu)
+
+
+def test_model_bank_mixture_reduces_to_its_members_and_its_nominal_model_is_the_plain_ekf():
+    bank, plain, mu = _bank_run(0, 1.1, 0.2, steps=25)
+    # the nominal member is today's filter, bit for bit, on the same commands and frames
+    np.testing.assert_array_equal(bank.nominal.estimate.position, plain.estimate.position)
+    np.testing.assert_array_equal(bank.nominal.estimate.covariance, plain.estimate.covariance)
+    assert np.all((mu > 0.0) & (mu < 1.0)) and bank.model_probability == mu[-1]
+    learnt, nominal = bank.learning.estimate, bank.nominal.estimate
+    bank.model_probability = 1.0
+    one = bank.estimate
+    np.testing.assert_allclose(one.position, learnt.position, atol=1e-12)
+    np.testing.assert_allclose(one.covariance, learnt.covariance, atol=1e-12)
+    assert one.applied_curvature_scale == learnt.applied_curvature_scale
+    bank.model_probability = 0.0
+    zero = bank.estimate
+    np.testing.assert_allclose(zero.position, nominal.position, atol=1e-12)
+    np.testing.assert_allclose(zero.covariance, nominal.covariance, atol=1e-12)
+    assert zero.applied_curvature_scale == 1.0 and zero.applied_torsional_lag == 0.0  # no correction at all
+    bank.model_probability = 0.25
+    quarter = bank.estimate
+    d = learnt.position - nominal.position
+    np.testing.assert_allclose(quarter.position, nominal.position + 0.25 * d, atol=1e-12)
+    # moment matching: the spread of the members adds 0.25 * 0.75 * d d^T to the mean covariance
+    expected = 0.25 * learnt.covariance[:3, :3] + 0.75 * nominal.covariance[:3, :3] + 0.25 * 0.75 * np.outer(d, d)
+    np.testing.assert_allclose(quarter.covariance[:3, :3], expected, atol=1e-12)
+    certain = learnt.scale_weight
+    assert quarter.applied_curvature_scale == pytest.approx(1.0 + 0.25 * certain * (learnt.curvature_scale - 1.0), abs=1e-12)
+
+
+def test_model_bank_leans_to_the_learning_model_when_the_needle_is_off_nominal():
+    """40 degrees (0.7 rad) of backlash makes the nominal model's predictions worse: its probability falls
+    below that on a nominal needle in every seed (measured, steps 20-40 of 4 seeds: learning-model
+    probability 0.43-0.49 on the nominal needle, 0.54-0.76 with the backlash)."""
+    nominal = np.array([_bank_run(seed, 1.0, 0.0)[2][20:40].mean() for seed in range(4)])
+    lagged = np.array([_bank_run(seed, 1.0, 0.7)[2][20:40].mean() for seed in range(4)])
+    assert lagged.min() > nominal.max()
+    assert lagged.mean() > nominal.mean() + 0.1
+
+
+def test_model_bank_protocol_and_options():
+    from needle_opt.adaptive_estimation import NeedleModelBank
+
+    bank = NeedleModelBank(NEEDLE)
+    assert isinstance(bank, Estimator)
+    with pytest.raises(InvalidInputError, match="reset"):
+        bank.predict((0.0, 1.0, 0.0))
+    bank.reset(Pose([0.0, 0.0, 0.0]))
+    assert bank.estimate.model_weight == 0.5
+    assert bank.update(None).model_weight == 0.5  # a missing frame says nothing
+    with pytest.raises(InvalidInputError, match="command"):
+        bank.predict((0.0, -1.0, 0.0))
+    for field_name, value in (("switch_probability", 0.7), ("initial_model_probability", 1.5), ("model_bank", 1)):
+        with pytest.raises(OptionsError, match=field_name):
+            AdaptiveOptions(**{field_name: value})

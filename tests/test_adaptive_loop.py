@@ -2,6 +2,7 @@
 estimated needle, the replanner, and the tissue-boundary plant."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import pytest
 from mpc import LookAheadController, RecedingHorizonController
 from mpc.base import steer
 from needle_opt import Needle, OptionsError, Pose
-from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, NeedleEstimate, backlash
+from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, NeedleEstimate, NeedleModelBank, backlash
 from needle_opt.estimation import NeedleEKF, PoseEstimate
 from needle_opt.interfaces import Replanner
 from needle_opt.kinematics import Triplet, move_arrays
@@ -63,9 +64,16 @@ def test_adaptive_switch_runs_the_needle_filter_and_learns_the_scale():
     config = SimConfig(plant=PlantOptions(curvature_scale=1.2), adaptive=True)
     controller = LookAheadController()
     switched = simulate(None, plan, controller, config, rng=np.random.default_rng(5))
-    explicit_filter = AdaptiveNeedleEKF(plan.needle, config.needle_filter_options())
-    explicit = simulate(None, plan, controller, config, rng=np.random.default_rng(5), estimator=explicit_filter)
+    bank = NeedleModelBank(plan.needle, config.needle_filter_options())
+    explicit = simulate(None, plan, controller, config, rng=np.random.default_rng(5), estimator=bank)
     np.testing.assert_array_equal(switched.estimated_poses, explicit.estimated_poses)
+    explicit_filter = bank.learning
+    alone = replace(config, needle_filter=replace(config.needle_filter, model_bank=False))
+    lone = AdaptiveNeedleEKF(plan.needle, alone.needle_filter_options())
+    np.testing.assert_array_equal(
+        simulate(None, plan, controller, alone, rng=np.random.default_rng(5)).estimated_poses,
+        simulate(None, plan, controller, alone, rng=np.random.default_rng(5), estimator=lone).estimated_poses,
+    )
     plain = simulate(None, plan, controller, SimConfig(plant=PlantOptions(curvature_scale=1.2)), rng=np.random.default_rng(5))
     assert not np.array_equal(switched.commands, plain.commands)
     learnt = explicit_filter.estimate
