@@ -1,0 +1,316 @@
+"""Signed-distance grids: the shared engine of the image-based obstacle kinds (meshes, label maps).
+
+A :class:`DistanceGrid` holds signed distances (mm, negative inside) sampled at the nodes of a
+regular grid whose index coordinates map to world millimetres through a 4×4 affine. It answers
+three kinds of question:
+
+``value_and_bound(points)``
+    Trilinear interpolation of the node values and, per point, the interpolation bound
+    ``b(p) = Σ_i w_i |p - x_i|`` (``w_i`` the trilinear weights of the eight corners ``x_i``).
+    Because a signed distance ``f`` is 1-Lipschitz, ``|Σ w_i f(x_i) - f(p)| <= b(p)``, and
+    ``b(p) <= half_diagonal`` (the half diagonal of one cell, reached at the cell centre). With
+    node values within ``node_error`` of the truth the interpolated value is within
+    ``node_error + b(p)`` of it. Outside the grid the value is
+    ``max(distance to the structure's bounding box, f(q) - |p - q|)`` with ``q`` the nearest grid
+    point: both terms never exceed the truth by more than the grid's bound, so the value does not.
+``casadi_function()``
+    A C² tricubic B-spline through the node values (coefficients = values with a one-step
+    ``1 - Δ/6`` prefilter per axis, which cancels the B-spline's own ``h²/6`` smoothing), wrapped
+    in a ``never_inline`` CasADi Function so that it can be called on SX *and* MX expressions
+    (CasADi's B-spline node has no SX evaluation of its own). Outside the spline's domain the
+    distance grows by the distance to the domain (the optimisers only need it to be large there).
+``save`` / :func:`cached_grid`
+    Grids are built once per content and cached on disk (``$NEEDLE_OPT_CACHE``, default
+    ``~/.cache/needle-opt``) under a content hash, so a reload costs a file read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path as FilePath
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["DistanceGrid", "cache_dir", "cached_grid", "file_sha256", "CACHE_VERSION"]
+
+_log = logging.getLogger(__name__)
+
+#: Bumped whenever the way grids are computed changes (invalidates old cache entries).
+CACHE_VERSION = 1
+#: Largest number of spline coefficients per obstacle; finer grids are subsampled for CasADi.
+MAX_SPLINE_NODES = 1_500_000
+_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
+
+
+def cache_dir() -> FilePath:
+    """The on-disk grid cache: ``$NEEDLE_OPT_CACHE`` or ``~/.cache/needle-opt`` (created on use)."""
+    env = os.environ.get("NEEDLE_OPT_CACHE")
+    return FilePath(env).expanduser() if env else FilePath.home() / ".cache" / "needle-opt"
+
+
+def file_sha256(file: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file's bytes (the identity of an imaging file, independent of its path)."""
+    digest = hashlib.sha256()
+    with open(file, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class DistanceGrid:
+    """Signed distances on a regular grid (see the module docstring).
+
+    Attributes
+    ----------
+    values : ndarray, shape (nx, ny, nz)
+        Signed distance at the nodes, mm (negative inside).
+    affine : ndarray, shape (4, 4)
+        Node index ``(i, j, k, 1)`` → world position (mm).
+    node_error : float
+        Bound on ``values - true distance`` at the nodes, mm.
+    structure_lower, structure_upper : ndarray, shape (3,)
+        World bounding box (mm) containing the whole structure (used outside the grid).
+    """
+
+    values: np.ndarray
+    affine: np.ndarray
+    node_error: float
+    structure_lower: np.ndarray
+    structure_upper: np.ndarray
+    _cache: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "values", np.ascontiguousarray(self.values))
+        object.__setattr__(self, "affine", np.asarray(self.affine, dtype=float))
+        linear = self.affine[:3, :3]
+        object.__setattr__(self, "_linear", linear)
+        object.__setattr__(self, "_inverse", np.linalg.inv(linear))
+        object.__setattr__(self, "_offset", self.affine[:3, 3].copy())
+        object.__setattr__(self, "_upper_index", np.array(self.values.shape, dtype=float) - 1.0)
+        object.__setattr__(self, "_max_base", np.maximum(np.array(self.values.shape) - 2, 0).astype(np.intp))
+        object.__setattr__(self, "_flat_values", self.values.ravel())
+        object.__setattr__(self, "_strides", np.array(self.values.strides, dtype=np.intp) // self.values.itemsize)
+
+    @property
+    def spacing(self) -> np.ndarray:
+        """Node spacing along the three index axes, mm (3,)."""
+        return np.linalg.norm(self._linear, axis=0)
+
+    @property
+    def half_diagonal(self) -> float:
+        """Half the diagonal of one cell, mm: the largest trilinear interpolation bound."""
+        return 0.5 * float(np.linalg.norm(self._linear.sum(axis=1)))
+
+    @property
+    def max_error(self) -> float:
+        """Bound (mm) on ``value - true`` anywhere: ``node_error + half_diagonal``."""
+        return self.node_error + self.half_diagonal
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """World bounding box of the grid's nodes, mm."""
+        corners = (_CORNERS * self._upper_index) @ self._linear.T + self._offset
+        return corners.min(axis=0), corners.max(axis=0)
+
+    def to_index(self, p: np.ndarray) -> np.ndarray:
+        """Continuous index coordinates of world points (..., 3)."""
+        return (p - self._offset) @ self._inverse.T
+
+    # ------------------------------------------------------------------ numpy queries
+    def value_and_bound(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Interpolated signed distance and its interpolation bound ``b(p)`` at points (..., 3), mm."""
+        shape = p.shape[:-1]
+        flat = p.reshape(-1, 3)
+        u = self.to_index(flat)
+        uc = np.clip(u, 0.0, self._upper_index)
+        base = np.minimum(np.floor(uc), np.maximum(self._upper_index - 1.0, 0.0)).astype(np.intp)
+        frac = uc - base
+        v = self.values
+        value = np.zeros(flat.shape[0])
+        bound = np.zeros(flat.shape[0])
+        for corner in _CORNERS:
+            c = corner.astype(np.intp)
+            w = np.prod(np.where(corner, frac, 1.0 - frac), axis=1)
+            idx = np.minimum(base + c, np.array(v.shape) - 1)
+            value += w * v[idx[:, 0], idx[:, 1], idx[:, 2]]
+            bound += w * np.linalg.norm((corner - frac) @ self._linear.T, axis=1)
+        outside = np.any(u != uc, axis=1)
+        if np.any(outside):
+            gap = np.linalg.norm((u[outside] - uc[outside]) @ self._linear.T, axis=1)
+            q = flat[outside]
+            box = np.linalg.norm(np.maximum(np.maximum(self.structure_lower - q, q - self.structure_upper), 0.0), axis=1)
+            value[outside] = np.maximum(box, value[outside] - gap)
+        return value.reshape(shape), bound.reshape(shape)
+
+    def value(self, p: np.ndarray) -> np.ndarray:
+        """Interpolated signed distance (mm) at points (..., 3) (within :attr:`max_error` of the
+        truth inside the grid; a lower bound outside it). The planner's inner loop: no bound."""
+        shape = p.shape[:-1]
+        flat = p.reshape(-1, 3)
+        u = (flat - self._offset) @ self._inverse.T
+        uc = np.clip(u, 0.0, self._upper_index)
+        base = np.minimum(uc.astype(np.intp), self._max_base)
+        f = uc - base
+        g = 1.0 - f
+        v = self._flat_values
+        sx, sy, sz = self._strides
+        i = base @ self._strides
+        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+        gx, gy, gz = g[:, 0], g[:, 1], g[:, 2]
+        c00 = v[i] * gx + v[i + sx] * fx
+        c10 = v[i + sy] * gx + v[i + sx + sy] * fx
+        c01 = v[i + sz] * gx + v[i + sx + sz] * fx
+        c11 = v[i + sy + sz] * gx + v[i + sx + sy + sz] * fx
+        value = (c00 * gy + c10 * fy) * gz + (c01 * gy + c11 * fy) * fz
+        outside = np.any(u != uc, axis=1)
+        if outside.any():
+            gap = np.linalg.norm((u[outside] - uc[outside]) @ self._linear.T, axis=1)
+            q = flat[outside]
+            box = np.linalg.norm(np.maximum(np.maximum(self.structure_lower - q, q - self.structure_upper), 0.0), axis=1)
+            value[outside] = np.maximum(box, value[outside] - gap)
+        return value.reshape(shape)
+
+    # ------------------------------------------------------------------ CasADi
+    def casadi_function(self):
+        """CasADi Function ``p (3,) -> signed distance`` (C² B-spline; built once, then reused)."""
+        if "casadi" not in self._cache:
+            self._cache["casadi"] = self._build_casadi()
+        return self._cache["casadi"]
+
+    def _build_casadi(self):
+        import casadi as ca
+
+        values = self.values.astype(float)
+        stride = 1
+        while np.prod([(n - 1) // stride + 1 for n in values.shape]) > MAX_SPLINE_NODES:
+            stride += 1
+        values = values[::stride, ::stride, ::stride]
+        coefficients = values.copy()
+        for axis in range(3):
+            # one step of the inverse of the B-spline's [1, 4, 1]/6 smoothing: c = f - Δf/6
+            if values.shape[axis] >= 3:
+                lap = np.zeros_like(coefficients)
+                inner = [slice(None)] * 3
+                inner[axis] = slice(1, -1)
+                lo = [slice(None)] * 3
+                lo[axis] = slice(0, -2)
+                hi = [slice(None)] * 3
+                hi[axis] = slice(2, None)
+                lap[tuple(inner)] = coefficients[tuple(lo)] - 2.0 * coefficients[tuple(inner)] + coefficients[tuple(hi)]
+                coefficients = coefficients - lap / 6.0
+        # uniform cubic B-spline whose i-th basis function is centred on node i (knots at i - 2 + j)
+        knots = [list(np.arange(n + 4, dtype=float) - 2.0) for n in values.shape]
+        spline = ca.Function.bspline("grid_spline", knots, coefficients.ravel(order="F"), [3, 3, 3], 1, {})
+        u = ca.MX.sym("u", 3)
+        wrapped = ca.Function("grid_distance", [u], [spline(u)], {"never_inline": True})
+        # the spline is exact-ish on nodes 1..n-2 (its domain); clamp there and add the gap
+        upper = np.array(values.shape, dtype=float) - 2.0
+        linear = self._linear * stride
+        inverse = np.linalg.inv(linear)
+        p = ca.MX.sym("p", 3)
+        idx = ca.mtimes(ca.DM(inverse), p - ca.DM(self._offset))
+        clamped = ca.fmin(ca.fmax(idx, 1.0), ca.DM(upper))
+        gap = ca.mtimes(ca.DM(linear), idx - clamped)
+        eps = 1e-6
+        dist = wrapped(clamped) + ca.sqrt(ca.sumsqr(gap) + eps) - np.sqrt(eps)
+        return ca.Function("sdf_grid", [p], [dist], {"never_inline": True})
+
+    # ------------------------------------------------------------------ files
+    def save(self, file: str | os.PathLike[str]) -> None:
+        """Write the grid to an ``.npz`` file atomically (float32 values)."""
+        file = FilePath(file)
+        file.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=file.parent, suffix=".tmp.npz")
+        os.close(fd)
+        try:
+            np.savez(
+                tmp,
+                values=self.values.astype(np.float32),
+                affine=self.affine,
+                node_error=np.float64(self.node_error),
+                structure_lower=self.structure_lower,
+                structure_upper=self.structure_upper,
+            )
+            os.replace(tmp, file)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+
+    @classmethod
+    def load(cls, file: str | os.PathLike[str]) -> "DistanceGrid":
+        """Read a grid written by :meth:`save` (float32 rounding, < 1e-5 relative, is added to the bound)."""
+        with np.load(file) as data:
+            values = data["values"]
+            rounding = float(np.abs(values).max(initial=0.0)) * 2.0**-23
+            return cls(values, data["affine"], float(data["node_error"]) + rounding, data["structure_lower"], data["structure_upper"])
+
+
+def cached_grid(key_parts: dict[str, Any], build: Callable[[], DistanceGrid]) -> DistanceGrid:
+    """The grid for ``key_parts`` from the disk cache, or ``build()`` it and store it.
+
+    ``key_parts`` must identify the content completely (file hashes, labels, options); the cache
+    file name is its sha256 together with :data:`CACHE_VERSION`. An unwritable cache only logs.
+    """
+    text = repr(sorted(key_parts.items())) + f"|v{CACHE_VERSION}"
+    key = hashlib.sha256(text.encode()).hexdigest()[:32]
+    file = cache_dir() / f"grid-{key}.npz"
+    if file.exists():
+        try:
+            return DistanceGrid.load(file)
+        except (OSError, ValueError, KeyError) as exc:  # a truncated or foreign file: rebuild
+            _log.warning("ignoring unreadable grid cache %s: %s", file, exc)
+    grid = build()
+    try:
+        grid.save(file)
+        # the saved grid is float32: hand back what a reload would give, so first and cached runs agree
+        return DistanceGrid.load(file)
+    except OSError as exc:
+        _log.warning("cannot write grid cache %s: %s", file, exc)
+        return grid
+
+
+def grid_surface(grid: DistanceGrid, max_cells: int = 300_000) -> tuple[np.ndarray, np.ndarray]:
+    """Display triangulation of the inside cells of a grid (``value < 0``): the faces between inside
+    and outside cells of the grid subsampled to at most ``max_cells`` nodes (a "cuberille" surface:
+    blocky at the display resolution, but watertight and fast). Vertices (V, 3) mm, faces (F, 3)."""
+    values = grid.values
+    stride = 1
+    while np.prod([(n - 1) // stride + 1 for n in values.shape]) > max_cells:
+        stride += 1
+    inside = np.pad(values[::stride, ::stride, ::stride] < 0.0, 1)
+    quads = []
+    for axis in range(3):
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis] = slice(0, -1)
+        hi[axis] = slice(1, None)
+        a, b = inside[tuple(lo)], inside[tuple(hi)]
+        for cells, outward in ((np.argwhere(a & ~b), 1), (np.argwhere(~a & b), -1)):
+            if cells.size == 0:
+                continue
+            # face between cell c and c + e_axis, at index offset c + 1/2 along the axis
+            u, v = [(axis + 1) % 3, (axis + 2) % 3]
+            base = cells.astype(float)
+            base[:, axis] += 0.5
+            du = np.zeros(3)
+            dv = np.zeros(3)
+            du[u] = 0.5
+            dv[v] = 0.5
+            corners = [base - du - dv, base + du - dv, base + du + dv, base - du + dv]
+            if outward < 0:
+                corners = corners[::-1]
+            quads.append(np.stack(corners, axis=1))
+    if not quads:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=int)
+    quad = np.concatenate(quads)  # (Q, 4, 3) in padded, subsampled index units
+    index = (quad - 1.0) * stride
+    world = index.reshape(-1, 3) @ grid.affine[:3, :3].T + grid.affine[:3, 3]
+    vertices, inverse = np.unique(np.round(world, 6), axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1, 4)
+    faces = np.concatenate([inverse[:, [0, 1, 2]], inverse[:, [0, 2, 3]]])
+    return vertices, faces.astype(int)
