@@ -31,6 +31,8 @@ MAX_CHORD = 2.0
 SAGITTA_TOLERANCE = 0.02
 #: Sides of the polygon circumscribing each end disc of a truncated cone.
 CONE_SIDES = 32
+#: Sample spacing (mm) of the certified distance check of obstacles without an fcl object.
+CERTIFY_STEP = 0.05
 #: Sample spacing (mm) of the exact-clearance pre-check in ``method="hybrid"``.
 EXACT_STEP = 0.5
 
@@ -83,7 +85,10 @@ class CollisionChecker:
     def __init__(self, workspace: "Box", obstacles: "tuple[Shape, ...]") -> None:
         self.workspace = workspace
         self.obstacles = tuple(obstacles)
-        self._objects = [o for o in (s.fcl_object() for s in self.obstacles) if o is not None]
+        objects = [s.fcl_object() for s in self.obstacles]
+        self._objects = [o for o in objects if o is not None]
+        # kinds without an fcl object are judged by certified distance sampling instead
+        self._without_fcl = [s for s, o in zip(self.obstacles, objects) if o is None]
         self._manager = fcl.DynamicAABBTreeCollisionManager()
         if self._objects:
             self._manager.registerObjects(self._objects)
@@ -166,10 +171,27 @@ class CollisionChecker:
     def _points_free(self, points: np.ndarray, sag: float, need: float) -> bool:
         if not np.all(self.workspace.contains(points, margin=sag)):
             return False
-        if len(self._objects) < len(self.obstacles):
-            # some kinds have no fcl object: only the certified exact verdict can pass the arc
+        if self._without_fcl and not self._certified_free(points, need + sag):
             return False
         return not self.capsules_collide(points, need + sag)
+
+    def _certified_free(self, points: np.ndarray, need: float) -> bool:
+        """Whether the capsules of radius ``need`` on the chords ``points (n + 1, 3)`` clear every
+        obstacle without an fcl object (label maps): their distance (minus its bound) is sampled
+        every ``CERTIFY_STEP`` mm along the chords and must exceed ``need`` plus half a step
+        (signed distances are 1-Lipschitz, so no chord point between samples can be closer)."""
+        chords = points[1:] - points[:-1]
+        lengths = np.linalg.norm(chords, axis=1)
+        counts = np.maximum(1, np.ceil(lengths / CERTIFY_STEP).astype(int))
+        t = np.concatenate([np.arange(c + 1) / c for c in counts])
+        start = np.repeat(points[:-1], counts + 1, axis=0)
+        step = np.repeat(chords, counts + 1, axis=0)
+        samples = start + t[:, None] * step
+        half = 0.5 * float(np.max(lengths / counts))
+        for obstacle in self._without_fcl:
+            if np.any(obstacle._sdf(samples) - obstacle.distance_error < need + half):
+                return False
+        return True
 
     def path_is_free(self, path: "Path", radius: float, margin: float = 0.0, method: str = "hybrid") -> bool:
         """Whether every arc of ``path`` (pose ``i`` to position ``i + 1``) is free."""

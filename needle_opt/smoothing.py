@@ -305,7 +305,8 @@ class Smoother:
             for obstacle in scene.obstacles:
                 d = obstacle.casadi_distance(point)
                 g.append(d)
-                lbg.append(need + options.clearance_safety)
+                # approximate kinds (label maps) are verified with their bound subtracted
+                lbg.append(need + options.clearance_safety + obstacle.distance_error)
                 ubg.append(ca.inf)
                 hinge += ca.fmax(0.0, comfort - d) ** 2
         zone = scene.entry_zone
