@@ -205,7 +205,7 @@ class DistanceGrid:
                 coefficients = coefficients - lap / 6.0
         # uniform cubic B-spline whose i-th basis function is centred on node i (knots at i - 2 + j)
         knots = [list(np.arange(n + 4, dtype=float) - 2.0) for n in values.shape]
-        spline = ca.Function.bspline("grid_spline", knots, coefficients.ravel(order="F"), [3, 3, 3], 1, {})
+        spline = ca.Function.bspline("grid_spline", knots, coefficients.ravel(order="F"), [3, 3, 3], 1, {"lookup_mode": ["exact"] * 3})  # uniform knots: O(1) lookup
         u = ca.MX.sym("u", 3)
         wrapped = ca.Function("grid_distance", [u], [spline(u)], {"never_inline": True})
         # the spline is exact-ish on nodes 1..n-2 (its domain); clamp there and add the gap

@@ -368,6 +368,7 @@ STUDIES = {
     "table2": "studies.table2_lookahead",
     "controllers": "studies.compare_controllers",
     "smoothing": "studies.smoothing_effect",
+    "mni": "studies.mni_scene",
 }
 
 
@@ -402,6 +403,16 @@ def cmd_scene_show(args: argparse.Namespace) -> int:
     scene = _load(args.file)
     figure = _write_scene_figure(scene, FilePath(args.out))
     print(f"wrote {figure}")
+    return 0
+
+
+def cmd_scene_build(args: argparse.Namespace) -> int:
+    from needle_opt.scenes.mni import write_mni_scene
+
+    toml_file = write_mni_scene(args.side, args.out)
+    scene = _load(str(toml_file))
+    print(f"wrote {toml_file} (label map and template licence notice beside it)")
+    _print_summary(scene)
     return 0
 
 
@@ -553,6 +564,13 @@ def build_parser() -> argparse.ArgumentParser:
     check = scene_sub.add_parser("check", help="validate a scene and print a summary", description="Validate a scene file and print its summary.")
     check.add_argument("file", nargs="?", default=None, help="scene TOML file (default: the embedded DBS scene)")
     check.set_defaults(func=cmd_scene_check)
+    build = scene_sub.add_parser(
+        "build", help="build a scene from imaging data", description="Segment the ICBM152 2009a MNI template shipped with nilearn and write a DBS scene (TOML + NIfTI label map); needs needle-opt[anatomy]."
+    )
+    build.add_argument("template", choices=["mni"], help="which template")
+    build.add_argument("--side", choices=["left", "right"], default="left", help="hemisphere of the STN target (default: %(default)s)")
+    build.add_argument("--out", default="mni_scene", help="output folder (default: %(default)s)")
+    build.set_defaults(func=cmd_scene_build)
     return parser
 
 
