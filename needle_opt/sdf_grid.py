@@ -206,8 +206,6 @@ class DistanceGrid:
         # uniform cubic B-spline whose i-th basis function is centred on node i (knots at i - 2 + j)
         knots = [list(np.arange(n + 4, dtype=float) - 2.0) for n in values.shape]
         spline = ca.Function.bspline("grid_spline", knots, coefficients.ravel(order="F"), [3, 3, 3], 1, {"lookup_mode": ["exact"] * 3})  # uniform knots: O(1) lookup
-        u = ca.MX.sym("u", 3)
-        wrapped = ca.Function("grid_distance", [u], [spline(u)], {"never_inline": True})
         # the spline is exact-ish on nodes 1..n-2 (its domain); clamp there and add the gap
         upper = np.array(values.shape, dtype=float) - 2.0
         linear = self._linear * stride
@@ -217,7 +215,7 @@ class DistanceGrid:
         clamped = ca.fmin(ca.fmax(idx, 1.0), ca.DM(upper))
         gap = ca.mtimes(ca.DM(linear), idx - clamped)
         eps = 1e-6
-        dist = wrapped(clamped) + ca.sqrt(ca.sumsqr(gap) + eps) - np.sqrt(eps)
+        dist = spline(clamped) + ca.sqrt(ca.sumsqr(gap) + eps) - np.sqrt(eps)
         return ca.Function("sdf_grid", [p], [dist], {"never_inline": True})
 
     # ------------------------------------------------------------------ files
