@@ -26,6 +26,7 @@ from studies._common import markdown_table, out_dir, write_csv
 
 from mpc import LookAheadController, RecedingHorizonController
 from needle_opt import Needle, SimConfig, simulate, smooth
+from needle_opt.app.units import with_units
 from needle_opt.experiment import run_experiment
 from needle_opt.scenes import mni_dbs_scene
 from needle_opt.verify import verify
@@ -183,8 +184,8 @@ def figure_plan(side: str):
     return scene, (smoothed.plan if smoothed.success else planned.plan)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--side", choices=("left", "right"), default="left")
     parser.add_argument("--trials", type=int, default=40)
     parser.add_argument("--workers", type=int, default=2)
@@ -198,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     records = run_experiment(
         mni_trial, [{"side": args.side}], trials=args.trials, seed=STUDY_SEED, results=out / "mni_scene.jsonl", workers=args.workers, description="MNI trials"
     )
-    write_csv(out / "mni_scene.csv", records)
+    write_csv(out / "mni_scene.csv", [with_units({k: v for k, v in r.items() if not k.startswith("_")}) for r in records])
     table = markdown_table(summarise(records))
     (out / "mni_scene.md").write_text(f"# MNI DBS scene ({args.side}), {len(records)} seeds\n\n" + table)
     print(table)

@@ -446,6 +446,7 @@ STUDY_HELP = {
     "table2": "look-ahead path following (the paper's Table 2)",
     "controllers": "look-ahead law vs MPC, nominal and under faults",
     "smoothing": "what smoothing changes in RRT plans (length, curvature, clearance)",
+    "mni": "plan, smooth and steer in the MNI-template brain (needs needle-opt[anatomy])",
 }
 
 
