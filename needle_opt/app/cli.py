@@ -38,6 +38,18 @@ def _print_summary(scene) -> None:
     )
 
 
+def _check_figure_file(file: str | None, option: str) -> None:
+    """Refuse a figure file whose extension matplotlib cannot write, before any work is done."""
+    if file is None:
+        return
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    suffix = FilePath(file).suffix.lower().lstrip(".")
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if suffix and suffix not in formats:
+        raise InvalidInputError(f"{option} {file}: cannot write a figure as .{suffix}; use one of {', '.join('.' + f for f in sorted(formats))}")
+
+
 def _save_figure(fig, out: FilePath) -> FilePath:
     """Write a matplotlib figure as a PNG (slide-sized figures at 130 dpi) and release it."""
     import matplotlib.pyplot as plt
@@ -293,6 +305,7 @@ def _summary_table(results: dict) -> str:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    _check_figure_file(args.plot, "--plot")
     scene = _load(args.scene)
     result, needle = _plan(scene, args, progress=args.progress)
     _print_plan(result, needle)
@@ -306,13 +319,39 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print(f"wrote {args.table} (the robot's step table)")
     if args.plot:
         print(f"wrote {_write_plan_figure(scene, result, FilePath(args.plot), f'{scene.name}: verified RRT plan (seed {args.seed})')}")
+    if args.odds:
+        with args.progress.stage(f"odds ({args.odds} simulated insertions)"):
+            line = _odds_line(result.plan, args)
+        print(line)
     print(args.progress.done())
     return 0
+
+
+def _odds_line(plan, args: argparse.Namespace) -> str:
+    """Monte Carlo odds of the plan under the default fault model (σ = 1 mm imaging, 1 mm / 0.05 rad
+    entry spread, literal duty cycling), look-ahead L=6 or the MPC."""
+    import numpy as np
+
+    from mpc import LookAheadController, RecedingHorizonController
+
+    from ..odds import estimate_success
+    from ..sim import SimConfig
+
+    controller = RecedingHorizonController(needle=plan.needle, scene=plan.scene) if args.odds_controller == "mpc" else LookAheadController(needle=plan.needle)
+    odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
+    low, high = odds.interval
+    q = odds.final_error_quantiles
+    return (
+        f"odds ({controller.name}, {odds.n} trials): reached {odds.reached}/{odds.n} = {100 * odds.probability:.0f} % "
+        f"(95 % Wilson CI {100 * low:.0f}-{100 * high:.0f} %), {odds.collisions} collisions; final error median {q['q50']:.2f} mm "
+        f"(5-95 %: {q['q05']:.2f}-{q['q95']:.2f} mm, max {q['max']:.2f} mm)"
+    )
 
 
 def cmd_smooth(args: argparse.Namespace) -> int:
     from ..smoothing import SmoothingOptions, smooth
 
+    _check_figure_file(args.plot, "--plot")
     plan = _load_plan_checked(args)
     stage, options = "smoothing (CasADi/IPOPT)", SmoothingOptions(clearance_margin=args.margin)
     with args.progress.stage(stage):
@@ -375,6 +414,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from ..sensor import SensorOptions
     from ..sim import SimConfig, simulate
 
+    if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
+        raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     config = SimConfig(
@@ -489,6 +530,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_scene_show(args: argparse.Namespace) -> int:
+    _check_figure_file(args.out, "--out")
     scene = _load(args.file)
     figure = _write_scene_figure(scene, FilePath(args.out))
     print(f"wrote {figure}")
@@ -533,6 +575,17 @@ def _positive(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    """A random seed: an integer >= 0 (numpy's generators take no negative seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
+    return value
+
+
 def _count(text: str) -> int:
     try:
         value = int(text)
@@ -551,7 +604,7 @@ def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False
 
 
 def _add_plan_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
@@ -563,17 +616,11 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
 _PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
 
 
-def _is_console_script() -> bool:
-    """Whether this process is the ``needle-opt`` command (not a test or a notebook calling main)."""
-    name = FilePath(sys.argv[0]).name if sys.argv else ""
-    return name in ("needle-opt", "__main__.py")
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``needle-opt plan: error: ...; see --help``), exit code 2."""
 
     def error(self, message: str):  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -595,6 +642,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
+    plan.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions")
+    plan.add_argument("--odds-controller", choices=("lookahead", "mpc"), default="lookahead", help="controller of the --odds trials (default: %(default)s)")
     plan.set_defaults(func=cmd_plan)
 
     smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
@@ -625,9 +674,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
-    simulate.add_argument("--torsional-lag", type=float, default=0.0, help="base-to-tip backlash in degrees (default: %(default)s)")
+    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
     simulate.add_argument("--trials", type=_count, default=1, help="number of trials (default: %(default)s)")
-    simulate.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
 
@@ -674,12 +723,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _error(message: str) -> None:
+    """One line on stderr, whatever the message holds (a value's repr can span lines)."""
+    print("needle-opt: error: " + " ".join(message.split()), file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from .progress import Progress, process_age
 
+    # run as a program (`needle-opt`, `python -m needle_opt`: no argv given), the command's clock
+    # starts with the process, imports included; called from Python, it starts here
+    progress = Progress(age=process_age() if argv is None else 0.0)
     argv = list(sys.argv[1:] if argv is None else argv)
-    # the command's clock starts with the process (imports included) when run as `needle-opt`
-    progress = Progress(age=process_age() if __name__ == "__main__" or _is_console_script() else 0.0)
     try:
         if len(argv) >= 2 and argv[0] == "study" and argv[1] in STUDIES:
             # the study owns its options (and their --help); nothing of them is parsed here
@@ -691,10 +746,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.progress = progress
         return int(args.func(args))
     except InvalidInputError as exc:
-        print(f"needle-opt: error: {exc}", file=sys.stderr)
+        _error(str(exc))
         return 2
     except OSError as exc:  # an unreadable input or unwritable output: one line, not a traceback
-        print(f"needle-opt: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), file=sys.stderr)
+        _error(f"{exc.strerror or exc}: {exc.filename or ''}".rstrip(": "))
+        return 2
+    except (RecursionError, MemoryError) as exc:  # input too deep or too large to hold
+        _error(f"the input is too large or too deeply nested ({type(exc).__name__})")
         return 2
     except KeyboardInterrupt:
         print("needle-opt: interrupted", file=sys.stderr)
