@@ -356,8 +356,8 @@ def test_swept_checks_and_verification_on_image_obstacles(tmp_path):
     assert not scene.arc_is_free(through, (0.0, 40.0, 0.0), needle=needle)
     assert not scene.arc_is_free(through, (0.0, 40.0, 0.0), needle=needle, method="fcl")
     # grazing the label map: free only with the distance bound subtracted
-    d = float(scene.obstacles[0].distance([[30.0, 0.0, 7.5]])[0])
-    graze = Pose(np.array([0.0, 0.0, 7.5]), np.array([0.0, 0.0, 0.0, 1.0]))
+    d = float(scene.obstacles[0].distance([[30.0, 0.0, 9.5]])[0])
+    graze = Pose(np.array([0.0, 0.0, 9.5]), np.array([0.0, 0.0, 0.0, 1.0]))
     assert scene.arc_is_free(graze, (0.0, 45.0, 0.0), needle=needle, margin=d - needle.radius - 0.7, method="fcl")
     assert not scene.arc_is_free(graze, (0.0, 45.0, 0.0), needle=needle, margin=d - needle.radius - 0.1, method="fcl")
     zone_scene = Scene(scene.workspace, scene.obstacles, Sphere([0.0, 0.0, 15.0], 1.0), [70.0, 0.0, 15.0])
