@@ -41,7 +41,7 @@ class PlantOptions:
         Literal duty-cycled insertion (default; one full spin per ``needle.spin_length`` mm) or the
         ideal effective-curvature arc.
     curvature_scale : float
-        True natural curvature / modelled ``max_curvature`` (1.2 = 20 % more curvature), > 0.
+        True natural curvature / modelled ``max_curvature`` (1.2 = 20 % more curvature), in (0, 10].
     curvature_noise : float
         Standard deviation of the curvature error, (1/mm)/√mm.
     roll_noise : float
@@ -66,13 +66,13 @@ class PlantOptions:
     def __post_init__(self) -> None:
         if self.model not in _MODELS:
             raise OptionsError(f"model must be one of {_MODELS}, got {self.model!r}")
-        as_float("curvature_scale", self.curvature_scale, OptionsError, positive=True)
+        as_float("curvature_scale", self.curvature_scale, OptionsError, positive=True, high=10.0)
         as_float("curvature_noise", self.curvature_noise, OptionsError, nonnegative=True)
         as_float("roll_noise", self.roll_noise, OptionsError, nonnegative=True)
         as_float("torsional_lag", self.torsional_lag, OptionsError, nonnegative=True, high=math.pi)
         if not (isinstance(self.boundary_depth, (int, float)) and not isinstance(self.boundary_depth, bool) and self.boundary_depth > 0.0):
             raise OptionsError(f"boundary_depth must be a positive number of mm (inf: no boundary), got {self.boundary_depth!r}")
-        as_float("boundary_scale", self.boundary_scale, OptionsError, positive=True)
+        as_float("boundary_scale", self.boundary_scale, OptionsError, positive=True, high=10.0)
 
 
 class NeedlePlant:

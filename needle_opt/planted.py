@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._validation import as_float, as_int
+from .errors import ScenarioError
 from .kinematics import Pose, Triplet, move_arrays
 from .rotations import quat_rotate
 from .scene import Box, Cylinder, Scene, Sphere, TruncatedCone
@@ -153,6 +155,19 @@ def _finish(name: str, builder: _Builder, obstacles: list, depth: float) -> Plan
     return PlantedScene(scene, builder.entry, triplets, clearance)
 
 
+def _check(rng, bend: float, n_obstacles: int | None = None, depth: float | None = None, **lengths: float) -> None:
+    """Validate a generator's arguments once (every length in mm, ``>= 0`` and at most 1000)."""
+    if not isinstance(rng, np.random.Generator):
+        raise ScenarioError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    as_float("bend", bend, ScenarioError, positive=True, high=1.0)
+    if n_obstacles is not None:
+        as_int("n_obstacles", n_obstacles, ScenarioError, low=0, high=100_000)
+    if depth is not None:
+        as_float("depth", depth, ScenarioError, low=20.0, high=1000.0)
+    for name, value in lengths.items():
+        as_float(name, value, ScenarioError, nonnegative=True, high=1000.0)
+
+
 def _accept(shape, dense: np.ndarray, keep: float, zone_keep: float) -> bool:
     """The shape keeps ``keep`` mm from the planted line and does not swallow the entry-zone centre."""
     return float(shape._sdf(dense).min()) >= keep and float(shape._sdf(np.zeros((1, 3)))[0]) >= zone_keep
@@ -196,6 +211,7 @@ def crowded_scene(
     bend : float
         Planted curvatures are at most ``bend`` × 1/25 1/mm.
     """
+    _check(rng, bend, n_obstacles, depth, keep=keep, crowd=crowd)
     builder = _bent_path(rng, depth, bend)
     dense = _dense(builder.entry, builder.triplets, 0.25)
     tangents = np.gradient(dense, axis=0)
@@ -226,12 +242,17 @@ def crowded_scene(
 def uniform_scene(rng: np.random.Generator, n_obstacles: int = 500, depth: float = 80.0, keep: float = 2.0, bend: float = 0.8) -> PlantedScene:
     """Small obstacles (radius 0.5–2.5 mm) spread uniformly over the box around the entry zone and
     the target (padded 15 mm), none closer than ``keep`` mm to the planted bent centre line."""
+    _check(rng, bend, n_obstacles, depth, keep=keep)
     builder = _bent_path(rng, depth, bend)
     dense = _dense(builder.entry, builder.triplets, 0.25)
     lo = np.minimum(dense.min(axis=0), -_ENTRY_RADIUS) - 15.0
     hi = np.maximum(dense.max(axis=0), _ENTRY_RADIUS) + 15.0
     obstacles: list = []
+    tries = 0
     while len(obstacles) < n_obstacles:
+        tries += 1
+        if tries > 200 * n_obstacles:  # keep too large for the box: say so rather than spin
+            raise ScenarioError(f"uniform_scene placed only {len(obstacles)} of {n_obstacles} obstacles in {tries - 1} draws (keep {keep:g} mm)")
         center = rng.uniform(lo, hi)
         shape = _vessel(rng, center, float(rng.uniform(0.5, 2.5)), _unit(rng.normal(size=3)), float(rng.uniform(1.0, 6.0)), len(obstacles))
         if _accept(shape, dense, keep, _ENTRY_RADIUS):
@@ -246,6 +267,9 @@ def walls_scene(rng: np.random.Generator, hole_width: float = 4.0, thickness: fl
     Between the walls the planted path shifts sideways by two opposite arcs (about 8–11 mm), so the
     holes are not aligned along x. The default needle with a 1 mm margin needs a 3 mm hole.
     """
+    _check(rng, bend, hole_width=hole_width, thickness=thickness)
+    if not hole_width > 0.0 or not thickness > 0.0:
+        raise ScenarioError(f"hole_width and thickness must be > 0 mm, got {hole_width!r} and {thickness!r}")
     kmax = DESIGN_CURVATURE * bend
     b = _Builder(rng.uniform(-1.5, 1.5, size=3), _tilted(rng, _EX, math.radians(rng.uniform(20.0, 30.0))))
     b.turn_to(_EX, kmax * rng.uniform(0.7, 1.0))

@@ -21,13 +21,13 @@ class SensorOptions:
     Attributes
     ----------
     noise : float
-        Zero-mean Gaussian noise per axis, mm (paper: σ = 1 mm).
+        Zero-mean Gaussian noise per axis, mm (paper: σ = 1 mm; at most 1000).
     dropout_probability : float
         Probability that a frame is missing, in [0, 1).
     outlier_probability : float
         Probability that a frame reports a spurious detection, in [0, 1).
     outlier_sigma : float
-        Per-axis spread of a spurious detection around the true tip, mm.
+        Per-axis spread of a spurious detection around the true tip, mm (at most 1000).
     """
 
     noise: float = 1.0
@@ -36,10 +36,10 @@ class SensorOptions:
     outlier_sigma: float = 15.0
 
     def __post_init__(self) -> None:
-        as_float("noise", self.noise, OptionsError, nonnegative=True)
+        as_float("noise", self.noise, OptionsError, nonnegative=True, high=1000.0)
         as_float("dropout_probability", self.dropout_probability, OptionsError, low=0.0, high=0.999)
         as_float("outlier_probability", self.outlier_probability, OptionsError, low=0.0, high=0.999)
-        as_float("outlier_sigma", self.outlier_sigma, OptionsError, nonnegative=True)
+        as_float("outlier_sigma", self.outlier_sigma, OptionsError, nonnegative=True, high=1000.0)
 
 
 class Measurement(NamedTuple):

@@ -53,7 +53,10 @@ from needle_opt.interfaces import Command, DeadReckoningEstimator
 from needle_opt.kinematics import duty_cycled_insertion, get_triplets, is_reachable, move_many
 from needle_opt.needle import MAX_NEEDLE_LENGTH
 from needle_opt.plan import plan_from_dict
+from needle_opt.plant import PlantOptions
+from needle_opt.planted import crowded_scene, uniform_scene, walls_scene
 from needle_opt.scene import random_scene, scene_from_dict
+from needle_opt.sensor import SensorOptions
 from needle_opt.sim import SimConfig
 from needle_opt.smoothing import SmoothingOptions
 from needle_opt.verify import verify_plan
@@ -255,6 +258,13 @@ API = [
     ("sim collision spacing 1e-300", lambda: SimConfig(collision_spacing=1e-300), OptionsError, ["collision_spacing", "1e-300"]),
     ("sim insertion factor 1e300", lambda: SimConfig(max_insertion_factor=1e300), OptionsError, ["max_insertion_factor", "1e+300"]),
     ("sim entry offset booleans", lambda: SimConfig(entry_offset=(True,) * 6), OptionsError, ["entry_offset", "bool"]),
+    ("sensor noise 1e300 mm", lambda: SensorOptions(noise=1e300), OptionsError, ["noise", "1e+300"]),
+    ("plant curvature scale 1e300", lambda: PlantOptions(curvature_scale=1e300), OptionsError, ["curvature_scale", "1e+300"]),
+    ("planted scene rng an int", lambda: uniform_scene(0), ScenarioError, ["rng", "int"]),
+    ("planted scene 1e9 obstacles (hung)", lambda: uniform_scene(np.random.default_rng(0), n_obstacles=10**9), ScenarioError, ["n_obstacles", "1000000000"]),
+    ("planted scene obstacles a string", lambda: crowded_scene(np.random.default_rng(0), n_obstacles="5"), ScenarioError, ["n_obstacles", "'5'"]),
+    ("planted scene impossible keep (hung)", lambda: uniform_scene(np.random.default_rng(0), n_obstacles=5, keep=900.0), ScenarioError, ["placed only", "keep"]),
+    ("planted walls NaN hole", lambda: walls_scene(np.random.default_rng(0), hole_width=NAN), ScenarioError, ["hole_width", "nan"]),
     ("MPC horizon 1e9", lambda: RecedingHorizonController(horizon=10**9), OptionsError, ["horizon", "1000000000"]),
     ("look-ahead string", lambda: LookAheadController(lookahead="6"), OptionsError, ["lookahead", "'6'"]),
     ("trial_specs a string", lambda: trial_specs("abc", 1, 0), OptionsError, ["conditions", "str"]),
@@ -442,6 +452,9 @@ CLI = [
     ("smooth --plot x.unknownext", lambda d: ["smooth", _write(d, "plan.toml", _plan_text()), "--plot", str(d / "x.unknownext")], ["--plot", ".unknownext"]),
     ("simulate --torsional-lag 200 (degrees)", lambda d: ["simulate", "--torsional-lag", "200", "--out", str(d / "o")], ["--torsional-lag", "200", "degrees"]),
     ("simulate --torsional-lag -5", lambda d: ["simulate", "--torsional-lag", "-5", "--out", str(d / "o")], ["--torsional-lag", "-5", "degrees"]),
+    ("simulate --trials 1e9 (hung)", lambda d: ["simulate", "--trials", "1000000000", "--out", str(d / "o")], ["--trials", "10000"]),
+    ("demo --trials 1e9 (hung)", lambda d: ["demo", "--trials", "1000000000", "--out", str(d / "o")], ["--trials", "10000"]),
+    ("simulate --noise 1e300", lambda d: ["simulate", "--noise", "1e300", "--out", str(d / "o")], ["noise", "1e+300"]),
     ("simulate --noise nan", lambda d: ["simulate", "--noise", "nan", "--out", str(d / "o")], ["noise", "nan"]),
     ("plan --goal-bias nan", lambda d: ["plan", "--goal-bias", "nan", "--out", str(d / "p.toml")], ["goal_bias", "nan"]),
     ("plan --max-curvature 1e300", lambda d: ["plan", "--max-curvature", "1e300", "--out", str(d / "p.toml")], ["max_curvature", "1e+300"]),

@@ -559,6 +559,14 @@ def _count(text: str) -> int:
     return value
 
 
+def _trials(text: str) -> int:
+    """A trial count in [1, 10000]: each trial runs seconds, so 10^9 is a typing mistake, not a study."""
+    value = _count(text)
+    if value > 10_000:
+        raise argparse.ArgumentTypeError(f"must be <= 10000, got {text}")
+    return value
+
+
 def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False) -> None:
     where = "the plan's" if from_plan else "needle_opt.Needle()'s"
     parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 (default: {where}, 1/25)")
@@ -596,7 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the main job on the embedded DBS scene", description="Run the main job on the embedded DBS scene and write its figures.")
     demo.add_argument("--out", default="needle-opt-demo", help="output directory (default: %(default)s)")
-    demo.add_argument("--trials", type=_count, default=5, help="closed-loop trials per controller (default: %(default)s)")
+    demo.add_argument("--trials", type=_trials, default=5, help="closed-loop trials per controller, 1 to 10000 (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
 
     plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write a self-contained plan file (TOML: needle, scene, target, entry, triplets with duty cycles).")
@@ -636,7 +644,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
     simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
-    simulate.add_argument("--trials", type=_count, default=1, help="number of trials (default: %(default)s)")
+    simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
