@@ -17,12 +17,11 @@ from __future__ import annotations
 import argparse
 import functools
 import statistics
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir, write_csv
+from studies._common import markdown_table, out_dir, run_script, write_csv
 
 from needle_opt import Needle, dbs_scene
 from rrt import RRTOptions, RRTPlanner
@@ -217,4 +216,4 @@ def parse_args(argv=None, prog=None) -> argparse.Namespace:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_script(main)

@@ -9,6 +9,7 @@ from typing import Sequence
 
 from .. import __version__
 from ..errors import InvalidInputError
+from ..experiment import ExperimentInterrupted
 
 
 def _figure_backend() -> None:
@@ -743,6 +744,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (RecursionError, MemoryError) as exc:  # input too deep or too large to hold
         _error(f"the input is too large or too deeply nested ({type(exc).__name__})")
         return 2
+    except ExperimentInterrupted as exc:  # SIGINT/SIGTERM during a study: finished trials are saved
+        print(f"needle-opt: {exc}", file=sys.stderr)
+        return 128 + exc.signal_number
     except KeyboardInterrupt:
         print("needle-opt: interrupted", file=sys.stderr)
         return 130
