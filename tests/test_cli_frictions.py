@@ -94,7 +94,7 @@ def test_planning_and_smoothing_show_progress_and_honest_wall_times(tmp_path, ca
     assert main(["smooth", str(plan), "--out", str(tmp_path / "s.toml")]) == 0
     captured = capsys.readouterr()
     assert "smoothing (CasADi/IPOPT) ..." in captured.err
-    wall, solve = map(float, re.search(r"smoothed in ([0-9.]+) s \(incl\. building the NLP; IPOPT solve ([0-9.]+) s\)", captured.out).groups())
+    wall, solve = map(float, re.search(r"smoothed in ([0-9.]+) s wall \(IPOPT solve ([0-9.]+) s;", captured.out).groups())
     # the reported time is the wall time of the smoothing (NLP build + solve), never just the solve
     assert wall >= solve and wall == pytest.approx(_times(captured.err)[0], abs=0.051)
     assert _times(captured.out)[-1] >= wall

@@ -146,7 +146,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     wall = progress.stages["smoothing (CasADi/IPOPT)"]
     if smoothed.success:
         print(
-            f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {1e3 * smoothed.seconds:.0f} ms): {result.verification.length:.1f} -> "
+            f"smoothed in {wall:.2f} s wall (IPOPT solve {smoothed.seconds:.2f} s; the rest builds the NLP and verifies): {result.verification.length:.1f} -> "
             f"{smoothed.length:.1f} mm, max curvature {result.verification.max_curvature:.4f} -> {smoothed.max_curvature:.4f} 1/mm, "
             f"min clearance {result.verification.min_clearance:.2f} -> {smoothed.min_clearance:.2f} mm; verified"
         )
@@ -323,7 +323,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
         print(args.progress.done())
         return 1
     print(
-        f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {result.seconds:.2f} s): length {result.length:.1f} mm, "
+        f"smoothed in {wall:.2f} s wall (IPOPT solve {result.seconds:.2f} s; the rest builds the NLP and verifies): length {result.length:.1f} mm, "
         f"max curvature {result.max_curvature:.4f} 1/mm, min needle clearance {result.min_clearance:.2f} mm; verified"
     )
     result.plan.save(args.out)
