@@ -9,6 +9,7 @@ from typing import Sequence
 
 from .. import __version__
 from ..errors import InvalidInputError
+from ..experiment import ExperimentInterrupted
 
 
 def _figure_backend() -> None:
@@ -158,7 +159,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     wall = progress.stages["smoothing (CasADi/IPOPT)"]
     if smoothed.success:
         print(
-            f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {1e3 * smoothed.seconds:.0f} ms): {result.verification.length:.1f} -> "
+            f"smoothed in {wall:.2f} s wall (IPOPT solve {smoothed.seconds:.2f} s; the rest builds the NLP and verifies): {result.verification.length:.1f} -> "
             f"{smoothed.length:.1f} mm, max curvature {result.verification.max_curvature:.4f} -> {smoothed.max_curvature:.4f} 1/mm, "
             f"min clearance {result.verification.min_clearance:.2f} -> {smoothed.min_clearance:.2f} mm; verified"
         )
@@ -362,7 +363,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
         print(args.progress.done())
         return 1
     print(
-        f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {result.seconds:.2f} s): length {result.length:.1f} mm, "
+        f"smoothed in {wall:.2f} s wall (IPOPT solve {result.seconds:.2f} s; the rest builds the NLP and verifies): length {result.length:.1f} mm, "
         f"max curvature {result.max_curvature:.4f} 1/mm, min needle clearance {result.min_clearance:.2f} mm; verified"
     )
     result.plan.save(args.out)
@@ -596,6 +597,14 @@ def _count(text: str) -> int:
     return value
 
 
+def _trials(text: str) -> int:
+    """A trial count in [1, 10000]: each trial runs seconds, so 10^9 is a typing mistake, not a study."""
+    value = _count(text)
+    if value > 10_000:
+        raise argparse.ArgumentTypeError(f"must be <= 10000, got {text}")
+    return value
+
+
 def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False) -> None:
     where = "the plan's" if from_plan else "needle_opt.Needle()'s"
     parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 (default: {where}, 1/25)")
@@ -633,7 +642,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the main job on the embedded DBS scene", description="Run the main job on the embedded DBS scene and write its figures.")
     demo.add_argument("--out", default="needle-opt-demo", help="output directory (default: %(default)s)")
-    demo.add_argument("--trials", type=_count, default=5, help="closed-loop trials per controller (default: %(default)s)")
+    demo.add_argument("--trials", type=_trials, default=5, help="closed-loop trials per controller, 1 to 10000 (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
 
     plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write a self-contained plan file (TOML: needle, scene, target, entry, triplets with duty cycles).")
@@ -675,7 +684,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
     simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
-    simulate.add_argument("--trials", type=_count, default=1, help="number of trials (default: %(default)s)")
+    simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
@@ -754,6 +763,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (RecursionError, MemoryError) as exc:  # input too deep or too large to hold
         _error(f"the input is too large or too deeply nested ({type(exc).__name__})")
         return 2
+    except ExperimentInterrupted as exc:  # SIGINT/SIGTERM during a study: finished trials are saved
+        print(f"needle-opt: {exc}", file=sys.stderr)
+        return 128 + exc.signal_number
     except KeyboardInterrupt:
         print("needle-opt: interrupted", file=sys.stderr)
         return 130
