@@ -85,6 +85,7 @@ def _alive(pid):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.slow
 def test_a_signal_stops_the_pool_cleanly(tmp_path, sig):
     results = tmp_path / "r.jsonl"
     proc = _start(["2"], results, 3)
@@ -108,6 +109,7 @@ def test_a_signal_stops_the_pool_cleanly(tmp_path, sig):
     assert all(kept[r["_key"]] == r for r in saved)  # the finished trials were kept, not redone
 
 
+@pytest.mark.slow
 def test_a_second_run_on_the_same_results_file_is_refused(tmp_path):
     results = tmp_path / "r.jsonl"
     proc = _start(["1"], results, 1)

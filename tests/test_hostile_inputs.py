@@ -632,6 +632,7 @@ def test_verification_never_passes_on_nan_even_through_numpy_scalars():
     assert _verify(margin=1.0, scene=Scene(W, (), E, [80.0, 0.0, 0.0])).ok  # a real margin passes: the test can fail
 
 
+@pytest.mark.slow
 def test_module_entry_point_prints_one_line_without_traceback(tmp_path):
     bad_scene = _write(tmp_path, "bad.toml", GOOD_SCENE.encode() + b"\xff\xfe\n")
     bad_path = _write(tmp_path, "bad.csv", _path_text().replace("\n0,", "\n0;", 1))

@@ -145,6 +145,7 @@ def _dbs_seed(seed=0):
     return RRTPlanner(dbs_scene(), Needle()).plan(np.random.default_rng(seed))
 
 
+@pytest.mark.slow
 def test_moved_target_is_a_warm_resolve_verified_against_the_moved_target():
     scene = dbs_scene()
     first = smooth(_dbs_seed(0).plan)
@@ -216,6 +217,7 @@ def test_pruning_keeps_the_optimum_of_the_full_constraint_set():
     _replay_check(scene, pruned, SmoothingOptions())
 
 
+@pytest.mark.slow
 def test_relaxed_pairs_that_the_solution_violates_are_switched_on(monkeypatch):
     """Pruning that relaxes every pair: the first solve goes straight through the ball; the pairs it
     violates are switched on and the warm re-solve goes around it (nothing unverified comes back)."""
