@@ -1,14 +1,13 @@
 """Cost of the certified closed-loop judge (needle_opt.judge) per executed command and per trial.
 
-Replays the commands of DBS paths A and B in 1 mm duty-cycled steps (the closed loop's usual
-step) and in 5 and 20 mm steps, judging each exact motion against the DBS scene, and prints the
-median time per command and the position evaluations spent. Run:
+Replays the triplets of DBS paths A and B (84 steps of ~0.83 mm, the closed loop's usual step)
+as literal duty-cycled commands, judging each exact motion against the DBS scene, and prints the
+median time per command and per trial and the position evaluations spent. Run:
 ``OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/judge.py``.
 """
 
 from __future__ import annotations
 
-import math
 import statistics
 import time
 
@@ -22,15 +21,6 @@ from needle_opt.reference_paths import dbs_path
 from _timing import fmt
 
 
-def _commands(path, step):
-    """The path's triplets cut into pieces of at most ``step`` mm (roll only on the first piece)."""
-    out = []
-    for theta, length, curvature in path.triplets():
-        n = max(1, math.ceil(length / step - 1e-9))
-        out += [(theta if k == 0 else 0.0, length / n, curvature) for k in range(n)]
-    return out
-
-
 def _trial(scene, path, commands, needle, tolerance):
     judge = ClearanceJudge(scene.workspace, scene.obstacles, needle.radius, tolerance)
     pose = path.entry
@@ -42,22 +32,21 @@ def _trial(scene, path, commands, needle, tolerance):
 
 def main() -> None:
     scene, needle = dbs_scene(), Needle()
-    print(f"{'path':>4} {'step':>6} {'tol (mm)':>9} {'commands':>8} {'per command':>12} {'per trial':>11} {'evals/cmd':>9} {'min clearance':>14}")
+    print(f"{'path':>4} {'tol (mm)':>9} {'commands':>8} {'per command':>12} {'per trial':>11} {'evals/cmd':>9} {'min clearance':>14}")
     for name in "AB":
         path = dbs_path(name)
-        for step in (1.0, 5.0, 20.0):
-            commands = _commands(path, step)
-            for tolerance in (1e-3, 1e-4):
-                times = []
-                for _ in range(7):
-                    start = time.perf_counter()
-                    judge = _trial(scene, path, commands, needle, tolerance)
-                    times.append(time.perf_counter() - start)
-                t = statistics.median(times)
-                print(
-                    f"{name:>4} {step:6.1f} {tolerance:9.0e} {len(commands):8d} {fmt(t / len(commands)):>12} {fmt(t):>11} "
-                    f"{judge.evaluations / len(commands):9.1f} {judge.minimum:14.4f}"
-                )
+        commands = list(path.triplets())
+        for tolerance in (1e-3, 1e-4):
+            times = []
+            for _ in range(7):
+                start = time.perf_counter()
+                judge = _trial(scene, path, commands, needle, tolerance)
+                times.append(time.perf_counter() - start)
+            t = statistics.median(times)
+            print(
+                f"{name:>4} {tolerance:9.0e} {len(commands):8d} {fmt(t / len(commands)):>12} {fmt(t):>11} "
+                f"{judge.evaluations / len(commands):9.1f} {judge.minimum:14.4f}"
+            )
 
 
 if __name__ == "__main__":

@@ -43,6 +43,8 @@ from typing import Callable
 
 import numpy as np
 
+from ._validation import as_float
+from .errors import InvalidInputError
 from .motion import Motion
 from .shapes import Box, Shape, group_by_kind
 
@@ -201,10 +203,13 @@ class ClearanceJudge:
     """
 
     def __init__(self, workspace: Box, obstacles: tuple[Shape, ...], radius: float, tolerance: float) -> None:
+        if not isinstance(workspace, Box):
+            raise InvalidInputError(f"workspace must be a Box, got {type(workspace).__name__}")
         self.workspace = workspace
         self.obstacles = tuple(obstacles)
-        self.radius = float(radius)
-        self.tolerance = float(tolerance)
+        self.radius = as_float("radius", radius, nonnegative=True)
+        # a zero tolerance would refine a smooth minimum down to rounding: bound it away from 0
+        self.tolerance = as_float("tolerance", tolerance, low=1e-9)
         self._errors = np.array([o.distance_error for o in self.obstacles], dtype=float)
         self._groups = group_by_kind(self.obstacles)
         self._kinds = list(self._groups)
