@@ -486,6 +486,9 @@ CLI = [
     ("simulate --path ragged", lambda d: ["simulate", "--path", _write(d, "p.csv", _path_text().rstrip("\n") + ",1\n"), "--scene", _cli_scene(d), "--out", str(d / "o")], ["9 comma-separated"]),
     ("simulate --path header only", lambda d: ["simulate", "--path", _write(d, "p.csv", "\n".join(_path_text().splitlines()[:3])), "--scene", _cli_scene(d), "--out", str(d / "o")], ["at least two pose rows"]),
     ("simulate --path NaN position (multi-line repr)", lambda d: ["simulate", "--path", _write(d, "p.csv", _path_text().replace("\n0,0,", "\n0,nan,", 1)), "--scene", _cli_scene(d), "--out", str(d / "o")], ["non-finite"]),
+    ("view a non-UTF-8 source", lambda d: ["view", _write(d, "s.toml", b"\xff\xfe"), "--out", str(d / "v.html")], ["not UTF-8"]),
+    ("view non-UTF-8 trials", lambda d: ["view", _write(d, "plan.toml", _plan_text()), "--trials", _write(d, "t.csv", b"\xff\xfe\x00"), "--out", str(d / "v.html")], ["trials file", "not UTF-8"]),
+    ("view --seed-plan a scene", lambda d: ["view", _write(d, "plan.toml", _plan_text()), "--seed-plan", _cli_scene(d), "--out", str(d / "v.html")], ["not a needle-opt plan file"]),
     ("simulate --path without --scene", lambda d: ["simulate", "--path", _write(d, "p.csv", _path_text()), "--out", str(d / "o")], ["--scene"]),
 ]
 CLI = [c for c in CLI if c[1] is not None]

@@ -130,11 +130,11 @@ def load_trials(file: str | os.PathLike) -> list[TrialTrack]:
                 break
         else:
             raise InvalidInputError(f"trials directory {str(file)!r} has no trials.csv or trial.csv (write one with `needle-opt simulate --out DIR`)")
-    try:
-        with path.open(newline="", encoding="utf-8") as handle:
-            rows = [r for r in csv.reader(line for line in handle if line.strip() and not line.startswith("#"))]
-    except OSError as exc:
-        raise InvalidInputError(f"cannot read trials file {str(file)!r}: {exc.strerror or exc}") from None
+    from .._files import read_text_file
+
+    # UTF-8 (a byte-order mark is accepted), bounded size, one-line errors
+    text = read_text_file(path, "trials file", InvalidInputError)
+    rows = [r for r in csv.reader(line for line in text.splitlines() if line.strip() and not line.startswith("#"))]
     if not rows:
         raise InvalidInputError(f"trials file {str(file)!r} is empty")
     header, body = rows[0], rows[1:]
