@@ -535,13 +535,13 @@ class Smoother:
             seed_plan = Plan.from_path(seed, self.needle, scene, target)  # validates the seed's curvature
         else:
             seed_plan = Plan(seed_plan.entry, seed_plan.triplets, self.needle, target, scene)
-            seed_path = seed_plan.path()
+            seed_path = None  # made when needed (a cold start or the fallback): a warm re-solve does not
         state = self._states.get(_plan_key(seed_plan)) if options.warm_start else None
         warm = state is not None
         if warm:
             x0, lam_x0, lam_g0, relax = state
         else:
-            x0 = self.initial_guess(seed_path)
+            x0 = self.initial_guess(seed_plan.path() if seed_path is None else seed_path)
             lam_x0 = lam_g0 = None
             relax = self.relaxation(x0)
         params = np.concatenate([target, relax])
@@ -679,7 +679,7 @@ class Smoother:
             return d / np.linalg.norm(d)
         return np.array(options.entry_direction)
 
-    def _fallback(self, seed_plan: Plan, seed_path: Path, target, message, *, iterations, rounds, warm, kept_pairs, status, start_time, objective) -> SmoothingResult:
+    def _fallback(self, seed_plan: Plan, seed_path: Path | None, target, message, *, iterations, rounds, warm, kept_pairs, status, start_time, objective) -> SmoothingResult:
         options = self.options
         verification = verify_plan(
             seed_plan.scene, seed_plan.entry, seed_plan.triplets, needle=self.needle, target=target, margin=options.clearance_margin, target_tolerance=options.target_tolerance
@@ -689,7 +689,7 @@ class Smoother:
             status,
             message + " (the seed is returned as the fallback)",
             seed_plan,
-            seed_path,
+            seed_plan.path() if seed_path is None else seed_path,
             verification.length,
             verification.max_curvature,
             verification.min_clearance,
