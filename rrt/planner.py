@@ -52,7 +52,7 @@ import numpy as np
 from needle_opt._validation import as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, ScenarioError
 from needle_opt.kinematics import Pose, Triplet, move_arrays, reachable_arrays, triplets_arrays
-from needle_opt.needle import Needle, check_needle
+from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle
 from needle_opt.path import Path
 from needle_opt.plan import Plan
 from needle_opt.rotations import quat_about_z, quat_multiply, quat_rotate
@@ -132,11 +132,11 @@ class RRTOptions:
 
     def __post_init__(self) -> None:
         E = OptionsError
-        object.__setattr__(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True))
+        object.__setattr__(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True, high=MAX_NEEDLE_LENGTH))
         object.__setattr__(self, "goal_bias", as_float("goal_bias", self.goal_bias, E, low=0.0, high=1.0))
         object.__setattr__(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
         object.__setattr__(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
-        object.__setattr__(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, positive=True))
+        object.__setattr__(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, low=1e-3, high=100.0))
         object.__setattr__(self, "connect_candidates", as_int("connect_candidates", self.connect_candidates, E, low=0))
         object.__setattr__(self, "sampling_padding", as_float("sampling_padding", self.sampling_padding, E, nonnegative=True))
         object.__setattr__(self, "passage_bias", as_float("passage_bias", self.passage_bias, E, low=0.0, high=1.0))
@@ -356,6 +356,9 @@ class RRTPlanner:
                 tree.freeze(),
                 variant=opts.variant,
             )
+        blocked = self._entry_blocked()
+        if blocked:
+            return PlanResult(False, blocked, 0, time.perf_counter() - start, tree.freeze(), variant=opts.variant)
         paper = opts.variant == "paper"
         root_q = _looking_along(scene.entry_center - scene.target) if paper else np.array([0.0, 0.0, 0.0, 1.0])
         tree.add(scene.target.copy(), root_q, -1)
@@ -518,6 +521,23 @@ class RRTPlanner:
         return PlanResult(True, message, iterations, time.perf_counter() - start, tree, waypoints, entry, tuple(triplets), path, verification, opts.variant, plan)
 
     # ---------------------------------------------------------------------------------- improved
+    def _entry_blocked(self) -> str:
+        """Why no entry point can be clear, or ``""``. Clearances are 1-Lipschitz, so when the zone's
+        centre is closer than ``need - R`` to an obstacle (``R`` bounds the zone) every point of the
+        zone is too close: say so now, not at the time limit."""
+        scene = self.scene
+        if not scene.obstacles:
+            return ""
+        lo, hi = scene.entry_zone.bounds()
+        zone_radius = float(getattr(scene.entry_zone, "radius", 0.5 * float(np.linalg.norm(hi - lo))))
+        centre = float(scene.clearance(scene.entry_center)) + scene.distance_error
+        if centre + zone_radius >= self._need:
+            return ""
+        return (
+            f"entry zone blocked: no point of it has clearance >= needle radius + margin = {self._need:.3f} mm "
+            f"(its centre's clearance is {centre:.3f} mm, its bounding radius {zone_radius:.3f} mm)"
+        )
+
     def _plan_search(self, rng: np.random.Generator, start: Pose | None) -> PlanResult:
         t0 = time.perf_counter()
         opts, scene = self.options, self.scene
@@ -527,6 +547,11 @@ class RRTPlanner:
             if clearance < self._need:
                 message = f"{what} not reachable: its clearance {clearance:.3f} mm is below needle radius + margin = {self._need:.3f} mm"
                 return PlanResult(False, message, 0, time.perf_counter() - t0, empty, variant=opts.variant)
+        blocked = self._entry_blocked() if start is None else ""
+        if start is not None and not bool(scene.workspace.contains(start.position)):
+            blocked = f"start {np.round(start.position, 4).tolist()} lies outside the workspace {scene.workspace.lower.tolist()}..{scene.workspace.upper.tolist()}"
+        if blocked:
+            return PlanResult(False, blocked, 0, time.perf_counter() - t0, empty, variant=opts.variant)
         if self._arcs is None:
             self._arcs = ArcChecker(scene.workspace, scene.obstacles, self._need + scene.distance_error)
         settings = SearchSettings(
@@ -552,6 +577,10 @@ class RRTPlanner:
         outcome = Search(scene, self._arcs, settings, sampling).run(rng, start=start, t0=t0)
         tree = Tree(*outcome.backward)
         if not outcome.found:
-            return PlanResult(False, outcome.message, outcome.iterations, time.perf_counter() - t0, tree, variant=opts.variant)
+            message = outcome.message
+            if float(-scene.workspace._sdf(scene.target[None])[0]) < 0.01:
+                # the certified arc checks need room inside the box: only a head-on approach can end there
+                message += f" (the target {np.round(scene.target, 4).tolist()} lies on the workspace wall; only an arc meeting the wall head-on can end there)"
+            return PlanResult(False, message, outcome.iterations, time.perf_counter() - t0, tree, variant=opts.variant)
         message = f"connected after {outcome.iterations} samples ({len(tree)} backward + {outcome.forward[0].shape[0]} forward nodes"
         return self._verified(tree, outcome.waypoints, outcome.entry, outcome.iterations, t0, message, from_pose=start is not None)

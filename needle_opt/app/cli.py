@@ -9,6 +9,7 @@ from typing import Sequence
 
 from .. import __version__
 from ..errors import InvalidInputError
+from ..experiment import ExperimentInterrupted
 
 
 def _figure_backend() -> None:
@@ -36,6 +37,18 @@ def _print_summary(scene) -> None:
         f"straight line entry centre -> target: needle clearance {s['straight_line_clearance_mm']:.2f} mm "
         f"({verdict}; closest structure: {s['straight_line_blocked_by']})"
     )
+
+
+def _check_figure_file(file: str | None, option: str) -> None:
+    """Refuse a figure file whose extension matplotlib cannot write, before any work is done."""
+    if file is None:
+        return
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    suffix = FilePath(file).suffix.lower().lstrip(".")
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if suffix and suffix not in formats:
+        raise InvalidInputError(f"{option} {file}: cannot write a figure as .{suffix}; use one of {', '.join('.' + f for f in sorted(formats))}")
 
 
 def _save_figure(fig, out: FilePath) -> FilePath:
@@ -146,7 +159,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     wall = progress.stages["smoothing (CasADi/IPOPT)"]
     if smoothed.success:
         print(
-            f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {1e3 * smoothed.seconds:.0f} ms): {result.verification.length:.1f} -> "
+            f"smoothed in {wall:.2f} s wall (IPOPT solve {smoothed.seconds:.2f} s; the rest builds the NLP and verifies): {result.verification.length:.1f} -> "
             f"{smoothed.length:.1f} mm, max curvature {result.verification.max_curvature:.4f} -> {smoothed.max_curvature:.4f} 1/mm, "
             f"min clearance {result.verification.min_clearance:.2f} -> {smoothed.min_clearance:.2f} mm; verified"
         )
@@ -293,6 +306,7 @@ def _summary_table(results: dict) -> str:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    _check_figure_file(args.plot, "--plot")
     scene = _load(args.scene)
     result, needle = _plan(scene, args, progress=args.progress)
     _print_plan(result, needle)
@@ -306,13 +320,39 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print(f"wrote {args.table} (the robot's step table)")
     if args.plot:
         print(f"wrote {_write_plan_figure(scene, result, FilePath(args.plot), f'{scene.name}: verified RRT plan (seed {args.seed})')}")
+    if args.odds:
+        with args.progress.stage(f"odds ({args.odds} simulated insertions)"):
+            line = _odds_line(result.plan, args)
+        print(line)
     print(args.progress.done())
     return 0
+
+
+def _odds_line(plan, args: argparse.Namespace) -> str:
+    """Monte Carlo odds of the plan under the default fault model (σ = 1 mm imaging, 1 mm / 0.05 rad
+    entry spread, literal duty cycling), look-ahead L=6 or the MPC."""
+    import numpy as np
+
+    from mpc import LookAheadController, RecedingHorizonController
+
+    from ..odds import estimate_success
+    from ..sim import SimConfig
+
+    controller = RecedingHorizonController(needle=plan.needle, scene=plan.scene) if args.odds_controller == "mpc" else LookAheadController(needle=plan.needle)
+    odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
+    low, high = odds.interval
+    q = odds.final_error_quantiles
+    return (
+        f"odds ({controller.name}, {odds.n} trials): reached {odds.reached}/{odds.n} = {100 * odds.probability:.0f} % "
+        f"(95 % Wilson CI {100 * low:.0f}-{100 * high:.0f} %), {odds.collisions} collisions; final error median {q['q50']:.2f} mm "
+        f"(5-95 %: {q['q05']:.2f}-{q['q95']:.2f} mm, max {q['max']:.2f} mm)"
+    )
 
 
 def cmd_smooth(args: argparse.Namespace) -> int:
     from ..smoothing import SmoothingOptions, smooth
 
+    _check_figure_file(args.plot, "--plot")
     plan = _load_plan_checked(args)
     stage, options = "smoothing (CasADi/IPOPT)", SmoothingOptions(clearance_margin=args.margin)
     with args.progress.stage(stage):
@@ -323,7 +363,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
         print(args.progress.done())
         return 1
     print(
-        f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {result.seconds:.2f} s): length {result.length:.1f} mm, "
+        f"smoothed in {wall:.2f} s wall (IPOPT solve {result.seconds:.2f} s; the rest builds the NLP and verifies): length {result.length:.1f} mm, "
         f"max curvature {result.max_curvature:.4f} 1/mm, min needle clearance {result.min_clearance:.2f} mm; verified"
     )
     result.plan.save(args.out)
@@ -375,6 +415,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from ..sensor import SensorOptions
     from ..sim import SimConfig, simulate
 
+    if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
+        raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     config = SimConfig(
@@ -437,6 +479,7 @@ STUDIES = {
     "table2": "studies.table2_lookahead",
     "controllers": "studies.compare_controllers",
     "smoothing": "studies.smoothing_effect",
+    "mni": "studies.mni_scene",
 }
 
 
@@ -445,6 +488,7 @@ STUDY_HELP = {
     "table2": "look-ahead path following (the paper's Table 2)",
     "controllers": "look-ahead law vs MPC, nominal and under faults",
     "smoothing": "what smoothing changes in RRT plans (length, curvature, clearance)",
+    "mni": "plan, smooth and steer in the MNI-template brain (needs needle-opt[anatomy])",
 }
 
 
@@ -487,9 +531,20 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_scene_show(args: argparse.Namespace) -> int:
+    _check_figure_file(args.out, "--out")
     scene = _load(args.file)
     figure = _write_scene_figure(scene, FilePath(args.out))
     print(f"wrote {figure}")
+    return 0
+
+
+def cmd_scene_build(args: argparse.Namespace) -> int:
+    from needle_opt.scenes.mni import write_mni_scene
+
+    toml_file = write_mni_scene(args.side, args.out)
+    scene = _load(str(toml_file))
+    print(f"wrote {toml_file} (label map and template licence notice beside it)")
+    _print_summary(scene)
     return 0
 
 
@@ -521,6 +576,17 @@ def _positive(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    """A random seed: an integer >= 0 (numpy's generators take no negative seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
+    return value
+
+
 def _count(text: str) -> int:
     try:
         value = int(text)
@@ -528,6 +594,14 @@ def _count(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def _trials(text: str) -> int:
+    """A trial count in [1, 10000]: each trial runs seconds, so 10^9 is a typing mistake, not a study."""
+    value = _count(text)
+    if value > 10_000:
+        raise argparse.ArgumentTypeError(f"must be <= 10000, got {text}")
     return value
 
 
@@ -539,7 +613,7 @@ def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False
 
 
 def _add_plan_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
@@ -551,17 +625,11 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
 _PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
 
 
-def _is_console_script() -> bool:
-    """Whether this process is the ``needle-opt`` command (not a test or a notebook calling main)."""
-    name = FilePath(sys.argv[0]).name if sys.argv else ""
-    return name in ("needle-opt", "__main__.py")
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``needle-opt plan: error: ...; see --help``), exit code 2."""
 
     def error(self, message: str):  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -574,7 +642,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the main job on the embedded DBS scene", description="Run the main job on the embedded DBS scene and write its figures.")
     demo.add_argument("--out", default="needle-opt-demo", help="output directory (default: %(default)s)")
-    demo.add_argument("--trials", type=_count, default=5, help="closed-loop trials per controller (default: %(default)s)")
+    demo.add_argument("--trials", type=_trials, default=5, help="closed-loop trials per controller, 1 to 10000 (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
 
     plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write a self-contained plan file (TOML: needle, scene, target, entry, triplets with duty cycles).")
@@ -583,6 +651,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
+    plan.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions")
+    plan.add_argument("--odds-controller", choices=("lookahead", "mpc"), default="lookahead", help="controller of the --odds trials (default: %(default)s)")
     plan.set_defaults(func=cmd_plan)
 
     smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
@@ -613,9 +683,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
-    simulate.add_argument("--torsional-lag", type=float, default=0.0, help="base-to-tip backlash in degrees (default: %(default)s)")
-    simulate.add_argument("--trials", type=_count, default=1, help="number of trials (default: %(default)s)")
-    simulate.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
+    simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
+    simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
 
@@ -652,15 +722,28 @@ def build_parser() -> argparse.ArgumentParser:
     check = scene_sub.add_parser("check", help="validate a scene and print a summary", description="Validate a scene file and print its summary.")
     check.add_argument("file", nargs="?", default=None, help="scene TOML file (default: the embedded DBS scene)")
     check.set_defaults(func=cmd_scene_check)
+    build = scene_sub.add_parser(
+        "build", help="build a scene from imaging data", description="Segment the ICBM152 2009a MNI template shipped with nilearn and write a DBS scene (TOML + NIfTI label map); needs needle-opt[anatomy]."
+    )
+    build.add_argument("template", choices=["mni"], help="which template")
+    build.add_argument("--side", choices=["left", "right"], default="left", help="hemisphere of the STN target (default: %(default)s)")
+    build.add_argument("--out", default="mni_scene", help="output folder (default: %(default)s)")
+    build.set_defaults(func=cmd_scene_build)
     return parser
+
+
+def _error(message: str) -> None:
+    """One line on stderr, whatever the message holds (a value's repr can span lines)."""
+    print("needle-opt: error: " + " ".join(message.split()), file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from .progress import Progress, process_age
 
+    # run as a program (`needle-opt`, `python -m needle_opt`: no argv given), the command's clock
+    # starts with the process, imports included; called from Python, it starts here
+    progress = Progress(age=process_age() if argv is None else 0.0)
     argv = list(sys.argv[1:] if argv is None else argv)
-    # the command's clock starts with the process (imports included) when run as `needle-opt`
-    progress = Progress(age=process_age() if __name__ == "__main__" or _is_console_script() else 0.0)
     try:
         if len(argv) >= 2 and argv[0] == "study" and argv[1] in STUDIES:
             # the study owns its options (and their --help); nothing of them is parsed here
@@ -672,11 +755,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.progress = progress
         return int(args.func(args))
     except InvalidInputError as exc:
-        print(f"needle-opt: error: {exc}", file=sys.stderr)
+        _error(str(exc))
         return 2
     except OSError as exc:  # an unreadable input or unwritable output: one line, not a traceback
-        print(f"needle-opt: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), file=sys.stderr)
+        _error(f"{exc.strerror or exc}: {exc.filename or ''}".rstrip(": "))
         return 2
+    except (RecursionError, MemoryError) as exc:  # input too deep or too large to hold
+        _error(f"the input is too large or too deeply nested ({type(exc).__name__})")
+        return 2
+    except ExperimentInterrupted as exc:  # SIGINT/SIGTERM during a study: finished trials are saved
+        print(f"needle-opt: {exc}", file=sys.stderr)
+        return 128 + exc.signal_number
     except KeyboardInterrupt:
         print("needle-opt: interrupted", file=sys.stderr)
         return 130
