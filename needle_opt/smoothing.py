@@ -730,8 +730,13 @@ def smoother_for(scene: Scene, needle: Needle, target: Any = None, options: Smoo
     any count in that range discretises the path well); one that holds a warm start for ``seed``
     (a plan it produced) wins.
     """
+    if not isinstance(scene, Scene):
+        raise ScenarioError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
+    check_needle(needle, "smoother_for needle")
     options = SmoothingOptions() if options is None else options
-    target = scene.target if target is None else np.asarray(target, dtype=float)
+    if not isinstance(options, SmoothingOptions):
+        raise OptionsError(f"options must be SmoothingOptions, got {type(options).__name__}")
+    target = scene.target if target is None else as_array("target", target, (3,), ScenarioError)
     wanted = _segments(scene, target, options)
     base = (scene.anatomy_digest, needle, options)
     candidates = [key[-1] for key in _CACHE if key[:-1] == base and math.ceil(0.9 * wanted) <= key[-1] <= math.ceil(1.25 * wanted)]
@@ -813,8 +818,14 @@ def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: Smoot
 # ------------------------------------------------------------------------------------- seeds
 
 
+def _check_seed_scene(scene: Any) -> None:
+    if not isinstance(scene, Scene):
+        raise ScenarioError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
+
+
 def straight_seed(scene: Scene, spacing: float = 1.0) -> Path:
     """The straight line from the entry-zone centre to the target (ignores obstacles), as a Path."""
+    _check_seed_scene(scene)
     entry = Pose.looking_along(scene.entry_center, scene.target - scene.entry_center)
     return Path.from_triplets(entry, [(0.0, float(np.linalg.norm(scene.target - scene.entry_center)), 0.0)]).interpolate(spacing)
 
@@ -822,11 +833,15 @@ def straight_seed(scene: Scene, spacing: float = 1.0) -> Path:
 def arc_seed(scene: Scene, bend: float = math.radians(15.0), direction: np.ndarray | None = None, spacing: float = 1.0) -> Path:
     """A single arc from the entry-zone centre to the target whose entry heading is tilted by ``bend`` rad.
 
-    ``direction`` (3,) is the side the arc bulges to; by default, away from the obstacle closest to
+    ``bend`` is in [0, pi/2]. ``direction`` (3,) is the side the arc bulges to; by default, away from the obstacle closest to
     the straight line.
     """
+    _check_seed_scene(scene)
+    bend = as_float("bend", bend, OptionsError, low=0.0, high=0.5 * math.pi)
     c, t = scene.entry_center, scene.target
     axis = (t - c) / np.linalg.norm(t - c)
+    if direction is not None:
+        direction = as_array("direction", direction, (3,), OptionsError)
     if direction is None:
         line = np.linspace(c, t, 200)
         if scene.obstacles:

@@ -58,7 +58,7 @@ from needle_opt.planted import crowded_scene, uniform_scene, walls_scene
 from needle_opt.scene import random_scene, scene_from_dict
 from needle_opt.sensor import SensorOptions
 from needle_opt.sim import SimConfig
-from needle_opt.smoothing import SmoothingOptions
+from needle_opt.smoothing import SmoothingOptions, arc_seed, smoother_for, straight_seed
 from needle_opt.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 
@@ -255,6 +255,12 @@ API = [
     ("RRT segment 1e300 mm", lambda: RRTOptions(segment_length=1e300), OptionsError, ["segment_length", "1e+300"]),
     ("RRT path spacing 1e-300", lambda: RRTOptions(path_spacing=1e-300), OptionsError, ["path_spacing", "1e-300"]),
     ("smoothing path spacing 1e-300", lambda: SmoothingOptions(path_spacing=1e-300), OptionsError, ["path_spacing", "1e-300"]),
+    ("smoother_for target a string", lambda: smoother_for(SCENE, Needle(), "abc"), ScenarioError, ["target", "abc"]),
+    ("smoother_for NaN target", lambda: smoother_for(SCENE, Needle(), [NAN, 0.0, 0.0]), ScenarioError, ["target", "nan"]),
+    ("smoother_for needle a string", lambda: smoother_for(SCENE, "needle"), OptionsError, ["needle", "str"]),
+    ("straight_seed scene a string", lambda: straight_seed("dbs"), ScenarioError, ["scene", "str"]),
+    ("arc_seed NaN bend", lambda: arc_seed(SCENE, NAN), OptionsError, ["bend", "nan"]),
+    ("arc_seed direction a string", lambda: arc_seed(SCENE, 0.2, "up"), OptionsError, ["direction", "up"]),
     ("sim trace spacing 1e-300", lambda: SimConfig(trace_spacing=1e-300), OptionsError, ["trace_spacing", "1e-300"]),
     ("sim insertion factor 1e300", lambda: SimConfig(max_insertion_factor=1e300), OptionsError, ["max_insertion_factor", "1e+300"]),
     ("sim entry offset booleans", lambda: SimConfig(entry_offset=(True,) * 6), OptionsError, ["entry_offset", "bool"]),
