@@ -15,6 +15,7 @@ def test_readme_has_examples():
 
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
 @pytest.mark.slow
-def test_readme_example_runs(index):
-    # an exception (a renamed API, a wrong argument) fails the test
+def test_readme_example_runs(index, tmp_path, monkeypatch):
+    # an exception (a renamed API, a wrong argument) fails the test; files it writes go to tmp_path
+    monkeypatch.chdir(tmp_path)
     exec(compile(BLOCKS[index], f"README.md block {index}", "exec"), {"__name__": "readme"})
