@@ -128,6 +128,9 @@ class Progress:
 
 
 def _duration(seconds: float) -> str:
+    # the same precision as the smoothing's solve time below 10 s, so rounding never inverts an order
+    if seconds < 10:
+        return f"{seconds:.2f} s"
     if seconds < 60:
         return f"{seconds:.1f} s"
     minutes, rest = divmod(seconds, 60)
