@@ -53,9 +53,12 @@ from needle_opt.interfaces import Command, DeadReckoningEstimator
 from needle_opt.kinematics import duty_cycled_insertion, get_triplets, is_reachable, move_many
 from needle_opt.needle import MAX_NEEDLE_LENGTH
 from needle_opt.plan import plan_from_dict
+from needle_opt.plant import PlantOptions
+from needle_opt.planted import crowded_scene, uniform_scene, walls_scene
 from needle_opt.scene import random_scene, scene_from_dict
+from needle_opt.sensor import SensorOptions
 from needle_opt.sim import SimConfig
-from needle_opt.smoothing import SmoothingOptions
+from needle_opt.smoothing import SmoothingOptions, arc_seed, smoother_for, straight_seed
 from needle_opt.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 
@@ -252,9 +255,22 @@ API = [
     ("RRT segment 1e300 mm", lambda: RRTOptions(segment_length=1e300), OptionsError, ["segment_length", "1e+300"]),
     ("RRT path spacing 1e-300", lambda: RRTOptions(path_spacing=1e-300), OptionsError, ["path_spacing", "1e-300"]),
     ("smoothing path spacing 1e-300", lambda: SmoothingOptions(path_spacing=1e-300), OptionsError, ["path_spacing", "1e-300"]),
+    ("smoother_for target a string", lambda: smoother_for(SCENE, Needle(), "abc"), ScenarioError, ["target", "abc"]),
+    ("smoother_for NaN target", lambda: smoother_for(SCENE, Needle(), [NAN, 0.0, 0.0]), ScenarioError, ["target", "nan"]),
+    ("smoother_for needle a string", lambda: smoother_for(SCENE, "needle"), OptionsError, ["needle", "str"]),
+    ("straight_seed scene a string", lambda: straight_seed("dbs"), ScenarioError, ["scene", "str"]),
+    ("arc_seed NaN bend", lambda: arc_seed(SCENE, NAN), OptionsError, ["bend", "nan"]),
+    ("arc_seed direction a string", lambda: arc_seed(SCENE, 0.2, "up"), OptionsError, ["direction", "up"]),
     ("sim trace spacing 1e-300", lambda: SimConfig(trace_spacing=1e-300), OptionsError, ["trace_spacing", "1e-300"]),
     ("sim insertion factor 1e300", lambda: SimConfig(max_insertion_factor=1e300), OptionsError, ["max_insertion_factor", "1e+300"]),
     ("sim entry offset booleans", lambda: SimConfig(entry_offset=(True,) * 6), OptionsError, ["entry_offset", "bool"]),
+    ("sensor noise 1e300 mm", lambda: SensorOptions(noise=1e300), OptionsError, ["noise", "1e+300"]),
+    ("plant curvature scale 1e300", lambda: PlantOptions(curvature_scale=1e300), OptionsError, ["curvature_scale", "1e+300"]),
+    ("planted scene rng an int", lambda: uniform_scene(0), ScenarioError, ["rng", "int"]),
+    ("planted scene 1e9 obstacles (hung)", lambda: uniform_scene(np.random.default_rng(0), n_obstacles=10**9), ScenarioError, ["n_obstacles", "1000000000"]),
+    ("planted scene obstacles a string", lambda: crowded_scene(np.random.default_rng(0), n_obstacles="5"), ScenarioError, ["n_obstacles", "'5'"]),
+    ("planted scene impossible keep (hung)", lambda: uniform_scene(np.random.default_rng(0), n_obstacles=5, keep=900.0), ScenarioError, ["placed only", "keep"]),
+    ("planted walls NaN hole", lambda: walls_scene(np.random.default_rng(0), hole_width=NAN), ScenarioError, ["hole_width", "nan"]),
     ("MPC horizon 1e9", lambda: RecedingHorizonController(horizon=10**9), OptionsError, ["horizon", "1000000000"]),
     ("look-ahead string", lambda: LookAheadController(lookahead="6"), OptionsError, ["lookahead", "'6'"]),
     ("trial_specs a string", lambda: trial_specs("abc", 1, 0), OptionsError, ["conditions", "str"]),
@@ -442,6 +458,9 @@ CLI = [
     ("smooth --plot x.unknownext", lambda d: ["smooth", _write(d, "plan.toml", _plan_text()), "--plot", str(d / "x.unknownext")], ["--plot", ".unknownext"]),
     ("simulate --torsional-lag 200 (degrees)", lambda d: ["simulate", "--torsional-lag", "200", "--out", str(d / "o")], ["--torsional-lag", "200", "degrees"]),
     ("simulate --torsional-lag -5", lambda d: ["simulate", "--torsional-lag", "-5", "--out", str(d / "o")], ["--torsional-lag", "-5", "degrees"]),
+    ("simulate --trials 1e9 (hung)", lambda d: ["simulate", "--trials", "1000000000", "--out", str(d / "o")], ["--trials", "10000"]),
+    ("demo --trials 1e9 (hung)", lambda d: ["demo", "--trials", "1000000000", "--out", str(d / "o")], ["--trials", "10000"]),
+    ("simulate --noise 1e300", lambda d: ["simulate", "--noise", "1e300", "--out", str(d / "o")], ["noise", "1e+300"]),
     ("simulate --noise nan", lambda d: ["simulate", "--noise", "nan", "--out", str(d / "o")], ["noise", "nan"]),
     ("plan --goal-bias nan", lambda d: ["plan", "--goal-bias", "nan", "--out", str(d / "p.toml")], ["goal_bias", "nan"]),
     ("plan --max-curvature 1e300", lambda d: ["plan", "--max-curvature", "1e300", "--out", str(d / "p.toml")], ["max_curvature", "1e+300"]),
@@ -473,6 +492,9 @@ CLI = [
     ("simulate --path ragged", lambda d: ["simulate", "--path", _write(d, "p.csv", _path_text().rstrip("\n") + ",1\n"), "--scene", _cli_scene(d), "--out", str(d / "o")], ["9 comma-separated"]),
     ("simulate --path header only", lambda d: ["simulate", "--path", _write(d, "p.csv", "\n".join(_path_text().splitlines()[:3])), "--scene", _cli_scene(d), "--out", str(d / "o")], ["at least two pose rows"]),
     ("simulate --path NaN position (multi-line repr)", lambda d: ["simulate", "--path", _write(d, "p.csv", _path_text().replace("\n0,0,", "\n0,nan,", 1)), "--scene", _cli_scene(d), "--out", str(d / "o")], ["non-finite"]),
+    ("view a non-UTF-8 source", lambda d: ["view", _write(d, "s.toml", b"\xff\xfe"), "--out", str(d / "v.html")], ["not UTF-8"]),
+    ("view non-UTF-8 trials", lambda d: ["view", _write(d, "plan.toml", _plan_text()), "--trials", _write(d, "t.csv", b"\xff\xfe\x00"), "--out", str(d / "v.html")], ["trials file", "not UTF-8"]),
+    ("view --seed-plan a scene", lambda d: ["view", _write(d, "plan.toml", _plan_text()), "--seed-plan", _cli_scene(d), "--out", str(d / "v.html")], ["not a needle-opt plan file"]),
     ("simulate --path without --scene", lambda d: ["simulate", "--path", _write(d, "p.csv", _path_text()), "--out", str(d / "o")], ["--scene"]),
 ]
 CLI = [c for c in CLI if c[1] is not None]
@@ -632,6 +654,7 @@ def test_verification_never_passes_on_nan_even_through_numpy_scalars():
     assert _verify(margin=1.0, scene=Scene(W, (), E, [80.0, 0.0, 0.0])).ok  # a real margin passes: the test can fail
 
 
+@pytest.mark.slow
 def test_module_entry_point_prints_one_line_without_traceback(tmp_path):
     bad_scene = _write(tmp_path, "bad.toml", GOOD_SCENE.encode() + b"\xff\xfe\n")
     bad_path = _write(tmp_path, "bad.csv", _path_text().replace("\n0,", "\n0;", 1))

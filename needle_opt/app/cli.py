@@ -159,7 +159,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     wall = progress.stages["smoothing (CasADi/IPOPT)"]
     if smoothed.success:
         print(
-            f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {1e3 * smoothed.seconds:.0f} ms): {result.verification.length:.1f} -> "
+            f"smoothed in {wall:.2f} s wall (IPOPT solve {smoothed.seconds:.2f} s; the rest builds the NLP and verifies): {result.verification.length:.1f} -> "
             f"{smoothed.length:.1f} mm, max curvature {result.verification.max_curvature:.4f} -> {smoothed.max_curvature:.4f} 1/mm, "
             f"min clearance {result.verification.min_clearance:.2f} -> {smoothed.min_clearance:.2f} mm; verified"
         )
@@ -363,7 +363,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
         print(args.progress.done())
         return 1
     print(
-        f"smoothed in {wall:.1f} s (incl. building the NLP; IPOPT solve {result.seconds:.2f} s): length {result.length:.1f} mm, "
+        f"smoothed in {wall:.2f} s wall (IPOPT solve {result.seconds:.2f} s; the rest builds the NLP and verifies): length {result.length:.1f} mm, "
         f"max curvature {result.max_curvature:.4f} 1/mm, min needle clearance {result.min_clearance:.2f} mm; verified"
     )
     result.plan.save(args.out)
@@ -479,6 +479,7 @@ STUDIES = {
     "table2": "studies.table2_lookahead",
     "controllers": "studies.compare_controllers",
     "smoothing": "studies.smoothing_effect",
+    "mni": "studies.mni_scene",
 }
 
 
@@ -487,6 +488,7 @@ STUDY_HELP = {
     "table2": "look-ahead path following (the paper's Table 2)",
     "controllers": "look-ahead law vs MPC, nominal and under faults",
     "smoothing": "what smoothing changes in RRT plans (length, curvature, clearance)",
+    "mni": "plan, smooth and steer in the MNI-template brain (needs needle-opt[anatomy])",
 }
 
 
@@ -533,6 +535,16 @@ def cmd_scene_show(args: argparse.Namespace) -> int:
     scene = _load(args.file)
     figure = _write_scene_figure(scene, FilePath(args.out))
     print(f"wrote {figure}")
+    return 0
+
+
+def cmd_scene_build(args: argparse.Namespace) -> int:
+    from needle_opt.scenes.mni import write_mni_scene
+
+    toml_file = write_mni_scene(args.side, args.out)
+    scene = _load(str(toml_file))
+    print(f"wrote {toml_file} (label map and template licence notice beside it)")
+    _print_summary(scene)
     return 0
 
 
@@ -585,6 +597,14 @@ def _count(text: str) -> int:
     return value
 
 
+def _trials(text: str) -> int:
+    """A trial count in [1, 10000]: each trial runs seconds, so 10^9 is a typing mistake, not a study."""
+    value = _count(text)
+    if value > 10_000:
+        raise argparse.ArgumentTypeError(f"must be <= 10000, got {text}")
+    return value
+
+
 def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False) -> None:
     where = "the plan's" if from_plan else "needle_opt.Needle()'s"
     parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 (default: {where}, 1/25)")
@@ -622,7 +642,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the main job on the embedded DBS scene", description="Run the main job on the embedded DBS scene and write its figures.")
     demo.add_argument("--out", default="needle-opt-demo", help="output directory (default: %(default)s)")
-    demo.add_argument("--trials", type=_count, default=5, help="closed-loop trials per controller (default: %(default)s)")
+    demo.add_argument("--trials", type=_trials, default=5, help="closed-loop trials per controller, 1 to 10000 (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
 
     plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write a self-contained plan file (TOML: needle, scene, target, entry, triplets with duty cycles).")
@@ -664,7 +684,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
     simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
-    simulate.add_argument("--trials", type=_count, default=1, help="number of trials (default: %(default)s)")
+    simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
@@ -702,6 +722,13 @@ def build_parser() -> argparse.ArgumentParser:
     check = scene_sub.add_parser("check", help="validate a scene and print a summary", description="Validate a scene file and print its summary.")
     check.add_argument("file", nargs="?", default=None, help="scene TOML file (default: the embedded DBS scene)")
     check.set_defaults(func=cmd_scene_check)
+    build = scene_sub.add_parser(
+        "build", help="build a scene from imaging data", description="Segment the ICBM152 2009a MNI template shipped with nilearn and write a DBS scene (TOML + NIfTI label map); needs needle-opt[anatomy]."
+    )
+    build.add_argument("template", choices=["mni"], help="which template")
+    build.add_argument("--side", choices=["left", "right"], default="left", help="hemisphere of the STN target (default: %(default)s)")
+    build.add_argument("--out", default="mni_scene", help="output folder (default: %(default)s)")
+    build.set_defaults(func=cmd_scene_build)
     return parser
 
 
