@@ -130,12 +130,6 @@ class RecedingHorizonOptions:
         Command every bevel rotation in the spinning direction, in [0, 2π) (see
         :func:`mpc.base.bevel_rotation`). It is the same motion for an ideal shaft; under
         torsional backlash it removes the dead band of every reversal (see the README).
-    reach_sigmas : float
-        With an estimate of the curvature scale (a
-        :class:`~needle_opt.adaptive_estimation.NeedleEstimate`), plan the horizon's reach with
-        the lower confidence bound ``min(s_applied, ŝ - reach_sigmas σ_s)`` instead of the applied
-        scale (0: the applied scale). A needle softer than modelled then is not asked for a bend
-        it cannot make before the data show it.
 
     """
 
@@ -148,7 +142,6 @@ class RecedingHorizonOptions:
     max_iterations: int = 20
     lost_position_sigma: float = 5.0
     one_way_rotation: bool = True
-    reach_sigmas: float = 0.0
 
     def __post_init__(self) -> None:
         as_int("horizon", self.horizon, OptionsError, low=1, high=200)
@@ -163,7 +156,6 @@ class RecedingHorizonOptions:
         check_gain("lost_position_sigma", self.lost_position_sigma, positive=True)
         if not isinstance(self.one_way_rotation, bool):
             raise OptionsError(f"one_way_rotation must be a bool, got {self.one_way_rotation!r}")
-        check_gain("reach_sigmas", self.reach_sigmas)
 
 
 class RecedingHorizonController(NeedleSteering):
@@ -215,7 +207,6 @@ class RecedingHorizonController(NeedleSteering):
         self.max_iterations = int(options.max_iterations)
         self.lost_position_sigma = float(options.lost_position_sigma)
         self.one_way_rotation = options.one_way_rotation
-        self.reach_sigmas = float(options.reach_sigmas)
         self._init_needle(needle)
         if self.needle is not None:
             self._build()
@@ -416,12 +407,7 @@ class RecedingHorizonController(NeedleSteering):
         ubg = self._ubg
         scale = getattr(estimate, "applied_curvature_scale", None)
         if scale is not None:
-            if self.reach_sigmas > 0.0:
-                # the lower confidence bound, kept above half the applied scale (a reach that
-                # shrinks to nothing would stop the controller steering at all)
-                lower = estimate.curvature_scale - self.reach_sigmas * estimate.curvature_scale_sigma
-                scale = max(min(scale, lower), 0.5 * scale)
-            # an estimated curvature scale s moves the reach of the true curvature vectors to
+            # an estimated (certainty-weighted) curvature scale s moves the reach of the true curvature vectors to
             # |u| <= s kmax: only the bounds of the |v|^2 rows change, never the problem
             ubg = self._ubg.copy()
             ubg[:: self._block] = scale * scale
