@@ -127,3 +127,15 @@ def test_interrupted_message_is_one_line_with_the_counts():
     exc = ExperimentInterrupted(signal.SIGTERM, 12, 48, "out/r.jsonl")
     assert str(exc) == "stopped by SIGTERM: 12 of 48 trials saved in out/r.jsonl; run again to resume"
     assert isinstance(exc, KeyboardInterrupt)
+
+
+def test_the_cli_turns_an_interrupted_study_into_one_line_and_128_plus_the_signal(monkeypatch, capsys):
+    from needle_opt.app import cli
+
+    def interrupted(*args, **kwargs):
+        raise ExperimentInterrupted(signal.SIGTERM, 3, 9, "out/controllers.jsonl")
+
+    monkeypatch.setattr(cli, "run_study", interrupted)  # no study runs: only the exit path is tested
+    assert cli.main(["study", "controllers"]) == 128 + signal.SIGTERM
+    err = capsys.readouterr().err
+    assert err == "needle-opt: stopped by SIGTERM: 3 of 9 trials saved in out/controllers.jsonl; run again to resume\n"
