@@ -92,6 +92,10 @@ class Pose:
         object.__setattr__(self, "position", frozen(position))
         object.__setattr__(self, "quaternion", frozen(quaternion))
 
+    def __reduce__(self):
+        # pickle and copy.deepcopy would otherwise rebuild the arrays writable (for subclasses too)
+        return (_rebuild_frozen, (type(self), dict(self.__dict__)))
+
     @classmethod
     def _trusted(cls, position: np.ndarray, quaternion: np.ndarray) -> "Pose":
         """Internal fast constructor for float64 arrays already known to be valid (unit quaternion)."""
@@ -169,6 +173,14 @@ class Pose:
         p = ", ".join(f"{v:.6g}" for v in self.position)
         q = ", ".join(f"{v:.6g}" for v in self.quaternion)
         return f"Pose(position=[{p}], quaternion=[{q}])"
+
+
+def _rebuild_frozen(cls: type, state: dict) -> Any:
+    """Unpickle a pose (or a subclass) with its arrays read-only again."""
+    obj = object.__new__(cls)
+    for key, value in state.items():
+        object.__setattr__(obj, key, frozen(value) if isinstance(value, np.ndarray) else value)
+    return obj
 
 
 class Triplet(NamedTuple):

@@ -573,6 +573,20 @@ def test_frozen_arrays_cannot_be_made_writable_again():
         with pytest.raises(ValueError):
             array[0] = 99.0
         assert np.array_equal(array, before), name
+    # a pickled or deep-copied pose (or estimate) is as read-only as the original
+    import copy
+    import pickle
+
+    estimate = NeedleEKF(pose).estimate
+    for source, clone in ((pose, pickle.loads(pickle.dumps(pose))), (pose, copy.deepcopy(pose)), (estimate, pickle.loads(pickle.dumps(estimate)))):
+        assert type(clone) is type(source) and np.array_equal(clone.position, source.position) and np.array_equal(clone.quaternion, source.quaternion)
+        for array in (clone.position, clone.quaternion):
+            with pytest.raises(ValueError):
+                array.setflags(write=True)
+    restored = pickle.loads(pickle.dumps(estimate))
+    assert type(restored) is type(estimate) and np.array_equal(restored.covariance, estimate.covariance)
+    with pytest.raises(ValueError):
+        restored.covariance.setflags(write=True)
     # the caller's own array stays the caller's: a pose does not alias it
     source = np.array([1.0, 2.0, 3.0])
     held = Pose(source)
