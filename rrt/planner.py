@@ -111,6 +111,9 @@ class RRTOptions:
         Improved variant: extra segments an extension may run towards its sample (>= 0).
     bidirectional : bool
         Improved variant: also grow a tree forwards from the entry zone, joined by biarcs.
+    forward_every : int
+        Improved variant with two trees: every ``forward_every``-th round grows the forward tree
+        (>= 2), the others the backward tree.
     """
 
     segment_length: float = 5.0
@@ -129,6 +132,7 @@ class RRTOptions:
     batch: int = 16
     greedy: int = 4
     bidirectional: bool = True
+    forward_every: int = 3
 
     def __post_init__(self) -> None:
         E = OptionsError
@@ -142,6 +146,7 @@ class RRTOptions:
         object.__setattr__(self, "passage_bias", as_float("passage_bias", self.passage_bias, E, low=0.0, high=1.0))
         object.__setattr__(self, "batch", as_int("batch", self.batch, E, low=1))
         object.__setattr__(self, "greedy", as_int("greedy", self.greedy, E, low=0))
+        object.__setattr__(self, "forward_every", as_int("forward_every", self.forward_every, E, low=2))
         if not isinstance(self.bidirectional, bool):
             raise OptionsError(f"bidirectional must be True or False, got {self.bidirectional!r}")
         if self.time_limit is not None:
@@ -543,6 +548,7 @@ class RRTPlanner:
             greedy=opts.greedy,
             passage=opts.passage_bias,
             batch=opts.batch,
+            forward_every=opts.forward_every,
         )
         sampling = self._sampling
         if start is not None:  # the box must also cover the start

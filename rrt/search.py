@@ -57,6 +57,7 @@ class SearchSettings:
     biarc_neighbours: int = 4
     passage: float = 0.0
     batch: int = 8
+    forward_every: int = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -337,7 +338,7 @@ class Search:
                 return self._zone_outcome(back, fwd, node, 0)
         iterations = 0
         two_trees = fwd.n > 0
-        grow_back = True
+        grow_back, rounds = True, 0
         while True:
             if iterations >= s.max_iterations:
                 return self._outcome(False, f"iteration limit reached: {s.max_iterations} samples without a connection", iterations, back, fwd)
@@ -382,8 +383,8 @@ class Search:
                     found = self._biarc_batch(fwd, back, tips, from_forward=True)
                     if found is not None:
                         return self._joined(back, fwd, *found, iterations)
-            if two_trees:
-                grow_back = not grow_back
+            rounds += 1
+            grow_back = not two_trees or rounds % s.forward_every != 0
 
     def _biarc_batch(self, fwd: _Tree, back: _Tree, tips: list[int], from_forward: bool):
         """Biarcs from each new tip to its ``biarc_neighbours`` nearest nodes of the other tree."""

@@ -185,7 +185,7 @@ def test_legacy_variant_still_plans_dbs():
     assert result.success and result.variant == "legacy"
 
 
-@pytest.mark.parametrize("kwargs, name", [({"passage_bias": 1.5}, "passage_bias"), ({"batch": 0}, "batch"), ({"greedy": -1}, "greedy"), ({"bidirectional": 1}, "bidirectional")])
+@pytest.mark.parametrize("kwargs, name", [({"passage_bias": 1.5}, "passage_bias"), ({"batch": 0}, "batch"), ({"greedy": -1}, "greedy"), ({"bidirectional": 1}, "bidirectional"), ({"forward_every": 1}, "forward_every")])
 def test_bad_search_options_name_the_option(kwargs, name):
     with pytest.raises(OptionsError, match=name):
         RRTOptions(**kwargs)
