@@ -1,5 +1,6 @@
 """How fast the needle-learning filter finds the needle: curvature-scale and roll-bias estimates
-along the insertion, in the closed loop (MPC, paths A and B, σ = 1 mm imaging, literal duty-cycled
+(of the learning member of the :class:`~needle_opt.adaptive_estimation.NeedleModelBank` that
+``SimConfig(adaptive=True)`` runs) along the insertion, in the closed loop (MPC, paths A and B, σ = 1 mm imaging, literal duty-cycled
 plant).
 
 Conditions (the true needle): κmax −20 %, κmax +20 %, 30° torsional lag, and a tissue boundary
@@ -85,7 +86,7 @@ def settled_after(inserted: np.ndarray, ok: np.ndarray, start: float = 0.0) -> f
 def run(trials: int):
     from mpc import RecedingHorizonController
     from needle_opt import dbs_scene
-    from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions
+    from needle_opt.adaptive_estimation import NeedleModelBank
     from needle_opt.reference_paths import dbs_plan
     from needle_opt.sim import SimConfig, simulate
 
@@ -96,7 +97,7 @@ def run(trials: int):
             plan = dbs_plan(name)
             config = SimConfig(plant=plant_options(condition, plan.length))
             for t in range(trials):
-                estimator = RecordingEstimator(AdaptiveNeedleEKF(plan.needle, AdaptiveOptions(pose=config.filter_options())))
+                estimator = RecordingEstimator(NeedleModelBank(plan.needle, config.needle_filter_options()))  # what adaptive=True runs
                 trial = simulate(None, plan, controller, config, rng=np.random.default_rng([STUDY_SEED, k, t]), estimator=estimator)
                 rows = np.array(estimator.rows)
                 inserted = trial.inserted[: len(rows)]
