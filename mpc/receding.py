@@ -405,9 +405,9 @@ class RecedingHorizonController(NeedleSteering):
             lbg = self._lbg.copy()
             lbg[self._clearance_rows] = self._need + self.uncertainty_factor * sigma
         ubg = self._ubg
-        scale = getattr(estimate, "curvature_scale", None)
+        scale = getattr(estimate, "applied_curvature_scale", None)
         if scale is not None:
-            # an estimated curvature scale s moves the reach of the true curvature vectors to
+            # an estimated (certainty-weighted) curvature scale s moves the reach of the true curvature vectors to
             # |u| <= s kmax: only the bounds of the |v|^2 rows change, never the problem
             ubg = self._ubg.copy()
             ubg[:: self._block] = scale * scale
