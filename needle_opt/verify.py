@@ -1,8 +1,8 @@
 """Independent verification of an insertion plan against its scene.
 
 Planners and the smoother call :func:`verify_plan` before they report success. It does not trust
-the planner's own bookkeeping: it replays the forward controls from the entry pose, samples the
-exact signed distance densely along every arc and runs the python-fcl swept check.
+the planner's own bookkeeping: it replays the forward controls from the entry pose, certifies the
+clearance along every exact arc (:mod:`needle_opt.judge`) and runs the python-fcl swept check.
 """
 
 from __future__ import annotations
@@ -16,7 +16,9 @@ import numpy as np
 from ._validation import as_array, as_float
 from .collision import SAGITTA_TOLERANCE
 from .errors import InvalidInputError
+from .judge import ClearanceJudge
 from .kinematics import Pose, Triplet, move_arrays
+from .motion import Motion
 from .needle import MAX_NEEDLE_LENGTH, Needle, check_needle
 from .path import Path
 
@@ -68,6 +70,23 @@ def replay(entry: Pose, triplets: Sequence[Triplet | Sequence[float]], spacing: 
     return np.vstack(points)
 
 
+#: Largest amount (mm) by which a certified clearance may lie below the true minimum.
+CERTIFY_TOLERANCE = 0.005
+
+
+def certified_clearance(scene, entry: Pose, controls: np.ndarray, radius: float) -> tuple[float, bool]:
+    """Certified lower bound (mm) of the shaft's clearance along the exact arcs ``controls`` (n, 3)
+    from ``entry``, and whether the centre line leaves the workspace (:mod:`needle_opt.judge`)."""
+    judge = ClearanceJudge(scene.workspace, scene.obstacles, radius, CERTIFY_TOLERANCE)
+    p, q = entry.position, entry.quaternion
+    left = False
+    for theta, length, curvature in controls:
+        verdict = judge.check(Motion.arc(Pose._trusted(p, q), float(theta), float(length), float(curvature)))
+        left = left or verdict.left_workspace
+        p, q = move_arrays(p, q, theta, length, curvature)
+    return float(judge.minimum), left
+
+
 def verify_plan(
     scene,
     entry: Pose,
@@ -86,9 +105,12 @@ def verify_plan(
     Checks: the entry lies in the entry zone (and its tangent within ``entry_cone`` rad of
     ``entry_direction`` if given); the replayed end lies within ``target_tolerance`` mm of the
     target (``target``, default ``scene.target``); every curvature is ``<= needle.max_curvature``;
-    the exact clearance of the centre line, sampled every ``spacing`` mm, is
-    ``>= needle.radius + margin`` and the samples stay inside the workspace; and the python-fcl
-    capsule check (conservative) finds no contact.
+    the shaft's clearance along the exact arcs is ``>= margin - spacing / 2`` mm, *certified* by
+    :func:`certified_clearance` (a lower bound, never above the true minimum, for every kind:
+    approximate distances have their ``distance_error`` subtracted), and the exact motion stays
+    inside the workspace; and the python-fcl capsule check (conservative) finds no contact at
+    ``margin - 0.1``. ``Verification.min_clearance`` is that certified lower bound (within
+    ``CERTIFY_TOLERANCE`` of the true minimum).
     """
     # Every limit is validated here: a NaN limit would make each comparison below false and the
     # plan "pass" (verification must never report success on input it cannot judge).
@@ -137,13 +159,11 @@ def verify_plan(
     end_error = float(np.linalg.norm(dense[-1] - goal))
     if end_error > target_tolerance:
         reasons.append(f"replayed end is {end_error:.3g} mm from the target (tolerance {target_tolerance:.3g} mm)")
-    need = needle.radius + margin
-    clearance = scene.clearance(dense).min() - scene.distance_error if scene.obstacles else math.inf
-    min_clearance = float(clearance - needle.radius)
-    if clearance < need - 1e-9:
-        reasons.append(f"needle clearance {min_clearance:.4f} mm is below the margin {margin:.4f} mm")
+    min_clearance, left = certified_clearance(scene, entry, controls, needle.radius)
+    if min_clearance < margin - 0.5 * spacing:
+        reasons.append(f"needle clearance {min_clearance:.4f} mm is below the margin {margin:.4f} mm (certified lower bound; {0.5 * spacing:g} mm allowed)")
     wall = _wall_note(scene, goal)
-    if not np.all(scene.in_workspace(dense)):
+    if left or not np.all(scene.in_workspace(dense)):
         reasons.append("the needle leaves the workspace" + wall)
     if not reasons:
         path = Path.from_triplets(entry, controls)
