@@ -28,3 +28,23 @@ def read_text_file(file: str | FilePath, what: str, error: type[Exception] = Sce
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise error(f"{what} {str(file)!r} is not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r})") from None
+
+
+def file_state(file: str | FilePath, what: str, error: type[Exception] = ScenarioError) -> tuple[str, float, int]:
+    """``(path, mtime, size)`` of an input file, the key of the per-file memo caches (a changed file
+    is read again); raises ``error`` in one line when it cannot be read."""
+    try:
+        stat = os.stat(file)
+    except OSError as exc:
+        raise error(f"cannot read {what} {str(file)!r}: {exc.strerror or exc}") from None
+    return (str(file), stat.st_mtime, stat.st_size)
+
+
+def optional_import(module: str, need: str, error: type[Exception] = ScenarioError):
+    """Import a module of the optional ``anatomy`` extra, or raise ``error`` saying how to install it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:  # pragma: no cover - the optional extra
+        raise error(f"{need} need {module}: pip install 'needle-opt[anatomy]'") from None

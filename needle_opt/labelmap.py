@@ -37,6 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ._validation import as_float
+from ._files import file_state, optional_import
 from .errors import ScenarioError
 from .sdf_grid import DistanceGrid, cached_grid, file_sha256, grid_surface
 from .shapes import Shape, check_name
@@ -80,17 +81,10 @@ _IMAGE_CACHE: dict[tuple[str, float, int], tuple[np.ndarray, np.ndarray, str]] =
 
 def load_label_image(file: FilePath) -> tuple[np.ndarray, np.ndarray, str]:
     """``(labels (nx, ny, nz) int, affine (4, 4), sha256)`` of a NIfTI label map (memoised per file state)."""
-    try:
-        stat = os.stat(file)
-    except OSError as exc:
-        raise ScenarioError(f"cannot read label map {str(file)!r}: {exc.strerror or exc}") from None
-    key = (str(file), stat.st_mtime, stat.st_size)
+    key = file_state(file, "label map")
     if key in _IMAGE_CACHE:
         return _IMAGE_CACHE[key]
-    try:
-        import nibabel
-    except ImportError:  # pragma: no cover - the optional extra
-        raise ScenarioError("label maps need nibabel: pip install 'needle-opt[anatomy]'") from None
+    nibabel = optional_import("nibabel", "label maps")
     try:
         image = nibabel.load(str(file))
         data = np.asanyarray(image.dataobj)

@@ -39,6 +39,7 @@ import fcl
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ._files import file_state, optional_import
 from .errors import ScenarioError
 from .labelmap import _relative, _resolve
 from .sdf_grid import DistanceGrid, cached_grid, file_sha256
@@ -221,17 +222,10 @@ def load_triangle_mesh(file: FilePath) -> tuple[TriangleSurface, str]:
         The file cannot be read, or the mesh is empty, open (not watertight), inconsistently
         oriented, degenerate or self-intersecting; the message names the file.
     """
-    try:
-        stat = os.stat(file)
-    except OSError as exc:
-        raise ScenarioError(f"cannot read mesh {str(file)!r}: {exc.strerror or exc}") from None
-    key = (str(file), stat.st_mtime, stat.st_size)
+    key = file_state(file, "mesh")
     if key in _MESH_CACHE:
         return _MESH_CACHE[key]
-    try:
-        import trimesh
-    except ImportError:  # pragma: no cover - the optional extra
-        raise ScenarioError("mesh obstacles need trimesh: pip install 'needle-opt[anatomy]'") from None
+    trimesh = optional_import("trimesh", "mesh obstacles")
     try:
         mesh = trimesh.load(str(file), force="mesh", process=True)
     except Exception as exc:  # trimesh raises many types for a bad file
