@@ -48,3 +48,15 @@ def optional_import(module: str, need: str, error: type[Exception] = ScenarioErr
         return importlib.import_module(module)
     except ImportError:  # pragma: no cover - the optional extra
         raise error(f"{need} need {module}: pip install 'needle-opt[anatomy]'") from None
+
+
+def parse_toml(text: str, where: str, error: type[Exception] = ScenarioError) -> dict:
+    """The tables of a TOML text, or ``error`` in one line naming ``where`` (also for deep nesting)."""
+    import tomllib
+
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"malformed TOML in {where}, not valid TOML: {exc}") from None
+    except RecursionError:
+        raise error(f"malformed TOML in {where}, not valid TOML: nested too deeply") from None

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import io
 import math
-import tomllib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path as FilePath
@@ -25,6 +24,7 @@ from .errors import PathError
 from .kinematics import Pose, Triplet, duty_cycle_from_curvature, move_arrays
 from .needle import MAX_NEEDLE_LENGTH, Needle, check_needle
 from .path import Path
+from ._files import parse_toml
 from .scene import Scene, read_text_file, scene_from_dict
 
 __all__ = ["Plan", "load_plan", "PLAN_FORMAT", "PLAN_VERSION"]
@@ -252,10 +252,5 @@ def load_plan(file: str | FilePath) -> Plan:
             f"plan file {str(file)!r} is an old CSV plan (v1) without its scene and needle; re-plan with "
             "`needle-opt plan --out plan.toml` (or build one with needle_opt.Plan.from_path)"
         )
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise PathError(f"plan file {str(file)!r} is not valid TOML: {exc}") from None
-    except RecursionError:
-        raise PathError(f"plan file {str(file)!r} is not valid TOML: nested too deeply") from None
+    data = parse_toml(text, f"plan file {str(file)!r}", PathError)
     return plan_from_dict(data, f"plan file {str(file)!r}", FilePath(file).resolve().parent)

@@ -13,7 +13,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
@@ -23,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from . import _toml
-from ._files import MAX_TEXT_FILE_BYTES, read_text_file
+from ._files import MAX_TEXT_FILE_BYTES, parse_toml, read_text_file
 from ._validation import MAX_COORDINATE, as_array, as_float, as_int, frozen
 from .errors import ScenarioError
 from .needle import Needle
@@ -376,13 +375,7 @@ def load_scene(file: str | FilePath) -> Scene:
 
 
 def _load_scene_text(text: str, where: str, base_dir: FilePath | None = None) -> Scene:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"malformed TOML in {where}: {exc}") from None
-    except RecursionError:
-        raise ScenarioError(f"malformed TOML in {where}: nested too deeply") from None
-    return scene_from_dict(data, base_dir)
+    return scene_from_dict(parse_toml(text, where), base_dir)
 
 
 def random_scene(
