@@ -14,7 +14,10 @@ and decides *when* to call it with :func:`replan_reason`:
   ``clearance_ahead - deviation >= radius + margin + c σ_p`` (σ_p the estimate's position sigma).
 
 The checks are closed forms plus one suffix minimum over the plan's precomputed clearances, so
-they cost microseconds per step.
+they cost microseconds per step. A plan that ends away from its target (a replanner's best-effort
+plan to the reachable point nearest it, :data:`PLAN_END_TOLERANCE`) is judged by the reach of its
+own end: its target is out of reach by construction, and re-flagging that every cooldown would only
+repeat the replan.
 """
 
 from __future__ import annotations
@@ -31,10 +34,13 @@ from .errors import OptionsError
 from .interfaces import Replanner, ReplanResult
 from .kinematics import Pose
 
-__all__ = ["ReplanResult", "Replanner", "ReplanPolicy", "ReplanSession", "replan_reason", "estimated_curvature_scale", "TARGET_OUT_OF_REACH", "CLEARANCE_LOST"]
+__all__ = ["ReplanResult", "Replanner", "ReplanPolicy", "ReplanSession", "replan_reason", "estimated_curvature_scale", "TARGET_OUT_OF_REACH", "CLEARANCE_LOST", "PLAN_END_TOLERANCE"]
 
 TARGET_OUT_OF_REACH = "target out of reach"
 CLEARANCE_LOST = "plan clearance lost"
+#: A plan ending farther than this from its target (mm) is a best-effort plan: the session judges
+#: the reach of its end, not of the target (above the smoother's 0.1 mm target tolerance).
+PLAN_END_TOLERANCE = 0.25
 
 
 @strict_options
@@ -174,6 +180,9 @@ class ReplanSession:
     ----------
     plan : Plan
         The plan being followed now.
+    goal : ndarray, shape (3,)
+        The point whose one-arc reach :func:`replan_reason` judges, mm: the plan's target, or the
+        plan's end when it ends more than :data:`PLAN_END_TOLERANCE` from it (a best-effort plan).
     history : list of (float, Plan)
         Inserted length (mm) at which each new plan was adopted, and the plan.
     seconds : list of float
@@ -200,6 +209,12 @@ class ReplanSession:
     def _adopt(self, plan: Any) -> None:
         self.plan = plan
         self.path = plan.path(self._SPACING)
+        # A best-effort plan (rrt.replan.best_effort_plan) ends away from its target, which stays
+        # out of reach by construction: judged against the target, every step after the cooldown
+        # would replan again for a reason already accepted. Such a plan is lost when its own END
+        # leaves the reach, so that is what the reach test judges.
+        end_error = float(getattr(plan, "end_error", 0.0))
+        self.goal = np.asarray(plan.target, dtype=float) if end_error <= PLAN_END_TOLERANCE else np.asarray(self.path.positions[-1], dtype=float)
         scene = plan.scene
         if scene.obstacles:
             clearance = np.asarray(scene.clearance(self.path.positions), dtype=float)
@@ -217,7 +232,7 @@ class ReplanSession:
         planned = self.path.point_at(nearest.arc_length)
         needle = self.plan.needle
         reason = replan_reason(
-            estimate, planned, self.plan.target, budget, needle.max_curvature, nearest.distance, float(self._ahead[index]), needle.radius, self.policy
+            estimate, planned, self.goal, budget, needle.max_curvature, nearest.distance, float(self._ahead[index]), needle.radius, self.policy
         )
         if reason is None:
             return None

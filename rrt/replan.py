@@ -27,6 +27,16 @@ position sigma: the plan must keep its margin for the true tip, not only for the
 ``start=estimate``, at the estimated curvature less the reserve), then a smoothing of that seed with
 the start pose held fixed (:meth:`needle_opt.smoothing.Smoother.solve` with ``fixed_start=True``),
 whose NLP is built once per anatomy by :meth:`TargetTreeReplanner.prepare` before the insertion.
+
+**Best effort** (both replanners, ``best_effort=True`` by default): when the target is out of the
+tip's one-arc reach at the replan curvature (inside the max-curvature torus,
+:func:`needle_opt.reach.nearest_reachable`), no exact plan may exist; then :func:`best_effort_plan`
+returns the one arc, at exactly the replan curvature (the estimated curvature less the reserve:
+the controller keeps its room), to the reachable point nearest the target, if it verifies with the
+replanner's margin and misses by at most ``max_target_miss``. When the insertion left is shorter
+than π/κ (:func:`tree_cannot_connect`: by the ball lemma no curvature-bounded path that short
+enters the torus) it is decided in closed form, before any tree time is spent; otherwise after the
+tree failed. The plan keeps the original target (its ``end_error`` is the miss).
 """
 
 from __future__ import annotations
@@ -42,9 +52,10 @@ from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import ReplanResult
 from needle_opt.kinematics import Pose, Triplet, move_arrays, triplets_arrays
 from needle_opt.plan import Plan
+from needle_opt.reach import OUT_OF_REACH, NearestReach, nearest_reachable
 from needle_opt.replanning import estimated_curvature_scale
 
-__all__ = ["ReplanOptions", "ArcReplanner", "TargetTreeOptions", "TargetTreeReplanner"]
+__all__ = ["ReplanOptions", "ArcReplanner", "TargetTreeOptions", "TargetTreeReplanner", "best_effort_plan", "tree_cannot_connect"]
 
 
 @strict_options
@@ -74,6 +85,13 @@ class ReplanOptions:
         Sample spacing of the clearance check along each arc, mm.
     sampling_padding : float
         Padding of the sampling box around tip and target, mm.
+    best_effort : bool
+        When the target is out of the one-arc reach at the replan curvature (closed form,
+        :func:`needle_opt.reach.nearest_reachable`), return the one arc to the reachable point nearest
+        the target instead of failing (see :func:`best_effort_plan`).
+    max_target_miss : float
+        The replanner's own acceptance limit for such a plan: the largest distance (mm) its end may
+        lie from the target. Distinct from ``SimConfig.target_tolerance``, which judges the trial.
     """
 
     clearance_margin: float = 0.5
@@ -86,9 +104,12 @@ class ReplanOptions:
     max_nodes: int = 2000
     check_spacing: float = 0.25
     sampling_padding: float = 10.0
+    best_effort: bool = True
+    max_target_miss: float = 2.0
 
     def __post_init__(self) -> None:
         E = OptionsError
+        _check_best_effort(self)
         as_float("clearance_margin", self.clearance_margin, E, nonnegative=True)
         as_float("uncertainty_factor", self.uncertainty_factor, E, nonnegative=True)
         as_float("curvature_reserve", self.curvature_reserve, E, low=0.0, high=0.99)
@@ -118,6 +139,97 @@ def _sigma(estimate: Pose) -> float:
     if covariance is None:
         return 0.0
     return math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(covariance)[:3, :3])[-1]), 0.0))
+
+
+def _check_best_effort(options) -> None:
+    """Validate the ``best_effort`` / ``max_target_miss`` pair both option classes share."""
+    if not isinstance(options.best_effort, bool):
+        raise OptionsError(f"best_effort must be a bool, got {options.best_effort!r}")
+    as_float("max_target_miss", options.max_target_miss, OptionsError, nonnegative=True, high=1000.0)
+
+
+def tree_cannot_connect(reach: NearestReach, remaining_length: float, max_curvature: float) -> bool:
+    """True when no path of curvature <= ``max_curvature`` (1/mm) and at most ``remaining_length``
+    mm from the tip reaches the target: it is inside the tip's max-curvature torus
+    (:data:`~needle_opt.reach.OUT_OF_REACH`) and the length is below π / κ (the ball lemma: such a
+    path cannot enter the balls of radius 1/κ tangent at the tip), so a tree search is wasted time."""
+    return reach.status == OUT_OF_REACH and remaining_length < math.pi / max_curvature
+
+
+def best_effort_plan(
+    start: Pose,
+    plan: Plan,
+    max_curvature: float,
+    margin: float,
+    remaining_length: float,
+    max_target_miss: float,
+    *,
+    reach: NearestReach | None = None,
+    max_arc_angle: float = math.pi,
+) -> tuple[Plan | None, str]:
+    """The one-arc plan from ``start`` to the reachable point nearest ``plan.target``, if acceptable.
+
+    Parameters
+    ----------
+    start : Pose
+        The (estimated) tip pose the new plan starts at.
+    plan : Plan
+        The plan being followed: its target, needle and scene.
+    max_curvature : float
+        The arc's curvature limit, 1/mm: the replanner's own (the estimated curvature less the
+        reserve, leaving the controller room), so the arc runs at exactly that curvature.
+    margin : float
+        Needle-surface clearance the arc must keep, mm (the replanner's margin rule).
+    remaining_length : float
+        Insertion still allowed, mm.
+    max_target_miss : float
+        Largest accepted distance of the arc's end from the target, mm.
+    reach : NearestReach, optional
+        :func:`~needle_opt.reach.nearest_reachable` of ``start``, target and ``max_curvature`` when
+        already computed.
+    max_arc_angle : float
+        Largest turning angle of the arc, rad.
+
+    Returns
+    -------
+    plan : Plan or None
+        ``Plan(start, (arc,), plan.needle, plan.target, plan.scene)``: it keeps the ORIGINAL target
+        (the trial is judged against it; its ``end_error`` is the miss), or None.
+    message : str
+        "best effort: ..." with the miss in mm, or why no such plan is accepted: the target is not
+        out of reach (reachable, or behind the tip), the miss is above ``max_target_miss``, the arc is
+        longer than the insertion left or turns too far, or the independent verification
+        (:func:`needle_opt.verify.verify_plan`: curvature, clearance >= ``margin``, workspace, end within
+        ``max_target_miss`` of the target) refuses it.
+    """
+    import dataclasses
+
+    from needle_opt.shapes import Sphere
+    from needle_opt.verify import verify_plan
+
+    target = np.asarray(plan.target, dtype=float)
+    reach = nearest_reachable(start, target, max_curvature) if reach is None else reach
+    if reach.status != OUT_OF_REACH:
+        return None, f"no best effort: the target is {reach.status} ({reach.miss:.2f} mm from the nearest point a forward arc offers)"
+    arc = reach.arc
+    if reach.miss > max_target_miss:
+        return None, f"best effort refused: the nearest reachable point misses the target by {reach.miss:.2f} mm, above max_target_miss {max_target_miss:.2f} mm"
+    if arc.length > remaining_length:
+        return None, f"best effort refused: its arc is {arc.length:.1f} mm, longer than the {remaining_length:.1f} mm left"
+    if arc.curvature * arc.length > max_arc_angle:
+        return None, f"best effort refused: its arc turns {arc.curvature * arc.length:.3f} rad, above max_arc_angle {max_arc_angle:.3f} rad"
+    needle = replace(plan.needle, max_curvature=max_curvature)
+    # from a tip inside the tissue the verifier's "entry zone" is the tip itself (as the tree's)
+    scene = dataclasses.replace(plan.scene, entry_zone=Sphere(start.position, 1e-6, name="start"))
+    # the 1 nm slack: the replayed end may differ from the closed-form point by rounding
+    verification = verify_plan(scene, start, [arc], needle=needle, margin=margin, target=target, target_tolerance=max_target_miss + 1e-6)
+    if not verification.ok:
+        return None, f"best effort refused by verification (miss {reach.miss:.2f} mm): " + "; ".join(verification.reasons)
+    new = Plan(start, (arc,), plan.needle, target, plan.scene)
+    return new, (
+        f"best effort: one arc ({arc.length:.1f} mm at {arc.curvature:.4f} 1/mm) to the reachable point nearest the target, "
+        f"missing it by {reach.miss:.2f} mm (limit {max_target_miss:.2f} mm)"
+    )
 
 
 class ArcReplanner:
@@ -165,6 +277,17 @@ class ArcReplanner:
         direct = search.arc_to(p0, q0, target)
         if direct is not None and direct.length <= budget:
             return done([direct], "direct arc")
+        start = Pose(p0, q0)
+        reach = nearest_reachable(start, target, kmax) if o.best_effort and kmax > 0.0 else None
+        out_of_reach = reach is not None and reach.status == OUT_OF_REACH
+
+        def best_effort(why: str) -> ReplanResult:
+            margin = o.clearance_margin + o.uncertainty_factor * _sigma(estimate)
+            new, message = best_effort_plan(start, plan, kmax, margin, budget, o.max_target_miss, reach=reach, max_arc_angle=o.max_arc_angle)
+            return ReplanResult(new is not None, f"{message}; {why}", new, time.perf_counter() - start_time)
+
+        if out_of_reach and tree_cannot_connect(reach, budget, kmax):
+            return best_effort(f"the target is out of reach at {kmax:.4f} 1/mm within the {budget:.1f} mm left (closed form, no tree)")
         if o.time_limit <= time.perf_counter() - start_time:
             return ReplanResult(False, "time limit reached before the search", None, time.perf_counter() - start_time)
         lo = np.minimum(p0, target) - o.sampling_padding
@@ -198,6 +321,8 @@ class ArcReplanner:
                 return done(chain[::-1], f"RRT ({len(P)} nodes)")
         seconds = time.perf_counter() - start_time
         reason = "time limit reached" if seconds >= o.time_limit else "node limit reached"
+        if out_of_reach:
+            return best_effort(f"{reason} after {len(P)} nodes without reaching the target")
         return ReplanResult(False, f"{reason} after {len(P)} nodes without reaching the target", None, seconds)
 
 
@@ -265,6 +390,14 @@ class TargetTreeOptions:
         independent verification of the result checks the whole needle).
     smoothing_iterations : int
         IPOPT iteration limit of one fixed-start smoothing (>= 1).
+    best_effort : bool
+        When the target is out of the one-arc reach at the tree's curvature, return the one arc to
+        the reachable point nearest it (:func:`best_effort_plan`) instead of failing: decided in
+        closed form before the tree when no plan within the remaining length can reach it (the ball
+        lemma, below), else after the tree failed.
+    max_target_miss : float
+        The replanner's own acceptance limit for such a plan: the largest distance (mm) its end may
+        lie from the target. Distinct from ``SimConfig.target_tolerance``, which judges the trial.
     """
 
     clearance_margin: float = 0.5
@@ -279,9 +412,12 @@ class TargetTreeOptions:
     smoothing_seconds: float = 0.08
     smoothing_segments: int = 8
     smoothing_iterations: int = 60
+    best_effort: bool = True
+    max_target_miss: float = 2.0
 
     def __post_init__(self) -> None:
         E = OptionsError
+        _check_best_effort(self)
         as_float("clearance_margin", self.clearance_margin, E, nonnegative=True)
         as_float("uncertainty_factor", self.uncertainty_factor, E, nonnegative=True)
         as_float("margin_step", self.margin_step, E, positive=True)
@@ -312,8 +448,8 @@ class TargetTreeReplanner:
     outside the replan timing) or on the first replan; a smoothed plan is kept only when its
     independent verification passes, its certified clearance keeps the estimate's margin and its
     curvature the estimate's limit; otherwise the tree's plan is returned. ``last`` holds the
-    timing of the latest replan: ``tree_seconds``, ``smoothing_seconds`` (0 when not smoothed) and
-    ``smoothed``.
+    timing of the latest replan: ``tree_seconds``, ``smoothing_seconds`` (0 when not smoothed),
+    ``smoothed`` and ``best_effort`` (1 when the plan is a best-effort arc, module docstring).
     """
 
     name = "RRT from the target + fixed-start smoothing"
@@ -375,7 +511,8 @@ class TargetTreeReplanner:
     def replan(self, estimate: Pose, remaining_length: float, plan: Plan, rng: np.random.Generator) -> ReplanResult:
         """A new plan from ``estimate`` to ``plan.target`` no longer than ``remaining_length`` mm
         (a :class:`~needle_opt.interfaces.ReplanResult`; ``success=False`` with the reason when the
-        tree found none in time or it is too long); bad input raises."""
+        tree found none in time or it is too long and no best-effort arc is accepted, see the module
+        docstring); bad input raises."""
         start_time = time.perf_counter()
         budget = _checked(estimate, remaining_length, plan, rng)
         o = self.options
@@ -384,15 +521,30 @@ class TargetTreeReplanner:
         kmax = scale * needle.max_curvature * (1.0 - o.curvature_reserve)
         margin = o.margin_step * math.ceil((o.clearance_margin + o.uncertainty_factor * _sigma(estimate)) / o.margin_step - 1e-9)
         start = Pose(np.array(estimate.position, dtype=float), np.array(estimate.quaternion, dtype=float))
-        self.last = {"tree_seconds": 0.0, "smoothing_seconds": 0.0, "smoothed": 0.0}
+        self.last = {"tree_seconds": 0.0, "smoothing_seconds": 0.0, "smoothed": 0.0, "best_effort": 0.0}
+        reach = nearest_reachable(start, target, kmax) if o.best_effort and kmax > 0.0 else None
+        out_of_reach = reach is not None and reach.status == OUT_OF_REACH
+
+        def best_effort(why: str) -> ReplanResult:
+            new, message = best_effort_plan(start, plan, kmax, margin, budget, o.max_target_miss, reach=reach)
+            self.last["best_effort"] = float(new is not None)
+            return ReplanResult(new is not None, f"{message}; {why}", new, time.perf_counter() - start_time)
+
+        if out_of_reach and tree_cannot_connect(reach, budget, kmax):
+            return best_effort(f"the target is out of reach at {kmax:.4f} 1/mm within the {budget:.1f} mm left (closed form, no tree)")
         found = self._planner(plan, kmax, margin).plan(rng, start=start)
         tree_seconds = time.perf_counter() - start_time
         self.last["tree_seconds"] = tree_seconds
         if not found.success:
+            if out_of_reach:
+                return best_effort(f"tree from the target: {found.message}")
             return ReplanResult(False, f"tree from the target: {found.message}", None, tree_seconds)
         new = Plan(start, tuple(found.plan.triplets), needle, target, plan.scene)
         if new.length > budget:
-            return ReplanResult(False, f"the tree's plan is {new.length:.1f} mm, longer than the {budget:.1f} mm left", None, time.perf_counter() - start_time)
+            why = f"the tree's plan is {new.length:.1f} mm, longer than the {budget:.1f} mm left"
+            if out_of_reach:
+                return best_effort(why)
+            return ReplanResult(False, why, None, time.perf_counter() - start_time)
         how = f"tree from the target ({len(new.triplets)} arcs, {new.length:.1f} mm)"
         left = o.time_limit - (time.perf_counter() - start_time)
         if o.smooth and (len(new.triplets) > 1 or o.smooth_single_arcs) and left >= o.smoothing_reserve:
