@@ -15,9 +15,9 @@ and decides *when* to call it with :func:`replan_reason`:
 
 The checks are closed forms plus one suffix minimum over the plan's precomputed clearances, so
 they cost microseconds per step. A plan that ends away from its target (a replanner's best-effort
-plan to the reachable point nearest it, :data:`PLAN_END_TOLERANCE`) is judged by the reach of its
-own end: its target is out of reach by construction, and re-flagging that every cooldown would only
-repeat the replan.
+plan to the reachable point nearest it, :data:`PLAN_END_TOLERANCE`) gets no reach test: its target
+is out of reach by construction and its end needs the full curvature, so the test would only
+repeat the same replan every cooldown; clearance loss still replans it.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ __all__ = ["ReplanResult", "Replanner", "ReplanPolicy", "ReplanSession", "replan
 
 TARGET_OUT_OF_REACH = "target out of reach"
 CLEARANCE_LOST = "plan clearance lost"
-#: A plan ending farther than this from its target (mm) is a best-effort plan: the session judges
-#: the reach of its end, not of the target (above the smoother's 0.1 mm target tolerance).
+#: A plan ending farther than this from its target (mm) is a best-effort plan: the session skips
+#: its reach test (above the smoother's 0.1 mm target tolerance).
 PLAN_END_TOLERANCE = 0.25
 
 
@@ -124,6 +124,7 @@ def replan_reason(
     clearance_ahead: float,
     needle_radius: float,
     policy: ReplanPolicy,
+    check_reach: bool = True,
 ) -> str | None:
     """Why the loop should replan now (:data:`TARGET_OUT_OF_REACH`, :data:`CLEARANCE_LOST`), or None.
 
@@ -147,13 +148,16 @@ def replan_reason(
     needle_radius : float
         mm.
     policy : ReplanPolicy
+    check_reach : bool
+        Apply the reach test (False: only the clearance test, for a plan already known to end
+        short of an unreachable target).
     """
     target = np.asarray(target, dtype=float)
     if float(np.linalg.norm(target - estimate.position)) < policy.min_target_distance:
         return None
     x, needed, arc = _arc_to(estimate, target)
     kappa = max_curvature * estimated_curvature_scale(estimate) * (1.0 - policy.curvature_reserve)
-    if x <= 0.0 or needed > kappa or arc > remaining_length:
+    if check_reach and (x <= 0.0 or needed > kappa or arc > remaining_length):
         plan_x, plan_needed, _ = _arc_to(planned, target)
         if plan_x > 0.0 and plan_needed <= max_curvature:
             return TARGET_OUT_OF_REACH
@@ -180,9 +184,9 @@ class ReplanSession:
     ----------
     plan : Plan
         The plan being followed now.
-    goal : ndarray, shape (3,)
-        The point whose one-arc reach :func:`replan_reason` judges, mm: the plan's target, or the
-        plan's end when it ends more than :data:`PLAN_END_TOLERANCE` from it (a best-effort plan).
+    best_effort : bool
+        The plan ends more than :data:`PLAN_END_TOLERANCE` from its target (a replanner's
+        best-effort plan): only clearance loss replans it (``check_reach=False``).
     history : list of (float, Plan)
         Inserted length (mm) at which each new plan was adopted, and the plan.
     seconds : list of float
@@ -209,12 +213,12 @@ class ReplanSession:
     def _adopt(self, plan: Any) -> None:
         self.plan = plan
         self.path = plan.path(self._SPACING)
-        # A best-effort plan (rrt.replan.best_effort_plan) ends away from its target, which stays
-        # out of reach by construction: judged against the target, every step after the cooldown
-        # would replan again for a reason already accepted. Such a plan is lost when its own END
-        # leaves the reach, so that is what the reach test judges.
-        end_error = float(getattr(plan, "end_error", 0.0))
-        self.goal = np.asarray(plan.target, dtype=float) if end_error <= PLAN_END_TOLERANCE else np.asarray(self.path.positions[-1], dtype=float)
+        # A best-effort plan (rrt.replan.best_effort_plan) ends away from its target, which is out
+        # of reach by construction, and its end needs the full estimated curvature, so judged by
+        # either point the reach test would fire at every step after the cooldown for a reason
+        # already accepted (measured: 2.05 replans per trial instead of 1.68, the final error
+        # unchanged within noise). Its reach test is skipped; clearance loss still replans.
+        self.best_effort = float(getattr(plan, "end_error", 0.0)) > PLAN_END_TOLERANCE
         scene = plan.scene
         if scene.obstacles:
             clearance = np.asarray(scene.clearance(self.path.positions), dtype=float)
@@ -232,7 +236,8 @@ class ReplanSession:
         planned = self.path.point_at(nearest.arc_length)
         needle = self.plan.needle
         reason = replan_reason(
-            estimate, planned, self.goal, budget, needle.max_curvature, nearest.distance, float(self._ahead[index]), needle.radius, self.policy
+            estimate, planned, self.plan.target, budget, needle.max_curvature, nearest.distance, float(self._ahead[index]), needle.radius, self.policy,
+            check_reach=not self.best_effort,
         )
         if reason is None:
             return None

@@ -31,12 +31,14 @@ whose NLP is built once per anatomy by :meth:`TargetTreeReplanner.prepare` befor
 **Best effort** (both replanners, ``best_effort=True`` by default): when the target is out of the
 tip's one-arc reach at the replan curvature (inside the max-curvature torus,
 :func:`needle_opt.reach.nearest_reachable`), no exact plan may exist; then :func:`best_effort_plan`
-returns the one arc, at exactly the replan curvature (the estimated curvature less the reserve:
-the controller keeps its room), to the reachable point nearest the target, if it verifies with the
-replanner's margin and misses by at most ``max_target_miss``. When the insertion left is shorter
-than π/κ (:func:`tree_cannot_connect`: by the ball lemma no curvature-bounded path that short
-enters the torus) it is decided in closed form, before any tree time is spent; otherwise after the
-tree failed. The plan keeps the original target (its ``end_error`` is the miss).
+returns the one arc, at the full estimated curvature (less ``best_effort_reserve``, default 0:
+every bit held back moves the end away from the target), to the point of that curvature's reach
+nearest the target, if it verifies with the replanner's margin and misses by at most
+``max_target_miss``. When the insertion left is shorter than π/κ (:func:`tree_cannot_connect`: by
+the ball lemma no curvature-bounded path that short enters the torus) it is decided in closed form,
+before any tree time is spent; otherwise after the tree failed. The plan keeps the original target
+(its ``end_error`` is the miss). A target the tree's reduced curvature cannot reach but the full
+one can gets no best-effort plan (the replan fails; the controller keeps the old plan).
 """
 
 from __future__ import annotations
@@ -88,10 +90,17 @@ class ReplanOptions:
     best_effort : bool
         When the target is out of the one-arc reach at the replan curvature (closed form,
         :func:`needle_opt.reach.nearest_reachable`), return the one arc to the reachable point nearest
-        the target instead of failing (see :func:`best_effort_plan`).
+        the target at the full estimated curvature (less ``best_effort_reserve``) instead of failing
+        (see :func:`best_effort_plan`).
     max_target_miss : float
         The replanner's own acceptance limit for such a plan: the largest distance (mm) its end may
         lie from the target. Distinct from ``SimConfig.target_tolerance``, which judges the trial.
+    best_effort_reserve : float
+        Fraction of the estimated curvature the best-effort arc leaves unused, in [0, 1): its
+        curvature is ``min(scale, 1) × κmax × (1 - best_effort_reserve)``. Default 0, not
+        ``curvature_reserve``: the target is already out of reach, every bit of curvature held back
+        moves the arc's end farther from it, and the controller following the old plan would use
+        the full curvature anyway.
     """
 
     clearance_margin: float = 0.5
@@ -106,6 +115,7 @@ class ReplanOptions:
     sampling_padding: float = 10.0
     best_effort: bool = True
     max_target_miss: float = 2.0
+    best_effort_reserve: float = 0.0
 
     def __post_init__(self) -> None:
         E = OptionsError
@@ -146,6 +156,7 @@ def _check_best_effort(options) -> None:
     if not isinstance(options.best_effort, bool):
         raise OptionsError(f"best_effort must be a bool, got {options.best_effort!r}")
     as_float("max_target_miss", options.max_target_miss, OptionsError, nonnegative=True, high=1000.0)
+    as_float("best_effort_reserve", options.best_effort_reserve, OptionsError, low=0.0, high=0.99)
 
 
 def tree_cannot_connect(reach: NearestReach, remaining_length: float, max_curvature: float) -> bool:
@@ -176,8 +187,8 @@ def best_effort_plan(
     plan : Plan
         The plan being followed: its target, needle and scene.
     max_curvature : float
-        The arc's curvature limit, 1/mm: the replanner's own (the estimated curvature less the
-        reserve, leaving the controller room), so the arc runs at exactly that curvature.
+        The arc's curvature limit, 1/mm (the replanners pass the estimated curvature less
+        ``best_effort_reserve``); the arc runs at exactly that curvature.
     margin : float
         Needle-surface clearance the arc must keep, mm (the replanner's margin rule).
     remaining_length : float
@@ -210,7 +221,7 @@ def best_effort_plan(
     target = np.asarray(plan.target, dtype=float)
     reach = nearest_reachable(start, target, max_curvature) if reach is None else reach
     if reach.status != OUT_OF_REACH:
-        return None, f"no best effort: the target is {reach.status} ({reach.miss:.2f} mm from the nearest point a forward arc offers)"
+        return None, f"no best effort at {max_curvature:.4f} 1/mm: the target is {reach.status} ({reach.miss:.2f} mm from the nearest point a forward arc offers)"
     arc = reach.arc
     if reach.miss > max_target_miss:
         return None, f"best effort refused: the nearest reachable point misses the target by {reach.miss:.2f} mm, above max_target_miss {max_target_miss:.2f} mm"
@@ -283,7 +294,8 @@ class ArcReplanner:
 
         def best_effort(why: str) -> ReplanResult:
             margin = o.clearance_margin + o.uncertainty_factor * _sigma(estimate)
-            new, message = best_effort_plan(start, plan, kmax, margin, budget, o.max_target_miss, reach=reach, max_arc_angle=o.max_arc_angle)
+            curvature = min(scale, 1.0) * needle.max_curvature * (1.0 - o.best_effort_reserve)
+            new, message = best_effort_plan(start, plan, curvature, margin, budget, o.max_target_miss, max_arc_angle=o.max_arc_angle)
             return ReplanResult(new is not None, f"{message}; {why}", new, time.perf_counter() - start_time)
 
         if out_of_reach and tree_cannot_connect(reach, budget, kmax):
@@ -392,12 +404,19 @@ class TargetTreeOptions:
         IPOPT iteration limit of one fixed-start smoothing (>= 1).
     best_effort : bool
         When the target is out of the one-arc reach at the tree's curvature, return the one arc to
-        the reachable point nearest it (:func:`best_effort_plan`) instead of failing: decided in
+        the reachable point nearest it at the full estimated curvature (less
+        ``best_effort_reserve``; :func:`best_effort_plan`) instead of failing: decided in
         closed form before the tree when no plan within the remaining length can reach it (the ball
         lemma, below), else after the tree failed.
     max_target_miss : float
         The replanner's own acceptance limit for such a plan: the largest distance (mm) its end may
         lie from the target. Distinct from ``SimConfig.target_tolerance``, which judges the trial.
+    best_effort_reserve : float
+        Fraction of the estimated curvature the best-effort arc leaves unused, in [0, 1): its
+        curvature is ``min(scale, 1) × κmax × (1 - best_effort_reserve)``. Default 0, not
+        ``curvature_reserve``: the target is already out of reach, every bit of curvature held back
+        moves the arc's end farther from it, and the controller following the old plan would use
+        the full curvature anyway.
     """
 
     clearance_margin: float = 0.5
@@ -414,6 +433,7 @@ class TargetTreeOptions:
     smoothing_iterations: int = 60
     best_effort: bool = True
     max_target_miss: float = 2.0
+    best_effort_reserve: float = 0.0
 
     def __post_init__(self) -> None:
         E = OptionsError
@@ -526,7 +546,8 @@ class TargetTreeReplanner:
         out_of_reach = reach is not None and reach.status == OUT_OF_REACH
 
         def best_effort(why: str) -> ReplanResult:
-            new, message = best_effort_plan(start, plan, kmax, margin, budget, o.max_target_miss, reach=reach)
+            curvature = scale * needle.max_curvature * (1.0 - o.best_effort_reserve)
+            new, message = best_effort_plan(start, plan, curvature, margin, budget, o.max_target_miss)
             self.last["best_effort"] = float(new is not None)
             return ReplanResult(new is not None, f"{message}; {why}", new, time.perf_counter() - start_time)
 

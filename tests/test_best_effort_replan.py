@@ -68,18 +68,7 @@ def _check_arc(pose, reach, target, kappa):
 
 
 # ------------------------------------------------------------------------------- closed form
-@settings(max_examples=10, deadline=None)
-@given(
-    position=st.lists(st.floats(-50, 50), min_size=3, max_size=3),
-    quaternion=st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1),
-    ahead=st.floats(0.5, 30.0),
-    side=st.floats(0.0, 40.0),
-    roll=st.floats(-math.pi, math.pi),
-    kappa=st.floats(0.02, 0.08),
-)
-def test_nearest_reachable_point_equals_a_brute_force_over_single_arcs(position, quaternion, ahead, side, roll, kappa):
-    pose = Pose(position, np.asarray(quaternion) / np.linalg.norm(quaternion))
-    target = _world(pose, [ahead, side * math.cos(roll), side * math.sin(roll)])
+def _check_against_brute_force(pose, target, kappa):
     reach = nearest_reachable(pose, target, kappa)
     grid, refined = _brute_force(pose, target, kappa)
     # every sampled arc end is a reachable point: none may be nearer than the closed form's (rounding only)
@@ -97,6 +86,35 @@ def test_nearest_reachable_point_equals_a_brute_force_over_single_arcs(position,
         assert reach.arc.curvature == kappa  # the nearest point lies on the max-curvature circle
         # the study's closed-form bound on any plan's final error is the same number
         assert abs(error_bound(pose, target, kappa) - reach.miss) < 1e-9
+    return reach
+
+
+def test_nearest_reachable_point_equals_a_brute_force_at_random_poses():
+    rng = np.random.default_rng(17)
+    statuses = []
+    for _ in range(6):
+        q = rng.normal(size=4)
+        pose = Pose(rng.uniform(-50, 50, 3), q / np.linalg.norm(q))
+        roll = rng.uniform(-math.pi, math.pi)
+        side = rng.uniform(0.0, 30.0)
+        target = _world(pose, [rng.uniform(0.5, 25.0), side * math.cos(roll), side * math.sin(roll)])
+        statuses.append(_check_against_brute_force(pose, target, float(rng.uniform(0.02, 0.08))).status)
+    assert OUT_OF_REACH in statuses and REACHABLE in statuses  # both branches exercised
+
+
+@pytest.mark.slow
+@settings(max_examples=40, deadline=None)
+@given(
+    position=st.lists(st.floats(-50, 50), min_size=3, max_size=3),
+    quaternion=st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1),
+    ahead=st.floats(0.5, 30.0),
+    side=st.floats(0.0, 40.0),
+    roll=st.floats(-math.pi, math.pi),
+    kappa=st.floats(0.02, 0.08),
+)
+def test_nearest_reachable_point_equals_a_brute_force_over_single_arcs(position, quaternion, ahead, side, roll, kappa):
+    pose = Pose(position, np.asarray(quaternion) / np.linalg.norm(quaternion))
+    _check_against_brute_force(pose, _world(pose, [ahead, side * math.cos(roll), side * math.sin(roll)]), kappa)
 
 
 def test_nearest_point_in_the_meridian_plane_by_hand():
@@ -169,23 +187,24 @@ def _scene(obstacles=()):
     return Scene(Box([-10.0, -60.0, -60.0], [110.0, 60.0, 60.0]), tuple(obstacles), Sphere([0.0, 0.0, 0.0], 3.0), [60.0, 0.0, 0.0])
 
 
-def _lost(obstacles=()):
-    """A tip 45 mm into a straight 60 mm plan, 4.8 mm beside it: the target, 15 mm ahead, needs
-    2 · 4.8 / (15² + 4.8²) = 0.0386 1/mm, 0.97 κmax: more than the policy's 0.95 κmax and the
-    replanners' 0.85 κmax (their nearest point misses it by 0.60 mm), less than κmax."""
+def _lost(obstacles=(), side=6.0):
+    """A tip 45 mm into a straight 60 mm plan, ``side`` mm beside it. With 6 mm the target, 15 mm
+    ahead, needs 2 · 6 / (15² + 6²) = 0.0460 1/mm = 1.15 κmax: out of every reach; the nearest
+    point at κmax misses it by 25 - hypot(15, 19) = 0.79 mm. With 4.8 mm it needs 0.97 κmax: in
+    the full reach, out of the tree's 0.85 κmax."""
     scene = _scene(obstacles)
     plan = Plan(Pose([0.0, 0.0, 0.0]), (Triplet(0.0, 60.0, 0.0),), NEEDLE, [60.0, 0.0, 0.0], scene)
-    tip = Pose.looking_along([45.0, -4.8, 0.0], [1.0, 0.0, 0.0])
+    tip = Pose.looking_along([45.0, -side, 0.0], [1.0, 0.0, 0.0])
     return plan, tip
 
 
-KMAX = 0.85 * NEEDLE.max_curvature  # the replanners' default curvature_reserve
+KMAX = NEEDLE.max_curvature  # the best-effort arc's curvature (best_effort_reserve = 0)
 
 
 def test_target_tree_replanner_returns_the_best_effort_arc_without_the_tree():
     plan, tip = _lost()
     reach = nearest_reachable(tip, plan.target, KMAX)
-    assert reach.status == OUT_OF_REACH and 0.55 < reach.miss < 0.65
+    assert reach.status == OUT_OF_REACH and reach.miss == pytest.approx(25.0 - math.hypot(15.0, 19.0), abs=1e-9)
     replanner = TargetTreeReplanner(TargetTreeOptions(uncertainty_factor=0.0))
     result = replanner.replan(tip, 20.0, plan, np.random.default_rng(0))
     assert result.success, result.message
@@ -197,10 +216,18 @@ def test_target_tree_replanner_returns_the_best_effort_arc_without_the_tree():
     assert len(new.triplets) == 1 and new.triplets[0].curvature == pytest.approx(KMAX, rel=1e-12)
     end = move(tip, *new.triplets[0]).position
     assert np.linalg.norm(end - reach.point) < 1e-9 and new.end_error == pytest.approx(reach.miss, abs=1e-9)
+    # with the tree's reserve held back too, the arc runs at 0.85 κmax and misses by more
+    reserved = TargetTreeReplanner(TargetTreeOptions(uncertainty_factor=0.0, best_effort_reserve=0.15)).replan(tip, 20.0, plan, np.random.default_rng(0))
+    far = nearest_reachable(tip, plan.target, 0.85 * KMAX)
+    assert reserved.success and reserved.plan.end_error == pytest.approx(far.miss, abs=1e-9) and far.miss > reach.miss + 0.5
     # the same tip with best_effort off: the tree cannot connect, an honest failure (the old behaviour)
     off = TargetTreeReplanner(TargetTreeOptions(best_effort=False, tree_time_limit=0.02, time_limit=0.05))
     failed = off.replan(tip, 20.0, plan, np.random.default_rng(0))
     assert not failed.success and failed.plan is None and "best effort" not in failed.message
+    # in the full reach but out of the tree's: no best effort, no tree time either
+    plan, near = _lost(side=4.8)
+    result = replanner.replan(near, 20.0, plan, np.random.default_rng(0))
+    assert not result.success and "reachable" in result.message and replanner.last["tree_seconds"] == 0.0
 
 
 def test_best_effort_is_refused_above_the_miss_limit_on_a_collision_and_when_too_long():
@@ -217,7 +244,7 @@ def test_best_effort_is_refused_above_the_miss_limit_on_a_collision_and_when_too
     # the same sphere 2.6 mm from the arc (needle surface 1.3 mm clear, margin 0.5 mm): accepted
     aside, _ = _lost((Sphere(middle + [0.0, 0.0, 2.6], 0.8),))
     assert TargetTreeReplanner(TargetTreeOptions(uncertainty_factor=0.0)).replan(tip, 20.0, aside, np.random.default_rng(0)).success
-    # the estimate's sigma widens the margin (same rule as the tree: margin + sigma, rounded up to 0.25 mm)
+    # a wider margin (as an estimate's sigma makes it) refuses it
     plan_new, message = best_effort_plan(tip, aside, KMAX, 1.5, 20.0, 2.0)
     assert plan_new is None and "clearance" in message
     # less insertion left than the arc
@@ -259,30 +286,32 @@ class _Counting:
         return result
 
 
-def test_session_judges_a_best_effort_plan_by_its_end_and_does_not_replan_it_again():
+def test_session_does_not_replan_a_best_effort_plan_for_reach_but_for_clearance():
     plan, tip = _lost()
+    reach = nearest_reachable(tip, plan.target, KMAX)
+    middle = move(tip, reach.arc.theta, 0.5 * reach.arc.length, reach.arc.curvature).position
+    # a sphere 1.5 mm from the arc's middle (centre line): the best-effort arc keeps 1.0 mm >= 0.5 mm
+    plan, _ = _lost((Sphere(middle + [0.0, 0.0, 2.3], 0.8),))
     replanner = _Counting()
     policy = ReplanPolicy(uncertainty_factor=0.0, min_target_distance=0.0, cooldown=1.0, max_replans=6)
     session = ReplanSession(replanner, policy, plan, np.random.default_rng(0))
     adopted = session.step(tip, 45.0, 20.0)
     assert adopted is not None and "best effort" in replanner.calls[0].message
-    assert np.array_equal(session.goal, adopted.path().positions[-1]) and adopted.end_error > 0.5
-    # follow the best-effort arc exactly: no further replan, although the ORIGINAL target stays
-    # out of reach and would be flagged at some of these poses by the old test (checked: the
-    # test below can fail)
-    arc = adopted.triplets[0]
-    flagged_by_target = 0
+    assert session.best_effort and adopted.end_error > 0.5
+    # follow the best-effort arc exactly: no further replan, although its end needs the full
+    # curvature, so the reach test would fire at these poses (checked: the test can fail)
+    arc, end = adopted.triplets[0], adopted.path().positions[-1]
+    would_fire = 0
     for s in np.arange(1.5, arc.length - 1.0, 1.5):
         p, q = move_arrays(tip.position, tip.quaternion, arc.theta, s, arc.curvature)
         pose = Pose(p, q)
         assert session.step(pose, 45.0 + s, 20.0 - s) is None
         planned = session.path.point_at(session.path.nearest(p).arc_length)
-        reason = replan_reason(pose, planned, plan.target, 20.0 - s, NEEDLE.max_curvature, 0.0, math.inf, NEEDLE.radius, policy)
-        flagged_by_target += reason == TARGET_OUT_OF_REACH
-    assert len(replanner.calls) == 1
-    assert flagged_by_target >= 1
-    # a tip pushed off the best-effort arc so that its END is out of reach is replanned
-    p, q = move_arrays(tip.position, tip.quaternion, arc.theta, 4.0, arc.curvature)
-    pushed = Pose.looking_along(p + [0.0, -3.0, 0.0], Pose(p, q).tangent - [0.0, 0.15, 0.0])
-    session.step(pushed, 60.0, 14.0)
+        for goal in (plan.target, end):
+            would_fire += replan_reason(pose, planned, goal, 20.0 - s, NEEDLE.max_curvature, 0.0, math.inf, NEEDLE.radius, policy) == TARGET_OUT_OF_REACH
+    assert len(replanner.calls) == 1 and would_fire >= 1
+    # a tip 1 mm off the arc towards the sphere: the plan ahead keeps 1.5 - 1.0 = 0.5 mm of
+    # centre-line clearance, below radius + margin = 0.75 mm: replanned
+    p, q = move_arrays(tip.position, tip.quaternion, arc.theta, 3.0, arc.curvature)
+    session.step(Pose(p + [0.0, 0.0, 1.0], q), 45.0 + 10.0, 10.0)
     assert len(replanner.calls) == 2
