@@ -87,20 +87,9 @@ class ReplanOptions:
         Sample spacing of the clearance check along each arc, mm.
     sampling_padding : float
         Padding of the sampling box around tip and target, mm.
-    best_effort : bool
-        When the target is out of the one-arc reach at the replan curvature (closed form,
-        :func:`needle_opt.reach.nearest_reachable`), return the one arc to the reachable point nearest
-        the target at the full estimated curvature (less ``best_effort_reserve``) instead of failing
-        (see :func:`best_effort_plan`).
-    max_target_miss : float
-        The replanner's own acceptance limit for such a plan: the largest distance (mm) its end may
-        lie from the target. Distinct from ``SimConfig.target_tolerance``, which judges the trial.
-    best_effort_reserve : float
-        Fraction of the estimated curvature the best-effort arc leaves unused, in [0, 1): its
-        curvature is ``min(scale, 1) × κmax × (1 - best_effort_reserve)``. Default 0, not
-        ``curvature_reserve``: the target is already out of reach, every bit of curvature held back
-        moves the arc's end farther from it, and the controller following the old plan would use
-        the full curvature anyway.
+    best_effort, max_target_miss, best_effort_reserve
+        The best-effort fallback, as in :class:`TargetTreeOptions` (the arc also obeys
+        ``max_arc_angle``).
     """
 
     clearance_margin: float = 0.5
