@@ -54,6 +54,7 @@ from scipy.stats import chi2
 from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
 from .estimation import EKFOptions, NeedleEKF, PoseEstimate, UpdateResult, motion_jacobians, pose_error
+from .jump_detection import JumpDetector
 from .kinematics import Pose, _move_scalar
 from .needle import Needle, check_needle
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize, slerp
@@ -338,6 +339,7 @@ class AdaptiveNeedleEKF:
         self._gate = math.inf if pose.gate_probability >= 1.0 else float(chi2.ppf(pose.gate_probability, 3))
         self._filter = ExtendedKalmanFilter(dim_x=_DIM, dim_z=3)
         self._filter.R = np.eye(3) * pose.measurement_sigma**2
+        self._jumps = JumpDetector(self, pose.jump_window, pose.jump_probability, pose.jump_rotation_sigma, pose.measurement_sigma)
         self.last_update = UpdateResult(False, math.nan)
         self._p = np.zeros(3)
         self._q = np.array([0.0, 0.0, 0.0, 1.0])
@@ -363,6 +365,7 @@ class AdaptiveNeedleEKF:
         self._filter.x = np.zeros((_DIM, 1))
         self._filter.P = cov.copy()
         self.last_update = UpdateResult(False, math.nan)
+        self._jumps.reset()
         self._started = True
         return self.estimate
 
@@ -377,6 +380,8 @@ class AdaptiveNeedleEKF:
         if not (math.isfinite(theta) and math.isfinite(length) and math.isfinite(curvature)) or length < 0 or curvature < 0:
             raise InvalidInputError(f"command needs finite theta, length >= 0 and curvature >= 0, got {theta}, {length}, {curvature}")
         self._propagate(theta, length, curvature)
+        if self._jumps.enabled:
+            self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
         return self.estimate
 
     def update(self, measurement: Any) -> NeedleEstimate:
@@ -390,17 +395,13 @@ class AdaptiveNeedleEKF:
             self.last_update = UpdateResult(False, math.nan)
             return self.estimate
         z = as_array("measurement", measurement, (3,))
-        P = self._filter.P
-        y = z - self._p
-        d2 = float(y @ np.linalg.solve(P[:3, :3] + self._filter.R, y))
-        if d2 > self._gate:
-            self.last_update = UpdateResult(False, math.sqrt(d2))
-            return self.estimate
-        nominal = self._p
-        self._filter.update(z[:, None], lambda x: _H, lambda x: nominal[:, None] + x[:3])
-        self._inject(self._filter.x[:, 0])
-        self.last_update = UpdateResult(True, math.sqrt(d2))
+        self.last_update = self._jumps.fuse(z)
         return self.estimate
+
+    @property
+    def jumps(self) -> list:
+        """The jumps of the tip detected since the reset (:class:`~needle_opt.jump_detection.JumpDetection`)."""
+        return list(self._jumps.detections)
 
     # ------------------------------------------------------------------ queries
     @property
@@ -488,6 +489,27 @@ class AdaptiveNeedleEKF:
         self._p, self._q = p, q
         self._offset, self._offset_slope = new_offset, new_slope
 
+    def _update(self, z: np.ndarray) -> UpdateResult:
+        P = self._filter.P
+        y = z - self._p
+        d2 = float(y @ np.linalg.solve(P[:3, :3] + self._filter.R, y))
+        if d2 > self._gate:
+            return UpdateResult(False, math.sqrt(d2))
+        nominal = self._p
+        self._filter.update(z[:, None], lambda x: _H, lambda x: nominal[:, None] + x[:3])
+        self._correction = self._filter.x[:, 0].copy()
+        self._inject(self._filter.x[:, 0])
+        return UpdateResult(True, math.sqrt(d2))
+
+    # what the jump detector uses: the needle parameters go back with the pose, but only the pose
+    # covariance is re-opened (a tissue shift is not a change of the needle)
+    def _save_state(self) -> tuple:
+        return (self._p.copy(), self._q.copy(), self._filter.P.copy(), self._scale, self._lag, self._offset, self._offset_slope)
+
+    def _load_state(self, state: tuple) -> None:
+        self._p, self._q, self._filter.P, self._scale, self._lag, self._offset, self._offset_slope = state
+        self._filter.x = np.zeros((_DIM, 1))
+
     def _inject(self, dx: np.ndarray) -> None:
         """Move the error into the nominal state and reset it (with the reset Jacobian on P)."""
         self._p = self._p + dx[:3]
@@ -574,6 +596,7 @@ class NeedleModelBank:
         self.evidence = 0.0  # CUSUM statistic of the learning model's log likelihood ratio, nats
         self.engaged = False
         self.last_update = UpdateResult(False, math.nan)
+        self._history: list[tuple[float, float, bool]] = []  # (μ, evidence, engaged) before each of the last frames
         return self.estimate
 
     def predict(self, command: Any) -> NeedleEstimate:
@@ -595,10 +618,26 @@ class NeedleModelBank:
         sigma = self.options.pose.measurement_sigma
         log_learning = _log_likelihood(self.learning.estimate, sigma, z)
         log_nominal = _log_likelihood(self.nominal.estimate, sigma, z)
+        self._history.append((self.model_probability, self.evidence, self.engaged))
+        del self._history[: -max(self.options.pose.jump_window, 1)]
         self.learning.update(z)
         self.nominal.update(z)
         self.last_update = self.learning.last_update
-        if self.learning.last_update.accepted and self.nominal.last_update.accepted:
+        if self.learning.last_update.jump or self.nominal.last_update.jump:
+            # both models see the same tip: a jump one of them found is re-fused by the other too
+            # (the nominal filter's tighter covariance usually finds it first)
+            for found, other in ((self.learning, self.nominal), (self.nominal, self.learning)):
+                if found.last_update.jump and not other.last_update.jump:
+                    jump = found.jumps[-1]
+                    replayed = other._jumps.recover(jump.onset, jump.displacement, jump.spread)
+                    if replayed is not None:
+                        other.last_update = other.last_update._replace(accepted=replayed.accepted, jump=True)
+            # the window of a detected jump says nothing about the needle: the weights go back to
+            # where they were before it (else the jump would engage the learning model)
+            self.model_probability, self.evidence, self.engaged = self._history[0]
+            self._history.clear()
+            self.last_update = self.last_update._replace(jump=True)
+        elif self.learning.last_update.accepted and self.nominal.last_update.accepted:
             # a gated frame says nothing about which model is right
             switch = self.options.switch_probability
             prior = (1.0 - switch) * self.model_probability + switch * (1.0 - self.model_probability)

@@ -37,8 +37,9 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-from ._validation import as_array, as_float, frozen, strict_options
+from ._validation import as_array, as_float, as_int, frozen, strict_options
 from .errors import InvalidInputError, OptionsError
+from .jump_detection import JumpDetector
 from .kinematics import Pose, _move_scalar, check_controls
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, quat_to_rotvec, quat_conjugate
 
@@ -79,6 +80,15 @@ class EKFOptions:
     gate_probability : float
         Measurements whose Mahalanobis distance exceeds the chi-square(3) quantile of this
         probability are rejected as outliers (``1`` disables gating).
+    jump_window : int
+        Frames per test of the jump detector (:mod:`~needle_opt.jump_detection`: a sudden
+        displacement of the tip, e.g. a tissue shift, is found against the filter's open-loop
+        prediction and the pose covariance re-opened); >= 3, or 0 to switch the detector off.
+    jump_probability : float
+        The detector's false-alarm probability per frame on a consistent filter (Bonferroni over
+        the windows of 3 to ``jump_window`` frames tested at each frame), in (0, 0.5].
+    jump_rotation_sigma : float
+        Orientation uncertainty added when a jump is detected, rad.
 
     The default process noise is deliberately generous: the true needle is never exactly the arc
     model (the measurements behind the defaults are in the README, "How the defaults were chosen").
@@ -93,11 +103,20 @@ class EKFOptions:
     position_noise: float = 0.03
     rotation_noise: float = 0.006
     gate_probability: float = 0.9999
+    jump_window: int = 8
+    jump_probability: float = 1e-3
+    jump_rotation_sigma: float = 0.1
 
     def __post_init__(self) -> None:
+        if as_int("jump_window", self.jump_window, OptionsError, low=0, high=100) in (1, 2):
+            raise OptionsError(f"jump_window must be 0 (off) or an integer in [3, 100], got {self.jump_window!r}")
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name == "gate_probability":
+            if f.name == "jump_window":
+                continue
+            if f.name == "jump_probability":
+                as_float(f.name, value, OptionsError, positive=True, high=0.5)
+            elif f.name == "gate_probability":
                 as_float(f.name, value, OptionsError, positive=True, high=1.0)
             elif f.name == "measurement_sigma":
                 as_float(f.name, value, OptionsError, positive=True)
@@ -149,11 +168,14 @@ class PoseEstimate(Pose):
 
 
 class UpdateResult(NamedTuple):
-    """``(accepted, mahalanobis)`` of one measurement update; ``accepted`` is False for a missing or
-    gated measurement, ``mahalanobis`` is NaN when there was no measurement."""
+    """``(accepted, mahalanobis, jump)`` of one measurement update; ``accepted`` is False for a
+    missing or gated measurement, ``mahalanobis`` is NaN when there was no measurement (both as the
+    frame was first seen), ``jump`` is True when this frame completed a detected jump of the tip
+    (the filter then went back and fused the window again, :mod:`~needle_opt.jump_detection`)."""
 
     accepted: bool
     mahalanobis: float
+    jump: bool = False
 
 
 def pose_error(estimate: Pose, truth: Pose) -> np.ndarray:
@@ -234,6 +256,7 @@ class NeedleEKF:
         self._gate = math.inf if options.gate_probability >= 1.0 else float(chi2.ppf(options.gate_probability, 3))
         self._filter = ExtendedKalmanFilter(dim_x=6, dim_z=3)
         self._filter.R = np.eye(3) * options.measurement_sigma**2
+        self._jumps = JumpDetector(self, options.jump_window, options.jump_probability, options.jump_rotation_sigma, options.measurement_sigma)
         self.reset(initial, initial_covariance)
 
     # ------------------------------------------------------------------ state
@@ -252,6 +275,7 @@ class NeedleEKF:
         self._filter.x = np.zeros((6, 1))
         self._filter.P = cov.copy()
         self.last_update = UpdateResult(False, math.nan)
+        self._jumps.reset()
         return self.estimate
 
     @property
@@ -263,6 +287,11 @@ class NeedleEKF:
     def estimate(self) -> PoseEstimate:
         """Current tip pose estimate with its covariance."""
         return PoseEstimate._trusted_with(self._p, self._q, self._filter.P)
+
+    @property
+    def jumps(self) -> list:
+        """The jumps of the tip detected since the reset (:class:`~needle_opt.jump_detection.JumpDetection`)."""
+        return list(self._jumps.detections)
 
     def nees(self, truth: Pose) -> float:
         """Normalised estimation error squared of ``truth`` (chi-square with 6 dof if consistent)."""
@@ -283,6 +312,12 @@ class NeedleEKF:
             theta = command
         # real numbers within the physics (no bools, strings, complex; length <= MAX_NEEDLE_LENGTH)
         theta, length, curvature = check_controls(theta, length, curvature, where="predict ")
+        self._propagate(theta, length, curvature)
+        if self._jumps.enabled:
+            self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
+        return self.estimate
+
+    def _propagate(self, theta: float, length: float, curvature: float) -> None:
         o = self.options
         F, G = motion_jacobians(self._q, theta, length, curvature)
         Q = G @ np.diag([o.roll_noise**2 * length, o.curvature_noise**2 * length]) @ G.T
@@ -294,21 +329,31 @@ class NeedleEKF:
         P = self._filter.P
         self._filter.P = 0.5 * (P + P.T)
         self._p, self._q = _move_scalar(self._p, self._q, theta, length, curvature)
-        return self.estimate
 
     def update(self, measurement: Any) -> PoseEstimate:
         """Fuse a measured tip position (3,) in mm; ``None`` (a missing frame) is predict-only.
 
         The measurement is rejected (and the state left unchanged) when its squared Mahalanobis
-        distance exceeds the chi-square(3) gate; :attr:`last_update` records which. Returns the estimate.
+        distance exceeds the chi-square(3) gate; :attr:`last_update` records which. A frame that
+        completes a detected jump of the tip (``options.jump_window``) makes the filter fuse the
+        window again from before the jump with a re-opened pose covariance. Returns the estimate.
         """
-        self.last_update = self._update(measurement)
+        if measurement is None:
+            self.last_update = UpdateResult(False, math.nan)
+            return self.estimate
+        z = as_array("measurement", measurement, (3,))
+        self.last_update = self._jumps.fuse(z)
         return self.estimate
 
-    def _update(self, measurement: Any) -> UpdateResult:
-        if measurement is None:
-            return UpdateResult(False, math.nan)
-        z = as_array("measurement", measurement, (3,))
+    # ------------------------------------------------------------------ what the jump detector uses
+    def _save_state(self) -> tuple:
+        return (self._p.copy(), self._q.copy(), self._filter.P.copy())
+
+    def _load_state(self, state: tuple) -> None:
+        self._p, self._q, self._filter.P = state
+        self._filter.x = np.zeros((6, 1))
+
+    def _update(self, z: np.ndarray) -> UpdateResult:
         P = self._filter.P
         S = P[:3, :3] + self._filter.R
         y = z - self._p
@@ -318,6 +363,7 @@ class NeedleEKF:
         nominal = self._p
         self._filter.update(z[:, None], lambda x: _H, lambda x: nominal[:, None] + x[:3])
         dx = self._filter.x[:, 0]
+        self._correction = dx.copy()
         self._inject(dx)
         return UpdateResult(True, math.sqrt(d2))
 

@@ -197,7 +197,8 @@ class TrialMetrics:
     the path errors are measured against the plan being followed at each instant; ``replans``
     counts adopted new plans, ``replan_failures`` replanner calls without one, and
     ``replan_seconds`` / ``replan_seconds_max`` are the median and largest wall time of a replanner
-    call (0 when there was none).
+    call (0 when there was none). ``jumps_detected`` counts the frames at which the estimator
+    reported a detected jump of the tip (``last_update.jump``, :mod:`~needle_opt.jump_detection`).
     """
 
     mean_error: float
@@ -220,6 +221,7 @@ class TrialMetrics:
     replan_failures: int = 0
     replan_seconds: float = 0.0
     replan_seconds_max: float = 0.0
+    jumps_detected: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -440,6 +442,7 @@ def simulate(
     inserted = 0.0
     rows_inserted, true_rows, est_rows, cov_rows = [], [], [], []
     meas_rows, meas_status, outlier_rows = [], [], []
+    jumps = 0
     commands, statuses, times = [], [], []
     trace = [plant.pose.position[None]]
     judge = ClearanceJudge(scene.workspace, scene.obstacles, needle.radius, config.clearance_tolerance)
@@ -463,6 +466,7 @@ def simulate(
         estimate = estimator.update(measurement.position)
         last = getattr(estimator, "last_update", None)
         accepted = True if last is None else bool(last.accepted)
+        jumps += bool(getattr(last, "jump", False))
         status = "dropped" if measurement.position is None else ("accepted" if accepted else "rejected")
         record(measurement.position, status, measurement.outlier)
         if collided:
@@ -550,6 +554,7 @@ def simulate(
         outliers=int(np.sum(outlier_rows)),
         rejected_measurements=sum(s == "rejected" for s in meas_status),
         fallbacks=sum(s == FALLBACK for s in statuses),
+        jumps_detected=jumps,
         **(_replan_metrics(session) if session is not None else {}),
     )
     return Trial(

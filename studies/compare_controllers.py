@@ -433,6 +433,7 @@ def adaptive_summary(records: list[dict]) -> list[dict]:
                     "collisions": sum(bool(r["collided"]) for r in cell),
                     "replans/trial": f"{np.mean([r['replans'] for r in cell]):.2f}",
                     "replan time median / max (ms)": f"{1e3 * np.median(medians):.0f} / {1e3 * replan_times.max():.0f}" if replan_times.size else "–",
+                    "trials with a jump found": f"{sum(r.get('jumps_detected', 0) > 0 for r in cell)}/{len(cell)}",
                     **_reach_columns(cell),
                 })
     return rows

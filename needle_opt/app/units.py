@@ -40,7 +40,7 @@ DIMENSIONLESS = frozenset(
     {
         "trial", "row", "steps", "trials", "samples", "tree_nodes", "avg_tree_nodes", "avg_samples",
         "dropped_frames", "outliers", "rejected_measurements", "fallbacks", "reorientations",
-        "collided", "reached", "success", "rrt_success", "smoothing_success", "lambda", "replans", "replan_failures",
+        "collided", "reached", "success", "rrt_success", "smoothing_success", "lambda", "replans", "replan_failures", "jumps_detected",
         "duty_cycle", "horizon", "targets", "iterations", "inexact",
     }
 )

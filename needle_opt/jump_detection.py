@@ -1,0 +1,279 @@
+r"""Detecting a sudden jump of the tip (a tissue shift) in a filter's frames, and recovering from it.
+
+A Kalman filter tuned for a smoothly bending needle absorbs a sudden displacement of the tip only
+slowly: every frame moves the estimate by the gain's small fraction of the innovation, and part
+of the displacement leaks into the heading, so controllers steer a tip that is not there. A jump
+beyond the outlier gate is worse: every later frame is rejected and the filter never sees the tip
+again. Testing the filter's own innovations does not help much, because they shrink as the
+filter absorbs the jump.
+
+:class:`JumpDetector` therefore tests, at every frame, each run of the last 3 to ``window`` frames
+against the filter's *open-loop* prediction from just before the first of them (what the filter
+would predict had it seen the commands but none of those frames). With residuals
+``r_i = z_i - \hat p_i`` and their predicted position covariances ``P_i``, the mean residual of
+``m`` frames is tested against
+
+.. math::
+
+    \bar C = R / m + \frac{1}{m} \sum_i P_i ,\qquad T = \bar r^T \bar C^{-1} \bar r .
+
+On a consistent filter without a jump ``cov(\bar r) \preceq \bar C`` (the average of the frames'
+error covariances bounds the covariance of their average), so ``T`` is at most a chi-square(3)
+variable; with the threshold at ``\chi^2_3(1 - p / k)`` for the ``k`` runs tested per frame, a
+false alarm has probability at most ``p`` per frame. To stay blind to a single outlier frame the
+statistic of a run is the smallest ``T`` over its leave-one-out subsets, and a run counts only
+when all its frames but at most one agree with its median residual (a jump moves every frame
+the same way, outliers scatter). A jump of ``d`` mm gives
+``T ≈ d^2 / \bar C``; the open-loop ``P_i`` grow quickly with the filter's generous roll noise, so a
+jump of a few σ takes several frames to be found, or is absorbed before it is (the README gives
+the detection rates).
+
+The open-loop predictions are not recomputed: they are the filter's own predictions minus the
+corrections its updates made since the window's start, carried forward through the filter's
+motion Jacobians (``δ ← F δ`` on a command, ``δ ← δ + δx`` on an update), and their covariances are
+propagated the same way (``P ← F P F^T + Q``), exact to the filter's own first order.
+
+On detection the jump's onset is located in the window (the split with the largest
+``|Σ_{i≥j} r_i|² / (n - j)``), the filter goes back to the oldest frame it holds (``window`` frames ago),
+fuses the frames before the onset as they were (bit for bit), then grows its pose covariance by the jump's size
+(``\bar r \bar r^T + \bar C`` of the frames after the onset on the position, ``rotation_sigma²`` on
+the orientation) and fuses the rest again: the estimate lands on the displaced tip within
+the window's averaging (about ``σ/\sqrt{window}``) instead of drifting towards it over tens of
+frames. Needle parameters (a learning filter's curvature scale and lag) keep their covariance: a
+shift of the tissue is not a change of the needle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from scipy.stats import chi2
+
+__all__ = ["JumpDetector", "JumpDetection", "Jumpable"]
+
+_SHORTEST = 3  # frames of the shortest window tested (leave-one-out leaves two)
+_AGREEMENT = float(chi2.ppf(0.9999, 3))  # a frame agrees with its run's median within this Mahalanobis²
+
+
+class Jumpable(Protocol):
+    """What a filter offers :class:`JumpDetector` (internal): its filterpy filter (``_filter.P``,
+    the pose error first: ``[δp, δφ, ...]``), nominal position ``_p``, the correction ``_correction``
+    its last fused frame injected, save/restore of its whole state, and the raw predict and update
+    steps (no detector hooks) for the replay."""
+
+    _filter: Any
+    _p: np.ndarray
+    _correction: np.ndarray
+
+    def _save_state(self) -> Any: ...
+
+    def _load_state(self, state: Any) -> None: ...
+
+    def _propagate(self, theta: float, length: float, curvature: float) -> None: ...
+
+    def _update(self, z: np.ndarray) -> Any: ...
+
+
+@dataclass(frozen=True)
+class JumpDetection:
+    """One detected jump: ``frame`` (the frame that completed the test window) and ``onset`` (the
+    first frame after the jump), both counted from the reset (the entry frame is 0);
+    ``displacement`` (3,) the mean residual of the frames from the onset against the open-loop
+    prediction (world, mm, ≈ the jump) and ``spread`` (3, 3) its ``C̄`` (mm²); ``statistic`` the test
+    value ``T`` (chi-square(3) scale)."""
+
+    frame: int
+    onset: int
+    displacement: np.ndarray
+    spread: np.ndarray
+    statistic: float
+
+
+class _Shadow:
+    """The open-loop prediction from just before one frame: the correction ``delta`` the filter's
+    updates added since (error-state coordinates), its covariance ``P``, and the residuals."""
+
+    __slots__ = ("frame", "P", "delta", "residuals", "covariances")
+
+    def __init__(self, frame: int, P: np.ndarray) -> None:
+        self.frame = frame
+        self.P = P
+        self.delta = np.zeros(len(P))
+        self.residuals: list[np.ndarray] = []
+        self.covariances: list[np.ndarray] = []
+
+
+class JumpDetector:
+    """The jump test and recovery of one filter (see the module docstring).
+
+    Parameters
+    ----------
+    filter : Jumpable
+        The filter it watches (``NeedleEKF`` or ``AdaptiveNeedleEKF``), which calls
+        :meth:`propagated`, :meth:`before_update` and :meth:`after_update`.
+    window : int
+        Frames per test (>= 3; 0 disables the detector).
+    probability : float
+        False-alarm probability per test on a consistent filter, in (0, 1).
+    rotation_sigma : float
+        Orientation uncertainty added on a detected jump, rad (a tissue shift also turns the tip).
+    measurement_sigma : float
+        The filter's position noise per axis, mm.
+    """
+
+    def __init__(self, filter: Jumpable, window: int, probability: float, rotation_sigma: float, measurement_sigma: float) -> None:
+        self._filter = filter
+        self.window = int(window)
+        # every open window of >= _SHORTEST frames is tested at each frame: Bonferroni over them
+        tests = max(self.window - _SHORTEST + 1, 1)
+        self.threshold = float(chi2.ppf(1.0 - probability / tests, 3)) if self.window else math.inf
+        self.rotation_variance = float(rotation_sigma) ** 2
+        self._r = float(measurement_sigma) ** 2
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every window and detection (a new insertion)."""
+        self._shadows: list[_Shadow] = []
+        self._starts: list[tuple[int, Any, int]] = []  # (frame, filter state before it, its event index)
+        self._events: list[tuple[str, Any]] = []  # ("z", position) / ("c", (theta, length, curvature))
+        self._base = 0  # event index of self._events[0]
+        self.frames = 0
+        self.detections: list[JumpDetection] = []
+
+    @property
+    def enabled(self) -> bool:
+        return self.window > 0
+
+    # ------------------------------------------------------------------ hooks of the filter
+    def fuse(self, z: np.ndarray) -> Any:
+        """Fuse the frame ``z`` (3,) through the filter's ``_update`` with the jump test around
+        it; returns its ``UpdateResult`` (``jump=True`` and the replayed ``accepted`` when this
+        frame completed a detected jump)."""
+        f = self._filter
+        if not self.enabled:
+            return f._update(z)
+        self.before_update(z, f._p, f._filter.P)
+        first = f._update(z)
+        replayed = self.after_update(first, f._correction if first.accepted else None)
+        return first if replayed is first else first._replace(accepted=replayed.accepted, jump=True)
+
+    def propagated(self, theta: float, length: float, curvature: float, F: np.ndarray, Q: np.ndarray) -> None:
+        """The filter predicted through a command with error-state Jacobian ``F`` and noise ``Q``."""
+        if not self._starts:
+            return
+        for shadow in self._shadows:
+            shadow.P = F @ shadow.P @ F.T + Q
+            shadow.delta = F @ shadow.delta
+        self._events.append(("c", (theta, length, curvature)))
+
+    def before_update(self, z: np.ndarray, predicted: np.ndarray, P: np.ndarray) -> None:
+        """A frame ``z`` arrives; the filter predicted its position ``predicted`` (3,) with error
+        covariance ``P`` (n, n), before fusing it."""
+        frame = self.frames
+        self._starts.append((frame, self._filter._save_state(), self._base + len(self._events)))
+        self._shadows.append(_Shadow(frame, P))
+        for shadow in self._shadows:
+            shadow.residuals.append(z - predicted + shadow.delta[:3])
+            shadow.covariances.append(shadow.P[:3, :3])
+        self._events.append(("z", np.array(z, dtype=float)))
+        self.frames += 1
+
+    def after_update(self, result: Any, correction: np.ndarray | None) -> Any:
+        """Test the open windows (``correction``: the error the update injected, or None when the
+        frame was not fused); on a jump recover the filter and return the replayed update's
+        result, else ``result``."""
+        if correction is not None:
+            for shadow in self._shadows:
+                shadow.delta = shadow.delta + correction
+        for shadow in self._shadows:  # oldest (longest) first
+            if len(shadow.residuals) < _SHORTEST:
+                break
+            statistic = self._statistic(shadow)
+            if statistic > self.threshold:
+                onset, mean, spread = self._onset(shadow)
+                self.detections.append(JumpDetection(self.frames - 1, onset, mean, spread, statistic))
+                return self.recover(onset, mean, spread)
+        if len(self._shadows[0].residuals) >= self.window:
+            self._shadows.pop(0)
+        self._trim()
+        return result
+
+    def recover(self, onset: int, displacement: np.ndarray, spread: np.ndarray) -> Any:
+        """Re-fuse from before the window with the pose covariance re-opened at frame ``onset``
+        (by ``displacement displacementᵀ + spread`` on the position, mm²); returns the last frame's
+        update result (None if ``onset`` is no longer held)."""
+        held = [entry for entry in self._starts if entry[0] <= onset]
+        if not held:
+            return None
+        first, state, event = self._starts[0]
+        f = self._filter
+        f._load_state(state)
+        frame, result = first, None
+        for kind, value in self._events[event - self._base:]:
+            if kind == "z":
+                if frame == onset:
+                    P = f._filter.P.copy()  # a new array: saved states share the old one
+                    P[:3, :3] += np.outer(displacement, displacement) + spread
+                    P[3:6, 3:6] += np.eye(3) * self.rotation_variance
+                    f._filter.P = P
+                result = f._update(value)
+                frame += 1
+            else:
+                f._propagate(*value)
+        # every window so far contains the jump: test only frames after it
+        self._shadows, self._starts = [], []
+        self._base += len(self._events)
+        self._events = []
+        return result
+
+    # ------------------------------------------------------------------ internals
+    def _statistic(self, shadow: _Shadow) -> float:
+        """``T`` of a run: the smallest over its leave-one-out subsets, and 0 unless all frames
+        but at most one agree with the run's median residual (a jump moves every frame the same
+        way; outlier frames scatter)."""
+        r = np.array(shadow.residuals)
+        P = np.array(shadow.covariances)
+        spread = P + np.eye(3) * self._r
+        off = r - np.median(r, axis=0)
+        d2 = np.einsum("ki,ki->k", off, np.linalg.solve(spread, off[:, :, None])[:, :, 0])
+        agree = d2 <= _AGREEMENT
+        if agree.sum() < len(r) - 1:
+            return 0.0
+        r, P = r[agree], P[agree]
+        if len(r) < _SHORTEST:  # one frame dropped from the shortest run: test the two left
+            m = len(r)
+            mean = r.mean(axis=0)
+            return float(mean @ np.linalg.solve(np.eye(3) * (self._r / m) + P.mean(axis=0), mean))
+        m = len(r) - 1
+        means = (r.sum(axis=0) - r) / m  # (k, 3): each frame left out once
+        cbar = np.eye(3) * (self._r / m) + (P.sum(axis=0) - P) / m
+        return float(np.min(np.einsum("ki,ki->k", means, np.linalg.solve(cbar, means[:, :, None])[:, :, 0])))
+
+    def _onset(self, shadow: _Shadow) -> tuple[int, np.ndarray, np.ndarray]:
+        """First frame after the jump (the split maximising the tail's ``|Σ r|² / count``), with the
+        tail's mean residual (3,) and ``C̄`` (3, 3)."""
+        r = np.array(shadow.residuals)
+        P = np.array(shadow.covariances)
+        best, split = -math.inf, 0
+        for j in range(len(r)):
+            tail = r[j:].sum(axis=0)
+            score = float(tail @ tail) / (len(r) - j)
+            if score > best:
+                best, split = score, j
+        count = len(r) - split
+        return shadow.frame + split, r[split:].mean(axis=0), np.eye(3) * (self._r / count) + P[split:].mean(axis=0)
+
+    def _trim(self) -> None:
+        """Drop saved states and events older than the last ``window`` frames (the window just
+        tested stays recoverable for one more frame: a model bank's other filter may find the
+        jump in it)."""
+        first = self.frames - self.window
+        while self._starts and self._starts[0][0] < first:
+            self._starts.pop(0)
+        drop = self._starts[0][2] - self._base if self._starts else 0
+        if drop > 0:
+            del self._events[:drop]
+            self._base += drop
