@@ -28,17 +28,20 @@ position sigma: the plan must keep its margin for the true tip, not only for the
 the start pose held fixed (:meth:`needle_opt.smoothing.Smoother.solve` with ``fixed_start=True``),
 whose NLP is built once per anatomy by :meth:`TargetTreeReplanner.prepare` before the insertion.
 
-**Best effort** (both replanners, ``best_effort=True`` by default): when the target is out of the
-tip's one-arc reach at the replan curvature (inside the max-curvature torus,
-:func:`needle_opt.reach.nearest_reachable`), no exact plan may exist; then :func:`best_effort_plan`
-returns the one arc, at the full estimated curvature (less ``best_effort_reserve``, default 0:
-every bit held back moves the end away from the target), to the point of that curvature's reach
-nearest the target, if it verifies with the replanner's margin and misses by at most
-``max_target_miss``. When the insertion left is shorter than π/κ (:func:`tree_cannot_connect`: by
-the ball lemma no curvature-bounded path that short enters the torus) it is decided in closed form,
-before any tree time is spent; otherwise after the tree failed. The plan keeps the original target
-(its ``end_error`` is the miss). A target the tree's reduced curvature cannot reach but the full
-one can gets no best-effort plan (the replan fails; the controller keeps the old plan).
+**Best effort** (both replanners, ``best_effort=True``; off by default, see
+:class:`TargetTreeOptions`): when the target is out of the tip's one-arc reach at the replan
+curvature (inside the max-curvature torus, :func:`needle_opt.reach.nearest_reachable`), no exact
+plan may exist; then :func:`best_effort_plan` returns the one arc, at the full estimated curvature
+(less ``best_effort_reserve``, default 0: every bit held back moves the end away from the target),
+to the point of that curvature's reach nearest the target, if it verifies with the replanner's
+margin and misses by at most ``max_target_miss``. The plan keeps the original target (its
+``end_error`` is the miss). A target the tree's reduced curvature cannot reach but the full one can
+gets no best-effort plan (the replan fails; the controller keeps the old plan).
+
+When the insertion left is shorter than π/κ and the target is inside the torus
+(:func:`tree_cannot_connect`: by the ball lemma no curvature-bounded path that short enters it),
+both replanners decide in closed form, before any tree time is spent, with or without best effort;
+otherwise a best effort follows a failed tree.
 """
 
 from __future__ import annotations
@@ -102,7 +105,7 @@ class ReplanOptions:
     max_nodes: int = 2000
     check_spacing: float = 0.25
     sampling_padding: float = 10.0
-    best_effort: bool = True
+    best_effort: bool = False
     max_target_miss: float = 2.0
     best_effort_reserve: float = 0.0
 
@@ -152,7 +155,8 @@ def tree_cannot_connect(reach: NearestReach, remaining_length: float, max_curvat
     """True when no path of curvature <= ``max_curvature`` (1/mm) and at most ``remaining_length``
     mm from the tip reaches the target: it is inside the tip's max-curvature torus
     (:data:`~needle_opt.reach.OUT_OF_REACH`) and the length is below π / κ (the ball lemma: such a
-    path cannot enter the balls of radius 1/κ tangent at the tip), so a tree search is wasted time."""
+    path cannot enter the balls of radius 1/κ tangent at the tip), so a tree search is wasted time
+    (both replanners then skip it, with or without ``best_effort``)."""
     return reach.status == OUT_OF_REACH and remaining_length < math.pi / max_curvature
 
 
@@ -278,8 +282,8 @@ class ArcReplanner:
         if direct is not None and direct.length <= budget:
             return done([direct], "direct arc")
         start = Pose(p0, q0)
-        reach = nearest_reachable(start, target, kmax) if o.best_effort and kmax > 0.0 else None
-        out_of_reach = reach is not None and reach.status == OUT_OF_REACH
+        reach = nearest_reachable(start, target, kmax) if kmax > 0.0 else None
+        out_of_reach = o.best_effort and reach is not None and reach.status == OUT_OF_REACH
 
         def best_effort(why: str) -> ReplanResult:
             margin = o.clearance_margin + o.uncertainty_factor * _sigma(estimate)
@@ -287,8 +291,9 @@ class ArcReplanner:
             new, message = best_effort_plan(start, plan, curvature, margin, budget, o.max_target_miss, max_arc_angle=o.max_arc_angle)
             return ReplanResult(new is not None, f"{message}; {why}", new, time.perf_counter() - start_time)
 
-        if out_of_reach and tree_cannot_connect(reach, budget, kmax):
-            return best_effort(f"the target is out of reach at {kmax:.4f} 1/mm within the {budget:.1f} mm left (closed form, no tree)")
+        if reach is not None and tree_cannot_connect(reach, budget, kmax):
+            why = f"the target is out of reach at {kmax:.4f} 1/mm within the {budget:.1f} mm left (closed form, no tree)"
+            return best_effort(why) if o.best_effort else ReplanResult(False, why, None, time.perf_counter() - start_time)
         if o.time_limit <= time.perf_counter() - start_time:
             return ReplanResult(False, "time limit reached before the search", None, time.perf_counter() - start_time)
         lo = np.minimum(p0, target) - o.sampling_padding
@@ -396,7 +401,11 @@ class TargetTreeOptions:
         the reachable point nearest it at the full estimated curvature (less
         ``best_effort_reserve``; :func:`best_effort_plan`) instead of failing: decided in
         closed form before the tree when no plan within the remaining length can reach it (the ball
-        lemma, below), else after the tree failed.
+        lemma, :func:`tree_cannot_connect`), else after the tree failed. Off by default: in the
+        closed-loop study's mid-insertion shift it did not lower the final error (the controllers
+        chasing the old plan, whose end is the target itself, did as well or better; the measured
+        numbers are in the README). The closed-form skip of a tree that cannot connect applies either
+        way.
     max_target_miss : float
         The replanner's own acceptance limit for such a plan: the largest distance (mm) its end may
         lie from the target. Distinct from ``SimConfig.target_tolerance``, which judges the trial.
@@ -420,7 +429,7 @@ class TargetTreeOptions:
     smoothing_seconds: float = 0.08
     smoothing_segments: int = 8
     smoothing_iterations: int = 60
-    best_effort: bool = True
+    best_effort: bool = False
     max_target_miss: float = 2.0
     best_effort_reserve: float = 0.0
 
@@ -531,8 +540,8 @@ class TargetTreeReplanner:
         margin = o.margin_step * math.ceil((o.clearance_margin + o.uncertainty_factor * _sigma(estimate)) / o.margin_step - 1e-9)
         start = Pose(np.array(estimate.position, dtype=float), np.array(estimate.quaternion, dtype=float))
         self.last = {"tree_seconds": 0.0, "smoothing_seconds": 0.0, "smoothed": 0.0, "best_effort": 0.0}
-        reach = nearest_reachable(start, target, kmax) if o.best_effort and kmax > 0.0 else None
-        out_of_reach = reach is not None and reach.status == OUT_OF_REACH
+        reach = nearest_reachable(start, target, kmax) if kmax > 0.0 else None
+        out_of_reach = o.best_effort and reach is not None and reach.status == OUT_OF_REACH
 
         def best_effort(why: str) -> ReplanResult:
             curvature = scale * needle.max_curvature * (1.0 - o.best_effort_reserve)
@@ -540,8 +549,10 @@ class TargetTreeReplanner:
             self.last["best_effort"] = float(new is not None)
             return ReplanResult(new is not None, f"{message}; {why}", new, time.perf_counter() - start_time)
 
-        if out_of_reach and tree_cannot_connect(reach, budget, kmax):
-            return best_effort(f"the target is out of reach at {kmax:.4f} 1/mm within the {budget:.1f} mm left (closed form, no tree)")
+        if reach is not None and tree_cannot_connect(reach, budget, kmax):
+            # the tree cannot succeed, whether or not a best effort follows: spend no time on it
+            why = f"the target is out of reach at {kmax:.4f} 1/mm within the {budget:.1f} mm left (closed form, no tree)"
+            return best_effort(why) if o.best_effort else ReplanResult(False, why, None, time.perf_counter() - start_time)
         found = self._planner(plan, kmax, margin).plan(rng, start=start)
         tree_seconds = time.perf_counter() - start_time
         self.last["tree_seconds"] = tree_seconds

@@ -205,7 +205,7 @@ def test_target_tree_replanner_returns_the_best_effort_arc_without_the_tree():
     plan, tip = _lost()
     reach = nearest_reachable(tip, plan.target, KMAX)
     assert reach.status == OUT_OF_REACH and reach.miss == pytest.approx(25.0 - math.hypot(15.0, 19.0), abs=1e-9)
-    replanner = TargetTreeReplanner(TargetTreeOptions(uncertainty_factor=0.0))
+    replanner = TargetTreeReplanner(TargetTreeOptions(best_effort=True, uncertainty_factor=0.0))
     result = replanner.replan(tip, 20.0, plan, np.random.default_rng(0))
     assert result.success, result.message
     assert "best effort" in result.message and f"{reach.miss:.2f} mm" in result.message and "no tree" in result.message
@@ -217,13 +217,19 @@ def test_target_tree_replanner_returns_the_best_effort_arc_without_the_tree():
     end = move(tip, *new.triplets[0]).position
     assert np.linalg.norm(end - reach.point) < 1e-9 and new.end_error == pytest.approx(reach.miss, abs=1e-9)
     # with the tree's reserve held back too, the arc runs at 0.85 κmax and misses by more
-    reserved = TargetTreeReplanner(TargetTreeOptions(uncertainty_factor=0.0, best_effort_reserve=0.15)).replan(tip, 20.0, plan, np.random.default_rng(0))
+    reserved = TargetTreeReplanner(TargetTreeOptions(best_effort=True, uncertainty_factor=0.0, best_effort_reserve=0.15)).replan(tip, 20.0, plan, np.random.default_rng(0))
     far = nearest_reachable(tip, plan.target, 0.85 * KMAX)
     assert reserved.success and reserved.plan.end_error == pytest.approx(far.miss, abs=1e-9) and far.miss > reach.miss + 0.5
-    # the same tip with best_effort off: the tree cannot connect, an honest failure (the old behaviour)
-    off = TargetTreeReplanner(TargetTreeOptions(best_effort=False, tree_time_limit=0.02, time_limit=0.05))
+    # the same tip with best_effort off (the default): an honest failure, decided without the tree
+    assert TargetTreeOptions().best_effort is False and ReplanOptions().best_effort is False
+    off = TargetTreeReplanner(TargetTreeOptions(best_effort=False))
     failed = off.replan(tip, 20.0, plan, np.random.default_rng(0))
-    assert not failed.success and failed.plan is None and "best effort" not in failed.message
+    assert not failed.success and failed.plan is None and "best effort" not in failed.message and "no tree" in failed.message
+    assert off.last["tree_seconds"] == 0.0
+    # with more than pi/kmax left a loop could reach it: the tree runs (and fails within its limit)
+    quick = TargetTreeReplanner(TargetTreeOptions(best_effort=False, tree_time_limit=0.02, time_limit=0.05))
+    long = quick.replan(tip, 100.0, plan, np.random.default_rng(0))
+    assert quick.last["tree_seconds"] > 0.0 and ("no tree" not in long.message)
     # in the full reach but out of the tree's: no best effort, no tree time either
     plan, near = _lost(side=4.8)
     result = replanner.replan(near, 20.0, plan, np.random.default_rng(0))
@@ -233,17 +239,17 @@ def test_target_tree_replanner_returns_the_best_effort_arc_without_the_tree():
 def test_best_effort_is_refused_above_the_miss_limit_on_a_collision_and_when_too_long():
     plan, tip = _lost()
     reach = nearest_reachable(tip, plan.target, KMAX)
-    strict = TargetTreeReplanner(TargetTreeOptions(max_target_miss=0.5, uncertainty_factor=0.0)).replan(tip, 20.0, plan, np.random.default_rng(0))
+    strict = TargetTreeReplanner(TargetTreeOptions(best_effort=True, max_target_miss=0.5, uncertainty_factor=0.0)).replan(tip, 20.0, plan, np.random.default_rng(0))
     assert not strict.success and strict.plan is None
     assert "max_target_miss 0.50 mm" in strict.message and f"{reach.miss:.2f} mm" in strict.message
     # a sphere on the arc's middle: the verification refuses it (needle surface inside the sphere)
     middle = move(tip, reach.arc.theta, 0.5 * reach.arc.length, reach.arc.curvature).position
     blocked, _ = _lost((Sphere(middle + [0.0, 0.0, 1.0], 0.8),))
-    result = TargetTreeReplanner(TargetTreeOptions(uncertainty_factor=0.0)).replan(tip, 20.0, blocked, np.random.default_rng(0))
+    result = TargetTreeReplanner(TargetTreeOptions(best_effort=True, uncertainty_factor=0.0)).replan(tip, 20.0, blocked, np.random.default_rng(0))
     assert not result.success and result.plan is None and "verification" in result.message and "clearance" in result.message
     # the same sphere 2.6 mm from the arc (needle surface 1.3 mm clear, margin 0.5 mm): accepted
     aside, _ = _lost((Sphere(middle + [0.0, 0.0, 2.6], 0.8),))
-    assert TargetTreeReplanner(TargetTreeOptions(uncertainty_factor=0.0)).replan(tip, 20.0, aside, np.random.default_rng(0)).success
+    assert TargetTreeReplanner(TargetTreeOptions(best_effort=True, uncertainty_factor=0.0)).replan(tip, 20.0, aside, np.random.default_rng(0)).success
     # a wider margin (as an estimate's sigma makes it) refuses it
     plan_new, message = best_effort_plan(tip, aside, KMAX, 1.5, 20.0, 2.0)
     assert plan_new is None and "clearance" in message
@@ -255,11 +261,11 @@ def test_best_effort_is_refused_above_the_miss_limit_on_a_collision_and_when_too
 def test_arc_replanner_best_effort_and_its_turning_limit():
     plan, tip = _lost()
     reach = nearest_reachable(tip, plan.target, KMAX)
-    result = ArcReplanner(ReplanOptions(uncertainty_factor=0.0)).replan(tip, 20.0, plan, np.random.default_rng(0))
+    result = ArcReplanner(ReplanOptions(best_effort=True, uncertainty_factor=0.0)).replan(tip, 20.0, plan, np.random.default_rng(0))
     assert result.success and "best effort" in result.message and f"{reach.miss:.2f} mm" in result.message
     assert np.linalg.norm(move(tip, *result.plan.triplets[0]).position - reach.point) < 1e-9
     turn = reach.arc.curvature * reach.arc.length
-    tight = ArcReplanner(ReplanOptions(uncertainty_factor=0.0, max_arc_angle=0.5 * turn)).replan(tip, 20.0, plan, np.random.default_rng(0))
+    tight = ArcReplanner(ReplanOptions(best_effort=True, uncertainty_factor=0.0, max_arc_angle=0.5 * turn)).replan(tip, 20.0, plan, np.random.default_rng(0))
     assert not tight.success and "max_arc_angle" in tight.message
 
 
@@ -277,7 +283,7 @@ class _Counting:
     """A replanner that counts its calls (the real one inside)."""
 
     def __init__(self):
-        self.inner = TargetTreeReplanner(TargetTreeOptions(uncertainty_factor=0.0, smooth=False))
+        self.inner = TargetTreeReplanner(TargetTreeOptions(best_effort=True, uncertainty_factor=0.0, smooth=False))
         self.calls = []
 
     def replan(self, estimate, remaining_length, plan, rng):
