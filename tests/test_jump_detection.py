@@ -205,27 +205,15 @@ def test_the_simulator_counts_the_jumps_its_filter_found():
     """A 6 mm tissue shift of the true tip at 20 mm on a straight insertion (σ = 1 mm imaging):
     the loop's filter finds it (``jumps_detected``) and ends on the displaced tip; the same
     insertion without the shift finds none."""
-    from needle_opt import Box, Path, Scene, Sphere
     from needle_opt.plant import PlantOptions
     from needle_opt.sim import SimConfig, simulate
-
-    straight = Path.from_triplets(ENTRY, [(0.0, 1.0, 0.0)] * 50)
-    scene = Scene(Box([-20.0, -60.0, -60.0], [120.0, 60.0, 60.0]), (), Sphere([0.0, 0.0, 0.0], 3.0), (50.0, 0.0, 0.0))
-
-    class Straight:
-        name = "straight"
-
-        def reset(self, plan):
-            pass
-
-        def step(self, estimate, inserted):
-            return Command(0.0, 1.0, 0.0)
+    from tests.test_shift import STRAIGHT, Straight, _scene
 
     found = []
     for shift in ((0.0, 6.0, 0.0, 0.0, 0.0, 0.0), None):
         plant = PlantOptions(model="ideal") if shift is None else PlantOptions(model="ideal", shift_depth=20.0, shift=shift)
         for adaptive in (False, True):
-            trial = simulate(scene, straight, Straight(), SimConfig(plant=plant, adaptive=adaptive), rng=np.random.default_rng(3))
+            trial = simulate(_scene(), STRAIGHT, Straight(), SimConfig(plant=plant, adaptive=adaptive), rng=np.random.default_rng(3))
             found.append(trial.metrics.jumps_detected)
             if shift is not None:
                 assert float(np.linalg.norm(trial.estimated_poses[-1, :3] - trial.true_poses[-1, :3])) < 1.0
