@@ -226,6 +226,13 @@ class ReplanSession:
             clearance = np.full(len(self.path), math.inf)
         self._ahead = np.minimum.accumulate(clearance[::-1])[::-1]  # min over the rest of the plan
 
+    def tip_jumped(self) -> None:
+        """The estimator found a jump of the tip (``last_update.jump``): the estimate the current
+        plan was made from is stale, so the next step may replan at once (no cooldown) and a
+        best-effort plan gets its reach test back."""
+        self._last = -math.inf
+        self.best_effort = False
+
     def step(self, estimate: Pose, inserted: float, budget: float) -> Any:
         """Replan if :func:`replan_reason` says so (and the cooldown and count allow it); returns the
         new plan to follow, or None to keep the current one."""

@@ -466,7 +466,10 @@ def simulate(
         estimate = estimator.update(measurement.position)
         last = getattr(estimator, "last_update", None)
         accepted = True if last is None else bool(last.accepted)
-        jumps += bool(getattr(last, "jump", False))
+        jumped_estimate = bool(getattr(last, "jump", False))
+        jumps += jumped_estimate
+        if jumped_estimate and session is not None:
+            session.tip_jumped()
         status = "dropped" if measurement.position is None else ("accepted" if accepted else "rejected")
         record(measurement.position, status, measurement.outlier)
         if collided:

@@ -218,3 +218,30 @@ def test_the_simulator_counts_the_jumps_its_filter_found():
             if shift is not None:
                 assert float(np.linalg.norm(trial.estimated_poses[-1, :3] - trial.true_poses[-1, :3])) < 1.0
     assert found[0] >= 1 and found[1] >= 1 and found[2:] == [0, 0], found
+
+
+def test_a_found_jump_lets_the_replanning_session_replan_at_once():
+    """After the filter reports a jump, the plan in use was made from a stale estimate: the next
+    step may replan within the cooldown, and a best-effort plan gets its reach test back."""
+    from needle_opt.interfaces import ReplanResult
+    from needle_opt.reference_paths import dbs_plan
+    from needle_opt.replanning import ReplanPolicy, ReplanSession
+
+    class Counting:
+        calls = 0
+
+        def replan(self, estimate, remaining_length, plan, rng):
+            Counting.calls += 1
+            return ReplanResult(False, "no plan (test)", None, 0.0)
+
+    plan = dbs_plan("A")
+    off = Pose(plan.entry.position + 30.0 * plan.entry.rotation_matrix[:, 1], plan.entry.quaternion)  # far beside the plan
+    session = ReplanSession(Counting(), ReplanPolicy(cooldown=4.0), plan, np.random.default_rng(0))
+    session.step(off, 0.0, 100.0)
+    session.step(off, 1.0, 100.0)  # within the cooldown: no call
+    assert Counting.calls == 1
+    session.best_effort = True
+    session.tip_jumped()
+    assert not session.best_effort
+    session.step(off, 1.5, 100.0)
+    assert Counting.calls == 2
