@@ -21,9 +21,9 @@ On a consistent filter without a jump ``cov(\bar r) \preceq \bar C`` (the averag
 error covariances bounds the covariance of their average), so ``T`` is at most a chi-square(3)
 variable; with the threshold at ``\chi^2_3(1 - p / k)`` for the ``k`` runs tested per frame, a
 false alarm has probability at most ``p`` per frame. To stay blind to a single outlier frame the
-statistic of a run is the smallest ``T`` over its leave-one-out subsets, and a run counts only
-when all its frames but at most one agree with its median residual (a jump moves every frame
-the same way, outliers scatter). A jump of ``d`` mm gives
+statistic of a run is the smallest ``T`` over its leave-one-out subsets, or the ``T`` without
+the one frame that disagrees with the run's median residual, and a run with more disagreeing
+frames is no jump (a jump moves every frame the same way, outliers scatter). A jump of ``d`` mm gives
 ``T ≈ d^2 / \bar C``; the open-loop ``P_i`` grow quickly with the filter's generous roll noise, so a
 jump of a few σ takes several frames to be found, or is absorbed before it is (the README gives
 the detection rates).
@@ -231,26 +231,24 @@ class JumpDetector:
 
     # ------------------------------------------------------------------ internals
     def _statistic(self, shadow: _Shadow) -> float:
-        """``T`` of a run: the smallest over its leave-one-out subsets, and 0 unless all frames
-        but at most one agree with the run's median residual (a jump moves every frame the same
-        way; outlier frames scatter)."""
+        """``T`` of a run: the smallest over its leave-one-out subsets when every frame agrees with
+        the run's median residual, that of the subset without the one frame that does not, and 0
+        when more disagree (a jump moves every frame the same way; outlier frames scatter)."""
         r = np.array(shadow.residuals)
-        P = np.array(shadow.covariances)
-        spread = P + np.eye(3) * self._r
-        off = r - np.median(r, axis=0)
-        d2 = np.einsum("ki,ki->k", off, np.linalg.solve(spread, off[:, :, None])[:, :, 0])
-        agree = d2 <= _AGREEMENT
-        if agree.sum() < len(r) - 1:
-            return 0.0
-        r, P = r[agree], P[agree]
-        if len(r) < _SHORTEST:  # one frame dropped from the shortest run: test the two left
-            m = len(r)
-            mean = r.mean(axis=0)
-            return float(mean @ np.linalg.solve(np.eye(3) * (self._r / m) + P.mean(axis=0), mean))
         m = len(r) - 1
         means = (r.sum(axis=0) - r) / m  # (k, 3): each frame left out once
+        # every T_j is at most |mean_j|² m / R (C̄_j ⪰ R / m): most frames stop here, cheaply
+        if float(np.max(np.einsum("ki,ki->k", means, means))) * m / self._r <= self.threshold:
+            return 0.0
+        P = np.array(shadow.covariances)
+        off = r - np.median(r, axis=0)
+        d2 = np.einsum("ki,ki->k", off, np.linalg.solve(P + np.eye(3) * self._r, off[:, :, None])[:, :, 0])
+        disagree = np.flatnonzero(d2 > _AGREEMENT)
+        if disagree.size > 1:
+            return 0.0
         cbar = np.eye(3) * (self._r / m) + (P.sum(axis=0) - P) / m
-        return float(np.min(np.einsum("ki,ki->k", means, np.linalg.solve(cbar, means[:, :, None])[:, :, 0])))
+        t = np.einsum("ki,ki->k", means, np.linalg.solve(cbar, means[:, :, None])[:, :, 0])
+        return float(t[disagree[0]] if disagree.size else np.min(t))
 
     def _onset(self, shadow: _Shadow) -> tuple[int, np.ndarray, np.ndarray]:
         """First frame after the jump (the split maximising the tail's ``|Σ r|² / count``), with the
