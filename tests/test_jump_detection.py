@@ -205,28 +205,43 @@ def test_the_simulator_counts_the_jumps_its_filter_found():
     """A 6 mm tissue shift of the true tip at 20 mm on a straight insertion (σ = 1 mm imaging):
     the loop's filter finds it (``jumps_detected``) and ends on the displaced tip; the same
     insertion without the shift finds none."""
-    from needle_opt import Box, Path, Scene, Sphere
     from needle_opt.plant import PlantOptions
     from needle_opt.sim import SimConfig, simulate
-
-    straight = Path.from_triplets(ENTRY, [(0.0, 1.0, 0.0)] * 50)
-    scene = Scene(Box([-20.0, -60.0, -60.0], [120.0, 60.0, 60.0]), (), Sphere([0.0, 0.0, 0.0], 3.0), (50.0, 0.0, 0.0))
-
-    class Straight:
-        name = "straight"
-
-        def reset(self, plan):
-            pass
-
-        def step(self, estimate, inserted):
-            return Command(0.0, 1.0, 0.0)
+    from tests.test_shift import STRAIGHT, Straight, _scene
 
     found = []
     for shift in ((0.0, 6.0, 0.0, 0.0, 0.0, 0.0), None):
         plant = PlantOptions(model="ideal") if shift is None else PlantOptions(model="ideal", shift_depth=20.0, shift=shift)
         for adaptive in (False, True):
-            trial = simulate(scene, straight, Straight(), SimConfig(plant=plant, adaptive=adaptive), rng=np.random.default_rng(3))
+            trial = simulate(_scene(), STRAIGHT, Straight(), SimConfig(plant=plant, adaptive=adaptive), rng=np.random.default_rng(3))
             found.append(trial.metrics.jumps_detected)
             if shift is not None:
                 assert float(np.linalg.norm(trial.estimated_poses[-1, :3] - trial.true_poses[-1, :3])) < 1.0
     assert found[0] >= 1 and found[1] >= 1 and found[2:] == [0, 0], found
+
+
+def test_a_found_jump_lets_the_replanning_session_replan_at_once():
+    """After the filter reports a jump, the plan in use was made from a stale estimate: the next
+    step may replan within the cooldown, and a best-effort plan gets its reach test back."""
+    from needle_opt.interfaces import ReplanResult
+    from needle_opt.reference_paths import dbs_plan
+    from needle_opt.replanning import ReplanPolicy, ReplanSession
+
+    class Counting:
+        calls = 0
+
+        def replan(self, estimate, remaining_length, plan, rng):
+            Counting.calls += 1
+            return ReplanResult(False, "no plan (test)", None, 0.0)
+
+    plan = dbs_plan("A")
+    off = Pose(plan.entry.position + 30.0 * plan.entry.rotation_matrix[:, 1], plan.entry.quaternion)  # far beside the plan
+    session = ReplanSession(Counting(), ReplanPolicy(cooldown=4.0), plan, np.random.default_rng(0))
+    session.step(off, 0.0, 100.0)
+    session.step(off, 1.0, 100.0)  # within the cooldown: no call
+    assert Counting.calls == 1
+    session.best_effort = True
+    session.tip_jumped()
+    assert not session.best_effort
+    session.step(off, 1.5, 100.0)
+    assert Counting.calls == 2
