@@ -191,9 +191,9 @@ class JumpDetector:
         for shadow in self._shadows:  # oldest (longest) first
             if len(shadow.residuals) < _SHORTEST:
                 break
-            statistic = self._statistic(shadow)
+            statistic, outlier = self._statistic(shadow)
             if statistic > self.threshold:
-                onset, mean, spread = self._onset(shadow)
+                onset, mean, spread = self._onset(shadow, outlier)
                 self.detections.append(JumpDetection(self.frames - 1, onset, mean, spread, statistic))
                 return self.recover(onset, mean, spread)
         if len(self._shadows[0].residuals) >= self.window:
@@ -230,31 +230,38 @@ class JumpDetector:
         return result
 
     # ------------------------------------------------------------------ internals
-    def _statistic(self, shadow: _Shadow) -> float:
+    def _statistic(self, shadow: _Shadow) -> tuple[float, int | None]:
         """``T`` of a run: the smallest over its leave-one-out subsets when every frame agrees with
         the run's median residual, that of the subset without the one frame that does not, and 0
-        when more disagree (a jump moves every frame the same way; outlier frames scatter)."""
+        when more disagree (a jump moves every frame the same way; outlier frames scatter); with
+        the index in the run of the frame left out as an outlier (None when every frame agrees)."""
         r = np.array(shadow.residuals)
         m = len(r) - 1
         means = (r.sum(axis=0) - r) / m  # (k, 3): each frame left out once
         # every T_j is at most |mean_j|² m / R (C̄_j ⪰ R / m): most frames stop here, cheaply
         if float(np.max(np.einsum("ki,ki->k", means, means))) * m / self._r <= self.threshold:
-            return 0.0
+            return 0.0, None
         P = np.array(shadow.covariances)
         off = r - np.median(r, axis=0)
         d2 = np.einsum("ki,ki->k", off, np.linalg.solve(P + np.eye(3) * self._r, off[:, :, None])[:, :, 0])
         disagree = np.flatnonzero(d2 > _AGREEMENT)
         if disagree.size > 1:
-            return 0.0
+            return 0.0, None
         cbar = np.eye(3) * (self._r / m) + (P.sum(axis=0) - P) / m
         t = np.einsum("ki,ki->k", means, np.linalg.solve(cbar, means[:, :, None])[:, :, 0])
-        return float(t[disagree[0]] if disagree.size else np.min(t))
+        if disagree.size:
+            return float(t[disagree[0]]), int(disagree[0])
+        return float(np.min(t)), None
 
-    def _onset(self, shadow: _Shadow) -> tuple[int, np.ndarray, np.ndarray]:
+    def _onset(self, shadow: _Shadow, outlier: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
         """First frame after the jump (the split maximising the tail's ``|Σ r|² / count``), with the
-        tail's mean residual (3,) and ``C̄`` (3, 3)."""
-        r = np.array(shadow.residuals)
-        P = np.array(shadow.covariances)
+        tail's mean residual (3,) and ``C̄`` (3, 3), all without the run's frame ``outlier`` (an
+        index in the run): the test left it out, and kept here a single 25 mm outlier after a
+        6 mm jump became the onset and the size of the re-opened covariance, so the replay fused
+        it and the estimate sat on the outlier until a second, spurious jump was found."""
+        keep = [i for i in range(len(shadow.residuals)) if i != outlier]
+        r = np.array(shadow.residuals)[keep]
+        P = np.array(shadow.covariances)[keep]
         best, split = -math.inf, 0
         for j in range(len(r)):
             tail = r[j:].sum(axis=0)
@@ -262,7 +269,7 @@ class JumpDetector:
             if score > best:
                 best, split = score, j
         count = len(r) - split
-        return shadow.frame + split, r[split:].mean(axis=0), np.eye(3) * (self._r / count) + P[split:].mean(axis=0)
+        return shadow.frame + keep[split], r[split:].mean(axis=0), np.eye(3) * (self._r / count) + P[split:].mean(axis=0)
 
     def _trim(self) -> None:
         """Drop saved states and events older than the last ``window`` frames (the window just

@@ -133,6 +133,26 @@ def test_one_outlier_frame_is_not_a_jump():
     assert ekf.jumps == []
 
 
+def test_an_outlier_just_after_a_jump_does_not_steer_the_recovery():
+    """The frame the test left out as an outlier must be left out of the onset and size too: with
+    a 25 mm outlier in the frame after a 6 mm jump, the re-opened covariance once took the
+    outlier's size, the replay fused it and the estimate sat ~24 mm off for three frames until a
+    second (spurious) "jump" back was found. Now: one jump, of the right size, and the error
+    stays below 4 mm (4 σ of one frame) after it is found."""
+    options = EKFOptions()
+    jump = np.array([0.0, 6.0, 0.0])
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        commands = _commands(60, rng)
+        poses = _truth(commands, options, rng, jump_at=30, jump=jump)
+        ekf = NeedleEKF(ENTRY, options)
+        err = _run(ekf, commands, poses, rng, outliers=(31,))  # the jump is in frame 31, the outlier in 32
+        assert len(ekf.jumps) == 1, (seed, ekf.jumps)
+        found = ekf.jumps[0]
+        assert float(np.linalg.norm(found.displacement - jump)) < 2.5, (seed, found)
+        assert err[found.frame - 1 : found.frame + 10].max() < 4.0, (seed, err[28:45])
+
+
 def test_without_a_detection_the_detector_changes_nothing():
     """The detector's shadows must not touch the filter: same estimates and covariances as with
     the detector off, bit for bit, on an insertion where it finds nothing."""
