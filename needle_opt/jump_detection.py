@@ -77,7 +77,7 @@ class Jumpable(Protocol):
     def _update(self, z: np.ndarray) -> Any: ...
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class JumpDetection:
     """One detected jump: ``frame`` (the frame that completed the test window) and ``onset`` (the
     first frame after the jump), both counted from the reset (the entry frame is 0);
@@ -90,6 +90,22 @@ class JumpDetection:
     displacement: np.ndarray
     spread: np.ndarray
     statistic: float
+
+    # the generated __eq__ compares the array fields with ``==`` inside a tuple comparison, which
+    # raises "truth value of an array is ambiguous"; compare them by value instead (unhashable,
+    # like the arrays they hold)
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, JumpDetection):
+            return NotImplemented
+        return (
+            self.frame == other.frame
+            and self.onset == other.onset
+            and self.statistic == other.statistic
+            and np.array_equal(self.displacement, other.displacement)
+            and np.array_equal(self.spread, other.spread)
+        )
+
+    __hash__ = None  # type: ignore[assignment]
 
 
 class _Shadow:

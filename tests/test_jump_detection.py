@@ -153,6 +153,36 @@ def test_an_outlier_just_after_a_jump_does_not_steer_the_recovery():
         assert err[found.frame - 1 : found.frame + 10].max() < 4.0, (seed, err[28:45])
 
 
+def test_a_filter_copied_mid_insertion_finds_the_same_jumps():
+    """A deep copy and a pickled copy (the experiment runner may pickle) taken just before a jump
+    continue exactly like the original, and their detections compare equal by value (a dataclass
+    with array fields used to raise "truth value of an array is ambiguous" on ``==``)."""
+    import copy
+    import pickle
+
+    rng = np.random.default_rng(3)
+    commands = _commands(60, rng)
+    poses = _truth(commands, EKFOptions(), rng, jump_at=30, jump=[0.0, 6.0, 0.0])
+    frames = [pose.position + rng.normal(0.0, 1.0, 3) for pose in poses]
+    ekf = NeedleEKF(ENTRY, EKFOptions())
+    ekf.update(ENTRY.position)
+    for command, z in zip(commands[:29], frames[:29]):
+        ekf.predict(command)
+        ekf.update(z)
+    copies = [copy.deepcopy(ekf), pickle.loads(pickle.dumps(ekf))]
+    for f in [ekf, *copies]:
+        for command, z in zip(commands[29:], frames[29:]):
+            f.predict(command)
+            f.update(z)
+    assert len(ekf.jumps) == 1
+    for f in copies:
+        np.testing.assert_array_equal(f.estimate.position, ekf.estimate.position)
+        np.testing.assert_array_equal(f.covariance, ekf.covariance)
+        assert f.jumps == ekf.jumps
+    moved = replace(ekf.jumps[0], displacement=ekf.jumps[0].displacement + 1e-9)
+    assert moved != ekf.jumps[0]
+
+
 def test_without_a_detection_the_detector_changes_nothing():
     """The detector's shadows must not touch the filter: same estimates and covariances as with
     the detector off, bit for bit, on an insertion where it finds nothing."""
