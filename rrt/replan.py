@@ -417,7 +417,7 @@ class TargetTreeOptions:
         the full curvature anyway.
     """
 
-    clearance_margin: float = 0.5
+    clearance_margin: float = 1.0  # as the planner's and the smoother's: 0.5 mm let the loop's tracking error touch (README, mid-insertion shift)
     uncertainty_factor: float = 1.0
     margin_step: float = 0.25
     curvature_reserve: float = 0.15
