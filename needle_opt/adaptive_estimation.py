@@ -587,6 +587,7 @@ class NeedleModelBank:
         self.evidence = 0.0
         self.engaged = False
         self.last_update = UpdateResult(False, math.nan)
+        self._detections: list = []
 
     def reset(self, entry_pose: Pose, covariance: Any = None) -> NeedleEstimate:
         """Start an insertion at ``entry_pose`` (``covariance``: the learning filter's (8, 8) prior)."""
@@ -597,6 +598,7 @@ class NeedleModelBank:
         self.engaged = False
         self.last_update = UpdateResult(False, math.nan)
         self._history: list[tuple[float, float, bool]] = []  # (μ, evidence, engaged) before each of the last frames
+        self._detections: list = []
         return self.estimate
 
     def predict(self, command: Any) -> NeedleEstimate:
@@ -626,6 +628,7 @@ class NeedleModelBank:
         if self.learning.last_update.jump or self.nominal.last_update.jump:
             # both models see the same tip: a jump one of them found is re-fused by the other too
             # (the nominal filter's tighter covariance usually finds it first)
+            self._detections.append(next(m._jumps.detections[-1] for m in (self.nominal, self.learning) if m.last_update.jump))
             for found, other in ((self.learning, self.nominal), (self.nominal, self.learning)):
                 if found.last_update.jump and not other.last_update.jump:
                     jump = found.jumps[-1]
@@ -648,6 +651,13 @@ class NeedleModelBank:
             if self.evidence > self.options.engage_threshold:
                 self.engaged = True  # latched: a needle shown to be off-nominal stays learnt
         return self.estimate
+
+    @property
+    def jumps(self) -> list:
+        """The jumps of the tip the bank reported since the reset, one per frame with
+        ``last_update.jump``: the detection of the member that found it (the nominal one's when
+        both did), like :attr:`~needle_opt.estimation.NeedleEKF.jumps` of a single filter."""
+        return list(self._detections)
 
     @property
     def estimate(self) -> NeedleEstimate:

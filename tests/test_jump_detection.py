@@ -183,6 +183,26 @@ def test_a_filter_copied_mid_insertion_finds_the_same_jumps():
     assert moved != ekf.jumps[0]
 
 
+def test_the_model_bank_lists_the_jumps_it_reported():
+    """The simulator's default estimator answers ``jumps`` like the single filters: one entry per
+    frame at which it reported a jump (the member's detection that found it), none after a reset."""
+    rng = np.random.default_rng(4)
+    commands = _commands(60, rng)
+    poses = _truth(commands, EKFOptions(), rng, jump_at=30, jump=[0.0, 6.0, 0.0])
+    bank = NeedleModelBank(Needle(), AdaptiveOptions())
+    bank.reset(ENTRY)
+    reported = []
+    bank.update(ENTRY.position)
+    for command, truth in zip(commands, poses):
+        bank.predict(command)
+        bank.update(truth.position + rng.normal(0.0, 1.0, 3))
+        reported += [bank.jumps[-1].frame] if bank.last_update.jump else []
+    assert len(reported) == 1 and [jump.frame for jump in bank.jumps] == reported
+    assert bank.jumps[0] in bank.nominal.jumps + bank.learning.jumps
+    bank.reset(ENTRY)
+    assert bank.jumps == []
+
+
 def test_without_a_detection_the_detector_changes_nothing():
     """The detector's shadows must not touch the filter: same estimates and covariances as with
     the detector off, bit for bit, on an insertion where it finds nothing."""
