@@ -22,8 +22,10 @@ error covariances bounds the covariance of their average), so ``T`` is at most a
 variable; with the threshold at ``\chi^2_3(1 - p / k)`` for the ``k`` runs tested per frame, a
 false alarm has probability at most ``p`` per frame. To stay blind to a single outlier frame the
 statistic of a run is the smallest ``T`` over its leave-one-out subsets, or the ``T`` without
-the one frame that disagrees with the run's median residual, and a run with more disagreeing
-frames is no jump (a jump moves every frame the same way, outliers scatter). A jump of ``d`` mm gives
+the one frame that disagrees with the run's median residual (then against ``\chi^2_3(1 - p / (k n))``
+for a run of ``n`` frames: the data chose which of ``n`` to leave out, so the bound needs one more
+Bonferroni factor), and a run with more disagreeing frames is no jump (a jump moves every frame the
+same way, outliers scatter). A jump of ``d`` mm gives
 ``T ≈ d^2 / \bar C``; the open-loop ``P_i`` grow quickly with the filter's generous roll noise, so a
 jump of a few σ takes several frames to be found, or is absorbed before it is (the README gives
 the detection rates).
@@ -146,6 +148,8 @@ class JumpDetector:
         # every open window of >= _SHORTEST frames is tested at each frame: Bonferroni over them
         tests = max(self.window - _SHORTEST + 1, 1)
         self.threshold = float(chi2.ppf(1.0 - probability / tests, 3)) if self.window else math.inf
+        # the run's statistic when the one frame left out was chosen by the data (k frames, k choices)
+        self._one_out = {k: float(chi2.ppf(1.0 - probability / (tests * k), 3)) for k in range(_SHORTEST, self.window + 1)}
         self.rotation_variance = float(rotation_sigma) ** 2
         self._r = float(measurement_sigma) ** 2
         self.reset()
@@ -208,7 +212,8 @@ class JumpDetector:
             if len(shadow.residuals) < _SHORTEST:
                 break
             statistic, outlier = self._statistic(shadow)
-            if statistic > self.threshold:
+            # a frame left out because the data singled it out is one of k choices: Bonferroni again
+            if statistic > (self.threshold if outlier is None else self._one_out[len(shadow.residuals)]):
                 onset, mean, spread = self._onset(shadow, outlier)
                 self.detections.append(JumpDetection(self.frames - 1, onset, mean, spread, statistic))
                 return self.recover(onset, mean, spread)

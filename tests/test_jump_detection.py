@@ -315,3 +315,28 @@ def test_a_found_jump_lets_the_replanning_session_replan_at_once():
     assert not session.best_effort
     session.step(off, 1.5, 100.0)
     assert Counting.calls == 2
+
+
+def test_a_run_with_one_frame_left_out_by_the_data_meets_a_stricter_threshold():
+    """The frame left out as an outlier is chosen by the data (one of the run's n frames), so that
+    run's T must pass χ²₃(1 − p/(k n)), not χ²₃(1 − p/k): a T between the two is no jump."""
+    from scipy.stats import chi2
+
+    from needle_opt.jump_detection import JumpDetector, _Shadow
+
+    detector = JumpDetector(None, window=8, probability=1e-3, rotation_sigma=0.1, measurement_sigma=1.0)
+    k = 6  # runs of 3..8 frames tested per frame
+    assert detector.threshold == pytest.approx(chi2.ppf(1.0 - 1e-3 / k, 3))
+    assert detector._one_out[5] == pytest.approx(chi2.ppf(1.0 - 1e-3 / (k * 5), 3))
+    for target, found in ((0.5 * (detector.threshold + detector._one_out[5]), False), (detector._one_out[5] + 1.0, True)):
+        shadow = _Shadow(0, np.zeros((6, 6)))
+        size = math.sqrt(target / 4.0)  # four agreeing frames, P = 0: T = |mean|² / (R / 4)
+        shadow.residuals = [np.array([size, 0.0, 0.0])] * 4 + [np.array([30.0, 0.0, 0.0])]
+        shadow.covariances = [np.zeros((3, 3))] * 5
+        statistic, outlier = detector._statistic(shadow)
+        assert outlier == 4 and statistic == pytest.approx(target) and statistic > detector.threshold
+        recovered = []
+        detector._shadows = [shadow]
+        detector.recover = lambda onset, displacement, spread: recovered.append(onset) or "recovered"
+        assert detector.after_update("as fused", None) == ("recovered" if found else "as fused")
+        assert bool(recovered) is found
