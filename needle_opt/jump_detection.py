@@ -135,7 +135,7 @@ class JumpDetector:
     window : int
         Frames per test (>= 3; 0 disables the detector).
     probability : float
-        False-alarm probability per test on a consistent filter, in (0, 1).
+        False-alarm probability per frame on a consistent filter, in (0, 1).
     rotation_sigma : float
         Orientation uncertainty added on a detected jump, rad (a tissue shift also turns the tip).
     measurement_sigma : float
@@ -178,7 +178,9 @@ class JumpDetector:
         self.before_update(z, f._p, f._filter.P)
         first = f._update(z)
         replayed = self.after_update(first, f._correction if first.accepted else None)
-        return first if replayed is first else first._replace(accepted=replayed.accepted, jump=True)
+        if replayed is first:
+            return first
+        return first._replace(accepted=replayed is not None and replayed.accepted, jump=True)
 
     def propagated(self, theta: float, length: float, curvature: float, F: np.ndarray, Q: np.ndarray) -> None:
         """The filter predicted through a command with error-state Jacobian ``F`` and noise ``Q``."""
@@ -216,16 +218,18 @@ class JumpDetector:
             if statistic > (self.threshold if outlier is None else self._one_out[len(shadow.residuals)]):
                 onset, mean, spread = self._onset(shadow, outlier)
                 self.detections.append(JumpDetection(self.frames - 1, onset, mean, spread, statistic))
-                return self.recover(onset, mean, spread)
+                return self.recover(onset, mean, spread, skip=None if outlier is None else shadow.frame + outlier)
         if len(self._shadows[0].residuals) >= self.window:
             self._shadows.pop(0)
         self._trim()
         return result
 
-    def recover(self, onset: int, displacement: np.ndarray, spread: np.ndarray) -> Any:
+    def recover(self, onset: int, displacement: np.ndarray, spread: np.ndarray, skip: int | None = None) -> Any:
         """Re-fuse from before the window with the pose covariance re-opened at frame ``onset``
-        (by ``displacement displacementᵀ + spread`` on the position, mm²); returns the last frame's
-        update result (None if ``onset`` is no longer held)."""
+        (by ``displacement displacementᵀ + spread`` on the position, mm²), leaving out frame
+        ``skip`` (the test's outlier: the re-opened covariance would let the gate accept it);
+        returns the last frame's update result (None when that frame was the one left out, or if
+        ``onset`` is no longer held)."""
         held = [entry for entry in self._starts if entry[0] <= onset]
         if not held:
             return None
@@ -240,7 +244,7 @@ class JumpDetector:
                     P[:3, :3] += np.outer(displacement, displacement) + spread
                     P[3:6, 3:6] += np.eye(3) * self.rotation_variance
                     f._filter.P = P
-                result = f._update(value)
+                result = f._update(value) if frame != skip else None
                 frame += 1
             else:
                 f._propagate(*value)

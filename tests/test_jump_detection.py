@@ -337,6 +337,8 @@ def test_a_run_with_one_frame_left_out_by_the_data_meets_a_stricter_threshold():
         assert outlier == 4 and statistic == pytest.approx(target) and statistic > detector.threshold
         recovered = []
         detector._shadows = [shadow]
-        detector.recover = lambda onset, displacement, spread: recovered.append(onset) or "recovered"
+        detector.recover = lambda onset, displacement, spread, skip=None: recovered.append((onset, skip)) or "recovered"
         assert detector.after_update("as fused", None) == ("recovered" if found else "as fused")
         assert bool(recovered) is found
+        if found:
+            assert recovered == [(0, 4)]  # the outlier frame is left out of the replay too
