@@ -396,6 +396,13 @@ class TargetTreeOptions:
         independent verification of the result checks the whole needle).
     smoothing_iterations : int
         IPOPT iteration limit of one fixed-start smoothing (>= 1).
+    tree_iterations : int or None
+        ``None`` (default): the budgets above are wall-clock ones, as a clinical loop needs, so on
+        a loaded machine a replan may end differently for the same seed. An integer makes the
+        replan **reproducible** (for studies): the tree stops after this many iterations (the
+        README says how many fill the wall-clock limit), the smoothing after
+        ``smoothing_iterations`` IPOPT iterations, and the smoothing runs whenever the plan has
+        more than one arc. Its time is then measured, not bounded.
     best_effort : bool
         When the target is out of the one-arc reach at the tree's curvature, return the one arc to
         the reachable point nearest it at the full estimated curvature (less
@@ -429,6 +436,7 @@ class TargetTreeOptions:
     smoothing_seconds: float = 0.08
     smoothing_segments: int = 8
     smoothing_iterations: int = 60
+    tree_iterations: int | None = None
     best_effort: bool = False
     max_target_miss: float = 2.0
     best_effort_reserve: float = 0.0
@@ -449,6 +457,8 @@ class TargetTreeOptions:
         as_float("smoothing_seconds", self.smoothing_seconds, E, positive=True)
         as_int("smoothing_segments", self.smoothing_segments, E, low=2)
         as_int("smoothing_iterations", self.smoothing_iterations, E, low=1)
+        if self.tree_iterations is not None:
+            as_int("tree_iterations", self.tree_iterations, E, low=1)
 
 
 class TargetTreeReplanner:
@@ -499,7 +509,8 @@ class TargetTreeReplanner:
             # no pruning re-solves and no inner points: one bounded solve (a violation found by the
             # verification keeps the tree's plan)
             options = SmoothingOptions(
-                clearance_margin=o.clearance_margin, entry_cone=None, max_iterations=o.smoothing_iterations, max_seconds=o.smoothing_seconds,
+                clearance_margin=o.clearance_margin, entry_cone=None, max_iterations=o.smoothing_iterations,
+                max_seconds=o.smoothing_seconds if o.tree_iterations is None else None,  # reproducible: iterations only
                 intermediate_points=0, pruning_rounds=0,
             )
             self._smoothers[key] = Smoother(self._scene(plan), o.smoothing_segments, options, needle=reduced)
@@ -514,7 +525,9 @@ class TargetTreeReplanner:
             if len(self._planners) >= 16:
                 self._planners.pop(next(iter(self._planners)))
             needle = replace(plan.needle, max_curvature=kmax)
-            self._planners[key] = RRTPlanner(scene, needle, RRTOptions(clearance_margin=margin, time_limit=self.options.tree_time_limit))
+            o = self.options
+            budget = {"time_limit": o.tree_time_limit} if o.tree_iterations is None else {"time_limit": None, "max_iterations": o.tree_iterations}
+            self._planners[key] = RRTPlanner(scene, needle, RRTOptions(clearance_margin=margin, **budget))
         return self._planners[key]
 
     def prepare(self, plan: Plan) -> None:
@@ -568,7 +581,7 @@ class TargetTreeReplanner:
             return ReplanResult(False, why, None, time.perf_counter() - start_time)
         how = f"tree from the target ({len(new.triplets)} arcs, {new.length:.1f} mm)"
         left = o.time_limit - (time.perf_counter() - start_time)
-        if o.smooth and (len(new.triplets) > 1 or o.smooth_single_arcs) and left >= o.smoothing_reserve:
+        if o.smooth and (len(new.triplets) > 1 or o.smooth_single_arcs) and (o.tree_iterations is not None or left >= o.smoothing_reserve):
             smoothed, why = self._smoothed(new, plan, kmax, margin, budget)
             self.last["smoothing_seconds"] = time.perf_counter() - start_time - tree_seconds
             if smoothed is not None:

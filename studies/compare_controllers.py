@@ -377,7 +377,7 @@ def run_trial(condition: dict, rng: np.random.Generator) -> dict:
         from needle_opt.estimation import NeedleEKF
 
         estimator = ShiftToldEKF(NeedleEKF(plan.entry, config.filter_options()), config.plant)
-    replanner = _replanner(condition.get("_replan_margin")) if config.replan else None
+    replanner = _replanner(condition.get("_replan_margin"), condition.get("_replan_iterations")) if config.replan else None
     trial = simulate(None, plan, controller, config, rng=rng, estimator=estimator, replanner=replanner)
     record = trial.metrics.as_dict()
     if condition["fault"].startswith("entry 3mm 5deg"):
@@ -401,11 +401,13 @@ def run_trial(condition: dict, rng: np.random.Generator) -> dict:
 
 
 @functools.lru_cache(maxsize=None)
-def _replanner(margin: float | None = None):
-    """The study's replanner (its default options, or ``clearance_margin=margin`` mm)."""
+def _replanner(margin: float | None = None, iterations: int | None = None):
+    """The study's replanner: its default options, with ``clearance_margin=margin`` mm and
+    ``tree_iterations=iterations`` (reproducible replans) when given."""
     from rrt.replan import TargetTreeOptions, TargetTreeReplanner
 
-    return TargetTreeReplanner() if margin is None else TargetTreeReplanner(TargetTreeOptions(clearance_margin=margin))
+    changes = {k: v for k, v in (("clearance_margin", margin), ("tree_iterations", iterations)) if v is not None}
+    return TargetTreeReplanner(TargetTreeOptions(**changes))
 
 
 def adaptive_summary(records: list[dict]) -> list[dict]:
@@ -525,7 +527,7 @@ def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out
     from needle_opt.experiment import run_experiment
 
     conditions = [
-        {"controller": c, "path": p, "fault": f, "loop": loop, "_paths": str(paths_dir.resolve()), **({"_replan_margin": args.replan_margin} if args.replan_margin is not None else {})}
+        {"controller": c, "path": p, "fault": f, "loop": loop, "_paths": str(paths_dir.resolve()), **({"_replan_margin": args.replan_margin} if args.replan_margin is not None else {}), **({"_replan_iterations": args.replan_iterations} if args.replan_iterations is not None else {})}
         for f in faults for p in names for c in ADAPTIVE_CONTROLLERS for loop in LOOPS + TOLD_LOOPS
         if loop in args.loops and (not loop.endswith("+replan") or f in REPLAN_FAULTS) and (loop not in TOLD_LOOPS or f in SHIFT_FAULTS)
     ]
@@ -720,6 +722,7 @@ def main(argv=None, prog=None) -> None:
     parser.add_argument("--out", default="results")
     parser.add_argument("--adaptive", action="store_true", help="run the needle-learning / replanning comparison instead (see above)")
     parser.add_argument("--replan-margin", type=float, default=None, help="with --adaptive: the replanner's clearance margin, mm (default: TargetTreeOptions' own)")
+    parser.add_argument("--replan-iterations", type=int, default=None, help="with --adaptive: bound the replanner's tree by iterations instead of wall time (reproducible replans; TargetTreeOptions.tree_iterations)")
     parser.add_argument("--loops", default=",".join(LOOPS + TOLD_LOOPS), help=f"with --adaptive: comma-separated subset of {', '.join(LOOPS + TOLD_LOOPS)} (the told loops run under the shift conditions only)")
     args = parser.parse_args(argv)
     args.loops = tuple(loop.strip() for loop in args.loops.split(",") if loop.strip())

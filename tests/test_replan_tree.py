@@ -208,3 +208,32 @@ def test_an_unengaged_learning_estimate_replans_like_todays_loop():
     assert replan_reason(pose, *args) is None
     assert replan_reason(unengaged, *args) is None  # applied scale 1.0: reachable, as today
     assert replan_reason(engaged, *args) == TARGET_OUT_OF_REACH  # 0.25 kmax < 0.31 kmax needed
+
+
+def test_an_iteration_budget_makes_a_replan_reproducible_under_any_load(monkeypatch):
+    """``TargetTreeOptions(tree_iterations=N)``: the same seed gives the same plan on a quiet machine
+    and on one where every clock reading advances 50 ms (a heavily loaded one), where the
+    wall-clock budgets of the default options run out before the tree is grown."""
+    import itertools
+    import time
+
+    scene, _ = _corridor()
+    start = Pose.looking_along([10.0, 4.5, 0.3], [1.0, 0.0, 0.02], up=[0.3, 0.2, 1.0])
+    plan = Plan(start, (Triplet(0.0, 50.0, 0.0),), NEEDLE, scene.target, scene)
+    reproducible = TargetTreeOptions(tree_iterations=20000)
+    quiet = TargetTreeReplanner(reproducible).replan(start, 90.0, plan, np.random.default_rng(1))
+    assert quiet.success, quiet.message
+    ticks = itertools.count()
+    monkeypatch.setattr(time, "perf_counter", lambda: 0.05 * next(ticks))
+    loaded = TargetTreeReplanner(reproducible).replan(start, 90.0, plan, np.random.default_rng(1))
+    timed = TargetTreeReplanner(TargetTreeOptions()).replan(start, 90.0, plan, np.random.default_rng(1))
+    monkeypatch.undo()
+    assert loaded.success and loaded.plan.triplets == quiet.plan.triplets
+    assert np.array_equal(loaded.plan.entry.position, quiet.plan.entry.position)
+    assert not timed.success and "time limit" in timed.message
+
+
+def test_bad_tree_iterations_name_the_field():
+    for value in (0, -3, 1.5, True, "100"):
+        with pytest.raises(OptionsError, match="tree_iterations"):
+            TargetTreeOptions(tree_iterations=value)
