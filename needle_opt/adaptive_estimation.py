@@ -380,8 +380,7 @@ class AdaptiveNeedleEKF:
         if not (math.isfinite(theta) and math.isfinite(length) and math.isfinite(curvature)) or length < 0 or curvature < 0:
             raise InvalidInputError(f"command needs finite theta, length >= 0 and curvature >= 0, got {theta}, {length}, {curvature}")
         self._propagate(theta, length, curvature)
-        if self._jumps.enabled:
-            self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
+        self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
         return self.estimate
 
     def update(self, measurement: Any) -> NeedleEstimate:

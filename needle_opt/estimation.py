@@ -313,8 +313,7 @@ class NeedleEKF:
         # real numbers within the physics (no bools, strings, complex; length <= MAX_NEEDLE_LENGTH)
         theta, length, curvature = check_controls(theta, length, curvature, where="predict ")
         self._propagate(theta, length, curvature)
-        if self._jumps.enabled:
-            self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
+        self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
         return self.estimate
 
     def _propagate(self, theta: float, length: float, curvature: float) -> None:

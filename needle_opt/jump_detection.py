@@ -183,7 +183,8 @@ class JumpDetector:
         return first._replace(accepted=replayed is not None and replayed.accepted, jump=True)
 
     def propagated(self, theta: float, length: float, curvature: float, F: np.ndarray, Q: np.ndarray) -> None:
-        """The filter predicted through a command with error-state Jacobian ``F`` and noise ``Q``."""
+        """The filter predicted through a command with error-state Jacobian ``F`` and noise ``Q``
+        (nothing to do when no frame is held: before the first frame, after a recovery, or off)."""
         if not self._starts:
             return
         for shadow in self._shadows:
@@ -230,8 +231,7 @@ class JumpDetector:
         ``skip`` (the test's outlier: the re-opened covariance would let the gate accept it);
         returns the last frame's update result (None when that frame was the one left out, or if
         ``onset`` is no longer held)."""
-        held = [entry for entry in self._starts if entry[0] <= onset]
-        if not held:
+        if not self._starts or self._starts[0][0] > onset:
             return None
         first, state, event = self._starts[0]
         f = self._filter

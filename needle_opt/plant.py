@@ -87,15 +87,19 @@ class PlantOptions:
         as_float("curvature_noise", self.curvature_noise, OptionsError, nonnegative=True)
         as_float("roll_noise", self.roll_noise, OptionsError, nonnegative=True)
         as_float("torsional_lag", self.torsional_lag, OptionsError, nonnegative=True, high=math.pi)
-        if not (isinstance(self.boundary_depth, (int, float)) and not isinstance(self.boundary_depth, bool) and self.boundary_depth > 0.0):
-            raise OptionsError(f"boundary_depth must be a positive number of mm (inf: no boundary), got {self.boundary_depth!r}")
+        _depth_or_never("boundary_depth", self.boundary_depth, "no boundary")
         as_float("boundary_scale", self.boundary_scale, OptionsError, positive=True, high=10.0)
-        if not (isinstance(self.shift_depth, (int, float)) and not isinstance(self.shift_depth, bool) and self.shift_depth > 0.0):
-            raise OptionsError(f"shift_depth must be a positive number of mm (inf: no shift), got {self.shift_depth!r}")
+        _depth_or_never("shift_depth", self.shift_depth, "no shift")
         shift = as_array("shift", self.shift, (6,), OptionsError)
         if float(np.linalg.norm(shift[3:])) >= math.pi:
             raise OptionsError(f"shift rotation [rx, ry, rz] must turn less than pi rad, got {shift[3:].tolist()}")
         object.__setattr__(self, "shift", tuple(float(v) for v in shift))
+
+
+def _depth_or_never(name: str, value: object, never: str) -> None:
+    """An inserted length: a positive number of mm, ``inf`` for never (``as_float`` refuses inf)."""
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0.0):
+        raise OptionsError(f"{name} must be a positive number of mm (inf: {never}), got {value!r}")
 
 
 class NeedlePlant:

@@ -160,6 +160,13 @@ def tree_cannot_connect(reach: NearestReach, remaining_length: float, max_curvat
     return reach.status == OUT_OF_REACH and remaining_length < math.pi / max_curvature
 
 
+def _no_tree_reason(reach: NearestReach | None, remaining_length: float, max_curvature: float) -> str | None:
+    """Why no tree is grown (:func:`tree_cannot_connect`), or None when one may succeed."""
+    if reach is not None and tree_cannot_connect(reach, remaining_length, max_curvature):
+        return f"the target is out of reach at {max_curvature:.4f} 1/mm within the {remaining_length:.1f} mm left (closed form, no tree)"
+    return None
+
+
 def best_effort_plan(
     start: Pose,
     plan: Plan,
@@ -291,8 +298,8 @@ class ArcReplanner:
             new, message = best_effort_plan(start, plan, curvature, margin, budget, o.max_target_miss, max_arc_angle=o.max_arc_angle)
             return ReplanResult(new is not None, f"{message}; {why}", new, time.perf_counter() - start_time)
 
-        if reach is not None and tree_cannot_connect(reach, budget, kmax):
-            why = f"the target is out of reach at {kmax:.4f} 1/mm within the {budget:.1f} mm left (closed form, no tree)"
+        why = _no_tree_reason(reach, budget, kmax)
+        if why is not None:  # the tree cannot succeed, whether or not a best effort follows
             return best_effort(why) if o.best_effort else ReplanResult(False, why, None, time.perf_counter() - start_time)
         if o.time_limit <= time.perf_counter() - start_time:
             return ReplanResult(False, "time limit reached before the search", None, time.perf_counter() - start_time)
@@ -562,9 +569,8 @@ class TargetTreeReplanner:
             self.last["best_effort"] = float(new is not None)
             return ReplanResult(new is not None, f"{message}; {why}", new, time.perf_counter() - start_time)
 
-        if reach is not None and tree_cannot_connect(reach, budget, kmax):
-            # the tree cannot succeed, whether or not a best effort follows: spend no time on it
-            why = f"the target is out of reach at {kmax:.4f} 1/mm within the {budget:.1f} mm left (closed form, no tree)"
+        why = _no_tree_reason(reach, budget, kmax)
+        if why is not None:  # the tree cannot succeed, whether or not a best effort follows
             return best_effort(why) if o.best_effort else ReplanResult(False, why, None, time.perf_counter() - start_time)
         found = self._planner(plan, kmax, margin).plan(rng, start=start)
         tree_seconds = time.perf_counter() - start_time

@@ -526,8 +526,9 @@ def _paired_row(row: dict, d: dict, name: str, baseline: str) -> dict:
 def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out: Path) -> None:
     from needle_opt.experiment import run_experiment
 
+    replanner = {k: v for k, v in (("_replan_margin", args.replan_margin), ("_replan_iterations", args.replan_iterations)) if v is not None}
     conditions = [
-        {"controller": c, "path": p, "fault": f, "loop": loop, "_paths": str(paths_dir.resolve()), **({"_replan_margin": args.replan_margin} if args.replan_margin is not None else {}), **({"_replan_iterations": args.replan_iterations} if args.replan_iterations is not None else {})}
+        {"controller": c, "path": p, "fault": f, "loop": loop, "_paths": str(paths_dir.resolve()), **replanner}
         for f in faults for p in names for c in ADAPTIVE_CONTROLLERS for loop in LOOPS + TOLD_LOOPS
         if loop in args.loops and (not loop.endswith("+replan") or f in REPLAN_FAULTS) and (loop not in TOLD_LOOPS or f in SHIFT_FAULTS)
     ]
