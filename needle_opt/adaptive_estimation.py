@@ -72,7 +72,8 @@ _DIM = 8
 _S, _L = 6, 7  # indices of the curvature scale and the lag in the error state
 _H = np.hstack([np.eye(3), np.zeros((3, _DIM - 3))])
 _TWO_PI = 2.0 * math.pi
-_SELECTIONS = ("switch", "mixture")
+_SELECTIONS = ("switch", "mixture", "grid")
+_SCALE_GRID = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -125,6 +126,10 @@ class AdaptiveOptions:
         evidence for the learning model is significant (a CUSUM test on the frames' log likelihood
         ratio, see ``engage_threshold``), then the learning model for the rest of the insertion;
         ``"mixture"`` hands them the probability-weighted mixture of both from the first frame.
+        ``"grid"``: the simulator runs :class:`~needle_opt.scale_bank.CurvatureScaleBank` instead,
+        one pose EKF per scale of ``scale_grid`` weighed by Bayes' rule (prior: ``initial_scale`` ±
+        ``initial_scale_sigma``; per-frame switch probability ``switch_probability``); it learns the
+        scale, not the lag.
     engage_threshold : float
         ``model_selection="switch"``: the CUSUM statistic (nats) at which the learning model is
         engaged: ``S = max(0, S + log p_learning(z) - log p_nominal(z))`` over the frames, engaged
@@ -145,6 +150,7 @@ class AdaptiveOptions:
     switch_probability: float = 0.01
     model_selection: str = "switch"
     engage_threshold: float = 2.0
+    scale_grid: tuple = _SCALE_GRID
 
     def __post_init__(self) -> None:
         if not isinstance(self.pose, EKFOptions):
@@ -159,6 +165,13 @@ class AdaptiveOptions:
         as_float("engage_threshold", self.engage_threshold, OptionsError, positive=True)
         if not isinstance(self.model_selection, str) or self.model_selection not in _SELECTIONS:
             raise OptionsError(f"model_selection must be one of {_SELECTIONS}, got {self.model_selection!r:.40}")
+        grid = self.scale_grid
+        if not isinstance(grid, tuple) or not 1 <= len(grid) <= 41:
+            raise OptionsError(f"scale_grid must be a tuple of 1 to 41 scales, got {grid!r:.80}")
+        values = [as_float(f"scale_grid[{k}]", v, OptionsError, positive=True, high=10.0) for k, v in enumerate(grid)]
+        if any(b <= a for a, b in zip(values, values[1:])):
+            raise OptionsError(f"scale_grid must be strictly increasing, got {grid!r:.80}")
+        object.__setattr__(self, "scale_grid", tuple(values))
         for name in ("certainty_weighting", "model_bank"):
             if not isinstance(getattr(self, name), bool):
                 raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r:.40}")
@@ -373,12 +386,7 @@ class AdaptiveNeedleEKF:
         """Propagate through the executed command (``theta`` rad, ``length`` mm, ``curvature`` 1/mm:
         a :class:`~needle_opt.interfaces.Command` or any ``(theta, length, curvature)`` triple)."""
         self._require_started()
-        try:
-            theta, length, curvature = (float(command[0]), float(command[1]), float(command[2]))
-        except (TypeError, ValueError, IndexError):
-            raise InvalidInputError(f"command must be (theta, length, curvature), got {command!r:.80}") from None
-        if not (math.isfinite(theta) and math.isfinite(length) and math.isfinite(curvature)) or length < 0 or curvature < 0:
-            raise InvalidInputError(f"command needs finite theta, length >= 0 and curvature >= 0, got {theta}, {length}, {curvature}")
+        theta, length, curvature = command_triple(command)
         self._propagate(theta, length, curvature)
         self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
         return self.estimate
@@ -523,6 +531,18 @@ class AdaptiveNeedleEKF:
         P = reset @ self._filter.P @ reset.T
         self._filter.P = 0.5 * (P + P.T)
         self._filter.x = np.zeros((_DIM, 1))
+
+
+def command_triple(command: Any) -> tuple[float, float, float]:
+    """An executed command ``(theta, length, curvature)`` (a :class:`~needle_opt.interfaces.Command`
+    or any triple) as floats: finite, ``length >= 0``, ``curvature >= 0``, else :class:`InvalidInputError`."""
+    try:
+        theta, length, curvature = (float(command[0]), float(command[1]), float(command[2]))
+    except (TypeError, ValueError, IndexError):
+        raise InvalidInputError(f"command must be (theta, length, curvature), got {command!r:.80}") from None
+    if not (math.isfinite(theta) and math.isfinite(length) and math.isfinite(curvature)) or length < 0 or curvature < 0:
+        raise InvalidInputError(f"command needs finite theta, length >= 0 and curvature >= 0, got {theta}, {length}, {curvature}")
+    return theta, length, curvature
 
 
 def _with_needle(position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray, learnt: NeedleEstimate, weight: float) -> NeedleEstimate:

@@ -41,6 +41,7 @@ import numpy as np
 from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
 from .adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleModelBank
+from .scale_bank import CurvatureScaleBank
 from .estimation import EKFOptions, NeedleEKF
 from .interfaces import FALLBACK, OK, STOP_STATUSES, Command
 from .judge import ClearanceJudge
@@ -105,8 +106,9 @@ class SimConfig:
         torsional lag, weighed by the data; ``needle_filter.model_bank=False``: the learning
         filter alone), whose :class:`~needle_opt.adaptive_estimation.NeedleEstimate` lets the
         controllers use the estimated κ and roll once the data show the needle is off-nominal
-        (``needle_filter.model_selection``). False: the plain pose EKF, exactly as before the
-        switch existed.
+        (``needle_filter.model_selection``; ``"grid"`` runs
+        :class:`~needle_opt.scale_bank.CurvatureScaleBank` instead). False: the plain pose EKF,
+        exactly as before the switch existed.
     needle_filter : AdaptiveOptions
         Priors and random walks of the needle parameters (its ``pose`` part is replaced by
         :meth:`filter_options`, as for the plain EKF).
@@ -419,7 +421,12 @@ def simulate(
         _check_protocol(replanner, "replanner", ("replan",), "replan(estimate, remaining_length, plan, rng)")
     if estimator is None and config.adaptive:
         filter_options = config.needle_filter_options()
-        estimator = (NeedleModelBank if filter_options.model_bank else AdaptiveNeedleEKF)(needle, filter_options)
+        if not filter_options.model_bank:
+            estimator = AdaptiveNeedleEKF(needle, filter_options)
+        elif filter_options.model_selection == "grid":
+            estimator = CurvatureScaleBank(needle, filter_options)
+        else:
+            estimator = NeedleModelBank(needle, filter_options)
     elif estimator is None:
         estimator = NeedleEKF(path.entry, config.filter_options())
     else:

@@ -7,7 +7,10 @@ Conditions (the true needle): κmax −20 %, κmax +20 %, 30° torsional lag, an
 (curvature scale 1.0, then 0.8 from half the path length on), the boundary twice: with the default
 random walk of the scale (``AdaptiveOptions.scale_noise``) and with the previous, slower one
 (0.01/√mm), to show what the walk buys, and the lag twice: with the default prior of the lag
-(``AdaptiveOptions.initial_lag_sigma``) and with the previous, wider one (0.35 rad). Per trial the *convergence depth*
+(``AdaptiveOptions.initial_lag_sigma``) and with the previous, wider one (0.35 rad). The
+conditions ending in ", grid" run the curvature-scale bank instead
+(``AdaptiveOptions(model_selection="grid")``, :class:`~needle_opt.scale_bank.CurvatureScaleBank`):
+its estimate is the posterior mean of the scale over its grid, and it is what the controllers get. Per trial the *convergence depth*
 is the insertion after which the scale estimate stays within ±0.1 (and ±0.05) of the truth (for
 the boundary: after the boundary, of the new scale), and for the lag after which the roll-bias
 estimate stays within 0.1 rad (5.7°) of the true one.
@@ -31,7 +34,9 @@ import numpy as np
 
 from studies._common import markdown_table, out_dir
 
-CONDITIONS = ("kmax-20%", "kmax+20%", "lag 30deg", "lag 30deg, prior 0.35", "boundary 1.0->0.8", "boundary, walk 0.01")
+CONDITIONS = ("kmax-20%", "kmax+20%", "lag 30deg", "lag 30deg, prior 0.35", "boundary 1.0->0.8", "boundary, walk 0.01",
+              "kmax-20%, grid", "kmax+20%, grid", "boundary 1.0->0.8, grid")
+GRID = ", grid"  # the curvature-scale bank (model_selection="grid") instead of the model bank
 SLOW_WALK = 0.01  # the scale's random walk before it was sized for a tissue boundary, 1/sqrt(mm)
 WIDE_LAG_PRIOR = 0.35  # the lag's prior sigma before it was narrowed (rad)
 STUDY_SEED = 17
@@ -64,6 +69,7 @@ class RecordingEstimator:
 def plant_options(condition: str, length: float):
     from needle_opt.plant import PlantOptions
 
+    condition = condition.removesuffix(GRID)
     return {
         "kmax-20%": PlantOptions(curvature_scale=0.8),
         "kmax+20%": PlantOptions(curvature_scale=1.2),
@@ -75,6 +81,7 @@ def plant_options(condition: str, length: float):
 
 
 def true_scale(condition: str, inserted: np.ndarray, length: float) -> np.ndarray:
+    condition = condition.removesuffix(GRID)
     if condition == "kmax-20%":
         return np.full(inserted.shape, 0.8)
     if condition == "kmax+20%":
@@ -98,6 +105,7 @@ def run(trials: int):
     from mpc import RecedingHorizonController
     from needle_opt import dbs_scene
     from needle_opt.adaptive_estimation import NeedleModelBank
+    from needle_opt.scale_bank import CurvatureScaleBank
     from dataclasses import replace
 
     from needle_opt.reference_paths import dbs_plan
@@ -113,8 +121,11 @@ def run(trials: int):
                 config = replace(config, needle_filter=replace(config.needle_filter, scale_noise=SLOW_WALK))
             elif condition == "lag 30deg, prior 0.35":
                 config = replace(config, needle_filter=replace(config.needle_filter, initial_lag_sigma=WIDE_LAG_PRIOR))
+            elif condition.endswith(GRID):
+                config = replace(config, needle_filter=replace(config.needle_filter, model_selection="grid"))
+            bank = CurvatureScaleBank if condition.endswith(GRID) else NeedleModelBank  # what adaptive=True runs
             for t in range(trials):
-                estimator = RecordingEstimator(NeedleModelBank(plan.needle, config.needle_filter_options()))  # what adaptive=True runs
+                estimator = RecordingEstimator(bank(plan.needle, config.needle_filter_options()))
                 trial = simulate(None, plan, controller, config, rng=np.random.default_rng([STUDY_SEED, k, t]), estimator=estimator)
                 rows = np.array(estimator.rows)
                 inserted = trial.inserted[: len(rows)]
@@ -156,27 +167,15 @@ def convergence(runs) -> list[dict]:
 def figure(runs, file: Path) -> None:
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
+    fig, axes = plt.subplots(1, 3, figsize=(19, 5.0))
     grid = np.arange(0.0, 71.0, 1.0)
     colors = {"kmax-20%": "tab:blue", "kmax+20%": "tab:red", "boundary 1.0->0.8": "tab:green", "boundary, walk 0.01": "tab:olive", "lag 30deg": "tab:purple"}
-    ax = axes[0]
-    for condition in ("kmax-20%", "kmax+20%", "boundary 1.0->0.8", "boundary, walk 0.01"):
-        curves = np.array([np.interp(grid, r["inserted"], r["rows"][:, 0], right=np.nan) for r in runs[condition]])
-        sigmas = np.array([np.interp(grid, r["inserted"], r["rows"][:, 1], right=np.nan) for r in runs[condition]])
-        mean = np.nanmean(curves, axis=0)
-        style = ":" if condition == "boundary, walk 0.01" else "-"
-        ax.plot(grid, mean, color=colors[condition], lw=2, ls=style, label=f"{condition}: estimate (mean of {len(curves)})")
-        if style == ":":
-            continue  # the same truth as the boundary above; its band would hide the others
-        ax.fill_between(grid, mean - np.nanmean(sigmas, axis=0), mean + np.nanmean(sigmas, axis=0), color=colors[condition], alpha=0.15)
-        truth = true_scale(condition, grid, float(np.mean([r["length"] for r in runs[condition]])))
-        ax.plot(grid, truth, color=colors[condition], ls="--", lw=1)
-    ax.set_xlabel("inserted length (mm)")
-    ax.set_ylabel("curvature scale (true / nominal κmax)")
-    ax.set_title("curvature scale: estimate ± filter σ (band), truth dashed", fontsize=10)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    ax = axes[1]
+    for ax, conditions, title in (
+        (axes[0], ("kmax-20%", "kmax+20%", "boundary 1.0->0.8", "boundary, walk 0.01"), "learning filter (model bank): scale ± filter σ, truth dashed"),
+        (axes[1], ("kmax-20%" + GRID, "kmax+20%" + GRID, "boundary 1.0->0.8" + GRID), "curvature-scale bank (grid): posterior mean ± σ, truth dashed"),
+    ):
+        _scale_panel(ax, runs, grid, colors, conditions, title)
+    ax = axes[2]
     for condition, color, style in (("lag 30deg", colors["lag 30deg"], "-"), ("lag 30deg, prior 0.35", "tab:pink", ":")):
         curves = np.array([np.interp(grid, r["inserted"], np.degrees(r["rows"][:, 2]), right=np.nan) for r in runs[condition]])
         lags = np.array([np.interp(grid, r["inserted"], np.degrees(r["rows"][:, 3]), right=np.nan) for r in runs[condition]])
@@ -193,11 +192,32 @@ def figure(runs, file: Path) -> None:
     ax.set_ylim(-55.0, 32.0)  # room for the legend below the curves
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(alpha=0.3)
-    fig.suptitle("Needle-learning EKF in the closed loop (MPC, paths A and B, σ = 1 mm imaging)", fontsize=11)
+    fig.suptitle("Learning the needle in the closed loop (MPC, paths A and B, σ = 1 mm imaging)", fontsize=11)
     fig.tight_layout()
     file.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(file, dpi=130)
     plt.close(fig)
+
+
+def _scale_panel(ax, runs, grid, colors, conditions, title) -> None:
+    for condition in conditions:
+        base = condition.removesuffix(GRID)
+        curves = np.array([np.interp(grid, r["inserted"], r["rows"][:, 0], right=np.nan) for r in runs[condition]])
+        sigmas = np.array([np.interp(grid, r["inserted"], r["rows"][:, 1], right=np.nan) for r in runs[condition]])
+        mean = np.nanmean(curves, axis=0)
+        style = ":" if base == "boundary, walk 0.01" else "-"
+        ax.plot(grid, mean, color=colors[base], lw=2, ls=style, label=f"{base}: estimate (mean of {len(curves)})")
+        if style == ":":
+            continue  # the same truth as the boundary above; its band would hide the others
+        ax.fill_between(grid, mean - np.nanmean(sigmas, axis=0), mean + np.nanmean(sigmas, axis=0), color=colors[base], alpha=0.15)
+        truth = true_scale(condition, grid, float(np.mean([r["length"] for r in runs[condition]])))
+        ax.plot(grid, truth, color=colors[base], ls="--", lw=1)
+    ax.set_xlabel("inserted length (mm)")
+    ax.set_ylabel("curvature scale (true / nominal κmax)")
+    ax.set_ylim(0.55, 1.45)  # the same axis on both scale panels
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
 
 
 def main(argv=None) -> None:

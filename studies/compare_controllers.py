@@ -17,8 +17,9 @@ ideal-plant    the effective-curvature arc instead of literal duty cycling
 each with the plain EKF (today's loop, ``adaptive=False``), the needle model bank of
 ``SimConfig(adaptive=True)`` (its default switch: the nominal model until the evidence says the
 needle is off-nominal, then the learning filter), the bank's mixture from the first frame
-("adaptive-mixture": ``AdaptiveOptions(model_selection="mixture")``), and the plain EKF or the
-bank with replanning, under
+("adaptive-mixture": ``AdaptiveOptions(model_selection="mixture")``), the curvature-scale bank
+("adaptive-grid": ``AdaptiveOptions(model_selection="grid")``, one pose EKF per candidate scale
+weighed by Bayes), and the plain EKF or the bank with replanning, under
 
 =================  ==========================================================
 nominal            as above
@@ -40,7 +41,7 @@ at 15mm
 =================  ==========================================================
 
 The loops: ``EKF`` (today's), ``EKF+replan``, ``adaptive``, ``adaptive-mixture``,
-``adaptive+replan`` (``--loops`` picks a subset), and for the shift conditions only the diagnosis
+``adaptive-grid``, ``adaptive+replan``, ``adaptive-grid+replan`` (``--loops`` picks a subset), and for the shift conditions only the diagnosis
 ``EKF told`` / ``EKF told+replan`` (:class:`ShiftToldEKF`, the EKF told the shift; the record's
 ``reach_error_bound`` is :func:`error_bound` at the displaced tip); replanning
 (``SimConfig(replan=True)``) uses ``rrt.TargetTreeReplanner`` (the tree from the target back to
@@ -88,7 +89,8 @@ STUDY_SEED = 6
 ADAPTIVE_CONTROLLERS = ("look-ahead L=6", "MPC")
 SHIFT_FAULTS = ("shift 3mm 5deg at 25mm", "shift 3mm 5deg at 25mm obstacle", "shift 3mm 5deg at 15mm")  # mid-insertion disturbances
 ADAPTIVE_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)
-LOOPS = ("EKF", "EKF+replan", "adaptive", "adaptive-mixture", "adaptive+replan")
+LOOPS = ("EKF", "EKF+replan", "adaptive", "adaptive-mixture", "adaptive-grid", "adaptive+replan", "adaptive-grid+replan")
+_SELECTION_OF_LOOP = {"adaptive-mixture": "mixture", "adaptive-grid": "grid", "adaptive-grid+replan": "grid"}  # else the bank's default switch
 TOLD_LOOPS = ("EKF told", "EKF told+replan")  # diagnosis of the shift conditions: the EKF is told the shift
 REPLAN_FAULTS = ("nominal", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)  # where replanning is compared (on/off)
 
@@ -98,7 +100,7 @@ ENTRY_SHIFT, ENTRY_TURN = 3.0, math.radians(5.0)  # the large entry deviation: m
 
 def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=None):
     """The trial settings of ``fault`` for ``loop`` ("EKF": today's loop; "EKF+replan"; "adaptive";
-    "adaptive-mixture"; "adaptive+replan"); ``length`` is the plan's length (mm), where the tissue boundary lies at its
+    "adaptive-mixture"; "adaptive-grid"; "adaptive+replan"; "adaptive-grid+replan"); ``length`` is the plan's length (mm), where the tissue boundary lies at its
     half; ``plan`` is needed by "entry 3mm 5deg" (its deviation is aimed against the plan's bend)."""
     from dataclasses import replace
 
@@ -123,8 +125,8 @@ def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=Non
     else:
         config = _fault_config("lag-30deg" if fault == "lag 30deg" else fault)  # the adaptive study's name of the same fault
     config = replace(config, adaptive=loop.startswith("adaptive"), replan=loop.endswith("+replan"))
-    if loop == "adaptive-mixture":  # the model bank's mixture from the first frame instead of its switch
-        config = replace(config, needle_filter=replace(config.needle_filter, model_selection="mixture"))
+    if loop in _SELECTION_OF_LOOP:  # the bank's mixture from the first frame, or the curvature-scale bank
+        config = replace(config, needle_filter=replace(config.needle_filter, model_selection=_SELECTION_OF_LOOP[loop]))
     return config
 
 
@@ -474,19 +476,6 @@ def _paired(records: list[dict], a: dict, b: dict) -> dict:
     return row
 
 
-def _reach_columns(cell: list[dict]) -> dict:
-    """The independent reach check of an entry-deviation cell (empty for other conditions)."""
-    if "plan_infeasible" not in cell[0]:
-        return dict.fromkeys(("original plan infeasible (check)", "target arc free", "target arc κ/κmax max", "plan ahead in cone (min)"), "–")
-    kappa = np.array([r["reach_target_kappa"] for r in cell], dtype=float)
-    return {
-        "original plan infeasible (check)": f"{sum(bool(r['plan_infeasible']) for r in cell)}/{len(cell)}",
-        "target arc free": f"{sum(bool(r['reach_target_free']) for r in cell)}/{len(cell)}",
-        "target arc κ/κmax max": f"{kappa.max():.2f}",
-        "plan ahead in cone (min)": f"{100.0 * min(r['reach_plan_fraction'] for r in cell):.0f} %",
-    }
-
-
 def paired_wins(records: list[dict], loop: str = "adaptive") -> list[dict]:
     """MPC vs look-ahead L=6 with the same loop, paired by path, fault and trial (same seeds):
     difference ± standard error of the paired differences."""
@@ -538,9 +527,11 @@ def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out
     )
     write_csv(out / "adaptive.csv", [{k: v for k, v in r.items() if not k.startswith("_")} for r in records])
     text = "# Closed loop beyond the paper: needle-learning EKF and replanning\n\n" + markdown_table(adaptive_summary(records))
-    for loop in ("adaptive", "adaptive-mixture"):
+    for loop in ("adaptive", "adaptive-mixture", "adaptive-grid"):
         if any(r["loop"] == loop for r in records):
-            text += f"\n## {loop} vs today's loop (plain EKF), paired seeds (difference ± standard error)\n\n" + markdown_table(paired_loops(records, loop))
+            against_ekf = paired_loops(records, loop)  # empty without the EKF loop in --loops
+            if against_ekf:
+                text += f"\n## {loop} vs today's loop (plain EKF), paired seeds (difference ± standard error)\n\n" + markdown_table(against_ekf)
             text += f"\n## MPC vs look-ahead L=6, both {loop}, paired seeds (difference ± standard error)\n\n" + markdown_table(paired_wins(records, loop))
     text += f"\n{args.trials} trials per controller, loop, path and condition; {len(names)} paths (A, B and {len(names) - 2} random targets).\n"
     (out / "adaptive.md").write_text(text)
