@@ -166,8 +166,10 @@ class AdaptiveOptions:
         if not isinstance(self.model_selection, str) or self.model_selection not in _SELECTIONS:
             raise OptionsError(f"model_selection must be one of {_SELECTIONS}, got {self.model_selection!r:.40}")
         grid = self.scale_grid
-        if not isinstance(grid, tuple) or not 1 <= len(grid) <= 41:
-            raise OptionsError(f"scale_grid must be a tuple of 1 to 41 scales, got {grid!r:.80}")
+        if isinstance(grid, np.ndarray) and grid.ndim == 1:
+            grid = tuple(grid.tolist())
+        if not isinstance(grid, (tuple, list)) or not 1 <= len(grid) <= 41:
+            raise OptionsError(f"scale_grid must be a sequence of 1 to 41 scales, got {grid!r:.80}")
         values = [as_float(f"scale_grid[{k}]", v, OptionsError, positive=True, high=10.0) for k, v in enumerate(grid)]
         if any(b <= a for a, b in zip(values, values[1:])):
             raise OptionsError(f"scale_grid must be strictly increasing, got {grid!r:.80}")

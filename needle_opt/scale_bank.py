@@ -64,8 +64,9 @@ class CurvatureScaleBank:
     members : list of NeedleEKF
         One pose filter per scale.
     last_update : UpdateResult
-        The most probable member's outcome of the last frame (``jump``: members holding at least
-        half of the posterior found a jump of the tip within the detector's window).
+        The most probable member's outcome of the last frame (``jump``: within the detector's
+        window, the member most probable before it, or members then holding at least half of the
+        posterior, found a jump of the tip).
     """
 
     name = "curvature-scale bank"
@@ -135,15 +136,17 @@ class CurvatureScaleBank:
             member.update(z)
         # members far from the true scale drift away from the data, which their own detectors may
         # read as a jump (such a member re-centres itself: a fresh candidate). The tip jumped when
-        # the members that found a jump within the detector's window hold half of the posterior;
-        # they need not all find it at the same frame.
+        # the member most probable before the detector's window found a jump within it, or the
+        # members that did held half of the posterior then (they need not find it at one frame).
         self._frame += 1
         window = max(self.options.pose.jump_window, 1)
         for k, member in enumerate(self.members):
             if member.last_update.jump:
                 self._found[k] = self._frame
         self._found = {k: f for k, f in self._found.items() if self._frame - f < window}
-        jumped = bool(self._found) and float(sum(self.weights[k] for k in self._found)) >= 0.5
+        before = self._history[0]  # the weights before the window: a jump against the bend moves the
+        # posterior towards the scales that have not found it yet, so the current ones would chase it
+        jumped = bool(self._found) and (int(np.argmax(before)) in self._found or float(sum(before[k] for k in self._found)) >= 0.5)
         if jumped:
             # one tip for all members: the others re-fuse the jump at its onset, and the window's
             # frames say nothing about the scale (the weights go back)

@@ -193,8 +193,8 @@ def test_the_posterior_is_calibrated_on_the_matched_model():
 @pytest.mark.parametrize("seed", [4, 5, 6])
 def test_a_tip_jump_is_found_once_and_the_weights_go_back(seed):
     """A 4 mm shift of the tip at frame 30 on a calibrated needle: the bank reports it once, within
-    12 frames (measured: frames 31, 32 and 41 for these seeds; in the slow one the members found it
-    at frames 37-40, one or a few at a time, until those holding half of the posterior had), every
+    12 frames (measured: frames 31, 32 and 40 for these seeds; in the slow one the members found it
+    at frames 37-40, a few at a time, until the one most probable before the window had), every
     member follows the tip, and the weights are those from before the detector's window."""
     options = AdaptiveOptions(pose=EKFOptions(measurement_sigma=1.0), model_selection="grid")
     plant_rng, sensor_rng = np.random.default_rng(seed).spawn(2)
@@ -243,9 +243,10 @@ def test_protocol_options_and_the_simulator_switch():
         bank.update([1.0, 2.0])
     with pytest.raises(InvalidInputError, match="entry_pose"):
         bank.reset("entry")
-    for value in ((), [1.0], (1.0, 0.9), (0.0, 1.0), (1.0, math.nan), tuple(np.linspace(0.5, 1.5, 42)), (1.0, 1.0)):
+    for value in ((), "0.8,1.0", 1.0, np.ones((2, 2)), (1.0, 0.9), (0.0, 1.0), (1.0, math.nan), (1.0, True), tuple(np.linspace(0.5, 1.5, 42)), (1.0, 1.0)):
         with pytest.raises(OptionsError, match="scale_grid"):
             AdaptiveOptions(scale_grid=value)
+    assert AdaptiveOptions(scale_grid=[0.9, 1.0]).scale_grid == (0.9, 1.0) == AdaptiveOptions(scale_grid=np.array([0.9, 1.0])).scale_grid
     with pytest.raises(OptionsError, match="initial_scale"):
         CurvatureScaleBank(NEEDLE, AdaptiveOptions(scale_grid=(5.0, 6.0), initial_scale_sigma=1e-3))
     with pytest.raises(OptionsError, match="AdaptiveOptions"):
