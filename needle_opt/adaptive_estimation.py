@@ -55,7 +55,7 @@ from ._validation import as_array, as_float, strict_options
 from .errors import InvalidInputError, OptionsError
 from .estimation import EKFOptions, NeedleEKF, PoseEstimate, UpdateResult, motion_jacobians, pose_error
 from .jump_detection import JumpDetector
-from .kinematics import Pose, _move_scalar
+from .kinematics import Pose, _move_scalar, check_controls
 from .needle import Needle, check_needle
 from .rotations import quat_from_rotvec, quat_multiply, quat_normalize, slerp
 
@@ -173,10 +173,14 @@ class AdaptiveOptions:
         values = [as_float(f"scale_grid[{k}]", v, OptionsError, positive=True, high=10.0) for k, v in enumerate(grid)]
         if any(b <= a for a, b in zip(values, values[1:])):
             raise OptionsError(f"scale_grid must be strictly increasing, got {grid!r:.80}")
+        if values and values[0] < self.min_scale:
+            raise OptionsError(f"scale_grid must not go below min_scale={self.min_scale} (a needle that does not bend is not steerable), got {values[0]}")
         object.__setattr__(self, "scale_grid", tuple(values))
         for name in ("certainty_weighting", "model_bank"):
             if not isinstance(getattr(self, name), bool):
                 raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r:.40}")
+        if self.model_selection == "grid" and not self.model_bank:
+            raise OptionsError("model_selection='grid' runs the curvature-scale bank: it needs model_bank=True (model_bank=False runs the learning filter alone)")
 
     def initial_covariance(self) -> np.ndarray:
         """Prior error covariance (8, 8): ``[δp, δφ, δs, δλ]``."""
@@ -537,14 +541,13 @@ class AdaptiveNeedleEKF:
 
 def command_triple(command: Any) -> tuple[float, float, float]:
     """An executed command ``(theta, length, curvature)`` (a :class:`~needle_opt.interfaces.Command`
-    or any triple) as floats: finite, ``length >= 0``, ``curvature >= 0``, else :class:`InvalidInputError`."""
-    try:
-        theta, length, curvature = (float(command[0]), float(command[1]), float(command[2]))
-    except (TypeError, ValueError, IndexError):
-        raise InvalidInputError(f"command must be (theta, length, curvature), got {command!r:.80}") from None
-    if not (math.isfinite(theta) and math.isfinite(length) and math.isfinite(curvature)) or length < 0 or curvature < 0:
-        raise InvalidInputError(f"command needs finite theta, length >= 0 and curvature >= 0, got {theta}, {length}, {curvature}")
-    return theta, length, curvature
+    or any triple of real numbers) as floats within the physics (:func:`~needle_opt.kinematics.check_controls`),
+    else :class:`InvalidInputError` naming the field."""
+    if all(hasattr(command, name) for name in ("theta", "length", "curvature")):
+        return check_controls(command.theta, command.length, command.curvature, where="command ")
+    if isinstance(command, (str, bytes)) or not hasattr(command, "__len__") or len(command) != 3:
+        raise InvalidInputError(f"command must be a Command or (theta, length, curvature), got {command!r:.80}")
+    return check_controls(command[0], command[1], command[2], where="command ")
 
 
 def _with_needle(position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray, learnt: NeedleEstimate, weight: float) -> NeedleEstimate:
@@ -602,6 +605,8 @@ class NeedleModelBank:
     def __init__(self, needle: Needle, options: AdaptiveOptions | None = None) -> None:
         self.learning = AdaptiveNeedleEKF(needle, options)
         self.options = self.learning.options
+        if self.options.model_selection == "grid":
+            raise OptionsError("model_selection='grid' is the curvature-scale bank (needle_opt.scale_bank.CurvatureScaleBank), not NeedleModelBank")
         self.needle = self.learning.needle
         self.nominal: NeedleEKF | None = None
         self.model_probability = math.nan

@@ -36,7 +36,7 @@ from .adaptive_estimation import AdaptiveOptions, NeedleEstimate, _log_likelihoo
 from .errors import InvalidInputError, OptionsError
 from .estimation import NeedleEKF, UpdateResult, pose_error
 from .kinematics import Pose
-from .needle import Needle, check_needle
+from .needle import MAX_CURVATURE, Needle, check_needle
 from .rotations import quat_normalize
 
 __all__ = ["CurvatureScaleBank"]
@@ -52,8 +52,10 @@ class CurvatureScaleBank:
         The nominal needle (its κmax times the estimated scale is the curvature controllers plan with).
     options : AdaptiveOptions, optional
         ``scale_grid`` (the candidate scales), ``initial_scale`` and ``initial_scale_sigma`` (the
-        prior over them), ``switch_probability`` (per frame) and ``pose`` (every member's noise model,
-        gating and jump detection).
+        prior over them; a candidate whose prior weight underflows to 0 stays at 0),
+        ``switch_probability`` (per fused frame) and ``pose`` (every member's noise model, gating
+        and jump detection). The other fields are the learning filter's (the lag, the scale's
+        random walk, certainty weighting): the bank has no lag and no shrinkage.
 
     Attributes
     ----------
@@ -80,11 +82,10 @@ class CurvatureScaleBank:
         self.options = options
         self.scales = np.array(options.scale_grid, dtype=float)
         if options.initial_scale_sigma > 0.0:
-            prior = np.exp(-0.5 * ((self.scales - options.initial_scale) / options.initial_scale_sigma) ** 2)
+            log_prior = -0.5 * ((self.scales - options.initial_scale) / options.initial_scale_sigma) ** 2
+            prior = np.exp(log_prior - np.max(log_prior))  # the nearest candidate never underflows
         else:  # a told scale: all the prior on the nearest candidate
             prior = (np.abs(self.scales - options.initial_scale) == np.min(np.abs(self.scales - options.initial_scale))).astype(float)
-        if not np.sum(prior) > 0.0:
-            raise OptionsError(f"the prior (initial_scale={options.initial_scale}, initial_scale_sigma={options.initial_scale_sigma}) gives no weight to any of scale_grid {tuple(options.scale_grid)}")
         self.prior = prior / np.sum(prior)
         self.prior.setflags(write=False)
         self.members: list[NeedleEKF] = []
@@ -113,6 +114,11 @@ class CurvatureScaleBank:
         member ``k`` bends ``scales[k] * curvature``."""
         self._require_started()
         theta, length, curvature = command_triple(command)
+        largest = float(self.scales[-1]) * curvature
+        if largest > MAX_CURVATURE:  # refused before any member moves: a half-propagated bank is corrupt
+            raise InvalidInputError(
+                f"command curvature {curvature} times the largest candidate scale {self.scales[-1]} is {largest:.4g} 1/mm, "
+                f"beyond the {MAX_CURVATURE} 1/mm any needle bends")
         for scale, member in zip(self.scales, self.members):
             member.predict(theta, length, float(scale) * curvature)
         self._cached = None
@@ -135,32 +141,35 @@ class CurvatureScaleBank:
         for member in self.members:
             member.update(z)
         # members far from the true scale drift away from the data, which their own detectors may
-        # read as a jump (such a member re-centres itself: a fresh candidate). The tip jumped when
-        # the member most probable before the detector's window found a jump within it, or the
-        # members that did held half of the posterior then (they need not find it at one frame).
+        # read as a jump (such a member re-centres itself: a fresh candidate). The tip jumped when,
+        # within the detector's window, the member most probable before the window found a jump,
+        # or the members that found one held half of the posterior then (they need not find it at
+        # one frame). The weights before the window decide, not the current ones: a jump against
+        # the bend moves the posterior towards the scales that have not found it yet.
         self._frame += 1
         window = max(self.options.pose.jump_window, 1)
         for k, member in enumerate(self.members):
             if member.last_update.jump:
                 self._found[k] = self._frame
         self._found = {k: f for k, f in self._found.items() if self._frame - f < window}
-        before = self._history[0]  # the weights before the window: a jump against the bend moves the
-        # posterior towards the scales that have not found it yet, so the current ones would chase it
-        jumped = bool(self._found) and (int(np.argmax(before)) in self._found or float(sum(before[k] for k in self._found)) >= 0.5)
+        before, found = self._history[0], list(self._found)
+        jumped = bool(found) and (int(np.argmax(before)) in self._found or float(np.sum(before[found])) >= 0.5)
         if jumped:
-            # one tip for all members: the others re-fuse the jump at its onset, and the window's
-            # frames say nothing about the scale (the weights go back)
-            jump = self.members[max(self._found, key=lambda k: self.weights[k])].jumps[-1]
+            # one tip for all members: the others re-fuse the jump at its onset (or from the oldest
+            # frame they still hold), and the window's frames say nothing about the scale
+            jump = self.members[max(found, key=lambda k: before[k])].jumps[-1]
             self._detections.append(jump)
             for k, member in enumerate(self.members):
-                if k not in self._found:
-                    replayed = member._jumps.recover(jump.onset, jump.displacement, jump.spread)
-                    if replayed is not None:
-                        member.last_update = member.last_update._replace(accepted=replayed.accepted, jump=True)
+                if k not in self._found and member._jumps._starts:
+                    onset = max(jump.onset, member._jumps._starts[0][0])
+                    replayed = member._jumps.recover(onset, jump.displacement, jump.spread)
+                    member.last_update = member.last_update._replace(accepted=replayed is not None and replayed.accepted, jump=True)
             self.weights = self._history[0]
             self._history.clear()
             self._found = {}
-        elif all(member.last_update.accepted for member in self.members):  # a gated frame says nothing about the scale
+        elif any(member.last_update.accepted for member in self.members):
+            # a frame some members gate out is the strongest evidence against them; one that every
+            # member gates out (an outlier) says nothing about the scale
             eps = self.options.switch_probability
             prior = (1.0 - eps) * self.weights + eps * self.prior
             with np.errstate(divide="ignore"):  # a candidate without prior weight stays at exactly 0
@@ -172,7 +181,8 @@ class CurvatureScaleBank:
 
     @property
     def jumps(self) -> list:
-        """The jumps of the tip the bank reported since the reset (the detection of the first member that found each)."""
+        """The jumps of the tip the bank reported since the reset: for each, the detection of the
+        member that found it and was the most probable before the detector's window."""
         return list(self._detections)
 
     # ------------------------------------------------------------------ queries
