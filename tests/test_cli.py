@@ -291,3 +291,36 @@ def test_old_csv_plans_are_refused_with_a_clear_message(tmp_path, capsys):
     old.write_text("# needle-opt plan v1\n# max_curvature_per_mm: 0.04\nstep,theta_rad,length_mm,curvature_per_mm,duty_cycle\n1,0,5,0,1\n")
     assert main(["smooth", str(old)]) == 2
     _one_line_error(capsys, "old CSV plan", "plan.toml")
+
+
+def test_simulate_estimator_choice_runs_what_it_names(tmp_path, capsys):
+    """--estimator picks the loop's filter: each choice gives the trial the library gives with the
+    same SimConfig (same seed), and the summary says which filter ran."""
+    import numpy as np
+
+    from mpc import LookAheadController
+    from needle_opt.adaptive_estimation import AdaptiveOptions
+    from needle_opt.plant import PlantOptions
+    from needle_opt.reference_paths import dbs_plan
+    from needle_opt.sim import SimConfig, simulate
+
+    plant = PlantOptions(curvature_scale=0.8)
+    configs = {
+        "ekf": SimConfig(plant=plant, adaptive=False),
+        "switch": SimConfig(plant=plant),
+        "grid": SimConfig(plant=plant, needle_filter=AdaptiveOptions(model_selection="grid")),
+    }
+    finals = {}
+    for choice, config in configs.items():
+        out = tmp_path / choice
+        assert main(["simulate", "--reference", "A", "--curvature-scale", "0.8", "--estimator", choice, "--out", str(out)]) == 0
+        text = capsys.readouterr().out
+        assert {"ekf": "plain EKF", "switch": "model bank (switch)", "grid": "curvature-scale bank"}[choice] in text
+        series = np.loadtxt(out / "trials.csv", delimiter=",", skiprows=2)
+        trial = simulate(None, dbs_plan("A"), LookAheadController(lookahead=6.0), config, rng=np.random.default_rng([0, 0]))
+        np.testing.assert_allclose(series[:, 2:5], trial.true_poses[:, :3], atol=1e-8)
+        finals[choice] = series[-1, -2]
+    assert len(set(finals.values())) == 3  # three different filters, three different insertions
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", "--estimator", "kalman"])
+    assert exc.value.code == 2

@@ -406,10 +406,20 @@ def _simulation_plan(args: argparse.Namespace):
     return (smoothed.plan if smoothed.success else result.plan), f"a new plan on {args.scene}"
 
 
+#: ``simulate --estimator``: what each choice runs (``SimConfig.adaptive`` and ``AdaptiveOptions.model_selection``)
+ESTIMATORS = {
+    "switch": "model bank (switch)",
+    "mixture": "model bank (mixture)",
+    "grid": "curvature-scale bank",
+    "ekf": "plain EKF",
+}
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from mpc import LookAheadController, RecedingHorizonController
+
+    from dataclasses import replace
 
     from ..plant import PlantOptions
     from ..sensor import SensorOptions
@@ -422,14 +432,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     config = SimConfig(
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
+        adaptive=args.estimator != "ekf",
     )
+    if args.estimator in ("mixture", "grid"):
+        config = replace(config, needle_filter=replace(config.needle_filter, model_selection=args.estimator))
     if args.controller == "mpc":
         controller = RecedingHorizonController(horizon=args.horizon, needle=plan.needle, scene=scene)
     else:
         controller = LookAheadController(lookahead=args.lookahead, needle=plan.needle)
     seeds = range(args.trials)
     trials = [simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k])) for k in args.progress.iterate(seeds, args.trials, f"closed loop, {controller.name}")]
-    print(f"{controller.name} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
+    print(f"{controller.name} with the {ESTIMATORS[args.estimator]} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
     print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -682,6 +695,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
     simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
+    simulate.add_argument("--estimator", choices=list(ESTIMATORS), default="switch",
+                          help="switch: the model bank's switch (the library default); mixture: its mixture from the first frame; "
+                               "grid: the curvature-scale bank, for a needle not calibrated in the tissue; ekf: the plain pose EKF (default: %(default)s)")
     simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
