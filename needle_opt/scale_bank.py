@@ -182,7 +182,7 @@ class CurvatureScaleBank:
     @property
     def jumps(self) -> list:
         """The jumps of the tip the bank reported since the reset: for each, the detection of the
-        member that found it and was the most probable before the detector's window."""
+        member that, of those that found it, was the most probable before the detector's window."""
         return list(self._detections)
 
     # ------------------------------------------------------------------ queries
