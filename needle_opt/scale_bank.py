@@ -61,8 +61,6 @@ class CurvatureScaleBank:
     ----------
     scales : ndarray (K,)
         The candidate curvature scales.
-    weights : ndarray (K,)
-        Their posterior probabilities after the last frame.
     members : list of NeedleEKF
         One pose filter per scale.
     last_update : UpdateResult
@@ -106,7 +104,6 @@ class CurvatureScaleBank:
         self._detections = []
         self._found: dict[int, int] = {}  # member -> frame at which it found a jump of the tip, within the window
         self._frame = 0
-        self._cached = None
         return self.estimate
 
     def predict(self, command: Any) -> NeedleEstimate:
@@ -127,12 +124,12 @@ class CurvatureScaleBank:
     def update(self, measurement: Any) -> NeedleEstimate:
         """Fuse a measured tip position (3,) mm into every member and reweigh them; ``None`` skips."""
         self._require_started()
-        self._cached = None
-        if measurement is None:
+        if measurement is None:  # the members only record the missing frame: the estimate stands
             for member in self.members:
                 member.update(None)
             self.last_update = UpdateResult(False, math.nan)
             return self.estimate
+        self._cached = None
         z = as_array("measurement", measurement, (3,))
         sigma = self.options.pose.measurement_sigma
         log_p = np.array([_log_likelihood(member.estimate, sigma, z) for member in self.members])
@@ -186,6 +183,16 @@ class CurvatureScaleBank:
         return list(self._detections)
 
     # ------------------------------------------------------------------ queries
+    @property
+    def weights(self) -> np.ndarray:
+        """Posterior probabilities of the candidate scales (K,) after the last frame."""
+        return self._weights
+
+    @weights.setter
+    def weights(self, value: np.ndarray) -> None:
+        self._weights = value
+        self._cached = None  # the estimate is the weights' mixture
+
     @property
     def scale_mean(self) -> float:
         """Posterior mean of the curvature scale."""
