@@ -38,7 +38,7 @@ def main() -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
     from needle_opt import Needle
-    from needle_opt.scenes import mni, mni_dbs_scene
+    from needle_opt.world.scenes import mni, mni_dbs_scene
 
     if args.mpc_only:
         from needle_opt import load_plan
@@ -54,7 +54,7 @@ def main() -> None:
     start = time.perf_counter()
     scene = mni_dbs_scene("left")
     cached = time.perf_counter() - start
-    code = "import time; t = time.perf_counter(); from needle_opt.scenes import mni_dbs_scene; mni_dbs_scene('left'); print(time.perf_counter() - t)"
+    code = "import time; t = time.perf_counter(); from needle_opt.world.scenes import mni_dbs_scene; mni_dbs_scene('left'); print(time.perf_counter() - t)"
     fresh = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=os.environ).stdout)
     print(f"MNI scene build from NIfTI (segment + 4 distance grids): first {fmt(first)}, cached {fmt(cached)}, new process incl. imports {fmt(fresh)}")
     for o in scene.obstacles:

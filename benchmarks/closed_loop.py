@@ -19,15 +19,15 @@ from _timing import fmt, per_call  # noqa: E402
 
 from mpc import LookAheadController  # noqa: E402
 from needle_opt import Needle, dbs_scene  # noqa: E402
-from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleModelBank  # noqa: E402
+from needle_opt.estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleModelBank  # noqa: E402
 from needle_opt.estimation import NeedleEKF  # noqa: E402
-from needle_opt.scale_bank import CurvatureScaleBank  # noqa: E402
+from needle_opt.estimation import CurvatureScaleBank  # noqa: E402
 from needle_opt.interfaces import Command  # noqa: E402
 
 STEP = Command(0.3, 1.0, 0.02)  # one executed step: bevel turn (rad), length (mm), curvature (1/mm)
-from needle_opt.plant import NeedlePlant, PlantOptions  # noqa: E402
+from needle_opt.loop.plant import NeedlePlant, PlantOptions  # noqa: E402
 from needle_opt.reference_paths import dbs_path  # noqa: E402
-from needle_opt.sim import SimConfig, simulate  # noqa: E402
+from needle_opt.loop.simulate import SimConfig, simulate  # noqa: E402
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ from _timing import fmt  # noqa: E402
 from mpc import LookAheadController, RecedingHorizonController  # noqa: E402
 from needle_opt import dbs_scene  # noqa: E402
 from needle_opt.reference_paths import dbs_path  # noqa: E402
-from needle_opt.sim import simulate  # noqa: E402
+from needle_opt.loop.simulate import simulate  # noqa: E402
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""Cost of the certified closed-loop judge (needle_opt.judge) per executed command and per trial.
+"""Cost of the certified closed-loop judge (needle_opt.world.judge) per executed command and per trial.
 
 Replays the triplets of DBS paths A and B (84 steps of ~0.83 mm, the closed loop's usual step)
 as literal duty-cycled commands, judging each exact motion against the DBS scene, and prints the
@@ -12,9 +12,9 @@ import statistics
 import time
 
 from needle_opt import dbs_scene
-from needle_opt.judge import ClearanceJudge
-from needle_opt.kinematics import move
-from needle_opt.motion import Motion
+from needle_opt.world.judge import ClearanceJudge
+from needle_opt.model.kinematics import move
+from needle_opt.model.motion import Motion
 from needle_opt.needle import Needle
 from needle_opt.reference_paths import dbs_path
 

@@ -35,9 +35,9 @@ import time
 import numpy as np
 
 from needle_opt import Needle, Pose, dbs_scene
-from needle_opt.kinematics import move_arrays, triplets_arrays
-from needle_opt.rotations import quat_about_x, quat_about_z, quat_multiply, quat_rotate
-from needle_opt.verify import verify_plan
+from needle_opt.model.kinematics import move_arrays, triplets_arrays
+from needle_opt.model.rotations import quat_about_x, quat_about_z, quat_multiply, quat_rotate
+from needle_opt.world.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 
 KMAX = 1 / 25

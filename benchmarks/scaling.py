@@ -1,12 +1,12 @@
 """Scaling benchmark: planner success and time against obstacle count and hole width.
 
 Planner part (:func:`planner_scaling`): on scenes solvable by construction
-(:mod:`needle_opt.planted`: a feasible bent insertion is planted first, obstacles only outside its
+(:mod:`needle_opt.world.planted`: a feasible bent insertion is planted first, obstacles only outside its
 tube), the previous improved search (``variant="legacy"``, "before") and today's
 (``variant="improved"``, "after": certified batched checks in batched rounds, bidirectional trees
 joined by biarcs, extension up to the first contact, retraction sampling into narrow passages)
 see the same scenes and seeds in one run, 10 s limit each. Every reported success is re-verified
-here with :func:`needle_opt.verify.verify_plan`. Also the DBS scene and the paper's Table 1 rows
+here with :func:`needle_opt.world.verify.verify_plan`. Also the DBS scene and the paper's Table 1 rows
 (random STN targets) for both.
 
 Run: ``OPENBLAS_NUM_THREADS=1 nice python benchmarks/scaling.py [--seeds 6] [--workers 2] [--cases crowded-200,walls-4mm]
@@ -28,8 +28,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from needle_opt import Needle, dbs_scene  # noqa: E402
-from needle_opt.planted import crowded_scene, uniform_scene, walls_scene  # noqa: E402
-from needle_opt.verify import verify_plan  # noqa: E402
+from needle_opt.world.planted import crowded_scene, uniform_scene, walls_scene  # noqa: E402
+from needle_opt.world.verify import verify_plan  # noqa: E402
 from rrt import RRTOptions, RRTPlanner  # noqa: E402
 
 #: name -> scene generator (rng -> Scene).
@@ -172,7 +172,7 @@ def main() -> None:
     case_seeds = {k: int(v) for k, v in (item.split("=") for item in args.case_seeds.split(",") if item)}
     load = os.getloadavg()
     rows = planner_scaling(args.seeds, cases, args.time_limit, args.workers, args.dbs_seeds, args.table1_trials, not args.no_ablations, case_seeds)
-    print(f"planner scaling ({args.time_limit:g} s limit; success = verified by needle_opt.verify.verify_plan)")
+    print(f"planner scaling ({args.time_limit:g} s limit; success = verified by needle_opt.world.verify.verify_plan)")
     print(f"load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, at end " + " ".join(f"{v:.2f}" for v in os.getloadavg()))
     print(f"{'case':<16} {'planner':<10} {'success':>8} {'median':>9} {'p90':>8} {'med. cpu':>9} {'med. ok':>9} {'max':>8} {'after/before':>13}")
     before = {r["case"]: r["median_s"] for r in rows if r["planner"] == "before"}

@@ -60,8 +60,8 @@ def planted_scene(rng: np.random.Generator, n_obstacles: int = 8, tube: float = 
         ``workspace`` (lower, upper), ``entry_zone`` (center, radius), ``target`` (3,),
         ``obstacles``: list of ``{"type": kind, ...}`` tables, and ``planted``: the path's points (M, 3).
     """
-    from needle_opt.kinematics import Pose, move_arrays
-    from needle_opt.shapes import Cylinder, Sphere, TruncatedCone
+    from needle_opt.model.kinematics import Pose, move_arrays
+    from needle_opt.world.shapes.primitives import Cylinder, Sphere, TruncatedCone
 
     while True:
         start = rng.uniform(-3.0, 3.0, 3)
@@ -119,7 +119,7 @@ def planted_scene(rng: np.random.Generator, n_obstacles: int = 8, tube: float = 
 
 def build_scene(description: dict):
     """A ``needle_opt.Scene`` of the running revision from :func:`planted_scene`'s plain data."""
-    from needle_opt import scene as scene_module
+    from needle_opt.world import scene as scene_module
 
     shapes = {"sphere": "Sphere", "cylinder": "Cylinder", "truncated_cone": "TruncatedCone"}
     obstacles = []
@@ -186,7 +186,7 @@ def _smooth_worker(job: dict, legacy: bool = False) -> dict:
     otherwise Plan in and out (``smooth(path, scene, needle=)``, then the smoothed plan re-targeted).
     """
     from needle_opt import Path
-    from needle_opt.scene import load_scene
+    from needle_opt.world.scene import load_scene
     from needle_opt.smoothing import Smoother, smooth
 
     if legacy:

@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from needle_opt import Needle, dbs_scene
-from needle_opt.plan_metrics import plan_metrics
+from needle_opt.world.plan_metrics import plan_metrics
 from needle_opt.smoothing import Smoother, SmoothingOptions, smooth
 from rrt import RRTOptions, RRTPlanner
 

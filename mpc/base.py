@@ -1,6 +1,6 @@
 """The controller protocol shared by every path-following controller, and helpers they share.
 
-The simulator (:func:`needle_opt.sim.simulate`) duck-types against :class:`Controller`; it never
+The simulator (:func:`needle_opt.loop.simulate.simulate`) duck-types against :class:`Controller`; it never
 imports this package.
 """
 
@@ -12,12 +12,12 @@ from typing import Any
 import numpy as np
 
 from needle_opt._validation import as_float
-from needle_opt.adaptive_estimation import base_rotation_for
+from needle_opt.estimation import base_rotation_for
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import FALLBACK, LOST, OK, Command, Controller
-from needle_opt.kinematics import Pose
+from needle_opt.model.kinematics import Pose
 from needle_opt.needle import Needle, check_needle
-from needle_opt.path import Path
+from needle_opt.model.path import Path
 from needle_opt.plan import Plan
 
 __all__ = [
@@ -119,7 +119,7 @@ def steer(u: np.ndarray, estimate: Pose, max_curvature: float, one_way: bool) ->
     """``(theta, curvature)`` of the command that makes the tip bend by the curvature vector ``u``
     (2,) (1/mm, in the estimate's body y-z plane).
 
-    With an estimate that knows the needle (a :class:`~needle_opt.adaptive_estimation.NeedleEstimate`:
+    With an estimate that knows the needle (a :class:`~needle_opt.estimation.NeedleEstimate`:
     its certainty-weighted ``applied_curvature_scale`` s and lag) the command undoes both: curvature ``|u| / s`` (capped
     at κmax, so the needle's real reach is ``s κmax``) and the base rotation that turns the tip by
     ``atan2(u_z, u_y)`` through the estimated backlash. A plain :class:`Pose` or

@@ -44,11 +44,11 @@ from typing import Any
 from needle_opt._validation import strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import LOST, Command
-from needle_opt.kinematics import Pose
+from needle_opt.model.kinematics import Pose
 from needle_opt.needle import Needle
-from needle_opt.path import Path
+from needle_opt.model.path import Path
 from needle_opt.plan import Plan
-from needle_opt.rotations import quat_to_matrix
+from needle_opt.model.rotations import quat_to_matrix
 
 from .base import NeedleSteering, check_estimate, check_gain, estimate_is_lost, steer
 

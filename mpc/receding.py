@@ -63,15 +63,15 @@ import casadi as ca
 import numpy as np
 
 from needle_opt._validation import as_float, as_int, strict_options
-from needle_opt.casadi_model import arc, distances, soft_min
+from needle_opt.model.casadi_model import arc, distances, soft_min
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import FALLBACK, LOST, OK, Command
-from needle_opt.kinematics import Pose
+from needle_opt.model.kinematics import Pose
 from needle_opt.needle import Needle
-from needle_opt.path import Path
+from needle_opt.model.path import Path
 from needle_opt.plan import Plan
-from needle_opt.rotations import quat_to_matrix
-from needle_opt.scene import Scene
+from needle_opt.model.rotations import quat_to_matrix
+from needle_opt.world.scene import Scene
 
 from .base import NeedleSteering, check_estimate, check_gain, estimate_is_lost, position_sigma, steer
 

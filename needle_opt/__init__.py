@@ -8,9 +8,10 @@ The everyday API::
     from needle_opt import Needle, dbs_scene, smooth, simulate, SimConfig, load_plan
 """
 
-from .errors import InvalidInputError, OptionsError, PathError, PlanningError, ScenarioError, UnknownOptionError
-from .interfaces import Command, Controller, DeadReckoningEstimator, Estimator
-from .kinematics import (
+from needle_opt.errors import InvalidInputError, OptionsError, PathError, PlanningError, ScenarioError, UnknownOptionError
+from needle_opt.interfaces import Command, Controller, Estimator
+from needle_opt.estimation.dead_reckoning import DeadReckoningEstimator
+from needle_opt.model.kinematics import (
     Pose,
     Triplet,
     curvature_from_duty_cycle,
@@ -23,12 +24,12 @@ from .kinematics import (
     move_many,
     reachable_many,
 )
-from .needle import Needle
-from .path import NearestPoint, Path
-from .plan import Plan, load_plan
-from .scene import Box, Cylinder, Scene, Sphere, TruncatedCone, dbs_scene, load_scene
-from .sim import SimConfig, Trial, simulate
-from .smoothing import SmoothingOptions, smooth
+from needle_opt.needle import Needle
+from needle_opt.model.path import NearestPoint, Path
+from needle_opt.plan import Plan, load_plan
+from needle_opt.world.scene import Box, Cylinder, Scene, Sphere, TruncatedCone, dbs_scene, load_scene
+from needle_opt.loop.simulate import SimConfig, Trial, simulate
+from needle_opt.smoothing import SmoothingOptions, smooth
 
 __version__ = "0.2.0"
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path as FilePath
 
-from .errors import ScenarioError
+from needle_opt.errors import ScenarioError
 
 #: Largest text file read (bytes): scene, plan and path files are small; a huge one is a mistake.
 MAX_TEXT_FILE_BYTES = 20_000_000

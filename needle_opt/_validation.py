@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidInputError
+from needle_opt.errors import InvalidInputError
 
 
 #: Largest magnitude (mm, rad, 1/mm) any array entry may have at the public boundary: 1 km. Larger
@@ -176,7 +176,7 @@ def strict_options(cls):
     import difflib
     import functools
 
-    from .errors import UnknownOptionError
+    from needle_opt.errors import UnknownOptionError
 
     init = cls.__init__
     allowed = [f.name for f in dataclasses.fields(cls) if f.init]

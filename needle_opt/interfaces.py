@@ -1,20 +1,24 @@
-"""What the closed loop is made of: the :class:`Command` a controller returns, and the
-:class:`Controller`, :class:`Estimator` and :class:`Replanner` protocols the simulator depends on
-(never on a class).
+"""The seams: the :class:`Command` a controller returns; the :class:`Controller`,
+:class:`Estimator` (with the :class:`Estimate` it returns), :class:`Planner` and :class:`Replanner`
+protocols the simulator, the experiments and the CLI depend on (never on a class); and
+:func:`find_family`, which finds every member of a family by its ``kind`` by scanning its folder.
 
 One argument order everywhere: ``(theta, length, curvature)`` — as :class:`~needle_opt.Triplet`
-and :func:`~needle_opt.kinematics.move`.
+and :func:`~needle_opt.model.kinematics.move`.
 """
 
 from __future__ import annotations
 
+import importlib
+import inspect
+import pkgutil
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from .errors import InvalidInputError
-from .kinematics import Pose, move
+from needle_opt.errors import OptionsError
+from needle_opt.model.kinematics import Pose
 
 __all__ = [
     "Command",
@@ -23,9 +27,11 @@ __all__ = [
     "LOST",
     "STOP_STATUSES",
     "Controller",
+    "Estimate",
     "Estimator",
-    "DeadReckoningEstimator",
+    "Planner",
     "Replanner",
+    "find_family",
     "ReplanResult",
 ]
 
@@ -70,6 +76,27 @@ class Controller(Protocol):
 
 
 @runtime_checkable
+class Estimate(Protocol):
+    """What an estimator returns and controllers read: a tip pose, and optionally what else it knows.
+
+    Required: ``position`` (3,) mm and ``quaternion`` (4,) scalar-last, as a :class:`Pose` has (an
+    estimator may return a plain :class:`Pose`). Optional attributes the loop and the controllers
+    read when present (``getattr(estimate, name, default)``):
+
+    ``covariance`` (6, 6)
+        Pose covariance, ``[δp (world, mm), δφ (body, rad)]``; recorded per frame, and the MPC and
+        the look-ahead law's "lost" check use it. Default: unknown (NaN rows in the trial).
+    ``applied_curvature_scale`` : float
+        The scale the controllers should apply to κ (1.0: nominal). Default 1.
+    ``applied_torsional_lag``, ``applied_roll_offset`` : float, rad
+        The torsional lag and roll bias controllers compensate. Default 0.
+    """
+
+    position: np.ndarray
+    quaternion: np.ndarray
+
+
+@runtime_checkable
 class Estimator(Protocol):
     """What the closed-loop simulator needs from a state estimator.
 
@@ -84,35 +111,26 @@ class Estimator(Protocol):
 
     def update(self, measurement: np.ndarray | None) -> Pose: ...
 
+    # Optional, read by the simulator when present:
+    #   last_update.accepted : bool  -- the last frame was fused (False: gated out as an outlier)
+    #   last_update.jump : bool      -- the last frame revealed a tissue shift (the tip jumped)
+    # and, to be found by name (``SimConfig(estimator=kind)``, ``--estimator``):
+    #   kind : str                   -- the unique registry key (class attribute)
+    #   for_trial(needle, config, entry) -> estimator  -- classmethod building one for a trial
 
-class DeadReckoningEstimator:
-    """The trivial :class:`Estimator`: replays commands through the model and ignores the images.
 
-    A reference for tests and a baseline: with a perfect plant and entry it is exact; otherwise its
-    error grows without bound.
+@runtime_checkable
+class Planner(Protocol):
+    """What the CLI and the studies need from a planner (``rrt/``: one module per planner).
+
+    Built as ``cls(scene, needle, options)``; ``plan(rng, start=None)`` returns a result with
+    ``success``, ``status``, ``message``, ``plan`` (a :class:`~needle_opt.Plan` or ``None``) and
+    ``seconds``. ``kind`` (class attribute) is its registry key (``--planner``).
     """
 
-    name = "dead reckoning"
+    kind: str
 
-    def __init__(self) -> None:
-        self._pose: Pose | None = None
-
-    def reset(self, entry_pose: Pose) -> Pose:
-        if not isinstance(entry_pose, Pose):
-            raise InvalidInputError(f"entry_pose must be a needle_opt.Pose, got {type(entry_pose).__name__}")
-        self._pose = entry_pose
-        return entry_pose
-
-    def predict(self, command: Command) -> Pose:
-        if self._pose is None:
-            raise InvalidInputError("call reset(entry_pose) before predict()")
-        if not all(hasattr(command, f) for f in ("theta", "length", "curvature")):
-            raise InvalidInputError(f"command must be a Command (theta, length, curvature), got {type(command).__name__}")
-        self._pose = move(self._pose, command.theta, command.length, command.curvature)
-        return self._pose
-
-    def update(self, measurement: np.ndarray | None) -> Pose:
-        return self._pose
+    def plan(self, rng: np.random.Generator, start: Pose | None = None) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -147,3 +165,49 @@ class Replanner(Protocol):
     """
 
     def replan(self, estimate: Pose, remaining_length: float, plan: Any, rng: np.random.Generator) -> ReplanResult: ...
+
+
+_FAMILIES: dict[tuple[str, str], dict[str, type]] = {}
+
+
+def find_family(package: str, required: tuple[str, ...] = ()) -> dict[str, type]:
+    """Every class of a family, by its ``kind``: the members found by scanning a package's folder.
+
+    Imports each public module of ``package`` (a folder: ``"mpc"``, ``"rrt"``,
+    ``"needle_opt.estimation"``) once, and returns ``{cls.kind: cls}`` for every class that declares
+    ``kind`` in its own body and has every attribute in ``required``. A module dropped into the
+    folder is found with no other edit; a subclass of a member with its own ``kind`` is a member.
+
+    Parameters
+    ----------
+    package : str
+        Import name of the family's package.
+    required : tuple of str
+        Attributes a member must have (e.g. ``("for_trial",)``).
+
+    Returns
+    -------
+    dict of str to type
+        Sorted by kind.
+
+    Raises
+    ------
+    OptionsError
+        Two classes declare the same ``kind``.
+    """
+    key = (package, ",".join(required))
+    if key in _FAMILIES:
+        return _FAMILIES[key]
+    root = importlib.import_module(package)
+    modules = [root] + [importlib.import_module(f"{package}.{info.name}") for info in pkgutil.iter_modules(root.__path__) if not info.name.startswith("_")]
+    found: dict[str, type] = {}
+    for module in modules:
+        for _, cls in inspect.getmembers(module, inspect.isclass):
+            kind = cls.__dict__.get("kind")
+            if not isinstance(kind, str) or not all(hasattr(cls, name) for name in required):
+                continue
+            if kind in found and found[kind] is not cls:
+                raise OptionsError(f"two {package} classes declare kind {kind!r}: {found[kind].__module__}.{found[kind].__qualname__} and {cls.__module__}.{cls.__qualname__}")
+            found[kind] = cls
+    _FAMILIES[key] = dict(sorted(found.items()))
+    return _FAMILIES[key]

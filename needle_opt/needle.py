@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any
 
-from ._validation import as_float
-from .errors import OptionsError
+from needle_opt._validation import as_float
+from needle_opt.errors import OptionsError
 
 __all__ = ["Needle", "check_needle", "check_same_needle", "MAX_NEEDLE_LENGTH", "MAX_CURVATURE", "MIN_SPIN_LENGTH"]
 

@@ -18,14 +18,14 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from . import _toml
-from ._validation import FrozenState, as_array, frozen
-from .errors import PathError
-from .kinematics import Pose, Triplet, duty_cycle_from_curvature, move_arrays
-from .needle import MAX_NEEDLE_LENGTH, Needle, check_needle
-from .path import Path
-from ._files import parse_toml
-from .scene import Scene, read_text_file, scene_from_dict
+from needle_opt import _toml
+from needle_opt._validation import FrozenState, as_array, frozen
+from needle_opt.errors import PathError
+from needle_opt.model.kinematics import Pose, Triplet, duty_cycle_from_curvature, move_arrays
+from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle
+from needle_opt.model.path import Path
+from needle_opt._files import parse_toml
+from needle_opt.world.scene import Scene, read_text_file, scene_from_dict
 
 __all__ = ["Plan", "load_plan", "PLAN_FORMAT", "PLAN_VERSION"]
 

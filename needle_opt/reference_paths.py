@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from importlib import resources
 
-from .errors import InvalidInputError
-from .path import Path
+from needle_opt.errors import InvalidInputError
+from needle_opt.model.path import Path
 
 __all__ = ["SEEDS", "dbs_path", "dbs_plan", "reference_file"]
 
@@ -24,7 +24,7 @@ def reference_file(name: str):
     """The packaged CSV file of reference path ``name`` ("A" or "B")."""
     if name not in SEEDS:
         raise InvalidInputError(f"reference path must be one of {sorted(SEEDS)}, got {name!r}")
-    return resources.files("needle_opt") / "scenes" / f"dbs_path_{name}.csv"
+    return resources.files("needle_opt") / "world" / "scenes" / f"dbs_path_{name}.csv"
 
 
 def dbs_path(name: str) -> Path:
@@ -39,8 +39,8 @@ def dbs_path(name: str) -> Path:
 def dbs_plan(name: str) -> "Plan":
     """Reference path ``"A"`` or ``"B"`` as a :class:`~needle_opt.plan.Plan` in :func:`dbs_scene`
     for the default :class:`~needle_opt.needle.Needle` (the one it was planned for)."""
-    from .needle import Needle
-    from .plan import Plan
-    from .scene import dbs_scene
+    from needle_opt.needle import Needle
+    from needle_opt.plan import Plan
+    from needle_opt.world.scene import dbs_scene
 
     return Plan.from_path(dbs_path(name), Needle(), dbs_scene())

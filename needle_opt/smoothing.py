@@ -3,7 +3,7 @@ r"""CasADi trajectory smoothing: from a feasible seed (the RRT) to a locally opt
 The needle is ``N`` constant-curvature segments of a common length ``h`` (a decision variable, so
 the total length ``N h`` is free). Each segment's control is the bending-curvature vector
 ``u = (u_y, u_z)`` of a roll-free frame; a segment is an exact circular arc
-(:func:`needle_opt.casadi_model.arc`). Multiple shooting: positions and rotation matrices of every
+(:func:`needle_opt.model.casadi_model.arc`). Multiple shooting: positions and rotation matrices of every
 node are decision variables tied by the arc equalities; the entry orientation is a free unit
 quaternion (the relaxed entry).
 
@@ -11,7 +11,7 @@ Constraints: ``|u_k| <= kmax`` (the controls are scaled by κmax so the variable
 clearance of every node and of ``intermediate_points`` points inside every arc >= needle radius +
 margin; the first position in the entry zone, its heading within the entry cone (optional); the
 last position at the target; nodes inside the workspace. A point's clearance is the soft minimum
-(sharpness 8/mm, :func:`needle_opt.casadi_model.soft_min`) of its kept obstacles' exact signed
+(sharpness 8/mm, :func:`needle_opt.model.casadi_model.soft_min`) of its kept obstacles' exact signed
 distances (each shape's ``casadi_distance``): one row per point instead of one per obstacle, and a
 lower bound of the nearest distance (by at most ``ln(k)/8`` mm when ``k`` obstacles are equally
 near, ~0 when one is nearest), so the NLP is never less safe than the exact distance. Objective
@@ -20,7 +20,7 @@ bevel-rotation effort, and a squared hinge that pushes each point to ``comfort_d
 the margin.
 
 Built once per anatomy, re-solved per target
-    The NLP depends on the scene's anatomy (:attr:`~needle_opt.scene.Scene.anatomy_digest`: workspace,
+    The NLP depends on the scene's anatomy (:attr:`~needle_opt.world.scene.Scene.anatomy_digest`: workspace,
     entry zone, obstacles), the :class:`~needle_opt.needle.Needle`, the segment count and the
     options; the target (and with it an ``entry_direction="target"`` cone axis) is an NLP parameter.
     :func:`smooth` keeps a bounded module-level cache of :class:`Smoother` objects keyed by that
@@ -48,7 +48,7 @@ Warm start
     small initial barrier parameter: a warm re-solve of a few iterations.
 
 Every result is verified independently against the target it was asked to reach
-(:func:`needle_opt.verify.verify_plan`): on a solver failure or a failed verification the result has
+(:func:`needle_opt.world.verify.verify_plan`): on a solver failure or a failed verification the result has
 ``success=False``, the reason, and the seed as fallback.
 """
 
@@ -64,16 +64,16 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from . import casadi_model as cm
-from ._validation import as_array, as_float, as_int, strict_options
-from .errors import OptionsError, PathError, ScenarioError
-from .kinematics import Pose, Triplet, get_triplet, move_arrays, triplets_arrays
-from .needle import MAX_NEEDLE_LENGTH, Needle, check_needle, check_same_needle
-from .path import Path
-from .plan import Plan
-from .rotations import quat_about_x, quat_multiply, quat_to_matrix
-from .scene import Box, Scene, Sphere
-from .verify import Verification, verify_plan
+from needle_opt.model import casadi_model as cm
+from needle_opt._validation import as_array, as_float, as_int, strict_options
+from needle_opt.errors import OptionsError, PathError, ScenarioError
+from needle_opt.model.kinematics import Pose, Triplet, get_triplet, move_arrays, triplets_arrays
+from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle, check_same_needle
+from needle_opt.model.path import Path
+from needle_opt.plan import Plan
+from needle_opt.model.rotations import quat_about_x, quat_multiply, quat_to_matrix
+from needle_opt.world.scene import Box, Scene, Sphere
+from needle_opt.world.verify import Verification, verify_plan
 
 __all__ = ["SmoothingOptions", "SmoothingResult", "Smoother", "smooth", "straight_seed", "arc_seed", "clear_cache"]
 
@@ -608,7 +608,7 @@ class Smoother:
     def solve(self, seed: Plan | Path, target: Any = None, *, fixed_start: bool = False) -> SmoothingResult:
         """Smooth ``seed`` towards ``target`` (3,) mm and verify the result against that target.
 
-        ``seed`` is a forward :class:`~needle_opt.path.Path` or :class:`~needle_opt.plan.Plan`
+        ``seed`` is a forward :class:`~needle_opt.model.path.Path` or :class:`~needle_opt.plan.Plan`
         (entry → near the target). ``target`` defaults to the plan's target (for a Plan) or the
         scene's. A plan this smoother produced is re-solved warm from its stored solution.
 
@@ -895,7 +895,7 @@ def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: Smoot
     ----------
     plan_or_path : Plan or Path
         A :class:`~needle_opt.plan.Plan` (its scene, needle and target are used) or a bare forward
-        :class:`~needle_opt.path.Path` (then ``scene`` is required and the target is
+        :class:`~needle_opt.model.path.Path` (then ``scene`` is required and the target is
         ``scene.target``).
     scene : Scene, optional
         Required with a Path. With a Plan: a scene of the same anatomy (``anatomy_digest``) to

@@ -9,7 +9,7 @@ this bound cannot clear are subdivided (twice, 8× each) and refused if still un
 verdict of "free" is a proof, and "not free" is at worst 0.008 mm pessimistic. Obstacles far from an
 arc (bounding-sphere gap above the need plus a pad) are dropped with their gap as a certified lower
 bound; the rest are evaluated with one vectorised call per obstacle kind
-(:func:`needle_opt.shapes.distances_by_kind`), for all points of all arcs at once.
+(:func:`needle_opt.world.shapes.primitives.distances_by_kind`), for all points of all arcs at once.
 
 :func:`biarcs` joins two poses (position + forward tangent) by two tangent-continuous circular arcs,
 the connection step between the planner's backward tree (from the target) and its forward tree
@@ -21,9 +21,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from needle_opt.kinematics import move_arrays
-from needle_opt.rotations import quat_to_matrix
-from needle_opt.shapes import frustum_sdf, group_by_kind
+from needle_opt.model.kinematics import move_arrays
+from needle_opt.model.rotations import quat_to_matrix
+from needle_opt.world.shapes.primitives import frustum_sdf, group_by_kind
 
 __all__ = ["ArcChecker", "biarc_lengths", "biarcs", "frames_along"]
 
@@ -46,7 +46,7 @@ FLOOR_REACH = 3.0
 def _arc_points(frames: np.ndarray, position: np.ndarray, theta: np.ndarray, s: np.ndarray, curvature: np.ndarray) -> np.ndarray:
     """Positions at arc lengths ``s`` along arcs given by start rotation matrices (k, 3, 3), mm.
 
-    The closed form of :func:`needle_opt.kinematics.move_arrays` without the orientation update
+    The closed form of :func:`needle_opt.model.kinematics.move_arrays` without the orientation update
     (the checker needs positions only)."""
     phi = curvature * s
     forward = s * np.sinc(phi / np.pi)
@@ -256,7 +256,7 @@ class ArcChecker:
         quaternion : ndarray (m, 4)
             Start orientations (body x = direction of travel).
         theta, length, curvature : ndarray (m,)
-            The arcs (rad, mm, 1/mm), as in :func:`needle_opt.kinematics.move_arrays`.
+            The arcs (rad, mm, 1/mm), as in :func:`needle_opt.model.kinematics.move_arrays`.
         """
         position = np.array(position, float).reshape(-1, 3)  # copies: windows advance them in place
         quaternion = np.array(quaternion, float).reshape(-1, 4)

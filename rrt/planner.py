@@ -4,7 +4,7 @@ The tree grows from the target towards the entry zone. Each node stores a *backw
 body x-axis points from the target towards the entry (the needle's insertion direction reversed).
 A backward arc from a parent to a child is the same circle the needle follows forward from the
 child to the parent, so the solution is read off the tree, reversed, and replayed forward with the
-exact :func:`~needle_opt.kinematics.get_triplet`.
+exact :func:`~needle_opt.model.kinematics.get_triplet`.
 
 Three variants (``RRTOptions.variant``):
 
@@ -38,7 +38,7 @@ Three variants (``RRTOptions.variant``):
       ``sampling_padding``), not the whole workspace;
     * collision checks use exact signed distances first and python-fcl only near contact.
 
-Every returned success is verified independently (:func:`needle_opt.verify.verify_plan`).
+Every returned success is verified independently (:func:`needle_opt.world.verify.verify_plan`).
 """
 
 from __future__ import annotations
@@ -53,13 +53,13 @@ import numpy as np
 
 from needle_opt._validation import as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, ScenarioError
-from needle_opt.kinematics import Pose, Triplet, move_arrays, reachable_arrays, triplets_arrays
+from needle_opt.model.kinematics import Pose, Triplet, move_arrays, reachable_arrays, triplets_arrays
 from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle
-from needle_opt.path import Path
+from needle_opt.model.path import Path
 from needle_opt.plan import Plan
-from needle_opt.rotations import quat_about_z, quat_multiply, quat_rotate
-from needle_opt.scene import Box, Scene, Sphere
-from needle_opt.verify import Verification, verify_plan
+from needle_opt.model.rotations import quat_about_z, quat_multiply, quat_rotate
+from needle_opt.world.scene import Box, Scene, Sphere
+from needle_opt.world.verify import Verification, verify_plan
 
 from .arcs import ArcChecker
 from .search import Search, SearchSettings
@@ -100,7 +100,7 @@ class RRTOptions:
     variant : {"improved", "legacy", "paper"}
         Which algorithm to run (see the module docstring).
     path_spacing : float
-        Arc-length spacing of the returned interpolated :class:`~needle_opt.path.Path`, mm (> 0).
+        Arc-length spacing of the returned interpolated :class:`~needle_opt.model.path.Path`, mm (> 0).
     connect_candidates : int
         Random entry-zone points tried by the improved variant's connection step (>= 0).
     sampling_padding : float

@@ -1,6 +1,6 @@
 """Replanning inside the closed loop: a new plan from the *estimated* tip pose to the target.
 
-The simulator (:func:`needle_opt.sim.simulate`) calls a :class:`~needle_opt.interfaces.Replanner`
+The simulator (:func:`needle_opt.loop.simulate.simulate`) calls a :class:`~needle_opt.interfaces.Replanner`
 when the target leaves the estimated tip's reachable set or the rest of the plan no longer keeps
 its clearance; :class:`ArcReplanner` is the implementation shipped here.
 
@@ -30,7 +30,7 @@ whose NLP is built once per anatomy by :meth:`TargetTreeReplanner.prepare` befor
 
 **Best effort** (both replanners, ``best_effort=True``; off by default, see
 :class:`TargetTreeOptions`): when the target is out of the tip's one-arc reach at the replan
-curvature (inside the max-curvature torus, :func:`needle_opt.reach.nearest_reachable`), no exact
+curvature (inside the max-curvature torus, :func:`needle_opt.model.reach.nearest_reachable`), no exact
 plan may exist; then :func:`best_effort_plan` returns the one arc, at the full estimated curvature
 (less ``best_effort_reserve``, default 0: every bit held back moves the end away from the target),
 to the point of that curvature's reach nearest the target, if it verifies with the replanner's
@@ -55,10 +55,10 @@ import numpy as np
 from needle_opt._validation import as_float, as_int, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import ReplanResult
-from needle_opt.kinematics import Pose, Triplet, move_arrays, triplets_arrays
+from needle_opt.model.kinematics import Pose, Triplet, move_arrays, triplets_arrays
 from needle_opt.plan import Plan
-from needle_opt.reach import OUT_OF_REACH, NearestReach, nearest_reachable
-from needle_opt.replanning import estimated_curvature_scale
+from needle_opt.model.reach import OUT_OF_REACH, NearestReach, nearest_reachable
+from needle_opt.loop.replanning import estimated_curvature_scale
 
 __all__ = ["ReplanOptions", "ArcReplanner", "TargetTreeOptions", "TargetTreeReplanner", "best_effort_plan", "tree_cannot_connect"]
 
@@ -154,7 +154,7 @@ def _check_best_effort(options) -> None:
 def tree_cannot_connect(reach: NearestReach, remaining_length: float, max_curvature: float) -> bool:
     """True when no path of curvature <= ``max_curvature`` (1/mm) and at most ``remaining_length``
     mm from the tip reaches the target: it is inside the tip's max-curvature torus
-    (:data:`~needle_opt.reach.OUT_OF_REACH`) and the length is below π / κ (the ball lemma: such a
+    (:data:`~needle_opt.model.reach.OUT_OF_REACH`) and the length is below π / κ (the ball lemma: such a
     path cannot enter the balls of radius 1/κ tangent at the tip), so a tree search is wasted time
     (both replanners then skip it, with or without ``best_effort``)."""
     return reach.status == OUT_OF_REACH and remaining_length < math.pi / max_curvature
@@ -196,7 +196,7 @@ def best_effort_plan(
     max_target_miss : float
         Largest accepted distance of the arc's end from the target, mm.
     reach : NearestReach, optional
-        :func:`~needle_opt.reach.nearest_reachable` of ``start``, target and ``max_curvature`` when
+        :func:`~needle_opt.model.reach.nearest_reachable` of ``start``, target and ``max_curvature`` when
         already computed.
     max_arc_angle : float
         Largest turning angle of the arc, rad.
@@ -210,13 +210,13 @@ def best_effort_plan(
         "best effort: ..." with the miss in mm, or why no such plan is accepted: the target is not
         out of reach (reachable, or behind the tip), the miss is above ``max_target_miss``, the arc is
         longer than the insertion left or turns too far, or the independent verification
-        (:func:`needle_opt.verify.verify_plan`: curvature, clearance >= ``margin``, workspace, end within
+        (:func:`needle_opt.world.verify.verify_plan`: curvature, clearance >= ``margin``, workspace, end within
         ``max_target_miss`` of the target) refuses it.
     """
     import dataclasses
 
-    from needle_opt.shapes import Sphere
-    from needle_opt.verify import verify_plan
+    from needle_opt.world.shapes.primitives import Sphere
+    from needle_opt.world.verify import verify_plan
 
     target = np.asarray(plan.target, dtype=float)
     reach = nearest_reachable(start, target, max_curvature) if reach is None else reach

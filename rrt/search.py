@@ -14,7 +14,7 @@ tree: the insertion direction), and an arc grown from a node is the same circle 
 node's forward tangent is minus its body x.
 
 Nothing here validates input (the public planner does) or verifies the result (the planner runs
-:func:`needle_opt.verify.verify_plan` on what :meth:`Search.run` returns).
+:func:`needle_opt.world.verify.verify_plan` on what :meth:`Search.run` returns).
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needle_opt.kinematics import Pose, move_arrays, triplets_arrays
-from needle_opt.rotations import quat_rotate
+from needle_opt.model.kinematics import Pose, move_arrays, triplets_arrays
+from needle_opt.model.rotations import quat_rotate
 
 from .arcs import ArcChecker, biarc_lengths, biarcs, frames_along, turning_angle
 

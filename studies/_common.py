@@ -54,7 +54,7 @@ def run_script(main) -> None:
     """Run a study's ``main()`` as a script: a stop by SIGINT/SIGTERM (finished trials are saved) or
     bad input ends with one line on stderr and a non-zero exit status, not a traceback."""
     from needle_opt.errors import InvalidInputError
-    from needle_opt.experiment import ExperimentInterrupted
+    from needle_opt.experiments.runner import ExperimentInterrupted
 
     name = Path(sys.argv[0]).name
     try:

@@ -1,5 +1,5 @@
 """How fast the needle-learning filter finds the needle: curvature-scale and roll-bias estimates
-(of the learning member of the :class:`~needle_opt.adaptive_estimation.NeedleModelBank` that
+(of the learning member of the :class:`~needle_opt.estimation.NeedleModelBank` that
 ``SimConfig(adaptive=True)`` runs) along the insertion, in the closed loop (MPC, paths A and B, σ = 1 mm imaging, literal duty-cycled
 plant).
 
@@ -9,7 +9,7 @@ random walk of the scale (``AdaptiveOptions.scale_noise``) and with the previous
 (0.01/√mm), to show what the walk buys, and the lag twice: with the default prior of the lag
 (``AdaptiveOptions.initial_lag_sigma``) and with the previous, wider one (0.35 rad). The
 conditions ending in ", grid" run the curvature-scale bank instead
-(``AdaptiveOptions(model_selection="grid")``, :class:`~needle_opt.scale_bank.CurvatureScaleBank`):
+(``AdaptiveOptions(model_selection="grid")``, :class:`~needle_opt.estimation.CurvatureScaleBank`):
 its estimate is the posterior mean of the scale over its grid, and it is what the controllers get. Per trial the *convergence depth*
 is the insertion after which the scale estimate stays within ±0.1 (and ±0.05) of the truth (for
 the boundary: after the boundary, of the new scale), and for the lag after which the roll-bias
@@ -67,7 +67,7 @@ class RecordingEstimator:
 
 
 def plant_options(condition: str, length: float):
-    from needle_opt.plant import PlantOptions
+    from needle_opt.loop.plant import PlantOptions
 
     condition = condition.removesuffix(GRID)
     return {
@@ -104,12 +104,12 @@ def settled_after(inserted: np.ndarray, ok: np.ndarray, start: float = 0.0) -> f
 def run(trials: int):
     from mpc import RecedingHorizonController
     from needle_opt import dbs_scene
-    from needle_opt.adaptive_estimation import NeedleModelBank
-    from needle_opt.scale_bank import CurvatureScaleBank
+    from needle_opt.estimation import NeedleModelBank
+    from needle_opt.estimation import CurvatureScaleBank
     from dataclasses import replace
 
     from needle_opt.reference_paths import dbs_plan
-    from needle_opt.sim import SimConfig, simulate
+    from needle_opt.loop.simulate import SimConfig, simulate
 
     controller = RecedingHorizonController(scene=dbs_scene())
     runs = {c: [] for c in CONDITIONS}

@@ -62,7 +62,7 @@ smallest true ventricle clearance of each cell (needle surface, the label maps' 
 subtracted) beside the judge's collision count and clearance to every obstacle.
 
 Every controller sees the same seeds (entry deviation, imaging and plant noise) per path,
-condition and trial. Runs on :func:`needle_opt.experiment.run_experiment`: parallel
+condition and trial. Runs on :func:`needle_opt.experiments.runner.run_experiment`: parallel
 (``--workers``), resumable (``OUT/controllers.jsonl``), optionally on Dask (``--scheduler``).
 Writes ``controllers.csv`` (per trial), ``controllers.md`` (mean ± sd per cell),
 ``controllers_final_error.png`` (box plots), ``controllers_examples.png`` (trajectories).
@@ -104,8 +104,8 @@ def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=Non
     half; ``plan`` is needed by "entry 3mm 5deg" (its deviation is aimed against the plan's bend)."""
     from dataclasses import replace
 
-    from needle_opt.plant import PlantOptions
-    from needle_opt.sim import SimConfig
+    from needle_opt.loop.plant import PlantOptions
+    from needle_opt.loop.simulate import SimConfig
 
     if fault == "boundary":
         config = SimConfig(plant=PlantOptions(boundary_depth=0.5 * length, boundary_scale=0.8))
@@ -134,7 +134,7 @@ def _deviated(entry, direction: float, shift: float, turn: float):
     """World shift (3,) and body rotation vector (3,) moving ``entry`` ``shift`` mm along the body
     direction at angle ``direction`` (rad, from body y towards z) and turning its tangent ``turn``
     rad towards that direction."""
-    from needle_opt.rotations import quat_to_matrix
+    from needle_opt.model.rotations import quat_to_matrix
 
     d = np.array([0.0, math.cos(direction), math.sin(direction)])
     return quat_to_matrix(entry.quaternion) @ d * shift, turn * np.array([0.0, -d[2], d[1]])  # x × d turns x to d
@@ -158,9 +158,9 @@ def deviation_offset(plan, aim: str = "bend", shift: float = ENTRY_SHIFT, turn: 
     to the target needs the most curvature (against the plan's bend, the least slack);
     ``aim="obstacle"``: where the plan's own arcs replayed from the deviated entry come closest to
     an obstacle."""
-    from needle_opt.kinematics import Pose, get_triplet
+    from needle_opt.model.kinematics import Pose, get_triplet
     from needle_opt.plan import Plan
-    from needle_opt.rotations import quat_from_rotvec, quat_multiply
+    from needle_opt.model.rotations import quat_from_rotvec, quat_multiply
 
     best, offset = -math.inf, None
     for direction in np.linspace(0.0, 2.0 * math.pi, directions, endpoint=False):
@@ -180,16 +180,16 @@ SHIFT_REMAINING = 25.0  # mm of the plan left when the mid-insertion shift happe
 
 
 def shift_options(plan, aim: str = "bend", remaining: float = SHIFT_REMAINING, shift: float = ENTRY_SHIFT, turn: float = ENTRY_TURN, directions: int = 72):
-    """The :class:`~needle_opt.plant.PlantOptions` of the mid-insertion shift for ``plan``: when
+    """The :class:`~needle_opt.loop.plant.PlantOptions` of the mid-insertion shift for ``plan``: when
     ``remaining`` mm of the plan are left, the true tip jumps ``shift`` mm sideways (perpendicular
     to the plan's tangent there) and turns ``turn`` rad towards the same side, in the world
     direction (of ``directions`` around the tangent) worst for the plan, computed on the plan's own
     pose at that depth: ``aim="bend"`` where the one arc from the displaced pose to the target needs
     the most curvature; ``aim="obstacle"`` where the rest of the plan replayed from the displaced
     pose (the same rigid motion applied to it) comes closest to an obstacle."""
-    from needle_opt.kinematics import Pose, get_triplet
-    from needle_opt.plant import PlantOptions
-    from needle_opt.rotations import quat_from_rotvec, quat_multiply, quat_to_matrix
+    from needle_opt.model.kinematics import Pose, get_triplet
+    from needle_opt.loop.plant import PlantOptions
+    from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_to_matrix
 
     path = plan.path(0.5)
     depth = path.length - remaining
@@ -247,8 +247,8 @@ class ShiftToldEKF:
         return self.ekf.update(measurement)
 
     def predict(self, command):
-        from needle_opt.kinematics import Pose
-        from needle_opt.rotations import quat_from_rotvec, quat_multiply, quat_normalize
+        from needle_opt.model.kinematics import Pose
+        from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_normalize
 
         estimate = self.ekf.predict(command)
         self.inserted += command.length
@@ -284,10 +284,10 @@ def reach_check(plan, start) -> dict:
     is outside the cone, or its arc collides, and no point of the plan ahead is in the cone)."""
     import dataclasses
 
-    from needle_opt.kinematics import get_triplet, reachable_many
+    from needle_opt.model.kinematics import get_triplet, reachable_many
     from needle_opt.plan import Plan
-    from needle_opt.shapes import Sphere
-    from needle_opt.verify import verify_plan
+    from needle_opt.world.shapes.primitives import Sphere
+    from needle_opt.world.verify import verify_plan
 
     kmax = plan.needle.max_curvature
     body = start.to_body(np.asarray(plan.target, dtype=float)[None])[0]
@@ -310,9 +310,9 @@ def reach_check(plan, start) -> dict:
 
 
 def _fault_config(fault: str):
-    from needle_opt.plant import PlantOptions
-    from needle_opt.sensor import SensorOptions
-    from needle_opt.sim import SimConfig
+    from needle_opt.loop.plant import PlantOptions
+    from needle_opt.loop.sensor import SensorOptions
+    from needle_opt.loop.simulate import SimConfig
 
     return {
         "nominal": SimConfig(),
@@ -368,7 +368,7 @@ def _scene():
 
 def run_trial(condition: dict, rng: np.random.Generator) -> dict:
     """One closed-loop insertion of ``condition`` (controller, path, fault[, loop])."""
-    from needle_opt.sim import simulate
+    from needle_opt.loop.simulate import simulate
 
     plan = _plan(condition["_paths"], condition["path"])
     config = sim_config(condition["fault"], condition.get("loop", "EKF"), plan.length, plan)
@@ -383,11 +383,11 @@ def run_trial(condition: dict, rng: np.random.Generator) -> dict:
     trial = simulate(None, plan, controller, config, rng=rng, estimator=estimator, replanner=replanner)
     record = trial.metrics.as_dict()
     if condition["fault"].startswith("entry 3mm 5deg"):
-        from needle_opt.kinematics import Pose
+        from needle_opt.model.kinematics import Pose
 
         record.update(reach_check(plan, Pose(trial.true_poses[0, :3], trial.true_poses[0, 3:])))
     elif condition["fault"].startswith("shift 3mm 5deg"):
-        from needle_opt.kinematics import Pose
+        from needle_opt.model.kinematics import Pose
 
         rows = np.flatnonzero(trial.inserted >= config.plant.shift_depth - 1e-9)  # the first is the displaced tip
         if rows.size:
@@ -513,7 +513,7 @@ def _paired_row(row: dict, d: dict, name: str, baseline: str) -> dict:
 
 
 def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out: Path) -> None:
-    from needle_opt.experiment import run_experiment
+    from needle_opt.experiments.runner import run_experiment
 
     replanner = {k: v for k, v in (("_replan_margin", args.replan_margin), ("_replan_iterations", args.replan_iterations)) if v is not None}
     conditions = [
@@ -575,7 +575,7 @@ def prepare_mni_paths(directory: Path, targets: int) -> list[str]:
     and ``targets`` random STN-region targets ``T00`` (left), ``T01`` (right), ...; written to
     ``directory`` (reused when present). A path whose smoothing fails keeps the verified RRT plan."""
     from needle_opt import Needle
-    from needle_opt.scenes import mni_dbs_scene
+    from needle_opt.world.scenes import mni_dbs_scene
     from needle_opt.smoothing import smooth
     from rrt import RRTOptions, RRTPlanner
 
@@ -690,8 +690,8 @@ def final_error_figure(records: list[dict]):
 def examples_figure(paths_dir: Path, path: str = "A", scene_name: str = "dbs"):
     """Path ``path`` under torsional lag, trial 0 (the same seed) of each controller."""
     from needle_opt.app.plotting import trial_figure
-    from needle_opt.experiment import trial_specs
-    from needle_opt.sim import simulate
+    from needle_opt.experiments.runner import trial_specs
+    from needle_opt.loop.simulate import simulate
 
     plan = _plan(str(paths_dir), path)
     fault = "lag-30deg"
@@ -725,7 +725,7 @@ def main(argv=None, prog=None) -> None:
         from needle_opt.errors import OptionsError
 
         raise OptionsError(f"--adaptive runs on the DBS scene only, not --scene {args.scene}")
-    from needle_opt.experiment import run_experiment
+    from needle_opt.experiments.runner import run_experiment
 
     known = ADAPTIVE_FAULTS if args.adaptive else FAULTS
     faults = [f.strip() for f in (args.faults or ",".join(known)).split(",") if f.strip()]

@@ -27,9 +27,9 @@ from studies._common import markdown_table, out_dir, write_csv
 from mpc import LookAheadController, RecedingHorizonController
 from needle_opt import Needle, SimConfig, simulate, smooth
 from needle_opt.app.units import with_units
-from needle_opt.experiment import run_experiment
-from needle_opt.scenes import mni_dbs_scene
-from needle_opt.verify import verify
+from needle_opt.experiments.runner import run_experiment
+from needle_opt.world.scenes import mni_dbs_scene
+from needle_opt.world.verify import verify
 from rrt import RRTOptions, RRTPlanner
 
 STUDY_SEED = 15
@@ -126,7 +126,7 @@ def write_figure(scene, plan, file: Path) -> None:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle, Patch
 
-    from needle_opt.scenes.mni import LABELS, mni_segmentation
+    from needle_opt.world.scenes.mni import LABELS, mni_segmentation
 
     seg = mni_segmentation()
     colors = {1: "#d62728", 2: "#ff7f0e", 3: "#17becf", 4: "#000000"}

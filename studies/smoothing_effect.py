@@ -8,7 +8,7 @@ Writes to ``--out`` (default results/):
 * ``smoothing_ablation.csv/.md``: smoothing success from a straight-line seed, a single-arc seed and
   the RRT seed over the same random targets (the TrajOpt-style ablation).
 
-Targets run on :func:`needle_opt.experiment.run_experiment` (parallel, resumable: ``OUT/smoothing.jsonl``).
+Targets run on :func:`needle_opt.experiments.runner.run_experiment` (parallel, resumable: ``OUT/smoothing.jsonl``).
 
 Run: ``python studies/smoothing_effect.py [--targets 20] [--workers N] [--out results]``.
 """
@@ -24,7 +24,7 @@ import numpy as np
 from studies._common import markdown_table, out_dir, run_script, write_csv
 
 from needle_opt import Needle, dbs_scene
-from needle_opt.plan_metrics import plan_metrics
+from needle_opt.world.plan_metrics import plan_metrics
 from needle_opt.smoothing import SmoothingOptions, arc_seed, smooth, straight_seed
 from rrt import RRTOptions, RRTPlanner
 
@@ -61,7 +61,7 @@ def target_trial(condition: dict, rng: np.random.Generator) -> dict:
 
 
 def run(n_targets: int, seed: int, out: Path, workers=None, scheduler=None, ablation: bool = True):
-    from needle_opt.experiment import run_experiment, trial_specs
+    from needle_opt.experiments.runner import run_experiment, trial_specs
 
     grid = [{"study": "smoothing", "ablation": ablation}]
     records = run_experiment(target_trial, grid, trials=n_targets, seed=seed, results=out / "smoothing.jsonl", workers=workers, scheduler=scheduler, description="targets")

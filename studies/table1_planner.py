@@ -10,7 +10,7 @@ target region; both variants see the same targets and seeds. Writes to ``--out``
 needs the ``anatomy`` extra) and writes the same files with an ``_mni`` suffix
 (``table1_mni.csv``, ``table1_mni.md``, ``table1_mni.jsonl``, ...). ``--sweep-trials 0`` skips the sweep.
 
-Trials run on :func:`needle_opt.experiment.run_experiment` (parallel, resumable: ``OUT/table1.jsonl``,
+Trials run on :func:`needle_opt.experiments.runner.run_experiment` (parallel, resumable: ``OUT/table1.jsonl``,
 ``OUT/sweep.jsonl``); planning times are measured inside each worker.
 
 Run: ``python studies/table1_planner.py [--scene dbs|mni] [--trials 20] [--workers N] [--out results]``.
@@ -55,7 +55,7 @@ def _scene(name: str = "dbs"):
         from needle_opt import dbs_scene
 
         return dbs_scene()
-    from needle_opt.scenes import mni_dbs_scene
+    from needle_opt.world.scenes import mni_dbs_scene
 
     return mni_dbs_scene("left")
 
@@ -99,7 +99,7 @@ def summarise(results) -> dict:
 
 
 def table1(scene, trials: int, out: Path, workers=None, scheduler=None, scene_name: str = "dbs") -> list[dict]:
-    from needle_opt.experiment import run_experiment
+    from needle_opt.experiments.runner import run_experiment
 
     suffix = _suffix(scene_name)
     grid = [
@@ -141,7 +141,7 @@ def sweep(scene, trials: int, out: Path, workers=None, scheduler=None, scene_nam
     """Success and time against the goal bias lambda and the segment length L (improved variant)."""
     import matplotlib.pyplot as plt
 
-    from needle_opt.experiment import run_experiment
+    from needle_opt.experiments.runner import run_experiment
 
     suffix = _suffix(scene_name)
     biases = (0.0, 0.1, 0.3, 0.6, 0.9, 1.0)

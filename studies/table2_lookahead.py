@@ -14,7 +14,7 @@ beside the paper's numbers), ``fig6_lookdown.png`` / ``fig7_lookahead.png`` (tru
 planned trajectories, like the paper's Figs. 6–7), ``table2_error_along_depth.png`` and
 ``table2_summary.png``.
 
-Runs on :func:`needle_opt.experiment.run_experiment` (parallel, resumable: ``OUT/table2.jsonl``).
+Runs on :func:`needle_opt.experiments.runner.run_experiment` (parallel, resumable: ``OUT/table2.jsonl``).
 
 Run: ``python studies/table2_lookahead.py [--trials 20] [--workers N] [--out results]``.
 """
@@ -57,7 +57,7 @@ def _setup(path_name: str):
 def make_trial(condition: dict, rng: np.random.Generator):
     """The closed-loop trial of one Table 2 cell (controller variant, path, look-ahead)."""
     from mpc import LookAheadController
-    from needle_opt.sim import SimConfig, simulate
+    from needle_opt.loop.simulate import SimConfig, simulate
 
     _, plan = _setup(condition["path"])
     controller = LookAheadController(lookahead=condition["lookahead_mm"], **CONTROLLERS[condition["controller"]])
@@ -74,7 +74,7 @@ def conditions() -> list[dict]:
 
 def run(trials: int, out: Path, workers=None, scheduler=None) -> tuple[list[dict], dict]:
     """All Table 2 trials (paired seeds per path: every L and controller sees the same noise)."""
-    from needle_opt.experiment import run_experiment, trial_specs
+    from needle_opt.experiments.runner import run_experiment, trial_specs
 
     grid = conditions()
     rows = run_experiment(

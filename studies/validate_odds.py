@@ -29,7 +29,7 @@ def validate(plan, config, n: int, seed: list) -> dict:
     from scipy.stats import norm
 
     from mpc import LookAheadController
-    from needle_opt.odds import estimate_success
+    from needle_opt.experiments.odds import estimate_success
 
     predicted = estimate_success(plan, plan.scene, LookAheadController, config, n, np.random.default_rng(seed + [1]))
     observed = estimate_success(plan, plan.scene, LookAheadController, config, n, np.random.default_rng(seed + [2]))
@@ -58,8 +58,8 @@ def main(argv=None, prog=None) -> None:
     parser.add_argument("--out", default="results")
     args = parser.parse_args(argv)
     from needle_opt import load_plan
-    from needle_opt.plant import PlantOptions
-    from needle_opt.sim import SimConfig
+    from needle_opt.loop.plant import PlantOptions
+    from needle_opt.loop.simulate import SimConfig
     from studies.compare_controllers import prepare_paths
 
     names = [p.strip() for p in args.plans.split(",") if p.strip()]

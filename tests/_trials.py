@@ -12,7 +12,7 @@ def closed_loop(condition, rng):
     from mpc import LookAheadController
     from needle_opt import dbs_scene
     from needle_opt.reference_paths import dbs_path
-    from needle_opt.sim import simulate
+    from needle_opt.loop.simulate import simulate
 
     trial = simulate(dbs_scene(), dbs_path(condition["path"]), LookAheadController(lookahead=condition["lookahead"]), rng=rng)
     return trial.metrics.as_dict()

@@ -9,14 +9,14 @@ import pytest
 from scipy.stats import chi2
 
 from needle_opt import InvalidInputError, OptionsError, Pose
-from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleEstimate, backlash, base_rotation_for
+from needle_opt.estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleEstimate, backlash, base_rotation_for
 from needle_opt.estimation import EKFOptions, PoseEstimate, pose_error
 from needle_opt.interfaces import Estimator
 from mpc.base import steer
 from needle_opt.needle import Needle
-from needle_opt.plant import NeedlePlant, PlantOptions
-from needle_opt.rotations import quat_from_rotvec, quat_multiply
-from needle_opt.sensor import SensorOptions, TipSensor
+from needle_opt.loop.plant import NeedlePlant, PlantOptions
+from needle_opt.model.rotations import quat_from_rotvec, quat_multiply
+from needle_opt.loop.sensor import SensorOptions, TipSensor
 
 from .conftest import random_pose
 
@@ -299,7 +299,7 @@ def test_certainty_weight_grows_as_the_filter_learns(rng):
 
 def _bank_run(seed, scale, lag, steps=60, selection="mixture"):
     """Model probabilities of a NeedleModelBank on an ideal plant, with a plain EKF alongside."""
-    from needle_opt.adaptive_estimation import NeedleModelBank
+    from needle_opt.estimation import NeedleModelBank
     from needle_opt.estimation import NeedleEKF
 
     plant_rng, sensor_rng = np.random.default_rng(seed).spawn(2)
@@ -387,7 +387,7 @@ def test_model_bank_switch_is_the_nominal_filter_until_the_evidence_engages_the_
 
 
 def test_model_bank_protocol_and_options():
-    from needle_opt.adaptive_estimation import NeedleModelBank
+    from needle_opt.estimation import NeedleModelBank
 
     bank = NeedleModelBank(NEEDLE, AdaptiveOptions(model_selection="mixture"))
     assert isinstance(bank, Estimator)

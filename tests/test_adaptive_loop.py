@@ -10,17 +10,17 @@ import pytest
 from mpc import LookAheadController, RecedingHorizonController
 from mpc.base import steer
 from needle_opt import Needle, OptionsError, Pose
-from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, NeedleEstimate, NeedleModelBank, backlash
+from needle_opt.estimation import AdaptiveNeedleEKF, NeedleEstimate, NeedleModelBank, backlash
 from needle_opt.estimation import NeedleEKF, PoseEstimate
 from needle_opt.interfaces import Replanner
-from needle_opt.kinematics import Triplet, move_arrays
+from needle_opt.model.kinematics import Triplet, move_arrays
 from needle_opt.plan import Plan
-from needle_opt.plant import NeedlePlant, PlantOptions
+from needle_opt.loop.plant import NeedlePlant, PlantOptions
 from needle_opt.reference_paths import dbs_plan
-from needle_opt.replanning import CLEARANCE_LOST, TARGET_OUT_OF_REACH, ReplanPolicy, replan_reason
-from needle_opt.scene import Scene
-from needle_opt.shapes import Box, Sphere
-from needle_opt.sim import SimConfig, simulate
+from needle_opt.loop.replanning import CLEARANCE_LOST, TARGET_OUT_OF_REACH, ReplanPolicy, replan_reason
+from needle_opt.world.scene import Scene
+from needle_opt.world.shapes.primitives import Box, Sphere
+from needle_opt.loop.simulate import SimConfig, simulate
 from rrt.replan import ArcReplanner, ReplanOptions
 
 NEEDLE = Needle()

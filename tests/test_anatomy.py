@@ -18,11 +18,11 @@ nibabel = pytest.importorskip("nibabel")
 
 from needle_opt import Needle, Pose  # noqa: E402
 from needle_opt.errors import ScenarioError  # noqa: E402
-from needle_opt.labelmap import LabelMap, check_affine  # noqa: E402
-from needle_opt.mesh import EXACT_BAND, Mesh  # noqa: E402
-from needle_opt.scene import Box, Scene, Sphere, load_scene  # noqa: E402
-from needle_opt.sdf_grid import DistanceGrid  # noqa: E402
-from needle_opt.shapes import SHAPES  # noqa: E402
+from needle_opt.world.shapes.labelmap import LabelMap, check_affine  # noqa: E402
+from needle_opt.world.shapes.mesh import EXACT_BAND, Mesh  # noqa: E402
+from needle_opt.world.scene import Box, Scene, Sphere, load_scene  # noqa: E402
+from needle_opt.world.shapes.grid import DistanceGrid  # noqa: E402
+from needle_opt.world.shapes.primitives import SHAPES  # noqa: E402
 
 from .conftest import private_cache  # noqa: E402
 
@@ -64,7 +64,7 @@ def icosphere_sagitta(mesh) -> float:
 
 def test_kinds_registered_without_optional_imports():
     assert SHAPES["mesh"] is Mesh and SHAPES["labelmap"] is LabelMap
-    code = "import sys, needle_opt.scene as s; assert 'mesh' in s.SHAPES and 'labelmap' in s.SHAPES; print(sorted(m for m in ('trimesh', 'nibabel', 'nilearn') if m in sys.modules))"
+    code = "import sys, needle_opt.world.scene as s; assert 'mesh' in s.SHAPES and 'labelmap' in s.SHAPES; print(sorted(m for m in ('trimesh', 'nibabel', 'nilearn') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
     assert out.stdout.strip() == "[]"
 
@@ -289,7 +289,7 @@ def test_grid_spline_derivatives_equal_casadis_differentiation_of_the_bspline():
     """The grid spline's custom first and second derivatives (B-splines of the coefficient differences)
     against CasADi's own differentiation of the plain tricubic B-spline node, at random points inside
     and outside its domain (with a unit knot spacing and a non-cubic grid)."""
-    from needle_opt.sdf_grid import _spline_function
+    from needle_opt.world.shapes.grid import _spline_function
 
     rng = np.random.default_rng(11)
     shape = (9, 11, 13)
@@ -367,7 +367,7 @@ def test_toml_round_trip_and_content_digest(tmp_path):
 
 
 def test_swept_checks_and_verification_on_image_obstacles(tmp_path):
-    from needle_opt.verify import verify_plan
+    from needle_opt.world.verify import verify_plan
 
     scene = anatomy_scene(tmp_path)
     needle = Needle()

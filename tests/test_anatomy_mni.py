@@ -11,7 +11,7 @@ pytest.importorskip("nibabel")
 pytest.importorskip("nilearn")
 
 from needle_opt import Needle  # noqa: E402
-from needle_opt.scene import load_scene  # noqa: E402
+from needle_opt.world.scene import load_scene  # noqa: E402
 
 from .conftest import private_cache  # noqa: E402
 
@@ -25,13 +25,13 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scene(cache):
-    from needle_opt.scenes import mni_dbs_scene
+    from needle_opt.world.scenes import mni_dbs_scene
 
     return mni_dbs_scene("left")
 
 
 def test_segmentation_volumes_and_scene_facts(scene):
-    from needle_opt.scenes import mni_segmentation
+    from needle_opt.world.scenes import mni_segmentation
 
     volumes = mni_segmentation().volumes_ml
     # healthy adults: lateral ventricles ~15-30 ml in total, third ventricle ~1-3 ml
@@ -49,7 +49,7 @@ def test_segmentation_volumes_and_scene_facts(scene):
 
 
 def test_right_side_mirrors_left(cache, scene):
-    from needle_opt.scenes import mni_dbs_scene
+    from needle_opt.world.scenes import mni_dbs_scene
 
     right = mni_dbs_scene("right")
     assert np.allclose(right.target, [12.0, -13.0, -5.0])
@@ -67,13 +67,13 @@ def test_cli_scene_build_writes_a_loadable_scene(cache, tmp_path, capsys):
     loaded = load_scene(tmp_path / "mni" / "mni_dbs_left.toml")
     assert "Louis Collins" in (tmp_path / "mni" / "ICBM152_2009_LICENSE.txt").read_text()
     p = np.random.default_rng(0).uniform(*loaded.workspace.bounds(), size=(100, 3))
-    from needle_opt.scenes import mni_dbs_scene
+    from needle_opt.world.scenes import mni_dbs_scene
 
     np.testing.assert_allclose(loaded.clearance(p), mni_dbs_scene("left").clearance(p), atol=1e-6)
 
 
 def test_rrt_plan_is_verified_against_the_voxel_distance(scene):
-    from needle_opt.verify import verify
+    from needle_opt.world.verify import verify
     from rrt import RRTOptions, RRTPlanner
 
     result = RRTPlanner(scene, Needle(), RRTOptions(time_limit=60.0)).plan(np.random.default_rng(3))

@@ -10,10 +10,10 @@ import pytest
 import needle_opt
 from mpc import LookAheadController, RecedingHorizonController
 from needle_opt import DeadReckoningEstimator, Needle, OptionsError, Plan, SimConfig, Sphere, dbs_scene, load_plan, load_scene, simulate
-from needle_opt.plant import PlantOptions
+from needle_opt.loop.plant import PlantOptions
 from needle_opt.reference_paths import dbs_plan
-from needle_opt.sensor import SensorOptions
-from needle_opt.shapes import SHAPES, Shape
+from needle_opt.loop.sensor import SensorOptions
+from needle_opt.world.shapes.primitives import SHAPES, Shape
 from needle_opt.smoothing import Smoother, smooth
 from rrt import RRTPlanner
 
@@ -190,7 +190,7 @@ def test_controllers_adopt_the_plan_needle():
 
 def test_one_argument_order_everywhere():
     from needle_opt import Command, Pose, move
-    from needle_opt.plant import NeedlePlant
+    from needle_opt.loop.plant import NeedlePlant
 
     command = Command(0.3, 5.0, 0.02)
     assert command.length == 5.0 and command.curvature == 0.02

@@ -28,12 +28,12 @@ from needle_opt import (
     move,
 )
 from needle_opt.estimation import EKFOptions, NeedleEKF
-from needle_opt.experiment import run_experiment
-from needle_opt.kinematics import duty_cycled_insertion
-from needle_opt.plant import PlantOptions
+from needle_opt.experiments.runner import run_experiment
+from needle_opt.model.kinematics import duty_cycled_insertion
+from needle_opt.loop.plant import PlantOptions
 from needle_opt.reference_paths import dbs_path
-from needle_opt.sensor import SensorOptions
-from needle_opt.sim import SimConfig, simulate
+from needle_opt.loop.sensor import SensorOptions
+from needle_opt.loop.simulate import SimConfig, simulate
 from needle_opt.smoothing import SmoothingOptions, smooth
 from rrt import RRTOptions, RRTPlanner
 

@@ -1,5 +1,5 @@
 """Best-effort replanning (issue 17): the nearest point of the one-arc reachable set in closed form
-(needle_opt.reach.nearest_reachable) against a brute force over single arcs, the replanners' one-arc
+(needle_opt.model.reach.nearest_reachable) against a brute force over single arcs, the replanners' one-arc
 plan to it (rrt.replan.best_effort_plan) and the session not re-flagging such a plan."""
 
 import math
@@ -11,12 +11,12 @@ from hypothesis import strategies as st
 from scipy.optimize import least_squares
 
 from needle_opt import InvalidInputError, Needle, OptionsError, Pose, move
-from needle_opt.kinematics import Triplet, get_triplet, move_arrays
+from needle_opt.model.kinematics import Triplet, get_triplet, move_arrays
 from needle_opt.plan import Plan
-from needle_opt.reach import AT_TIP, BEHIND, OUT_OF_REACH, REACHABLE, nearest_reachable
-from needle_opt.replanning import TARGET_OUT_OF_REACH, ReplanPolicy, ReplanSession, replan_reason
-from needle_opt.scene import Scene
-from needle_opt.shapes import Box, Sphere
+from needle_opt.model.reach import AT_TIP, BEHIND, OUT_OF_REACH, REACHABLE, nearest_reachable
+from needle_opt.loop.replanning import TARGET_OUT_OF_REACH, ReplanPolicy, ReplanSession, replan_reason
+from needle_opt.world.scene import Scene
+from needle_opt.world.shapes.primitives import Box, Sphere
 from rrt.replan import ArcReplanner, ReplanOptions, TargetTreeOptions, TargetTreeReplanner, best_effort_plan
 from studies.compare_controllers import error_bound
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from needle_opt import Box, Pose, dbs_scene, move
-from needle_opt.casadi_model import ARC_ANGLE_LIMIT, arc, distance_function, quat_to_matrix, skew, soft_min
-from needle_opt.rotations import quat_to_matrix as quat_to_matrix_np
-from needle_opt.scene import random_scene
+from needle_opt.model.casadi_model import ARC_ANGLE_LIMIT, arc, distance_function, quat_to_matrix, skew, soft_min
+from needle_opt.model.rotations import quat_to_matrix as quat_to_matrix_np
+from needle_opt.world.scene import random_scene
 
 _ARC = None
 

@@ -31,7 +31,7 @@ def test_subcommand_help(argv, capsys):
 @pytest.mark.slow
 def test_demo_writes_figure_and_plan(tmp_path, capsys):
     from needle_opt import dbs_scene, load_plan
-    from needle_opt.verify import verify
+    from needle_opt.world.verify import verify
 
     assert main(["demo", "--out", str(tmp_path), "--trials", "2"]) == 0
     out = capsys.readouterr().out
@@ -106,7 +106,7 @@ def test_console_script_entry_point(tmp_path):
 @pytest.mark.slow
 def test_smooth_command_reads_a_plan_and_writes_a_verified_one(tmp_path, capsys):
     from needle_opt import load_plan
-    from needle_opt.verify import verify
+    from needle_opt.world.verify import verify
 
     plan = tmp_path / "p.toml"
     assert main(["plan", "--seed", "1", "--out", str(plan)]) == 0
@@ -299,10 +299,10 @@ def test_simulate_estimator_choice_runs_what_it_names(tmp_path, capsys):
     import numpy as np
 
     from mpc import LookAheadController
-    from needle_opt.adaptive_estimation import AdaptiveOptions
-    from needle_opt.plant import PlantOptions
+    from needle_opt.estimation import AdaptiveOptions
+    from needle_opt.loop.plant import PlantOptions
     from needle_opt.reference_paths import dbs_plan
-    from needle_opt.sim import SimConfig, simulate
+    from needle_opt.loop.simulate import SimConfig, simulate
 
     plant = PlantOptions(curvature_scale=0.8)
     configs = {

@@ -10,7 +10,7 @@ import pytest
 
 from needle_opt.app.cli import _summary_table, main, outcome
 from needle_opt.app.units import missing_units
-from needle_opt.sim import REACHED_DEPTH, TrialMetrics
+from needle_opt.loop.simulate import REACHED_DEPTH, TrialMetrics
 
 INTERNAL = re.compile(r"\b_[a-z]\w*|Traceback|Namespace\(")
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import fields
 
 from needle_opt.app.units import missing_units, with_units
-from needle_opt.sim import TrialMetrics
+from needle_opt.loop.simulate import TrialMetrics
 
 
 def _sample(names):

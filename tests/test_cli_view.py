@@ -13,7 +13,7 @@ from needle_opt.app.cli import main
 from needle_opt.needle import Needle
 from needle_opt.plan import Plan
 from needle_opt.reference_paths import dbs_path
-from needle_opt.scene import dbs_scene
+from needle_opt.world.scene import dbs_scene
 
 
 @pytest.fixture(scope="module")

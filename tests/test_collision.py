@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from needle_opt import Box, Path, Pose, Scene, Sphere, dbs_scene
-from needle_opt.collision import CONE_SIDES, arc_samples, sagitta
-from needle_opt.kinematics import move_arrays
+from needle_opt.world.collision import CONE_SIDES, arc_samples, sagitta
+from needle_opt.model.kinematics import move_arrays
 
 
 def _exact_min_clearance(scene, pose, theta, length, curvature, step=0.01):

@@ -10,9 +10,9 @@ from scipy.stats import chi2
 
 from needle_opt import InvalidInputError, OptionsError, Pose, move
 from needle_opt.estimation import EKFOptions, NeedleEKF, PoseEstimate, motion_jacobians, pose_error
-from needle_opt.plant import NeedlePlant, PlantOptions
-from needle_opt.rotations import quat_from_rotvec, quat_multiply
-from needle_opt.sensor import SensorOptions, TipSensor
+from needle_opt.loop.plant import NeedlePlant, PlantOptions
+from needle_opt.model.rotations import quat_from_rotvec, quat_multiply
+from needle_opt.loop.sensor import SensorOptions, TipSensor
 
 from .conftest import random_pose
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from needle_opt import OptionsError
-from needle_opt.experiment import load_records, run_experiment, summarise, trial_specs
+from needle_opt.experiments.runner import load_records, run_experiment, summarise, trial_specs
 
 from . import _trials
 
@@ -58,7 +58,7 @@ def test_a_killed_study_resumes_with_exactly_the_trials_of_an_uninterrupted_run(
     results = tmp_path / "killed.jsonl"
     script = (
         "import json, sys\n"
-        "from needle_opt.experiment import run_experiment\n"
+        "from needle_opt.experiments.runner import run_experiment\n"
         "from tests import _trials\n"
         f"run_experiment(_trials.noisy, json.loads(sys.argv[1]), trials=4, seed=5, results={str(results)!r}, workers=1)\n"
     )

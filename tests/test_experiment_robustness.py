@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from needle_opt.experiment import ExperimentInterrupted, load_records, run_experiment
-from needle_opt.results_file import ResultsBusyError
+from needle_opt.experiments.runner import ExperimentInterrupted, load_records, run_experiment
+from needle_opt.experiments.results_file import ResultsBusyError
 
 from . import _stoppable_trials, _trials
 
@@ -52,7 +52,7 @@ def test_a_damaged_line_in_the_middle_loses_one_trial_not_the_rest(tmp_path, cap
 def _start(script_args, results, signal_ready_lines):
     script = (
         "import json, sys\n"
-        "from needle_opt.experiment import ExperimentInterrupted, run_experiment\n"
+        "from needle_opt.experiments.runner import ExperimentInterrupted, run_experiment\n"
         "from tests import _stoppable_trials\n"
         "grid = [{'_sleep': 0.3, 'i': i} for i in range(40)]\n"
         "try:\n"

@@ -46,22 +46,23 @@ from needle_opt import (
     load_scene,
     move,
 )
-from needle_opt.adaptive_estimation import AdaptiveOptions
+from needle_opt.estimation import AdaptiveOptions
 from needle_opt.app.cli import main
 from needle_opt.errors import InvalidInputError as BaseError
 from needle_opt.estimation import NeedleEKF
-from needle_opt.experiment import load_records, run_experiment, trial_specs
-from needle_opt.interfaces import Command, DeadReckoningEstimator
-from needle_opt.kinematics import duty_cycled_insertion, get_triplets, is_reachable, move_many
+from needle_opt.experiments.runner import load_records, run_experiment, trial_specs
+from needle_opt.interfaces import Command
+from needle_opt.estimation import DeadReckoningEstimator
+from needle_opt.model.kinematics import duty_cycled_insertion, get_triplets, is_reachable, move_many
 from needle_opt.needle import MAX_NEEDLE_LENGTH
 from needle_opt.plan import plan_from_dict
-from needle_opt.plant import PlantOptions
-from needle_opt.planted import crowded_scene, uniform_scene, walls_scene
-from needle_opt.scene import random_scene, scene_from_dict
-from needle_opt.sensor import SensorOptions
-from needle_opt.sim import SimConfig
+from needle_opt.loop.plant import PlantOptions
+from needle_opt.world.planted import crowded_scene, uniform_scene, walls_scene
+from needle_opt.world.scene import random_scene, scene_from_dict
+from needle_opt.loop.sensor import SensorOptions
+from needle_opt.loop.simulate import SimConfig
 from needle_opt.smoothing import SmoothingOptions, arc_seed, smoother_for, straight_seed
-from needle_opt.verify import verify_plan
+from needle_opt.world.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 
 NAN, INF = float("nan"), float("inf")

@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from needle_opt.judge import ClearanceJudge, certified_minimum
-from needle_opt.kinematics import Pose, move
-from needle_opt.motion import Motion
-from needle_opt.scene import Box, Cylinder, Sphere, TruncatedCone
+from needle_opt.world.judge import ClearanceJudge, certified_minimum
+from needle_opt.model.kinematics import Pose, move
+from needle_opt.model.motion import Motion
+from needle_opt.world.scene import Box, Cylinder, Sphere, TruncatedCone
 
 from .judge_reference import SPACING, dense_positions
 

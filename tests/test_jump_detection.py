@@ -1,4 +1,4 @@
-"""The filters' jump detector (``EKFOptions.jump_window``, :mod:`needle_opt.jump_detection`):
+"""The filters' jump detector (``EKFOptions.jump_window``, :mod:`needle_opt.estimation.jump_detection`):
 its false-alarm bound on a consistent filter, detection and recovery after a displacement of the
 tip (also one beyond the outlier gate), blindness to a single outlier, and that a needle model
 bank does not read a jump as a change of the needle."""
@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from needle_opt import OptionsError, Pose
-from needle_opt.adaptive_estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleModelBank
+from needle_opt.estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleModelBank
 from needle_opt.estimation import EKFOptions, NeedleEKF
 from needle_opt.interfaces import Command
-from needle_opt.kinematics import _move_scalar
+from needle_opt.model.kinematics import _move_scalar
 from needle_opt.needle import Needle
-from needle_opt.rotations import quat_from_rotvec, quat_multiply, quat_normalize
+from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_normalize
 
 ENTRY = Pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
 KAPPA = 0.02  # 1/mm: half of the default needle's κmax, a steady bend
@@ -275,8 +275,8 @@ def test_the_simulator_counts_the_jumps_its_filter_found():
     """A 6 mm tissue shift of the true tip at 20 mm on a straight insertion (σ = 1 mm imaging):
     the loop's filter finds it (``jumps_detected``) and ends on the displaced tip; the same
     insertion without the shift finds none."""
-    from needle_opt.plant import PlantOptions
-    from needle_opt.sim import SimConfig, simulate
+    from needle_opt.loop.plant import PlantOptions
+    from needle_opt.loop.simulate import SimConfig, simulate
     from tests.test_shift import STRAIGHT, Straight, _scene
 
     found = []
@@ -295,7 +295,7 @@ def test_a_found_jump_lets_the_replanning_session_replan_at_once():
     step may replan within the cooldown, and a best-effort plan gets its reach test back."""
     from needle_opt.interfaces import ReplanResult
     from needle_opt.reference_paths import dbs_plan
-    from needle_opt.replanning import ReplanPolicy, ReplanSession
+    from needle_opt.loop.replanning import ReplanPolicy, ReplanSession
 
     class Counting:
         calls = 0
@@ -322,7 +322,7 @@ def test_a_run_with_one_frame_left_out_by_the_data_meets_a_stricter_threshold():
     run's T must pass χ²₃(1 − p/(k n)), not χ²₃(1 − p/k): a T between the two is no jump."""
     from scipy.stats import chi2
 
-    from needle_opt.jump_detection import JumpDetector, _Shadow
+    from needle_opt.estimation.jump_detection import JumpDetector, _Shadow
 
     detector = JumpDetector(None, window=8, probability=1e-3, rotation_sigma=0.1, measurement_sigma=1.0)
     k = 6  # runs of 3..8 frames tested per frame

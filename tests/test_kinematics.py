@@ -22,7 +22,7 @@ from needle_opt import (
     move_many,
     reachable_many,
 )
-from needle_opt.rotations import quat_angle, quat_multiply, quat_rotate, quat_to_matrix, slerp
+from needle_opt.model.rotations import quat_angle, quat_multiply, quat_rotate, quat_to_matrix, slerp
 
 from .conftest import random_pose
 

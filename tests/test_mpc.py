@@ -8,10 +8,10 @@ import pytest
 from mpc import Controller, LookAheadController, MPCWeights, RecedingHorizonController
 from needle_opt import Box, OptionsError, Path, Pose, Scene, Sphere, dbs_scene
 from needle_opt.estimation import EKFOptions, NeedleEKF
-from needle_opt.plant import PlantOptions
+from needle_opt.loop.plant import PlantOptions
 from needle_opt.reference_paths import dbs_path
-from needle_opt.sensor import SensorOptions
-from needle_opt.sim import SimConfig, simulate
+from needle_opt.loop.sensor import SensorOptions
+from needle_opt.loop.simulate import SimConfig, simulate
 
 from .test_sim import NOISELESS, _arc_path, _open, _open_scene
 

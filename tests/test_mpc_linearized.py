@@ -9,7 +9,7 @@ import pytest
 
 from mpc import RecedingHorizonController
 from needle_opt import OptionsError, Pose, dbs_scene
-from needle_opt.sim import simulate
+from needle_opt.loop.simulate import simulate
 
 from .test_mpc import DISTURBED, _bend_scene
 

@@ -5,9 +5,9 @@ import pytest
 
 from mpc import LookAheadController
 from needle_opt import InvalidInputError, OptionsError
-from needle_opt.odds import estimate_success
+from needle_opt.experiments.odds import estimate_success
 from needle_opt.reference_paths import dbs_plan
-from needle_opt.sim import SimConfig
+from needle_opt.loop.simulate import SimConfig
 
 
 def test_estimate_success_reports_rate_interval_and_quantiles():

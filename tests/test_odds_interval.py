@@ -8,7 +8,7 @@ import pytest
 from scipy.stats import binom, norm
 
 from needle_opt import InvalidInputError
-from needle_opt.odds import wilson_interval
+from needle_opt.experiments.odds import wilson_interval
 
 
 @pytest.mark.parametrize("k, n", [(0, 10), (3, 10), (10, 10), (37, 40), (500, 1000)])

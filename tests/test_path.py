@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from needle_opt import Path, PathError, Pose, move
-from needle_opt.rotations import quat_angle
+from needle_opt.model.rotations import quat_angle
 
 
 def _three_arc_path():

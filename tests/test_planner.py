@@ -8,7 +8,7 @@ from needle_opt.needle import Needle
 import pytest
 
 from needle_opt import Box, OptionsError, Path, Scene, Sphere, dbs_scene, move
-from needle_opt.scene import random_scene
+from needle_opt.world.scene import random_scene
 from rrt import RRTOptions, RRTPlanner
 
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from needle_opt import Needle, OptionsError, Pose, Sphere, move
-from needle_opt.kinematics import move_arrays, triplets_arrays
-from needle_opt.planted import crowded_scene, uniform_scene, walls_scene
-from needle_opt.rotations import quat_rotate
-from needle_opt.scene import random_scene
-from needle_opt.verify import verify_plan
+from needle_opt.model.kinematics import move_arrays, triplets_arrays
+from needle_opt.world.planted import crowded_scene, uniform_scene, walls_scene
+from needle_opt.model.rotations import quat_rotate
+from needle_opt.world.scene import random_scene
+from needle_opt.world.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 from rrt.arcs import INDEXED, ArcChecker, biarc_lengths, biarcs, bounding_spheres, frames_along
 

@@ -15,7 +15,7 @@ from matplotlib.collections import PolyCollection
 from needle_opt.app.colors import CONTROLLER, OBSTACLE_SHADES, ROLE, controller_color
 from needle_opt.app.plotting import MIN_EXTENT, PLANES, plot_path, plot_projection, scene_figure, set_extent
 from needle_opt.reference_paths import dbs_path
-from needle_opt.scene import dbs_scene
+from needle_opt.world.scene import dbs_scene
 
 
 @pytest.fixture(scope="module")

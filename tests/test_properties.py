@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from needle_opt import Box, Cylinder, Path, Pose, ScenarioError, Sphere, TruncatedCone, dbs_scene
 
-from needle_opt.verify import verify_plan
+from needle_opt.world.verify import verify_plan
 
 coord = st.floats(-20.0, 20.0, allow_nan=False)
 point = st.tuples(coord, coord, coord)

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from needle_opt.app.cli import main
-from needle_opt.scene import scene_from_dict
+from needle_opt.world.scene import scene_from_dict
 
 README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
 TOUR = README[README.index("## A five-minute tour"):README.index("## Results")]

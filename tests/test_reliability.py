@@ -9,10 +9,10 @@ from scipy.stats import chi2
 from mpc import LookAheadController, RecedingHorizonController
 from needle_opt import dbs_scene
 from needle_opt.estimation import EKFOptions
-from needle_opt.plant import PlantOptions
+from needle_opt.loop.plant import PlantOptions
 from needle_opt.reference_paths import dbs_path
-from needle_opt.sensor import SensorOptions
-from needle_opt.sim import SimConfig, simulate
+from needle_opt.loop.sensor import SensorOptions
+from needle_opt.loop.simulate import SimConfig, simulate
 from needle_opt.smoothing import smooth
 from rrt import RRTOptions, RRTPlanner
 

@@ -8,15 +8,15 @@ import pytest
 
 from mpc import LookAheadController
 from needle_opt import Needle, OptionsError, Pose
-from needle_opt.adaptive_estimation import NeedleEstimate
+from needle_opt.estimation import NeedleEstimate
 from needle_opt.interfaces import Replanner
-from needle_opt.kinematics import Triplet, move_arrays
+from needle_opt.model.kinematics import Triplet, move_arrays
 from needle_opt.plan import Plan
-from needle_opt.plant import PlantOptions
-from needle_opt.replanning import TARGET_OUT_OF_REACH, ReplanPolicy, ReplanSession, replan_reason
-from needle_opt.scene import Scene
-from needle_opt.shapes import Box, Sphere
-from needle_opt.sim import SimConfig, simulate
+from needle_opt.loop.plant import PlantOptions
+from needle_opt.loop.replanning import TARGET_OUT_OF_REACH, ReplanPolicy, ReplanSession, replan_reason
+from needle_opt.world.scene import Scene
+from needle_opt.world.shapes.primitives import Box, Sphere
+from needle_opt.loop.simulate import SimConfig, simulate
 from needle_opt.smoothing import Smoother, SmoothingOptions
 from rrt.replan import TargetTreeOptions, TargetTreeReplanner
 
@@ -165,9 +165,9 @@ def test_tree_replanning_in_the_loop_is_counted_and_deterministic():
 
 
 def test_study_entry_deviation_is_aimed_against_the_bend_and_the_reach_check_is_independent():
-    from needle_opt.kinematics import get_triplet
+    from needle_opt.model.kinematics import get_triplet
     from needle_opt.reference_paths import dbs_plan
-    from needle_opt.rotations import quat_from_rotvec, quat_multiply, quat_rotate
+    from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_rotate
     from studies.compare_controllers import deviation_offset, reach_check
 
     plan = dbs_plan("A")

@@ -5,7 +5,7 @@ import logging
 
 import pytest
 
-from needle_opt import results_file
+from needle_opt.experiments import results_file
 from needle_opt.errors import InvalidInputError
 
 
@@ -22,7 +22,7 @@ def test_a_damaged_line_in_the_middle_keeps_every_good_record_and_is_set_aside(t
     good = [_line(f"k{i}", value=i) for i in range(24)]
     damaged = b'{"_key": "k99", "val\n'
     _write(file, good[:10] + [damaged] + good[10:])
-    with caplog.at_level(logging.WARNING, logger="needle_opt.results_file"):
+    with caplog.at_level(logging.WARNING, logger="needle_opt.experiments.results_file"):
         result = results_file.repair(file)
     assert [r["_key"] for r in result.records] == [f"k{i}" for i in range(24)]
     assert result.bad == [(11, damaged)]

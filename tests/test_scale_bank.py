@@ -10,13 +10,13 @@ import pytest
 from scipy.stats import multivariate_normal
 
 from needle_opt import InvalidInputError, OptionsError, Pose
-from needle_opt.adaptive_estimation import AdaptiveOptions, NeedleEstimate, NeedleModelBank
+from needle_opt.estimation import AdaptiveOptions, NeedleEstimate, NeedleModelBank
 from needle_opt.estimation import EKFOptions, NeedleEKF, pose_error
 from needle_opt.interfaces import Estimator
 from needle_opt.needle import Needle
-from needle_opt.plant import NeedlePlant, PlantOptions
-from needle_opt.scale_bank import CurvatureScaleBank
-from needle_opt.sensor import SensorOptions, TipSensor
+from needle_opt.loop.plant import NeedlePlant, PlantOptions
+from needle_opt.estimation import CurvatureScaleBank
+from needle_opt.loop.sensor import SensorOptions, TipSensor
 
 NEEDLE = Needle()
 KMAX = NEEDLE.max_curvature
@@ -161,7 +161,7 @@ def test_the_posterior_is_calibrated_on_the_matched_model():
     a mean mass of 0.94 (-3.3 standard errors: the members' Gaussian predictive densities make the
     posterior a little overconfident), the most probable scale was right in 0.69 against a mean
     probability of 0.76."""
-    from needle_opt.rotations import quat_from_rotvec, quat_multiply
+    from needle_opt.model.rotations import quat_from_rotvec, quat_multiply
 
     pose = EKFOptions(measurement_sigma=1.0, roll_noise=0.02, curvature_noise=0.001, position_noise=0.0, rotation_noise=0.0,
                       gate_probability=1.0, jump_window=0)
@@ -225,7 +225,7 @@ def test_a_tip_jump_is_found_once_and_the_weights_go_back(seed):
 
 
 def test_protocol_options_and_the_simulator_switch():
-    from needle_opt.sim import SimConfig, simulate
+    from needle_opt.loop.simulate import SimConfig, simulate
     from needle_opt.reference_paths import dbs_plan
     from mpc import LookAheadController
 

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial import ConvexHull, cKDTree
 
 from needle_opt import Box, Cylinder, ScenarioError, Scene, Sphere, TruncatedCone, dbs_scene, load_scene
-from needle_opt.scene import scene_from_dict
+from needle_opt.world.scene import scene_from_dict
 
 
 def _frame(axis):

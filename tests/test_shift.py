@@ -9,10 +9,10 @@ import pytest
 from mpc import LookAheadController
 from needle_opt import Box, OptionsError, Path, Pose, Scene, Sphere, dbs_scene
 from needle_opt.interfaces import Command
-from needle_opt.plant import PlantOptions
+from needle_opt.loop.plant import PlantOptions
 from needle_opt.reference_paths import dbs_path, dbs_plan
-from needle_opt.sensor import SensorOptions
-from needle_opt.sim import SimConfig, simulate
+from needle_opt.loop.sensor import SensorOptions
+from needle_opt.loop.simulate import SimConfig, simulate
 
 ENTRY = Pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
 STRAIGHT = Path.from_triplets(ENTRY, [(0.0, 1.0, 0.0)] * 50)
@@ -174,14 +174,14 @@ def test_reach_check_flags_a_lost_plan_and_passes_a_kept_one():
 
 
 def _matrix_quat(matrix):
-    from needle_opt.rotations import matrix_to_quat
+    from needle_opt.model.rotations import matrix_to_quat
 
     return matrix_to_quat(matrix)
 
 
 @pytest.mark.slow  # ~9 s: a brute force over 120 tips
 def test_error_bound_is_a_lower_bound_that_the_in_plane_arc_attains():
-    from needle_opt.kinematics import move_arrays
+    from needle_opt.model.kinematics import move_arrays
     from studies.compare_controllers import error_bound
 
     kmax, start = 0.04, Pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])

@@ -10,11 +10,11 @@ import pytest
 from mpc import Controller, LookAheadController
 from needle_opt import Box, InvalidInputError, OptionsError, Path, Pose, Scene, Sphere, dbs_scene, move
 from needle_opt.interfaces import Command
-from needle_opt.plant import NeedlePlant, PlantOptions
+from needle_opt.loop.plant import NeedlePlant, PlantOptions
 from needle_opt.reference_paths import dbs_path
-from needle_opt.sensor import SensorOptions
-from needle_opt.sim import SimConfig, simulate
-from needle_opt.verify import verify_plan
+from needle_opt.loop.sensor import SensorOptions
+from needle_opt.loop.simulate import SimConfig, simulate
+from needle_opt.world.verify import verify_plan
 
 ENTRY = Pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
 NOISELESS = SimConfig(

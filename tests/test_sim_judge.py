@@ -12,11 +12,11 @@ import pytest
 
 from needle_opt import Box, InvalidInputError, Needle, Path, Plan, Pose, Scene, Sphere, dbs_scene
 from needle_opt.interfaces import Command
-from needle_opt.kinematics import move
-from needle_opt.plant import NeedlePlant, PlantOptions
+from needle_opt.model.kinematics import move
+from needle_opt.loop.plant import NeedlePlant, PlantOptions
 from needle_opt.reference_paths import dbs_path
-from needle_opt.sensor import SensorOptions
-from needle_opt.sim import SimConfig, simulate
+from needle_opt.loop.sensor import SensorOptions
+from needle_opt.loop.simulate import SimConfig, simulate
 
 from .judge_reference import SPACING, dense_positions
 from .test_judge import TOLERANCE, _random_obstacle

@@ -7,7 +7,7 @@ import pytest
 
 from needle_opt import Box, Needle, OptionsError, Path, Plan, Pose, ScenarioError, Scene, Sphere, dbs_scene, get_triplet, load_scene, move
 from needle_opt.smoothing import Smoother, SmoothingOptions, arc_seed, smooth, smoother_for, straight_seed
-from needle_opt.verify import verify_plan
+from needle_opt.world.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 
 
@@ -255,12 +255,12 @@ def test_composed_derivatives_equal_casadis_differentiation_of_the_plain_nlp(kin
     analytic kinds and with a mesh (a B-spline distance called from the SX graph)."""
     import casadi as ca
 
-    from needle_opt.scene import Cylinder, TruncatedCone
+    from needle_opt.world.scene import Cylinder, TruncatedCone
 
     obstacles = (Sphere([35, 2, 1], 6.0), Cylinder([20, -12, -5], [30, -4, 9], 3.0), TruncatedCone([45, 6, -9], [52, 9, 4], 4.0, 1.5))
     if kinds == "mesh":
         trimesh = pytest.importorskip("trimesh")
-        from needle_opt.mesh import Mesh
+        from needle_opt.world.shapes.mesh import Mesh
 
         monkeypatch.setenv("NEEDLE_OPT_CACHE", str(tmp_path))
         ball = trimesh.creation.icosphere(subdivisions=2, radius=5.0)

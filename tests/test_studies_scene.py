@@ -70,7 +70,7 @@ def test_controller_study_on_the_mni_scene(tmp_path, capsys):
     three controllers, nominal: judge counts and true ventricle clearance in the output."""
     pytest.importorskip("nilearn")
     from needle_opt import Needle
-    from needle_opt.scenes import mni_dbs_scene
+    from needle_opt.world.scenes import mni_dbs_scene
     from rrt import RRTOptions, RRTPlanner
 
     paths = tmp_path / "paths_mni"

@@ -3,7 +3,7 @@
 import numpy as np
 
 from needle_opt import Box, Needle, Path, Pose, Scene, Sphere, Triplet
-from needle_opt.verify import CERTIFY_TOLERANCE, verify_plan
+from needle_opt.world.verify import CERTIFY_TOLERANCE, verify_plan
 
 
 def test_verified_clearance_never_exceeds_the_dense_truth_and_is_tight():

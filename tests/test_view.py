@@ -18,8 +18,8 @@ from needle_opt.errors import InvalidInputError
 from needle_opt.needle import Needle
 from needle_opt.plan import Plan
 from needle_opt.reference_paths import dbs_path
-from needle_opt.scene import Scene, Sphere, dbs_scene
-from needle_opt.shapes import SHAPES
+from needle_opt.world.scene import Scene, Sphere, dbs_scene
+from needle_opt.world.shapes.primitives import SHAPES
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,7 @@ def plan(scene) -> Plan:
 
 @dataclass
 class FakeTrial:
-    """Duck-typed closed-loop trial: what the viewer reads of a needle_opt.sim.Trial."""
+    """Duck-typed closed-loop trial: what the viewer reads of a needle_opt.loop.simulate.Trial."""
 
     true_poses: np.ndarray
     estimated_poses: np.ndarray

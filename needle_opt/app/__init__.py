@@ -4,6 +4,6 @@ The only part of the core package that imports :mod:`rrt`, :mod:`mpc`, matplotli
 in the core imports this package.
 """
 
-from .view import view
+from needle_opt.app.view import view
 
 __all__ = ["view"]

@@ -7,9 +7,9 @@ import sys
 from pathlib import Path as FilePath
 from typing import Sequence
 
-from .. import __version__
-from ..errors import InvalidInputError
-from ..experiment import ExperimentInterrupted
+from needle_opt import __version__
+from needle_opt.errors import InvalidInputError
+from needle_opt.experiments.runner import ExperimentInterrupted
 
 
 def _figure_backend() -> None:
@@ -19,7 +19,7 @@ def _figure_backend() -> None:
 
 
 def _load(scene_file: str | None):
-    from ..scene import dbs_scene, load_scene
+    from needle_opt.world.scene import dbs_scene, load_scene
 
     return dbs_scene() if scene_file is None else load_scene(scene_file)
 
@@ -64,14 +64,14 @@ def _save_figure(fig, out: FilePath) -> FilePath:
 def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=(), labels=(), roles=()) -> FilePath:
     """Save :func:`~needle_opt.app.plotting.scene_figure` (scene plus optional paths) as a PNG."""
     _figure_backend()
-    from .plotting import scene_figure
+    from needle_opt.app.plotting import scene_figure
 
     return _save_figure(scene_figure(scene, title=title, paths=paths, labels=labels, roles=roles), out)
 
 
 def _needle(args: argparse.Namespace):
     """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``)."""
-    from ..needle import Needle
+    from needle_opt.needle import Needle
 
     defaults = Needle()
     return Needle(
@@ -120,8 +120,8 @@ def _write_plan_figure(scene, result, out: FilePath, title: str) -> FilePath:
 
 def _load_plan_checked(args: argparse.Namespace):
     """The plan file of ``smooth`` / ``simulate --plan``; a contradicting ``--scene`` or needle option is an error."""
-    from ..errors import OptionsError
-    from ..plan import load_plan
+    from needle_opt.errors import OptionsError
+    from needle_opt.plan import load_plan
 
     plan = load_plan(args.plan)
     if getattr(args, "scene", None) is not None:
@@ -151,7 +151,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not result.success:
         print(progress.done())
         return 1
-    from ..smoothing import SmoothingOptions, smooth
+    from needle_opt.smoothing import SmoothingOptions, smooth
 
     options = SmoothingOptions(clearance_margin=_PLAN_DEFAULTS.margin)
     with progress.stage("smoothing (CasADi/IPOPT)"):
@@ -177,7 +177,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             )
         )
     trials = _demo_closed_loop(plan, args.trials, out, written, progress)
-    from .view import track, view
+    from needle_opt.app.view import track, view
 
     with progress.stage("3D view"):
         shown = [track(runs[0], f"{name}: trial 0") for name, runs in trials.items()]
@@ -236,7 +236,7 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress)
 
     from mpc import LookAheadController, RecedingHorizonController
 
-    from ..sim import simulate
+    from needle_opt.loop.simulate import simulate
 
     scene = plan.scene
     controllers = {
@@ -251,8 +251,8 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress)
     _figure_backend()
     import matplotlib.pyplot as plt
 
-    from .colors import controller_color
-    from .plotting import SLIDE, legend_outside, plot_tracking_error, trial_figure
+    from needle_opt.app.colors import controller_color
+    from needle_opt.app.plotting import SLIDE, legend_outside, plot_tracking_error, trial_figure
 
     fig = trial_figure(scene, [(name, runs[0]) for name, runs in results.items()], "Closed loop on the smoothed plan: trial 0 of each controller (same noise)")
     written.append(_save_figure(fig, out / "tracking.png"))
@@ -269,7 +269,7 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress)
 
 def outcome(metrics) -> str:
     """How a trial ended, in words that never call a miss a success."""
-    from ..sim import REACHED_DEPTH
+    from needle_opt.loop.simulate import REACHED_DEPTH
 
     if metrics.reached:
         return "reached target"
@@ -335,8 +335,8 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
 
     from mpc import LookAheadController, RecedingHorizonController
 
-    from ..odds import estimate_success
-    from ..sim import SimConfig
+    from needle_opt.experiments.odds import estimate_success
+    from needle_opt.loop.simulate import SimConfig
 
     controller = RecedingHorizonController(needle=plan.needle, scene=plan.scene) if args.odds_controller == "mpc" else LookAheadController(needle=plan.needle)
     odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
@@ -350,7 +350,7 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
 
 
 def cmd_smooth(args: argparse.Namespace) -> int:
-    from ..smoothing import SmoothingOptions, smooth
+    from needle_opt.smoothing import SmoothingOptions, smooth
 
     _check_figure_file(args.plot, "--plot")
     plan = _load_plan_checked(args)
@@ -376,10 +376,10 @@ def cmd_smooth(args: argparse.Namespace) -> int:
 
 def _simulation_plan(args: argparse.Namespace):
     """What ``simulate`` follows: a plan file, a path file in ``--scene``, the DBS reference path, or a plan made on ``--scene``."""
-    from ..errors import OptionsError
-    from ..path import Path
-    from ..plan import Plan
-    from ..smoothing import smooth
+    from needle_opt.errors import OptionsError
+    from needle_opt.model.path import Path
+    from needle_opt.plan import Plan
+    from needle_opt.smoothing import smooth
 
     if args.plan:
         return _load_plan_checked(args), f"plan {args.plan}"
@@ -388,7 +388,7 @@ def _simulation_plan(args: argparse.Namespace):
             raise OptionsError(f"a path file carries no scene: pass --scene with --path {args.path}")
         return Plan.from_path(Path.from_csv(args.path), _needle(args), _load(args.scene)), f"path {args.path}"
     if args.reference is not None or args.scene is None:
-        from ..reference_paths import dbs_plan
+        from needle_opt.reference_paths import dbs_plan
 
         if args.scene is not None:
             raise OptionsError(f"--reference {args.reference} is a path in the embedded DBS scene, not in --scene {args.scene}")
@@ -421,9 +421,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     from dataclasses import replace
 
-    from ..plant import PlantOptions
-    from ..sensor import SensorOptions
-    from ..sim import SimConfig, simulate
+    from needle_opt.loop.plant import PlantOptions
+    from needle_opt.loop.sensor import SensorOptions
+    from needle_opt.loop.simulate import SimConfig, simulate
 
     if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
@@ -449,7 +449,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     _write_trials_csv(out / "trials.csv", trials)
     _write_metrics_csv(out / "metrics.csv", trials)
     _figure_backend()
-    from .plotting import trial_figure
+    from needle_opt.app.plotting import trial_figure
 
     _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), out / "trial.png")
     print(f"wrote {out / 'trials.csv'} (time series of every trial), {out / 'metrics.csv'}, {out / 'trial.png'}; "
@@ -478,7 +478,7 @@ def _write_metrics_csv(file: FilePath, trials) -> None:
     """One row of metrics per trial (units in the column names) and how it ended."""
     import csv
 
-    from .units import with_units
+    from needle_opt.app.units import with_units
 
     rows = [with_units({"trial": k, **t.metrics.as_dict(), "outcome": outcome(t.metrics)}) for k, t in enumerate(trials)]
     with file.open("w", newline="") as handle:
@@ -519,7 +519,7 @@ def run_study(name: str, argv: Sequence[str], progress) -> int:
     if not progress.live:  # in a log, the experiment runner reports each tenth of the trials
         handler = logging.StreamHandler(progress.stream)
         handler.setFormatter(logging.Formatter("%(message)s"))
-        logger = logging.getLogger("needle_opt.experiment")
+        logger = logging.getLogger("needle_opt.experiments.runner")
         logger.addHandler(handler)
         logger.setLevel(logging.INFO)
     if {"-h", "--help"} & set(argv):  # just the study's own help
@@ -536,7 +536,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from .view import view
+    from needle_opt.app.view import view
 
     out = view(args.source, trials=args.trials, seed_path=args.seed_plan, out=args.out)
     print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
@@ -552,7 +552,7 @@ def cmd_scene_show(args: argparse.Namespace) -> int:
 
 
 def cmd_scene_build(args: argparse.Namespace) -> int:
-    from needle_opt.scenes.mni import write_mni_scene
+    from needle_opt.world.scenes.mni import write_mni_scene
 
     toml_file = write_mni_scene(args.side, args.out)
     scene = _load(str(toml_file))
@@ -752,7 +752,7 @@ def _error(message: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .progress import Progress, process_age
+    from needle_opt.app.progress import Progress, process_age
 
     # run as a program (`needle-opt`, `python -m needle_opt`: no argv given), the command's clock
     # starts with the process, imports included; called from Python, it starts here

@@ -25,9 +25,9 @@ from matplotlib.colors import to_rgb
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from ..scene import Box, Scene
-from .colors import ROLE, obstacle_color
-from .units import axis_labels
+from needle_opt.world.scene import Box, Scene
+from needle_opt.app.colors import ROLE, obstacle_color
+from needle_opt.app.units import axis_labels
 
 __all__ = [
     "SLIDE",
@@ -212,7 +212,7 @@ def plot_projection(ax: Any, scene: Scene, plane: str = "xy", *, fade: bool = Fa
 
 
 def plot_path(ax: Any, path: Any, *, plane: str | None = None, frames: int = 0, frame_length: float = 4.0, **line_kwargs: Any) -> Any:
-    """Draw a :class:`~needle_opt.path.Path` (or an (N, 3) array, mm) as a line.
+    """Draw a :class:`~needle_opt.model.path.Path` (or an (N, 3) array, mm) as a line.
 
     On a 3D axis ``plane`` is None; on a 2D axis it names the projection (``"xy"``, ``"xz"``, ``"yz"``).
     ``frames > 0`` draws that many body frames (x red, y green, z blue) evenly along a path (3D only).
@@ -225,7 +225,7 @@ def plot_path(ax: Any, path: Any, *, plane: str | None = None, frames: int = 0, 
         return line
     (line,) = ax.plot(*positions.T, **kwargs)
     if frames and hasattr(path, "quaternions"):
-        from ..rotations import quat_to_matrix
+        from needle_opt.model.rotations import quat_to_matrix
 
         idx = np.unique(np.linspace(0, len(positions) - 1, frames).round().astype(int))
         rot = quat_to_matrix(path.quaternions[idx])
@@ -284,7 +284,7 @@ def scene_figure(scene: Scene, title: str | None = None, paths: Sequence[Any] = 
 
 
 def plot_trial(ax: Any, trial: Any, *, plane: str | None = None, measurements: bool = True, planned: bool = True) -> list[Any]:
-    """Draw a closed-loop :class:`~needle_opt.sim.Trial` on a 3D axis or a 2D projection (``plane``).
+    """Draw a closed-loop :class:`~needle_opt.loop.simulate.Trial` on a 3D axis or a 2D projection (``plane``).
 
     Planned path black dashed, true tip vermilion, estimate green dotted, measured tip positions
     grey dots, target a red star. Returns the legend handles.

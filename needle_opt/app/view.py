@@ -18,13 +18,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import InvalidInputError, PathError
-from ..path import Path
-from ..plan import Plan, load_plan
-from ..rotations import quat_to_matrix
-from ..scene import Scene, load_scene
-from .colors import ROLE, obstacle_color
-from .units import axis_labels
+from needle_opt.errors import InvalidInputError, PathError
+from needle_opt.model.path import Path
+from needle_opt.plan import Plan, load_plan
+from needle_opt.model.rotations import quat_to_matrix
+from needle_opt.world.scene import Scene, load_scene
+from needle_opt.app.colors import ROLE, obstacle_color
+from needle_opt.app.units import axis_labels
 
 __all__ = ["view", "view_figure", "view_html", "load_trials", "track", "TrialTrack"]
 
@@ -98,7 +98,7 @@ def _points(name: str, value: Any) -> np.ndarray:
 
 
 def track(trial: Any, name: str, where: str = "trial") -> TrialTrack:
-    """What the viewer draws of a closed-loop :class:`~needle_opt.sim.Trial` (or anything with
+    """What the viewer draws of a closed-loop :class:`~needle_opt.loop.simulate.Trial` (or anything with
     ``true_poses`` (N, 7), optionally ``trace`` (M, 3) and ``estimated_poses`` (N, 7)), labelled ``name``."""
     if isinstance(trial, TrialTrack):
         return trial
@@ -131,7 +131,7 @@ def load_trials(file: str | os.PathLike) -> list[TrialTrack]:
                 break
         else:
             raise InvalidInputError(f"trials directory {str(file)!r} has no trials.csv or trial.csv (write one with `needle-opt simulate --out DIR`)")
-    from .._files import read_text_file
+    from needle_opt._files import read_text_file
 
     # UTF-8 (a byte-order mark is accepted), bounded size, one-line errors
     text = read_text_file(path, "trials file", InvalidInputError)
@@ -314,9 +314,9 @@ def view(plan_or_scene: Any, trials: Any = None, seed_path: Any = None, out: str
     ----------
     plan_or_scene : Plan, Scene, or str / path-like
         What to show: a :class:`~needle_opt.plan.Plan` (drawn as a tube of the needle's radius in
-        its own scene) or a :class:`~needle_opt.scene.Scene`, or a plan / scene TOML file.
+        its own scene) or a :class:`~needle_opt.world.scene.Scene`, or a plan / scene TOML file.
     trials : sequence of Trial, Trial, str / path-like, optional
-        Closed-loop trials (:class:`~needle_opt.sim.Trial` or anything with ``true_poses`` (N, 7)
+        Closed-loop trials (:class:`~needle_opt.loop.simulate.Trial` or anything with ``true_poses`` (N, 7)
         and ``estimated_poses`` (N, 7)), or a ``simulate`` CSV / output directory
         (:func:`load_trials`): their true and estimated tip trajectories.
     seed_path : Plan, Path, or plan file, optional

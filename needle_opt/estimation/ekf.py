@@ -1,0 +1,384 @@
+r"""Extended Kalman filter for the 6-DOF needle tip pose from noisy tip positions (filterpy).
+
+Only the tip *position* is imaged; orientation (including the bevel roll) becomes observable
+through the nonholonomic motion: the needle can only move along its body x-axis and bends
+towards its body y-axis.
+
+The filter is an error-state (multiplicative) EKF, so it never assumes the orientation deviation
+is small. Its nominal state is a :class:`~needle_opt.model.kinematics.Pose` ``(p, q)``. filterpy's
+``ExtendedKalmanFilter`` holds the 6-vector error state ``δx = [δp, δφ]`` and its covariance:
+
+.. math::
+
+    p_{true} = p + \delta p \quad (\text{world, mm}), \qquad
+    q_{true} = q \otimes \operatorname{Exp}(\delta\varphi) \quad (\text{body, rad}).
+
+After each update the error is injected into the nominal pose and reset to zero, so the quaternion
+stays unit. The motion model is the exact arc of :func:`~needle_opt.model.kinematics.move`. Its error
+Jacobian is analytic (checked against finite differences in the tests):
+
+.. math::
+
+    F = \begin{bmatrix} I & -R(q)\,[v]_\times \\ 0 & R(M)^T \end{bmatrix}, \qquad
+    v = R_x(\theta)\, d(l, \kappa), \quad M = R_x(\theta) R_z(\kappa l).
+
+Process noise is scaled by the inserted length ``l``. It is white noise on the bevel angle and on
+the curvature (mapped through the control Jacobian), plus small pose noise for the unmodelled
+plant (duty cycling, tissue).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, NamedTuple
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from needle_opt._validation import as_array, as_float, as_int, frozen, strict_options
+from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt.estimation.jump_detection import JumpDetector
+from needle_opt.model.kinematics import Pose, _move_scalar, check_controls
+from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, quat_to_rotvec, quat_conjugate
+
+__all__ = ["EKFOptions", "PoseEstimate", "UpdateResult", "NeedleEKF", "pose_error"]
+
+_EX = np.array([1.0, 0.0, 0.0])
+_EZ = np.array([0.0, 0.0, 1.0])
+_H = np.hstack([np.eye(3), np.zeros((3, 3))])
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@strict_options
+@dataclass(frozen=True)
+class EKFOptions:
+    """Noise model of :class:`NeedleEKF` (all standard deviations; 'per √mm' means variance per mm).
+
+    Attributes
+    ----------
+    measurement_sigma : float
+        Tip position measurement noise per axis, mm (paper: 1 mm).
+    initial_position_sigma : float
+        Prior uncertainty of the entry position per axis, mm.
+    initial_heading_sigma : float
+        Prior uncertainty of the insertion direction about body y and z, rad.
+    initial_roll_sigma : float
+        Prior uncertainty of the bevel roll about body x, rad.
+    roll_noise : float
+        Bevel-angle noise, rad/√mm (torsion, rotation errors).
+    curvature_noise : float
+        Effective-curvature noise, (1/mm)/√mm (tissue, duty-cycle errors).
+    position_noise : float
+        Unmodelled tip displacement, mm/√mm (duty-cycle screw motion vs the arc model).
+    rotation_noise : float
+        Unmodelled rotation, rad/√mm.
+    gate_probability : float
+        Measurements whose Mahalanobis distance exceeds the chi-square(3) quantile of this
+        probability are rejected as outliers (``1`` disables gating).
+    jump_window : int
+        Frames per test of the jump detector (:mod:`~needle_opt.estimation.jump_detection`: a sudden
+        displacement of the tip, e.g. a tissue shift, is found against the filter's open-loop
+        prediction and the pose covariance re-opened); >= 3, or 0 to switch the detector off.
+    jump_probability : float
+        The detector's false-alarm probability per frame on a consistent filter (Bonferroni over
+        the windows of 3 to ``jump_window`` frames tested at each frame), in (0, 0.5].
+    jump_rotation_sigma : float
+        Orientation uncertainty added when a jump is detected, rad.
+
+    The default process noise is deliberately generous: the true needle is never exactly the arc
+    model (the measurements behind the defaults are in the README, "How the defaults were chosen").
+    """
+
+    measurement_sigma: float = 1.0
+    initial_position_sigma: float = 1.0
+    initial_heading_sigma: float = 0.05
+    initial_roll_sigma: float = 0.05
+    roll_noise: float = 0.06
+    curvature_noise: float = 0.003
+    position_noise: float = 0.03
+    rotation_noise: float = 0.006
+    gate_probability: float = 0.9999
+    jump_window: int = 8
+    jump_probability: float = 1e-3
+    jump_rotation_sigma: float = 0.1
+
+    def __post_init__(self) -> None:
+        if as_int("jump_window", self.jump_window, OptionsError, low=0, high=100) in (1, 2):
+            raise OptionsError(f"jump_window must be 0 (off) or an integer in [3, 100], got {self.jump_window!r}")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "jump_window":
+                continue
+            if f.name == "jump_probability":
+                as_float(f.name, value, OptionsError, positive=True, high=0.5)
+            elif f.name == "gate_probability":
+                as_float(f.name, value, OptionsError, positive=True, high=1.0)
+            elif f.name == "measurement_sigma":
+                as_float(f.name, value, OptionsError, positive=True)
+            else:
+                as_float(f.name, value, OptionsError, nonnegative=True)
+
+    def initial_covariance(self) -> np.ndarray:
+        """Prior error covariance (6, 6) in the order ``[δp (world), δφ (body x, y, z)]``."""
+        return np.diag(
+            [self.initial_position_sigma**2] * 3
+            + [self.initial_roll_sigma**2, self.initial_heading_sigma**2, self.initial_heading_sigma**2]
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class PoseEstimate(Pose):
+    """A :class:`Pose` with its error covariance: what the EKF hands to a controller.
+
+    ``covariance`` is (6, 6) over ``[δp (world, mm), δφ (body, rad)]`` with
+    ``q_true = q ⊗ Exp(δφ)``.
+    """
+
+    covariance: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "covariance", frozen(as_array("covariance", self.covariance, (6, 6))))
+
+    @classmethod
+    def _trusted_with(cls, position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray) -> "PoseEstimate":
+        estimate = cls._trusted(position, quaternion)
+        object.__setattr__(estimate, "covariance", frozen(covariance))
+        return estimate
+
+    @property
+    def position_sigma(self) -> float:
+        """Largest standard deviation of the tip position along any direction, mm."""
+        return float(math.sqrt(max(np.linalg.eigvalsh(self.covariance[:3, :3])[-1], 0.0)))
+
+    @property
+    def heading_sigma(self) -> float:
+        """Largest standard deviation of the insertion direction (body y/z rotations), rad."""
+        return float(math.sqrt(max(np.linalg.eigvalsh(self.covariance[4:, 4:])[-1], 0.0)))
+
+    @property
+    def roll_sigma(self) -> float:
+        """Standard deviation of the bevel roll (body x rotation), rad."""
+        return float(math.sqrt(max(self.covariance[3, 3], 0.0)))
+
+
+class UpdateResult(NamedTuple):
+    """``(accepted, mahalanobis, jump)`` of one measurement update; ``accepted`` is False for a
+    missing or gated measurement, ``mahalanobis`` is NaN when there was no measurement (both as the
+    frame was first seen), ``jump`` is True when this frame completed a detected jump of the tip
+    (the filter then went back and fused the window again, :mod:`~needle_opt.estimation.jump_detection`)."""
+
+    accepted: bool
+    mahalanobis: float
+    jump: bool = False
+
+
+def pose_error(estimate: Pose, truth: Pose) -> np.ndarray:
+    """Error-state vector (6,) of ``truth`` relative to ``estimate``: ``[p_t - p, Log(q⁻¹ ⊗ q_t)]``."""
+    rel = quat_multiply(quat_conjugate(estimate.quaternion), truth.quaternion)
+    return np.concatenate([truth.position - estimate.position, quat_to_rotvec(rel)])
+
+
+def motion_jacobians(quaternion: np.ndarray, theta: float, length: float, curvature: float) -> tuple[np.ndarray, np.ndarray]:
+    """Error-state Jacobians of one arc step.
+
+    Returns
+    -------
+    F : ndarray (6, 6)
+        d(error after) / d(error before).
+    G : ndarray (6, 2)
+        d(error after) / d(theta, curvature).
+    """
+    phi = curvature * length
+    if abs(phi) < 1e-6:  # series: no 0/0 as the arc straightens
+        k, l = curvature, length
+        d = np.array([l - k * k * l**3 / 6.0, 0.5 * k * l * l, 0.0])
+        dd = np.array([-k * l**3 / 3.0, 0.5 * l * l - k * k * l**4 / 8.0, 0.0])
+    else:
+        s, c = math.sin(phi), math.cos(phi)
+        k = curvature
+        d = np.array([s / k, (1.0 - c) / k, 0.0])
+        dd = np.array([(phi * c - s) / (k * k), (phi * s - (1.0 - c)) / (k * k), 0.0])
+    ct, st = math.cos(theta), math.sin(theta)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, ct, -st], [0.0, st, ct]])
+    cp, sp = math.cos(phi), math.sin(phi)
+    rz = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
+    r = quat_to_matrix(quaternion)
+    v = rx @ d
+    F = np.eye(6)
+    F[:3, 3:] = -r @ _skew(v)
+    F[3:, 3:] = (rx @ rz).T
+    G = np.zeros((6, 2))
+    G[:3, 0] = r @ np.cross(_EX, v)
+    G[3:, 0] = rz.T @ _EX
+    G[:3, 1] = r @ rx @ dd
+    G[3:, 1] = length * _EZ
+    return F, G
+
+
+class NeedleEKF:
+    """Error-state EKF on filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter`.
+
+    Parameters
+    ----------
+    initial : Pose
+        Prior tip pose (usually the planned entry pose).
+    options : EKFOptions
+        Noise model.
+    initial_covariance : array_like (6, 6), optional
+        Overrides the prior covariance built from ``options``.
+
+    Examples
+    --------
+    >>> ekf = NeedleEKF(path.entry)                       # doctest: +SKIP
+    >>> ekf.update(measured_tip)                          # doctest: +SKIP
+    >>> command = controller.step(ekf.estimate, 0.0)      # doctest: +SKIP
+    >>> ekf.predict(command)                              # doctest: +SKIP
+
+    It satisfies the :class:`~needle_opt.interfaces.Estimator` protocol: ``reset(pose)``,
+    ``predict(command)``, ``update(measurement)`` each return the current :class:`PoseEstimate`;
+    :attr:`last_update` says whether the last measurement was fused or gated out.
+    """
+
+    kind = "ekf"
+
+    @classmethod
+    def for_trial(cls, needle: Any, config: Any, entry: Pose) -> "NeedleEKF":
+        """The plain pose EKF for one trial: ``config.filter_options()`` (matched to the sensor)."""
+        return cls(entry, config.filter_options())
+
+    def __init__(self, initial: Pose, options: EKFOptions | None = None, initial_covariance: Any = None) -> None:
+        if not isinstance(initial, Pose):
+            raise InvalidInputError(f"initial must be a needle_opt.Pose, got {type(initial).__name__}")
+        if options is None:
+            options = EKFOptions()
+        elif not isinstance(options, EKFOptions):
+            raise OptionsError(f"options must be EKFOptions, got {type(options).__name__}")
+        self.options = options
+        self._gate = math.inf if options.gate_probability >= 1.0 else float(chi2.ppf(options.gate_probability, 3))
+        self._filter = ExtendedKalmanFilter(dim_x=6, dim_z=3)
+        self._filter.R = np.eye(3) * options.measurement_sigma**2
+        self._jumps = JumpDetector(self, options.jump_window, options.jump_probability, options.jump_rotation_sigma, options.measurement_sigma)
+        self.reset(initial, initial_covariance)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, pose: Pose, covariance: Any = None) -> PoseEstimate:
+        """Restart from ``pose`` with ``covariance`` (6, 6) or the options' prior; returns the estimate."""
+        if not isinstance(pose, Pose):
+            raise InvalidInputError(f"pose must be a needle_opt.Pose, got {type(pose).__name__}")
+        if covariance is None:
+            cov = self.options.initial_covariance()
+        else:
+            cov = as_array("initial_covariance", covariance, (6, 6))
+            if not np.allclose(cov, cov.T, atol=1e-12) or np.linalg.eigvalsh(cov)[0] < -1e-12:
+                raise InvalidInputError("initial_covariance must be symmetric positive semi-definite")
+        self._p = np.array(pose.position, dtype=float)
+        self._q = np.array(pose.quaternion, dtype=float)
+        self._filter.x = np.zeros((6, 1))
+        self._filter.P = cov.copy()
+        self.last_update = UpdateResult(False, math.nan)
+        self._jumps.reset()
+        return self.estimate
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Error covariance (6, 6): ``[δp (world, mm), δφ (body, rad)]``."""
+        return self._filter.P.copy()
+
+    @property
+    def estimate(self) -> PoseEstimate:
+        """Current tip pose estimate with its covariance."""
+        return PoseEstimate._trusted_with(self._p, self._q, self._filter.P)
+
+    @property
+    def jumps(self) -> list:
+        """The jumps of the tip detected since the reset (:class:`~needle_opt.estimation.jump_detection.JumpDetection`)."""
+        return list(self._jumps.detections)
+
+    def nees(self, truth: Pose) -> float:
+        """Normalised estimation error squared of ``truth`` (chi-square with 6 dof if consistent)."""
+        e = pose_error(self.estimate, truth)
+        return float(e @ np.linalg.solve(self._filter.P, e))
+
+    # ------------------------------------------------------------------ filter steps
+    def predict(self, command: Any, length: float | None = None, curvature: float | None = None) -> PoseEstimate:
+        """Propagate an executed step through the arc model and return the estimate.
+
+        ``command`` is a :class:`~needle_opt.interfaces.Command` (anything with ``theta``, ``length``,
+        ``curvature``), or the bevel rotation ``theta`` (rad) followed by ``length`` (mm, in
+        ``[0, MAX_NEEDLE_LENGTH]``) and ``curvature`` (1/mm, >= 0): the one order (theta, length, curvature).
+        """
+        if length is None and curvature is None and hasattr(command, "theta"):
+            theta, length, curvature = command.theta, command.length, command.curvature
+        else:
+            theta = command
+        # real numbers within the physics (no bools, strings, complex; length <= MAX_NEEDLE_LENGTH)
+        theta, length, curvature = check_controls(theta, length, curvature, where="predict ")
+        self._propagate(theta, length, curvature)
+        self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
+        return self.estimate
+
+    def _propagate(self, theta: float, length: float, curvature: float) -> None:
+        o = self.options
+        F, G = motion_jacobians(self._q, theta, length, curvature)
+        Q = G @ np.diag([o.roll_noise**2 * length, o.curvature_noise**2 * length]) @ G.T
+        Q[:3, :3] += np.eye(3) * (o.position_noise**2 * length)
+        Q[3:, 3:] += np.eye(3) * (o.rotation_noise**2 * length)
+        self._filter.F = F
+        self._filter.Q = Q
+        self._filter.predict()  # the error state stays zero (F @ 0); filterpy propagates P
+        P = self._filter.P
+        self._filter.P = 0.5 * (P + P.T)
+        self._p, self._q = _move_scalar(self._p, self._q, theta, length, curvature)
+
+    def update(self, measurement: Any) -> PoseEstimate:
+        """Fuse a measured tip position (3,) in mm; ``None`` (a missing frame) is predict-only.
+
+        The measurement is rejected (and the state left unchanged) when its squared Mahalanobis
+        distance exceeds the chi-square(3) gate; :attr:`last_update` records which. A frame that
+        completes a detected jump of the tip (``options.jump_window``) makes the filter fuse the
+        window again from before the jump with a re-opened pose covariance. Returns the estimate.
+        """
+        if measurement is None:
+            self.last_update = UpdateResult(False, math.nan)
+            return self.estimate
+        z = as_array("measurement", measurement, (3,))
+        self.last_update = self._jumps.fuse(z)
+        return self.estimate
+
+    # ------------------------------------------------------------------ what the jump detector uses
+    def _save_state(self) -> tuple:
+        return (self._p.copy(), self._q.copy(), self._filter.P.copy())
+
+    def _load_state(self, state: tuple) -> None:
+        self._p, self._q, self._filter.P = state
+        self._filter.x = np.zeros((6, 1))
+
+    def _update(self, z: np.ndarray) -> UpdateResult:
+        P = self._filter.P
+        S = P[:3, :3] + self._filter.R
+        y = z - self._p
+        d2 = float(y @ np.linalg.solve(S, y))
+        if d2 > self._gate:
+            return UpdateResult(False, math.sqrt(d2))
+        nominal = self._p
+        self._filter.update(z[:, None], lambda x: _H, lambda x: nominal[:, None] + x[:3])
+        dx = self._filter.x[:, 0]
+        self._correction = dx.copy()
+        self._inject(dx)
+        return UpdateResult(True, math.sqrt(d2))
+
+    def _inject(self, dx: np.ndarray) -> None:
+        """Move the error into the nominal pose and reset it (with the reset Jacobian on P)."""
+        self._p = self._p + dx[:3]
+        self._q = quat_normalize(quat_multiply(self._q, quat_from_rotvec(dx[3:])))
+        reset = np.eye(6)
+        reset[3:, 3:] -= 0.5 * _skew(dx[3:])
+        P = reset @ self._filter.P @ reset.T
+        self._filter.P = 0.5 * (P + P.T)
+        self._filter.x = np.zeros((6, 1))

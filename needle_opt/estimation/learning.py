@@ -1,0 +1,563 @@
+r"""Learning the needle while inserting: an error-state EKF augmented with the curvature scale and
+the torsional lag of the shaft, observed from imaged tip positions alone.
+
+The plain :class:`~needle_opt.estimation.NeedleEKF` assumes the needle bends exactly ``κ`` when
+``κ`` is commanded and that the bevel turns exactly by the commanded angle. Real needles do
+neither: the natural curvature differs from its nominal value by tens of percent between tissues,
+and the shaft winds up, so the tip trails the base. This filter estimates both.
+
+Model (the one :class:`~needle_opt.loop.plant.NeedlePlant` executes):
+
+* **curvature scale** ``s``: a command of effective curvature ``κ`` bends the needle by ``s κ``;
+  the achievable curvature is ``s κmax``. A random walk (``scale_noise``) lets ``s`` follow a
+  tissue boundary.
+* **torsional lag** ``λ`` (rad, >= 0): the tip angle follows the base angle through a backlash of
+  half-width ``λ``. With ``o`` the tip-minus-base offset, a base rotation ``θ`` turns the tip by
+
+  .. math::
+
+      o' = \operatorname{clip}(o - \theta, -\lambda, \lambda), \qquad
+      \theta_{tip} = \theta + o' - o ,
+
+  the arc is inserted with the bevel at ``θ_tip``, and a step that spins (duty cycling, ``κ <
+  κmax``) winds the shaft forward, so the tip ends the step trailing by the full lag:
+  a take-up rotation ``-λ - o'`` about body x, and ``o = -λ``. The offset ``o`` is the *roll
+  bias* of the bevel relative to the commanded angle. It is a deterministic function of ``λ`` and
+  the commands (the plant starts with ``o = 0``), so the filter keeps ``o`` as a nominal value with
+  its sensitivity ``∂o/∂λ ∈ {-1, 0, 1}`` instead of as a state of its own.
+
+Error state (8,): ``[δp (world, mm), δφ (body, rad), δs, δλ (rad)]`` with
+``p_true = p + δp``, ``q_true = q ⊗ Exp(δφ)``, ``s_true = s + δs``, ``λ_true = λ + δλ``.
+The pose block of the Jacobian is :func:`~needle_opt.estimation.motion_jacobians`; the scale
+enters through the arc's curvature (``∂/∂s = κ ∂/∂κ``), the lag through the bevel angle of the arc
+(``∂θ_tip/∂λ``) and the take-up rotation. Both are observable from positions: the scale through
+how much the tip path bends, the lag through where it bends (and the bend direction needs no
+orientation sensor: the nonholonomic motion reveals it, as in the plain EKF).
+
+The estimate handed to controllers is a :class:`NeedleEstimate`: a
+:class:`~needle_opt.estimation.PoseEstimate` (pose + its 6×6 covariance, so every controller works
+unchanged) that also carries ``curvature_scale``, ``torsional_lag`` and ``roll_offset`` with their
+sigmas. Controllers use them through :func:`base_rotation_for` and
+:attr:`NeedleEstimate.effective_max_curvature`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from needle_opt._validation import as_array, as_float, strict_options
+from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt.estimation.ekf import EKFOptions, PoseEstimate, UpdateResult, motion_jacobians, pose_error
+from needle_opt.estimation.jump_detection import JumpDetector
+from needle_opt.model.kinematics import Pose, _move_scalar, check_controls
+from needle_opt.needle import Needle, check_needle
+from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_normalize
+
+__all__ = [
+    "AdaptiveOptions",
+    "NeedleEstimate",
+    "AdaptiveNeedleEKF",
+    "backlash",
+    "base_rotation_for",
+]
+
+_DIM = 8
+_S, _L = 6, 7  # indices of the curvature scale and the lag in the error state
+_H = np.hstack([np.eye(3), np.zeros((3, _DIM - 3))])
+_TWO_PI = 2.0 * math.pi
+_SELECTIONS = ("switch", "mixture", "grid")
+_SCALE_GRID = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _rx(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+@strict_options
+@dataclass(frozen=True)
+class AdaptiveOptions:
+    """Noise model and priors of :class:`AdaptiveNeedleEKF`.
+
+    Attributes
+    ----------
+    pose : EKFOptions
+        Measurement noise, pose prior, pose process noise and gating, exactly as for the plain
+        EKF (one home for them; the simulator matches them to the sensor the same way).
+    initial_scale : float
+        Prior mean of the curvature scale (true / nominal natural curvature), > 0.
+    initial_scale_sigma : float
+        Prior standard deviation of the curvature scale.
+    initial_lag : float
+        Prior mean of the torsional lag (backlash half-width), rad, >= 0.
+    initial_lag_sigma : float
+        Prior standard deviation of the lag, rad.
+    scale_noise : float
+        Random walk of the curvature scale, 1/√mm (lets it follow a tissue boundary).
+    lag_noise : float
+        Random walk of the lag, rad/√mm.
+    min_scale : float
+        The scale estimate is kept above this (a needle that does not bend is not steerable).
+    certainty_weighting : bool
+        Hand controllers the estimate shrunk towards the prior by its certainty (the
+        ``applied_*`` values of :class:`NeedleEstimate`): an early, noisy estimate moves the
+        commands little, a settled one fully. ``False``: controllers apply the raw estimate.
+    model_bank : bool
+        For the simulator's ``SimConfig(adaptive=True)``: run the learning filter inside a
+        :class:`NeedleModelBank` with the nominal 6-state EKF (``False``: the learning filter alone).
+    initial_model_probability : float
+        :class:`NeedleModelBank`: prior probability that the needle is not the nominal one.
+    switch_probability : float
+        :class:`NeedleModelBank`: probability per frame that the needle changes model (a
+        tissue boundary), which keeps either model from being ruled out for good.
+    model_selection : str
+        :class:`NeedleModelBank`: ``"switch"`` hands controllers the nominal model until the
+        evidence for the learning model is significant (a CUSUM test on the frames' log likelihood
+        ratio, see ``engage_threshold``), then the learning model for the rest of the insertion;
+        ``"mixture"`` hands them the probability-weighted mixture of both from the first frame.
+        ``"grid"``: the simulator runs :class:`~needle_opt.estimation.CurvatureScaleBank` instead,
+        one pose EKF per scale of ``scale_grid`` weighed by Bayes' rule (prior: ``initial_scale`` ±
+        ``initial_scale_sigma``; per-frame switch probability ``switch_probability``); it learns the
+        scale, not the lag.
+    engage_threshold : float
+        ``model_selection="switch"``: the CUSUM statistic (nats) at which the learning model is
+        engaged: ``S = max(0, S + log p_learning(z) - log p_nominal(z))`` over the frames, engaged
+        once ``S > engage_threshold`` (2 nats: a likelihood ratio of e² ≈ 7.4 over some run of frames).
+    """
+
+    pose: EKFOptions = field(default_factory=EKFOptions)
+    initial_scale: float = 1.0
+    initial_scale_sigma: float = 0.2
+    initial_lag: float = 0.0
+    initial_lag_sigma: float = 0.15  # 8.6°: a wider prior made the switch engage on lag evidence into a worse pose (README)
+    scale_noise: float = 0.03  # a 0.2 step of the scale within ~45 mm is one sigma of the walk (tissue boundary)
+    lag_noise: float = 0.003
+    min_scale: float = 0.2
+    certainty_weighting: bool = True
+    model_bank: bool = True
+    initial_model_probability: float = 0.5
+    switch_probability: float = 0.01
+    model_selection: str = "switch"
+    engage_threshold: float = 2.0
+    scale_grid: tuple = _SCALE_GRID
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.pose, EKFOptions):
+            raise OptionsError(f"pose must be EKFOptions, got {type(self.pose).__name__}")
+        as_float("initial_scale", self.initial_scale, OptionsError, positive=True)
+        as_float("initial_lag", self.initial_lag, OptionsError, nonnegative=True, high=math.pi)
+        as_float("min_scale", self.min_scale, OptionsError, positive=True, high=1.0)
+        for name in ("initial_scale_sigma", "initial_lag_sigma", "scale_noise", "lag_noise"):
+            as_float(name, getattr(self, name), OptionsError, nonnegative=True)
+        as_float("initial_model_probability", self.initial_model_probability, OptionsError, nonnegative=True, high=1.0)
+        as_float("switch_probability", self.switch_probability, OptionsError, nonnegative=True, high=0.5)
+        as_float("engage_threshold", self.engage_threshold, OptionsError, positive=True)
+        if not isinstance(self.model_selection, str) or self.model_selection not in _SELECTIONS:
+            raise OptionsError(f"model_selection must be one of {_SELECTIONS}, got {self.model_selection!r:.40}")
+        grid = self.scale_grid
+        if isinstance(grid, np.ndarray) and grid.ndim == 1:
+            grid = tuple(grid.tolist())
+        if not isinstance(grid, (tuple, list)) or not 1 <= len(grid) <= 41:
+            raise OptionsError(f"scale_grid must be a sequence of 1 to 41 scales, got {grid!r:.80}")
+        values = [as_float(f"scale_grid[{k}]", v, OptionsError, positive=True, high=10.0) for k, v in enumerate(grid)]
+        if any(b <= a for a, b in zip(values, values[1:])):
+            raise OptionsError(f"scale_grid must be strictly increasing, got {grid!r:.80}")
+        if values and values[0] < self.min_scale:
+            raise OptionsError(f"scale_grid must not go below min_scale={self.min_scale} (a needle that does not bend is not steerable), got {values[0]}")
+        object.__setattr__(self, "scale_grid", tuple(values))
+        for name in ("certainty_weighting", "model_bank"):
+            if not isinstance(getattr(self, name), bool):
+                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r:.40}")
+        if self.model_selection == "grid" and not self.model_bank:
+            raise OptionsError("model_selection='grid' runs the curvature-scale bank: it needs model_bank=True (model_bank=False runs the learning filter alone)")
+
+    def initial_covariance(self) -> np.ndarray:
+        """Prior error covariance (8, 8): ``[δp, δφ, δs, δλ]``."""
+        cov = np.zeros((_DIM, _DIM))
+        cov[:6, :6] = self.pose.initial_covariance()
+        cov[_S, _S] = self.initial_scale_sigma**2
+        cov[_L, _L] = self.initial_lag_sigma**2
+        return cov
+
+
+@dataclass(frozen=True, eq=False)
+class NeedleEstimate(PoseEstimate):
+    """A :class:`PoseEstimate` that also says how the needle behaves.
+
+    Attributes
+    ----------
+    covariance : ndarray (6, 6)
+        Pose block of the error covariance (as for the plain EKF).
+    state_covariance : ndarray (8, 8)
+        Full error covariance ``[δp, δφ, δs, δλ]``.
+    curvature_scale : float
+        Estimated true / nominal natural curvature.
+    torsional_lag : float
+        Estimated backlash half-width between base and tip angle, rad.
+    roll_offset : float
+        Estimated tip-minus-base angle now (the roll bias), rad, in ``[-lag, lag]``.
+    needle : Needle or None
+        The needle whose behaviour this is (its nominal κmax scales :attr:`effective_max_curvature`).
+    prior_scale, prior_scale_sigma : float
+        Prior mean and standard deviation of the curvature scale; an infinite sigma (the default)
+        means no shrinkage: the applied scale is the estimate.
+    prior_lag, prior_lag_sigma : float
+        The same for the lag, rad.
+    model_weight : float
+        Posterior probability that the needle is not the nominal one (:class:`NeedleModelBank`;
+        1 for a lone :class:`AdaptiveNeedleEKF`). It multiplies both certainty weights.
+
+    Controllers use the ``applied_*`` values: the estimate shrunk towards the prior by the weight
+    ``w = max(0, 1 - σ² / σ_prior²)`` (0 while the posterior is as wide as the prior, 1 once
+    certain), so a correction is applied in proportion to how much the data have said.
+    """
+
+    state_covariance: np.ndarray = field(default_factory=lambda: np.zeros((_DIM, _DIM)))
+    curvature_scale: float = 1.0
+    torsional_lag: float = 0.0
+    roll_offset: float = 0.0
+    needle: Needle | None = None
+    prior_scale: float = 1.0
+    prior_scale_sigma: float = math.inf
+    prior_lag: float = 0.0
+    prior_lag_sigma: float = math.inf
+    model_weight: float = 1.0
+
+    @property
+    def curvature_scale_sigma(self) -> float:
+        """Standard deviation of the curvature scale."""
+        return float(math.sqrt(max(self.state_covariance[_S, _S], 0.0)))
+
+    @property
+    def torsional_lag_sigma(self) -> float:
+        """Standard deviation of the lag, rad."""
+        return float(math.sqrt(max(self.state_covariance[_L, _L], 0.0)))
+
+    @property
+    def effective_max_curvature(self) -> float:
+        """The curvature the needle really reaches at full bevel (``s κmax``), 1/mm (NaN without a needle)."""
+        return self.curvature_scale * self.needle.max_curvature if self.needle is not None else math.nan
+
+    @property
+    def scale_weight(self) -> float:
+        """Certainty weight of the curvature scale in [0, 1]: ``max(0, 1 - σ² / σ_prior²)``."""
+        return self.model_weight * _certainty(self.state_covariance[_S, _S], self.prior_scale_sigma)
+
+    @property
+    def lag_weight(self) -> float:
+        """Certainty weight of the lag in [0, 1]."""
+        return self.model_weight * _certainty(self.state_covariance[_L, _L], self.prior_lag_sigma)
+
+    @property
+    def applied_curvature_scale(self) -> float:
+        """The curvature scale controllers use: the prior moved towards the estimate by :attr:`scale_weight`."""
+        return self.prior_scale + (self.curvature_scale - self.prior_scale) * self.scale_weight
+
+    @property
+    def applied_torsional_lag(self) -> float:
+        """The lag controllers use (rad): the prior moved towards the estimate by :attr:`lag_weight`."""
+        return max(self.prior_lag + (self.torsional_lag - self.prior_lag) * self.lag_weight, 0.0)
+
+    @property
+    def applied_roll_offset(self) -> float:
+        """The roll bias controllers use (rad): the estimated offset scaled with the applied lag
+        (the offset is a function of the lag, inside ``[-lag, lag]``)."""
+        lag = self.torsional_lag
+        if lag <= 0.0:
+            return 0.0
+        return self.roll_offset * min(self.applied_torsional_lag / lag, 1.0)
+
+
+def _certainty(variance: float, prior_sigma: float) -> float:
+    if not math.isfinite(prior_sigma):
+        return 1.0
+    if prior_sigma <= 0.0:
+        return 0.0  # a prior that is certain leaves nothing to learn
+    return min(max(1.0 - float(variance) / (prior_sigma * prior_sigma), 0.0), 1.0)
+
+
+def backlash(theta: float, offset: float, lag: float) -> tuple[float, float]:
+    """Tip rotation for a base rotation ``theta`` through a backlash of half-width ``lag``.
+
+    Parameters
+    ----------
+    theta : float
+        Base rotation, rad.
+    offset : float
+        Tip-minus-base angle before the rotation, rad, in ``[-lag, lag]``.
+    lag : float
+        Backlash half-width, rad (>= 0).
+
+    Returns
+    -------
+    tip_rotation, new_offset : float
+        Rotation of the tip (rad) and the offset after it.
+    """
+    new = min(max(offset - theta, -lag), lag)
+    return theta + new - offset, new
+
+
+def base_rotation_for(tip_rotation: float, estimate: Pose, one_way: bool) -> float:
+    """The base rotation that turns the tip by ``tip_rotation`` (rad), undoing the estimated backlash.
+
+    For a plain :class:`Pose` or a :class:`PoseEstimate` (no lag estimate) this is the rotation
+    itself, wrapped to ``[0, 2π)`` when ``one_way`` (rotations in the spinning direction only), as
+    :func:`mpc.base.bevel_rotation`. With a :class:`NeedleEstimate` of lag ``λ`` and offset ``o``:
+    a positive tip rotation needs ``tip + o + λ`` of base rotation (the backlash is taken up first),
+    a negative one ``tip + o - λ``; ``|tip|`` below the dead band is not achievable and is rounded to
+    the nearer side. The result is exact for :func:`backlash` (tested round trip). ``λ`` and ``o``
+    are the estimate's certainty-weighted :attr:`~NeedleEstimate.applied_torsional_lag` and
+    :attr:`~NeedleEstimate.applied_roll_offset`.
+    """
+    lag = getattr(estimate, "applied_torsional_lag", None)
+    if lag is None:
+        return tip_rotation % _TWO_PI if one_way else tip_rotation
+    offset = float(estimate.applied_roll_offset)
+    if one_way:
+        return (tip_rotation % _TWO_PI) + offset + lag
+    tip = math.remainder(tip_rotation, _TWO_PI)
+    return tip + offset + lag if tip >= 0.0 else tip + offset - lag
+
+
+class AdaptiveNeedleEKF:
+    """Error-state EKF over pose, curvature scale and torsional lag (filterpy), an
+    :class:`~needle_opt.interfaces.Estimator`.
+
+    Parameters
+    ----------
+    needle : Needle
+        The needle (its nominal κmax decides which steps spin, and scales the estimate).
+    options : AdaptiveOptions, optional
+
+    The protocol methods (:meth:`reset`, :meth:`predict`, :meth:`update`) return the current
+    :class:`NeedleEstimate`; the outcome of the last update (accepted or gated, Mahalanobis
+    distance) is :attr:`last_update`.
+    """
+
+    name = "adaptive EKF"
+    kind = "learning"
+
+    @classmethod
+    def for_trial(cls, needle: Needle, config: Any, entry: Pose) -> "AdaptiveNeedleEKF":
+        """The learning filter alone for one trial: ``config.needle_filter_options()``."""
+        return cls(needle, config.needle_filter_options())
+
+    def __init__(self, needle: Needle, options: AdaptiveOptions | None = None) -> None:
+        self.needle = check_needle(needle)
+        if options is None:
+            options = AdaptiveOptions()
+        elif not isinstance(options, AdaptiveOptions):
+            raise OptionsError(f"options must be AdaptiveOptions, got {type(options).__name__}")
+        self.options = options
+        pose = options.pose
+        self._gate = math.inf if pose.gate_probability >= 1.0 else float(chi2.ppf(pose.gate_probability, 3))
+        self._filter = ExtendedKalmanFilter(dim_x=_DIM, dim_z=3)
+        self._filter.R = np.eye(3) * pose.measurement_sigma**2
+        self._jumps = JumpDetector(self, pose.jump_window, pose.jump_probability, pose.jump_rotation_sigma, pose.measurement_sigma)
+        self.last_update = UpdateResult(False, math.nan)
+        self._p = np.zeros(3)
+        self._q = np.array([0.0, 0.0, 0.0, 1.0])
+        self._started = False
+
+    # ------------------------------------------------------------------ protocol
+    def reset(self, entry_pose: Pose, covariance: Any = None) -> NeedleEstimate:
+        """Start an insertion at ``entry_pose`` with the prior (8, 8) ``covariance`` or the options'."""
+        if not isinstance(entry_pose, Pose):
+            raise InvalidInputError(f"entry_pose must be a needle_opt.Pose, got {type(entry_pose).__name__}")
+        if covariance is None:
+            cov = self.options.initial_covariance()
+        else:
+            cov = as_array("covariance", covariance, (_DIM, _DIM))
+            if not np.allclose(cov, cov.T, atol=1e-12) or np.linalg.eigvalsh(cov)[0] < -1e-12:
+                raise InvalidInputError("covariance must be symmetric positive semi-definite")
+        self._p = np.array(entry_pose.position, dtype=float)
+        self._q = np.array(entry_pose.quaternion, dtype=float)
+        self._scale = float(self.options.initial_scale)
+        self._lag = float(self.options.initial_lag)
+        self._offset = 0.0  # the plant starts unwound
+        self._offset_slope = 0.0  # d offset / d lag
+        self._filter.x = np.zeros((_DIM, 1))
+        self._filter.P = cov.copy()
+        self.last_update = UpdateResult(False, math.nan)
+        self._jumps.reset()
+        self._started = True
+        return self.estimate
+
+    def predict(self, command: Any) -> NeedleEstimate:
+        """Propagate through the executed command (``theta`` rad, ``length`` mm, ``curvature`` 1/mm:
+        a :class:`~needle_opt.interfaces.Command` or any ``(theta, length, curvature)`` triple)."""
+        self._require_started()
+        theta, length, curvature = command_triple(command)
+        self._propagate(theta, length, curvature)
+        self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
+        return self.estimate
+
+    def update(self, measurement: Any) -> NeedleEstimate:
+        """Fuse a measured tip position (3,) in mm; ``None`` (a missing frame) is predict-only.
+
+        A measurement beyond the chi-square(3) gate of the options is rejected and leaves the state
+        unchanged; :attr:`last_update` says which happened.
+        """
+        self._require_started()
+        if measurement is None:
+            self.last_update = UpdateResult(False, math.nan)
+            return self.estimate
+        z = as_array("measurement", measurement, (3,))
+        self.last_update = self._jumps.fuse(z)
+        return self.estimate
+
+    @property
+    def jumps(self) -> list:
+        """The jumps of the tip detected since the reset (:class:`~needle_opt.estimation.jump_detection.JumpDetection`)."""
+        return list(self._jumps.detections)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def estimate(self) -> NeedleEstimate:
+        """Current estimate (pose, its covariance and the needle parameters)."""
+        P = self._filter.P
+        estimate = NeedleEstimate._trusted_with(self._p, self._q, P[:6, :6])
+        full = np.array(P, dtype=float)
+        full.setflags(write=False)
+        object.__setattr__(estimate, "state_covariance", full)
+        object.__setattr__(estimate, "curvature_scale", self._scale)
+        object.__setattr__(estimate, "torsional_lag", self._lag)
+        object.__setattr__(estimate, "roll_offset", self._offset)
+        object.__setattr__(estimate, "needle", self.needle)
+        if self.options.certainty_weighting:
+            o = self.options
+            object.__setattr__(estimate, "prior_scale", float(o.initial_scale))
+            object.__setattr__(estimate, "prior_scale_sigma", float(o.initial_scale_sigma))
+            object.__setattr__(estimate, "prior_lag", float(o.initial_lag))
+            object.__setattr__(estimate, "prior_lag_sigma", float(o.initial_lag_sigma))
+        return estimate
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Full error covariance (8, 8)."""
+        return self._filter.P.copy()
+
+    def error(self, truth: Pose, scale: float, lag: float) -> np.ndarray:
+        """Error state (8,) of the truth (pose, curvature scale, lag) relative to the estimate."""
+        return np.concatenate([pose_error(self.estimate, truth), [scale - self._scale, lag - self._lag]])
+
+    def nees(self, truth: Pose, scale: float, lag: float) -> float:
+        """Normalised estimation error squared (chi-square with 8 dof when consistent)."""
+        e = self.error(truth, scale, lag)
+        return float(e @ np.linalg.solve(self._filter.P, e))
+
+    # ------------------------------------------------------------------ internals
+    def _require_started(self) -> None:
+        if not self._started:
+            raise InvalidInputError("call reset(entry_pose) before predict() or update()")
+
+    def _propagate(self, theta: float, length: float, curvature: float) -> None:
+        o = self.options.pose
+        lag, offset, slope = self._lag, self._offset, self._offset_slope
+        # backlash before the arc: which side of the dead band decides d(offset)/d(lag)
+        raw = offset - theta
+        if raw > lag:
+            new_offset, new_slope = lag, 1.0
+        elif raw < -lag:
+            new_offset, new_slope = -lag, -1.0
+        else:
+            new_offset, new_slope = raw, slope
+        tip = theta + new_offset - offset
+        kappa = self._scale * curvature
+        F6, G = motion_jacobians(self._q, tip, length, kappa)
+        F = np.eye(_DIM)
+        F[:6, :6] = F6
+        F[:6, _S] = G[:, 1] * curvature  # d kappa / d s
+        F[:6, _L] = G[:, 0] * (new_slope - slope)  # d tip / d lag
+        # commanded-curvature noise is noise on the executed curvature (as in the plant)
+        Q = np.zeros((_DIM, _DIM))
+        Q[:6, :6] = G @ np.diag([o.roll_noise**2 * length, o.curvature_noise**2 * length]) @ G.T
+        Q[:3, :3] += np.eye(3) * (o.position_noise**2 * length)
+        Q[3:6, 3:6] += np.eye(3) * (o.rotation_noise**2 * length)
+        Q[_S, _S] = self.options.scale_noise**2 * length
+        Q[_L, _L] = self.options.lag_noise**2 * length
+        p, q = _move_scalar(self._p, self._q, tip, length, kappa)
+        spins = length > 0.0 and curvature < self.needle.max_curvature * (1.0 - 1e-12)
+        if spins:
+            # the spin winds the base forward: the tip ends trailing by the whole lag (a take-up of
+            # zero at lag 0, but its derivative still says how a larger lag would act)
+            take_up = -lag - new_offset
+            T = np.eye(_DIM)
+            T[3:6, 3:6] = _rx(take_up).T
+            T[3, _L] = -1.0 - new_slope
+            F = T @ F
+            Q = T @ Q @ T.T
+            p, q = _move_scalar(p, q, take_up, 0.0, 0.0)
+            new_offset, new_slope = -lag, -1.0
+        self._filter.F = F
+        self._filter.Q = Q
+        self._filter.predict()  # the error state stays zero; filterpy propagates P
+        P = self._filter.P
+        self._filter.P = 0.5 * (P + P.T)
+        self._p, self._q = p, q
+        self._offset, self._offset_slope = new_offset, new_slope
+
+    def _update(self, z: np.ndarray) -> UpdateResult:
+        P = self._filter.P
+        y = z - self._p
+        d2 = float(y @ np.linalg.solve(P[:3, :3] + self._filter.R, y))
+        if d2 > self._gate:
+            return UpdateResult(False, math.sqrt(d2))
+        nominal = self._p
+        self._filter.update(z[:, None], lambda x: _H, lambda x: nominal[:, None] + x[:3])
+        self._correction = self._filter.x[:, 0].copy()
+        self._inject(self._filter.x[:, 0])
+        return UpdateResult(True, math.sqrt(d2))
+
+    # what the jump detector uses: the needle parameters go back with the pose, but only the pose
+    # covariance is re-opened (a tissue shift is not a change of the needle)
+    def _save_state(self) -> tuple:
+        return (self._p.copy(), self._q.copy(), self._filter.P.copy(), self._scale, self._lag, self._offset, self._offset_slope)
+
+    def _load_state(self, state: tuple) -> None:
+        self._p, self._q, self._filter.P, self._scale, self._lag, self._offset, self._offset_slope = state
+        self._filter.x = np.zeros((_DIM, 1))
+
+    def _inject(self, dx: np.ndarray) -> None:
+        """Move the error into the nominal state and reset it (with the reset Jacobian on P)."""
+        self._p = self._p + dx[:3]
+        self._q = quat_normalize(quat_multiply(self._q, quat_from_rotvec(dx[3:6])))
+        self._scale = max(self._scale + float(dx[_S]), self.options.min_scale)
+        lag = max(self._lag + float(dx[_L]), 0.0)
+        # the offset is a function of the lag: move it along, then keep it inside the backlash
+        self._offset = min(max(self._offset + self._offset_slope * (lag - self._lag), -lag), lag)
+        self._lag = lag
+        reset = np.eye(_DIM)
+        reset[3:6, 3:6] -= 0.5 * _skew(dx[3:6])
+        P = reset @ self._filter.P @ reset.T
+        self._filter.P = 0.5 * (P + P.T)
+        self._filter.x = np.zeros((_DIM, 1))
+
+
+def command_triple(command: Any) -> tuple[float, float, float]:
+    """An executed command ``(theta, length, curvature)`` (a :class:`~needle_opt.interfaces.Command`
+    or any triple of real numbers) as floats within the physics (:func:`~needle_opt.model.kinematics.check_controls`),
+    else :class:`InvalidInputError` naming the field."""
+    if all(hasattr(command, name) for name in ("theta", "length", "curvature")):
+        return check_controls(command.theta, command.length, command.curvature, where="command ")
+    if isinstance(command, (str, bytes)) or not hasattr(command, "__len__") or len(command) != 3:
+        raise InvalidInputError(f"command must be a Command or (theta, length, curvature), got {command!r:.80}")
+    return check_controls(command[0], command[1], command[2], where="command ")
+
+
+def _log_likelihood(estimate: PoseEstimate, sigma: float, z: np.ndarray) -> float:
+    """Log density of the measured position ``z`` under an estimate's predictive distribution."""
+    S = np.asarray(estimate.covariance)[:3, :3] + np.eye(3) * sigma**2
+    y = z - estimate.position
+    sign, logdet = np.linalg.slogdet(S)
+    return float(-0.5 * (y @ np.linalg.solve(S, y) + logdet + 3.0 * math.log(_TWO_PI)))

@@ -1,0 +1,192 @@
+"""The odds of a plan: Monte Carlo success probability and final-error quantiles under a fault model.
+
+:func:`estimate_success` runs ``n`` seeded closed-loop trials of one plan (the fault model is the
+:class:`~needle_opt.loop.simulate.SimConfig`: entry spread, plant mismatch, sensor faults) on the experiment
+runner (:func:`~needle_opt.experiments.runner.run_experiment`: process pool or Dask for large ``n``,
+resumable when given a results file) and reports the reached rate with its Wilson score interval.
+
+The Wilson interval, for ``k`` successes of ``n`` at normal quantile ``z``:
+
+.. math::
+
+    \\frac{\\hat p + z^2/2n \\pm z \\sqrt{\\hat p (1 - \\hat p)/n + z^2/4n^2}}{1 + z^2/n},
+
+keeps its coverage near 0 and 1 (where the Wald interval collapses to a point) — the region a
+good plan lives in.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path as FilePath
+from typing import Any, Callable
+
+import numpy as np
+from scipy.stats import norm
+
+from needle_opt._validation import as_float, as_int
+from needle_opt.errors import InvalidInputError, OptionsError
+
+__all__ = ["SuccessEstimate", "estimate_success", "wilson_interval"]
+
+#: controllers built by factories, per worker process (an MPC is built once, not once per trial)
+_BUILT: dict[str, Any] = {}
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion ``successes / n`` (both ends in [0, 1])."""
+    n = as_int("n", n, InvalidInputError, low=1)
+    successes = as_int("successes", successes, InvalidInputError, low=0)
+    if successes > n:
+        raise InvalidInputError(f"successes must be <= n = {n}, got {successes}")
+    confidence = as_float("confidence", confidence, InvalidInputError, positive=True, high=0.999999)
+    z = float(norm.ppf(0.5 + 0.5 * confidence))
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    low = 0.0 if successes == 0 else max(0.0, centre - half)  # exact ends, not rounding
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return low, high
+
+
+@dataclass(frozen=True)
+class SuccessEstimate:
+    """What :func:`estimate_success` measured.
+
+    Attributes
+    ----------
+    probability : float
+        Reached rate ``reached / n``.
+    interval : (float, float)
+        Wilson score interval of the probability at ``confidence``.
+    confidence : float
+    n, reached, collisions : int
+        Trials, reached trials and trials that touched an obstacle.
+    final_error_quantiles : dict
+        Final distance of the true tip from the target at the quantiles 0.05, 0.5, 0.95 (and the
+        maximum), mm.
+    mean_error : float
+        Mean over trials of the mean true distance to the path, mm.
+    replans : int
+        Replans over all trials.
+    records : tuple of dict
+        Per-trial metrics (as the experiment runner stores them).
+    """
+
+    probability: float
+    interval: tuple[float, float]
+    confidence: float
+    n: int
+    reached: int
+    collisions: int
+    final_error_quantiles: dict[str, float]
+    mean_error: float
+    replans: int
+    records: tuple[dict, ...] = field(repr=False)
+
+
+def _is_factory(controller: Any) -> bool:
+    """A class or a function returning a controller, not a controller instance."""
+    return isinstance(controller, type) or (callable(controller) and not callable(getattr(controller, "step", None)))
+
+
+def _trial(condition: dict, rng: np.random.Generator) -> dict:
+    from needle_opt.loop.simulate import simulate
+
+    controller = condition["_controller"]
+    if _is_factory(controller):  # build once per process
+        token = condition["_token"]
+        if token not in _BUILT:
+            _BUILT[token] = controller()
+        controller = _BUILT[token]
+    replanner = condition["_replanner"]
+    trial = simulate(condition["_scene"], condition["_plan"], controller, condition["_config"], rng=rng, replanner=replanner)
+    return trial.metrics.as_dict()
+
+
+def estimate_success(
+    plan: Any,
+    scene: Any,
+    controller: Any,
+    config: Any,
+    n: int,
+    rng: np.random.Generator,
+    *,
+    replanner: Any = None,
+    confidence: float = 0.95,
+    workers: int = 1,
+    scheduler: str | None = None,
+    results: str | FilePath | None = None,
+) -> SuccessEstimate:
+    """Monte Carlo odds that ``controller`` brings ``plan`` to its target under ``config``'s faults.
+
+    Parameters
+    ----------
+    plan : Plan
+        The plan to execute.
+    scene : Scene
+        The anatomy the true needle is judged against.
+    controller : Controller or callable
+        A controller, or a zero-argument factory returning one (needed for ``workers > 1`` or Dask
+        when the controller cannot be pickled; it is built once per worker).
+    config : SimConfig
+        The fault model (entry spread, plant mismatch, sensor faults) and the loop's switches.
+    n : int
+        Trials (>= 1).
+    rng : numpy.random.Generator
+        Draws the study seed: the same generator state gives the same trials.
+    replanner : Replanner, optional
+        Passed to :func:`~needle_opt.loop.simulate.simulate` (needed when ``config.replan``).
+    confidence : float
+        Level of the Wilson interval.
+    workers, scheduler
+        As for :func:`~needle_opt.experiments.runner.run_experiment` (``scheduler="local"``: Dask).
+    results : path, optional
+        JSON-lines file of the trials (resumable); a temporary file by default.
+
+    Returns
+    -------
+    SuccessEstimate
+    """
+    from needle_opt.experiments.runner import run_experiment
+    from needle_opt.loop.simulate import SimConfig
+
+    n = as_int("n", n, OptionsError, low=1)
+    if not isinstance(rng, np.random.Generator):
+        raise InvalidInputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    if not isinstance(config, SimConfig):
+        raise OptionsError(f"config must be a SimConfig, got {type(config).__name__}")
+    if not _is_factory(controller) and not callable(getattr(controller, "step", None)):
+        raise InvalidInputError(f"controller must be a Controller or a factory returning one, got {type(controller).__name__}")
+    seed = int(rng.integers(0, 2**62))
+    condition = {
+        "odds": "plan",
+        "_plan": plan,
+        "_scene": scene,
+        "_controller": controller,
+        "_config": config,
+        "_replanner": replanner,
+        "_token": uuid.uuid4().hex,
+    }
+    with tempfile.TemporaryDirectory() as scratch:
+        file = FilePath(results) if results is not None else FilePath(scratch) / "odds.jsonl"
+        records = run_experiment(_trial, [condition], trials=n, seed=seed, results=file, workers=workers, scheduler=scheduler, description="odds")
+    reached = sum(bool(r["reached"]) for r in records)
+    finals = np.array([float(r["final_error"]) for r in records])
+    quantiles = {f"q{int(q * 100):02d}": float(np.quantile(finals, q)) for q in (0.05, 0.5, 0.95)}
+    quantiles["max"] = float(finals.max())
+    return SuccessEstimate(
+        probability=reached / n,
+        interval=wilson_interval(reached, n, confidence),
+        confidence=confidence,
+        n=n,
+        reached=reached,
+        collisions=sum(bool(r["collided"]) for r in records),
+        final_error_quantiles=quantiles,
+        mean_error=float(np.mean([float(r["mean_error"]) for r in records])),
+        replans=int(sum(int(r.get("replans", 0)) for r in records)),
+        records=tuple(records),
+    )

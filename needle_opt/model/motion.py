@@ -1,0 +1,164 @@
+r"""The executed motion of the needle tip as a function of arc length: a chain of screw motions.
+
+Every stretch the needle executes moves the tip at unit speed along its body x-axis while the body
+turns at a constant body angular velocity :math:`\omega` (rad/mm): a plain arc of curvature
+:math:`\kappa` is :math:`\omega = (0, 0, \kappa)`; the spinning stretch of the literal duty cycle is
+:math:`\omega = (2\pi / l_{spin}, 0, \kappa_{max})`. A screw motion has the closed form
+
+.. math::
+
+    p(s) = p_0 + R_0 \, J(\omega s) \, e_x s, \qquad
+    J(\phi) = I + \frac{1 - \cos a}{a^2} [\phi]_\times + \frac{a - \sin a}{a^3} [\phi]_\times^2,
+    \quad a = |\phi|,
+
+so the tip path of a spinning stretch is a helix and that of a bending stretch a circular arc.
+Because :math:`|p'(s)| = 1`, any 1-Lipschitz function of the position (a signed distance) is
+1-Lipschitz in :math:`s`: this is what the certified clearance judge (:mod:`needle_opt.world.judge`)
+relies on.
+
+:class:`Motion` holds the pieces the plant executed (start pose and twist of each), so the judge
+evaluates the *same* motion the plant integrated, at any arc length, exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from needle_opt.model.kinematics import Pose, duty_cycle_stretches
+from needle_opt.model.rotations import quat_about_x, quat_multiply, quat_normalize, quat_to_matrix
+
+__all__ = ["Motion", "screw_displacements"]
+
+# Below this rotation angle a = |omega s| the (a - sin a)/a^3 coefficient is taken from its Taylor
+# series: the direct formula loses ~eps/a^2 relative accuracy to cancellation.
+_SERIES_BELOW = 0.05
+
+
+def screw_displacements(twists: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Body-frame displacement after inserting ``s`` mm at constant body twist (vectorised).
+
+    Parameters
+    ----------
+    twists : ndarray, shape (N, 3)
+        Body angular velocity per unit insertion, rad/mm.
+    s : ndarray, shape (N,)
+        Inserted arc length, mm (>= 0).
+
+    Returns
+    -------
+    ndarray, shape (N, 3)
+        ``J(omega s) e_x s`` in the body frame at the start of the stretch, mm.
+    """
+    phi = twists * s[:, None]
+    px, py, pz = phi[:, 0], phi[:, 1], phi[:, 2]
+    a2 = px * px + py * py + pz * pz
+    a = np.sqrt(a2)
+    # (1 - cos a)/a^2 = sinc^2(a/2)/2 has no cancellation at small a
+    c1 = 0.5 * np.sinc(a / (2.0 * math.pi)) ** 2
+    small = a < _SERIES_BELOW
+    safe = np.where(small, 1.0, a)
+    c2 = np.where(small, 1.0 / 6.0 - a2 / 120.0 + a2 * a2 / 5040.0, (safe - np.sin(safe)) / safe**3)
+    out = np.empty_like(phi)
+    out[:, 0] = (1.0 - c2 * (py * py + pz * pz)) * s
+    out[:, 1] = (c1 * pz + c2 * px * py) * s
+    out[:, 2] = (-c1 * py + c2 * px * pz) * s
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """Tip motion of one executed command: consecutive screw pieces, parametrised by arc length.
+
+    Attributes
+    ----------
+    origins : ndarray, shape (P, 3)
+        Tip position at the start of each piece, mm.
+    rotations : ndarray, shape (P, 3, 3)
+        Body-to-world rotation at the start of each piece (after any roll before it).
+    twists : ndarray, shape (P, 3)
+        Body angular velocity of each piece, rad/mm.
+    lengths : ndarray, shape (P,)
+        Arc length of each piece, mm (> 0).
+    start : ndarray, shape (3,)
+        Tip position at arc length 0 (equals ``origins[0]``; kept for a motion without pieces).
+    """
+
+    origins: np.ndarray
+    rotations: np.ndarray
+    twists: np.ndarray
+    lengths: np.ndarray
+    start: np.ndarray
+
+    def __post_init__(self) -> None:
+        offsets = np.concatenate([[0.0], np.cumsum(self.lengths)])
+        object.__setattr__(self, "_offsets", offsets)
+
+    @property
+    def length(self) -> float:
+        """Total arc length, mm."""
+        return float(self._offsets[-1])
+
+    @property
+    def breaks(self) -> np.ndarray:
+        """Arc length at the start of every piece and at the end, shape (P + 1,), mm."""
+        return self._offsets
+
+    def positions(self, s: np.ndarray) -> np.ndarray:
+        """Exact tip positions at arc lengths ``s`` (N,) in ``[0, length]``, shape (N, 3), mm."""
+        s = np.asarray(s, dtype=float)
+        if self.lengths.size == 0:
+            return np.broadcast_to(self.start, s.shape + (3,)).copy()
+        if self.lengths.size == 1:
+            piece = np.zeros(s.shape, dtype=int)
+        else:
+            piece = np.minimum(np.searchsorted(self._offsets, s, side="right") - 1, self.lengths.size - 1)
+            piece = np.maximum(piece, 0)
+        local = np.minimum(np.maximum(s - self._offsets[piece], 0.0), self.lengths[piece])
+        body = screw_displacements(self.twists[piece], local)
+        return self.origins[piece] + np.einsum("nij,nj->ni", self.rotations[piece], body)
+
+    def sample(self, spacing: float) -> np.ndarray:
+        """Positions at every piece boundary and at most ``spacing`` mm apart, start included, (M, 3)."""
+        pieces = [np.zeros(1)]
+        for a, b in zip(self._offsets[:-1], self._offsets[1:]):
+            n = max(1, math.ceil((b - a) / spacing - 1e-9))
+            pieces.append(np.linspace(a, b, n + 1)[1:])
+        return self.positions(np.concatenate(pieces))
+
+    # ---------------------------------------------------------------------------------- builders
+    @classmethod
+    def _from_pieces(cls, start: np.ndarray, pieces: list[tuple[tuple, tuple, tuple, float]]) -> "Motion":
+        """Pieces as (position, quaternion, twist, length) tuples of plain floats."""
+        if not pieces:
+            empty = np.zeros((0, 3))
+            return cls(empty, np.zeros((0, 3, 3)), empty, np.zeros(0), np.array(start, dtype=float))
+        origins = np.array([p for p, _, _, _ in pieces])
+        rotations = quat_to_matrix(np.array([q for _, q, _, _ in pieces]))
+        twists = np.array([w for _, _, w, _ in pieces])
+        lengths = np.array([l for _, _, _, l in pieces])
+        return cls(origins, rotations, twists, lengths, np.array(start, dtype=float))
+
+    @classmethod
+    def still(cls, position: np.ndarray) -> "Motion":
+        """No motion: the tip at ``position`` (3,) (a zero-length command, or the start of a trial)."""
+        return cls._from_pieces(position, [])
+
+    @classmethod
+    def arc(cls, pose: Pose, theta: float, length: float, curvature: float) -> "Motion":
+        """The motion of :func:`~needle_opt.model.kinematics.move` (roll ``theta``, then one arc)."""
+        q = quat_normalize(quat_multiply(pose.quaternion, quat_about_x(theta)))
+        pieces = [(tuple(pose.position), tuple(q), (0.0, 0.0, float(curvature)), float(length))] if length > 0.0 else []
+        return cls._from_pieces(pose.position, pieces)
+
+    @classmethod
+    def duty_cycled(
+        cls, pose: Pose, theta: float, length: float, curvature: float, max_curvature: float, spin_length: float
+    ) -> tuple["Motion", Pose]:
+        """The literal duty-cycled motion and its end pose (trusted inputs; the model and its
+        stretches are :func:`~needle_opt.model.kinematics.duty_cycled_insertion` and
+        :func:`~needle_opt.model.kinematics.duty_cycle_stretches`: the very pieces the plant composes)."""
+        pieces, p, q = duty_cycle_stretches(pose.position, pose.quaternion, theta, length, curvature, max_curvature, spin_length)
+        return cls._from_pieces(pose.position, pieces), Pose._trusted(np.array(p), np.array(q))

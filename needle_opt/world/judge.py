@@ -1,0 +1,296 @@
+r"""The closed-loop judge: certified clearance and workspace containment of the executed motion.
+
+The simulator asks, for every command the true needle executed, two questions about the *exact*
+tip motion :math:`s \mapsto p(s)` (a :class:`~needle_opt.model.motion.Motion`: arcs and, for the literal
+duty cycle, helices): how close did the shaft come to an obstacle, and did the centre line leave the
+workspace? Sampling the motion and joining the samples by chords misses grazes (a 5 mm bending
+stretch sampled at its ends reported +0.041 mm where the needle was 0.083 mm inside a sphere).
+
+Instead, the judge runs a certified branch-and-bound on the clearance
+:math:`c(s) = \min_i d_i(p(s)) - r`. A signed distance is 1-Lipschitz in space and the tip moves at
+unit speed (:math:`|p'(s)| = 1`), so :math:`c` is 1-Lipschitz in :math:`s` and on any interval
+:math:`[a, b]`
+
+.. math::
+
+    \min_{[a, b]} c \;\ge\; \tfrac{1}{2}\,(c(a) + c(b)) - \tfrac{1}{2}\,(b - a).
+
+Intervals whose bound could still hide a smaller value (or a sign change) are subdivided; the rest
+are settled. What comes out is a *lower bound* of the true minimum (never above it), within the
+judge's ``tolerance`` of it where the minimum matters (the running minimum of the trial, or a
+verdict on contact). Kinds with an approximate distance (``Shape.distance_error > 0``) have that
+bound subtracted before the search, so the verdict stays conservative.
+
+Verdicts (per executed command):
+
+* **collided** — the certified lower bound is negative: the true minimum is below 0, or below the
+  tolerance at most (contact closer than ``tolerance`` counts as collision; a penetrating motion is
+  never called free).
+* **left workspace** — a point of the exact motion lies outside the workspace box; a centre line
+  within ``workspace_tolerance`` (1e-6 mm) of a wall from inside counts as inside (a path may start
+  on the wall).
+
+Obstacles that cannot matter in a command (their distance at the middle of the motion minus half
+its length is above both 0 and the running minimum) are skipped, so far anatomy costs one distance
+evaluation per command.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from needle_opt._validation import as_float
+from needle_opt.errors import InvalidInputError
+from needle_opt.model.motion import Motion
+from needle_opt.world.shapes.primitives import Box, Shape, group_by_kind
+
+__all__ = ["Bound", "Verdict", "ClearanceJudge", "certified_minimum"]
+
+#: Initial spacing of the search nodes along the motion, mm (a speed setting, not an accuracy one).
+INITIAL_SPACING = 1.0
+#: A centre line this close (mm) to a workspace wall from inside counts as inside.
+WORKSPACE_TOLERANCE = 1e-6
+#: Depth limit: intervals narrower than ``length * 2**-MAX_LEVELS`` are settled as they are
+#: (their bound stays valid; only reached in degenerate exact-contact cases).
+MAX_LEVELS = 48
+#: Each interval that needs refining is cut into this many parts per round.
+SPLIT = 4
+_FRACTIONS = np.linspace(0.0, 1.0, SPLIT + 1)[None, :]
+
+
+@dataclass(frozen=True)
+class Bound:
+    """Certified bracket of the minimum of a 1-Lipschitz function along a motion.
+
+    Attributes
+    ----------
+    lower : float
+        Certified lower bound of the minimum over ``[0, length]``.
+    upper : float
+        Smallest value evaluated (the minimum is at most this), reached at arc length ``at`` (mm).
+    at : float
+    evaluations : int
+        Function evaluations spent.
+    """
+
+    lower: float
+    upper: float
+    at: float
+    evaluations: int
+
+
+def certified_minimum(
+    motion: Motion,
+    f: Callable[[np.ndarray], np.ndarray],
+    *,
+    tolerance: float,
+    cap: float = math.inf,
+    sign_floor: float = -math.inf,
+    sign_ceiling: float = math.inf,
+    initial_spacing: float = INITIAL_SPACING,
+) -> Bound:
+    """Branch-and-bound on ``g(s) = f(motion.positions(s))``, assumed below a 1-Lipschitz function
+    of ``s`` that it bounds (``g <= c`` with ``c`` 1-Lipschitz; equality for exact distances).
+
+    An interval ``[a, b]`` is cut (into :data:`SPLIT` parts) while its bound ``(g(a) + g(b))/2 - (b - a)/2`` is below
+    ``min(cap, upper) - tolerance`` (it may hide a smaller minimum: ``cap`` is the minimum already
+    known from elsewhere, so intervals that cannot improve it stay coarse), or below ``sign_floor``
+    as long as no value below ``sign_ceiling`` has been evaluated (a sign question still open).
+
+    Parameters
+    ----------
+    motion : Motion
+    f : callable
+        Values (N,) at positions (N, 3).
+    tolerance : float
+        Wanted gap between the minimum and the bound, same unit as ``f`` (``inf``: sign only).
+    cap, sign_floor, sign_ceiling : float
+        See above.
+    initial_spacing : float
+        Spacing of the first nodes, mm.
+
+    Returns
+    -------
+    Bound
+        ``lower <= min c``; where the first rule applies, ``lower >= min(cap, min c) - tolerance``.
+    """
+    length = motion.length
+    if length <= 0.0:
+        value = float(f(motion.start[None])[0])
+        return Bound(value, value, 0.0, 1)
+    n = max(1, math.ceil(length / initial_spacing))
+    nodes = np.linspace(0.0, length, n + 1)
+    values = f(motion.positions(nodes))
+    evaluations = values.size
+    k = int(np.argmin(values))
+    upper, at = float(values[k]), float(nodes[k])
+    a, b, fa, fb = nodes[:-1], nodes[1:], values[:-1], values[1:]
+    narrowest = length * 2.0**-MAX_LEVELS
+    settled = math.inf
+    while a.size:
+        lb = 0.5 * (fa + fb) - 0.5 * (b - a)
+        refine = lb < min(cap, upper) - tolerance
+        if upper >= sign_ceiling:
+            refine |= lb < sign_floor
+        refine &= (b - a) > narrowest
+        if not refine.all():
+            settled = min(settled, float(lb[~refine].min()))
+        a, b, fa, fb = a[refine], b[refine], fa[refine], fb[refine]
+        if not a.size:
+            break
+        # split each open interval into SPLIT parts at once: fewer, larger vectorised calls
+        grid = a[:, None] + (b - a)[:, None] * _FRACTIONS  # (n, SPLIT + 1), ends included
+        inner = grid[:, 1:-1]
+        fi = f(motion.positions(inner.ravel())).reshape(inner.shape)
+        evaluations += fi.size
+        k = int(np.argmin(fi))
+        if fi.flat[k] < upper:
+            upper, at = float(fi.flat[k]), float(inner.flat[k])
+        values = np.concatenate([fa[:, None], fi, fb[:, None]], axis=1)
+        a, b = grid[:, :-1].ravel(), grid[:, 1:].ravel()
+        fa, fb = values[:, :-1].ravel(), values[:, 1:].ravel()
+    return Bound(min(settled, upper), upper, at, evaluations)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The judge's findings on one executed command.
+
+    Attributes
+    ----------
+    collided : bool
+        The shaft touched or entered an obstacle (certified lower bound of the clearance < 0).
+    left_workspace : bool
+        The centre line left the workspace box.
+    clearance : float
+        Certified lower bound of this command's minimum shaft clearance, mm (``inf`` when no
+        obstacle could come within the running minimum of the trial).
+    at : float
+        Arc length into the command where the smallest clearance was evaluated, mm.
+    """
+
+    collided: bool
+    left_workspace: bool
+    clearance: float
+    at: float
+
+
+class ClearanceJudge:
+    """Running certified judgment of the true needle's motion in one scene (one per trial).
+
+    Parameters
+    ----------
+    workspace : Box
+        The box the centre line must stay inside.
+    obstacles : sequence of Shape
+    radius : float
+        Needle shaft radius, mm (clearances are from the shaft's surface).
+    tolerance : float
+        Largest amount (mm) by which :attr:`minimum` may lie below the true minimum clearance.
+
+    Attributes
+    ----------
+    minimum : float
+        Certified lower bound of the smallest shaft clearance so far (``inf`` before any obstacle
+        was seen): never above the true minimum, at most ``tolerance`` below it (plus the
+        ``distance_error`` of approximate kinds).
+    evaluations : int
+        Position evaluations spent so far (for profiling).
+    """
+
+    def __init__(self, workspace: Box, obstacles: tuple[Shape, ...], radius: float, tolerance: float) -> None:
+        if not isinstance(workspace, Box):
+            raise InvalidInputError(f"workspace must be a Box, got {type(workspace).__name__}")
+        self.workspace = workspace
+        self.obstacles = tuple(obstacles)
+        self.radius = as_float("radius", radius, nonnegative=True)
+        # a zero tolerance would refine a smooth minimum down to rounding: bound it away from 0
+        self.tolerance = as_float("tolerance", tolerance, low=1e-9)
+        self._errors = np.array([o.distance_error for o in self.obstacles], dtype=float)
+        self._groups = group_by_kind(self.obstacles)
+        self._kinds = list(self._groups)
+        self._kind_of = np.empty(len(self.obstacles), dtype=int)
+        for number, idx in enumerate(self._groups.values()):
+            self._kind_of[idx] = number
+        # Last exact (conservative) clearance of each obstacle and where it was taken: a signed
+        # distance is 1-Lipschitz, so it bounds the clearance anywhere else at no cost.
+        self._references = np.zeros((len(self.obstacles), 3))
+        self._known = np.full(len(self.obstacles), -np.inf)
+        self.minimum = math.inf
+        self._upper = math.inf  # smallest clearance actually evaluated (>= the true minimum)
+        self.evaluations = 0
+
+    def _by_kind(self, selected: np.ndarray):
+        """(class, shapes, positions in ``selected``) for each kind among the obstacles ``selected``."""
+        kinds = self._kind_of[selected]
+        for number in np.unique(kinds):
+            where = np.flatnonzero(kinds == number)
+            yield self._kinds[number], [self.obstacles[i] for i in selected[where]], where
+
+    def _clearance_function(self, selected: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """Conservative shaft clearance (N,) at points (N, 3) to the obstacles ``selected``."""
+        parts = [(cls, shapes, self._errors[selected[where]][None, :]) for cls, shapes, where in self._by_kind(selected)]
+        radius = self.radius
+
+        def clearance(points: np.ndarray) -> np.ndarray:
+            out = None
+            for cls, shapes, errors in parts:
+                part = np.min(cls.batch_sdf(shapes, points) - errors, axis=1)
+                out = part if out is None else np.minimum(out, part)
+            return out - radius
+
+        return clearance
+
+    def _near(self, middle: np.ndarray, half: float, threshold: float) -> np.ndarray:
+        """Obstacles that may come below ``threshold`` within ``half`` mm of ``middle``."""
+        bound = self._known - np.linalg.norm(self._references - middle, axis=1) - half
+        candidates = np.flatnonzero(bound < threshold)
+        if candidates.size:
+            fresh = self._clearance_each(candidates, middle)
+            self._references[candidates] = middle
+            self._known[candidates] = fresh
+            self.evaluations += 1
+            candidates = candidates[fresh - half < threshold]
+        return candidates
+
+    def _clearance_each(self, selected: np.ndarray, point: np.ndarray) -> np.ndarray:
+        out = np.empty(selected.size)
+        for cls, shapes, where in self._by_kind(selected):
+            out[where] = cls.batch_sdf(shapes, point[None])[0]
+        return out - self._errors[selected] - self.radius
+
+    def check(self, motion: Motion) -> Verdict:
+        """Judge one executed command's motion; updates :attr:`minimum`."""
+        half = 0.5 * motion.length
+        middle = motion.positions(np.array([half]))[0]
+        # every point of the motion is within half its length of the middle (unit speed)
+        left = False
+        if -float(self.workspace._sdf(middle[None])[0]) - half < WORKSPACE_TOLERANCE:
+            workspace = certified_minimum(
+                motion,
+                lambda p: -self.workspace._sdf(p),
+                tolerance=math.inf,
+                sign_floor=-WORKSPACE_TOLERANCE,
+                sign_ceiling=0.0,
+            )
+            self.evaluations += workspace.evaluations
+            left = workspace.upper < 0.0
+        near = self._near(middle, half, max(self._upper - self.tolerance, 0.0)) if self.obstacles else ()
+        if not len(near):
+            return Verdict(False, left, math.inf, 0.0)
+        bound = certified_minimum(
+            motion,
+            self._clearance_function(near),
+            tolerance=self.tolerance,
+            cap=self._upper,
+            sign_floor=0.0,
+            sign_ceiling=self.tolerance,
+        )
+        self.evaluations += bound.evaluations
+        self.minimum = min(self.minimum, bound.lower)
+        self._upper = min(self._upper, bound.upper)
+        return Verdict(bound.lower < 0.0, left, bound.lower, bound.at)

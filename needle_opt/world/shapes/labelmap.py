@@ -1,0 +1,287 @@
+"""Label-map obstacles: chosen labels of a NIfTI segmentation (3D Slicer, FreeSurfer, TotalSegmentator).
+
+World coordinates are the image's RAS millimetres through its affine (``nibabel``'s best affine:
+sform, else qform). The obstacle is the union of the labelled voxels, each a solid cell of the
+voxel size centred on its voxel centre, optionally grown by ``dilate_mm``.
+
+Signed distance and its bound
+-----------------------------
+scipy's exact Euclidean distance transform gives, at every voxel centre ``c``, the distance ``d``
+to the nearest voxel centre of the other class (labelled ↔ unlabelled). The nearest surface lies
+between that centre's cell face and its cell corner: ``d - δ <= |distance| <= d - η`` with
+``η`` half the smallest voxel size and ``δ`` half the voxel diagonal. The node value uses the
+midpoint (the *sub-voxel correction*) ``±(d - (δ + η)/2)``, so it is within ``(δ - η)/2`` of the
+truth. Between nodes the trilinear interpolation of a 1-Lipschitz function adds at most the cell's
+half diagonal ``δ'`` (of the distance grid, see :mod:`needle_opt.world.shapes.grid`). Hence
+
+    ``|_sdf(p) - true signed distance(p)| <= distance_error = (δ - η)/2 + δ'``
+
+(plus float32 rounding, < 1e-5 relative). The distance transform runs on the label map refined
+``refine`` times along every axis (each voxel split into ``refine³`` equal sub-voxels of the same
+label: the union of cells is unchanged), which divides the bound by ``refine``: for 1 mm voxels it
+is 1.049 mm unrefined and 0.524 mm with the default ``refine = 2``. Verification subtracts it.
+Dilation subtracts ``dilate_mm`` from the distance: exact outside the grown structure, and never
+above the truth inside it.
+
+The data beyond the image are unlabelled: a structure touching the image border ends there, so a
+scene's workspace should stay inside the image.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path as FilePath
+from typing import Any, ClassVar
+
+import numpy as np
+
+from needle_opt._validation import as_float
+from needle_opt._files import file_state, optional_import
+from needle_opt.errors import ScenarioError
+from needle_opt.world.shapes.grid import DistanceGrid, cached_grid, file_sha256, grid_surface
+from needle_opt.world.shapes.primitives import Shape, check_name
+
+__all__ = ["LabelMap", "load_label_image", "check_affine", "labelmap_grid", "PAD_MM"]
+
+#: Margin (mm) of distance grid kept around each structure; farther points get a bounding-box bound.
+PAD_MM = 15.0
+#: Largest number of refined distance-grid nodes per structure (larger structures refine less).
+MAX_GRID_NODES = 12_000_000
+#: Relative tolerance for orthogonal affine columns (scanners write rotations × voxel sizes).
+_ORTHO_TOL = 1e-4
+_MAX_REFINE = 2
+
+
+def check_affine(affine: Any, where: str) -> np.ndarray:
+    """The 4×4 voxel → world affine, validated: finite, non-singular, orthogonal columns.
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``where`` (the file) and the offending property.
+    """
+    a = np.asarray(affine, dtype=float)
+    if a.shape != (4, 4) or not np.all(np.isfinite(a)):
+        raise ScenarioError(f"{where}: the image affine must be a finite 4x4 matrix, got {np.array2string(a, precision=3)}")
+    linear = a[:3, :3]
+    sizes = np.linalg.norm(linear, axis=0)
+    det = float(np.linalg.det(linear))
+    if not np.all(sizes > 1e-6) or abs(det) <= 1e-9 * float(np.prod(sizes)):
+        raise ScenarioError(f"{where}: the image affine is singular (voxel sizes {np.round(sizes, 6).tolist()} mm, det {det:.3g})")
+    gram = (linear / sizes).T @ (linear / sizes)
+    skew = float(np.max(np.abs(gram - np.eye(3))))
+    if skew > _ORTHO_TOL:
+        raise ScenarioError(f"{where}: the image affine shears the voxel grid (column cosine {skew:.3g}); resample the image to an orthogonal grid first")
+    return a
+
+
+_IMAGE_CACHE: dict[tuple[str, float, int], tuple[np.ndarray, np.ndarray, str]] = {}
+
+
+def load_label_image(file: FilePath) -> tuple[np.ndarray, np.ndarray, str]:
+    """``(labels (nx, ny, nz) int, affine (4, 4), sha256)`` of a NIfTI label map (memoised per file state)."""
+    key = file_state(file, "label map")
+    if key in _IMAGE_CACHE:
+        return _IMAGE_CACHE[key]
+    nibabel = optional_import("nibabel", "label maps")
+    try:
+        image = nibabel.load(str(file))
+        data = np.asanyarray(image.dataobj)
+    except Exception as exc:  # nibabel raises many types for a bad file
+        raise ScenarioError(f"cannot read label map {str(file)!r} as NIfTI: {exc}") from None
+    if data.ndim == 4 and data.shape[3] == 1:
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise ScenarioError(f"label map {str(file)!r} must be a 3D image, got shape {data.shape}")
+    if data.dtype.kind == "f":
+        if not np.all(np.isfinite(data)) or not np.all(data == np.round(data)):
+            raise ScenarioError(f"label map {str(file)!r} must hold integer labels, got non-integer values")
+    elif data.dtype.kind not in "iub":
+        raise ScenarioError(f"label map {str(file)!r} must hold integer labels, got dtype {data.dtype}")
+    affine = check_affine(image.affine, f"label map {str(file)!r}")
+    entry = (np.asarray(data).astype(np.int64), affine, file_sha256(file))
+    _IMAGE_CACHE.clear()  # keep one image: label maps are large and scenes reuse one file
+    _IMAGE_CACHE[key] = entry
+    return entry
+
+
+def labelmap_grid(mask: np.ndarray, affine: np.ndarray, dilate_mm: float = 0.0, refine: int | None = None, pad_mm: float = PAD_MM) -> DistanceGrid:
+    """Signed-distance grid of the union of the ``True`` voxels of ``mask`` (see the module docstring).
+
+    Parameters
+    ----------
+    mask : ndarray of bool, shape (nx, ny, nz)
+        Labelled voxels.
+    affine : ndarray, shape (4, 4)
+        Voxel index → world mm (validated by :func:`check_affine`).
+    dilate_mm : float
+        Growth of the structure, mm.
+    refine : int, optional
+        Sub-voxels per voxel and axis for the distance transform (default: 2 when the grid stays
+        under :data:`MAX_GRID_NODES` nodes, else 1).
+    pad_mm : float
+        Grid margin around the structure, mm.
+    """
+    from scipy import ndimage
+
+    idx = np.argwhere(mask)
+    linear = affine[:3, :3]
+    sizes = np.linalg.norm(linear, axis=0)
+    pad = np.ceil((pad_mm + dilate_mm) / sizes).astype(int) + 1
+    # beyond the image nothing is labelled: one unlabelled layer there is all the transform needs
+    lo = np.maximum(idx.min(axis=0) - pad, -1)
+    hi = np.minimum(idx.max(axis=0) + pad + 1, np.array(mask.shape) + 1)
+    # crop window (may extend beyond the image: beyond the image is unlabelled)
+    window = np.zeros(tuple(hi - lo), dtype=bool)
+    src_lo = np.maximum(lo, 0)
+    src_hi = np.minimum(hi, mask.shape)
+    dst_lo = src_lo - lo
+    window[tuple(slice(a, b) for a, b in zip(dst_lo, dst_lo + (src_hi - src_lo)))] = mask[tuple(slice(a, b) for a, b in zip(src_lo, src_hi))]
+    if refine is None:
+        refine = _MAX_REFINE
+        while refine > 1 and window.size * refine**3 > MAX_GRID_NODES:
+            refine -= 1
+    if refine > 1:
+        for axis in range(3):
+            window = np.repeat(window, refine, axis=axis)
+    sub = sizes / refine
+    outside = ndimage.distance_transform_edt(~window, sampling=sub)
+    inside = ndimage.distance_transform_edt(window, sampling=sub)
+    delta = 0.5 * float(np.linalg.norm(sub))
+    eta = 0.5 * float(sub.min())
+    correction = 0.5 * (delta + eta)
+    values = np.where(window, -(inside - correction), outside - correction) - dilate_mm
+    # refined node (a, b, c) of the window sits at voxel index lo - 1/2 + (a + 1/2) / refine
+    shift = lo - 0.5 + 0.5 / refine
+    grid_affine = np.eye(4)
+    grid_affine[:3, :3] = linear / refine
+    grid_affine[:3, 3] = affine[:3, :3] @ shift + affine[:3, 3]
+    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
+    cell_box = idx.min(axis=0) - 0.5 + corners * (idx.max(axis=0) - idx.min(axis=0) + 1.0)
+    world = cell_box @ linear.T + affine[:3, 3]
+    return DistanceGrid(values.astype(np.float32), grid_affine, 0.5 * (delta - eta), world.min(axis=0) - dilate_mm, world.max(axis=0) + dilate_mm)
+
+
+def _labels_tuple(where: str, labels: Any) -> tuple[int, ...]:
+    if isinstance(labels, (int, np.integer)) and not isinstance(labels, bool):
+        labels = [labels]
+    if isinstance(labels, (str, bytes)) or not hasattr(labels, "__iter__"):
+        raise ScenarioError(f"{where} labels must be a list of integers, got {labels!r:.80}")
+    out = []
+    for value in labels:
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ScenarioError(f"{where} labels must be integers, got {value!r:.80}")
+        out.append(int(value))
+    if not out:
+        raise ScenarioError(f"{where} labels must not be empty")
+    return tuple(sorted(set(out)))
+
+
+@dataclass(frozen=True, eq=False)
+class LabelMap(Shape):
+    """The voxels of a NIfTI label map carrying any of ``labels``, grown by ``dilate_mm`` (mm).
+
+    Parameters
+    ----------
+    file : path
+        NIfTI file (``.nii`` / ``.nii.gz``); world coordinates through its affine (RAS, mm).
+    labels : sequence of int
+        Label values that make up the obstacle.
+    dilate_mm : float
+        Safety growth of the structure, mm (>= 0).
+    name : str
+        Label for reports.
+
+    ``distance_error`` (mm) bounds ``|_sdf - true|`` (see the module docstring); the grid is cached
+    on disk by the file's content hash, the labels and the dilation.
+    """
+
+    file: FilePath
+    labels: tuple[int, ...]
+    dilate_mm: float = 0.0
+    name: str = ""
+    kind: ClassVar[str] = "labelmap"
+    required_keys: ClassVar[frozenset[str]] = frozenset({"file", "labels"})
+    optional_keys: ClassVar[frozenset[str]] = frozenset({"dilate_mm"})
+    _grid: DistanceGrid = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        check_name(self.kind, self.name)
+        where = f"labelmap{' ' + repr(self.name) if self.name else ''}"
+        if not isinstance(self.file, (str, os.PathLike)):
+            raise ScenarioError(f"{where} file must be a path, got {self.file!r:.80}")
+        file = FilePath(self.file).expanduser().resolve()
+        object.__setattr__(self, "file", file)
+        object.__setattr__(self, "labels", _labels_tuple(where, self.labels))
+        object.__setattr__(self, "dilate_mm", as_float(f"{where} dilate_mm", self.dilate_mm, ScenarioError, nonnegative=True))
+        data, affine, sha = load_label_image(file)
+        mask = np.isin(data, self.labels)
+        if not mask.any():
+            present = np.unique(data)
+            raise ScenarioError(f"label map {str(file)!r} has no voxel with labels {list(self.labels)} (labels present: {present[:20].tolist()})")
+        object.__setattr__(self, "_sha256", sha)
+        key = {"kind": "labelmap", "sha256": sha, "labels": self.labels, "dilate_mm": self.dilate_mm, "pad": PAD_MM, "max_nodes": MAX_GRID_NODES}
+        grid = cached_grid(key, lambda: labelmap_grid(mask, affine, self.dilate_mm))
+        object.__setattr__(self, "_grid", grid)
+
+    @property
+    def grid(self) -> DistanceGrid:
+        """The signed-distance grid (mm)."""
+        return self._grid
+
+    @property
+    def distance_error(self) -> float:  # type: ignore[override]
+        """Bound (mm) on ``|_sdf(p) - true signed distance(p)|`` (see the module docstring)."""
+        return self._grid.max_error
+
+    @property
+    def sha256(self) -> str:
+        """Hex sha256 of the image file's bytes."""
+        return self._sha256
+
+    def _sdf(self, p: np.ndarray) -> np.ndarray:
+        return self._grid.value(p)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._grid.structure_lower.copy(), self._grid.structure_upper.copy()
+
+    def casadi_distance(self, p: Any) -> Any:
+        return self._grid.casadi_function()(p)
+
+    def surface_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """The zero level set of the distance grid (marching cubes), vertices (V, 3) mm, faces (F, 3)."""
+        return grid_surface(self._grid)
+
+    def to_dict(self, base_dir: FilePath | None = None) -> dict[str, Any]:
+        d: dict[str, Any] = {"type": self.kind, "file": _relative(self.file, base_dir), "labels": list(self.labels)}
+        if self.dilate_mm:
+            d["dilate_mm"] = self.dilate_mm
+        return {"name": self.name, **d} if self.name else d
+
+    @classmethod
+    def from_dict(cls, table: dict[str, Any], where: str, base_dir: FilePath | None = None) -> "LabelMap":
+        kwargs = {k: v for k, v in table.items() if k != "type"}
+        kwargs["file"] = _resolve(where, kwargs["file"], base_dir)
+        return cls(**kwargs)
+
+    def content(self) -> dict[str, Any]:
+        return {"type": self.kind, "sha256": self._sha256, "labels": list(self.labels), "dilate_mm": self.dilate_mm}
+
+
+def _relative(file: FilePath, base_dir: FilePath | None) -> str:
+    if base_dir is None:
+        return str(file)
+    try:
+        return os.path.relpath(file, FilePath(base_dir).resolve())
+    except ValueError:  # another drive (Windows)
+        return str(file)
+
+
+def _resolve(where: str, file: Any, base_dir: FilePath | None) -> FilePath:
+    if not isinstance(file, str) or not file:
+        raise ScenarioError(f"{where} file must be a non-empty path string, got {file!r:.80}")
+    path = FilePath(file).expanduser()
+    if not path.is_absolute() and base_dir is not None:
+        path = FilePath(base_dir) / path
+    return path
