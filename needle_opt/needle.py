@@ -13,12 +13,16 @@ from typing import Any
 from needle_opt._validation import as_float
 from needle_opt.errors import OptionsError
 
-__all__ = ["Needle", "check_needle", "check_same_needle", "MAX_NEEDLE_LENGTH", "MAX_CURVATURE", "MIN_SPIN_LENGTH"]
+__all__ = ["Needle", "check_needle", "check_same_needle", "MAX_NEEDLE_LENGTH", "MAX_CURVATURE", "MIN_SPIN_LENGTH", "DEFAULT_CONTROL_RESERVE"]
 
 #: Longest insertion (mm) any needle-opt function accepts: a needle is not a kilometre long.
 MAX_NEEDLE_LENGTH = 2000.0
 #: Largest curvature (1/mm) any needle-opt function accepts: a radius of curvature of 1 mm.
 MAX_CURVATURE = 1.0
+#: Share of κmax plans leave to the controller by default (:attr:`Needle.control_reserve`).
+DEFAULT_CONTROL_RESERVE = 0.15
+#: Largest control reserve (exclusive): a plan must keep some curvature to plan with.
+MAX_CONTROL_RESERVE = 0.9
 #: Shortest duty-cycle spin (mm): below it a 2 m insertion would take more than 10^5 spins.
 MIN_SPIN_LENGTH = 0.01
 
@@ -37,16 +41,32 @@ class Needle:
     spin_length : float
         Insertion length over which the literal duty cycle spins the shaft one full turn, mm
         (``MIN_SPIN_LENGTH`` = 0.01 to 100).
+    control_reserve : float
+        Share of κmax that plans leave to the controller, in [0, 0.9): the planner and the smoother
+        plan within ``(1 - control_reserve) · κmax`` where the anatomy allows and use the whole
+        needle only where it forces them to (:attr:`planning_curvature`). Controllers and the
+        plant always have the whole κmax. The default, 0.15, comes from a study on random
+        obstacle fields at κmax 1/30 and 1/40 (``studies/tight_needle.py``).
     """
 
     max_curvature: float = 1.0 / 25.0
     radius: float = 0.5
     spin_length: float = 1.0
+    control_reserve: float = DEFAULT_CONTROL_RESERVE
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "max_curvature", as_float("needle max_curvature", self.max_curvature, OptionsError, positive=True, high=MAX_CURVATURE))
         object.__setattr__(self, "radius", as_float("needle radius", self.radius, OptionsError, positive=True, high=5.0))
         object.__setattr__(self, "spin_length", as_float("needle spin_length", self.spin_length, OptionsError, low=MIN_SPIN_LENGTH, high=100.0))
+        reserve = as_float("needle control_reserve", self.control_reserve, OptionsError, low=0.0, high=MAX_CONTROL_RESERVE)
+        if reserve == MAX_CONTROL_RESERVE:
+            raise OptionsError(f"needle control_reserve must be < {MAX_CONTROL_RESERVE:g}, got {reserve!r}")
+        object.__setattr__(self, "control_reserve", reserve)
+
+    @property
+    def planning_curvature(self) -> float:
+        """The curvature plans keep to where they can, ``(1 - control_reserve) · κmax``, 1/mm."""
+        return self.max_curvature * (1.0 - self.control_reserve)
 
     @property
     def min_radius_of_curvature(self) -> float:
@@ -70,7 +90,7 @@ class Needle:
 
     def describe(self) -> str:
         """One line for reports: ``κmax 1/25 mm⁻¹, radius 0.5 mm, spin 1 mm``."""
-        return f"kappa_max {self.max_curvature:.6g} 1/mm (1/{1.0 / self.max_curvature:.4g}), radius {self.radius:g} mm, spin length {self.spin_length:g} mm"
+        return f"kappa_max {self.max_curvature:.6g} 1/mm (1/{1.0 / self.max_curvature:.4g}), radius {self.radius:g} mm, spin length {self.spin_length:g} mm, control reserve {100 * self.control_reserve:g} %"
 
 
 def check_needle(needle: Any, where: str = "needle") -> Needle:

@@ -27,7 +27,7 @@ from needle_opt.model.path import Path
 from needle_opt._files import parse_toml
 from needle_opt.world.scene import Scene, read_text_file, scene_from_dict
 
-__all__ = ["Plan", "load_plan", "PLAN_FORMAT", "PLAN_VERSION"]
+__all__ = ["Plan", "load_plan", "odds_record", "PLAN_FORMAT", "PLAN_VERSION"]
 
 PLAN_FORMAT = "needle-opt plan"
 PLAN_VERSION = 1
@@ -55,6 +55,11 @@ class Plan(FrozenState):
         The point it was planned to reach, mm (may differ from ``scene.target`` after a re-target).
     scene : Scene
         The anatomy it was planned in.
+    odds : dict or None
+        The predicted odds recorded with the plan (``plan --odds``, :func:`odds_record`): reached
+        probability and its Wilson interval, trials, collisions, final-error quantiles (mm), the
+        controller and the fault model; ``None`` when none were estimated. A new motion (a
+        smoothing, a re-target) starts without.
     """
 
     _transient = ("_poses",)  # replayed from the triplets on use
@@ -64,6 +69,7 @@ class Plan(FrozenState):
     needle: Needle
     target: np.ndarray
     scene: Scene
+    odds: dict | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.entry, Pose):
@@ -88,6 +94,8 @@ class Plan(FrozenState):
             raise PathError(f"plan length {controls[:, 1].sum():.6g} mm exceeds the {MAX_NEEDLE_LENGTH:g} mm any needle has")
         object.__setattr__(self, "triplets", tuple(Triplet(float(t), float(s), float(k)) for t, s, k in controls))
         object.__setattr__(self, "target", frozen(as_array("plan target", self.target, (3,), PathError)))
+        if self.odds is not None:
+            object.__setattr__(self, "odds", _checked_odds(self.odds, "plan odds"))
 
     # ----------------------------------------------------------------------------- construction
     @classmethod
@@ -140,6 +148,22 @@ class Plan(FrozenState):
         kmax = self.needle.max_curvature
         return np.array([duty_cycle_from_curvature(min(t.curvature, kmax), kmax) for t in self.triplets])
 
+    @property
+    def peak_curvature_share(self) -> float:
+        """Largest step curvature as a share of the needle's κmax (1 = the whole needle)."""
+        return max(t.curvature for t in self.triplets) / self.needle.max_curvature
+
+    @property
+    def length_beyond_reserve(self) -> float:
+        """Length of the steps bending beyond the needle's planning curvature
+        ``(1 - control_reserve) κmax`` (where the controller has less than the reserve left), mm."""
+        limit = self.needle.planning_curvature * (1.0 + 1e-6)
+        return float(sum(t.length for t in self.triplets if t.curvature > limit))
+
+    def with_odds(self, odds: dict | None) -> "Plan":
+        """The same plan with ``odds`` recorded (see :func:`odds_record`)."""
+        return Plan(self.entry, self.triplets, self.needle, self.target, self.scene, odds)
+
     def with_scene(self, scene: Scene) -> "Plan":
         """The same motion in another (e.g. reloaded) scene."""
         return Plan(self.entry, self.triplets, self.needle, self.target, scene)
@@ -157,7 +181,7 @@ class Plan(FrozenState):
             "entry": {"position": self.entry.position.tolist(), "quaternion": self.entry.quaternion.tolist()},
             "steps": {"theta_rad": theta, "length_mm": length, "curvature_per_mm": curvature, "duty_cycle": self.duty_cycles.tolist()},
             "scene": self.scene.to_dict(base_dir),
-        }
+        } | ({"odds": dict(self.odds)} if self.odds is not None else {})
 
     def to_toml(self, base_dir: FilePath | None = None) -> str:
         """The plan file's text (see :meth:`save`)."""
@@ -200,7 +224,7 @@ def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = N
     version = data.get("version")
     if type(version) is not int or version != PLAN_VERSION:  # not True or 1.0, which equal 1
         raise PathError(f"{where} has plan format version {version!r}; this needle-opt reads version {PLAN_VERSION}")
-    allowed = {"format", "version", "units", "target", "scene_digest", "needle", "entry", "steps", "scene"}
+    allowed = {"format", "version", "units", "target", "scene_digest", "needle", "entry", "steps", "scene", "odds"}
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise PathError(f"unknown key {unknown[0]!r} in {where} (allowed: {', '.join(sorted(allowed))})")
@@ -226,7 +250,8 @@ def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = N
     if len({a.shape[0] for a in arrays}) != 1:
         names = [*columns, "duty_cycle"]
         raise PathError(f"{where} [steps] columns have different lengths: " + ", ".join(f"{c} {a.shape[0]}" for c, a in zip(names, arrays)))
-    plan = Plan(entry, tuple(zip(*(a.tolist() for a in arrays[:3]))), needle, _target(where, data["target"]), scene)
+    odds = _checked_odds(data["odds"], f"{where} [odds]") if "odds" in data else None
+    plan = Plan(entry, tuple(zip(*(a.tolist() for a in arrays[:3]))), needle, _target(where, data["target"]), scene, odds)
     if len(arrays) == 4:
         # the robot runs the duty cycles: a column edited apart from the curvatures is a contradiction
         off = np.flatnonzero(np.abs(arrays[3] - plan.duty_cycles) > 1e-9)
@@ -240,6 +265,56 @@ def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = N
     if digest is not None and digest != scene.digest:
         raise PathError(f"{where}: the inline scene's digest {scene.digest[:12]} does not match the recorded scene_digest {str(digest)[:12]} (the file was edited)")
     return plan
+
+
+#: The ``[odds]`` table of a plan file: key -> type (numbers are floats or ints, the rest text).
+ODDS_KEYS = {
+    "probability": float, "interval_low": float, "interval_high": float, "confidence": float, "trials": int, "reached": int, "collisions": int,
+    "final_error_median_mm": float, "final_error_q95_mm": float, "final_error_max_mm": float, "controller": str, "fault_model": str, "seed": int,
+}
+
+
+def odds_record(estimate: Any, controller: str, fault_model: str, seed: int) -> dict:
+    """The ``[odds]`` table of a plan file from a :class:`~needle_opt.experiments.odds.SuccessEstimate`."""
+    q = estimate.final_error_quantiles
+    return {
+        "probability": float(estimate.probability), "interval_low": float(estimate.interval[0]), "interval_high": float(estimate.interval[1]),
+        "confidence": float(estimate.confidence), "trials": int(estimate.n), "reached": int(estimate.reached), "collisions": int(estimate.collisions),
+        "final_error_median_mm": float(q["q50"]), "final_error_q95_mm": float(q["q95"]), "final_error_max_mm": float(q["max"]),
+        "controller": str(controller), "fault_model": str(fault_model), "seed": int(seed),
+    }
+
+
+def _checked_odds(value: Any, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise PathError(f"{where} must be a table, got {type(value).__name__}")
+    unknown = sorted(set(value) - set(ODDS_KEYS))
+    if unknown:
+        raise PathError(f"unknown key {unknown[0]!r} in {where} (allowed: {', '.join(sorted(ODDS_KEYS))})")
+    out = {}
+    for key, kind in ODDS_KEYS.items():
+        if key not in value:
+            raise PathError(f"missing key {key!r} in {where}")
+        v = value[key]
+        if kind is str:
+            if not isinstance(v, str) or len(v) > 200:
+                raise PathError(f"{where} {key} must be text of at most 200 characters, got {v!r:.80}")
+        elif kind is int:
+            if type(v) is not int or v < 0:
+                raise PathError(f"{where} {key} must be an integer >= 0, got {v!r:.80}")
+        else:
+            if type(v) not in (int, float) or not math.isfinite(v) or v < 0:
+                raise PathError(f"{where} {key} must be a finite number >= 0, got {v!r:.80}")
+            v = float(v)
+        out[key] = v
+    for key in ("probability", "interval_low", "interval_high", "confidence"):
+        if out[key] > 1.0:
+            raise PathError(f"{where} {key} must be in [0, 1], got {out[key]!r}")
+    if not out["interval_low"] <= out["probability"] <= out["interval_high"]:
+        raise PathError(f"{where}: probability {out['probability']!r} lies outside its interval [{out['interval_low']!r}, {out['interval_high']!r}]")
+    if out["reached"] > out["trials"] or out["collisions"] > out["trials"]:
+        raise PathError(f"{where}: reached {out['reached']} and collisions {out['collisions']} must be <= trials {out['trials']}")
+    return out
 
 
 def _target(where: str, value: Any) -> np.ndarray:

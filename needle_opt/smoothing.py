@@ -81,6 +81,7 @@ __all__ = ["SmoothingOptions", "SmoothingResult", "Smoother", "smooth", "straigh
 # (~500 variables, ~700 constraints), so IPOPT is the only choice offered here.
 _SOLVERS = ("ipopt",)
 _BARRIERS = ("monotone", "adaptive")
+_RESERVE_MODES = ("penalty", "constraint")
 #: Added to a relaxed pair's distance, mm: far beyond any scene, so the pair drops out.
 _RELAXED = 1.0e4
 #: Sharpness of the soft minimum over a point's kept obstacles, 1/mm: the NLP's clearance is at
@@ -122,6 +123,15 @@ class SmoothingOptions:
         points (each point's soft-min clearance).
     comfort_distance : float
         Clearance beyond the margin that the clearance term asks for, mm (>= 0).
+    weight_reserve : float
+        Cost of ``sum max(0, |u_k|^2 / kmax^2 - (1 - r)^2)^2`` with ``r`` the needle's
+        ``control_reserve``: curvature beyond the planning curvature ``(1 - r) kmax``, where the
+        controller would have nothing left to correct with, is paid for and used only where the
+        anatomy (clearance, target, entry cone) forces it (>= 0).
+    reserve_mode : {"penalty", "constraint"}
+        How the control reserve is kept: ``"penalty"`` (one solve with the ``weight_reserve``
+        term), or ``"constraint"`` (two levels: first ``|u_k| <= (1 - r) kmax`` as a hard bound;
+        when that solve or its verification fails, again with ``|u_k| <= kmax`` and the penalty).
     intermediate_points : int
         Clearance-constrained points inside each arc, besides its end nodes (>= 0).
     clearance_safety : float
@@ -168,6 +178,8 @@ class SmoothingOptions:
     weight_bevel_rotation: float = 5.0
     weight_clearance: float = 1.0
     comfort_distance: float = 2.0
+    weight_reserve: float = 1000.0
+    reserve_mode: str = "penalty"
     intermediate_points: int = 1
     clearance_safety: float = 0.1
     pruning_window: float | None = 10.0
@@ -188,7 +200,7 @@ class SmoothingOptions:
         set_(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
         set_(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True, high=MAX_NEEDLE_LENGTH))
         set_(self, "target_tolerance", as_float("target_tolerance", self.target_tolerance, E, positive=True))
-        for name in ("weight_length", "weight_curvature_variation", "weight_bevel_rotation", "weight_clearance", "comfort_distance", "clearance_safety", "pruning_distance"):
+        for name in ("weight_length", "weight_curvature_variation", "weight_bevel_rotation", "weight_clearance", "comfort_distance", "weight_reserve", "clearance_safety", "pruning_distance"):
             set_(self, name, as_float(name, getattr(self, name), E, nonnegative=True))
         if self.pruning_window is not None:
             set_(self, "pruning_window", as_float("pruning_window", self.pruning_window, E, positive=True))
@@ -203,6 +215,8 @@ class SmoothingOptions:
             raise OptionsError(f"solver must be one of {', '.join(_SOLVERS)}, got {self.solver!r}")
         if not isinstance(self.graph, str) or self.graph not in _GRAPHS:
             raise OptionsError(f"graph must be one of {', '.join(_GRAPHS)}, got {self.graph!r}")
+        if not isinstance(self.reserve_mode, str) or self.reserve_mode not in _RESERVE_MODES:
+            raise OptionsError(f"reserve_mode must be one of {', '.join(_RESERVE_MODES)}, got {self.reserve_mode!r}")
         if self.barrier not in _BARRIERS:
             raise OptionsError(f"barrier must be one of {', '.join(_BARRIERS)}, got {self.barrier!r}")
         if not isinstance(self.warm_start, bool):
@@ -464,6 +478,7 @@ class Smoother:
         lbg.append(1.0)
         ubg.append(1.0)
         # |u| <= kmax, a hair inside so solver tolerance never exceeds it
+        self._curvature_rows = np.arange(len(lbg), len(lbg) + n)
         g.append(ca.sum1(V * V).T)
         lbg += [0.0] * n
         ubg += [(1.0 - 1e-7) ** 2] * n
@@ -509,6 +524,10 @@ class Smoother:
             + options.weight_bevel_rotation * rotation
             + options.weight_clearance * hinge
         )
+        planning = (1.0 - self.needle.control_reserve) ** 2
+        if options.weight_reserve > 0.0 and planning < 1.0:
+            # squared norms, not norms: the hinge stays smooth at u = 0 (a straight seed)
+            objective = objective + options.weight_reserve * ca.sumsqr(ca.fmax(0.0, ca.sum1(V * V) - planning))
         x = ca.vertcat(ca.reshape(P, -1, 1), ca.reshape(Rs, -1, 1), q0, ca.reshape(V, -1, 1), h)
         params = ca.vertcat(target, relax)
         if not composed:
@@ -616,7 +635,22 @@ class Smoother:
         exactly as the start of the result, wherever it lies (e.g. a tip inside the tissue when
         replanning): the start's variables are fixed, the entry-zone and entry-cone constraints are
         dropped, and the verification checks that start instead of the entry zone.
+
+        With ``reserve_mode="constraint"`` and a needle with a control reserve, the first solve
+        bounds the curvature by the planning curvature ``(1 - r) kmax``; only when it fails is the
+        problem solved again with the whole κmax (and the reserve penalty).
         """
+        reserve = self.needle.control_reserve
+        if self.options.reserve_mode == "constraint" and reserve > 0.0 and not fixed_start:
+            first = self._solve(seed, target, fixed_start=False, curvature_bound=((1.0 - reserve) * (1.0 - 1e-7)) ** 2)
+            if first.success:
+                return replace(first, message=first.message + f"; within the control reserve (curvature <= {self.needle.planning_curvature:.4g} 1/mm)")
+            second = self._solve(seed, target, fixed_start=False)
+            return replace(second, seconds=first.seconds + second.seconds, iterations=first.iterations + second.iterations,
+                           message=second.message + f"; at the whole kappa_max (within the control reserve: {first.message})")
+        return self._solve(seed, target, fixed_start=fixed_start)
+
+    def _solve(self, seed: Plan | Path, target: Any = None, *, fixed_start: bool = False, curvature_bound: float | None = None) -> SmoothingResult:
         start_time = time.perf_counter()
         options = self.options
         if isinstance(seed, Plan):
@@ -649,6 +683,9 @@ class Smoother:
             lam_x0 = lam_g0 = None
             relax = self.relaxation(x0)
         lbx, ubx, lbg_start, ubg = self._lbx, self._ubx, None, self._ubg
+        if curvature_bound is not None:
+            ubg = ubg.copy()
+            ubg[self._curvature_rows] = curvature_bound
         if fixed_start:
             start = seed_plan.entry
             lbx, ubx, x0 = lbx.copy(), ubx.copy(), x0.copy()

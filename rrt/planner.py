@@ -68,6 +68,9 @@ __all__ = ["RRTOptions", "RRTPlanner", "PlanResult", "Tree"]
 
 _EX = np.array([1.0, 0.0, 0.0])
 _VARIANTS = ("improved", "legacy", "paper")
+#: Share of the sample and time budget the improved search spends within the needle's control
+#: reserve before it may use the whole κmax.
+RESERVED_SHARE = 0.25
 
 
 @strict_options
@@ -528,6 +531,35 @@ class RRTPlanner:
         return PlanResult(True, message, iterations, time.perf_counter() - start, tree, waypoints, entry, tuple(triplets), path, verification, opts.variant, plan)
 
     # ---------------------------------------------------------------------------------- improved
+    def _two_level(self, settings: SearchSettings, sampling: Box, rng: np.random.Generator, start: Pose | None, t0: float):
+        """The search within the needle's planning curvature ``(1 - control_reserve) κmax`` first,
+        on :data:`RESERVED_SHARE` of the sample and time budget; the whole κmax on the rest only
+        when that found nothing (the anatomy forces it). From a given ``start`` (replanning) the
+        caller keeps its own reserve, so the search runs at the needle's κmax at once.
+
+        Returns the outcome and a note for the message (empty, or which level it took)."""
+        reserve = self.needle.control_reserve
+        if start is not None or reserve <= 0.0:
+            return Search(self.scene, self._arcs, settings, sampling).run(rng, start=start, t0=t0), ""
+        limit = settings.time_limit
+        reserved = dataclasses.replace(
+            settings,
+            max_curvature=self.needle.planning_curvature,
+            max_iterations=max(1, math.ceil(RESERVED_SHARE * settings.max_iterations)),
+            time_limit=None if limit is None else RESERVED_SHARE * limit,
+        )
+        outcome = Search(self.scene, self._arcs, reserved, sampling).run(rng, start=None, t0=t0)
+        if outcome.found:
+            return outcome, f" within the control reserve (curvature <= {self.needle.planning_curvature:.4g} 1/mm)"
+        rest = dataclasses.replace(settings, max_iterations=max(1, settings.max_iterations - outcome.iterations))
+        full = Search(self.scene, self._arcs, rest, sampling).run(rng, start=None, t0=t0)
+        used = outcome.iterations + full.iterations
+        full = dataclasses.replace(full, iterations=used)
+        note = f" at the whole kappa_max (none within the control reserve after {outcome.iterations} samples)"
+        if not full.found:
+            full = dataclasses.replace(full, message=f"{full.message}{note}")
+        return full, note
+
     def _entry_blocked(self) -> str:
         """Why no entry point can be clear, or ``""``. Clearances are 1-Lipschitz, so when the zone's
         centre is closer than ``need - R`` to an obstacle (``R`` bounds the zone) every point of the
@@ -582,7 +614,7 @@ class RRTPlanner:
             lo = np.maximum(np.minimum(sampling.lower, start.position - opts.sampling_padding), scene.workspace.lower)
             hi = np.minimum(np.maximum(sampling.upper, start.position + opts.sampling_padding), scene.workspace.upper)
             sampling = Box(lo, hi)
-        outcome = Search(scene, self._arcs, settings, sampling).run(rng, start=start, t0=t0)
+        outcome, level = self._two_level(settings, sampling, rng, start, t0)
         tree = Tree(*outcome.backward)
         if not outcome.found:
             message = outcome.message
@@ -590,5 +622,5 @@ class RRTPlanner:
                 # the certified arc checks need room inside the box: only a head-on approach can end there
                 message += f" (the target {np.round(scene.target, 4).tolist()} lies on the workspace wall; only an arc meeting the wall head-on can end there)"
             return PlanResult(False, message, outcome.iterations, time.perf_counter() - t0, tree, variant=opts.variant)
-        message = f"connected after {outcome.iterations} samples ({len(tree)} backward + {outcome.forward[0].shape[0]} forward nodes"
+        message = f"connected after {outcome.iterations} samples{level} ({len(tree)} backward + {outcome.forward[0].shape[0]} forward nodes"
         return self._verified(tree, outcome.waypoints, outcome.entry, outcome.iterations, t0, message, from_pose=start is not None)

@@ -229,7 +229,7 @@ def best_effort_plan(
         return None, f"best effort refused: its arc is {arc.length:.1f} mm, longer than the {remaining_length:.1f} mm left"
     if arc.curvature * arc.length > max_arc_angle:
         return None, f"best effort refused: its arc turns {arc.curvature * arc.length:.3f} rad, above max_arc_angle {max_arc_angle:.3f} rad"
-    needle = replace(plan.needle, max_curvature=max_curvature)
+    needle = replace(plan.needle, max_curvature=max_curvature, control_reserve=0.0)  # the replanner keeps its own reserve
     # from a tip inside the tissue the verifier's "entry zone" is the tip itself (as the tree's)
     scene = dataclasses.replace(plan.scene, entry_zone=Sphere(start.position, 1e-6, name="start"))
     # the 1 nm slack: the replayed end may differ from the closed-form point by rounding
@@ -512,7 +512,7 @@ class TargetTreeReplanner:
         o = self.options
         key = (plan.scene.anatomy_digest, plan.needle)
         if key not in self._smoothers:
-            reduced = replace(plan.needle, max_curvature=plan.needle.max_curvature * (1.0 - o.curvature_reserve))
+            reduced = replace(plan.needle, max_curvature=plan.needle.max_curvature * (1.0 - o.curvature_reserve), control_reserve=0.0)
             # no pruning re-solves and no inner points: one bounded solve (a violation found by the
             # verification keeps the tree's plan)
             options = SmoothingOptions(
@@ -531,7 +531,7 @@ class TargetTreeReplanner:
         if key not in self._planners:
             if len(self._planners) >= 16:
                 self._planners.pop(next(iter(self._planners)))
-            needle = replace(plan.needle, max_curvature=kmax)
+            needle = replace(plan.needle, max_curvature=kmax, control_reserve=0.0)  # curvature_reserve is in kmax already
             o = self.options
             budget = {"time_limit": o.tree_time_limit} if o.tree_iterations is None else {"time_limit": None, "max_iterations": o.tree_iterations}
             self._planners[key] = RRTPlanner(scene, needle, RRTOptions(clearance_margin=margin, **budget))

@@ -78,6 +78,7 @@ def _needle(args: argparse.Namespace):
         max_curvature=defaults.max_curvature if getattr(args, "max_curvature", None) is None else args.max_curvature,
         radius=defaults.radius if getattr(args, "needle_radius", None) is None else args.needle_radius,
         spin_length=defaults.spin_length if getattr(args, "spin_length", None) is None else args.spin_length,
+        control_reserve=defaults.control_reserve if getattr(args, "control_reserve", None) is None else args.control_reserve,
     )
 
 
@@ -131,7 +132,7 @@ def _load_plan_checked(args: argparse.Namespace):
                 f"--scene {args.scene} ({scene.name!r}, digest {scene.digest[:12]}) contradicts the scene inside {args.plan} "
                 f"({plan.scene.name!r}, digest {plan.scene.digest[:12]}); drop --scene to use the plan's"
             )
-    for option, field, value in (("--max-curvature", "max_curvature", getattr(args, "max_curvature", None)), ("--needle-radius", "radius", getattr(args, "needle_radius", None)), ("--spin-length", "spin_length", getattr(args, "spin_length", None))):
+    for option, field, value in (("--max-curvature", "max_curvature", getattr(args, "max_curvature", None)), ("--needle-radius", "radius", getattr(args, "needle_radius", None)), ("--spin-length", "spin_length", getattr(args, "spin_length", None)), ("--control-reserve", "control_reserve", getattr(args, "control_reserve", None))):
         if value is not None and value != getattr(plan.needle, field):
             raise OptionsError(f"{option} {value:.6g} contradicts the plan's needle {field} {getattr(plan.needle, field):.6g} in {args.plan}; drop {option} to use the plan's")
     return plan
@@ -305,71 +306,161 @@ def _summary_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def cmd_plan(args: argparse.Namespace) -> int:
-    _check_figure_file(args.plot, "--plot")
-    scene = _load(args.scene)
-    result, needle = _plan(scene, args, progress=args.progress)
-    _print_plan(result, needle)
+#: What the --odds trials assume (SimConfig's defaults), as recorded in the plan file.
+FAULT_MODEL = "SimConfig defaults: sigma 1 mm imaging, 1 mm / 0.05 rad entry spread, literal duty cycling"
+
+
+def _check_plan_file(file: str, option: str) -> None:
+    """A plan file is TOML: refuse another extension (``--out x.csv``) before any work is done."""
+    suffix = FilePath(file).suffix.lower()
+    if suffix != ".toml":
+        hint = "; the robot's step table is --table FILE.csv" if suffix == ".csv" else ""
+        raise InvalidInputError(f"{option} {file}: a plan file is TOML and must end in .toml{hint}")
+
+
+def _reserve_line(plan) -> str:
+    """How much of the needle the plan uses, against its control reserve."""
+    needle = plan.needle
+    beyond = plan.length_beyond_reserve
+    use = f"peak curvature {100 * plan.peak_curvature_share:.0f} % of kappa_max"
+    if beyond > 0.0:
+        return f"{use}: {beyond:.1f} mm of {plan.length:.1f} mm bend beyond the {100 * needle.control_reserve:g} % control reserve (the anatomy forced it)"
+    return f"{use}, within the {100 * needle.control_reserve:g} % control reserve"
+
+
+def _smooth_step(plan, args: argparse.Namespace):
+    """Smooth ``plan`` (printing one line); the smoothed plan, or ``plan`` when smoothing failed."""
+    from needle_opt.smoothing import SmoothingOptions, smooth
+
+    stage = "smoothing (CasADi/IPOPT)"
+    with args.progress.stage(stage):
+        result = smooth(plan, options=SmoothingOptions(clearance_margin=args.margin))
+    wall = args.progress.stages[stage]
     if not result.success:
-        print(args.progress.done())
-        return 1
-    result.plan.save(args.out)
-    print(f"wrote {args.out} (plan file: needle, scene, target, entry, triplets)")
+        print(f"smoothing failed after {wall:.1f} s ({result.message}); keeping the RRT plan")
+        return plan
+    print(
+        f"smoothed in {wall:.2f} s wall (IPOPT solve {result.seconds:.2f} s): length {result.length:.1f} mm, "
+        f"max curvature {result.max_curvature:.4f} 1/mm, min needle clearance {result.min_clearance:.2f} mm; verified"
+    )
+    return result.plan
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    _check_figure_file(args.plot, "--plot")
+    _check_plan_file(args.out, "--out")
+    if args.budget is not None and args.candidates == 1:
+        raise InvalidInputError("--budget limits --candidates; give --candidates N > 1 with it")
+    scene = _load(args.scene)
+    needle = _needle(args)
+    if args.candidates > 1:
+        from needle_opt.experiments.odds import choose_by_odds
+        from needle_opt.loop.simulate import SimConfig
+
+        n = args.odds or 20
+        first: dict = {}
+
+        def make(i: int):
+            seed = args.seed if i == 0 else int(np.random.default_rng([args.seed, i]).integers(2**31))
+            result, _ = _plan(scene, argparse.Namespace(**{**vars(args), "seed": seed}), needle, args.progress)
+            if not result.success:
+                print(f"candidate {i} (RRT seed {seed}): no plan: {result.message}")
+                return None
+            first.setdefault("result", result)
+            plan = result.plan if args.no_smooth else _smooth_step(result.plan, args)
+            print(f"candidate {i} (RRT seed {seed}): {plan.length:.1f} mm, {_reserve_line(plan)}")
+            return plan
+
+        with args.progress.stage(f"candidates (up to {args.candidates}, {n} simulated insertions each)"):
+            choice = choose_by_odds(make, args.candidates, _odds_controller(needle, scene, args), SimConfig(), n, np.random.default_rng([args.seed, 17]), time_budget=args.budget)
+        print(choice.message)
+        if not choice.success:
+            print(args.progress.done())
+            return 1
+        plan, estimate = choice.plan, choice.estimate
+        print(_odds_text(estimate, args))
+        plan = plan.with_odds(_odds_record(estimate, args))
+        result = first["result"]
+    else:
+        result, needle = _plan(scene, args, needle, progress=args.progress)
+        _print_plan(result, needle)
+        if not result.success:
+            print(args.progress.done())
+            return 1
+        plan = result.plan if args.no_smooth else _smooth_step(result.plan, args)
+        print(_reserve_line(plan))
+        if args.odds:
+            with args.progress.stage(f"odds ({args.odds} simulated insertions)"):
+                estimate = _estimate(plan, args, args.odds)
+            print(_odds_text(estimate, args))
+            plan = plan.with_odds(_odds_record(estimate, args))
+    plan.save(args.out)
+    what = "RRT plan" if args.no_smooth else "smoothed plan"
+    print(f"wrote {args.out} ({what} file: needle, scene, target, entry, triplets{', predicted odds' if plan.odds else ''})")
     if args.table:
-        result.plan.to_csv(args.table)
+        plan.to_csv(args.table)
         print(f"wrote {args.table} (the robot's step table)")
     if args.plot:
-        print(f"wrote {_write_plan_figure(scene, result, FilePath(args.plot), f'{scene.name}: verified RRT plan (seed {args.seed})')}")
-    if args.odds:
-        with args.progress.stage(f"odds ({args.odds} simulated insertions)"):
-            line = _odds_line(result.plan, args)
-        print(line)
+        paths, labels, roles = ([result.path], ["RRT plan"], ["plan"]) if args.no_smooth and args.candidates == 1 else ([plan.path(1.0)], [what], ["plan"])
+        print(f"wrote {_write_scene_figure(scene, FilePath(args.plot), f'{scene.name}: verified {what} (seed {args.seed})', paths, labels, roles)}")
     print(args.progress.done())
     return 0
 
 
-def _odds_line(plan, args: argparse.Namespace) -> str:
+def _odds_controller(needle, scene, args: argparse.Namespace):
+    from mpc import LookAheadController, RecedingHorizonController
+
+    return RecedingHorizonController(needle=needle, scene=scene) if args.odds_controller == "mpc" else LookAheadController(needle=needle)
+
+
+def _estimate(plan, args: argparse.Namespace, n: int):
     """Monte Carlo odds of the plan under the default fault model (σ = 1 mm imaging, 1 mm / 0.05 rad
     entry spread, literal duty cycling), look-ahead L=6 or the MPC."""
     import numpy as np
 
-    from mpc import LookAheadController, RecedingHorizonController
-
     from needle_opt.experiments.odds import estimate_success
     from needle_opt.loop.simulate import SimConfig
 
-    controller = RecedingHorizonController(needle=plan.needle, scene=plan.scene) if args.odds_controller == "mpc" else LookAheadController(needle=plan.needle)
-    odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
+    return estimate_success(plan, plan.scene, _odds_controller(plan.needle, plan.scene, args), SimConfig(), n, np.random.default_rng([args.seed, 17]))
+
+
+def _odds_record(estimate, args: argparse.Namespace) -> dict:
+    from needle_opt.plan import odds_record
+
+    return odds_record(estimate, "MPC" if args.odds_controller == "mpc" else "look-ahead L=6", FAULT_MODEL, args.seed)
+
+
+def _odds_text(odds, args: argparse.Namespace) -> str:
     low, high = odds.interval
     q = odds.final_error_quantiles
+    name = "MPC" if args.odds_controller == "mpc" else "look-ahead L=6"
     return (
-        f"odds ({controller.name}, {odds.n} trials): reached {odds.reached}/{odds.n} = {100 * odds.probability:.0f} % "
+        f"odds ({name}, {odds.n} trials): reached {odds.reached}/{odds.n} = {100 * odds.probability:.0f} % "
         f"(95 % Wilson CI {100 * low:.0f}-{100 * high:.0f} %), {odds.collisions} collisions; final error median {q['q50']:.2f} mm "
         f"(5-95 %: {q['q05']:.2f}-{q['q95']:.2f} mm, max {q['max']:.2f} mm)"
     )
 
 
 def cmd_smooth(args: argparse.Namespace) -> int:
-    from needle_opt.smoothing import SmoothingOptions, smooth
-
     _check_figure_file(args.plot, "--plot")
+    _check_plan_file(args.out, "--out")
     plan = _load_plan_checked(args)
-    stage, options = "smoothing (CasADi/IPOPT)", SmoothingOptions(clearance_margin=args.margin)
-    with args.progress.stage(stage):
-        result = smooth(plan, options=options)
-    wall = args.progress.stages[stage]
-    if not result.success:
-        print(f"smoothing failed after {wall:.1f} s: {result.message}")
+    smoothed = _smooth_step(plan, args)
+    if smoothed is plan:
         print(args.progress.done())
         return 1
-    print(
-        f"smoothed in {wall:.2f} s wall (IPOPT solve {result.seconds:.2f} s; the rest builds the NLP and verifies): length {result.length:.1f} mm, "
-        f"max curvature {result.max_curvature:.4f} 1/mm, min needle clearance {result.min_clearance:.2f} mm; verified"
-    )
-    result.plan.save(args.out)
+    print(_reserve_line(smoothed))
+    if args.odds:
+        with args.progress.stage(f"odds ({args.odds} simulated insertions)"):
+            estimate = _estimate(smoothed, args, args.odds)
+        print(_odds_text(estimate, args))
+        smoothed = smoothed.with_odds(_odds_record(estimate, args))
+    smoothed.save(args.out)
     print(f"wrote {args.out}")
     if args.plot:
-        print(f"wrote {_write_scene_figure(plan.scene, FilePath(args.plot), f'{plan.scene.name}: seed and smoothed plan', [plan.path(1.0), result.path], ['seed', 'smoothed plan'], ['seed', 'plan'])}")
+        print(f"wrote {_write_scene_figure(plan.scene, FilePath(args.plot), f'{plan.scene.name}: seed and smoothed plan', [plan.path(1.0), smoothed.path(1.0)], ['seed', 'smoothed plan'], ['seed', 'plan'])}")
     print(args.progress.done())
     return 0
 
@@ -429,6 +520,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
+    if plan.length_beyond_reserve > 0.0:
+        print(f"warning: {source} leaves the controller less than the {100 * plan.needle.control_reserve:g} % control reserve over "
+              f"{plan.length_beyond_reserve:.1f} of {plan.length:.1f} mm (peak curvature {100 * plan.peak_curvature_share:.0f} % of kappa_max); "
+              "expect larger errors there (smooth it: needle-opt smooth PLAN)")
     config = SimConfig(
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
@@ -621,6 +716,14 @@ def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False
     parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 (default: {where}, 1/25)")
     parser.add_argument("--needle-radius", type=_positive, default=None, help=f"needle radius in mm (default: {where}, 0.5)")
     parser.add_argument("--spin-length", type=_positive, default=None, help=f"insertion per full duty-cycle spin in mm (default: {where}, 1)")
+    parser.add_argument("--control-reserve", type=_number, default=None, help=f"share of kmax plans leave to the controller, 0 to 0.9 (default: {where}, 0.15)")
+
+
+def _add_odds_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions (recorded in the plan file)")
+    parser.add_argument("--odds-controller", choices=("lookahead", "mpc"), default="lookahead", help="controller of the --odds trials (default: %(default)s)")
+    if not any(action.dest == "seed" for action in parser._actions):  # plan has one already
+        parser.add_argument("--seed", type=_seed, default=0, help="random seed of the --odds trials, an integer >= 0 (default: %(default)s)")
 
 
 def _add_plan_options(parser: argparse.ArgumentParser) -> None:
@@ -662,8 +765,10 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
-    plan.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions")
-    plan.add_argument("--odds-controller", choices=("lookahead", "mpc"), default="lookahead", help="controller of the --odds trials (default: %(default)s)")
+    plan.add_argument("--no-smooth", action="store_true", help="keep the RRT plan (by default it is smoothed with CasADi)")
+    _add_odds_options(plan)
+    plan.add_argument("--candidates", type=_count, default=1, metavar="K", help="make K candidates (RRT seeds, each smoothed) and keep the one with the best predicted odds (--odds N trials each, default 20)")
+    plan.add_argument("--budget", type=_positive, default=None, metavar="S", help="with --candidates: start no new candidate after S seconds")
     plan.set_defaults(func=cmd_plan)
 
     smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
@@ -673,6 +778,7 @@ def build_parser() -> argparse.ArgumentParser:
     smooth.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
     smooth.add_argument("--out", default="smoothed.toml", help="output plan file (default: %(default)s)")
     smooth.add_argument("--plot", default=None, help="also write a PNG figure of seed and smoothed plan")
+    _add_odds_options(smooth)
     smooth.set_defaults(func=cmd_smooth)
 
     simulate = sub.add_parser(

@@ -1,5 +1,7 @@
 """The odds of a plan: Monte Carlo success probability and final-error quantiles under a fault model.
 
+:func:`choose_by_odds` makes several candidate plans and keeps the one with the best odds.
+
 :func:`estimate_success` runs ``n`` seeded closed-loop trials of one plan (the fault model is the
 :class:`~needle_opt.loop.simulate.SimConfig`: entry spread, plant mismatch, sensor faults) on the experiment
 runner (:func:`~needle_opt.experiments.runner.run_experiment`: process pool or Dask for large ``n``,
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
@@ -30,7 +33,7 @@ from scipy.stats import norm
 from needle_opt._validation import as_float, as_int
 from needle_opt.errors import InvalidInputError, OptionsError
 
-__all__ = ["SuccessEstimate", "estimate_success", "wilson_interval"]
+__all__ = ["Choice", "SuccessEstimate", "choose_by_odds", "estimate_success", "wilson_interval"]
 
 #: controllers built by factories, per worker process (an MPC is built once, not once per trial)
 _BUILT: dict[str, Any] = {}
@@ -190,3 +193,109 @@ def estimate_success(
         replans=int(sum(int(r.get("replans", 0)) for r in records)),
         records=tuple(records),
     )
+
+
+@dataclass(frozen=True, eq=False)
+class Choice:
+    """What :func:`choose_by_odds` kept.
+
+    Attributes
+    ----------
+    success : bool
+        At least one candidate was made (and its odds estimated) within the budget.
+    message : str
+        How many candidates were made and tried, and why it stopped.
+    plan : Plan or None
+        The kept candidate: the best predicted reached probability, then the best lower Wilson
+        bound, then the smallest median final error.
+    estimate : SuccessEstimate or None
+        Its odds.
+    index : int
+        Its candidate index (-1 when none).
+    estimates : tuple of (int, SuccessEstimate)
+        Every estimated candidate's index and odds, in the order they were made.
+    seconds : float
+        Wall time, s.
+    """
+
+    success: bool
+    message: str
+    plan: Any
+    estimate: SuccessEstimate | None
+    index: int
+    estimates: tuple
+    seconds: float
+
+
+def _rank(estimate: SuccessEstimate) -> tuple[float, float, float]:
+    return (estimate.probability, estimate.interval[0], -estimate.final_error_quantiles["q50"])
+
+
+def choose_by_odds(
+    make: Callable[[int], Any],
+    candidates: int,
+    controller: Any,
+    config: Any,
+    n: int,
+    rng: np.random.Generator,
+    *,
+    time_budget: float | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> Choice:
+    """Make up to ``candidates`` plans and keep the one with the best predicted odds.
+
+    Parameters
+    ----------
+    make : callable
+        ``make(i) -> Plan or None``: the ``i``-th candidate (e.g. the RRT with seed ``i``, then
+        smoothed), ``None`` when that attempt found no plan.
+    candidates : int
+        Candidates to try (>= 1).
+    controller, config, n
+        As for :func:`estimate_success` (the same ``n`` trials, on the same trial seeds, for every
+        candidate: the comparison is paired).
+    rng : numpy.random.Generator
+        Draws the one study seed all candidates share.
+    time_budget : float, optional
+        Wall-time budget, s (> 0): no new candidate is started once it is spent (the first one
+        always runs, so a slow first candidate is still returned).
+    clock : callable
+        Returns seconds (tests pass a fake clock).
+
+    Returns
+    -------
+    Choice
+        ``success=False`` with the reason when no candidate gave a plan.
+    """
+    candidates = as_int("candidates", candidates, OptionsError, low=1, high=10_000)
+    n = as_int("n", n, OptionsError, low=1)
+    if time_budget is not None:
+        time_budget = as_float("time_budget", time_budget, OptionsError, positive=True)
+    if not callable(make):
+        raise InvalidInputError(f"make must be callable, got {type(make).__name__}")
+    if not isinstance(rng, np.random.Generator):
+        raise InvalidInputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    seed = int(rng.integers(0, 2**62))
+    start = clock()
+    estimates: list[tuple[int, SuccessEstimate, Any]] = []
+    made = 0
+    why = f"all {candidates} candidates tried"
+    for i in range(candidates):
+        if i > 0 and time_budget is not None and clock() - start >= time_budget:
+            why = f"time budget {time_budget:g} s spent after {i} of {candidates} candidates"
+            break
+        plan = make(i)
+        if plan is None:
+            continue
+        made += 1
+        estimate = estimate_success(plan, plan.scene, controller, config, n, np.random.default_rng(seed))
+        estimates.append((i, estimate, plan))
+    seconds = clock() - start
+    if not estimates:
+        return Choice(False, f"no candidate gave a plan ({why})", None, None, -1, (), seconds)
+    index, estimate, plan = max(estimates, key=lambda e: _rank(e[1]))
+    message = (
+        f"kept candidate {index} of {made} made ({why}): reached {estimate.reached}/{estimate.n}, "
+        f"final error median {estimate.final_error_quantiles['q50']:.2f} mm"
+    )
+    return Choice(True, message, plan, estimate, index, tuple((i, e) for i, e, _ in estimates), seconds)

@@ -1,0 +1,220 @@
+"""Tight needles on random obstacle fields: does every plan leave the controller something to steer with?
+
+Fields: :func:`studies._fields.dbs_field` (8 spheres, boxes and cylinders placed uniformly between
+the DBS entry zone and a target drawn in the DBS target region, the straight line blocked). For
+each needle (``--kappas``, κmax = 1/30 and 1/40 mm⁻¹) and control reserve (``--reserves``, the
+share of κmax the planner and the smoother leave to the controller: ``Needle.control_reserve``),
+one RRT plan per field (the improved RRT, seed per field) and its CasADi smoothing are followed by
+the look-ahead controller (L = 6) and the receding-horizon MPC, ``--trials`` closed-loop trials each
+(σ = 1 mm imaging, default ``SimConfig``: literal duty cycling, 1 mm / 0.05 rad entry spread). The
+trials of one field share their seeds across needles, reserves, plans and controllers (paired).
+
+``--odds-check N``: for the first ``--odds-plans`` smoothed plans of the tightest needle at the
+first reserve, the predicted odds (``estimate_success``, N trials, look-ahead) against N fresh
+trials: is the observed reached rate inside the predicted 95 % Wilson interval?
+
+Writes ``OUT/tight_needle.md`` (provenance header, one table per reserve, the odds check) and
+``OUT/tight_needle.csv`` (per trial); the trials go to a resumable ``--scratch``/tight_needle.jsonl.
+
+Run: ``python studies/tight_needle.py [--fields 16] [--trials 4] [--reserves 0,0.15] [--out docs/results]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from studies._common import markdown_table, out_dir, run_script, write_csv
+from studies._fields import dbs_field
+
+CONTROLLERS = ("look-ahead L=6", "MPC")
+PLANS = ("RRT", "smoothed")
+_PLANS: dict[str, object] = {}
+_CONTROLLERS: dict[tuple, object] = {}
+
+
+def _plan_file(directory: str, kappa: int, reserve: float, field: int, kind: str) -> Path:
+    return Path(directory) / f"k{kappa}_r{reserve:g}_f{field:03d}_{kind}.toml"
+
+
+def make_plans(directory: Path, kappa: int, reserve: float, fields: int, seed: int) -> list[dict]:
+    """Plan and smooth every field for one needle; write the plan files; return per-field facts."""
+    from needle_opt import Needle
+    from needle_opt.smoothing import smooth
+    from rrt import RRTOptions, RRTPlanner
+
+    needle = Needle(max_curvature=1.0 / kappa, control_reserve=reserve)
+    facts = []
+    for field in range(fields):
+        scene = dbs_field(np.random.default_rng([seed, field]))
+        t0 = time.perf_counter()
+        result = RRTPlanner(scene, needle, RRTOptions(time_limit=30.0)).plan(np.random.default_rng([seed, field, 1]))
+        plan_seconds = time.perf_counter() - t0
+        row = {"kappa": kappa, "reserve": reserve, "field": field, "planned": result.success, "plan_seconds": plan_seconds}
+        if result.success:
+            t0 = time.perf_counter()
+            smoothed = smooth(result.plan)
+            row.update(smooth_seconds=time.perf_counter() - t0, smoothed=smoothed.success, rrt_curvature=result.verification.max_curvature * kappa)
+            result.plan.save(_plan_file(directory, kappa, reserve, field, "RRT"))
+            if smoothed.success:
+                smoothed.plan.save(_plan_file(directory, kappa, reserve, field, "smoothed"))
+                row["smoothed_curvature"] = smoothed.max_curvature * kappa
+        facts.append(row)
+    return facts
+
+
+def _controller(name: str, plan):
+    from mpc import LookAheadController, RecedingHorizonController
+
+    key = (name, plan.needle, plan.scene.digest)
+    if key not in _CONTROLLERS:
+        if len(_CONTROLLERS) > 8:
+            _CONTROLLERS.clear()
+        if name == "MPC":
+            _CONTROLLERS[key] = RecedingHorizonController(needle=plan.needle, scene=plan.scene)
+        else:
+            _CONTROLLERS[key] = LookAheadController(lookahead=6.0, needle=plan.needle)
+    return _CONTROLLERS[key]
+
+
+def run_trial(condition: dict, rng: np.random.Generator) -> dict:
+    from needle_opt.loop.simulate import SimConfig, simulate
+    from needle_opt.plan import load_plan
+
+    file = str(_plan_file(condition["_plans"], condition["kappa"], condition["reserve"], condition["field"], condition["plan"]))
+    if file not in _PLANS:
+        if len(_PLANS) > 64:
+            _PLANS.clear()
+        _PLANS[file] = load_plan(file)
+    plan = _PLANS[file]
+    trial = simulate(None, plan, _controller(condition["controller"], plan), SimConfig(), rng=rng)
+    m = trial.metrics
+    return {"reached": bool(m.reached), "collided": bool(m.collided), "final_error": float(m.final_error), "mean_error": float(m.mean_error), "min_clearance": float(m.min_clearance)}
+
+
+def summary(records: list[dict], facts: list[dict]) -> list[dict]:
+    rows = []
+    keys = sorted({(r["reserve"], r["kappa"], r["plan"], r["controller"]) for r in records}, key=lambda k: (k[0], k[1], PLANS.index(k[2]), CONTROLLERS.index(k[3])))
+    for reserve, kappa, plan, controller in keys:
+        cell = [r for r in records if (r["reserve"], r["kappa"], r["plan"], r["controller"]) == (reserve, kappa, plan, controller)]
+        final = np.array([r["final_error"] for r in cell])
+        curv = [f[f"{'rrt' if plan == 'RRT' else 'smoothed'}_curvature"] for f in facts if f["reserve"] == reserve and f["kappa"] == kappa and f"{'rrt' if plan == 'RRT' else 'smoothed'}_curvature" in f]
+        rows.append({
+            "reserve": reserve, "kappa_max": f"1/{kappa}", "plan": plan, "controller": controller, "plans": len({r["field"] for r in cell}), "trials": len(cell),
+            "reached": f"{100 * np.mean([r['reached'] for r in cell]):.1f} %", "collisions": sum(r["collided"] for r in cell),
+            "final mean (max) mm": f"{final.mean():.2f} ({final.max():.2f})", "plan max kappa / kappa_max": f"{np.median(curv):.2f} (max {np.max(curv):.2f})" if curv else "",
+            "min clearance mm": f"{min(r['min_clearance'] for r in cell):.2f}",
+        })
+    return rows
+
+
+def odds_check(directory: Path, kappa: int, reserve: float, plans: int, n: int, seed: int) -> list[dict]:
+    from mpc import LookAheadController
+
+    from needle_opt.experiments.odds import estimate_success
+    from needle_opt.loop.simulate import SimConfig
+    from needle_opt.plan import load_plan
+
+    rows = []
+    for field in range(1000):
+        if len(rows) >= plans:
+            break
+        file = _plan_file(str(directory), kappa, reserve, field, "smoothed")
+        if not file.exists():
+            continue
+        plan = load_plan(file)
+        controller = LookAheadController(lookahead=6.0, needle=plan.needle)
+        predicted = estimate_success(plan, plan.scene, controller, SimConfig(), n, np.random.default_rng([seed, field, 101]))
+        observed = estimate_success(plan, plan.scene, controller, SimConfig(), n, np.random.default_rng([seed, field, 202]))
+        low, high = predicted.interval
+        rows.append({
+            "field": field, "predicted reached": f"{100 * predicted.probability:.1f} % ({100 * low:.1f}-{100 * high:.1f})",
+            "observed reached (fresh seeds)": f"{100 * observed.probability:.1f} %", "inside CI": low <= observed.probability <= high,
+            "predicted final q50 / q95 mm": f"{predicted.final_error_quantiles['q50']:.2f} / {predicted.final_error_quantiles['q95']:.2f}",
+            "observed final q50 / q95 mm": f"{observed.final_error_quantiles['q50']:.2f} / {observed.final_error_quantiles['q95']:.2f}",
+        })
+    return rows
+
+
+def _provenance(argv: list[str], seed: int, wall: float) -> str:
+    import needle_opt
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent, check=False).stdout.strip() or "unknown"
+    except OSError:
+        commit = "unknown"
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    return (
+        f"<!-- generated by studies/tight_needle.py -->\n"
+        f"- command: `python studies/tight_needle.py {' '.join(argv)}`\n- seed: {seed}\n- needle-opt {needle_opt.__version__}, commit {commit}\n"
+        f"- date: {now}\n- wall time: {wall / 60:.1f} min\n"
+    )
+
+
+def main(argv=None, prog=None) -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--fields", type=int, default=16, help="random fields per needle (default: %(default)s)")
+    parser.add_argument("--trials", type=int, default=4, help="trials per plan and controller (default: %(default)s)")
+    parser.add_argument("--kappas", default="30,40", help="needles as 1/kappa_max in mm (default: %(default)s)")
+    parser.add_argument("--reserves", default="0.15", help="control reserves to compare (default: %(default)s)")
+    parser.add_argument("--plans", default=",".join(PLANS), help="RRT, smoothed or both (default: %(default)s)")
+    parser.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated subset of %(default)s")
+    parser.add_argument("--odds-check", type=int, default=0, metavar="N", help="trials of the predicted-vs-observed odds check (0: skip)")
+    parser.add_argument("--odds-plans", type=int, default=4, help="plans in the odds check (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=2424, help="study seed (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (default: %(default)s)")
+    parser.add_argument("--out", default="docs/results", help="folder of tight_needle.md / .csv (default: %(default)s)")
+    parser.add_argument("--scratch", default="tight_needle_runs", help="folder of the plan files and the resumable trials (default: %(default)s)")
+    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    start = time.perf_counter()
+    kappas = [int(k) for k in args.kappas.split(",")]
+    reserves = [float(r) for r in args.reserves.split(",")]
+    plans_wanted = args.plans.split(",")
+    controllers = args.controllers.split(",")
+    out, scratch = out_dir(args.out), out_dir(args.scratch)
+    plans_dir = out_dir(scratch / f"plans_{args.seed}")
+    facts = []
+    for reserve in reserves:
+        for kappa in kappas:
+            facts += make_plans(plans_dir, kappa, reserve, args.fields, args.seed)
+            print(f"planned kappa_max 1/{kappa}, reserve {reserve:g}", flush=True)
+    from needle_opt.experiments.runner import run_experiment
+
+    conditions = [
+        {"kappa": f["kappa"], "reserve": f["reserve"], "field": f["field"], "plan": kind, "controller": c, "_plans": str(plans_dir)}
+        for f in facts for kind in plans_wanted if f.get("planned") and (kind == "RRT" or f.get("smoothed")) for c in controllers
+    ]
+    records = run_experiment(run_trial, conditions, trials=args.trials, seed=args.seed, results=scratch / f"tight_needle_{args.seed}.jsonl", pair_by=("field",), workers=args.workers, description="tight needle")
+    rows = summary(records, facts)
+    write_csv(out / "tight_needle.csv", [{k: v for k, v in r.items() if not k.startswith("_")} for r in records])
+    planned = {k: sum(bool(f.get("planned")) for f in facts if f["kappa"] == k and f["reserve"] == reserves[0]) for k in kappas}
+    times = [f["plan_seconds"] + f.get("smooth_seconds", 0.0) for f in facts if f.get("planned")]
+    text = "# Tight needles on random obstacle fields\n\n" + _provenance(argv, args.seed, 0.0)
+    body = (
+        f"\n{args.fields} random fields ({'; '.join(f'1/{k}: {planned[k]} planned' for k in kappas)}), "
+        f"{args.trials} trials per plan and controller, σ = 1 mm imaging, default SimConfig; plan + smoothing time median {np.median(times):.2f} s.\n\n"
+        + markdown_table(rows)
+    )
+    if args.odds_check:
+        check = odds_check(plans_dir, max(kappas), reserves[0], args.odds_plans, args.odds_check, args.seed)
+        body += f"\n## Predicted odds against fresh trials (look-ahead L=6, κmax 1/{max(kappas)}, reserve {reserves[0]:g}, {args.odds_check} + {args.odds_check} trials)\n\n" + markdown_table(check)
+    wall = time.perf_counter() - start
+    text = "# Tight needles on random obstacle fields\n\n" + _provenance(argv, args.seed, wall) + body
+    (out / "tight_needle.md").write_text(text, encoding="utf-8")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    run_script(main)
