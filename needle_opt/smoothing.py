@@ -16,8 +16,12 @@ distances (each shape's ``casadi_distance``): one row per point instead of one p
 lower bound of the nearest distance (by at most ``ln(k)/8`` mm when ``k`` obstacles are equally
 near, ~0 when one is nearest), so the NLP is never less safe than the exact distance. Objective
 (named weights in :class:`SmoothingOptions`): total length, curvature variation between segments,
-bevel-rotation effort, and a squared hinge that pushes each point to ``comfort_distance`` mm beyond
-the margin.
+bevel-rotation effort, a squared hinge that pushes each point to ``comfort_distance`` mm beyond
+the margin, and the control reserve: a squared hinge on curvature beyond the needle's planning
+curvature ``(1 - control_reserve) κmax`` (``weight_reserve``), so the plan bends the whole needle only
+where clearance, target or entry cone force it and the controller keeps authority elsewhere
+(``reserve_mode="constraint"``: a hard bound at the planning curvature first, the whole κmax only
+when that fails).
 
 Built once per anatomy, re-solved per target
     The NLP depends on the scene's anatomy (:attr:`~needle_opt.world.scene.Scene.anatomy_digest`: workspace,

@@ -23,6 +23,10 @@ Three variants (``RRTOptions.variant``):
     (retraction + bridge test), extended past them and threaded by straight insertions from the
     entry zone. ``plan(rng, start=pose)`` plans from
     a given tip pose instead of the entry zone (replanning).
+    The search keeps the needle's control reserve (:attr:`~needle_opt.needle.Needle.control_reserve`)
+    in two levels: it runs within ``(1 - r) κmax`` on :data:`RESERVED_SHARE` of the sample and time
+    budget first, and at the whole κmax on the rest only when that found nothing (the message says
+    which level the plan took).
 
 ``"legacy"``
     The improved variant before the batched search (kept as the benchmarks' baseline).

@@ -53,6 +53,11 @@ the shift conditions the same check of the true displaced tip.
 and writes ``adaptive.md`` / ``adaptive.csv`` (resumable ``adaptive.jsonl``), with the paired
 differences (± standard error) of each adaptive loop against the plain EKF and of the MPC against L=6.
 
+``--tight`` runs the tight-needle condition instead (:mod:`studies.tight_needle`): random obstacle
+fields in the DBS workspace (``--targets`` of them), needles of κmax 1/30 and 1/40, each field's
+RRT plan and its smoothing followed by look-ahead L=6 and the MPC (``--trials`` each), and writes
+``tight_needle.md`` / ``tight_needle.csv``.
+
 ``--scene mni`` runs the same controllers and conditions in the MNI-template brain (issue 15; needs
 the ``anatomy`` extra): the paths are RRT plans smoothed by the CasADi smoother to the left and right
 subthalamic nucleus (``L``, ``R``) and to ``--targets`` random targets in the STN regions (``T00``
@@ -713,6 +718,7 @@ def main(argv=None, prog=None) -> None:
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--out", default="results")
     parser.add_argument("--adaptive", action="store_true", help="run the needle-learning / replanning comparison instead (see above)")
+    parser.add_argument("--tight", action="store_true", help="run the tight-needle condition instead: look-ahead L=6 and the MPC on random obstacle fields at kappa_max 1/30 and 1/40 (studies/tight_needle.py; --targets random fields, --trials per plan)")
     parser.add_argument("--replan-margin", type=float, default=None, help="with --adaptive: the replanner's clearance margin, mm (default: TargetTreeOptions' own)")
     parser.add_argument("--replan-iterations", type=int, default=None, help="with --adaptive: bound the replanner's tree by iterations instead of wall time (reproducible replans; TargetTreeOptions.tree_iterations)")
     parser.add_argument("--loops", default=",".join(LOOPS + TOLD_LOOPS), help=f"with --adaptive: comma-separated subset of {', '.join(LOOPS + TOLD_LOOPS)} (the told loops run under the shift conditions only)")
@@ -721,6 +727,10 @@ def main(argv=None, prog=None) -> None:
     if sorted(set(args.loops) - set(LOOPS + TOLD_LOOPS)):
         parser.error(f"unknown loop(s) {sorted(set(args.loops) - set(LOOPS + TOLD_LOOPS))}; choose from {list(LOOPS + TOLD_LOOPS)}")
     check_scene(args.scene)  # not argparse choices: a bad name is one line (exit 2)
+    if args.tight:
+        from studies import tight_needle
+
+        return tight_needle.main(["--fields", str(args.targets), "--trials", str(args.trials), "--workers", str(args.workers or 1), "--out", args.out, "--scratch", str(Path(args.out) / "tight_needle_runs")])
     if args.adaptive and args.scene != "dbs":
         from needle_opt.errors import OptionsError
 
