@@ -46,6 +46,17 @@ class NeedleSteering:
 
     needle: Needle | None
 
+    #: The registry key (``--controller KIND``); each controller class declares its own.
+    kind: str
+    #: The options dataclass of this controller (its fields are the ``settings`` of :meth:`for_plan`).
+    options_class: type
+
+    @classmethod
+    def for_plan(cls, plan: Any, **settings: Any) -> "NeedleSteering":
+        """A controller of this kind for ``plan`` (a :class:`~needle_opt.Plan`: its needle; and its
+        scene for controllers that take one); ``settings`` are fields of :attr:`options_class`."""
+        return cls(needle=plan.needle, **settings)
+
     def _init_needle(self, needle: Needle | None) -> None:
         self._needle_given = needle is not None
         self.needle = None if needle is None else check_needle(needle)

@@ -125,6 +125,10 @@ class LookAheadController(NeedleSteering):
         The needle (commands saturate at its κmax); ``None`` adopts the plan's at :meth:`reset`.
     """
 
+    kind = "lookahead"
+    summary = "the paper's look-ahead proportional law (Alg. 2)"
+    options_class = LookAheadOptions
+
     def __init__(self, options: LookAheadOptions | None = None, *, needle: Needle | None = None, **settings: Any) -> None:
         if options is None:
             options = LookAheadOptions(**settings)

@@ -217,6 +217,15 @@ class RecedingHorizonController(NeedleSteering):
 
     builds = 0
 
+    kind = "mpc"
+    summary = "receding-horizon NMPC (CasADi) with clearance constraints"
+    options_class = RecedingHorizonOptions
+
+    @classmethod
+    def for_plan(cls, plan: Any, **settings: Any) -> "RecedingHorizonController":
+        """An MPC for ``plan``: its needle, and its scene for the clearance constraints."""
+        return cls(needle=plan.needle, scene=plan.scene, **settings)
+
     def __init__(self, options: RecedingHorizonOptions | None = None, *, needle: Needle | None = None, scene: Scene | None = None, **settings: Any) -> None:
         if options is None:
             options = RecedingHorizonOptions(**settings)

@@ -296,6 +296,10 @@ class RRTPlanner:
     True
     """
 
+    kind = "rrt"
+    summary = "the arc-based RRT grown from the target (paper Alg. 1, improved search)"
+    options_class = RRTOptions  #: the options this planner takes (``cls(scene, needle, options_class(...))``)
+
     def __init__(self, scene: Scene, needle: Needle | None = None, options: RRTOptions | None = None) -> None:
         if not isinstance(scene, Scene):
             raise ScenarioError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")

@@ -90,7 +90,22 @@ ADAPTIVE_CONTROLLERS = ("look-ahead L=6", "MPC")
 SHIFT_FAULTS = ("shift 3mm 5deg at 25mm", "shift 3mm 5deg at 25mm obstacle", "shift 3mm 5deg at 15mm")  # mid-insertion disturbances
 ADAPTIVE_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)
 LOOPS = ("EKF", "EKF+replan", "adaptive", "adaptive-mixture", "adaptive-grid", "adaptive+replan", "adaptive-grid+replan")
-_SELECTION_OF_LOOP = {"adaptive-mixture": "mixture", "adaptive-grid": "grid", "adaptive-grid+replan": "grid"}  # else the bank's default switch
+#: The estimator kind of each named loop (its name without "+replan"); any other estimator kind found in
+#: needle_opt/estimation/ is a loop of its own name (``--loops ekf,grid,my-estimator``).
+_ESTIMATOR_OF_LOOP = {"EKF": "ekf", "EKF told": "ekf", "adaptive": "switch", "adaptive-mixture": "mixture", "adaptive-grid": "grid"}
+
+
+def loop_estimator(loop: str) -> str:
+    """The estimator ``kind`` a loop runs."""
+    base = loop.removesuffix("+replan")
+    return _ESTIMATOR_OF_LOOP.get(base, base)
+
+
+def known_loop(loop: str) -> bool:
+    """A named loop, or an estimator kind (optionally with "+replan")."""
+    from needle_opt.estimation import estimators
+
+    return loop in LOOPS + TOLD_LOOPS or loop_estimator(loop) in estimators()
 TOLD_LOOPS = ("EKF told", "EKF told+replan")  # diagnosis of the shift conditions: the EKF is told the shift
 REPLAN_FAULTS = ("nominal", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)  # where replanning is compared (on/off)
 
@@ -124,10 +139,7 @@ def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=Non
         config = SimConfig(entry_offset=worst_entry_offset(plan, "obstacle"))
     else:
         config = _fault_config("lag-30deg" if fault == "lag 30deg" else fault)  # the adaptive study's name of the same fault
-    config = replace(config, adaptive=loop.startswith("adaptive"), replan=loop.endswith("+replan"))
-    if loop in _SELECTION_OF_LOOP:  # the bank's mixture from the first frame, or the curvature-scale bank
-        config = replace(config, needle_filter=replace(config.needle_filter, model_selection=_SELECTION_OF_LOOP[loop]))
-    return config
+    return replace(config, estimator=loop_estimator(loop), replan=loop.endswith("+replan"))
 
 
 def _deviated(entry, direction: float, shift: float, turn: float):
@@ -406,7 +418,7 @@ def run_trial(condition: dict, rng: np.random.Generator) -> dict:
 def _replanner(margin: float | None = None, iterations: int | None = None):
     """The study's replanner: its default options, with ``clearance_margin=margin`` mm and
     ``tree_iterations=iterations`` (reproducible replans) when given."""
-    from rrt.replan import TargetTreeOptions, TargetTreeReplanner
+    from rrt import TargetTreeOptions, TargetTreeReplanner
 
     changes = {k: v for k, v in (("clearance_margin", margin), ("tree_iterations", iterations)) if v is not None}
     return TargetTreeReplanner(TargetTreeOptions(**changes))
@@ -518,7 +530,7 @@ def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out
     replanner = {k: v for k, v in (("_replan_margin", args.replan_margin), ("_replan_iterations", args.replan_iterations)) if v is not None}
     conditions = [
         {"controller": c, "path": p, "fault": f, "loop": loop, "_paths": str(paths_dir.resolve()), **replanner}
-        for f in faults for p in names for c in ADAPTIVE_CONTROLLERS for loop in LOOPS + TOLD_LOOPS
+        for f in faults for p in names for c in ADAPTIVE_CONTROLLERS for loop in LOOPS + TOLD_LOOPS + tuple(x for x in args.loops if x not in LOOPS + TOLD_LOOPS)
         if loop in args.loops and (not loop.endswith("+replan") or f in REPLAN_FAULTS) and (loop not in TOLD_LOOPS or f in SHIFT_FAULTS)
     ]
     records = run_experiment(
@@ -718,8 +730,9 @@ def main(argv=None, prog=None) -> None:
     parser.add_argument("--loops", default=",".join(LOOPS + TOLD_LOOPS), help=f"with --adaptive: comma-separated subset of {', '.join(LOOPS + TOLD_LOOPS)} (the told loops run under the shift conditions only)")
     args = parser.parse_args(argv)
     args.loops = tuple(loop.strip() for loop in args.loops.split(",") if loop.strip())
-    if sorted(set(args.loops) - set(LOOPS + TOLD_LOOPS)):
-        parser.error(f"unknown loop(s) {sorted(set(args.loops) - set(LOOPS + TOLD_LOOPS))}; choose from {list(LOOPS + TOLD_LOOPS)}")
+    unknown = sorted(loop for loop in args.loops if not known_loop(loop))
+    if unknown:
+        parser.error(f"unknown loop(s) {unknown}; choose from {list(LOOPS + TOLD_LOOPS)} or an estimator kind")
     check_scene(args.scene)  # not argparse choices: a bad name is one line (exit 2)
     if args.adaptive and args.scene != "dbs":
         from needle_opt.errors import OptionsError

@@ -21,7 +21,7 @@ from needle_opt.loop.replanning import CLEARANCE_LOST, TARGET_OUT_OF_REACH, Repl
 from needle_opt.world.scene import Scene
 from needle_opt.world.shapes.primitives import Box, Sphere
 from needle_opt.loop.simulate import SimConfig, simulate
-from rrt.replan import ArcReplanner, ReplanOptions
+from rrt import ArcReplanner, ReplanOptions
 
 NEEDLE = Needle()
 

@@ -1,6 +1,6 @@
 """Best-effort replanning (issue 17): the nearest point of the one-arc reachable set in closed form
 (needle_opt.model.reach.nearest_reachable) against a brute force over single arcs, the replanners' one-arc
-plan to it (rrt.replan.best_effort_plan) and the session not re-flagging such a plan."""
+plan to it (rrt.best_effort.best_effort_plan) and the session not re-flagging such a plan."""
 
 import math
 
@@ -17,7 +17,7 @@ from needle_opt.model.reach import AT_TIP, BEHIND, OUT_OF_REACH, REACHABLE, near
 from needle_opt.loop.replanning import TARGET_OUT_OF_REACH, ReplanPolicy, ReplanSession, replan_reason
 from needle_opt.world.scene import Scene
 from needle_opt.world.shapes.primitives import Box, Sphere
-from rrt.replan import ArcReplanner, ReplanOptions, TargetTreeOptions, TargetTreeReplanner, best_effort_plan
+from rrt import ArcReplanner, ReplanOptions, TargetTreeOptions, TargetTreeReplanner, best_effort_plan
 from studies.compare_controllers import error_bound
 
 NEEDLE = Needle()

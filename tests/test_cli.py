@@ -315,7 +315,7 @@ def test_simulate_estimator_choice_runs_what_it_names(tmp_path, capsys):
         out = tmp_path / choice
         assert main(["simulate", "--reference", "A", "--curvature-scale", "0.8", "--estimator", choice, "--out", str(out)]) == 0
         text = capsys.readouterr().out
-        assert {"ekf": "plain EKF", "switch": "model bank (switch)", "grid": "curvature-scale bank"}[choice] in text
+        assert f"with estimator {choice} (" in text
         series = np.loadtxt(out / "trials.csv", delimiter=",", skiprows=2)
         trial = simulate(None, dbs_plan("A"), LookAheadController(lookahead=6.0), config, rng=np.random.default_rng([0, 0]))
         np.testing.assert_allclose(series[:, 2:5], trial.true_poses[:, :3], atol=1e-8)

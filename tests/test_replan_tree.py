@@ -18,7 +18,7 @@ from needle_opt.world.scene import Scene
 from needle_opt.world.shapes.primitives import Box, Sphere
 from needle_opt.loop.simulate import SimConfig, simulate
 from needle_opt.smoothing import Smoother, SmoothingOptions
-from rrt.replan import TargetTreeOptions, TargetTreeReplanner
+from rrt import TargetTreeOptions, TargetTreeReplanner
 
 from .test_adaptive_loop import _corridor
 

@@ -81,24 +81,42 @@ def _needle(args: argparse.Namespace):
     )
 
 
+def _settings(options_class: type, candidates: dict) -> dict:
+    """The command-line settings that are fields of a family member's options dataclass."""
+    from dataclasses import fields
+
+    names = {f.name for f in fields(options_class)}
+    return {key: value for key, value in candidates.items() if key in names}
+
+
+def _controller(kind: str, plan, args: argparse.Namespace):
+    """The controller of ``kind`` (found in mpc/) for ``plan``, with the options the command line sets."""
+    from mpc import controllers
+
+    cls = controllers()[kind]
+    candidates = {"lookahead": getattr(args, "lookahead", None), "horizon": getattr(args, "horizon", None)}
+    return cls.for_plan(plan, **_settings(cls.options_class, {k: v for k, v in candidates.items() if v is not None}))
+
+
 def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
-    """Plan with the RRT (options validated first, so bad input fails before any progress line)."""
+    """Plan with the chosen planner (options validated first, so bad input fails before any progress line)."""
     import numpy as np
 
-    from rrt import RRTOptions, RRTPlanner
+    from rrt import planners
 
+    cls = planners()[getattr(args, "planner", "rrt")]
     needle = _needle(args) if needle is None else needle
-    options = RRTOptions(
-        goal_bias=args.goal_bias,
-        segment_length=args.segment_length,
-        clearance_margin=args.margin,
-        variant=args.variant,
-        time_limit=args.time_limit,
-    )
-    planner = RRTPlanner(scene, needle, options)
+    options = cls.options_class(**_settings(cls.options_class, {
+        "goal_bias": args.goal_bias,
+        "segment_length": args.segment_length,
+        "clearance_margin": args.margin,
+        "variant": args.variant,
+        "time_limit": args.time_limit,
+    }))
+    planner = cls(scene, needle, options)
     if progress is None:
         return planner.plan(np.random.default_rng(args.seed)), needle
-    with progress.stage(f"planning (RRT, up to {options.time_limit:g} s)"):
+    with progress.stage(f"planning ({cls.kind}, up to {options.time_limit:g} s)"):
         return planner.plan(np.random.default_rng(args.seed)), needle
 
 
@@ -333,12 +351,10 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
     entry spread, literal duty cycling), look-ahead L=6 or the MPC."""
     import numpy as np
 
-    from mpc import LookAheadController, RecedingHorizonController
-
     from needle_opt.experiments.odds import estimate_success
     from needle_opt.loop.simulate import SimConfig
 
-    controller = RecedingHorizonController(needle=plan.needle, scene=plan.scene) if args.odds_controller == "mpc" else LookAheadController(needle=plan.needle)
+    controller = _controller(args.odds_controller, plan, argparse.Namespace())
     odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
     low, high = odds.interval
     q = odds.final_error_quantiles
@@ -406,21 +422,14 @@ def _simulation_plan(args: argparse.Namespace):
     return (smoothed.plan if smoothed.success else result.plan), f"a new plan on {args.scene}"
 
 
-#: ``simulate --estimator``: what each choice runs (``SimConfig.adaptive`` and ``AdaptiveOptions.model_selection``)
-ESTIMATORS = {
-    "switch": "model bank (switch)",
-    "mixture": "model bank (mixture)",
-    "grid": "curvature-scale bank",
-    "ekf": "plain EKF",
-}
+def _kinds_help(family: dict) -> str:
+    """``kind: summary`` for every member of a family (the --help lists)."""
+    return "; ".join(f"{kind}: {cls.summary}" if isinstance(getattr(cls, "summary", None), str) else kind for kind, cls in family.items())
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from mpc import LookAheadController, RecedingHorizonController
-
-    from dataclasses import replace
-
+    from needle_opt.estimation import estimators
     from needle_opt.loop.plant import PlantOptions
     from needle_opt.loop.sensor import SensorOptions
     from needle_opt.loop.simulate import SimConfig, simulate
@@ -432,17 +441,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     config = SimConfig(
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
-        adaptive=args.estimator != "ekf",
+        estimator=args.estimator,
     )
-    if args.estimator in ("mixture", "grid"):
-        config = replace(config, needle_filter=replace(config.needle_filter, model_selection=args.estimator))
-    if args.controller == "mpc":
-        controller = RecedingHorizonController(horizon=args.horizon, needle=plan.needle, scene=scene)
-    else:
-        controller = LookAheadController(lookahead=args.lookahead, needle=plan.needle)
+    controller = _controller(args.controller, plan, args)
     seeds = range(args.trials)
     trials = [simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k])) for k in args.progress.iterate(seeds, args.trials, f"closed loop, {controller.name}")]
-    print(f"{controller.name} with the {ESTIMATORS[args.estimator]} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
+    print(f"{controller.name} with estimator {args.estimator} ({estimators()[args.estimator].summary}) on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
     print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -624,7 +628,10 @@ def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False
 
 
 def _add_plan_options(parser: argparse.ArgumentParser) -> None:
+    from rrt import planners
+
     parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
+    parser.add_argument("--planner", choices=list(planners()), default="rrt", help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: %(default)s)")
     _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
@@ -633,7 +640,7 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-limit", type=_positive, default=30.0, help="planning time budget in s (default: %(default)s)")
 
 
-_PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
+_PLAN_DEFAULTS = argparse.Namespace(planner="rrt", seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -644,6 +651,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mpc import controllers
+
+    from needle_opt.estimation import estimators
+
+    controller_kinds, estimator_kinds = controllers(), estimators()
     parser = _Parser(
         prog="needle-opt",
         description="Plan, smooth and follow curved paths for bevel-tip steerable needles (units: mm, rad, 1/mm).",
@@ -663,7 +675,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
     plan.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions")
-    plan.add_argument("--odds-controller", choices=("lookahead", "mpc"), default="lookahead", help="controller of the --odds trials (default: %(default)s)")
+    plan.add_argument("--odds-controller", choices=list(controller_kinds), default="lookahead", help="controller of the --odds trials, by kind (default: %(default)s)")
     plan.set_defaults(func=cmd_plan)
 
     smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
@@ -685,7 +697,7 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--path", default=None, help="path CSV to follow (needs --scene)")
     source.add_argument("--reference", choices=["A", "B"], default=None, help="shipped DBS reference path (default without --scene: A)")
     simulate.add_argument("--scene", default=None, help="scene TOML file; without --plan/--path a plan is made on it (default: the embedded DBS scene)")
-    simulate.add_argument("--controller", choices=["lookahead", "mpc"], default="lookahead", help="controller (default: %(default)s)")
+    simulate.add_argument("--controller", choices=list(controller_kinds), default="lookahead", help=f"controller, by kind (every controller in mpc/): {_kinds_help(controller_kinds)} (default: %(default)s)")
     simulate.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
     simulate.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
     _add_needle_options(simulate, from_plan=True)
@@ -695,9 +707,8 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
     simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
-    simulate.add_argument("--estimator", choices=list(ESTIMATORS), default="switch",
-                          help="switch: the model bank's switch (the library default); mixture: its mixture from the first frame; "
-                               "grid: the curvature-scale bank, for a needle not calibrated in the tissue; ekf: the plain pose EKF (default: %(default)s)")
+    simulate.add_argument("--estimator", choices=list(estimator_kinds), default="switch",
+                          help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: %(default)s, the library default)")
     simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")

@@ -21,6 +21,7 @@ class DeadReckoningEstimator:
 
     name = "dead reckoning"
     kind = "dead-reckoning"
+    summary = "the commands replayed through the model, images ignored (a baseline)"
 
     @classmethod
     def for_trial(cls, needle: Any, config: Any, entry: Pose) -> "DeadReckoningEstimator":

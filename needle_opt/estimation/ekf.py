@@ -246,6 +246,7 @@ class NeedleEKF:
     """
 
     kind = "ekf"
+    summary = "the plain pose EKF, nominal needle"
 
     @classmethod
     def for_trial(cls, needle: Any, config: Any, entry: Pose) -> "NeedleEKF":

@@ -71,6 +71,7 @@ class CurvatureScaleBank:
 
     name = "curvature-scale bank"
     kind = "grid"
+    summary = "one pose EKF per candidate curvature scale weighed by Bayes, for a needle not calibrated in the tissue"
 
     @classmethod
     def for_trial(cls, needle: Needle, config: Any, entry: Pose) -> "CurvatureScaleBank":

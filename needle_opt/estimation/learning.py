@@ -346,6 +346,7 @@ class AdaptiveNeedleEKF:
 
     name = "adaptive EKF"
     kind = "learning"
+    summary = "an EKF that also learns the curvature scale and the torsional lag"
 
     @classmethod
     def for_trial(cls, needle: Needle, config: Any, entry: Pose) -> "AdaptiveNeedleEKF":

@@ -65,6 +65,7 @@ class NeedleModelBank:
 
     name = "needle model bank"
     kind = "switch"
+    summary = "the nominal EKF until the data show an off-nominal needle, then the learning filter"
     selection = "switch"  #: the ``AdaptiveOptions.model_selection`` this class runs
 
     @classmethod
@@ -183,4 +184,5 @@ class MixtureModelBank(NeedleModelBank):
     the posterior probability of the learning one."""
 
     kind = "mixture"
+    summary = "the nominal and the learning filter mixed by their posterior probability from the first frame"
     selection = "mixture"

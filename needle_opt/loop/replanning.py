@@ -213,7 +213,7 @@ class ReplanSession:
     def _adopt(self, plan: Any) -> None:
         self.plan = plan
         self.path = plan.path(self._SPACING)
-        # A best-effort plan (rrt.replan.best_effort_plan) ends away from its target, which is out
+        # A best-effort plan (rrt.best_effort.best_effort_plan) ends away from its target, which is out
         # of reach by construction, and its end needs the full estimated curvature, so judged by
         # either point the reach test would fire at every step after the cooldown for a reason
         # already accepted (measured: 2.05 replans per trial instead of 1.68, the final error
