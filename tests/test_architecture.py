@@ -78,6 +78,68 @@ def test_core_never_imports_rrt_mpc_or_plotting_and_has_no_cycles():
             visit(node, [])
 
 
+#: The core's layers in dependency order: a module imports only its own layer and the ones before it.
+LAYERS = (
+    ("base", ("needle_opt.errors", "needle_opt._validation", "needle_opt._files", "needle_opt._toml", "needle_opt.needle")),
+    ("model", ("needle_opt.model",)),
+    ("world", ("needle_opt.world",)),
+    ("seams", ("needle_opt.interfaces", "needle_opt.plan")),
+    ("planning", ("needle_opt.smoothing", "needle_opt.reference_paths")),
+    ("estimation", ("needle_opt.estimation",)),
+    ("loop", ("needle_opt.loop",)),
+    ("experiments", ("needle_opt.experiments",)),
+    ("app", ("needle_opt.app", "needle_opt.__main__")),
+)
+
+
+def _layer(module: str) -> int | None:
+    for rank, (_, prefixes) in enumerate(LAYERS):
+        if any(module == p or module.startswith(p + ".") for p in prefixes):
+            return rank
+    return None  # the package itself (needle_opt/__init__: the everyday API)
+
+
+def test_each_layer_imports_only_the_layers_below_it():
+    modules = {_module(f): f for f in CORE.rglob("*.py")}
+    unplaced = sorted(m for m in modules if _layer(m) is None and m != "needle_opt")
+    assert not unplaced, f"modules outside every layer: {unplaced}"
+    upward = []
+    for name, file in modules.items():
+        rank = _layer(name)
+        for dep in _imports(file):
+            if dep in modules and dep != "needle_opt" and rank is not None and _layer(dep) > rank:
+                upward.append(f"{name} ({LAYERS[rank][0]}) imports {dep} ({LAYERS[_layer(dep)][0]})")
+    assert not upward, "upward imports:\n" + "\n".join(sorted(upward))
+    # the loop in particular: never a planner, a controller or the app (they come in through protocols)
+    for name, file in modules.items():
+        if name.startswith(("needle_opt.loop", "needle_opt.estimation", "needle_opt.world", "needle_opt.model")):
+            bad = sorted(d for d in _imports(file) if d and (d.split(".")[0] in {"rrt", "mpc", "studies"} or d.startswith("needle_opt.app")))
+            assert not bad, f"{name} imports {bad}"
+
+
+def test_the_core_top_level_stays_small_and_families_live_in_one_folder():
+    top = sorted(p.name for p in CORE.glob("*.py"))
+    assert len(top) <= 12, top
+    from needle_opt.estimation import estimators
+    from needle_opt.world.shapes import SHAPES
+
+    for kind, cls in estimators().items():
+        assert cls.__module__.startswith("needle_opt.estimation."), (kind, cls.__module__)
+    for kind, cls in SHAPES.items():
+        assert cls.__module__.startswith("needle_opt.world.shapes."), (kind, cls.__module__)
+    import mpc
+    import rrt
+
+    for kind, cls in mpc.controllers().items():
+        assert cls.__module__.startswith("mpc."), (kind, cls.__module__)
+    for kind, cls in {**rrt.planners(), **rrt.replanners()}.items():
+        assert cls.__module__.startswith("rrt."), (kind, cls.__module__)
+    modules = [cls.__module__ for cls in [*estimators().values(), *mpc.controllers().values(), *rrt.planners().values(), *rrt.replanners().values()]]
+    # one file per member (a subclass that only picks a mode may share its parent's module)
+    shared = {m for m in modules if modules.count(m) > 1}
+    assert shared <= {"needle_opt.estimation.model_bank"}, shared
+
+
 def test_no_module_keeps_its_own_kmax_default():
     for file in list(CORE.rglob("*.py")) + list((CORE.parent / "rrt").glob("*.py")) + list((CORE.parent / "mpc").glob("*.py")):
         if file.name == "needle.py":
