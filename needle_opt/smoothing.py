@@ -132,6 +132,13 @@ class SmoothingOptions:
         ``control_reserve``: curvature beyond the planning curvature ``(1 - r) kmax``, where the
         controller would have nothing left to correct with, is paid for and used only where the
         anatomy (clearance, target, entry cone) forces it (>= 0).
+    terminal_length : float
+        Length before the target over which the reserve penalty asks for the larger
+        ``terminal_reserve``, mm (>= 0; 0: none). Only for a needle with a control reserve.
+    terminal_reserve : float
+        Share of κmax left to the controller over the last ``terminal_length`` mm, in [0, 0.9]
+        (the larger of it and the needle's reserve counts): near the target the loop corrects its
+        last error, and a plan still bending there leaves it nothing on the inside of the bend.
     reserve_mode : {"penalty", "constraint"}
         How the control reserve is kept: ``"penalty"`` (one solve with the ``weight_reserve``
         term), or ``"constraint"`` (two levels: first ``|u_k| <= (1 - r) kmax`` as a hard bound;
@@ -183,6 +190,8 @@ class SmoothingOptions:
     weight_clearance: float = 1.0
     comfort_distance: float = 2.0
     weight_reserve: float = 1000.0
+    terminal_length: float = 20.0
+    terminal_reserve: float = 0.6
     reserve_mode: str = "penalty"
     intermediate_points: int = 1
     clearance_safety: float = 0.1
@@ -204,7 +213,7 @@ class SmoothingOptions:
         set_(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
         set_(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True, high=MAX_NEEDLE_LENGTH))
         set_(self, "target_tolerance", as_float("target_tolerance", self.target_tolerance, E, positive=True))
-        for name in ("weight_length", "weight_curvature_variation", "weight_bevel_rotation", "weight_clearance", "comfort_distance", "weight_reserve", "clearance_safety", "pruning_distance"):
+        for name in ("weight_length", "weight_curvature_variation", "weight_bevel_rotation", "weight_clearance", "comfort_distance", "weight_reserve", "terminal_length", "clearance_safety", "pruning_distance"):
             set_(self, name, as_float(name, getattr(self, name), E, nonnegative=True))
         if self.pruning_window is not None:
             set_(self, "pruning_window", as_float("pruning_window", self.pruning_window, E, positive=True))
@@ -219,6 +228,7 @@ class SmoothingOptions:
             raise OptionsError(f"solver must be one of {', '.join(_SOLVERS)}, got {self.solver!r}")
         if not isinstance(self.graph, str) or self.graph not in _GRAPHS:
             raise OptionsError(f"graph must be one of {', '.join(_GRAPHS)}, got {self.graph!r}")
+        set_(self, "terminal_reserve", as_float("terminal_reserve", self.terminal_reserve, E, low=0.0, high=0.9))
         if not isinstance(self.reserve_mode, str) or self.reserve_mode not in _RESERVE_MODES:
             raise OptionsError(f"reserve_mode must be one of {', '.join(_RESERVE_MODES)}, got {self.reserve_mode!r}")
         if self.barrier not in _BARRIERS:
@@ -528,10 +538,16 @@ class Smoother:
             + options.weight_bevel_rotation * rotation
             + options.weight_clearance * hinge
         )
-        planning = (1.0 - self.needle.control_reserve) ** 2
-        if options.weight_reserve > 0.0 and planning < 1.0:
-            # squared norms, not norms: the hinge stays smooth at u = 0 (a straight seed)
-            objective = objective + options.weight_reserve * ca.sumsqr(ca.fmax(0.0, ca.sum1(V * V) - planning))
+        reserve = self.needle.control_reserve
+        if options.weight_reserve > 0.0:
+            # squared norms, not norms: the hinge stays smooth at u = 0 (a straight seed); the last
+            # terminal_length mm keep the larger terminal reserve (the loop converges on the target there)
+            last = min(n, math.ceil(options.terminal_length / options.segment_length - 1e-9)) if reserve > 0.0 else 0
+            shares = np.full(n, (1.0 - reserve) ** 2)
+            if last:
+                shares[n - last :] = (1.0 - max(reserve, options.terminal_reserve)) ** 2
+            if np.any(shares < 1.0):
+                objective = objective + options.weight_reserve * ca.sumsqr(ca.fmax(0.0, ca.sum1(V * V).T - ca.DM(shares)))
         x = ca.vertcat(ca.reshape(P, -1, 1), ca.reshape(Rs, -1, 1), q0, ca.reshape(V, -1, 1), h)
         params = ca.vertcat(target, relax)
         if not composed:
