@@ -336,17 +336,18 @@ def _clearance_function(obstacles) -> ca.Function:
 
 def _point_terms(obstacles, comfort: float, weight: float) -> ca.Function:
     """SX Function of one clearance point's part of the Lagrangian, ``l = λ c(p) + σ h(p)`` with the
-    hinge ``h = w max(0, comfort - c)²``: (point (3,), relaxation (J,), λ, σ) -> (c, h, ∇c (3,),
-    ∇h (3,), ∇²l (3, 3)), differentiated once on this small graph (:func:`_composed_nlp` maps it)."""
-    p, relax = ca.SX.sym("p", 3), ca.SX.sym("relax", len(obstacles))
+    hinge ``h = w max(0, comfort + e - c)²`` (``e`` the point's extra comfort, mm, a parameter):
+    (point (3,), relaxation (J,), e, λ, σ) -> (c, h, ∇c (3,), ∇h (3,), ∇²l (3, 3)), differentiated
+    once on this small graph (:func:`_composed_nlp` maps it)."""
+    p, relax, extra = ca.SX.sym("p", 3), ca.SX.sym("relax", len(obstacles)), ca.SX.sym("extra")
     lam, sigma = ca.SX.sym("lam"), ca.SX.sym("sigma")
     c = _clearance_function(obstacles)(p, relax)
-    hinge = weight * ca.fmax(0.0, comfort - c) ** 2
+    hinge = weight * ca.fmax(0.0, comfort + extra - c) ** 2
     hessian = ca.densify(ca.hessian(lam * c + sigma * hinge, p)[0])
-    return ca.Function("point_terms", [p, relax, lam, sigma], [c, hinge, ca.gradient(c, p), ca.gradient(hinge, p), hessian])
+    return ca.Function("point_terms", [p, relax, extra, lam, sigma], [c, hinge, ca.gradient(c, p), ca.gradient(hinge, p), hessian])
 
 
-def _composed_nlp(x, points, f_rest, g_before, g_after, terms: ca.Function, relax) -> tuple[Any, Any, Any, Any, Any, Any]:
+def _composed_nlp(x, points, f_rest, g_before, g_after, terms: ca.Function, relax, extra) -> tuple[Any, Any, Any, Any, Any, Any]:
     r"""The clearance rows' and the clearance hinge's derivatives composed through the points (SX).
 
     The clearance points ``points(x)`` (3, M) enter the NLP only through one term per point,
@@ -373,7 +374,7 @@ def _composed_nlp(x, points, f_rest, g_before, g_after, terms: ca.Function, rela
     sigma = ca.SX.sym("lam_f")
     lam = ca.SX.sym("lam_g", nb + n_points + na)
     lam_b, lam_c, lam_a = lam[:nb], lam[nb : nb + n_points], lam[nb + n_points :]
-    c, hinge, grad_c, grad_h, hess_l = terms.map(n_points)(points, relax, lam_c.T, ca.repmat(sigma, 1, n_points))
+    c, hinge, grad_c, grad_h, hess_l = terms.map(n_points)(points, relax, extra.T, lam_c.T, ca.repmat(sigma, 1, n_points))
     objective = f_rest + ca.sum2(hinge)
     constraints = ca.vertcat(g_before, c.T, g_after)
     flat = ca.vec(points)  # (3 M,), point after point
@@ -475,6 +476,7 @@ class Smoother:
         h = sym("h")
         target = sym("target", 3)
         relax = sym("relax", n_points * len(obstacles))  # point-major: pair (i, j) at i * J + j
+        extra = sym("extra", n_points)  # extra comfort per clearance point, mm (solve(comfort=...))
         frames = ca.horzcat(ca.reshape(cm.quat_to_matrix(q0), 9, 1), Rs)  # (9, n + 1)
 
         segment = _segment_function(kmax, m).map(n)
@@ -505,7 +507,7 @@ class Smoother:
             g.append(d)
             lbg += [self._need] * n_points
             ubg += [ca.inf] * n_points
-            hinge = ca.sumsqr(ca.fmax(0.0, comfort - d))
+            hinge = ca.sumsqr(ca.fmax(0.0, comfort + extra - d))
         if composed:
             lbg += [self._need] * n_points
             ubg += [ca.inf] * n_points
@@ -549,12 +551,12 @@ class Smoother:
             if np.any(shares < 1.0):
                 objective = objective + options.weight_reserve * ca.sumsqr(ca.fmax(0.0, ca.sum1(V * V).T - ca.DM(shares)))
         x = ca.vertcat(ca.reshape(P, -1, 1), ca.reshape(Rs, -1, 1), q0, ca.reshape(V, -1, 1), h)
-        params = ca.vertcat(target, relax)
+        params = ca.vertcat(target, relax, extra)
         if not composed:
             return {"x": x, "f": objective, "g": ca.vertcat(*g), "p": params}, points, objective, lbg, ubg, {}
         terms = _point_terms(obstacles, comfort, options.weight_clearance)
         relax_matrix = ca.reshape(relax, len(obstacles), n_points)
-        objective, constraints, grad, jac, hess, (sigma, lam) = _composed_nlp(x, points, objective, ca.vertcat(*g[:split]), ca.vertcat(*g[split:]), terms, relax_matrix)
+        objective, constraints, grad, jac, hess, (sigma, lam) = _composed_nlp(x, points, objective, ca.vertcat(*g[:split]), ca.vertcat(*g[split:]), terms, relax_matrix, extra)
         # SX Functions called from a thin MX problem: nlpsol then generates nothing itself (an SX
         # problem costs it a few tenths of a second even with every derivative given)
         nlp = ca.Function("smoother_nlp", [x, params], [objective, constraints, points])
@@ -627,24 +629,41 @@ class Smoother:
             controls.append(u)
         return np.concatenate([np.ravel(np.array(positions)), np.ravel(np.array(matrices)), start.quaternion, np.ravel(np.array(controls)) / kmax, [h]])
 
-    def relaxation(self, x: np.ndarray) -> np.ndarray:
+    def point_arc_lengths(self, x: np.ndarray) -> np.ndarray:
+        """Arc length of each clearance point of decision vector ``x`` from the start, (n_points,) mm."""
+        return np.arange(self.n_points) * (x[-1] / (self.options.intermediate_points + 1))
+
+    def _extra_comfort(self, comfort: Any, x: np.ndarray) -> np.ndarray:
+        """Extra comfort per clearance point (n_points,) mm from ``comfort`` (None: zeros; a callable
+        of the points' arc lengths, mm -> mm), evaluated at ``x``."""
+        if comfort is None:
+            return np.zeros(self.n_points)
+        s = self.point_arc_lengths(x)
+        extra = np.asarray(comfort(s), dtype=float)
+        if extra.shape != s.shape or not np.all(np.isfinite(extra)) or np.any(extra < 0.0):
+            raise OptionsError(f"comfort must map the {s.size} clearance points' arc lengths to as many finite extra distances >= 0 mm, got shape {extra.shape}")
+        return extra
+
+    def relaxation(self, x: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
         """Pruning parameters for the clearance points of decision vector ``x``: 0 keeps a
-        (point, obstacle) pair, a large offset relaxes it (point-major, shape (n_points · J,))."""
+        (point, obstacle) pair, a large offset relaxes it (point-major, shape (n_points · J,)).
+        ``extra`` (n_points,) mm widens each point's pruning distance by its extra comfort."""
         n_obstacles = len(self.scene.obstacles)
         keep = np.ones((self.n_points, n_obstacles), dtype=bool)
         window = self.options.pruning_window
         if window is not None and n_obstacles:
             points = np.array(self._points(x)).T  # (n_points, 3)
             distance = self.scene.obstacle_distances(points)  # (n_points, J)
-            s = np.arange(self.n_points) * (x[-1] / (self.options.intermediate_points + 1))
-            near = distance <= self._need + self.options.comfort_distance + self.options.pruning_distance
+            s = self.point_arc_lengths(x)
+            widen = 0.0 if extra is None else extra[:, None]
+            near = distance <= self._need + self.options.comfort_distance + self.options.pruning_distance + widen
             near[np.argmin(distance, axis=0), np.arange(n_obstacles)] = True  # each obstacle's nearest approach
             within = np.abs(s[:, None] - s[None, :]) <= window  # (point, point) arc-length window
             keep = (within.astype(np.int32) @ near.astype(np.int32)) > 0
         return np.where(keep, 0.0, _RELAXED).ravel()
 
     # --------------------------------------------------------------------------------- solve
-    def solve(self, seed: Plan | Path, target: Any = None, *, fixed_start: bool = False) -> SmoothingResult:
+    def solve(self, seed: Plan | Path, target: Any = None, *, fixed_start: bool = False, comfort: Any = None) -> SmoothingResult:
         """Smooth ``seed`` towards ``target`` (3,) mm and verify the result against that target.
 
         ``seed`` is a forward :class:`~needle_opt.model.path.Path` or :class:`~needle_opt.plan.Plan`
@@ -656,21 +675,27 @@ class Smoother:
         replanning): the start's variables are fixed, the entry-zone and entry-cone constraints are
         dropped, and the verification checks that start instead of the entry zone.
 
+        ``comfort``: optional callable ``comfort(s) -> e`` giving each clearance point (arc length
+        ``s`` (M,) mm from the start, at the seed) an extra comfort distance ``e`` (M,) mm >= 0 in
+        the clearance hinge (e.g. the loop's predicted deviation in units of σ:
+        :meth:`~needle_opt.experiments.deviation.DeviationProfile.comfort`). The hinge is soft: a
+        corridor too narrow for it keeps the hard clearance constraint only.
+
         With ``reserve_mode="constraint"`` and a needle with a control reserve, the first solve
         bounds the curvature by the planning curvature ``(1 - r) kmax``; only when it fails is the
         problem solved again with the whole κmax (and the reserve penalty).
         """
         reserve = self.needle.control_reserve
         if self.options.reserve_mode == "constraint" and reserve > 0.0 and not fixed_start:
-            first = self._solve(seed, target, fixed_start=False, curvature_bound=((1.0 - reserve) * (1.0 - 1e-7)) ** 2)
+            first = self._solve(seed, target, fixed_start=False, curvature_bound=((1.0 - reserve) * (1.0 - 1e-7)) ** 2, comfort=comfort)
             if first.success:
                 return replace(first, message=first.message + f"; within the control reserve (curvature <= {self.needle.planning_curvature:.4g} 1/mm)")
-            second = self._solve(seed, target, fixed_start=False)
+            second = self._solve(seed, target, fixed_start=False, comfort=comfort)
             return replace(second, seconds=first.seconds + second.seconds, iterations=first.iterations + second.iterations,
                            message=second.message + f"; at the whole kappa_max (within the control reserve: {first.message})")
-        return self._solve(seed, target, fixed_start=fixed_start)
+        return self._solve(seed, target, fixed_start=fixed_start, comfort=comfort)
 
-    def _solve(self, seed: Plan | Path, target: Any = None, *, fixed_start: bool = False, curvature_bound: float | None = None) -> SmoothingResult:
+    def _solve(self, seed: Plan | Path, target: Any = None, *, fixed_start: bool = False, curvature_bound: float | None = None, comfort: Any = None) -> SmoothingResult:
         start_time = time.perf_counter()
         options = self.options
         if isinstance(seed, Plan):
@@ -701,7 +726,7 @@ class Smoother:
         else:
             x0 = self.initial_guess(seed_plan.path() if seed_path is None else seed_path)
             lam_x0 = lam_g0 = None
-            relax = self.relaxation(x0)
+            relax = self.relaxation(x0, self._extra_comfort(comfort, x0))
         lbx, ubx, lbg_start, ubg = self._lbx, self._ubx, None, self._ubg
         if curvature_bound is not None:
             ubg = ubg.copy()
@@ -715,7 +740,8 @@ class Smoother:
                 lbx[lo:hi] = ubx[lo:hi] = x0[lo:hi] = value
             lbg_start, ubg = self._start_rows, ubg.copy()
             ubg[lbg_start] = np.inf
-        params = np.concatenate([target, relax])
+        extra = self._extra_comfort(comfort, x0)
+        params = np.concatenate([target, relax, extra])
         seed_objective = float(self._objective(x0, params))
         iterations, rounds = 0, 0
         while True:
@@ -735,9 +761,9 @@ class Smoother:
             violated = self._violated_relaxed_pairs(x, relax)
             if not violated.any():
                 break
-            relax = np.minimum(relax, self.relaxation(x))
+            relax = np.minimum(relax, self.relaxation(x, extra))
             relax[violated] = 0.0
-            params = np.concatenate([target, relax])
+            params = np.concatenate([target, relax, extra])
             x0, lam_x0, lam_g0 = x, np.array(out["lam_x"]).ravel(), np.array(out["lam_g"]).ravel()
         status = str(stats.get("return_status", "unknown"))
         smoothed_objective = float(out["f"])
@@ -945,7 +971,7 @@ def smoother_for(scene: Scene, needle: Needle, target: Any = None, options: Smoo
     return smoother, built
 
 
-def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: SmoothingOptions | None = None, *, needle: Needle | None = None) -> SmoothingResult:
+def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: SmoothingOptions | None = None, *, needle: Needle | None = None, comfort: Any = None) -> SmoothingResult:
     """Smooth a forward seed (entry → target); see the module docstring.
 
     Parameters
@@ -961,6 +987,10 @@ def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: Smoot
     options : SmoothingOptions, optional
     needle : Needle, optional
         With a Path, the needle (default ``Needle()``); with a Plan it must equal the plan's needle.
+    comfort : callable, optional
+        Extra clearance comfort along the plan, ``comfort(s) -> e`` (arc lengths (M,) mm -> (M,) mm
+        >= 0), e.g. the closed loop's predicted deviation in units of σ
+        (:meth:`needle_opt.experiments.deviation.DeviationProfile.comfort`); see :meth:`Smoother.solve`.
 
     The NLP is cached by anatomy, needle, segment count and options (:func:`smoother_for`), so
     repeated calls, re-targeted scenes and equal scenes reloaded from TOML re-solve it; smoothing
@@ -997,7 +1027,7 @@ def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: Smoot
     else:
         raise PathError(f"smooth needs a plan or path (needle_opt.Plan or Path), got {type(plan_or_path).__name__}")
     smoother, built = smoother_for(seed.scene, seed.needle, seed.target, options, seed=seed)
-    result = smoother.solve(seed)
+    result = smoother.solve(seed, comfort=comfort)
     return replace(result, build_seconds=built) if built else result
 
 

@@ -53,3 +53,21 @@ def test_smooth_odds_are_recorded_in_the_plan_file(tmp_path, capsys):
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("odds"))
     odds = load_plan(tmp_path / "s.toml").odds
     assert odds["trials"] == 2 and f"reached {odds['reached']}/2" in line and odds["controller"] == "look-ahead L=6"
+
+
+def test_follow_warning_against_a_hand_count():
+    from needle_opt.app.cli import _follow_warning
+
+    plan = dbs_plan("A")
+    kmax = plan.needle.max_curvature
+    peak = plan.peak_curvature_share
+    # a needle whose kmax is the plan's peak curvature and keeps no reserve: the plan uses the whole needle
+    whole = Plan(plan.entry, plan.triplets, Needle(max_curvature=peak * kmax, control_reserve=0.0), plan.target, plan.scene)
+    bent = sum(t.length for t in plan.triplets if t.curvature >= 0.95 * peak * kmax)
+    line = _follow_warning(whole, "p.toml")
+    assert line.startswith("warning: p.toml bends at 100 % of kappa_max") and f"over {bent:.1f} of {plan.length:.1f} mm" in line
+    assert "\n" not in line
+    # the same needle with a reserve: the reserve message, with the length beyond it
+    reserved = Plan(plan.entry, plan.triplets, Needle(max_curvature=peak * kmax, control_reserve=0.15), plan.target, plan.scene)
+    assert "less than the 15 % control reserve" in _follow_warning(reserved, "p.toml")
+    assert _follow_warning(plan, "p.toml") == ""  # within the default reserve of a 1/25 needle

@@ -526,6 +526,23 @@ def _kinds_help(family: dict) -> str:
     """``kind: summary`` for every member of a family (the --help lists)."""
     return "; ".join(f"{kind}: {cls.summary}" if isinstance(getattr(cls, "summary", None), str) else kind for kind, cls in family.items())
 
+#: Peak curvature (share of kappa_max) from which a plan counts as using the whole needle.
+WHOLE_NEEDLE = 0.95
+
+
+def _follow_warning(plan, source: str) -> str:
+    """One warning line when ``plan`` leaves the controller too little curvature, else ``""``."""
+    fix = "expect larger errors there (smooth it: needle-opt smooth PLAN)"
+    if plan.length_beyond_reserve > 0.0:
+        return (f"warning: {source} leaves the controller less than the {100 * plan.needle.control_reserve:g} % control reserve over "
+                f"{plan.length_beyond_reserve:.1f} of {plan.length:.1f} mm (peak curvature {100 * plan.peak_curvature_share:.0f} % of kappa_max); {fix}")
+    if plan.peak_curvature_share >= WHOLE_NEEDLE:
+        bent = sum(t.length for t in plan.triplets if t.curvature >= WHOLE_NEEDLE * plan.needle.max_curvature)
+        return (f"warning: {source} bends at {100 * plan.peak_curvature_share:.0f} % of kappa_max over {bent:.1f} of {plan.length:.1f} mm, "
+                f"leaving the controller almost nothing to correct with (its needle keeps no control reserve); {fix}")
+    return ""
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -538,10 +555,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
-    if plan.length_beyond_reserve > 0.0:
-        print(f"warning: {source} leaves the controller less than the {100 * plan.needle.control_reserve:g} % control reserve over "
-              f"{plan.length_beyond_reserve:.1f} of {plan.length:.1f} mm (peak curvature {100 * plan.peak_curvature_share:.0f} % of kappa_max); "
-              "expect larger errors there (smooth it: needle-opt smooth PLAN)")
+    warning = _follow_warning(plan, source)
+    if warning:
+        print(warning)
     config = SimConfig(
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
