@@ -102,6 +102,11 @@ class RRTOptions:
     max_arc_angle : float
         Largest turning angle κ·l of one arc, rad, in (0, π]; stops the connection step from
         closing the gap with looping arcs. Default π/2.
+    reserve_clearance : float
+        Improved variant with a needle's control reserve: extra clearance, mm (>= 0), the first
+        level of the search (within the reserve) keeps beyond ``clearance_margin``, for the
+        closed loop's deviation (about 1 mm RMS near the entry under the default fault model);
+        the second level keeps ``clearance_margin`` only. Default 1 mm.
     time_limit : float, optional
         Wall-clock budget, s (> 0).
     variant : {"improved", "legacy", "paper"}
@@ -129,6 +134,7 @@ class RRTOptions:
     goal_bias: float = 0.1
     max_iterations: int = 20000
     clearance_margin: float = 1.0
+    reserve_clearance: float = 1.0
     entry_direction: Any = "target"
     entry_cone: float | None = math.radians(60.0)
     max_arc_angle: float = math.pi / 2
@@ -149,6 +155,7 @@ class RRTOptions:
         object.__setattr__(self, "goal_bias", as_float("goal_bias", self.goal_bias, E, low=0.0, high=1.0))
         object.__setattr__(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
         object.__setattr__(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
+        object.__setattr__(self, "reserve_clearance", as_float("reserve_clearance", self.reserve_clearance, E, nonnegative=True, high=20.0))
         object.__setattr__(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, low=1e-3, high=100.0))
         object.__setattr__(self, "connect_candidates", as_int("connect_candidates", self.connect_candidates, E, low=0))
         object.__setattr__(self, "sampling_padding", as_float("sampling_padding", self.sampling_padding, E, nonnegative=True))
@@ -335,6 +342,7 @@ class RRTPlanner:
         else:
             self._entry_dir = np.array(options.entry_direction)
         self._arcs: ArcChecker | None = None  # built on the first improved plan
+        self._reserved_arcs: ArcChecker | None = None  # the first level's, with reserve_clearance
 
     # ---------------------------------------------------------------------------------- public
     def plan(self, rng: np.random.Generator, start: Pose | None = None) -> PlanResult:
@@ -540,30 +548,40 @@ class RRTPlanner:
 
     # ---------------------------------------------------------------------------------- improved
     def _two_level(self, settings: SearchSettings, sampling: Box, rng: np.random.Generator, start: Pose | None, t0: float):
-        """The search within the needle's planning curvature ``(1 - control_reserve) κmax`` first,
-        on :data:`RESERVED_SHARE` of the sample and time budget; the whole κmax on the rest only
-        when that found nothing (the anatomy forces it). From a given ``start`` (replanning) the
-        caller keeps its own reserve, so the search runs at the needle's κmax at once.
+        """The search within the needle's planning curvature ``(1 - control_reserve) κmax`` first
+        (with ``clearance_margin + reserve_clearance`` on half of :data:`RESERVED_SHARE` of the
+        sample and time budget, then with ``clearance_margin`` on the other half), and at the
+        whole κmax on the rest only when that found nothing (the anatomy forces it). From a given
+        ``start`` (replanning) the caller keeps its own reserve, so the search runs at the
+        needle's κmax at once.
 
         Returns the outcome and a note for the message (empty, or which level it took)."""
         reserve = self.needle.control_reserve
         if start is not None or reserve <= 0.0:
             return Search(self.scene, self._arcs, settings, sampling).run(rng, start=start, t0=t0), ""
-        limit = settings.time_limit
-        reserved = dataclasses.replace(
-            settings,
-            max_curvature=self.needle.planning_curvature,
-            max_iterations=max(1, math.ceil(RESERVED_SHARE * settings.max_iterations)),
-            time_limit=None if limit is None else RESERVED_SHARE * limit,
-        )
-        outcome = Search(self.scene, self._arcs, reserved, sampling).run(rng, start=None, t0=t0)
-        if outcome.found:
-            return outcome, f" within the control reserve (curvature <= {self.needle.planning_curvature:.4g} 1/mm)"
-        rest = dataclasses.replace(settings, max_iterations=max(1, settings.max_iterations - outcome.iterations))
+        limit, extra = settings.time_limit, self.options.reserve_clearance
+        levels = [(self._arcs, "")]
+        if extra > 0.0:
+            if self._reserved_arcs is None:
+                self._reserved_arcs = ArcChecker(self.scene.workspace, self.scene.obstacles, self._need + extra + self.scene.distance_error)
+            levels.insert(0, (self._reserved_arcs, f", clearance >= {self.options.clearance_margin + extra:g} mm"))
+        share = RESERVED_SHARE / len(levels)
+        used = 0
+        for arcs, wide in levels:
+            reserved = dataclasses.replace(
+                settings,
+                max_curvature=self.needle.planning_curvature,
+                max_iterations=max(1, math.ceil(share * settings.max_iterations)),
+                time_limit=None if limit is None else share * limit + (time.perf_counter() - t0),
+            )
+            outcome = Search(self.scene, arcs, reserved, sampling).run(rng, start=None, t0=t0)
+            used += outcome.iterations
+            if outcome.found:
+                return dataclasses.replace(outcome, iterations=used), f" within the control reserve (curvature <= {self.needle.planning_curvature:.4g} 1/mm{wide})"
+        rest = dataclasses.replace(settings, max_iterations=max(1, settings.max_iterations - used))
         full = Search(self.scene, self._arcs, rest, sampling).run(rng, start=None, t0=t0)
-        used = outcome.iterations + full.iterations
-        full = dataclasses.replace(full, iterations=used)
-        note = f" at the whole kappa_max (none within the control reserve after {outcome.iterations} samples)"
+        full = dataclasses.replace(full, iterations=used + full.iterations)
+        note = f" at the whole kappa_max (none within the control reserve after {used} samples)"
         if not full.found:
             full = dataclasses.replace(full, message=f"{full.message}{note}")
         return full, note

@@ -117,3 +117,22 @@ def test_odds_round_trip_and_tampered_tables(tmp_path):
             load_plan(tmp_path / "bad.toml")
         for word in words:
             assert word in str(info.value)
+
+
+def test_rrt_first_level_keeps_the_reserve_clearance(tight_field):
+    """Within the reserve the search first keeps clearance_margin + reserve_clearance (1 mm by
+    default), then clearance_margin only: the independent verification's clearance of the plan,
+    against the bound its message names."""
+    scene = dbs_field(np.random.default_rng([2424, 8]))  # a field whose corridor has room for it
+    needle = Needle(max_curvature=1.0 / 30.0, control_reserve=0.15)
+    wide = RRTPlanner(scene, needle, RRTOptions(time_limit=30.0)).plan(np.random.default_rng([2424, 8, 1]))
+    assert wide.success and "clearance >= 2 mm" in wide.message, wide.message
+    assert wide.verification.min_clearance >= 2.0 - 1e-6
+    narrow = RRTPlanner(scene, needle, RRTOptions(time_limit=30.0, reserve_clearance=0.0)).plan(np.random.default_rng([2424, 8, 1]))
+    assert narrow.success and "within the control reserve" in narrow.message and "clearance >=" not in narrow.message
+    assert 1.0 - 1e-6 <= narrow.verification.min_clearance < 2.0  # this field's plan without it passes closer
+    # the tight field has no room for it: the second level (reserve, margin only) found the plan
+    _, plans = tight_field
+    assert "within the control reserve" in plans[0.15].message and "clearance >=" not in plans[0.15].message
+    with pytest.raises(OptionsError, match="reserve_clearance"):
+        RRTOptions(reserve_clearance=-1.0)
