@@ -71,3 +71,22 @@ def test_follow_warning_against_a_hand_count():
     reserved = Plan(plan.entry, plan.triplets, Needle(max_curvature=peak * kmax, control_reserve=0.15), plan.target, plan.scene)
     assert "less than the 15 % control reserve" in _follow_warning(reserved, "p.toml")
     assert _follow_warning(plan, "p.toml") == ""  # within the default reserve of a 1/25 needle
+
+
+@pytest.mark.slow
+def test_smooth_loop_clearance_reports_the_deviation_and_keeps_the_plan_verified(tmp_path, capsys):
+    dbs_plan("A").save(tmp_path / "in.toml")
+    assert main(["smooth", str(tmp_path / "in.toml"), "--out", str(tmp_path / "s.toml"), "--loop-clearance", "3", "--deviation-trials", "4"]) == 0
+    out = capsys.readouterr().out
+    assert "predicted deviation (look-ahead L=6, 4 trials): sigma" in out and "re-smoothed for 3 sigma" in out and "verified" in out
+    plan = load_plan(tmp_path / "s.toml")
+    from needle_opt.world.verify import verify_plan
+
+    assert verify_plan(plan.scene, plan.entry, plan.triplets, needle=plan.needle, margin=1.0).ok
+
+
+def test_smooth_loop_clearance_needs_two_trials(tmp_path, capsys):
+    dbs_plan("A").save(tmp_path / "in.toml")
+    assert main(["smooth", str(tmp_path / "in.toml"), "--out", str(tmp_path / "s.toml"), "--loop-clearance", "3", "--deviation-trials", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--deviation-trials must be >= 2" in err

@@ -126,3 +126,15 @@ def test_terminal_reserve_straightens_the_approach():
     assert end_peak(kept.plan, 17.5) <= 0.4 * 1.02
     with pytest.raises(OptionsError, match="terminal_reserve"):
         SmoothingOptions(terminal_reserve=0.95)
+
+
+def test_clearance_in_sigmas_against_a_hand_computation():
+    plan = _straight_plan(60.0)
+    scene = Scene(workspace=plan.scene.workspace, obstacles=(Sphere([30.0, 10.0, 0.0], 4.0),), entry_zone=plan.scene.entry_zone, target=plan.target, name="one sphere")
+    plan = Plan(plan.entry, plan.triplets, plan.needle, plan.target, scene)
+    s = np.arange(0.0, 61.0, 10.0)
+    profile = DeviationProfile(s, np.tile(np.linspace(2.0, 0.5, s.size) * math.sqrt(2.0), (3, 1)))  # sigma = linspace(2, 0.5)
+    clearance = np.hypot(s - 30.0, 10.0) - 4.0 - plan.needle.radius  # the sphere from the straight line
+    ratio = clearance / np.linspace(2.0, 0.5, s.size)
+    value, where = profile.clearance_in_sigmas(plan)
+    assert value == pytest.approx(ratio.min(), rel=1e-9) and where == s[np.argmin(ratio)]

@@ -468,14 +468,46 @@ def _odds_text(odds, args: argparse.Namespace) -> str:
     )
 
 
+def _loop_clearance_step(seed, smoothed, args: argparse.Namespace):
+    """Predict the loop's deviation along ``smoothed`` and smooth ``seed`` again with clearance in
+    its units (``--loop-clearance`` sigmas) where the corridor allows; prints two lines."""
+    import numpy as np
+
+    from needle_opt.experiments.deviation import predict_deviation
+    from needle_opt.loop.simulate import SimConfig
+    from needle_opt.smoothing import SmoothingOptions, smooth
+
+    n = args.deviation_trials
+    with args.progress.stage(f"predicted deviation ({n} simulated insertions)"):
+        profile = predict_deviation(smoothed, _odds_controller(smoothed.needle, smoothed.scene, args), SimConfig(), n, np.random.default_rng([args.seed, 23]))
+    sigma = profile.sigma
+    print(f"predicted deviation ({_odds_name(args)}, {n} trials): sigma {sigma[0]:.2f} mm at the entry, median {np.median(sigma):.2f} mm, "
+          f"{sigma[-1]:.2f} mm at the target (per axis, across the plan)")
+    options = SmoothingOptions(clearance_margin=args.margin)
+    with args.progress.stage("smoothing with loop clearance (CasADi/IPOPT)"):
+        result = smooth(seed, options=options, comfort=profile.comfort(args.loop_clearance, options.comfort_distance))
+    if not result.success:
+        print(f"smoothing with loop clearance failed ({result.message}); keeping the plain smoothing")
+        return smoothed
+    was, _ = profile.clearance_in_sigmas(smoothed)
+    now, where = profile.clearance_in_sigmas(result.plan)
+    print(f"re-smoothed for {args.loop_clearance:g} sigma of clearance where the corridor allows: length {result.length:.1f} mm, "
+          f"min needle clearance {result.min_clearance:.2f} mm; in units of the predicted deviation {was:.1f} -> {now:.1f} sigma (at {where:.0f} mm); verified")
+    return result.plan
+
+
 def cmd_smooth(args: argparse.Namespace) -> int:
     _check_figure_file(args.plot, "--plot")
     _check_plan_file(args.out, "--out")
+    if args.loop_clearance is not None and args.deviation_trials < 2:
+        raise InvalidInputError(f"--deviation-trials must be >= 2 (a deviation needs a spread), got {args.deviation_trials}")
     plan = _load_plan_checked(args)
     smoothed = _smooth_step(plan, args)
     if smoothed is plan:
         print(args.progress.done())
         return 1
+    if args.loop_clearance is not None:
+        smoothed = _loop_clearance_step(plan, smoothed, args)
     print(_reserve_line(smoothed))
     if args.odds:
         with args.progress.stage(f"odds ({args.odds} simulated insertions)"):
@@ -818,6 +850,8 @@ def build_parser() -> argparse.ArgumentParser:
     smooth.add_argument("--out", default="smoothed.toml", help="output plan file (default: %(default)s)")
     smooth.add_argument("--plot", default=None, help="also write a PNG figure of seed and smoothed plan")
     _add_odds_options(smooth)
+    smooth.add_argument("--loop-clearance", type=_positive, default=None, metavar="K", help="predict the closed loop's deviation along the smoothed plan (--deviation-trials insertions, --odds-controller) and smooth again asking for K sigma of clearance where the corridor allows")
+    smooth.add_argument("--deviation-trials", type=_count, default=20, metavar="N", help="with --loop-clearance: simulated insertions of the deviation prediction (default: %(default)s)")
     smooth.set_defaults(func=cmd_smooth)
 
     simulate = sub.add_parser(

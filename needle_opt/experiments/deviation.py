@@ -83,6 +83,20 @@ class DeviationProfile:
         s = np.asarray(arc_lengths, dtype=float)
         return np.interp(s, self.arc_lengths, self.sigma)
 
+    def clearance_in_sigmas(self, plan: Any) -> tuple[float, float]:
+        """The plan's smallest needle clearance in units of this deviation: the minimum over the
+        stations of ``(obstacle distance - needle radius) / sigma(s)``, and the station (mm) where it
+        is reached. ``(inf, nan)`` in a scene without obstacles."""
+        path = plan.path()
+        points = np.array([path.point_at(float(s)).position for s in self.arc_lengths])
+        distances = plan.scene.obstacle_distances(points)
+        if distances.shape[1] == 0:
+            return math.inf, math.nan
+        clearance = distances.min(axis=1) - plan.needle.radius
+        ratio = clearance / np.maximum(self.sigma, 1e-9)
+        i = int(np.argmin(ratio))
+        return float(ratio[i]), float(self.arc_lengths[i])
+
     def comfort(self, sigmas: float = 3.0, comfort_distance: float = 2.0) -> Callable[[np.ndarray], np.ndarray]:
         """The smoother's extra comfort for clearance in units of the deviation:
         ``s -> max(0, sigmas * sigma(s) - comfort_distance)`` mm, so the clearance hinge asks for
