@@ -277,7 +277,8 @@ def test_composed_derivatives_equal_casadis_differentiation_of_the_plain_nlp(kin
     n_g = sx._lbg.size
     for _ in range(4):
         x = x_seed + rng.normal(scale=0.3, size=x_seed.size)
-        p = np.concatenate([scene.target + rng.normal(size=3), np.where(rng.random(sx.n_points * len(obstacles)) < 0.5, 0.0, 1e4)])
+        # target, pruning pattern, and each point's extra comfort (the loop-clearance parameter)
+        p = np.concatenate([scene.target + rng.normal(size=3), np.where(rng.random(sx.n_points * len(obstacles)) < 0.5, 0.0, 1e4), rng.uniform(0.0, 3.0, sx.n_points)])
         lam_f, lam_g = rng.uniform(0.5, 2.0), rng.normal(size=n_g)
         pairs = [("grad_f", "nlp_grad_f", (x, p)), ("jac_g", "nlp_jac_g", (x, p)), ("hess_lag", "nlp_hess_l", (x, p, lam_f, lam_g))]
         for ours, theirs, args in pairs:
