@@ -20,7 +20,7 @@ MAX_NEEDLE_LENGTH = 2000.0
 #: Largest curvature (1/mm) any needle-opt function accepts: a radius of curvature of 1 mm.
 MAX_CURVATURE = 1.0
 #: Share of κmax plans leave to the controller by default (:attr:`Needle.control_reserve`).
-DEFAULT_CONTROL_RESERVE = 0.15
+DEFAULT_CONTROL_RESERVE = 0.25
 #: Largest control reserve (exclusive): a plan must keep some curvature to plan with.
 MAX_CONTROL_RESERVE = 0.9
 #: Shortest duty-cycle spin (mm): below it a 2 m insertion would take more than 10^5 spins.
@@ -45,8 +45,10 @@ class Needle:
         Share of κmax that plans leave to the controller, in [0, 0.9): the planner and the smoother
         plan within ``(1 - control_reserve) · κmax`` where the anatomy allows and use the whole
         needle only where it forces them to (:attr:`planning_curvature`). Controllers and the
-        plant always have the whole κmax. The default, 0.15, comes from a study on random
-        obstacle fields at κmax 1/30 and 1/40 (``studies/tight_needle.py``).
+        plant always have the whole κmax. The default, 0.25, comes from a study on random
+        obstacle fields at κmax 1/30 and 1/40 (``studies/tight_needle.py``,
+        ``docs/results/tight_needle.md``): of 0, 0.15 and 0.25 it is the one whose plans, smoothed
+        or not, met the targets there for both controllers.
     """
 
     max_curvature: float = 1.0 / 25.0

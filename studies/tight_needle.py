@@ -211,7 +211,7 @@ def main(argv=None, prog=None) -> int:
     parser.add_argument("--fields", type=int, default=16, help="random fields per needle (default: %(default)s)")
     parser.add_argument("--trials", type=int, default=4, help="trials per plan and controller (default: %(default)s)")
     parser.add_argument("--kappas", default="30,40", help="needles as 1/kappa_max in mm (default: %(default)s)")
-    parser.add_argument("--reserves", default="0.15", help="control reserves to compare (default: %(default)s)")
+    parser.add_argument("--reserves", default="0.25,0", help="control reserves to compare; the loop-smoothed plans and the odds check use the first (default: %(default)s)")
     parser.add_argument("--plans", default=",".join(PLANS), help="RRT, smoothed or both (default: %(default)s)")
     parser.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated subset of %(default)s")
     parser.add_argument("--deviation-trials", type=int, default=0, metavar="N", help="also the loop-smoothed plans at the first reserve: clearance in units of the deviation predicted from N look-ahead trials (0: skip)")

@@ -41,7 +41,7 @@ def test_simulate_says_when_a_plan_leaves_less_than_the_reserve(tmp_path, capsys
     assert main(["simulate", "--plan", str(tmp_path / "tight.toml"), "--out", str(tmp_path / "sim")]) == 0
     warnings = [l for l in capsys.readouterr().out.splitlines() if l.startswith("warning:")]
     assert len(warnings) == 1 and "70 % control reserve" in warnings[0] and f"{100 * peak:.0f} % of kappa_max" in warnings[0]
-    plan.save(tmp_path / "fine.toml")  # the default 15 % reserve: the plan stays within it
+    plan.save(tmp_path / "fine.toml")  # the default 25 % reserve: the plan stays within it
     assert main(["simulate", "--plan", str(tmp_path / "fine.toml"), "--out", str(tmp_path / "sim2")]) == 0
     assert "warning:" not in capsys.readouterr().out
 

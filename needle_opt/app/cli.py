@@ -8,6 +8,7 @@ from pathlib import Path as FilePath
 from typing import Sequence
 
 from needle_opt import __version__
+from needle_opt.needle import DEFAULT_CONTROL_RESERVE
 from needle_opt.errors import InvalidInputError
 from needle_opt.experiments.runner import ExperimentInterrupted
 
@@ -777,7 +778,7 @@ def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False
     parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 (default: {where}, 1/25)")
     parser.add_argument("--needle-radius", type=_positive, default=None, help=f"needle radius in mm (default: {where}, 0.5)")
     parser.add_argument("--spin-length", type=_positive, default=None, help=f"insertion per full duty-cycle spin in mm (default: {where}, 1)")
-    parser.add_argument("--control-reserve", type=_number, default=None, help=f"share of kmax plans leave to the controller, 0 to 0.9 (default: {where}, 0.15)")
+    parser.add_argument("--control-reserve", type=_number, default=None, help=f"share of kmax plans leave to the controller, 0 to 0.9 (default: {where}, {DEFAULT_CONTROL_RESERVE:g})")
 
 
 def _add_odds_options(parser: argparse.ArgumentParser) -> None:
