@@ -8,6 +8,13 @@ The everyday API::
     from needle_opt import Needle, dbs_scene, smooth, simulate, SimConfig, load_plan
 """
 
+import time as _time
+
+#: ``time.perf_counter()`` when needle_opt was first imported: where the command line's "done in"
+#: clock starts (this process's imports included; whatever ran before it in the same process id,
+#: such as a shell that ``exec``-ed the command, not).
+_IMPORTED_AT = _time.perf_counter()
+
 from needle_opt.errors import InvalidInputError, OptionsError, PathError, PlanningError, ScenarioError, UnknownOptionError
 from needle_opt.interfaces import Command, Controller, Estimator
 from needle_opt.estimation.dead_reckoning import DeadReckoningEstimator

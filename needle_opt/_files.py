@@ -52,7 +52,7 @@ def optional_import(module: str, need: str, error: type[Exception] = ScenarioErr
     try:
         return importlib.import_module(module)
     except ImportError:  # pragma: no cover - the optional extra
-        raise error(f"{need} need {module}: pip install 'needle-opt[anatomy]'") from None
+        raise error(f"{module} is not installed ({need}): install the anatomy extra with pip install 'needle-opt[anatomy]'") from None
 
 
 def parse_toml(text: str, where: str, error: type[Exception] = ScenarioError) -> dict:

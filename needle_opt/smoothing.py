@@ -905,16 +905,18 @@ def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: Smoot
     needle : Needle, optional
         With a Path, the needle (default ``Needle()``); with a Plan it must equal the plan's needle.
 
-    The NLP is cached by anatomy, needle, segment count and options (:func:`smoother_for`), so
-    repeated calls, re-targeted scenes and equal scenes reloaded from TOML re-solve it; smoothing
-    a plan this function returned (e.g. re-targeted) is a warm re-solve.
-
     Raises
     ------
     PathError, ScenarioError, OptionsError
         For a malformed seed, scene, needle or options (bad input). An infeasible or failed
         smoothing is not an exception: it returns ``success=False`` with the reason and the seed as
         fallback.
+
+    Notes
+    -----
+    The NLP is cached by anatomy, needle, segment count and options (:func:`smoother_for`), so
+    repeated calls, re-targeted scenes and equal scenes reloaded from TOML re-solve it; smoothing
+    a plan this function returned (e.g. re-targeted) is a warm re-solve.
     """
     options = SmoothingOptions() if options is None else options
     if not isinstance(options, SmoothingOptions):

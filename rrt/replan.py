@@ -251,6 +251,8 @@ class ArcReplanner:
     ----------
     options : ReplanOptions, optional
 
+    Notes
+    -----
     The scene, needle and target are the current plan's; the curvature limit is the estimate's
     effective κmax (``curvature_scale × κmax`` when the estimate carries one, capped at the
     needle's nominal κmax, the largest a :class:`~needle_opt.Plan` may hold) less the reserve.
@@ -476,6 +478,8 @@ class TargetTreeReplanner:
     ----------
     options : TargetTreeOptions, optional
 
+    Notes
+    -----
     The tree plans with a needle of curvature ``min(scale, 1) × κmax × (1 - reserve)`` (``scale``
     the estimate's curvature scale, if any) and the margin above; the new plan carries the trial's
     own needle (its curvatures are within it). The smoother's NLP (needle κmax × (1 - reserve),

@@ -78,3 +78,130 @@ def check_scene(name: str) -> str:
     if name not in SCENES:
         raise OptionsError(f"--scene must be one of {list(SCENES)}, got {name!r}")
     return name
+
+
+#: The source checkout's docs folder (absent in an installed wheel).
+_REPO = Path(__file__).resolve().parent.parent
+
+
+def default_pages_dir() -> Path:
+    """Where results pages go by default: ``docs/results`` of the source checkout, else ``./results-pages``."""
+    docs = _REPO / "docs"
+    return docs / "results" if (docs / "architecture.md").exists() else Path("results-pages")
+
+
+def study_command(name: str, argv: Sequence[str] | None) -> str:
+    """The exact ``needle-opt study NAME ...`` command of a run (``argv`` None: this process's arguments)."""
+    import shlex
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    return shlex.join(["needle-opt", "study", name, *args])
+
+
+def git_commit(folder: Path = _REPO) -> str:
+    """The commit of the checkout holding ``folder`` (with "+ uncommitted changes" when dirty), or
+    "not a git checkout"."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "-C", str(folder), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return "not a git checkout"
+        dirty = subprocess.run(["git", "-C", str(folder), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "not a git checkout"
+    return head.stdout.strip() + (" + uncommitted changes" if dirty.stdout.strip() else "")
+
+
+def provenance(command: str, seeds: str, wall_seconds: float) -> list[tuple[str, str]]:
+    """The provenance rows of a results page: command, seeds, version, commit, date, machine, wall time."""
+    import datetime
+    import os
+    import platform
+
+    from needle_opt import __version__
+
+    return [
+        ("command", f"`{command}`"),
+        ("seeds", seeds),
+        ("needle-opt version", __version__),
+        ("git commit", git_commit()),
+        ("date (UTC)", datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M")),
+        ("machine", f"{platform.platform()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"),
+        ("wall time", f"{wall_seconds:.1f} s"),
+    ]
+
+
+def write_results_page(
+    name: str,
+    title: str,
+    sections: Sequence[tuple[str, str]],
+    *,
+    command: str,
+    seeds: str,
+    wall_seconds: float,
+    figures: Sequence[str | Path] = (),
+    pages_dir: str | Path | None = None,
+    intro: str = "",
+) -> Path:
+    """Write the results page ``PAGES/<name>.md`` of a study run and copy its figures beside it.
+
+    Parameters
+    ----------
+    name : str
+        Page file stem (``table1`` writes ``table1.md``).
+    title : str
+        The page's heading.
+    sections : sequence of (heading, markdown)
+        The page's body, in order; a heading of ``""`` puts the text under the title.
+    command : str
+        The exact command that produced the results (:func:`study_command`).
+    seeds : str
+        The seeds of the run, in words (``"study seed 1; trial seeds SeedSequence(1) children"``).
+    wall_seconds : float
+        Wall time of the run, s.
+    figures : sequence of paths
+        PNG files the run wrote; copied to ``PAGES/figures/`` and shown at the end of the page.
+    pages_dir : path, optional
+        Folder of the pages (default :func:`default_pages_dir`).
+    intro : str
+        What the study measures (markdown), above the provenance table.
+
+    Returns
+    -------
+    Path
+        The page written.
+    """
+    import shutil
+
+    pages = Path(pages_dir) if pages_dir is not None else default_pages_dir()
+    (pages / "figures").mkdir(parents=True, exist_ok=True)
+    lines = [f"# {title}", ""]
+    if intro:
+        lines += [intro.strip(), ""]
+    lines += ["| provenance | |", "|---|---|"]
+    lines += [f"| {key} | {value} |" for key, value in provenance(command, seeds, wall_seconds)]
+    lines.append("")
+    for heading, text in sections:
+        if heading:
+            lines += [f"## {heading}", ""]
+        lines += [text.strip(), ""]
+    shown = []
+    for figure in figures:
+        figure = Path(figure)
+        if not figure.exists():
+            continue
+        target = pages / "figures" / figure.name
+        if figure.resolve() != target.resolve():
+            shutil.copyfile(figure, target)
+        shown.append(f"![{figure.stem.replace('_', ' ')}](figures/{figure.name})")
+    if shown:
+        lines += ["## Figures", "", *[s + "\n" for s in shown]]
+    page = pages / f"{name}.md"
+    page.write_text("\n".join(lines).rstrip() + "\n")
+    return page
+
+
+def add_page_option(parser) -> None:
+    """The ``--pages DIR`` option every study has (where its results page goes)."""
+    parser.add_argument("--pages", default=None, help="folder of the results page and its figures (default: docs/results of the source checkout, else ./results-pages)")

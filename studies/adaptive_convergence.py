@@ -5,9 +5,9 @@ plant).
 
 Conditions (the true needle): κmax −20 %, κmax +20 %, 30° torsional lag, and a tissue boundary
 (curvature scale 1.0, then 0.8 from half the path length on), the boundary twice: with the default
-random walk of the scale (``AdaptiveOptions.scale_noise``) and with the previous, slower one
-(0.01/√mm), to show what the walk buys, and the lag twice: with the default prior of the lag
-(``AdaptiveOptions.initial_lag_sigma``) and with the previous, wider one (0.35 rad). The
+random walk of the scale (``AdaptiveOptions.scale_noise``) and with a slower one (0.01/√mm), to
+show what the walk buys, and the lag twice: with the default prior of the lag
+(``AdaptiveOptions.initial_lag_sigma``) and with a wider one (0.35 rad). The
 conditions ending in ", grid" run the curvature-scale bank instead
 (``AdaptiveOptions(model_selection="grid")``, :class:`~needle_opt.estimation.CurvatureScaleBank`):
 its estimate is the posterior mean of the scale over its grid, and it is what the controllers get. Per trial the *convergence depth*
@@ -18,10 +18,11 @@ estimate stays within 0.1 rad (5.7°) of the true one.
 The table also says in how many trials the model bank's switch engaged the learning model for the
 controllers, and after how many mm (the filter learns in every trial either way).
 
-Writes ``OUT/adaptive_convergence.md`` (medians and 90th percentiles, mm) and
-``docs/figures/adaptive_convergence.png`` (or ``--figure``).
+Writes ``OUT/adaptive_convergence.md`` (medians and 90th percentiles, mm),
+``OUT/adaptive_convergence.png`` (or ``--figure``) and the results page ``docs/results/convergence.md``
+(``--pages``).
 
-Run: ``python studies/adaptive_convergence.py [--trials 10] [--out results]``.
+Run: ``needle-opt study convergence [--trials 10] [--out results]``.
 """
 
 from __future__ import annotations
@@ -32,13 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir
+from studies._common import add_page_option, run_script, study_command, write_results_page, markdown_table, out_dir
 
-CONDITIONS = ("kmax-20%", "kmax+20%", "lag 30deg", "lag 30deg, prior 0.35", "boundary 1.0->0.8", "boundary, walk 0.01",
+CONDITIONS = ("kmax-20%", "kmax+20%", "lag-30deg", "lag-30deg, prior 0.35", "boundary 1.0->0.8", "boundary, walk 0.01",
               "kmax-20%, grid", "kmax+20%, grid", "boundary 1.0->0.8, grid")
 GRID = ", grid"  # the curvature-scale bank (model_selection="grid") instead of the model bank
-SLOW_WALK = 0.01  # the scale's random walk before it was sized for a tissue boundary, 1/sqrt(mm)
-WIDE_LAG_PRIOR = 0.35  # the lag's prior sigma before it was narrowed (rad)
+SLOW_WALK = 0.01  # a random walk of the scale too slow for a tissue boundary, 1/sqrt(mm)
+WIDE_LAG_PRIOR = 0.35  # a wider prior sigma of the lag than the default (rad)
 STUDY_SEED = 17
 SCALE_TOLERANCES = (0.1, 0.05)
 ROLL_TOLERANCE = 0.1
@@ -73,8 +74,8 @@ def plant_options(condition: str, length: float):
     return {
         "kmax-20%": PlantOptions(curvature_scale=0.8),
         "kmax+20%": PlantOptions(curvature_scale=1.2),
-        "lag 30deg": PlantOptions(torsional_lag=math.radians(30.0)),
-        "lag 30deg, prior 0.35": PlantOptions(torsional_lag=math.radians(30.0)),
+        "lag-30deg": PlantOptions(torsional_lag=math.radians(30.0)),
+        "lag-30deg, prior 0.35": PlantOptions(torsional_lag=math.radians(30.0)),
         "boundary 1.0->0.8": PlantOptions(boundary_depth=0.5 * length, boundary_scale=0.8),
         "boundary, walk 0.01": PlantOptions(boundary_depth=0.5 * length, boundary_scale=0.8),
     }[condition]
@@ -119,7 +120,7 @@ def run(trials: int):
             config = SimConfig(plant=plant_options(condition, plan.length), adaptive=True)
             if condition == "boundary, walk 0.01":
                 config = replace(config, needle_filter=replace(config.needle_filter, scale_noise=SLOW_WALK))
-            elif condition == "lag 30deg, prior 0.35":
+            elif condition == "lag-30deg, prior 0.35":
                 config = replace(config, needle_filter=replace(config.needle_filter, initial_lag_sigma=WIDE_LAG_PRIOR))
             elif condition.endswith(GRID):
                 config = replace(config, needle_filter=replace(config.needle_filter, model_selection="grid"))
@@ -169,17 +170,17 @@ def figure(runs, file: Path) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(19, 5.0))
     grid = np.arange(0.0, 71.0, 1.0)
-    colors = {"kmax-20%": "tab:blue", "kmax+20%": "tab:red", "boundary 1.0->0.8": "tab:green", "boundary, walk 0.01": "tab:olive", "lag 30deg": "tab:purple"}
+    colors = {"kmax-20%": "tab:blue", "kmax+20%": "tab:red", "boundary 1.0->0.8": "tab:green", "boundary, walk 0.01": "tab:olive", "lag-30deg": "tab:purple"}
     for ax, conditions, title in (
         (axes[0], ("kmax-20%", "kmax+20%", "boundary 1.0->0.8", "boundary, walk 0.01"), "learning filter (model bank): scale ± filter σ, truth dashed"),
         (axes[1], ("kmax-20%" + GRID, "kmax+20%" + GRID, "boundary 1.0->0.8" + GRID), "curvature-scale bank (grid): posterior mean ± σ, truth dashed"),
     ):
         _scale_panel(ax, runs, grid, colors, conditions, title)
     ax = axes[2]
-    for condition, color, style in (("lag 30deg", colors["lag 30deg"], "-"), ("lag 30deg, prior 0.35", "tab:pink", ":")):
+    for condition, color, style in (("lag-30deg", colors["lag-30deg"], "-"), ("lag-30deg, prior 0.35", "tab:pink", ":")):
         curves = np.array([np.interp(grid, r["inserted"], np.degrees(r["rows"][:, 2]), right=np.nan) for r in runs[condition]])
         lags = np.array([np.interp(grid, r["inserted"], np.degrees(r["rows"][:, 3]), right=np.nan) for r in runs[condition]])
-        prior = "default prior" if condition == "lag 30deg" else "prior σ 0.35 rad"
+        prior = "default prior" if condition == "lag-30deg" else "prior σ 0.35 rad"
         if style == "-":
             for c in curves:
                 ax.plot(grid, c, color=color, lw=0.6, alpha=0.3)
@@ -220,20 +221,46 @@ def _scale_panel(ax, runs, grid, colors, conditions, title) -> None:
     ax.grid(alpha=0.3)
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=10, help="trials per path and condition")
-    parser.add_argument("--out", default="results")
-    parser.add_argument("--figure", default=str(Path(__file__).resolve().parent.parent / "docs" / "figures" / "adaptive_convergence.png"))
-    args = parser.parse_args(argv)
+def build_parser(prog=None) -> argparse.ArgumentParser:
+    """The study's options."""
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=10, help="trials per path and condition (default: %(default)s)")
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
+    parser.add_argument("--figure", default=None, help="figure file (PNG; default: OUT/adaptive_convergence.png)")
+    add_page_option(parser)
+    return parser
+
+
+INTRO = (
+    "How fast the needle-learning filter (the learning member of the model bank that `SimConfig(adaptive=True)` runs) "
+    "and the curvature-scale bank (conditions ending in \", grid\") find the needle: in the closed loop (MPC, paths A and B, "
+    "σ = 1 mm imaging, literal duty-cycled plant), {trials} trials per path and condition. The *convergence depth* is the "
+    "insertion after which the scale estimate stays within ±0.1 (and ±0.05) of the truth (for the boundary: after the "
+    "boundary, of the new scale), and for the lag after which the roll-bias estimate stays within 0.1 rad (5.7°) of the "
+    "true one. Medians and 90th percentiles, mm. \"engaged\" says in how many trials the bank's switch handed the "
+    "learning model to the controllers, and after how many mm."
+)
+
+
+def main(argv=None, prog=None) -> None:
+    import time
+
+    started = time.perf_counter()
+    args = build_parser(prog).parse_args(argv)
     out = out_dir(args.out)
+    figure_file = Path(args.figure) if args.figure else out / "adaptive_convergence.png"
     runs = run(args.trials)
     table = markdown_table(convergence(runs))
     (out / "adaptive_convergence.md").write_text(table + "\n")
-    figure(runs, Path(args.figure))
+    figure(runs, figure_file)
+    page = write_results_page(
+        "convergence", "Learning the needle: how fast the estimates converge", [("", table)],
+        intro=INTRO.format(trials=args.trials), command=study_command("convergence", argv),
+        seeds=f"study seed {STUDY_SEED}", wall_seconds=time.perf_counter() - started, figures=[figure_file], pages_dir=args.pages,
+    )
     print(table)
-    print(f"figure: {args.figure}")
+    print(f"figure: {figure_file}; results page {page}")
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

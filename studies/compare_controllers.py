@@ -13,8 +13,8 @@ dropout-20%    20 % of the frames missing
 ideal-plant    the effective-curvature arc instead of literal duty cycling
 =============  ==========================================================
 
-``--adaptive`` runs the closed loop beyond the paper instead (issue 17): look-ahead L=6 and the MPC,
-each with the plain EKF (today's loop, ``adaptive=False``), the needle model bank of
+``--adaptive`` runs the closed loop beyond the paper instead: look-ahead L=6 and the MPC,
+each with the plain EKF (the paper's loop, ``adaptive=False``), the needle model bank of
 ``SimConfig(adaptive=True)`` (its default switch: the nominal model until the evidence says the
 needle is off-nominal, then the learning filter), the bank's mixture from the first frame
 ("adaptive-mixture": ``AdaptiveOptions(model_selection="mixture")``), the curvature-scale bank
@@ -25,7 +25,7 @@ weighed by Bayes), and the plain EKF or the bank with replanning, under
 nominal            as above
 kmax-20%           as above
 kmax+20%           as above
-lag 30deg          as above
+lag-30deg          as above
 boundary           tissue boundary: curvature scale 1.0, then 0.8 from half the path length
 entry 3mm 5deg     the entry is 3 mm off and turned 5° towards the same side, unknown to the filter,
                    aimed against the plan's bend (where the arc to the target needs most curvature)
@@ -40,7 +40,7 @@ shift 3mm 5deg     the bend-aimed shift when 15 mm remain (the target leaves the
 at 15mm
 =================  ==========================================================
 
-The loops: ``EKF`` (today's), ``EKF+replan``, ``adaptive``, ``adaptive-mixture``,
+The loops: ``EKF`` (the plain EKF), ``EKF+replan``, ``adaptive``, ``adaptive-mixture``,
 ``adaptive-grid``, ``adaptive+replan``, ``adaptive-grid+replan`` (``--loops`` picks a subset), and for the shift conditions only the diagnosis
 ``EKF told`` / ``EKF told+replan`` (:class:`ShiftToldEKF`, the EKF told the shift; the record's
 ``reach_error_bound`` is :func:`error_bound` at the displaced tip); replanning
@@ -53,7 +53,7 @@ the shift conditions the same check of the true displaced tip.
 and writes ``adaptive.md`` / ``adaptive.csv`` (resumable ``adaptive.jsonl``), with the paired
 differences (± standard error) of each adaptive loop against the plain EKF and of the MPC against L=6.
 
-``--scene mni`` runs the same controllers and conditions in the MNI-template brain (issue 15; needs
+``--scene mni`` runs the same controllers and conditions in the MNI-template brain (needs
 the ``anatomy`` extra): the paths are RRT plans smoothed by the CasADi smoother to the left and right
 subthalamic nucleus (``L``, ``R``) and to ``--targets`` random targets in the STN regions (``T00``
 left, ``T01`` right, ...), in ``OUT/paths_mni``; the MPC constrains clearance to the label maps of
@@ -67,7 +67,9 @@ condition and trial. Runs on :func:`needle_opt.experiments.runner.run_experiment
 Writes ``controllers.csv`` (per trial), ``controllers.md`` (mean ± sd per cell),
 ``controllers_final_error.png`` (box plots), ``controllers_examples.png`` (trajectories).
 
-Run: ``python studies/compare_controllers.py [--scene dbs|mni] [--trials 20] [--targets 20] [--workers N] [--out results]``.
+Also writes the results page ``docs/results/controllers.md`` (``controllers_mni.md``, ``adaptive.md``; ``--pages``).
+
+Run: ``needle-opt study controllers [--scene dbs|mni] [--adaptive] [--trials 20] [--targets 20] [--workers N] [--out results]``.
 """
 
 from __future__ import annotations
@@ -80,7 +82,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import SCENES, check_scene, markdown_table, out_dir, run_script, write_csv
+from studies._common import SCENES, add_page_option, check_scene, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
 
 CONTROLLERS = ("look-ahead L=0", "look-ahead L=6", "MPC")
 FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag-30deg", "outliers-5%", "dropout-20%", "ideal-plant")
@@ -88,7 +90,7 @@ METRICS = ("mean_error", "final_error", "max_error", "min_clearance", "controlle
 STUDY_SEED = 6
 ADAPTIVE_CONTROLLERS = ("look-ahead L=6", "MPC")
 SHIFT_FAULTS = ("shift 3mm 5deg at 25mm", "shift 3mm 5deg at 25mm obstacle", "shift 3mm 5deg at 15mm")  # mid-insertion disturbances
-ADAPTIVE_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)
+ADAPTIVE_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag-30deg", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)
 LOOPS = ("EKF", "EKF+replan", "adaptive", "adaptive-mixture", "adaptive-grid", "adaptive+replan", "adaptive-grid+replan")
 _SELECTION_OF_LOOP = {"adaptive-mixture": "mixture", "adaptive-grid": "grid", "adaptive-grid+replan": "grid"}  # else the bank's default switch
 TOLD_LOOPS = ("EKF told", "EKF told+replan")  # diagnosis of the shift conditions: the EKF is told the shift
@@ -99,7 +101,7 @@ ENTRY_SHIFT, ENTRY_TURN = 3.0, math.radians(5.0)  # the large entry deviation: m
 
 
 def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=None):
-    """The trial settings of ``fault`` for ``loop`` ("EKF": today's loop; "EKF+replan"; "adaptive";
+    """The trial settings of ``fault`` for ``loop`` ("EKF": the plain EKF; "EKF+replan"; "adaptive";
     "adaptive-mixture"; "adaptive-grid"; "adaptive+replan"; "adaptive-grid+replan"); ``length`` is the plan's length (mm), where the tissue boundary lies at its
     half; ``plan`` is needed by "entry 3mm 5deg" (its deviation is aimed against the plan's bend)."""
     from dataclasses import replace
@@ -123,7 +125,7 @@ def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=Non
             raise ValueError("the 'entry 3mm 5deg obstacle' condition needs the plan (its deviation is aimed at the nearest obstacle)")
         config = SimConfig(entry_offset=worst_entry_offset(plan, "obstacle"))
     else:
-        config = _fault_config("lag-30deg" if fault == "lag 30deg" else fault)  # the adaptive study's name of the same fault
+        config = _fault_config(fault)
     config = replace(config, adaptive=loop.startswith("adaptive"), replan=loop.endswith("+replan"))
     if loop in _SELECTION_OF_LOOP:  # the bank's mixture from the first frame, or the curvature-scale bank
         config = replace(config, needle_filter=replace(config.needle_filter, model_selection=_SELECTION_OF_LOOP[loop]))
@@ -489,7 +491,7 @@ def paired_wins(records: list[dict], loop: str = "adaptive") -> list[dict]:
 
 
 def paired_loops(records: list[dict], loop: str = "adaptive", baseline: str = "EKF") -> list[dict]:
-    """``loop`` vs ``baseline`` (today's plain EKF) for each controller and condition, paired by
+    """``loop`` vs ``baseline`` (the plain EKF) for each controller and condition, paired by
     path, fault and trial: difference ± standard error of the paired differences."""
     rows = []
     for fault in ADAPTIVE_FAULTS:
@@ -512,7 +514,7 @@ def _paired_row(row: dict, d: dict, name: str, baseline: str) -> dict:
     return row
 
 
-def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out: Path) -> None:
+def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out: Path) -> str:
     from needle_opt.experiments.runner import run_experiment
 
     replanner = {k: v for k, v in (("_replan_margin", args.replan_margin), ("_replan_iterations", args.replan_iterations)) if v is not None}
@@ -531,11 +533,12 @@ def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out
         if any(r["loop"] == loop for r in records):
             against_ekf = paired_loops(records, loop)  # empty without the EKF loop in --loops
             if against_ekf:
-                text += f"\n## {loop} vs today's loop (plain EKF), paired seeds (difference ± standard error)\n\n" + markdown_table(against_ekf)
+                text += f"\n## {loop} vs the plain EKF, paired seeds (difference ± standard error)\n\n" + markdown_table(against_ekf)
             text += f"\n## MPC vs look-ahead L=6, both {loop}, paired seeds (difference ± standard error)\n\n" + markdown_table(paired_wins(records, loop))
     text += f"\n{args.trials} trials per controller, loop, path and condition; {len(names)} paths (A, B and {len(names) - 2} random targets).\n"
     (out / "adaptive.md").write_text(text)
     print(text)
+    return text
 
 
 def prepare_paths(directory: Path, targets: int) -> list[str]:
@@ -703,19 +706,71 @@ def examples_figure(paths_dir: Path, path: str = "A", scene_name: str = "dbs"):
     return trial_figure(plan.scene, examples, f"Path {path} under 30° torsional lag, trial 0 of each controller (same seed)")
 
 
-def main(argv=None, prog=None) -> None:
+#: Former spellings of condition names, still accepted: the old name -> the name.
+FAULT_ALIASES = {"lag 30deg": "lag-30deg"}
+
+
+def resolve_faults(text: str | None, known) -> list[str]:
+    """The condition names of ``--faults`` (all of ``known`` when None); a former spelling
+    (:data:`FAULT_ALIASES`) is replaced by its name with a note on stderr, an unknown name is an
+    OptionsError listing the names."""
+    import sys
+
+    from needle_opt.errors import OptionsError
+
+    faults = []
+    for name in (f.strip() for f in (text or ",".join(known)).split(",")):
+        if not name:
+            continue
+        if name in FAULT_ALIASES:
+            print(f"note: condition {name!r} is written {FAULT_ALIASES[name]!r}; running {FAULT_ALIASES[name]!r}", file=sys.stderr)
+            name = FAULT_ALIASES[name]
+        faults.append(name)
+    unknown = sorted(set(faults) - set(known))
+    if unknown:
+        raise OptionsError(f"--faults: unknown condition(s) {unknown}; choose from {list(known)}")
+    return faults
+
+
+def build_parser(prog=None) -> argparse.ArgumentParser:
+    """The study's options."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=20, help="trials per controller, path and condition")
+    parser.add_argument("--trials", type=int, default=20, help="trials per controller, path and condition (default: %(default)s)")
     parser.add_argument("--scene", default="dbs", help=f"one of {', '.join(SCENES)}: dbs (default) or mni (the MNI-template brain, see above)")
-    parser.add_argument("--targets", type=int, default=20, help="random targets besides paths A and B (L and R on --scene mni)")
+    parser.add_argument("--targets", type=int, default=20, help="random targets besides paths A and B (L and R on --scene mni) (default: %(default)s)")
     parser.add_argument("--faults", default=None, help="comma-separated subset of the conditions (of the --adaptive ones with --adaptive)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
-    parser.add_argument("--out", default="results")
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
     parser.add_argument("--adaptive", action="store_true", help="run the needle-learning / replanning comparison instead (see above)")
     parser.add_argument("--replan-margin", type=float, default=None, help="with --adaptive: the replanner's clearance margin, mm (default: TargetTreeOptions' own)")
     parser.add_argument("--replan-iterations", type=int, default=None, help="with --adaptive: bound the replanner's tree by iterations instead of wall time (reproducible replans; TargetTreeOptions.tree_iterations)")
     parser.add_argument("--loops", default=",".join(LOOPS + TOLD_LOOPS), help=f"with --adaptive: comma-separated subset of {', '.join(LOOPS + TOLD_LOOPS)} (the told loops run under the shift conditions only)")
+    add_page_option(parser)
+    return parser
+
+
+INTRO = (
+    "The look-ahead controller (L = 0: the paper's look-down law, and L = 6 mm) and the receding-horizon MPC follow "
+    "{paths} paths ({nominal} and {random} random targets, planned by the RRT and smoothed with fixed seeds), {trials} trials "
+    "per controller, path and condition, the same seeds (entry deviation, imaging and plant noise) for every controller. "
+    "Conditions: `nominal` (σ = 1 mm imaging, literal duty-cycled plant), `kmax-20%` / `kmax+20%` (the needle bends 20 % "
+    "less / more than modelled), `lag-30deg` (30° torsional backlash between base and tip), `outliers-5%` (5 % spurious "
+    "detections, σ = 15 mm), `dropout-20%` (20 % of the frames missing), `ideal-plant` (the effective-curvature arc "
+    "instead of literal duty cycling). Collisions and clearances come from the certified judge of the executed motion; "
+    "\"reached\" is a final error within the target tolerance (2 mm) without contact."
+)
+ADAPTIVE_INTRO = (
+    "The closed loop beyond the paper: look-ahead L=6 and the MPC, each with the plain EKF (`adaptive=False`), the "
+    "needle model bank of `SimConfig(adaptive=True)` (its default switch), the bank's mixture, the curvature-scale bank "
+    "(`model_selection=\"grid\"`), and with replanning (`SimConfig(replan=True)`, `rrt.TargetTreeReplanner`), on "
+    "{paths} paths ({random} random targets besides A and B), {trials} trials per cell, paired seeds. The paired tables "
+    "give the difference of each loop against the plain EKF, ± its standard error."
+)
+
+
+def main(argv=None, prog=None) -> None:
+    parser = build_parser(prog)
     args = parser.parse_args(argv)
     args.loops = tuple(loop.strip() for loop in args.loops.split(",") if loop.strip())
     if sorted(set(args.loops) - set(LOOPS + TOLD_LOOPS)):
@@ -727,19 +782,21 @@ def main(argv=None, prog=None) -> None:
         raise OptionsError(f"--adaptive runs on the DBS scene only, not --scene {args.scene}")
     from needle_opt.experiments.runner import run_experiment
 
-    known = ADAPTIVE_FAULTS if args.adaptive else FAULTS
-    faults = [f.strip() for f in (args.faults or ",".join(known)).split(",") if f.strip()]
-    unknown = sorted(set(faults) - set(known))
-    if unknown:
-        parser.error(f"unknown condition(s) {unknown}; choose from {list(known)}")
+    faults = resolve_faults(args.faults, ADAPTIVE_FAULTS if args.adaptive else FAULTS)
     out = out_dir(args.out)
     start = time.perf_counter()
     suffix = "" if args.scene == "dbs" else f"_{args.scene}"
     paths_dir = out / f"paths{suffix}"
     names = prepare_paths(paths_dir, args.targets) if args.scene == "dbs" else prepare_mni_paths(paths_dir, args.targets)
     if args.adaptive:
-        run_adaptive(args, faults, names, paths_dir, out)
-        print(f"wrote {out}/adaptive.csv, adaptive.md; study time {time.perf_counter() - start:.1f} s")
+        text = run_adaptive(args, faults, names, paths_dir, out)
+        page = write_results_page(
+            "adaptive", "Learning the needle and replanning", [("", text.split("\n", 1)[1])],
+            intro=ADAPTIVE_INTRO.format(paths=len(names), random=len(names) - 2, trials=args.trials),
+            command=study_command("controllers", argv), seeds=f"study seed {STUDY_SEED}; trial seeds paired by path and condition",
+            wall_seconds=time.perf_counter() - start, pages_dir=args.pages,
+        )
+        print(f"wrote {out}/adaptive.csv, adaptive.md; results page {page}; study time {time.perf_counter() - start:.1f} s")
         return
     conditions = [
         {"controller": c, "path": p, "fault": f, "_paths": str(paths_dir.resolve()), **({} if args.scene == "dbs" else {"scene": args.scene})}
@@ -757,7 +814,16 @@ def main(argv=None, prog=None) -> None:
     text += f"\n{args.trials} trials per controller, path and condition; {len(names)} paths ({', '.join(nominal)} and {len(names) - 2} random targets).\n"
     (out / f"controllers{suffix}.md").write_text(text)
     figures(records, paths_dir, out, args.scene)
+    page = write_results_page(
+        f"controllers{suffix}", "Controllers under faults" + ("" if args.scene == "dbs" else " in the MNI-template brain"),
+        [("", text.split("\n", 1)[1])],
+        intro=INTRO.format(paths=len(names), nominal=" and ".join(nominal), random=len(names) - 2, trials=args.trials),
+        command=study_command("controllers", argv), seeds=f"study seed {STUDY_SEED}; trial seeds paired by path and condition",
+        wall_seconds=time.perf_counter() - start, figures=[out / f"controllers_final_error{suffix}.png", out / f"controllers_examples{suffix}.png"],
+        pages_dir=args.pages,
+    )
     print(text)
+    print(f"results page {page}")
     print(f"wrote {out}/controllers{suffix}.csv, controllers{suffix}.md, controllers_final_error{suffix}.png, controllers_examples{suffix}.png")
     print(f"study time {time.perf_counter() - start:.1f} s")
 

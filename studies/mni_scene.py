@@ -1,4 +1,4 @@
-"""Plan, smooth and steer in a real brain: the MNI-template DBS scene (issue 15).
+"""Plan, smooth and steer in a real brain: the MNI-template DBS scene.
 
 For each seed: draw an STN target from the scene's target region, plan with the RRT, smooth the
 seed with the CasADi smoother (distances from the label maps' B-spline interpolants), verify both
@@ -6,9 +6,10 @@ plans independently against the exact voxel distance (minus its stated bound) an
 swept check, then run the closed loop with the look-ahead controller and the MPC on the smoothed
 plan (the RRT plan when smoothing failed). Ventricle clearance is measured on the *true* needle
 trajectory. Writes ``OUT/mni_scene.csv``, ``OUT/mni_scene.md`` and resumes from
-``OUT/mni_scene.jsonl``.
+``OUT/mni_scene.jsonl``, draws the segmentation with a smoothed plan (``OUT/mni_segmentation.png``) and
+writes the results page ``docs/results/mni.md`` (``--pages``). Needs the ``anatomy`` extra.
 
-Run: ``python studies/mni_scene.py [--side left] [--trials 40] [--workers 2] [--out results]``.
+Run: ``needle-opt study mni [--side left] [--trials 40] [--workers 2] [--out results]``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir, write_csv
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
 
 from mpc import LookAheadController, RecedingHorizonController
 from needle_opt import Needle, SimConfig, simulate, smooth
@@ -184,17 +185,35 @@ def figure_plan(side: str):
     return scene, (smoothed.plan if smoothed.success else planned.plan)
 
 
-def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+def build_parser(prog=None) -> argparse.ArgumentParser:
+    """The study's options."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--side", choices=("left", "right"), default="left")
-    parser.add_argument("--trials", type=int, default=40)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", default="results")
-    parser.add_argument("--figure", default=None, help="also write the segmentation figure (PNG) with a smoothed plan")
-    args = parser.parse_args(argv)
+    parser.add_argument("--side", choices=("left", "right"), default="left", help="hemisphere of the STN target (default: %(default)s)")
+    parser.add_argument("--trials", type=int, default=40, help="seeds: random STN targets, each planned, smoothed and steered (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=2, help="processes (default: %(default)s)")
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
+    parser.add_argument("--figure", default=None, help="segmentation figure with a smoothed plan (PNG; default: OUT/mni_segmentation.png)")
+    parser.add_argument("--no-figure", dest="draw", action="store_false", help="skip the segmentation figure")
+    add_page_option(parser)
+    return parser
+
+
+INTRO = (
+    "The MNI-template DBS scene (`needle_opt.world.scenes.mni_dbs_scene`): {trials} seeds, random targets in a 4 mm box "
+    "around the STN ({side}); κmax = 1/25 mm⁻¹, needle radius 0.5 mm, margin 1 mm. Each seed plans with the RRT, smooths "
+    "the seed, verifies both plans against the exact voxel distance minus its 0.52 mm bound, and follows the smoothed plan "
+    "with the look-ahead controller and the MPC. Ventricle clearance is the needle surface's along the *true* trajectory, "
+    "the label maps' bound subtracted."
+)
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    started = time.perf_counter()
+    args = build_parser(prog).parse_args(argv)
     out = out_dir(args.out)
-    if args.figure:
-        write_figure(*figure_plan(args.side), Path(args.figure))
+    figure = Path(args.figure) if args.figure else out / "mni_segmentation.png"
+    if args.draw:
+        write_figure(*figure_plan(args.side), figure)
     _scene(args.side)  # build (or load) the scene once before the workers start
     records = run_experiment(
         mni_trial, [{"side": args.side}], trials=args.trials, seed=STUDY_SEED, results=out / "mni_scene.jsonl", workers=args.workers, description="MNI trials"
@@ -202,9 +221,16 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     write_csv(out / "mni_scene.csv", [with_units({k: v for k, v in r.items() if not k.startswith("_")}) for r in records])
     table = markdown_table(summarise(records))
     (out / "mni_scene.md").write_text(f"# MNI DBS scene ({args.side}), {len(records)} seeds\n\n" + table)
+    page = write_results_page(
+        "mni" if args.side == "left" else f"mni_{args.side}", f"The MNI-template brain ({args.side} STN)", [("", table)],
+        intro=INTRO.format(trials=args.trials, side=args.side), command=study_command("mni", argv),
+        seeds=f"study seed {STUDY_SEED}; figure plan seed 0", wall_seconds=time.perf_counter() - started,
+        figures=[figure] if args.draw else [], pages_dir=args.pages,
+    )
     print(table)
+    print(f"wrote {out}/mni_scene.csv, mni_scene.md; results page {page}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_script(main)

@@ -10,7 +10,9 @@ Writes to ``--out`` (default results/):
 
 Targets run on :func:`needle_opt.experiments.runner.run_experiment` (parallel, resumable: ``OUT/smoothing.jsonl``).
 
-Run: ``python studies/smoothing_effect.py [--targets 20] [--workers N] [--out results]``.
+Also writes the results page ``docs/results/smoothing.md`` (``--pages``).
+
+Run: ``needle-opt study smoothing [--targets 20] [--workers N] [--out results]``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir, run_script, write_csv
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
 
 from needle_opt import Needle, dbs_scene
 from needle_opt.world.plan_metrics import plan_metrics
@@ -106,15 +108,31 @@ def figure(examples, out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None, prog=None) -> int:
+def build_parser(prog=None) -> argparse.ArgumentParser:
+    """The study's options."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trials", "--targets", dest="targets", type=int, default=20, help="random STN targets (default 20)")
-    parser.add_argument("--seed", type=int, default=2026)
+    parser.add_argument("--seed", type=int, default=2026, help="study seed (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--no-ablation", action="store_true", help="skip the seed ablation (straight and single-arc seeds are slow)")
-    parser.add_argument("--out", default="results")
-    args = parser.parse_args(argv)
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
+    add_page_option(parser)
+    return parser
+
+
+INTRO = (
+    "Random STN targets of the DBS scene; for each, the default RRT plan (the seed) and the CasADi smoothing of it under "
+    "curvature and clearance constraints, both verified independently. The seed ablation smooths the same targets from a "
+    "straight-line seed, a single-arc seed and the RRT seed."
+)
+
+
+def main(argv=None, prog=None) -> int:
+    import time
+
+    started = time.perf_counter()
+    args = build_parser(prog).parse_args(argv)
     out = out_dir(args.out)
     effect, ablation, examples = run(args.targets, args.seed, out, args.workers, args.scheduler, ablation=not args.no_ablation)
     rows = [r for r in effect if r.get("rrt_success")]
@@ -145,6 +163,12 @@ def main(argv=None, prog=None) -> int:
     print(text)
     if examples:
         figure(examples, out)
+    page = write_results_page(
+        "smoothing", "Smoothing: what the CasADi smoother changes in RRT plans", [("", text)], intro=INTRO,
+        command=study_command("smoothing", argv), seeds=f"study seed {args.seed}", wall_seconds=time.perf_counter() - started,
+        figures=[out / "smoothing_effect.png"] if examples else [], pages_dir=args.pages,
+    )
+    print(f"results page {page}")
     print(f"wrote {out}/smoothing_effect.csv, smoothing_effect.md{'' if args.no_ablation else ', smoothing_ablation.csv'}, smoothing_effect.png")
     return 0
 

@@ -13,7 +13,9 @@ needs the ``anatomy`` extra) and writes the same files with an ``_mni`` suffix
 Trials run on :func:`needle_opt.experiments.runner.run_experiment` (parallel, resumable: ``OUT/table1.jsonl``,
 ``OUT/sweep.jsonl``); planning times are measured inside each worker.
 
-Run: ``python studies/table1_planner.py [--scene dbs|mni] [--trials 20] [--workers N] [--out results]``.
+Also writes the results page ``docs/results/table1.md`` (``table1_mni.md``; ``--pages``).
+
+Run: ``needle-opt study table1 [--scene dbs|mni] [--trials 20] [--workers N] [--out results]``.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import SCENES, check_scene, markdown_table, out_dir, run_script, write_csv
+from studies._common import SCENES, add_page_option, check_scene, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
 
 from needle_opt import Needle
 from rrt import RRTOptions, RRTPlanner
@@ -217,25 +219,60 @@ def figures(scene, out: Path, scene_name: str = "dbs") -> None:
 
 
 def main(argv=None, prog=None) -> int:
+    import time
+
+    started = time.perf_counter()
     args = parse_args(argv, prog)
     out = out_dir(args.out)
     scene = _scene(args.scene)  # built (or loaded from the cache) once before the workers start
     rows = table1(scene, args.trials, out, args.workers, args.scheduler, args.scene)
-    print(markdown_table(rows, ["row", "planner", "trials", "kmax_per_mm", "lambda", "avg_tree_nodes", "avg_cpu_time_s", "success_rate_pct", "median_time_s", "p95_time_s"]))
+    columns = ["row", "planner", "trials", "kmax_per_mm", "lambda", "avg_tree_nodes", "avg_cpu_time_s", "success_rate_pct", "median_time_s", "p95_time_s"]
+    print(markdown_table(rows, columns))
     x = _suffix(args.scene)
     written = [f"table1{x}.csv", f"table1{x}.md"]
+    sections = [("Table 1", TABLE1_TEXT + "\n\n" + markdown_table(rows, columns))]
+    shown = []
     if args.sweep_trials:
         sweep_rows = sweep(scene, args.sweep_trials, out, args.workers, args.scheduler, args.scene)
-        print(markdown_table(sweep_rows, ["lambda", "segment_length_mm", "success_rate_pct", "median_time_s", "p95_time_s"]))
+        sweep_columns = ["lambda", "segment_length_mm", "success_rate_pct", "median_time_s", "p95_time_s"]
+        print(markdown_table(sweep_rows, sweep_columns))
         written.append(f"sweep_bias_length{x}.csv/.png")
+        sections.append(("Goal bias and segment length", SWEEP_TEXT.format(trials=args.sweep_trials) + "\n\n" + markdown_table(sweep_rows, sweep_columns)))
+        shown.append(out / f"sweep_bias_length{x}.png")
     if args.figures:
         figures(scene, out, args.scene)
         written += [f"fig3_paths{x}.png", f"fig4_tree{x}.png"]
-    print(f"wrote {out}/" + ", ".join(written))
+        shown += [out / f"fig3_paths{x}.png", out / f"fig4_tree{x}.png"]
+    page = write_results_page(
+        f"table1{x}", f"Table 1: planning on {SCENE_TITLES[args.scene]}", sections,
+        intro=INTRO.format(trials=args.trials, scene=SCENE_TITLES[args.scene]),
+        command=study_command("table1", argv), seeds=f"study seed {STUDY_SEED} (sweep {STUDY_SEED + 1}); figures seed 3",
+        wall_seconds=time.perf_counter() - started, figures=shown, pages_dir=args.pages,
+    )
+    print(f"wrote {out}/" + ", ".join(written) + f"; results page {page}")
     return 0
 
 
-def parse_args(argv=None, prog=None) -> argparse.Namespace:
+INTRO = (
+    "The paper's Table 1 rows (κmax, goal bias λ), {trials} random targets per row drawn from the target region of "
+    "{scene}; the paper's Alg. 1 as printed (our implementation: L = 20 mm, 5000 samples) and needle-opt's default RRT "
+    "see the same targets and seeds. Times are wall seconds per plan on one core, measured inside each worker "
+    "(the paper: Matlab on a Core 2). Every needle-opt success is verified independently."
+)
+TABLE1_TEXT = (
+    "Averages over successful runs, as in the paper; `avg_tree_nodes` is the paper's \"iterations\"; medians and 95th "
+    "percentiles over all trials. The paper's rows 4 and 5 have the same parameters. From a fixed heading, a straight "
+    "step towards a random sample satisfies eq. (1) only inside a cone of half-angle asin(κmax·L/2), so Alg. 1 as printed "
+    "rejects almost every sample; needle-opt's RRT leaves the heading at the target free and connects every new node to "
+    "the entry zone with one feasible arc."
+)
+SWEEP_TEXT = (
+    "needle-opt's RRT at κmax = 1/25 mm⁻¹, {trials} trials per cell, at most 3000 samples: success and time against the "
+    "goal bias λ and the segment length L. λ = 1 (pure greedy) shows the local minimum the paper describes."
+)
+
+
+def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options; ``--trials`` also sizes the sweep unless ``--sweep-trials`` is given."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene", default="dbs", help=f"one of {', '.join(SCENES)}: dbs (the embedded scene, default) or mni (the MNI-template brain, left STN)")
@@ -245,7 +282,13 @@ def parse_args(argv=None, prog=None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
-    args = parser.parse_args(argv)
+    add_page_option(parser)
+    return parser
+
+
+def parse_args(argv=None, prog=None) -> argparse.Namespace:
+    """The study's options, checked."""
+    args = build_parser(prog).parse_args(argv)
     check_scene(args.scene)  # here, not as argparse choices: a bad name is one line (exit 2)
     if args.sweep_trials is None:
         args.sweep_trials = args.trials

@@ -16,7 +16,9 @@ planned trajectories, like the paper's Figs. 6–7), ``table2_error_along_depth.
 
 Runs on :func:`needle_opt.experiments.runner.run_experiment` (parallel, resumable: ``OUT/table2.jsonl``).
 
-Run: ``python studies/table2_lookahead.py [--trials 20] [--workers N] [--out results]``.
+Also writes the results page ``docs/results/table2.md`` (``--pages``).
+
+Run: ``needle-opt study table2 [--trials 20] [--workers N] [--out results]``.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir, run_script, write_csv
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
 
 LOOKAHEADS = (0.0, 3.0, 6.0, 9.0)
 #: The paper's Table 2: (path, L) -> ((true mean, sd), (estimated mean, sd), (final mean, sd)), mm.
@@ -155,13 +157,30 @@ def figures(scene, rows, examples, out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None, prog=None) -> None:
+def build_parser(prog=None) -> argparse.ArgumentParser:
+    """The study's options."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trials", type=int, default=20, help="trials per cell (default 20, as the paper)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
-    parser.add_argument("--out", default="results")
-    args = parser.parse_args(argv)
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
+    add_page_option(parser)
+    return parser
+
+
+FIGURES = ("fig6_lookdown.png", "fig7_lookahead.png", "table2_error_along_depth.png", "table2_summary.png")
+INTRO = (
+    "Paths A and B are the shipped reference paths (below and above the caudate head). {trials} trials per row, "
+    "σ = 1 mm imaging, κmax = 1/25 mm⁻¹, the literal duty-cycled needle, an entry deviation of 1 mm per axis and "
+    "0.05 rad, and the same seeds for every L. Columns are mean ± sd in mm: the true and EKF-estimated distance to the "
+    "path averaged along the insertion, and the final distance to the target. `needle-opt` is "
+    "`mpc.LookAheadController` with its defaults (curvature feed-forward); `Alg. 2 literal` the same gains without "
+    "feed-forward. The loop is the paper's: the plain EKF (`SimConfig(adaptive=False)`)."
+)
+
+
+def main(argv=None, prog=None) -> None:
+    args = build_parser(prog).parse_args(argv)
     out = out_dir(args.out)
     start = time.perf_counter()
     rows, examples = run(args.trials, out, args.workers, args.scheduler)
@@ -173,8 +192,14 @@ def main(argv=None, prog=None) -> None:
     from needle_opt import dbs_scene
 
     figures(dbs_scene(), rows, examples, out)
+    page = write_results_page(
+        "table2", "Table 2: look-ahead path following", [("Table 2", markdown_table(table))],
+        intro=INTRO.format(trials=args.trials), command=study_command("table2", argv),
+        seeds=f"study seed {STUDY_SEED}; trial seeds paired by path across L and controller",
+        wall_seconds=time.perf_counter() - start, figures=[out / f for f in FIGURES], pages_dir=args.pages,
+    )
     print(text)
-    print(f"wrote {out}/table2.csv, table2.md, fig6_lookdown.png, fig7_lookahead.png, table2_error_along_depth.png, table2_summary.png")
+    print(f"wrote {out}/table2.csv, table2.md, " + ", ".join(FIGURES) + f"; results page {page}")
     print(f"study time {time.perf_counter() - start:.1f} s")
 
 

@@ -1,4 +1,4 @@
-"""Validate the odds (issue 17): per plan, ``estimate_success`` predicts the reached rate from N
+"""Validate the odds: per plan, ``estimate_success`` predicts the reached rate from N
 insertions, then N *fresh* insertions (another study seed) observe it; the table says whether each
 observed rate lies inside the predicted Wilson interval, with the two-proportion test's p-value.
 
@@ -7,11 +7,13 @@ with probability ~0.83 even when the prediction is right (the difference of two 
 sqrt(2) times the spread of one), so a miss now and then is expected; the p-value says how
 surprising each difference is.
 
-Plans: the controller study's (``studies/compare_controllers.py``, written to ``OUT/paths``).
+Plans: the controller study's (``needle-opt study controllers``, written to ``OUT/paths``).
 Fault models give rates away from 0 and 100 %: ``nominal`` faults with a tight target tolerance,
 and ``kmax-20%`` (the needle bends 20 % less than modelled) with a looser one.
 
-Run: ``python studies/validate_odds.py [--n 200] [--plans A,B,T00] [--fault nominal] [--tolerance 0.5] [--out results]``.
+Writes the results page ``docs/results/odds.md`` (``odds_kmax-20%.md`` for that fault; ``--pages``).
+
+Run: ``needle-opt study odds [--n 200] [--plans A,B,T00] [--fault nominal] [--tolerance 0.5] [--out results]``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import math
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir, run_script
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_results_page
 
 
 def validate(plan, config, n: int, seed: list) -> dict:
@@ -48,15 +50,33 @@ def validate(plan, config, n: int, seed: list) -> dict:
     }
 
 
-def main(argv=None, prog=None) -> None:
+def build_parser(prog=None) -> argparse.ArgumentParser:
+    """The study's options."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--n", type=int, default=200, help="insertions predicted and observed, each")
-    parser.add_argument("--plans", default="A,B,T00", help="comma-separated plan names of the controller study")
-    parser.add_argument("--fault", default="nominal", choices=("nominal", "kmax-20%"))
-    parser.add_argument("--tolerance", type=float, default=0.5, help="target tolerance of 'reached', mm")
-    parser.add_argument("--seed", type=int, default=17)
-    parser.add_argument("--out", default="results")
-    args = parser.parse_args(argv)
+    parser.add_argument("--n", type=int, default=200, help="insertions predicted and observed, each (default: %(default)s)")
+    parser.add_argument("--plans", default="A,B,T00", help="comma-separated plan names of the controller study (default: %(default)s)")
+    parser.add_argument("--fault", default="nominal", choices=("nominal", "kmax-20%"), help="fault model of the insertions: nominal, or the needle bending 20 %% less than modelled (default: %(default)s)")
+    parser.add_argument("--tolerance", type=float, default=0.5, help="target tolerance of 'reached', mm (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=17, help="study seed (default: %(default)s)")
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
+    add_page_option(parser)
+    return parser
+
+
+INTRO = (
+    "Per plan, `needle_opt.experiments.odds.estimate_success` predicts the reached rate from {n} simulated insertions "
+    "(look-ahead L=6), then {n} fresh insertions (another seed) observe it. With both rates sampled at the same N, an "
+    "observed rate falls inside the predicted 95 % Wilson interval with probability ~0.83 even when the prediction is "
+    "right (the difference of two estimates has √2 times the spread of one), so a miss now and then is expected; the "
+    "two-proportion p-value says how surprising each difference is. Fault model: {fault}; target tolerance {tolerance} mm."
+)
+
+
+def main(argv=None, prog=None) -> None:
+    import time
+
+    started = time.perf_counter()
+    args = build_parser(prog).parse_args(argv)
     from needle_opt import load_plan
     from needle_opt.loop.plant import PlantOptions
     from needle_opt.loop.simulate import SimConfig
@@ -75,6 +95,12 @@ def main(argv=None, prog=None) -> None:
         rows.append(row)
         print(markdown_table(rows[-1:]) if index == 0 else markdown_table(rows[-1:]).splitlines()[-1], flush=True)
     print("\n" + markdown_table(rows))
+    page = write_results_page(
+        "odds" if args.fault == "nominal" else f"odds_{args.fault}", f"The odds, validated ({args.fault})", [("", markdown_table(rows))],
+        intro=INTRO.format(n=args.n, fault=args.fault, tolerance=args.tolerance), command=study_command("odds", argv),
+        seeds=f"study seed {args.seed}: predicted [seed, plan, 1], observed [seed, plan, 2]", wall_seconds=time.perf_counter() - started, pages_dir=args.pages,
+    )
+    print(f"results page {page}")
 
 
 if __name__ == "__main__":

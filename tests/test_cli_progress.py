@@ -56,18 +56,22 @@ def test_quiet_writes_nothing():
     assert progress.done().startswith("done in ")
 
 
-def test_the_command_clock_starts_with_the_process():
+def test_the_command_clock_counts_this_process_only():
+    """The clock starts at the import of needle_opt (imports counted), not at the process id's start:
+    a shell that sleeps and then ``exec``-s the command passes its own time on in /proc."""
+    import shlex
     import subprocess
     import sys
-
-    # load progress.py on its own (stdlib only) so the child does not spend seconds importing numpy
-    from needle_opt.app import progress as module
+    import time
 
     code = (
-        "import importlib.util, time; time.sleep(1.0); "
-        f"spec = importlib.util.spec_from_file_location('p', {module.__file__!r}); m = importlib.util.module_from_spec(spec); "
-        "spec.loader.exec_module(m); print(m.process_age())"
+        "import time; t0 = time.perf_counter(); from needle_opt.app.progress import process_age; imported = time.perf_counter() - t0; "
+        "time.sleep(0.5); print(process_age(), imported + 0.5)"
     )
-    age = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
-    assert age >= 1.0  # the sleep before the call is counted, not only what follows it
+    began = time.perf_counter()
+    out = subprocess.run(["sh", "-c", f"sleep 1.5; exec {shlex.quote(sys.executable)} -c {shlex.quote(code)}"], capture_output=True, text=True, check=True).stdout
+    wall = time.perf_counter() - began
+    age, lower = map(float, out.split())
+    assert age >= lower - 0.05  # the imports and the sleep after them are counted (less finding the package)
+    assert age <= wall - 1.5  # the shell's sleep before exec is not (it was with the /proc start time)
     assert Progress(io.StringIO(), age=5.0).elapsed >= 5.0

@@ -492,6 +492,8 @@ STUDIES = {
     "table2": "studies.table2_lookahead",
     "controllers": "studies.compare_controllers",
     "smoothing": "studies.smoothing_effect",
+    "convergence": "studies.adaptive_convergence",
+    "odds": "studies.validate_odds",
     "mni": "studies.mni_scene",
 }
 
@@ -499,20 +501,104 @@ STUDIES = {
 STUDY_HELP = {
     "table1": "planner success and time (the paper's Table 1) and a goal-bias / step-length sweep",
     "table2": "look-ahead path following (the paper's Table 2)",
-    "controllers": "look-ahead law vs MPC, nominal and under faults",
+    "controllers": "look-ahead law vs MPC, nominal and under faults (--adaptive: learning the needle and replanning)",
     "smoothing": "what smoothing changes in RRT plans (length, curvature, clearance)",
+    "convergence": "how fast the needle-learning filter finds the needle's curvature scale and torsional lag",
+    "odds": "a plan's predicted success probability against fresh simulated insertions",
     "mni": "plan, smooth and steer in the MNI-template brain (needs needle-opt[anatomy])",
+    "all": "every study at its default size: regenerates every results page and figure (docs/results/)",
 }
 
+#: What ``needle-opt study all`` runs, in order: (run name, study, the study's options). Each run
+#: writes one results page; the runs on the MNI-template brain need the anatomy extra.
+ALL_RUNS = (
+    ("table1", "table1", ()),
+    ("table1-mni", "table1", ("--scene", "mni")),
+    ("table2", "table2", ()),
+    ("smoothing", "smoothing", ()),
+    ("controllers", "controllers", ()),
+    ("adaptive", "controllers", ("--adaptive",)),
+    ("controllers-mni", "controllers", ("--scene", "mni")),
+    ("convergence", "convergence", ()),
+    ("odds", "odds", ()),
+    ("mni", "mni", ()),
+)
+#: ``study all --quick``: the smallest sizes, to check the whole pipeline in minutes (not results).
+QUICK_OPTIONS = {
+    "table1": ("--trials", "1", "--sweep-trials", "0"),
+    "table1-mni": ("--trials", "1", "--sweep-trials", "0", "--no-figures"),
+    "table2": ("--trials", "1"),
+    "smoothing": ("--trials", "1", "--no-ablation"),
+    "controllers": ("--trials", "1", "--targets", "0", "--faults", "nominal"),
+    "adaptive": ("--trials", "1", "--targets", "0", "--faults", "nominal", "--loops", "EKF,adaptive"),
+    "controllers-mni": ("--trials", "1", "--targets", "0", "--faults", "nominal"),
+    "convergence": ("--trials", "1"),
+    "odds": ("--n", "2", "--plans", "A"),
+    "mni": ("--trials", "1", "--workers", "1", "--no-figure"),
+}
+_MNI_RUNS = ("table1-mni", "controllers-mni", "mni")
 
-def run_study(name: str, argv: Sequence[str], progress) -> int:
+
+def _all_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="needle-opt study all",
+        description="Run every study at its default size, one after the other, and regenerate every results page "
+        "and figure (docs/results/ of a source checkout). Trials resume from OUT/*.jsonl after an interruption.",
+        epilog="runs: " + "; ".join(f"{name}: needle-opt study {study} {' '.join(options)}".rstrip() for name, study, options in ALL_RUNS),
+    )
+    parser.add_argument("--out", default="results", help="output folder of every study (default: %(default)s)")
+    parser.add_argument("--pages", default=None, help="folder of the results pages (default: docs/results of the source checkout)")
+    parser.add_argument("--workers", type=_count, default=None, help="processes of the studies that run in parallel (default: all cores)")
+    parser.add_argument("--only", default=None, metavar="RUNS", help="comma-separated subset of the runs (names in the list below)")
+    parser.add_argument("--quick", action="store_true", help="the smallest sizes, to check the pipeline (the pages then show the small command)")
+    return parser
+
+
+def run_all_studies(argv: Sequence[str], progress) -> int:
+    """``needle-opt study all``: every run of :data:`ALL_RUNS`, each writing its results page."""
+    import importlib
+
+    args = _all_parser().parse_args(list(argv))
+    names = [name for name, _, _ in ALL_RUNS]
+    chosen = names if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
+    unknown = [n for n in chosen if n not in names]
+    if unknown:
+        raise InvalidInputError(f"--only: unknown run(s) {unknown}; choose from {names}")
+    if any(n in _MNI_RUNS for n in chosen):
+        from needle_opt.world.scenes import require_anatomy
+
+        require_anatomy("the MNI-brain runs of 'study all'; leave them out with --only")
+    for name, study, options in ALL_RUNS:
+        if name not in chosen:
+            continue
+        argv_study = list(QUICK_OPTIONS[name] if args.quick else options)
+        if args.quick and "--scene" in options:
+            argv_study = list(options) + argv_study
+        argv_study += ["--out", args.out]
+        if args.pages is not None:
+            argv_study += ["--pages", args.pages]
+        parser = importlib.import_module(STUDIES[study]).build_parser()
+        if args.workers is not None and "--workers" not in argv_study and any("--workers" in a.option_strings for a in parser._actions):
+            argv_study += ["--workers", str(args.workers)]
+        print(f"== needle-opt study {study} {' '.join(argv_study)}", flush=True)
+        run_study(study, argv_study, progress, closing=False)
+    print(progress.done())
+    return 0
+
+
+def run_study(name: str, argv: Sequence[str], progress, closing: bool = True) -> int:
     """``needle-opt study NAME [options]``: the study parses its own options (``--help`` lists them)."""
     import importlib
     import logging
 
+    if name == "all":
+        return run_all_studies(argv, progress)
+
     try:
         module = importlib.import_module(STUDIES[name])
     except ModuleNotFoundError as exc:
+        if exc.name in ("nibabel", "nilearn", "trimesh"):
+            raise InvalidInputError(f"{exc.name} is not installed (study {name}): install the anatomy extra with pip install 'needle-opt[anatomy]'") from None
         raise InvalidInputError(f"study {name!r} needs the studies package of a source install ({exc})") from None
     argv = [a for a in argv if a != "--"]  # 'study NAME -- OPTIONS' (the old form) still works
     _figure_backend()
@@ -527,7 +613,8 @@ def run_study(name: str, argv: Sequence[str], progress) -> int:
         return 0
     with progress.stage(f"study {name}"):
         module.main(list(argv), prog=f"needle-opt study {name}")
-    print(progress.done())
+    if closing:
+        print(progress.done())
     return 0
 
 
@@ -694,7 +781,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
-    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
+    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip torsional backlash, deg, 0 to 180 (the API: PlantOptions.torsional_lag, rad) (default: %(default)s)")
     simulate.add_argument("--estimator", choices=list(ESTIMATORS), default="switch",
                           help="switch: the model bank's switch (the library default); mixture: its mixture from the first frame; "
                                "grid: the curvature-scale bank, for a needle not calibrated in the tissue; ekf: the plain pose EKF (default: %(default)s)")
@@ -710,7 +797,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Trials run in parallel and resume from OUT/*.jsonl after an interruption.",
         epilog="studies: " + "; ".join(f"{k}: {v}" for k, v in STUDY_HELP.items()),
     )
-    study.add_argument("name", choices=sorted(STUDIES), help="which study")
+    study.add_argument("name", choices=sorted(STUDIES) + ["all"], help="which study ('all': every study, every results page)")
     study.add_argument("options", nargs=argparse.REMAINDER, help="the study's options (see needle-opt study NAME --help)")
     study.set_defaults(func=cmd_study)
 
@@ -759,7 +846,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     progress = Progress(age=process_age() if argv is None else 0.0)
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        if len(argv) >= 2 and argv[0] == "study" and argv[1] in STUDIES:
+        if len(argv) >= 2 and argv[0] == "study" and (argv[1] in STUDIES or argv[1] == "all"):
             # the study owns its options (and their --help); nothing of them is parsed here
             return run_study(argv[1], argv[2:], progress)
         parser = build_parser()

@@ -10,7 +10,6 @@ command began.
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
@@ -21,19 +20,15 @@ __all__ = ["Progress", "process_age"]
 
 
 def process_age() -> float:
-    """Seconds since this process started (interpreter start-up and imports included), 0 if unknown.
+    """Seconds since this process imported needle_opt (imports of numpy, CasADi and matplotlib included).
 
-    Read from ``/proc`` (Linux): a command's "done in" must count what the user waited for, and a
-    CLI spends seconds importing numpy, CasADi and matplotlib before ``main`` runs."""
-    try:
-        with open("/proc/self/stat") as handle:
-            # field 22 (starttime, clock ticks after boot); split after the ")" closing the command name
-            ticks = int(handle.read().rsplit(")", 1)[1].split()[19])
-        with open("/proc/uptime") as handle:
-            uptime = float(handle.read().split()[0])
-        return max(0.0, uptime - ticks / os.sysconf("SC_CLK_TCK"))
-    except (OSError, ValueError, IndexError):
-        return 0.0
+    A command's "done in" must count what the user waited for, and a CLI spends seconds importing
+    before ``main`` runs. The clock starts at the first import of needle_opt, not at the process's
+    start in ``/proc``: a process id can carry the time of a shell that ran other commands and then
+    ``exec``-ed this one. The interpreter's own start-up before that import (~0.02 s) is not counted."""
+    import needle_opt
+
+    return max(0.0, time.perf_counter() - needle_opt._IMPORTED_AT)
 
 
 class Progress:

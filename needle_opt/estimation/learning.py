@@ -339,6 +339,8 @@ class AdaptiveNeedleEKF:
         The needle (its nominal κmax decides which steps spin, and scales the estimate).
     options : AdaptiveOptions, optional
 
+    Notes
+    -----
     The protocol methods (:meth:`reset`, :meth:`predict`, :meth:`update`) return the current
     :class:`NeedleEstimate`; the outcome of the last update (accepted or gated, Mahalanobis
     distance) is :attr:`last_update`.

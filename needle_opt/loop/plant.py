@@ -156,6 +156,8 @@ class NeedlePlant:
             Also return the executed tip motion (:class:`~needle_opt.model.motion.Motion`: exact at any
             arc length, the same pieces this plant composed), for the judge.
 
+        Notes
+        -----
         Curvature noise saturates at the true natural curvature in either bending direction: a
         bevel cannot bend more than it does without rotation.
         """

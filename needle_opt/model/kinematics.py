@@ -68,6 +68,8 @@ class Pose(FrozenState):
         Orientation, scalar-last. A near-unit quaternion (norm within 1e-3 of 1) is normalised;
         a zero, non-finite or clearly non-unit one raises :class:`InvalidInputError`.
 
+    Notes
+    -----
     The arrays are stored read-only (views of read-only copies, so ``setflags(write=True)``
     raises too), so a pose can be shared safely.
     """

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["mni_dbs_scene", "mni_segmentation"]
+__all__ = ["mni_dbs_scene", "mni_segmentation", "require_anatomy"]
 
 
 def mni_dbs_scene(side: str = "left", **kwargs: Any):
@@ -24,3 +24,12 @@ def mni_segmentation(**kwargs: Any):
     from needle_opt.world.scenes.mni import mni_segmentation as build
 
     return build(**kwargs)
+
+
+def require_anatomy(need: str = "the MNI scene") -> None:
+    """Raise a ScenarioError with the install command unless the ``anatomy`` extra (nibabel,
+    nilearn, trimesh) is installed; ``need`` says what needs it."""
+    from needle_opt._files import optional_import
+
+    for module in ("nibabel", "nilearn", "trimesh"):
+        optional_import(module, need)

@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from needle_opt._files import optional_import
 from needle_opt.errors import ScenarioError
 from needle_opt.world.shapes.grid import cache_dir, file_sha256
 
@@ -71,10 +72,7 @@ _SCENE_FILE_VERSION = 2
 
 def template_files() -> dict[str, FilePath]:
     """Paths of the ICBM152 2009a T1 / GM / WM maps inside the installed nilearn."""
-    try:
-        import nilearn
-    except ImportError:  # pragma: no cover - the optional extra
-        raise ScenarioError("the MNI scene needs nilearn and nibabel: pip install 'needle-opt[anatomy]'") from None
+    nilearn = optional_import("nilearn", "the MNI scene")
     data = FilePath(nilearn.__file__).parent / "datasets" / "data"
     files = {k: data / f"mni_icbm152_{k}_tal_nlin_sym_09a_converted.nii.gz" for k in ("t1", "gm", "wm")}
     missing = [str(f) for f in files.values() if not f.exists()]
@@ -118,7 +116,7 @@ _SEGMENTATION: dict[str, MNISegmentation] = {}
 
 def mni_segmentation() -> MNISegmentation:
     """Segment the template (see the module docstring); memoised per process (~3 s the first time)."""
-    import nibabel
+    nibabel = optional_import("nibabel", "the MNI scene")
     from scipy import ndimage
 
     files = template_files()
@@ -190,7 +188,7 @@ def _entry_center(seg: MNISegmentation, side: str, target: np.ndarray) -> np.nda
 def write_mni_scene(side: str = "left", directory: str | os.PathLike[str] | None = None) -> FilePath:
     """Write the side's label map (cropped to the workspace), its licence notice and ``scene.toml``
     into ``directory`` (default: the cache, under the segmentation's hash); returns the TOML path."""
-    import nibabel
+    nibabel = optional_import("nibabel", "the MNI scene")
 
     if side not in TARGETS:
         raise ScenarioError(f"side must be 'left' or 'right', got {side!r}")

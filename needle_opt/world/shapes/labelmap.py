@@ -193,6 +193,8 @@ class LabelMap(Shape):
     name : str
         Label for reports.
 
+    Notes
+    -----
     ``distance_error`` (mm) bounds ``|_sdf - true|`` (see the module docstring); the grid is cached
     on disk by the file's content hash, the labels and the dilation.
     """
