@@ -5,7 +5,8 @@
   page a study writes), so ``mkdocs build --strict`` never fails on a page it does not list;
 * ``on_pre_build``: ``docs/reference/cli.md`` is regenerated from the argument parsers when stale;
 * ``on_files``: the API reference pages (one per package room, every public module of it) are
-  generated from the source tree, so a new module is documented without editing the docs.
+  generated from the source tree, so a new module is documented without editing the docs;
+* ``on_page_markdown``: the results index lists the results pages present, with the command of each.
 """
 
 from __future__ import annotations
@@ -140,3 +141,25 @@ def on_files(files, config, **kwargs):
     for page, title, package, first, exclude in API_PAGES:
         files.append(File.generated(config, f"reference/api/{page}.md", content=api_page(title, package, first, exclude)))
     return files
+
+
+RESULTS_MARKER = "<!-- results-pages"
+
+
+def results_table(docs: Path = DOCS) -> str:
+    """Markdown table of the results pages present: title (linked) and the command that wrote it."""
+    rows = []
+    for page in results_pages(docs):
+        text = (docs / page).read_text(encoding="utf-8")
+        command = next((line.split("|")[2].strip() for line in text.splitlines() if line.startswith("| command |")), "")
+        rows.append(f"| [{_title(docs / page)}]({Path(page).name}) | {command} |")
+    if not rows:
+        return "No results pages yet: run `needle-opt study all`."
+    return "| page | written by |\n|---|---|\n" + "\n".join(rows)
+
+
+def on_page_markdown(markdown, page, config, files, **kwargs):
+    if page.file.src_uri == "results/index.md" and RESULTS_MARKER in markdown:
+        head, _, tail = markdown.partition(RESULTS_MARKER)
+        return head + results_table() + tail.partition("-->")[2]
+    return markdown

@@ -1,5 +1,6 @@
-"""Study scripts that reproduce the paper's tables and compare methods (CSV/markdown + PNG).
+"""Study scripts that reproduce the paper's tables and compare methods (CSV/markdown + PNG + a results page).
 
-Run one as ``python studies/NAME.py`` or ``needle-opt study NAME``; each accepts ``--trials``,
-``--workers``, ``--out`` and (where it runs many trials) ``--scheduler`` for a Dask cluster.
+Run one as ``needle-opt study NAME`` (``needle-opt study NAME --help`` lists its options) and all of
+them, at their default sizes, as ``needle-opt study all``; each writes ``docs/results/<study>.md``
+with its provenance (``studies._common.write_results_page``).
 """

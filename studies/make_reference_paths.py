@@ -1,4 +1,6 @@
-"""Regenerate the reference paths A and B shipped in ``needle_opt/scenes`` (plan + smooth, fixed seeds).
+"""Regenerate the reference paths A and B shipped in ``needle_opt/world/scenes`` (plan + smooth, fixed seeds).
+
+A maintenance tool for the shipped data, not a study (``needle-opt study all`` does not run it).
 
     python studies/make_reference_paths.py            # check the shipped files reproduce
     python studies/make_reference_paths.py --write    # overwrite them

@@ -164,3 +164,17 @@ def test_argument_errors_are_one_line_with_exit_2(argv, capsys):
         main(argv)
     assert exc.value.code == 2
     _one_line(capsys.readouterr().err)
+
+
+def test_a_missing_extra_is_one_line_with_the_install_command(tmp_path, monkeypatch, capsys):
+    import sys
+
+    import needle_opt.world.scenes.mni as mni
+
+    monkeypatch.setitem(sys.modules, "nibabel", None)  # import nibabel raises ImportError, as when not installed
+    monkeypatch.setattr(mni, "_SEGMENTATION", {})
+    assert main(["scene", "build", "mni", "--out", str(tmp_path / "mni")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nibabel is not installed" in err[0] and err[0].endswith("pip install 'needle-opt[anatomy]'")
+    assert main(["study", "all", "--only", "mni"]) == 2
+    assert capsys.readouterr().err.strip().endswith("pip install 'needle-opt[anatomy]'")

@@ -571,9 +571,7 @@ def run_all_studies(argv: Sequence[str], progress) -> int:
     for name, study, options in ALL_RUNS:
         if name not in chosen:
             continue
-        argv_study = list(QUICK_OPTIONS[name] if args.quick else options)
-        if args.quick and "--scene" in options:
-            argv_study = list(options) + argv_study
+        argv_study = list(options) + list(QUICK_OPTIONS[name] if args.quick else ())
         argv_study += ["--out", args.out]
         if args.pages is not None:
             argv_study += ["--pages", args.pages]

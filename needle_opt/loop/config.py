@@ -68,8 +68,8 @@ class SimConfig:
         filter alone), whose :class:`~needle_opt.estimation.NeedleEstimate` lets the
         controllers use the estimated κ and roll once the data show the needle is off-nominal
         (``needle_filter.model_selection``; ``"grid"`` runs
-        :class:`~needle_opt.estimation.CurvatureScaleBank` instead). False: the plain pose EKF,
-        exactly as before the switch existed.
+        :class:`~needle_opt.estimation.CurvatureScaleBank` instead). False: the plain pose EKF
+        (the paper's loop).
     needle_filter : AdaptiveOptions
         Priors and random walks of the needle parameters (its ``pose`` part is replaced by
         :meth:`filter_options`, as for the plain EKF).

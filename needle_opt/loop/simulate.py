@@ -154,8 +154,9 @@ def simulate(
         the same noise sequence).
     estimator : Estimator, optional
         ``reset(entry_pose)``, ``predict(command)``, ``update(measurement or None) -> Pose``;
-        default: :class:`~needle_opt.estimation.NeedleEKF` with ``config.filter_options()``.
-
+        default: the estimator of kind :meth:`SimConfig.estimator_kind() <needle_opt.loop.config.SimConfig.estimator_kind>`
+        (with the default ``SimConfig``: the needle model bank's switch, ``"switch"``; the plain
+        pose EKF with ``SimConfig(adaptive=False)``).
     replanner : Replanner, optional
         ``replan(estimate, remaining_length, plan, rng) -> ReplanResult`` (``rrt.TargetTreeReplanner``
         or ``rrt.ArcReplanner``), and optionally ``prepare(plan)`` (called once before the insertion,

@@ -1,0 +1,77 @@
+"""Results pages: each study writes docs/results/<study>.md with its provenance, and
+``needle-opt study all`` regenerates them."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from needle_opt import __version__
+from needle_opt.app.cli import ALL_RUNS, QUICK_OPTIONS, STUDIES, main
+
+PROVENANCE = ("command", "seeds", "needle-opt version", "git commit", "date (UTC)", "machine", "wall time")
+
+
+def _provenance(text: str) -> dict[str, str]:
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 2 and cells[0] in PROVENANCE:
+            rows[cells[0]] = cells[1]
+    return rows
+
+
+def test_a_results_page_carries_its_provenance_and_its_figures(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from studies._common import study_command, write_results_page
+
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [0, 1])
+    figure = tmp_path / "out" / "curve.png"
+    figure.parent.mkdir()
+    fig.savefig(figure)
+    plt.close(fig)
+    command = study_command("table2", ["--trials", "3", "--out", "my results"])
+    assert command == "needle-opt study table2 --trials 3 --out 'my results'"  # the exact, re-runnable command
+    page = write_results_page("table2", "Table 2", [("Table", "| a |\n|---|\n| 1 |"), ("", "text")], command=command, seeds="study seed 2",
+                              wall_seconds=12.34, figures=[figure, tmp_path / "absent.png"], pages_dir=tmp_path / "pages", intro="What it measures.")
+    text = page.read_text()
+    rows = _provenance(text)
+    assert list(rows) == list(PROVENANCE)
+    assert rows["command"] == f"`{command}`" and rows["seeds"] == "study seed 2" and rows["needle-opt version"] == __version__
+    assert re.fullmatch(r"[0-9a-f]{40}( \+ uncommitted changes)?|not a git checkout", rows["git commit"])
+    assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d", rows["date (UTC)"]) and "CPUs" in rows["machine"] and rows["wall time"] == "12.3 s"
+    assert text.startswith("# Table 2\n\nWhat it measures.") and "## Table\n\n| a |" in text
+    assert (tmp_path / "pages" / "figures" / "curve.png").read_bytes() == figure.read_bytes()
+    assert "![curve](figures/curve.png)" in text and "absent" not in text
+
+
+def test_outside_a_checkout_the_commit_says_so(tmp_path):
+    from studies._common import git_commit
+
+    assert git_commit(tmp_path) == "not a git checkout"
+
+
+def test_study_all_covers_every_study_and_takes_a_quick_size():
+    studies = {study for _, study, _ in ALL_RUNS}
+    assert studies == set(STUDIES)  # every study writes at least one page in 'study all'
+    assert set(QUICK_OPTIONS) == {name for name, _, _ in ALL_RUNS}
+
+
+def test_study_all_refuses_an_unknown_run_in_one_line(capsys):
+    assert main(["study", "all", "--only", "table9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "table9" in err[0] and "table2" in err[0]
+
+
+@pytest.mark.slow
+def test_study_all_writes_each_page_with_the_command_that_made_it(tmp_path, capsys):
+    pages = tmp_path / "pages"
+    assert main(["study", "all", "--quick", "--only", "odds", "--out", str(tmp_path / "out"), "--pages", str(pages)]) == 0
+    text = (pages / "odds.md").read_text()
+    rows = _provenance(text)
+    assert rows["command"] == f"`needle-opt study odds --n 2 --plans A --out {tmp_path / 'out'} --pages {pages}`"
+    assert "| A | nominal |" in text  # the table of the run itself
+    assert "== needle-opt study odds" in capsys.readouterr().out
