@@ -83,7 +83,7 @@ def _first_paragraph(text: str | None) -> str:
 
 def render() -> str:
     """The CLI reference page (markdown)."""
-    from needle_opt.app.cli import STUDY_HELP, build_parser
+    from needle_opt.app.cli import STUDY_HELP, _all_parser, build_parser
 
     parser = build_parser()
     out = [
@@ -117,6 +117,11 @@ def render() -> str:
         if name == "study":
             out.extend(["Studies (`needle-opt study all` runs every one at its default size):", ""])
             out.extend(f"- `{k}`: {v}" for k, v in STUDY_HELP.items())
+            out.append("")
+            every = _all_parser()
+            out.extend([f"### `{every.prog}`", "", _cell(every.description), "", "```text", _usage(every), "```", "", options_table(every),
+                        "Runs, in order:", ""])
+            out.extend(f"- {_cell(run)}" for run in (every.epilog or "").removeprefix("runs: ").split("; "))
             out.append("")
             for study, study_parser in study_parsers().items():
                 out.extend([f"### `{study_parser.prog}`", "", _cell(_first_paragraph(study_parser.description)), "", "```text", _usage(study_parser), "```", "", options_table(study_parser)])

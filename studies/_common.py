@@ -107,7 +107,9 @@ def git_commit(folder: Path = _REPO) -> str:
         head = subprocess.run(["git", "-C", str(folder), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
         if head.returncode != 0:
             return "not a git checkout"
-        dirty = subprocess.run(["git", "-C", str(folder), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=10)
+        # the studies' own outputs (the results pages, the README's tables) do not make the code dirty
+        dirty = subprocess.run(["git", "-C", str(folder), "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                ":(exclude)docs/results", ":(exclude)README.md"], capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return "not a git checkout"
     return head.stdout.strip() + (" + uncommitted changes" if dirty.stdout.strip() else "")
@@ -143,6 +145,7 @@ def write_results_page(
     figures: Sequence[str | Path] = (),
     pages_dir: str | Path | None = None,
     intro: str = "",
+    headline: int = 0,
 ) -> Path:
     """Write the results page ``PAGES/<name>.md`` of a study run and copy its figures beside it.
 
@@ -166,6 +169,9 @@ def write_results_page(
         Folder of the pages (default :func:`default_pages_dir`).
     intro : str
         What the study measures (markdown), above the provenance table.
+    headline : int
+        Index of the section whose (first) table is the study's headline, the table the README
+        shows (``studies._readme``).
 
     Returns
     -------
@@ -182,9 +188,13 @@ def write_results_page(
     lines += ["| provenance | |", "|---|---|"]
     lines += [f"| {key} | {value} |" for key, value in provenance(command, seeds, wall_seconds)]
     lines.append("")
-    for heading, text in sections:
+    from studies._readme import HEADLINE, PAGES, refresh
+
+    for index, (heading, text) in enumerate(sections):
         if heading:
             lines += [f"## {heading}", ""]
+        if index == headline:
+            lines += [HEADLINE, ""]
         lines += [text.strip(), ""]
     shown = []
     for figure in figures:
@@ -199,6 +209,8 @@ def write_results_page(
         lines += ["## Figures", "", *[s + "\n" for s in shown]]
     page = pages / f"{name}.md"
     page.write_text("\n".join(lines).rstrip() + "\n")
+    if pages.resolve() == PAGES.resolve():
+        refresh(pages=pages)  # the README's headline tables follow the pages of the checkout
     return page
 
 

@@ -655,6 +655,27 @@ def summary(records: list[dict], nominal: tuple[str, str] = ("A", "B")) -> list[
     return rows
 
 
+def headline(records: list[dict]) -> list[dict]:
+    """One line per condition, pooled over every path: each controller's final error, mean (median),
+    and the share of trials that reached the target."""
+    rows = []
+    for fault in FAULTS:
+        row = {"condition": fault}
+        for controller in CONTROLLERS:
+            cell = [r for r in records if r["fault"] == fault and r["controller"] == controller]
+            if not cell:
+                continue
+            final = np.array([r["final_error"] for r in cell], dtype=float)
+            final = final[np.isfinite(final)]
+            reached = 100.0 * np.mean([bool(r["reached"]) for r in cell])
+            value = f"{final.mean():.2f} ({np.median(final):.2f})" if final.size else "n/a"
+            row[f"{controller}: final error, mm"] = value
+            row[f"{controller}: reached"] = f"{reached:.0f} %"
+        if len(row) > 1:
+            rows.append(row)
+    return rows
+
+
 def figures(records: list[dict], paths_dir: Path, out: Path, scene_name: str = "dbs") -> None:
     import matplotlib.pyplot as plt
 
@@ -829,7 +850,8 @@ def main(argv=None, prog=None) -> None:
     figures(records, paths_dir, out, args.scene)
     page = write_results_page(
         f"controllers{suffix}", "Controllers under faults" + ("" if args.scene == "dbs" else " in the MNI-template brain"),
-        [("", text.split("\n", 1)[1])],
+        [("Summary", f"Pooled over the {len(names)} paths; final error: mean (median).\n\n" + markdown_table(headline(records))),
+         ("Every condition, path group and controller", text.split("\n", 1)[1])],
         intro=INTRO.format(paths=len(names), nominal=" and ".join(nominal), random=len(names) - 2, trials=args.trials),
         command=study_command("controllers", argv), seeds=f"study seed {STUDY_SEED}; trial seeds paired by path and condition",
         wall_seconds=time.perf_counter() - start, figures=[out / f"controllers_final_error{suffix}.png", out / f"controllers_examples{suffix}.png"],

@@ -100,6 +100,27 @@ def summarise(results) -> dict:
     }
 
 
+def headline_rows(rows: list[dict]) -> list[dict]:
+    """One line per row of the paper's Table 1: the paper's, needle-opt's and Alg. 1's success and times."""
+    def pct(value):
+        return "–" if value != value else f"{value:.0f} %"
+
+    def sec(value):
+        return "–" if value != value else f"{value:.3g} s"
+
+    out = []
+    for number in sorted({r["row"] for r in rows}):
+        cell = {r["planner"]: r for r in rows if r["row"] == number}
+        paper, ours, alg1 = cell["paper (Matlab, Core 2)"], cell["needle-opt"], cell["paper Alg. 1 (ours)"]
+        out.append({
+            "row": number, "κmax (1/mm)": ours["kmax_per_mm"], "λ": ours["lambda"],
+            "paper: success / mean time": f"{pct(paper['success_rate_pct'])} / {sec(paper['avg_cpu_time_s'])}",
+            "needle-opt: success / mean / median time": f"{pct(ours['success_rate_pct'])} / {sec(ours['avg_cpu_time_s'])} / {sec(ours['median_time_s'])}",
+            "paper's Alg. 1 (ours): success": pct(alg1["success_rate_pct"]),
+        })
+    return out
+
+
 def table1(scene, trials: int, out: Path, workers=None, scheduler=None, scene_name: str = "dbs") -> list[dict]:
     from needle_opt.experiments.runner import run_experiment
 
@@ -230,7 +251,7 @@ def main(argv=None, prog=None) -> int:
     print(markdown_table(rows, columns))
     x = _suffix(args.scene)
     written = [f"table1{x}.csv", f"table1{x}.md"]
-    sections = [("Table 1", TABLE1_TEXT + "\n\n" + markdown_table(rows, columns))]
+    sections = [("Summary", markdown_table(headline_rows(rows))), ("Table 1", TABLE1_TEXT + "\n\n" + markdown_table(rows, columns))]
     shown = []
     if args.sweep_trials:
         sweep_rows = sweep(scene, args.sweep_trials, out, args.workers, args.scheduler, args.scene)

@@ -43,7 +43,7 @@ def test_a_results_page_carries_its_provenance_and_its_figures(tmp_path):
     assert rows["command"] == f"`{command}`" and rows["seeds"] == "study seed 2" and rows["needle-opt version"] == __version__
     assert re.fullmatch(r"[0-9a-f]{40}( \+ uncommitted changes)?|not a git checkout", rows["git commit"])
     assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d", rows["date (UTC)"]) and "CPUs" in rows["machine"] and rows["wall time"] == "12.3 s"
-    assert text.startswith("# Table 2\n\nWhat it measures.") and "## Table\n\n| a |" in text
+    assert text.startswith("# Table 2\n\nWhat it measures.") and "## Table\n\n<!-- headline -->\n\n| a |" in text
     assert (tmp_path / "pages" / "figures" / "curve.png").read_bytes() == figure.read_bytes()
     assert "![curve](figures/curve.png)" in text and "absent" not in text
 
@@ -68,10 +68,43 @@ def test_study_all_refuses_an_unknown_run_in_one_line(capsys):
 
 @pytest.mark.slow
 def test_study_all_writes_each_page_with_the_command_that_made_it(tmp_path, capsys):
-    pages = tmp_path / "pages"
-    assert main(["study", "all", "--quick", "--only", "odds", "--out", str(tmp_path / "out"), "--pages", str(pages)]) == 0
+    pages = tmp_path / "out" / "pages"  # --quick never writes over docs/results: its pages go to OUT/pages
+    assert main(["study", "all", "--quick", "--only", "odds", "--out", str(tmp_path / "out")]) == 0
     text = (pages / "odds.md").read_text()
     rows = _provenance(text)
     assert rows["command"] == f"`needle-opt study odds --n 2 --plans A --out {tmp_path / 'out'} --pages {pages}`"
     assert "| A | nominal |" in text  # the table of the run itself
     assert "== needle-opt study odds" in capsys.readouterr().out
+
+
+def test_the_commit_of_a_page_ignores_the_studies_own_outputs(tmp_path):
+    import subprocess
+
+    from studies._common import git_commit
+
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    for name in ("code.py", "README.md", "docs/results/table2.md"):
+        (tmp_path / name).write_text("one\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "one")
+    (tmp_path / "README.md").write_text("two\n")
+    (tmp_path / "docs" / "results" / "table2.md").write_text("two\n")
+    assert git_commit(tmp_path).endswith(tuple("0123456789abcdef"))  # a study rewriting pages and README: still clean
+    (tmp_path / "code.py").write_text("two\n")
+    assert git_commit(tmp_path).endswith(" + uncommitted changes")
+
+
+def test_every_committed_results_page_was_written_by_a_study_of_this_version():
+    from pathlib import Path
+
+    pages = sorted(p for p in (Path(__file__).resolve().parents[1] / "docs" / "results").glob("*.md") if p.name != "index.md")
+    for page in pages:
+        rows = _provenance(page.read_text())
+        assert list(rows) == list(PROVENANCE), page.name
+        assert rows["command"].startswith("`needle-opt study "), page.name
+        assert rows["needle-opt version"] == __version__, (page.name, "re-run: needle-opt study all")
+        assert "--quick" not in rows["command"] and "/pages" not in rows["command"], page.name

@@ -547,14 +547,14 @@ def _all_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="needle-opt study all",
         description="Run every study at its default size, one after the other, and regenerate every results page "
-        "and figure (docs/results/ of a source checkout). Trials resume from OUT/*.jsonl after an interruption.",
+        "and figure (docs/results/ of a source checkout) and the README's headline tables. Trials resume from OUT/*.jsonl after an interruption.",
         epilog="runs: " + "; ".join(f"{name}: needle-opt study {study} {' '.join(options)}".rstrip() for name, study, options in ALL_RUNS),
     )
     parser.add_argument("--out", default="results", help="output folder of every study (default: %(default)s)")
     parser.add_argument("--pages", default=None, help="folder of the results pages (default: docs/results of the source checkout)")
     parser.add_argument("--workers", type=_count, default=None, help="processes of the studies that run in parallel (default: all cores)")
     parser.add_argument("--only", default=None, metavar="RUNS", help="comma-separated subset of the runs (names in the list below)")
-    parser.add_argument("--quick", action="store_true", help="the smallest sizes, to check the pipeline (the pages then show the small command)")
+    parser.add_argument("--quick", action="store_true", help="the smallest sizes, to check the pipeline in minutes: the pages go to OUT/pages unless --pages is given, never over the results pages")
     return parser
 
 
@@ -568,6 +568,8 @@ def run_all_studies(argv: Sequence[str], progress) -> int:
     unknown = [n for n in chosen if n not in names]
     if unknown:
         raise InvalidInputError(f"--only: unknown run(s) {unknown}; choose from {names}")
+    if args.quick and args.pages is None:
+        args.pages = str(FilePath(args.out) / "pages")  # a smoke test never overwrites the results of a full run
     if any(n in _MNI_RUNS for n in chosen):
         from needle_opt.world.scenes import require_anatomy
 
