@@ -85,7 +85,12 @@ _REPO = Path(__file__).resolve().parent.parent
 
 
 def default_pages_dir() -> Path:
-    """Where results pages go by default: ``docs/results`` of the source checkout, else ``./results-pages``."""
+    """Where results pages go by default: ``$NEEDLE_OPT_PAGES`` if set, else ``docs/results`` of the
+    source checkout, else ``./results-pages``."""
+    import os
+
+    if os.environ.get("NEEDLE_OPT_PAGES"):
+        return Path(os.environ["NEEDLE_OPT_PAGES"])
     docs = _REPO / "docs"
     return docs / "results" if (docs / "architecture.md").exists() else Path("results-pages")
 
@@ -216,4 +221,4 @@ def write_results_page(
 
 def add_page_option(parser) -> None:
     """The ``--pages DIR`` option every study has (where its results page goes)."""
-    parser.add_argument("--pages", default=None, help="folder of the results page and its figures (default: docs/results of the source checkout, else ./results-pages)")
+    parser.add_argument("--pages", default=None, help="folder of the results page and its figures (default: $NEEDLE_OPT_PAGES if set, else docs/results of the source checkout, else ./results-pages)")

@@ -26,7 +26,7 @@ BEGIN = "<!-- results: written from docs/results/ by the studies; edit the pages
 END = "<!-- /results -->"
 HEADLINE = "<!-- headline -->"
 #: Rows of a headline table shown in the README at most; the rest are on the page.
-MAX_ROWS = 8
+MAX_ROWS = 10
 #: The README's length limit: :func:`refresh` shows fewer rows per table rather than exceed it.
 MAX_README_LINES = 300
 

@@ -250,11 +250,15 @@ def main(argv=None, prog=None) -> None:
     out = out_dir(args.out)
     figure_file = Path(args.figure) if args.figure else out / "adaptive_convergence.png"
     runs = run(args.trials)
-    table = markdown_table(convergence(runs))
+    rows = convergence(runs)
+    table = markdown_table(rows)
+    # the headline: the first (the looser) criterion of each condition
+    first = [r for i, r in enumerate(rows) if i == 0 or r["condition"] != rows[i - 1]["condition"]]
     (out / "adaptive_convergence.md").write_text(table + "\n")
     figure(runs, figure_file)
     page = write_results_page(
-        "convergence", "Learning the needle: how fast the estimates converge", [("", table)],
+        "convergence", "Learning the needle: how fast the estimates converge",
+        [("Summary", markdown_table(first)), ("Every criterion", table)],
         intro=INTRO.format(trials=args.trials), command=study_command("convergence", argv),
         seeds=f"study seed {STUDY_SEED}", wall_seconds=time.perf_counter() - started, figures=[figure_file], pages_dir=args.pages,
     )

@@ -120,6 +120,19 @@ def summarise(records: list[dict]) -> list[dict]:
     return rows
 
 
+def headline(rows: list[dict]) -> list[dict]:
+    """The closed-loop rows of :func:`summarise` side by side (look-ahead, MPC), after the plans' success."""
+    value = {r["quantity"]: r["value"] for r in rows}
+
+    def cell(v):
+        return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+    out = [{"quantity": "RRT / smoothing success %", "look-ahead": f"{cell(value['RRT success %'])} / {cell(value['smoothing success % (of RRT successes)'])}", "MPC": ""}]
+    for quantity in ("mean error mean mm", "final error median mm", "reached %", "collisions (simulator judge)", "ventricle clearance min mm", "controller step median ms"):
+        out.append({"quantity": quantity, "look-ahead": cell(value[f"lookahead: {quantity}"]), "MPC": cell(value[f"mpc: {quantity}"])})
+    return out
+
+
 def write_figure(scene, plan, file: Path) -> None:
     """The segmentation on three slices (T1 background) with the plan's projection, entry zone and target."""
     import matplotlib.pyplot as plt
@@ -219,10 +232,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         mni_trial, [{"side": args.side}], trials=args.trials, seed=STUDY_SEED, results=out / "mni_scene.jsonl", workers=args.workers, description="MNI trials"
     )
     write_csv(out / "mni_scene.csv", [with_units({k: v for k, v in r.items() if not k.startswith("_")}) for r in records])
-    table = markdown_table(summarise(records))
+    summary = summarise(records)
+    table = markdown_table(summary)
     (out / "mni_scene.md").write_text(f"# MNI DBS scene ({args.side}), {len(records)} seeds\n\n" + table)
     page = write_results_page(
-        "mni" if args.side == "left" else f"mni_{args.side}", f"The MNI-template brain ({args.side} STN)", [("", table)],
+        "mni" if args.side == "left" else f"mni_{args.side}", f"The MNI-template brain ({args.side} STN)",
+        [("Summary", markdown_table(headline(summary))), ("Every quantity", table)],
         intro=INTRO.format(trials=args.trials, side=args.side), command=study_command("mni", argv),
         seeds=f"study seed {STUDY_SEED}; figure plan seed 0", wall_seconds=time.perf_counter() - started,
         figures=[figure] if args.draw else [], pages_dir=args.pages,

@@ -1,4 +1,5 @@
 import os
+import tempfile
 
 import numpy as np
 import pytest
@@ -9,6 +10,8 @@ settings.register_profile("needle-opt", derandomize=True, deadline=None)
 settings.load_profile("needle-opt")
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# Studies run by the tests write their results pages here, never over docs/results/ (nor the README).
+os.environ["NEEDLE_OPT_PAGES"] = tempfile.mkdtemp(prefix="needle-opt-pages-")
 
 
 def random_pose(rng: np.random.Generator):

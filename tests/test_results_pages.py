@@ -108,3 +108,13 @@ def test_every_committed_results_page_was_written_by_a_study_of_this_version():
         assert rows["command"].startswith("`needle-opt study "), page.name
         assert rows["needle-opt version"] == __version__, (page.name, "re-run: needle-opt study all")
         assert "--quick" not in rows["command"] and "/pages" not in rows["command"], page.name
+
+
+def test_studies_run_by_the_tests_never_write_over_the_results_pages(monkeypatch, tmp_path):
+    from pathlib import Path
+
+    from studies._common import default_pages_dir
+
+    assert default_pages_dir() != Path(__file__).resolve().parents[1] / "docs" / "results"  # conftest moved it
+    monkeypatch.setenv("NEEDLE_OPT_PAGES", str(tmp_path))
+    assert default_pages_dir() == tmp_path

@@ -551,7 +551,7 @@ def _all_parser() -> argparse.ArgumentParser:
         epilog="runs: " + "; ".join(f"{name}: needle-opt study {study} {' '.join(options)}".rstrip() for name, study, options in ALL_RUNS),
     )
     parser.add_argument("--out", default="results", help="output folder of every study (default: %(default)s)")
-    parser.add_argument("--pages", default=None, help="folder of the results pages (default: docs/results of the source checkout)")
+    parser.add_argument("--pages", default=None, help="folder of the results pages (default: $NEEDLE_OPT_PAGES if set, else docs/results of the source checkout)")
     parser.add_argument("--workers", type=_count, default=None, help="processes of the studies that run in parallel (default: all cores)")
     parser.add_argument("--only", default=None, metavar="RUNS", help="comma-separated subset of the runs (names in the list below)")
     parser.add_argument("--quick", action="store_true", help="the smallest sizes, to check the pipeline in minutes: the pages go to OUT/pages unless --pages is given, never over the results pages")
