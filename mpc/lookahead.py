@@ -29,7 +29,7 @@ Gains (defaults ``k1 = 0.03`` 1/mm at ``ds = 1`` mm, ``k2 = 0.02`` 1/mm): the li
 oscillating look-down law of the paper's Fig. 6), 0.32 at L = 3, 0.58 at L = 6 and 0.84 at L = 9.
 The heading gain is small on purpose: the heading is the least certain part of a position-only
 EKF estimate, and the look-ahead supplies the damping from positions. The gains came from a grid
-search on random DBS targets, not on the Table 2 paths (README, "How the defaults were chosen").
+search on random DBS targets, not on the Table 2 paths (docs: "How the defaults were chosen").
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ class LookAheadOptions:
         exceeds this, mm.
     one_way_rotation : bool
         Command rotations in the spinning direction only (:func:`mpc.base.bevel_rotation`). Off by
-        default: the backlash's dead band filters this law's small noisy corrections (see the README).
+        default: the backlash's dead band filters this law's small noisy corrections (docs: "How the defaults were chosen").
     """
 
     lookahead: float = 6.0

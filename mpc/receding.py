@@ -104,7 +104,7 @@ class MPCWeights:
         Penalty ρ on violating the clearance margin, per mm (linear) and mm² (quadratic).
 
     The defaults came from a grid search on random DBS targets, not on the reference paths (see
-    the README, "How the defaults were chosen").
+    the docs, "How the defaults were chosen").
     """
 
     position: float = 1.0
@@ -151,7 +151,7 @@ class RecedingHorizonOptions:
     one_way_rotation : bool
         Command every bevel rotation in the spinning direction, in [0, 2π) (see
         :func:`mpc.base.bevel_rotation`). It is the same motion for an ideal shaft; under
-        torsional backlash it removes the dead band of every reversal (see the README).
+        torsional backlash it removes the dead band of every reversal (docs: "How the defaults were chosen").
     clearance_model : {"auto", "exact", "linearized"}
         How the clearance constraints see the obstacles: ``"exact"`` (each shape's CasADi distance,
         soft minimum over obstacles), ``"linearized"`` (per obstacle, linearised each step about

@@ -67,7 +67,7 @@ class TargetTreeOptions:
         ``None`` (default): the budgets above are wall-clock ones, as a clinical loop needs, so on
         a loaded machine a replan may end differently for the same seed. An integer makes the
         replan **reproducible** (for studies): the tree stops after this many iterations (the
-        README says how many fill the wall-clock limit), the smoothing after
+        results page of ``needle-opt study controllers --adaptive`` shows the replan times), the smoothing after
         ``smoothing_iterations`` IPOPT iterations, and the smoothing runs whenever the plan has
         more than one arc. Its time is then measured, not bounded.
     best_effort : bool
@@ -78,7 +78,7 @@ class TargetTreeOptions:
         lemma, :func:`tree_cannot_connect`), else after the tree failed. Off by default: in the
         closed-loop study's mid-insertion shift it did not lower the final error (the controllers
         chasing the old plan, whose end is the target itself, did as well or better; the measured
-        numbers are in the README). The closed-form skip of a tree that cannot connect applies either
+        numbers are on the results page of ``needle-opt study controllers --adaptive``). The closed-form skip of a tree that cannot connect applies either
         way.
     max_target_miss : float
         The replanner's own acceptance limit for such a plan: the largest distance (mm) its end may
@@ -91,7 +91,7 @@ class TargetTreeOptions:
         the full curvature anyway.
     """
 
-    clearance_margin: float = 1.0  # as the planner's and the smoother's: 0.5 mm let the loop's tracking error touch (README, mid-insertion shift)
+    clearance_margin: float = 1.0  # as the planner's and the smoother's: 0.5 mm let the loop's tracking error touch (docs: "How the defaults were chosen")
     uncertainty_factor: float = 1.0
     margin_step: float = 0.25
     curvature_reserve: float = 0.15

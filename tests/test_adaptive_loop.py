@@ -62,7 +62,7 @@ def dbs_scene_cached():
 def test_adaptive_switch_runs_the_needle_filter_and_learns_the_scale():
     plan = dbs_plan("B")
     config = SimConfig(plant=PlantOptions(curvature_scale=0.8), adaptive=True)
-    assert SimConfig().adaptive  # the default (README: the study that chose it)
+    assert SimConfig().adaptive  # the default (docs/defaults.md: the study that chose it)
     controller = LookAheadController()
     switched = simulate(None, plan, controller, config, rng=np.random.default_rng(5))
     bank = NeedleModelBank(plan.needle, config.needle_filter_options())

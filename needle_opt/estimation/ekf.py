@@ -91,7 +91,7 @@ class EKFOptions:
         Orientation uncertainty added when a jump is detected, rad.
 
     The default process noise is deliberately generous: the true needle is never exactly the arc
-    model (the measurements behind the defaults are in the README, "How the defaults were chosen").
+    model (the measurements behind the defaults are in the docs, "How the defaults were chosen").
     """
 
     measurement_sigma: float = 1.0

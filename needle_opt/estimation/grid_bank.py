@@ -21,7 +21,7 @@ moment-matched over the members, and the posterior mean and variance of ``s``.
 
 The bank does not learn the torsional lag: its members' pose EKFs absorb a roll bias through their
 roll, as the plain EKF does (on the lag condition the learning filter's lag state gained nothing over
-that, README).
+that: docs, "How the defaults were chosen").
 """
 
 from __future__ import annotations

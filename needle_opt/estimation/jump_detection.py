@@ -27,8 +27,8 @@ for a run of ``n`` frames: the data chose which of ``n`` to leave out, so the bo
 Bonferroni factor), and a run with more disagreeing frames is no jump (a jump moves every frame the
 same way, outliers scatter). A jump of ``d`` mm gives
 ``T ≈ d^2 / \bar C``; the open-loop ``P_i`` grow quickly with the filter's generous roll noise, so a
-jump of a few σ takes several frames to be found, or is absorbed before it is (the README gives
-the detection rates).
+jump of a few σ takes several frames to be found, or is absorbed before it is (the results page of
+``needle-opt study controllers --adaptive`` gives the detection rates).
 
 The open-loop predictions are not recomputed: they are the filter's own predictions minus the
 corrections its updates made since the window's start, carried forward through the filter's

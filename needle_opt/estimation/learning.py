@@ -139,7 +139,7 @@ class AdaptiveOptions:
     initial_scale: float = 1.0
     initial_scale_sigma: float = 0.2
     initial_lag: float = 0.0
-    initial_lag_sigma: float = 0.15  # 8.6°: a wider prior made the switch engage on lag evidence into a worse pose (README)
+    initial_lag_sigma: float = 0.15  # 8.6°: a wider prior made the switch engage on lag evidence into a worse pose (docs: "How the defaults were chosen")
     scale_noise: float = 0.03  # a 0.2 step of the scale within ~45 mm is one sigma of the walk (tissue boundary)
     lag_noise: float = 0.003
     min_scale: float = 0.2
