@@ -114,3 +114,23 @@ def test_the_results_section_names_page_command_and_commit_and_fits_with_many_st
     assert "Also: [Study s0-mni](docs/results/s0_mni.md)." in new
     assert new.split("## The everyday API")[1] == TEXT.split("## The everyday API")[1]  # the rest untouched
     assert not _readme.refresh(readme, tmp_path)  # idempotent
+
+
+def _blocks(text: str) -> list[tuple[str, str]]:
+    return re.findall(r"^```(\w*)\n(.*?)^```", text, flags=re.MULTILINE | re.DOTALL)
+
+
+def test_every_code_block_of_the_readme_and_getting_started_is_run_or_checked():
+    """Python blocks run (test_readme_example_runs, test_docs' getting-started test); the tour's
+    TOML is loaded and its commands run (test_readme_tour); the set-up commands are CI's. Every other
+    block must be one of these, word for word."""
+    readme = _blocks(TEXT)
+    tour = TEXT[TEXT.index("## A five-minute tour"):TEXT.index("## Results")]
+    checked = {("bash", f"{c}\n") for c in SETUP} | {b for b in _blocks(tour) if b[0] in ("toml", "bash")}
+    assert len(checked) == 4
+    for language, body in readme:
+        assert language == "python" or (language, body) in checked, (language, body[:60])
+    started = _blocks((ROOT / "docs" / "getting-started.md").read_text())
+    for language, body in started:
+        assert language == "python" or (language, body) in checked, ("getting-started", language, body[:60])
+    assert sum(language == "python" for language, _ in started) >= 2
