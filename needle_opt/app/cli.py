@@ -510,19 +510,22 @@ STUDY_HELP = {
     "convergence": "how fast the needle-learning filter finds the needle's curvature scale and torsional lag",
     "odds": "a plan's predicted success probability against fresh simulated insertions",
     "mni": "plan, smooth and steer in the MNI-template brain (needs needle-opt[anatomy])",
-    "all": "every study at its default size: regenerates every results page and figure (docs/results/)",
+    "all": "every study (the list: needle-opt study all --help): regenerates every results page and figure (docs/results/)",
 }
 
 #: What ``needle-opt study all`` runs, in order: (run name, study, the study's options). Each run
-#: writes one results page; the runs on the MNI-template brain need the anatomy extra.
+#: writes one results page; the runs on the MNI-template brain need the anatomy extra. Every study
+#: runs at its default size except two of the controller study's: the learning / replanning
+#: comparison on 8 paths x 10 trials (its 134 cells on the default 22 paths x 20 trials are
+#: 58 960 trials, hours on a workstation) and the MNI brain on 12 paths x 10 trials.
 ALL_RUNS = (
     ("table1", "table1", ()),
     ("table1-mni", "table1", ("--scene", "mni")),
     ("table2", "table2", ()),
     ("smoothing", "smoothing", ()),
     ("controllers", "controllers", ()),
-    ("adaptive", "controllers", ("--adaptive",)),
-    ("controllers-mni", "controllers", ("--scene", "mni")),
+    ("adaptive", "controllers", ("--adaptive", "--trials", "10", "--targets", "6")),
+    ("controllers-mni", "controllers", ("--scene", "mni", "--trials", "10", "--targets", "10")),
     ("convergence", "convergence", ()),
     ("odds", "odds", ()),
     ("mni", "mni", ()),
@@ -546,7 +549,8 @@ _MNI_RUNS = ("table1-mni", "controllers-mni", "mni")
 def _all_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="needle-opt study all",
-        description="Run every study at its default size, one after the other, and regenerate every results page "
+        description="Run every study, one after the other, at its default size (the sizes of two controller runs are "
+        "in the list below), and regenerate every results page "
         "and figure (docs/results/ of a source checkout) and the README's headline tables. Trials resume from OUT/*.jsonl after an interruption.",
         epilog="runs: " + "; ".join(f"{name}: needle-opt study {study} {' '.join(options)}".rstrip() for name, study, options in ALL_RUNS),
     )
