@@ -43,6 +43,12 @@ def test_the_two_set_up_commands_are_the_ones_ci_runs():
     assert SETUP[1] in (ROOT / ".ci" / "run").read_text()
 
 
+def _readme_section(text: str) -> str:
+    from studies import _readme
+
+    return _readme.section(text) or ""
+
+
 def test_the_readme_and_the_docs_carry_no_development_history():
     words = re.compile(r"\b(round \d+|this round|previous round|issue #?\d+|issues \d+|code review|hostile review|load average|"
                        r"helper|before this round|lab notebook)\b", re.IGNORECASE)
@@ -52,7 +58,10 @@ def test_the_readme_and_the_docs_carry_no_development_history():
         if page.parent.name == "results":  # written by the studies: the commit in the provenance is the point
             text = "\n".join(line for line in text.splitlines() if not line.startswith("| git commit |"))
         else:
-            assert not re.search(r"\b[0-9a-f]{10,40}\b", text), (page, "a commit hash")
+            if page == README:  # its results section names the commit of each page, as the pages do
+                text = text.replace(_readme_section(text), "")
+            commit = re.search(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b", text)
+            assert not commit, (page.relative_to(ROOT), "a commit hash", commit and commit.group(0))
         match = words.search(text)
         assert not match, (page.relative_to(ROOT), match and match.group(0))
 
