@@ -45,14 +45,15 @@ def file_state(file: str | FilePath, what: str, error: type[Exception] = Scenari
     return (str(file), stat.st_mtime, stat.st_size)
 
 
-def optional_import(module: str, need: str, error: type[Exception] = ScenarioError):
-    """Import a module of the optional ``anatomy`` extra, or raise ``error`` saying how to install it."""
+def optional_import(module: str, need: str, error: type[Exception] = ScenarioError, extra: str = "anatomy"):
+    """Import a module of an optional extra (``anatomy`` by default), or raise ``error`` saying how
+    to install it."""
     import importlib
 
     try:
         return importlib.import_module(module)
     except ImportError:  # pragma: no cover - the optional extra
-        raise error(f"{need} need {module}: pip install 'needle-opt[anatomy]'") from None
+        raise error(f"{need} need {module}: pip install 'needle-opt[{extra}]'") from None
 
 
 def parse_toml(text: str, where: str, error: type[Exception] = ScenarioError) -> dict:

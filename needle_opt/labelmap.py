@@ -220,8 +220,13 @@ class LabelMap(Shape):
         if not mask.any():
             present = np.unique(data)
             raise ScenarioError(f"label map {str(file)!r} has no voxel with labels {list(self.labels)} (labels present: {present[:20].tolist()})")
+        self._set_grid(mask, affine, sha, {"labels": self.labels})
+
+    def _set_grid(self, mask: np.ndarray, affine: np.ndarray, sha: str, selection: dict[str, Any]) -> None:
+        """Build (or read from the cache) the distance grid of ``mask`` in the world frame of ``affine``;
+        ``selection`` names which voxels of the file ``mask`` holds (part of the cache key)."""
         object.__setattr__(self, "_sha256", sha)
-        key = {"kind": "labelmap", "sha256": sha, "labels": self.labels, "dilate_mm": self.dilate_mm, "pad": PAD_MM, "max_nodes": MAX_GRID_NODES}
+        key = {"kind": self.kind, "sha256": sha, **selection, "dilate_mm": self.dilate_mm, "pad": PAD_MM, "max_nodes": MAX_GRID_NODES}
         grid = cached_grid(key, lambda: labelmap_grid(mask, affine, self.dilate_mm))
         object.__setattr__(self, "_grid", grid)
 

@@ -27,7 +27,7 @@ from ._validation import MAX_COORDINATE, FrozenState, as_array, as_float, as_int
 from .errors import ScenarioError
 from .needle import Needle
 from .shapes import SHAPES, Box, Cylinder, Shape, Sphere, TruncatedCone, check_name, distances_by_kind, group_by_kind, points_array, shape_from_dict
-from . import labelmap as _labelmap, mesh as _mesh  # noqa: F401,E402  (register the image-based kinds; trimesh/nibabel load lazily)
+from . import labelmap as _labelmap, mesh as _mesh, segmentation as _segmentation  # noqa: F401,E402  (register the image-based kinds; trimesh/nibabel load lazily)
 
 __all__ = [
     "Box",

@@ -308,7 +308,38 @@ def cached_grid(key_parts: dict[str, Any], build: Callable[[], DistanceGrid]) ->
         return grid
 
 
-def grid_surface(grid: DistanceGrid, max_cells: int = 300_000) -> tuple[np.ndarray, np.ndarray]:
+def grid_surface(grid: DistanceGrid, max_cells: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth triangulation of the zero level set of a grid: vertices (V, 3) mm, faces (F, 3) int.
+
+    Marching cubes (scikit-image) on the node values, every ``stride``-th node along each axis so
+    that at most ``max_cells`` nodes are used. Each vertex is where the values interpolated
+    linearly along a grid edge vanish, so its true signed distance is within ``node_error`` plus
+    half the (strided) edge length of zero: within :attr:`DistanceGrid.max_error` at stride 1.
+    Faces are ordered counter-clockwise seen from outside (normals point out). Without
+    scikit-image the surface is the faces between inside and outside cells (blocky, watertight;
+    :func:`block_surface`).
+    """
+    try:
+        from skimage.measure import marching_cubes
+    except ImportError:
+        _log.info("scikit-image is not installed: drawing label maps as voxel blocks (pip install 'needle-opt[anatomy]')")
+        return block_surface(grid, max_cells)
+    values = grid.values
+    stride = 1
+    while np.prod([(n - 1) // stride + 1 for n in values.shape]) > max_cells:
+        stride += 1
+    # one outside layer around the grid closes structures that touch its border
+    padded = np.pad(values, 1, mode="constant", constant_values=max(float(values.max()), 1.0))
+    if not (padded.min() < 0.0 < padded.max()):
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=int)
+    verts, faces, _, _ = marching_cubes(padded, level=0.0, step_size=stride, allow_degenerate=False)
+    world = (verts - 1.0) @ grid.affine[:3, :3].T + grid.affine[:3, 3]
+    # scikit-image orients faces for values rising into the object; ours fall into it (negative
+    # inside). A mirroring affine needs nothing more: it mirrors the values with the vertices.
+    return world, np.ascontiguousarray(faces[:, ::-1], dtype=int)
+
+
+def block_surface(grid: DistanceGrid, max_cells: int = 300_000) -> tuple[np.ndarray, np.ndarray]:
     """Display triangulation of the inside cells of a grid (``value < 0``): the faces between inside
     and outside cells of the grid subsampled to at most ``max_cells`` nodes (a "cuberille" surface:
     blocky at the display resolution, but watertight and fast). Vertices (V, 3) mm, faces (F, 3)."""

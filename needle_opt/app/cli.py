@@ -568,6 +568,31 @@ def cmd_scene_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_scene_from_slicer(args: argparse.Namespace) -> int:
+    from .slicer import scene_from_slicer
+
+    names = [n.strip() for n in args.obstacles.split(",") if n.strip()]
+    scene = scene_from_slicer(args.segmentation, names, args.markups, args.entry, args.target, entry_radius=args.entry_radius, dilate_mm=args.dilate)
+    out = FilePath(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    scene.to_toml(out)
+    print(f"wrote {out} (segments {', '.join(names)} of {args.segmentation} as obstacles, RAS mm)")
+    _print_summary(scene)
+    return 0
+
+
+def cmd_export_slicer(args: argparse.Namespace) -> int:
+    from ..plan import load_plan
+    from .slicer import export_slicer
+
+    plan = load_plan(args.plan)
+    written = export_slicer(plan, args.out, spacing=args.spacing)
+    print(f"wrote {len(written)} files to {args.out} in LPS (as Slicer writes them): the plan as a Markups Curve (plan.mrk.json), "
+          f"entry and target (entry_target.mrk.json), {len(plan.scene.obstacles)} obstacle model(s) in models/ and the needle tube (needle.vtk); "
+          "drag them into 3D Slicer over the patient's images")
+    return 0
+
+
 def _number(text: str) -> float:
     """A real number, also written as a fraction (``1/25``)."""
     import math
@@ -743,6 +768,36 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--side", choices=["left", "right"], default="left", help="hemisphere of the STN target (default: %(default)s)")
     build.add_argument("--out", default="mni_scene", help="output folder (default: %(default)s)")
     build.set_defaults(func=cmd_scene_build)
+    slicer_in = scene_sub.add_parser(
+        "from-slicer",
+        help="make a scene from a 3D Slicer segmentation and markups",
+        description="Make a scene (RAS mm) from a 3D Slicer segmentation (.seg.nrrd: segments by name, LPS or RAS space, any direction matrix) "
+        "and a Markups fiducial file (.mrk.json) holding the entry and target points; the workspace is the image's extent. "
+        "Needs needle-opt[anatomy].",
+    )
+    slicer_in.add_argument("--segmentation", required=True, help="Slicer segmentation file (.seg.nrrd)")
+    slicer_in.add_argument("--obstacles", required=True, help="comma-separated segment names to avoid, e.g. \"caudate,ventricle\"")
+    slicer_in.add_argument("--markups", required=True, help="Slicer markups file (.mrk.json) with the entry and target control points")
+    slicer_in.add_argument("--entry", required=True, help="control-point label of the entry point (centre of the entry zone)")
+    slicer_in.add_argument("--target", required=True, help="control-point label of the target")
+    slicer_in.add_argument("--entry-radius", type=_positive, default=5.0, help="radius of the spherical entry zone in mm (default: %(default)s)")
+    slicer_in.add_argument("--dilate", type=float, default=0.0, help="safety growth of every obstacle in mm (default: %(default)s)")
+    slicer_in.add_argument("--out", default="scene.toml", help="output scene file (default: %(default)s)")
+    slicer_in.set_defaults(func=cmd_scene_from_slicer)
+
+    export = sub.add_parser("export", help="export a plan for other software", description="Export a plan for other software.")
+    export_sub = export.add_subparsers(dest="export_command", metavar="TARGET", required=True)
+    slicer_out = export_sub.add_parser(
+        "slicer",
+        help="write a plan as 3D Slicer markups and models",
+        description="Write a plan for 3D Slicer, all in LPS: the path as a Markups Curve (control points at most --spacing mm apart along the exact arcs), "
+        "entry and target as a Markups Fiducial, one surface model per obstacle (label maps and segmentations by marching cubes; "
+        "legacy VTK with SPACE=LPS in the header) and the needle as a tube model.",
+    )
+    slicer_out.add_argument("plan", help="plan file (TOML)")
+    slicer_out.add_argument("--out", default="slicer", help="output folder (default: %(default)s)")
+    slicer_out.add_argument("--spacing", type=_positive, default=1.0, help="largest arc length between curve control points in mm (default: %(default)s)")
+    slicer_out.set_defaults(func=cmd_export_slicer)
     return parser
 
 
