@@ -56,7 +56,7 @@ from .replanning import ReplanPolicy, ReplanSession
 from .scene import Scene
 from .sensor import SensorOptions, TipSensor
 
-__all__ = ["SimConfig", "TrialMetrics", "Trial", "simulate"]
+__all__ = ["SimConfig", "TrialMetrics", "Trial", "simulate", "default_estimator"]
 
 REACHED_DEPTH = "reached depth"
 COLLISION = "collision"
@@ -291,6 +291,25 @@ class Trial:
         return self.path.distances(self.estimated_poses[:, :3])[1]
 
 
+def default_estimator(needle: Needle, entry: Pose, config: SimConfig) -> Any:
+    """The estimator :func:`simulate` uses when given none, built from ``config``.
+
+    ``config.adaptive`` (the default): :class:`~needle_opt.adaptive_estimation.NeedleModelBank`,
+    or what ``config.needle_filter`` selects (the learning filter alone with ``model_bank=False``,
+    :class:`~needle_opt.scale_bank.CurvatureScaleBank` with ``model_selection="grid"``); otherwise
+    the plain :class:`~needle_opt.estimation.NeedleEKF` at ``entry``. Filters are matched to
+    ``config.sensor`` unless ``config.matched_filter`` is False.
+    """
+    if config.adaptive:
+        filter_options = config.needle_filter_options()
+        if not filter_options.model_bank:
+            return AdaptiveNeedleEKF(needle, filter_options)
+        if filter_options.model_selection == "grid":
+            return CurvatureScaleBank(needle, filter_options)
+        return NeedleModelBank(needle, filter_options)
+    return NeedleEKF(entry, config.filter_options())
+
+
 def _check_protocol(obj: Any, what: str, methods: tuple[str, ...], signature: str) -> None:
     for attr in methods:
         if not callable(getattr(obj, attr, None)):
@@ -309,8 +328,13 @@ def _perturbed_entry(entry: Pose, config: SimConfig, rng: np.random.Generator) -
 def _remaining(path: Path, position: np.ndarray, end_tangent: np.ndarray) -> float:
     """Insertion left to the target depth, judged from a tip position (mm; < 0 past the end)."""
     s, _ = path.distances(position[None])
-    if s[0] < path.length - 1e-9:
-        return float(path.length - s[0])
+    return _remaining_at(path, position, float(s[0]), end_tangent)
+
+
+def _remaining_at(path: Path, position: np.ndarray, arc_length: float, end_tangent: np.ndarray) -> float:
+    """:func:`_remaining` given the arc length of the tip's nearest path point (mm)."""
+    if arc_length < path.length - 1e-9:
+        return float(path.length - arc_length)
     return float(np.dot(path.end.position - position, end_tangent))
 
 
@@ -419,16 +443,8 @@ def simulate(
         raise OptionsError("SimConfig(replan=True) needs simulate(..., replanner=...): the core never imports a planner; pass rrt.TargetTreeReplanner() or rrt.ArcReplanner()")
     if config.replan:
         _check_protocol(replanner, "replanner", ("replan",), "replan(estimate, remaining_length, plan, rng)")
-    if estimator is None and config.adaptive:
-        filter_options = config.needle_filter_options()
-        if not filter_options.model_bank:
-            estimator = AdaptiveNeedleEKF(needle, filter_options)
-        elif filter_options.model_selection == "grid":
-            estimator = CurvatureScaleBank(needle, filter_options)
-        else:
-            estimator = NeedleModelBank(needle, filter_options)
-    elif estimator is None:
-        estimator = NeedleEKF(path.entry, config.filter_options())
+    if estimator is None:
+        estimator = default_estimator(needle, path.entry, config)
     else:
         _check_protocol(estimator, "estimator", ("reset", "predict", "update"), "reset(entry_pose), predict(command) and update(measurement)")
 

@@ -414,12 +414,71 @@ ESTIMATORS = {
     "ekf": "plain EKF",
 }
 
-def cmd_simulate(args: argparse.Namespace) -> int:
-    import numpy as np
+def _with_estimator(config, estimator: str):
+    """``config`` set up for ``--estimator`` (see :data:`ESTIMATORS`)."""
+    from dataclasses import replace
 
+    config = replace(config, adaptive=estimator != "ekf")
+    if estimator in ("mixture", "grid"):
+        config = replace(config, needle_filter=replace(config.needle_filter, model_selection=estimator))
+    return config
+
+
+def _controller(args: argparse.Namespace, plan):
+    """The ``--controller`` of ``simulate`` and ``serve`` (``--lookahead``, ``--horizon``) for ``plan``."""
     from mpc import LookAheadController, RecedingHorizonController
 
-    from dataclasses import replace
+    if args.controller == "mpc":
+        return RecedingHorizonController(horizon=args.horizon, needle=plan.needle, scene=plan.scene)
+    return LookAheadController(lookahead=args.lookahead, needle=plan.needle)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import signal
+
+    import numpy as np
+
+    from ..live import LiveSession
+    from ..plan import load_plan
+    from ..sensor import SensorOptions
+    from ..sim import SimConfig
+    from .igt import IGTServer
+
+    plan = load_plan(args.plan)
+    config = _with_estimator(SimConfig(sensor=SensorOptions(noise=args.noise)), args.estimator)
+    session = LiveSession(plan, _controller(args, plan), config)
+    try:
+        server = IGTServer(session, host=args.host, port=args.port, out=args.out)
+    except OSError as exc:
+        raise InvalidInputError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    stopping = []
+
+    def on_signal(signum, frame):  # finish the current frame, close the logs, then leave
+        stopping.append(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    print(f"needle-opt serve: OpenIGTLink on {server.host}:{server.port}; {session.name} with the {ESTIMATORS[args.estimator]} on {args.plan} "
+          f"({plan.length:.1f} mm); waiting for TRANSFORM {'NeedleTip'!r} frames", flush=True)
+    try:
+        summary = server.serve(stop=lambda: bool(stopping), idle_timeout=args.idle_timeout, keep_serving=args.keep_serving)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    last = summary.last
+    where = "" if last is None else (f"; last estimate {last.estimated_error:.2f} mm from the path, "
+                                     f"{float(np.linalg.norm(last.estimate.position - plan.target)):.2f} mm from the target")
+    print(f"{summary.frames} frames from {summary.connections} connection(s): {summary.commands} commands, {summary.held} held; "
+          f"compute median {summary.compute_ms_median:.2f} ms; {summary.ended or 'interrupted'}{where}")
+    if args.out:
+        print(f"wrote {FilePath(args.out) / 'serve.jsonl'} (every frame and reply) and {FilePath(args.out) / 'trials.csv'} "
+              f"(see it in 3D: needle-opt view {args.plan} --trials {args.out})")
+    if stopping:
+        return 128 + stopping[0]
+    return 0 if summary.ended == "done" else 1
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    import numpy as np
 
     from ..plant import PlantOptions
     from ..sensor import SensorOptions
@@ -429,24 +488,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
-    config = SimConfig(
+    config = _with_estimator(SimConfig(
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
-        adaptive=args.estimator != "ekf",
-    )
-    if args.estimator in ("mixture", "grid"):
-        config = replace(config, needle_filter=replace(config.needle_filter, model_selection=args.estimator))
-    if args.controller == "mpc":
-        controller = RecedingHorizonController(horizon=args.horizon, needle=plan.needle, scene=scene)
-    else:
-        controller = LookAheadController(lookahead=args.lookahead, needle=plan.needle)
+    ), args.estimator)
+    controller = _controller(args, plan)
     seeds = range(args.trials)
     trials = [simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k])) for k in args.progress.iterate(seeds, args.trials, f"closed loop, {controller.name}")]
     print(f"{controller.name} with the {ESTIMATORS[args.estimator]} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
     print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    _write_trials_csv(out / "trials.csv", trials)
+    from .trials_csv import write_trials_csv
+
+    write_trials_csv(out / "trials.csv", trials)
     _write_metrics_csv(out / "metrics.csv", trials)
     _figure_backend()
     from .plotting import trial_figure
@@ -456,22 +511,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
           f"see them in 3D: needle-opt view PLAN --trials {out}")
     print(args.progress.done())
     return 0
-
-
-def _write_trials_csv(file: FilePath, trials) -> None:
-    """Every trial's time series, one row per sensing instant, units in the header."""
-    import numpy as np
-
-    blocks = [
-        np.column_stack([np.full(len(t.inserted), k), t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors])
-        for k, t in enumerate(trials)
-    ]
-    header = (
-        "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame)\n"
-        "trial,inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
-        "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
-    )
-    np.savetxt(file, np.vstack(blocks), delimiter=",", header=header, comments="", fmt="%.10g")
 
 
 def _write_metrics_csv(file: FilePath, trials) -> None:
@@ -485,6 +524,27 @@ def _write_metrics_csv(file: FilePath, trials) -> None:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
+
+
+SERVE_PROTOCOL = """protocol (OpenIGTLink; units mm, rad, 1/mm; coordinates: the plan's scene frame, RAS for Slicer scenes):
+  client -> server  TRANSFORM 'NeedleTip': 4x4 tip pose, only the translation is used; once at the
+                    entry, then once after each executed command; header timestamps must increase
+  server -> client  STRING 'NeedleCommand' for every NeedleTip, JSON:
+                    {"step", "theta", "length", "curvature", "duty_cycle", "status", "inserted", "compute_ms"[, "reason"]}
+                    status: continue (execute it, then send a frame), done (plan length inserted),
+                    stop (see reason), hold (frame not used: not finite, out of order, after the end;
+                    do not move, send the next frame)
+  server -> all     TRANSFORM 'NeedleTipEstimate': the estimator's tip pose after each frame
+  Clients may disconnect and reconnect; the insertion goes on. The server exits when the insertion
+  has ended and no client is connected (exit code 0 after done, 1 after stop).
+  Logs: OUT/serve.jsonl (every frame and reply), OUT/trials.csv (view it: needle-opt view PLAN --trials OUT)."""
+
+
+def _port(text: str) -> int:
+    value = _integer(text, 0, "a TCP port number")
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"must be <= 65535, got {text}")
+    return value
 
 
 STUDIES = {
@@ -727,6 +787,27 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
+
+    serve = sub.add_parser(
+        "serve",
+        help="steer a real needle live over OpenIGTLink (tracker + robot)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Follow PLAN live: an OpenIGTLink server (needs needle-opt[igt]) that fuses tracker frames in the estimator and answers each with the "
+        "controller's next command, the closed loop of 'simulate' with a real tracker and robot.",
+        epilog=SERVE_PROTOCOL,
+    )
+    serve.add_argument("plan", help="plan file (TOML) to follow, in its own scene with its own needle")
+    serve.add_argument("--port", type=_port, default=18944, help="TCP port, 0 = any free port (default: %(default)s, the OpenIGTLink port)")
+    serve.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: %(default)s, this machine only)")
+    serve.add_argument("--controller", choices=["lookahead", "mpc"], default="lookahead", help="controller (default: %(default)s)")
+    serve.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
+    serve.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
+    serve.add_argument("--estimator", choices=list(ESTIMATORS), default="switch", help="estimator, as in 'simulate' (default: %(default)s)")
+    serve.add_argument("--noise", type=_positive, default=1.0, help="tracker noise sigma per axis in mm, for the estimator (default: %(default)s)")
+    serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl and trials.csv (default: %(default)s)")
+    serve.add_argument("--idle-timeout", type=_positive, default=None, metavar="S", help="give up after S seconds without a frame (default: wait)")
+    serve.add_argument("--keep-serving", action="store_true", help="keep answering (hold) after the insertion ended, until interrupted")
+    serve.set_defaults(func=cmd_serve)
 
     study = sub.add_parser(
         "study",

@@ -46,11 +46,15 @@ class TrialTrack:
         True tip positions along the insertion, mm.
     estimated : ndarray, shape (M, 3) or None
         Estimated tip positions, mm (None when the source has none).
+    measured : ndarray, shape (L, 3) or None
+        Measured (tracked) tip positions, mm: the only record of the real tip in a live
+        insertion, whose true positions are unknown (None when the source has none).
     """
 
     name: str
     true: np.ndarray
     estimated: np.ndarray | None = None
+    measured: np.ndarray | None = None
 
 
 # ----------------------------------------------------------------------------------- inputs
@@ -150,13 +154,16 @@ def load_trials(file: str | os.PathLike) -> list[TrialTrack]:
     col = {c: i for i, c in enumerate(header)}
     est_cols = ["est_x_mm", "est_y_mm", "est_z_mm"]
     has_est = all(c in col for c in est_cols)
+    meas_cols = ["meas_x_mm", "meas_y_mm", "meas_z_mm"]
+    has_meas = all(c in col for c in meas_cols)
     ids = data[:, col["trial"]].astype(int) if "trial" in col else np.zeros(len(data), dtype=int)
     tracks = []
     for k in dict.fromkeys(ids.tolist()):
         rows_k = data[ids == k]
         true = _points(f"trial {k} true positions", rows_k[:, [col[c] for c in need]])
         est = _points(f"trial {k} estimated positions", rows_k[:, [col[c] for c in est_cols]]) if has_est else None
-        tracks.append(TrialTrack(f"trial {k}", true, est))
+        meas = _points(f"trial {k} measured positions", rows_k[:, [col[c] for c in meas_cols]]) if has_meas else None
+        tracks.append(TrialTrack(f"trial {k}", true, est, meas))
     return tracks
 
 
@@ -261,7 +268,21 @@ def view_figure(plan_or_scene: Any, trials: Any = None, seed_path: Any = None, *
                                 legendgrouptitle_text=title_text if first else None))
             first = False
 
-    lower, upper = _region(scene, [t.true for t in tracks] + ([plan_path.positions] if plan_path is not None else []))
+    first = True
+    for track in tracks:
+        points = track.measured
+        if points is None or len(points) == 0:
+            continue
+        # simulated frames are noisy clutter next to the true tip (hidden until asked for); a live
+        # insertion has no true tip, and the tracked frames are what happened
+        live = len(track.true) == 0
+        fig.add_trace(go.Scatter3d(x=points[:, 0], y=points[:, 1], z=points[:, 2], mode="markers", name=track.name, legendgroup="measured",
+                                   legendgrouptitle_text="measured tip" if first else None, visible=True if live else "legendonly",
+                                   marker={"size": 2.5, "color": ROLE["true"], "symbol": "circle"},
+                                   hovertemplate=f"{track.name}, measured<br>(%{{x:.2f}}, %{{y:.2f}}, %{{z:.2f}}) mm<extra></extra>"))
+        first = False
+
+    lower, upper = _region(scene, [t.true for t in tracks] + [t.measured for t in tracks if t.measured is not None] + ([plan_path.positions] if plan_path is not None else []))
     axis = {"showbackground": True, "backgroundcolor": "#f7f7f7", "gridcolor": "#dddddd"}
     labels = axis_labels(scene)
     fig.update_layout(

@@ -1,0 +1,150 @@
+"""``needle-opt serve`` end to end: pyigtl's own OpenIGTLink client, in another process, plays tracker
+and robot (the project's plant with its own generator; the server never sees it) through a full
+insertion of the smoothed DBS plan, with a NaN frame, a stale frame and a reconnect; and the
+live session's frame logic against the simulator's."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path as FilePath
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pyigtl")
+
+from mpc import LookAheadController  # noqa: E402
+from needle_opt import results_file  # noqa: E402
+from needle_opt.app.igt import IGTServer  # noqa: E402
+from needle_opt.app.view import load_trials  # noqa: E402
+from needle_opt.interfaces import DeadReckoningEstimator  # noqa: E402
+from needle_opt.live import LiveSession  # noqa: E402
+from needle_opt.reference_paths import dbs_plan  # noqa: E402
+from needle_opt.sensor import SensorOptions  # noqa: E402
+from needle_opt.sim import SimConfig  # noqa: E402
+
+CLIENT = FilePath(__file__).parent / "_igt_client.py"
+
+
+def run_client(port: int, plan_file: FilePath, report: FilePath, *options: str) -> dict:
+    run = subprocess.run([sys.executable, str(CLIENT), str(port), str(plan_file), str(report), *options], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    return json.loads(report.read_text())
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """One full insertion through an in-process server (its own thread), client in a subprocess."""
+    d = tmp_path_factory.mktemp("serve")
+    plan = dbs_plan("A")
+    plan.save(d / "plan.toml")
+    session = LiveSession(plan, LookAheadController(needle=plan.needle), SimConfig(sensor=SensorOptions(noise=0.5)))
+    server = IGTServer(session, port=0, out=d / "out")
+    box = {}
+    thread = threading.Thread(target=lambda: box.setdefault("summary", server.serve(idle_timeout=60.0)), daemon=True)
+    thread.start()
+    report = run_client(server.port, d / "plan.toml", d / "report.json", "--noise", "0.5", "--seed", "7", "--nan-at", "10", "--stale-at", "20", "--reconnect-at", "30", "--after-done")
+    thread.join(30.0)
+    assert not thread.is_alive()
+    return plan, report, box["summary"], d / "out"
+
+
+def test_full_insertion_reaches_the_target(served):
+    plan, report, summary, _ = served
+    assert report["final_status"] == "done" and summary.ended == "done"
+    assert report["final_error_mm"] <= 1.0
+    assert report["faults"] == ["nan", "stale"]
+    assert summary.connections == 2  # reconnected once
+    statuses = [r["status"] for r in report["replies"]]
+    assert statuses.count("hold") == 3  # the NaN frame, the stale frame, the frame after done
+    assert statuses[-2:] == ["done", "hold"] and "over" in report["replies"][-1]["reason"]
+    holds = [r for r in report["replies"] if r["status"] == "hold"]
+    assert "not finite" in holds[0]["reason"] and "out of order" in holds[1]["reason"]
+    # every command is within the needle's limits and numbered in order
+    commands = [r for r in report["replies"] if r["status"] == "continue"]
+    assert [c["step"] for c in commands] == list(range(len(commands))) and len(commands) == report["steps"]
+    assert all(0 <= c["curvature"] <= plan.needle.max_curvature * (1 + 1e-9) and c["length"] > 0 for c in commands)
+    np.testing.assert_allclose([c["duty_cycle"] for c in commands], [1 - c["curvature"] / plan.needle.max_curvature for c in commands], atol=1e-12)
+    # the inserted lengths add up to the plan's depth (the last step is clipped to end there)
+    assert sum(c["length"] for c in commands) == pytest.approx(commands[-1]["inserted"])
+    assert abs(commands[-1]["inserted"] - plan.length) < 3.0
+
+
+def test_speed_compute_and_round_trip(served):
+    _, report, summary, _ = served
+    compute = [r["compute_ms"] for r in report["replies"] if r["status"] != "hold"]
+    print(f"compute median {np.median(compute):.2f} ms, round trip median {np.median(report['round_trip_ms']):.1f} ms over {len(compute)} frames")
+    # generous here (a shared CI machine); benchmarks/igt_loop.py measures the 5 ms / 30 ms goals
+    assert np.median(compute) < 50.0
+    assert np.median(report["round_trip_ms"]) < 200.0
+
+
+def test_logs_are_read_by_the_other_tools(served):
+    plan, report, summary, out = served
+    records = results_file.read(out / "serve.jsonl").records
+    frames = [r for r in records if r["_key"].startswith("frame-")]
+    assert records[0]["_key"] == "session" and records[-1]["_key"] == "end" and records[-1]["ended"] == "done"
+    assert len(frames) == len(report["replies"]) == summary.frames
+    assert [f["reply"]["status"] for f in frames] == [r["status"] for r in report["replies"]]
+    assert sum(f["measured_mm"] is None for f in frames) == 1  # the NaN frame
+    tracks = load_trials(out)
+    assert len(tracks) == 1 and len(tracks[0].true) == 0  # the true tip is unknown to the server
+    fused = [f for f in frames if f["reply"]["status"] != "hold"]
+    assert len(tracks[0].estimated) == len(fused) and len(tracks[0].measured) == len(fused)
+    np.testing.assert_allclose(tracks[0].estimated, [f["estimate"][:3] for f in fused], atol=1e-6)
+
+
+class _Replay:
+    """A controller that returns the plan's own triplets, one per call (for the frame-logic test)."""
+
+    name = "replay"
+    needle = None
+
+    def __init__(self, plan):
+        self.triplets = list(plan.triplets)
+
+    def reset(self, plan):
+        self.calls = 0
+
+    def step(self, estimate, inserted):
+        from needle_opt.interfaces import Command
+
+        self.calls += 1
+        return Command(*self.triplets[self.calls - 1])
+
+
+def test_session_frame_logic_matches_dead_reckoning():
+    """With dead reckoning and the plan's own triplets, the estimate after k commands is the plan's
+    k-th pose and the insertion ends exactly at the plan's end, whatever NaN, stale or repeated
+    frames arrive in between (a held frame never runs the controller or counts a command twice)."""
+    plan = dbs_plan("A")
+    controller = _Replay(plan)
+    session = LiveSession(plan, controller, estimator=DeadReckoningEstimator())
+    poses = plan.path()
+    t, replies = 0.0, []
+    for k in range(200):
+        t += 1.0
+        reply = session.frame(poses.positions[min(k, len(poses) - 1)], t)
+        replies.append(reply)
+        np.testing.assert_allclose(session.estimate.position, poses.positions[min(k, len(poses) - 1)], atol=1e-9)
+        if reply.status != "continue":
+            break
+        assert reply.step == k and (reply.theta, reply.length, reply.curvature) == pytest.approx(tuple(plan.triplets[k]))
+        if k % 7 == 3:  # a NaN frame after executing: the estimator learns of the command, the reply holds
+            t += 1.0
+            held = session.frame(np.full(3, np.nan), t)
+            assert held.status == "hold" and held.step == k + 1
+            np.testing.assert_allclose(session.estimate.position, poses.positions[k + 1], atol=1e-9)
+        if k % 11 == 5:  # the same timestamp again
+            assert session.frame(poses.positions[k], t).status == "hold"
+    assert replies[-1].status == "done" and controller.calls == len(plan.triplets)
+    assert replies[-1].inserted == pytest.approx(plan.length, abs=1e-9)
+    assert session.frame(poses.positions[-1], t + 5).status == "hold"
+
+
+def test_cli_serve_missing_plan_is_one_line():
+    run = subprocess.run([sys.executable, "-m", "needle_opt", "serve", "no-such-plan.toml", "--port", "0"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1
