@@ -60,10 +60,10 @@ def baseline_server(port: int, plan_file: str, estimator: str) -> None:
     import pyigtl
 
     from mpc import LookAheadController
-    from needle_opt.live import LiveSession
+    from needle_opt.loop.config import SimConfig
+    from needle_opt.loop.live import LiveSession
+    from needle_opt.loop.sensor import SensorOptions
     from needle_opt.plan import load_plan
-    from needle_opt.sensor import SensorOptions
-    from needle_opt.sim import SimConfig
 
     plan = load_plan(plan_file)
     session = LiveSession(plan, LookAheadController(needle=plan.needle), SimConfig(sensor=SensorOptions(noise=0.5), adaptive=estimator != "ekf"))

@@ -19,9 +19,10 @@ import numpy as np
 import pyigtl
 
 from needle_opt.plan import load_plan
-from needle_opt.plant import NeedlePlant, PlantOptions
-from needle_opt.sensor import SensorOptions, TipSensor
-from needle_opt.sim import SimConfig, _perturbed_entry
+from needle_opt.loop.config import SimConfig
+from needle_opt.loop.plant import NeedlePlant, PlantOptions
+from needle_opt.loop.sensor import SensorOptions, TipSensor
+from needle_opt.loop.simulate import _perturbed_entry
 
 
 def connect(port: int, timeout: float = 20.0) -> pyigtl.OpenIGTLinkClient:

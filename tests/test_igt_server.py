@@ -17,14 +17,14 @@ import pytest
 pytest.importorskip("pyigtl")
 
 from mpc import LookAheadController  # noqa: E402
-from needle_opt import results_file  # noqa: E402
 from needle_opt.app.igt import IGTServer  # noqa: E402
 from needle_opt.app.view import load_trials  # noqa: E402
-from needle_opt.interfaces import DeadReckoningEstimator  # noqa: E402
-from needle_opt.live import LiveSession  # noqa: E402
+from needle_opt.estimation import DeadReckoningEstimator  # noqa: E402
+from needle_opt.experiments import results_file  # noqa: E402
+from needle_opt.loop.config import SimConfig  # noqa: E402
+from needle_opt.loop.live import LiveSession  # noqa: E402
+from needle_opt.loop.sensor import SensorOptions  # noqa: E402
 from needle_opt.reference_paths import dbs_plan  # noqa: E402
-from needle_opt.sensor import SensorOptions  # noqa: E402
-from needle_opt.sim import SimConfig  # noqa: E402
 
 CLIENT = FilePath(__file__).parent / "_igt_client.py"
 

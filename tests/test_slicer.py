@@ -20,8 +20,8 @@ pytest.importorskip("skimage")
 from needle_opt import Needle  # noqa: E402
 from needle_opt.app.slicer import export_slicer, markups_curve, read_markups, scene_from_slicer  # noqa: E402
 from needle_opt.errors import ScenarioError  # noqa: E402
-from needle_opt.scene import load_scene  # noqa: E402
-from needle_opt.segmentation import Segmentation, read_segmentation  # noqa: E402
+from needle_opt.world.scene import load_scene  # noqa: E402
+from needle_opt.world.shapes.segmentation import Segmentation, read_segmentation  # noqa: E402
 
 from .conftest import private_cache  # noqa: E402
 

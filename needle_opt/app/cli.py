@@ -7,9 +7,9 @@ import sys
 from pathlib import Path as FilePath
 from typing import Sequence
 
-from .. import __version__
-from ..errors import InvalidInputError
-from ..experiment import ExperimentInterrupted
+from needle_opt import __version__
+from needle_opt.errors import InvalidInputError
+from needle_opt.experiments.runner import ExperimentInterrupted
 
 
 def _figure_backend() -> None:
@@ -19,7 +19,7 @@ def _figure_backend() -> None:
 
 
 def _load(scene_file: str | None):
-    from ..scene import dbs_scene, load_scene
+    from needle_opt.world.scene import dbs_scene, load_scene
 
     return dbs_scene() if scene_file is None else load_scene(scene_file)
 
@@ -64,14 +64,14 @@ def _save_figure(fig, out: FilePath) -> FilePath:
 def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=(), labels=(), roles=()) -> FilePath:
     """Save :func:`~needle_opt.app.plotting.scene_figure` (scene plus optional paths) as a PNG."""
     _figure_backend()
-    from .plotting import scene_figure
+    from needle_opt.app.plotting import scene_figure
 
     return _save_figure(scene_figure(scene, title=title, paths=paths, labels=labels, roles=roles), out)
 
 
 def _needle(args: argparse.Namespace):
     """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``)."""
-    from ..needle import Needle
+    from needle_opt.needle import Needle
 
     defaults = Needle()
     return Needle(
@@ -120,8 +120,8 @@ def _write_plan_figure(scene, result, out: FilePath, title: str) -> FilePath:
 
 def _load_plan_checked(args: argparse.Namespace):
     """The plan file of ``smooth`` / ``simulate --plan``; a contradicting ``--scene`` or needle option is an error."""
-    from ..errors import OptionsError
-    from ..plan import load_plan
+    from needle_opt.errors import OptionsError
+    from needle_opt.plan import load_plan
 
     plan = load_plan(args.plan)
     if getattr(args, "scene", None) is not None:
@@ -151,7 +151,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not result.success:
         print(progress.done())
         return 1
-    from ..smoothing import SmoothingOptions, smooth
+    from needle_opt.smoothing import SmoothingOptions, smooth
 
     options = SmoothingOptions(clearance_margin=_PLAN_DEFAULTS.margin)
     with progress.stage("smoothing (CasADi/IPOPT)"):
@@ -177,7 +177,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             )
         )
     trials = _demo_closed_loop(plan, args.trials, out, written, progress)
-    from .view import track, view
+    from needle_opt.app.view import track, view
 
     with progress.stage("3D view"):
         shown = [track(runs[0], f"{name}: trial 0") for name, runs in trials.items()]
@@ -236,7 +236,7 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress)
 
     from mpc import LookAheadController, RecedingHorizonController
 
-    from ..sim import simulate
+    from needle_opt.loop.simulate import simulate
 
     scene = plan.scene
     controllers = {
@@ -251,8 +251,8 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress)
     _figure_backend()
     import matplotlib.pyplot as plt
 
-    from .colors import controller_color
-    from .plotting import SLIDE, legend_outside, plot_tracking_error, trial_figure
+    from needle_opt.app.colors import controller_color
+    from needle_opt.app.plotting import SLIDE, legend_outside, plot_tracking_error, trial_figure
 
     fig = trial_figure(scene, [(name, runs[0]) for name, runs in results.items()], "Closed loop on the smoothed plan: trial 0 of each controller (same noise)")
     written.append(_save_figure(fig, out / "tracking.png"))
@@ -269,7 +269,7 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress)
 
 def outcome(metrics) -> str:
     """How a trial ended, in words that never call a miss a success."""
-    from ..sim import REACHED_DEPTH
+    from needle_opt.loop.simulate import REACHED_DEPTH
 
     if metrics.reached:
         return "reached target"
@@ -335,8 +335,8 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
 
     from mpc import LookAheadController, RecedingHorizonController
 
-    from ..odds import estimate_success
-    from ..sim import SimConfig
+    from needle_opt.experiments.odds import estimate_success
+    from needle_opt.loop.simulate import SimConfig
 
     controller = RecedingHorizonController(needle=plan.needle, scene=plan.scene) if args.odds_controller == "mpc" else LookAheadController(needle=plan.needle)
     odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
@@ -350,7 +350,7 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
 
 
 def cmd_smooth(args: argparse.Namespace) -> int:
-    from ..smoothing import SmoothingOptions, smooth
+    from needle_opt.smoothing import SmoothingOptions, smooth
 
     _check_figure_file(args.plot, "--plot")
     plan = _load_plan_checked(args)
@@ -376,10 +376,10 @@ def cmd_smooth(args: argparse.Namespace) -> int:
 
 def _simulation_plan(args: argparse.Namespace):
     """What ``simulate`` follows: a plan file, a path file in ``--scene``, the DBS reference path, or a plan made on ``--scene``."""
-    from ..errors import OptionsError
-    from ..path import Path
-    from ..plan import Plan
-    from ..smoothing import smooth
+    from needle_opt.errors import OptionsError
+    from needle_opt.model.path import Path
+    from needle_opt.plan import Plan
+    from needle_opt.smoothing import smooth
 
     if args.plan:
         return _load_plan_checked(args), f"plan {args.plan}"
@@ -388,7 +388,7 @@ def _simulation_plan(args: argparse.Namespace):
             raise OptionsError(f"a path file carries no scene: pass --scene with --path {args.path}")
         return Plan.from_path(Path.from_csv(args.path), _needle(args), _load(args.scene)), f"path {args.path}"
     if args.reference is not None or args.scene is None:
-        from ..reference_paths import dbs_plan
+        from needle_opt.reference_paths import dbs_plan
 
         if args.scene is not None:
             raise OptionsError(f"--reference {args.reference} is a path in the embedded DBS scene, not in --scene {args.scene}")
@@ -415,10 +415,16 @@ ESTIMATORS = {
 }
 
 def _with_estimator(config, estimator: str):
-    """``config`` set up for ``--estimator`` (see :data:`ESTIMATORS`)."""
+    """``config`` set up for ``--estimator``: any estimator ``kind`` of ``needle_opt/estimation/``
+    (:data:`ESTIMATORS` are the ones ``simulate`` offers)."""
     from dataclasses import replace
 
-    config = replace(config, adaptive=estimator != "ekf")
+    from needle_opt.estimation import estimators
+
+    known = estimators()
+    if estimator not in known:
+        raise InvalidInputError(f"--estimator {estimator!r} is not an estimator kind; known: {', '.join(known)}")
+    config = replace(config, adaptive=estimator != "ekf", estimator=estimator)
     if estimator in ("mixture", "grid"):
         config = replace(config, needle_filter=replace(config.needle_filter, model_selection=estimator))
     return config
@@ -438,11 +444,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from ..live import LiveSession
-    from ..plan import load_plan
-    from ..sensor import SensorOptions
-    from ..sim import SimConfig
-    from .igt import IGTServer
+    from needle_opt.app.igt import IGTServer
+    from needle_opt.loop.config import SimConfig
+    from needle_opt.loop.live import LiveSession
+    from needle_opt.loop.sensor import SensorOptions
+    from needle_opt.plan import load_plan
 
     plan = load_plan(args.plan)
     config = _with_estimator(SimConfig(sensor=SensorOptions(noise=args.noise)), args.estimator)
@@ -457,7 +463,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         stopping.append(signum)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    print(f"needle-opt serve: OpenIGTLink on {server.host}:{server.port}; {session.name} with the {ESTIMATORS[args.estimator]} on {args.plan} "
+    estimator = str(getattr(session.estimator, "name", args.estimator))
+    print(f"needle-opt serve: OpenIGTLink on {server.host}:{server.port}; {session.name} with the {estimator} ({args.estimator}) on {args.plan} "
           f"({plan.length:.1f} mm); waiting for TRANSFORM {'NeedleTip'!r} frames", flush=True)
     try:
         summary = server.serve(stop=lambda: bool(stopping), idle_timeout=args.idle_timeout, keep_serving=args.keep_serving)
@@ -480,9 +487,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ..plant import PlantOptions
-    from ..sensor import SensorOptions
-    from ..sim import SimConfig, simulate
+    from needle_opt.loop.plant import PlantOptions
+    from needle_opt.loop.sensor import SensorOptions
+    from needle_opt.loop.simulate import SimConfig, simulate
 
     if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
@@ -499,12 +506,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from .trials_csv import write_trials_csv
+    from needle_opt.app.trials_csv import write_trials_csv
 
     write_trials_csv(out / "trials.csv", trials)
     _write_metrics_csv(out / "metrics.csv", trials)
     _figure_backend()
-    from .plotting import trial_figure
+    from needle_opt.app.plotting import trial_figure
 
     _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), out / "trial.png")
     print(f"wrote {out / 'trials.csv'} (time series of every trial), {out / 'metrics.csv'}, {out / 'trial.png'}; "
@@ -517,7 +524,7 @@ def _write_metrics_csv(file: FilePath, trials) -> None:
     """One row of metrics per trial (units in the column names) and how it ended."""
     import csv
 
-    from .units import with_units
+    from needle_opt.app.units import with_units
 
     rows = [with_units({"trial": k, **t.metrics.as_dict(), "outcome": outcome(t.metrics)}) for k, t in enumerate(trials)]
     with file.open("w", newline="") as handle:
@@ -579,7 +586,7 @@ def run_study(name: str, argv: Sequence[str], progress) -> int:
     if not progress.live:  # in a log, the experiment runner reports each tenth of the trials
         handler = logging.StreamHandler(progress.stream)
         handler.setFormatter(logging.Formatter("%(message)s"))
-        logger = logging.getLogger("needle_opt.experiment")
+        logger = logging.getLogger("needle_opt.experiments.runner")
         logger.addHandler(handler)
         logger.setLevel(logging.INFO)
     if {"-h", "--help"} & set(argv):  # just the study's own help
@@ -596,7 +603,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from .view import view
+    from needle_opt.app.view import view
 
     out = view(args.source, trials=args.trials, seed_path=args.seed_plan, out=args.out)
     print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
@@ -612,7 +619,7 @@ def cmd_scene_show(args: argparse.Namespace) -> int:
 
 
 def cmd_scene_build(args: argparse.Namespace) -> int:
-    from needle_opt.scenes.mni import write_mni_scene
+    from needle_opt.world.scenes.mni import write_mni_scene
 
     toml_file = write_mni_scene(args.side, args.out)
     scene = _load(str(toml_file))
@@ -629,7 +636,7 @@ def cmd_scene_check(args: argparse.Namespace) -> int:
 
 
 def cmd_scene_from_slicer(args: argparse.Namespace) -> int:
-    from .slicer import scene_from_slicer
+    from needle_opt.app.slicer import scene_from_slicer
 
     names = [n.strip() for n in args.obstacles.split(",") if n.strip()]
     scene = scene_from_slicer(args.segmentation, names, args.markups, args.entry, args.target, entry_radius=args.entry_radius, dilate_mm=args.dilate)
@@ -642,8 +649,8 @@ def cmd_scene_from_slicer(args: argparse.Namespace) -> int:
 
 
 def cmd_export_slicer(args: argparse.Namespace) -> int:
-    from ..plan import load_plan
-    from .slicer import export_slicer
+    from needle_opt.app.slicer import export_slicer
+    from needle_opt.plan import load_plan
 
     plan = load_plan(args.plan)
     written = export_slicer(plan, args.out, spacing=args.spacing)
@@ -802,7 +809,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--controller", choices=["lookahead", "mpc"], default="lookahead", help="controller (default: %(default)s)")
     serve.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
     serve.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
-    serve.add_argument("--estimator", choices=list(ESTIMATORS), default="switch", help="estimator, as in 'simulate' (default: %(default)s)")
+    serve.add_argument("--estimator", default="switch", metavar="KIND",
+                       help="estimator kind: switch, mixture, grid, ekf (as in 'simulate'), learning or dead-reckoning (default: %(default)s)")
     serve.add_argument("--noise", type=_positive, default=1.0, help="tracker noise sigma per axis in mm, for the estimator (default: %(default)s)")
     serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl and trials.csv (default: %(default)s)")
     serve.add_argument("--idle-timeout", type=_positive, default=None, metavar="S", help="give up after S seconds without a frame (default: wait)")
@@ -888,7 +896,7 @@ def _error(message: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .progress import Progress, process_age
+    from needle_opt.app.progress import Progress, process_age
 
     # run as a program (`needle-opt`, `python -m needle_opt`: no argv given), the command's clock
     # starts with the process, imports included; called from Python, it starts here

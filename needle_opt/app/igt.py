@@ -20,7 +20,7 @@ The server is its own socket loop (``selectors``, one thread): a frame is answer
 is read. pyigtl's message classes only pack and unpack.
 
 Every frame and reply is logged to ``OUT/serve.jsonl`` (JSON lines with a ``_key``, read by
-:func:`needle_opt.results_file.read`), and every fused frame to ``OUT/trials.csv`` (the format of
+:func:`needle_opt.experiments.results_file.read`), and every fused frame to ``OUT/trials.csv`` (the format of
 ``simulate --out``: ``needle-opt view PLAN --trials OUT`` shows the tracked and estimated tip).
 """
 
@@ -39,11 +39,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .._files import optional_import
-from ..errors import InvalidInputError
-from ..kinematics import Pose
-from ..live import CONTINUE, DONE, HOLD, STOP, LiveReply, LiveSession
-from ..rotations import quat_to_matrix
+from needle_opt._files import optional_import
+from needle_opt.errors import InvalidInputError
+from needle_opt.loop.live import CONTINUE, DONE, HOLD, STOP, LiveReply, LiveSession
+from needle_opt.model.kinematics import Pose
+from needle_opt.model.rotations import quat_to_matrix
 
 __all__ = ["IGTServer", "ServeSummary", "FRAME_DEVICE", "COMMAND_DEVICE", "ESTIMATE_DEVICE", "DEFAULT_PORT"]
 
@@ -94,7 +94,7 @@ def _pose_matrix(pose: Pose) -> np.ndarray:
 
 
 class IGTServer:
-    """The OpenIGTLink front of a :class:`~needle_opt.live.LiveSession` (see the module docstring).
+    """The OpenIGTLink front of a :class:`~needle_opt.loop.live.LiveSession` (see the module docstring).
 
     Parameters
     ----------
@@ -123,7 +123,7 @@ class IGTServer:
         self._jsonl = None
         self._csv = None
         if out is not None:
-            from .trials_csv import TrialsCSV
+            from needle_opt.app.trials_csv import TrialsCSV
 
             folder = FilePath(out)
             folder.mkdir(parents=True, exist_ok=True)
@@ -149,7 +149,7 @@ class IGTServer:
         self._log(record)
         if self._csv is not None and reply.status != HOLD:
             nan3, nan7 = np.full(3, np.nan), np.full(7, np.nan)
-            from .trials_csv import trial_rows
+            from needle_opt.app.trials_csv import trial_rows
 
             row = trial_rows(0, np.array([reply.inserted - reply.length]), nan7[None], reply.estimate.as_vector()[None], position[None],
                              np.array([np.nan]), np.array([reply.estimated_error]))

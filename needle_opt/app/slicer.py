@@ -4,7 +4,7 @@ In
     :func:`read_markups` reads the control points of a Slicer markups file (``.mrk.json``, schema
     v1.0.x; positions in the file's ``coordinateSystem``, LPS or RAS, ``coordinateUnits`` mm or
     um) as RAS mm by label. :func:`scene_from_slicer` makes a scene of named segments of a
-    ``.seg.nrrd`` (:class:`~needle_opt.segmentation.Segmentation` obstacles, one per segment),
+    ``.seg.nrrd`` (:class:`~needle_opt.world.shapes.segmentation.Segmentation` obstacles, one per segment),
     an entry zone around one markup and a target at another; the workspace is the image's extent.
 Out
     :func:`export_slicer` writes a plan for Slicer: the needle path as a Markups Curve
@@ -29,12 +29,12 @@ from typing import Any
 
 import numpy as np
 
-from .._files import read_text_file
-from ..errors import InvalidInputError, ScenarioError
-from ..plan import Plan
-from ..scene import Scene
-from ..segmentation import LPS_TO_RAS, Segmentation, read_segmentation
-from ..shapes import Box, Sphere
+from needle_opt._files import read_text_file
+from needle_opt.errors import InvalidInputError, ScenarioError
+from needle_opt.plan import Plan
+from needle_opt.world.scene import Scene
+from needle_opt.world.shapes.primitives import Box, Sphere
+from needle_opt.world.shapes.segmentation import LPS_TO_RAS, Segmentation, read_segmentation
 
 __all__ = ["read_markups", "scene_from_slicer", "export_slicer", "markups_curve", "markups_fiducials", "write_vtk_polydata", "MARKUPS_SCHEMA"]
 
@@ -138,7 +138,7 @@ def scene_from_slicer(
     segmentation : path
         The ``.seg.nrrd`` file.
     obstacles : list of str
-        Segment names; each becomes one :class:`~needle_opt.segmentation.Segmentation` obstacle.
+        Segment names; each becomes one :class:`~needle_opt.world.shapes.segmentation.Segmentation` obstacle.
     markups : path
         A markups file holding the entry and target control points.
     entry, target : str
@@ -252,7 +252,7 @@ def export_slicer(plan: Plan, out: str | os.PathLike, spacing: float = 1.0) -> l
         raise InvalidInputError(f"plan must be a needle_opt.Plan, got {type(plan).__name__}")
     if not (isinstance(spacing, (int, float)) and math.isfinite(spacing) and spacing > 0):
         raise InvalidInputError(f"spacing must be a positive number of mm, got {spacing!r}")
-    from .view import _tube
+    from needle_opt.app.view import _tube
 
     folder = FilePath(out)
     (folder / "models").mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,7 @@ def trial_rows(index: int, inserted: np.ndarray, true_poses: np.ndarray, estimat
 
 
 def write_trials_csv(file: str | os.PathLike, trials: Sequence[Any]) -> None:
-    """Every simulated trial's time series (:class:`~needle_opt.sim.Trial`), one row per sensing instant."""
+    """Every simulated trial's time series (:class:`~needle_opt.loop.trial.Trial`), one row per sensing instant."""
     blocks = [trial_rows(k, t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors) for k, t in enumerate(trials)]
     np.savetxt(file, np.vstack(blocks), delimiter=",", header=HEADER, comments="", fmt=_FORMAT)
 

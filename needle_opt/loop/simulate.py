@@ -1,0 +1,310 @@
+"""One closed-loop simulator for every controller: sense → update → control → actuate → predict.
+
+The true needle (:class:`~needle_opt.loop.plant.NeedlePlant`) starts at a seeded deviation from the
+planned entry pose and executes each command literally (duty cycling) or ideally, with optional
+mismatch. The imager (:class:`~needle_opt.loop.sensor.TipSensor`) reports noisy tip positions, which
+:class:`~needle_opt.estimation.NeedleEKF` turns into a pose estimate. The controller sees only that
+estimate and the inserted length.
+
+The controller is any object satisfying :class:`~needle_opt.interfaces.Controller` (``name``,
+``reset(plan_or_path)``, ``step(estimate, inserted_length) -> Command``); the estimator any object
+satisfying :class:`~needle_opt.interfaces.Estimator` (the EKF by default). This module never imports
+a controller package. The controller owns the step length ``ds``, as in Alg. 2. The simulator
+executes the commanded length, clipped so that the insertion ends at the target depth.
+
+The insertion stops when the estimated tip reaches the end of the path ("reached depth"), the true
+needle touches an obstacle ("collision"), leaves the workspace, the controller reports a lost
+estimate ("estimate lost"), or the insertion exceeds ``max_insertion_factor`` times the path
+length. Collisions and the workspace are judged by :class:`~needle_opt.world.judge.ClearanceJudge` on the
+*exact* motion the plant executed (arcs and duty-cycle helices, every point of every stretch, not
+samples): a collision stops the trial at the end of that step and is never "reached", and
+``min_clearance`` is a certified lower bound of the true closest approach, at most
+``clearance_tolerance`` below it. "Reached" and the final error are measured against the plan's
+target (``scene.target`` for a bare path), not the path's end.
+
+A mid-insertion shift (``PlantOptions(shift_depth, shift)``) is a jump of the true tip, not a
+motion: the tissue moved, the needle cut nothing in between. The step that crosses the shift depth
+is cut short to end there; the judge checks the motion before the jump, the displaced tip itself
+(a collision if it lies within the needle radius of an obstacle, or outside the workspace), and
+every motion after it, but not the straight segment between the two tip positions.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt.estimation import estimators
+from needle_opt.interfaces import FALLBACK, OK, STOP_STATUSES, Command
+from needle_opt.loop.config import COLLISION, ESTIMATE_LOST, INSERTION_LIMIT, LEFT_WORKSPACE, REACHED_DEPTH, SimConfig
+from needle_opt.loop.trial import Recorder, Trial, TrialMetrics
+from needle_opt.world.judge import ClearanceJudge
+from needle_opt.model.kinematics import Pose
+from needle_opt.model.motion import Motion
+from needle_opt.needle import Needle, check_same_needle
+from needle_opt.model.path import Path
+from needle_opt.plan import Plan
+from needle_opt.loop.plant import NeedlePlant
+from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_normalize
+from needle_opt.loop.replanning import ReplanSession
+from needle_opt.world.scene import Scene
+from needle_opt.loop.sensor import TipSensor
+
+__all__ = ["simulate", "build_estimator", "SimConfig", "Trial", "TrialMetrics"]
+
+__all__ = ["SimConfig", "TrialMetrics", "Trial", "simulate"]
+
+def _check_protocol(obj: Any, what: str, methods: tuple[str, ...], signature: str) -> None:
+    for attr in methods:
+        if not callable(getattr(obj, attr, None)):
+            raise InvalidInputError(f"{what} must have {signature}; {type(obj).__name__} has no {attr}()")
+
+
+def _perturbed_entry(entry: Pose, config: SimConfig, rng: np.random.Generator) -> Pose:
+    z = rng.standard_normal(6)
+    offset = np.array(config.entry_offset)
+    dp = z[:3] * config.initial_position_sigma + offset[:3]
+    dphi = np.array([z[3] * config.initial_roll_sigma, z[4] * config.initial_heading_sigma, z[5] * config.initial_heading_sigma]) + offset[3:]
+    q = quat_normalize(quat_multiply(entry.quaternion, quat_from_rotvec(dphi)))
+    return Pose._trusted(entry.position + dp, q)
+
+
+def _remaining(path: Path, position: np.ndarray, end_tangent: np.ndarray) -> float:
+    """Insertion left to the target depth, judged from a tip position (mm; < 0 past the end)."""
+    s, _ = path.distances(position[None])
+    return _remaining_at(path, position, float(s[0]), end_tangent)
+
+
+def _remaining_at(path: Path, position: np.ndarray, arc_length: float, end_tangent: np.ndarray) -> float:
+    """:func:`_remaining` given the arc length of the tip's nearest path point (mm)."""
+    if arc_length < path.length - 1e-9:
+        return float(path.length - arc_length)
+    return float(np.dot(path.end.position - position, end_tangent))
+
+
+def _validate_command(command: Any, name: str, kmax: float) -> Command:
+    if not isinstance(command, Command):
+        raise InvalidInputError(f"controller {name!r} must return a needle_opt.interfaces.Command(theta, length, curvature), got {command!r:.80}")
+    try:
+        theta, length, curvature = (float(command.theta), float(command.length), float(command.curvature))
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"controller {name!r} must return a Command(theta, length, curvature) of numbers, got {command!r:.80}") from None
+    status = getattr(command, "status", OK)
+    if status in STOP_STATUSES:
+        return Command(0.0, 0.0, 0.0, status)
+    if not (math.isfinite(theta) and math.isfinite(curvature) and math.isfinite(length)):
+        raise InvalidInputError(f"controller {name!r} returned a non-finite command {command!r}")
+    if curvature < 0.0 or curvature > kmax * (1.0 + 1e-9):
+        raise InvalidInputError(f"controller {name!r} returned curvature {curvature} outside [0, {kmax}]")
+    if length <= 0.0:
+        raise InvalidInputError(f"controller {name!r} returned a non-positive length {length}")
+    return Command(theta, length, min(curvature, kmax), status)
+
+
+def _resolve(scene: Scene | None, plan: Plan | Path, config: SimConfig) -> tuple[Scene, Path, Needle, np.ndarray, Plan | Path]:
+    """Scene, reference path, needle and target of a trial, with every mismatch refused."""
+    if isinstance(plan, Plan):
+        if scene is None:
+            scene = plan.scene
+        elif not isinstance(scene, Scene):
+            raise InvalidInputError(f"scene must be a needle_opt.Scene or None, got {type(scene).__name__}")
+        elif scene.digest != plan.scene.digest:
+            raise OptionsError(
+                f"the plan was made in scene {plan.scene.name!r} ({plan.scene.digest[:12]}) but simulate got scene "
+                f"{scene.name!r} ({scene.digest[:12]}); pass scene=None, or plan.with_scene(scene) on purpose"
+            )
+        needle = plan.needle
+        if config.needle is not None:
+            check_same_needle(config.needle, "SimConfig.needle", needle, "the plan")
+        return scene, plan.path(), needle, plan.target.copy(), plan
+    if isinstance(plan, Path):
+        if not isinstance(scene, Scene):
+            raise InvalidInputError(f"scene must be a needle_opt.Scene when simulating a bare Path, got {type(scene).__name__}")
+        return scene, plan, config.needle or Needle(), scene.target.copy(), plan
+    raise InvalidInputError(f"plan must be a plan or path (needle_opt.Plan or Path), got {type(plan).__name__}")
+
+
+def simulate(
+    scene: Scene | None,
+    plan: Plan | Path,
+    controller: Any,
+    config: SimConfig | None = None,
+    *,
+    rng: np.random.Generator,
+    estimator: Any = None,
+    replanner: Any = None,
+) -> Trial:
+    """Run one closed-loop insertion along ``plan`` with ``controller``.
+
+    Parameters
+    ----------
+    scene : Scene or None
+        Obstacles and workspace the true needle is checked against; ``None`` takes the plan's
+        scene. A scene whose :attr:`~needle_opt.Scene.digest` differs from the plan's is refused.
+    plan : Plan or Path
+        The plan (entry, triplets, needle, target) to follow, or a bare forward reference path
+        (then ``scene`` is required, the needle is ``config.needle`` or ``Needle()``, and the target
+        is ``scene.target``).
+    controller : Controller
+        Has ``name``, ``reset(plan_or_path)`` and ``step(estimate, inserted_length) -> Command``; a
+        ``needle`` attribute, when present, must equal the trial's needle.
+    config : SimConfig, optional
+    rng : numpy.random.Generator
+        Seeds the initial deviation, the sensor noise and the plant noise (three independent
+        child streams, so every controller run with the same seed sees the same entry error and
+        the same noise sequence).
+    estimator : Estimator, optional
+        ``reset(entry_pose)``, ``predict(command)``, ``update(measurement or None) -> Pose``;
+        default: :class:`~needle_opt.estimation.NeedleEKF` with ``config.filter_options()``.
+
+    replanner : Replanner, optional
+        ``replan(estimate, remaining_length, plan, rng) -> ReplanResult`` (``rrt.TargetTreeReplanner``
+        or ``rrt.ArcReplanner``), and optionally ``prepare(plan)`` (called once before the insertion,
+        outside the replan timing); required when ``config.replan``, unused otherwise.
+
+    Returns
+    -------
+    Trial
+    """
+    if config is None:
+        config = SimConfig()
+    elif not isinstance(config, SimConfig):
+        raise OptionsError(f"config must be a SimConfig, got {type(config).__name__}")
+    scene, path, needle, target, reference = _resolve(scene, plan, config)
+    if not bool(scene.in_entry_zone(path.entry.position, tolerance=1e-6)):
+        raise InvalidInputError(
+            f"the path starts at {np.round(path.entry.position, 4).tolist()}, outside the entry zone of scene {scene.name!r} "
+            f"(distance {float(scene.entry_zone.distance(path.entry.position[None])[0]):.4g} mm); a needle can only enter there"
+        )
+    if not isinstance(rng, np.random.Generator):
+        raise InvalidInputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    _check_protocol(controller, "controller", ("reset", "step"), "reset(plan_or_path) and step(estimate, inserted_length)")
+    name = str(getattr(controller, "name", type(controller).__name__))
+    controller_needle = getattr(controller, "needle", None)
+    if controller_needle is not None:
+        check_same_needle(controller_needle, f"controller {name!r}", needle, "the simulation")
+    if config.replan and replanner is None:
+        raise OptionsError("SimConfig(replan=True) needs simulate(..., replanner=...): the core never imports a planner; pass rrt.TargetTreeReplanner() or rrt.ArcReplanner()")
+    if config.replan:
+        _check_protocol(replanner, "replanner", ("replan",), "replan(estimate, remaining_length, plan, rng)")
+    if estimator is None:
+        estimator = build_estimator(config, needle, path.entry)
+    else:
+        _check_protocol(estimator, "estimator", ("reset", "predict", "update"), "reset(entry_pose), predict(command) and update(measurement)")
+
+    init_rng, sensor_rng, plant_rng = rng.spawn(3)
+    session = None
+    if config.replan:  # a fourth stream, spawned after the others: they stay what they were
+        start_plan = reference if isinstance(reference, Plan) else Plan.from_path(path, needle, scene)
+        session = ReplanSession(replanner, config.replan_policy, start_plan, rng.spawn(1)[0])
+    kmax = needle.max_curvature
+    plant = NeedlePlant(_perturbed_entry(path.entry, config, init_rng), needle, config.plant, plant_rng)
+    sensor = TipSensor(config.sensor, sensor_rng)
+    estimate = estimator.reset(path.entry)
+    controller.reset(reference)
+    end_tangent = path.end.tangent
+    limit = config.max_insertion_factor * path.length
+    rec = Recorder(path, plant.pose.position)
+
+    inserted = 0.0
+    judge = ClearanceJudge(scene.workspace, scene.obstacles, needle.radius, config.clearance_tolerance)
+    collided = judge.check(Motion.still(plant.pose.position)).collided  # an entry inside an obstacle
+    finishing = False
+    stop_reason = COLLISION if collided else ""
+
+    while True:
+        measurement = sensor.measure(plant.pose.position)
+        estimate = estimator.update(measurement.position)
+        last = getattr(estimator, "last_update", None)
+        accepted = True if last is None else bool(last.accepted)
+        jumped_estimate = bool(getattr(last, "jump", False))
+        rec.jumps += jumped_estimate
+        if jumped_estimate and session is not None:
+            session.tip_jumped()
+        status = "dropped" if measurement.position is None else ("accepted" if accepted else "rejected")
+        rec.frame(inserted, plant.pose, estimate, measurement.position, status, measurement.outlier)
+        if collided:
+            break
+        if finishing:
+            stop_reason = REACHED_DEPTH
+            break
+        remaining = _remaining(path, estimate.position, end_tangent)
+        if remaining <= 1e-6:
+            stop_reason = REACHED_DEPTH
+            break
+        new_plan = session.step(estimate, inserted, limit - inserted) if session is not None else None
+        if new_plan is not None:
+            path = new_plan.path(0.5)  # a replanned arc can be long: exact distances need its samples
+            end_tangent = path.end.tangent
+            rec.new_plan(path)
+            controller.reset(new_plan)
+            remaining = _remaining(path, estimate.position, end_tangent)
+        t0 = time.perf_counter()
+        raw = controller.step(estimate, inserted)
+        seconds = time.perf_counter() - t0
+        command = _validate_command(raw, name, kmax)
+        if command.status in STOP_STATUSES:
+            stop_reason = ESTIMATE_LOST
+            break
+        length = min(command.length, remaining)
+        finishing = remaining <= command.length
+        gap = plant.until_shift()
+        if 1e-9 < gap < length:  # end this step at the shift depth, so the tip jumps exactly there
+            length, finishing = gap, False
+        shifted = plant.shifted
+        _, executed = plant.execute(command.theta, length, command.curvature, motion=True)
+        trace = executed.sample(config.trace_spacing)[1:]
+        jumped = plant.shifted and not shifted
+        if jumped:
+            trace = np.vstack([trace, plant.pose.position[None]])
+        rec.step((command.theta, length, command.curvature), command.status, seconds, trace)
+        inserted += length
+        estimate = estimator.predict(command._replace(length=length))
+        verdict = judge.check(executed)
+        hit, outside = verdict.collided, verdict.left_workspace
+        if jumped:
+            # the tissue moved the tip, the needle cut nothing: the motion before the jump (just
+            # judged) and after it (the next steps) are checked, and the displaced tip itself
+            at_jump = judge.check(Motion.still(plant.pose.position))
+            hit, outside = hit or at_jump.collided, outside or at_jump.left_workspace
+        if hit:
+            collided, stop_reason = True, COLLISION
+        elif outside:
+            stop_reason = LEFT_WORKSPACE
+        elif inserted > limit:
+            stop_reason = INSERTION_LIMIT
+        if stop_reason:
+            rec.frame(inserted, plant.pose, estimate, None, "none", False)
+            break
+
+    return rec.trial(
+        controller=name, target=target, needle=needle, min_clearance=judge.minimum, collided=collided,
+        stop_reason=stop_reason, inserted_length=inserted, reached_depth=REACHED_DEPTH,
+        target_tolerance=config.target_tolerance, fallback=FALLBACK,
+        replan_metrics=_replan_metrics(session) if session is not None else {},
+        replanned=tuple(session.history) if session is not None else (),
+    )
+
+
+def build_estimator(config: SimConfig, needle: Needle, entry: Pose) -> Any:
+    """The estimator of a trial, by :meth:`SimConfig.estimator_kind`, found in
+    ``needle_opt/estimation/`` and built by its ``for_trial(needle, config, entry)``."""
+    kind = config.estimator_kind()
+    family = estimators()
+    if kind not in family:
+        raise OptionsError(f"estimator {kind!r} is not an estimator kind; known: {', '.join(family)}")
+    return family[kind].for_trial(needle, config, entry)
+
+
+def _replan_metrics(session: ReplanSession) -> dict[str, Any]:
+    seconds = np.array(session.seconds)
+    return {
+        "replans": len(session.history),
+        "replan_failures": session.failures,
+        "replan_seconds": float(np.median(seconds)) if seconds.size else 0.0,
+        "replan_seconds_max": float(np.max(seconds)) if seconds.size else 0.0,
+    }
