@@ -104,6 +104,7 @@ def main(argv=None) -> int:
             raise SystemExit("more than 2000 replies")
     if args.after_done:
         exchange(frame(measured()))
+    estimate = client.wait_for_message("NeedleTipEstimate", timeout=2.0)
     client.stop()
     report = {
         "final_status": data["status"],
@@ -112,6 +113,7 @@ def main(argv=None) -> int:
         "round_trip_ms": [1e3 * t for t in round_trips],
         "replies": replies,
         "faults": sent,
+        "last_estimate_matrix": None if estimate is None else np.asarray(estimate.matrix, float).tolist(),
     }
     with open(args.report, "w") as handle:
         json.dump(report, handle)

@@ -95,6 +95,34 @@ def test_logs_are_read_by_the_other_tools(served):
     fused = [f for f in frames if f["reply"]["status"] != "hold"]
     assert len(tracks[0].estimated) == len(fused) and len(tracks[0].measured) == len(fused)
     np.testing.assert_allclose(tracks[0].estimated, [f["estimate"][:3] for f in fused], atol=1e-6)
+    # the NeedleTipEstimate transform the client holds last is the last frame's estimate (float32)
+    from needle_opt.model.rotations import quat_to_matrix
+
+    matrix = np.array(report["last_estimate_matrix"])
+    last = np.array(frames[-1]["estimate"])
+    np.testing.assert_allclose(matrix[:3, 3], last[:3], atol=1e-4)
+    np.testing.assert_allclose(matrix[:3, :3], quat_to_matrix(last[3:]), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_cli_serve_end_to_end(tmp_path):
+    """``needle-opt serve`` as a program (port 0: it prints the port), the client in another process."""
+    import re
+
+    plan = dbs_plan("A")
+    plan.save(tmp_path / "plan.toml")
+    server = subprocess.Popen([sys.executable, "-m", "needle_opt", "serve", str(tmp_path / "plan.toml"), "--port", "0", "--estimator", "ekf",
+                               "--out", str(tmp_path / "out"), "--idle-timeout", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        port = int(re.search(r"on 127\.0\.0\.1:(\d+)", server.stdout.readline()).group(1))
+        report = run_client(port, tmp_path / "plan.toml", tmp_path / "report.json", "--seed", "3", "--nan-at", "5")
+        out, err = server.communicate(timeout=60)
+    finally:
+        server.kill()
+    assert server.returncode == 0, err
+    assert report["final_status"] == "done" and report["final_error_mm"] <= 1.0
+    assert re.search(r"\d+ frames from 1 connection\(s\): \d+ commands, 1 held; compute median [\d.]+ ms; done", out), out
+    assert (tmp_path / "out" / "trials.csv").is_file() and not err.strip()
 
 
 class _Replay:
@@ -145,6 +173,12 @@ def test_session_frame_logic_matches_dead_reckoning():
     assert session.frame(poses.positions[-1], t + 5).status == "hold"
 
 
-def test_cli_serve_missing_plan_is_one_line():
-    run = subprocess.run([sys.executable, "-m", "needle_opt", "serve", "no-such-plan.toml", "--port", "0"], capture_output=True, text=True, timeout=60)
-    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1
+def test_cli_serve_bad_input_is_one_line(tmp_path, capsys):
+    from needle_opt.app.cli import main
+
+    assert main(["serve", str(tmp_path / "no-such-plan.toml"), "--port", "0"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    dbs_plan("A").save(tmp_path / "plan.toml")
+    assert main(["serve", str(tmp_path / "plan.toml"), "--port", "0", "--estimator", "kalman"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "kalman" in err and "switch" in err

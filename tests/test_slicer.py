@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
-import subprocess
 import sys
 from pathlib import Path as FilePath
 
@@ -47,9 +45,9 @@ ROTATION = _rotation([1.0, 1.0, 1.0], math.radians(30.0))
 
 def write_segmentation(file: FilePath, space: str = "left-posterior-superior") -> np.ndarray:
     """A Slicer-style .seg.nrrd of the two BALLS (label values 1 and 2, one layer) on a rotated,
-    anisotropic grid covering RAS [-40, 40] x [-40, 40] x [-15, 60]; returns the voxel-to-LPS affine."""
+    anisotropic grid covering RAS [-26, 28] x [-18, 18] x [-9, 54]; returns the voxel-to-LPS affine."""
     directions = ROTATION * SPACING  # columns: axis vectors in LPS
-    box = np.array([[x, y, z] for x in (-40, 40) for y in (-40, 40) for z in (-15, 60)], float) @ FLIP  # LPS corners
+    box = np.array([[x, y, z] for x in (-26, 28) for y in (-18, 18) for z in (-9, 54)], float) @ FLIP  # LPS corners
     index = np.linalg.solve(directions, box.T).T
     lo, hi = np.floor(index.min(axis=0)), np.ceil(index.max(axis=0))
     origin = directions @ lo
@@ -240,6 +238,51 @@ def test_curve_of_the_smoothed_dbs_plan_within_0p05_mm():
     assert gap > 1e-4  # the arcs do bend: the check can fail
 
 
+def _signed_volume(vertices, faces) -> float:
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    return float(np.sum(np.einsum("ij,ij->i", a, np.cross(b, c))) / 6.0)
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_smooth_surface_beats_voxel_blocks(slicer_files, tmp_path, mirror):
+    """The marching-cubes surface (what view and export draw) hugs the analytic ball about twice as
+    closely as the voxel-block surface, encloses its volume within 1 %, and winds outwards (positive
+    signed volume) also through a mirroring voxel grid."""
+    from needle_opt.world.shapes.grid import block_surface
+
+    file = slicer_files / "brain.seg.nrrd"
+    if mirror:  # the same ball through a left-handed voxel grid (one axis reversed)
+        data, header = nrrd.read(str(file))
+        directions = np.asarray(header["space directions"], float)
+        header["space origin"] = np.asarray(header["space origin"], float) + (data.shape[0] - 1) * directions[0]
+        header["space directions"] = directions * np.array([[-1.0], [1.0], [1.0]])
+        file = tmp_path / "mirrored.seg.nrrd"
+        nrrd.write(str(file), np.ascontiguousarray(data[::-1]), header)
+    shape = Segmentation(file=file, segments=["caudate"])
+    assert (np.linalg.det(shape.grid.affine[:3, :3]) < 0) == mirror
+    center, radius = BALLS["caudate"]
+    smooth_v, smooth_f = shape.surface_mesh()
+    block_v, _ = block_surface(shape.grid)
+    smooth_error = np.median(np.abs(np.linalg.norm(smooth_v - center, axis=1) - radius))
+    block_error = np.median(np.abs(np.linalg.norm(block_v - center, axis=1) - radius))
+    assert smooth_error < 0.6 * block_error
+    assert _signed_volume(smooth_v, smooth_f) == pytest.approx(4 / 3 * math.pi * radius**3, rel=0.01)
+
+
+def test_missing_extras_name_the_pip_command(monkeypatch, tmp_path):
+    from needle_opt.errors import InvalidInputError
+
+    monkeypatch.setitem(sys.modules, "nrrd", None)  # import fails as if not installed
+    (tmp_path / "any.seg.nrrd").write_bytes(b"NRRD0004\n")
+    with pytest.raises(ScenarioError, match=r"pip install 'needle-opt\[anatomy\]'"):
+        read_segmentation(tmp_path / "any.seg.nrrd")
+    monkeypatch.setitem(sys.modules, "pyigtl", None)
+    from needle_opt.app.igt import _pyigtl
+
+    with pytest.raises(InvalidInputError, match=r"pip install 'needle-opt\[igt\]'"):
+        _pyigtl()
+
+
 def test_markups_errors_name_the_field(tmp_path):
     bad = tmp_path / "bad.mrk.json"
     bad.write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "XYZ", "controlPoints": []}]}))
@@ -278,18 +321,18 @@ def test_layered_segmentation(tmp_path):
     assert float(b.distance(np.array([6.0, 6.0, 6.0]))) < 0 and float(b.distance(np.array([2.5, 2.5, 2.5]))) > 0
 
 
-def test_cli_from_slicer_and_export(slicer_files, planned, tmp_path):
+def test_cli_from_slicer_and_export(slicer_files, planned, tmp_path, capsys):
+    from needle_opt.app.cli import main
+
     scene_file = tmp_path / "scene.toml"
-    run = subprocess.run([sys.executable, "-m", "needle_opt", "scene", "from-slicer", "--segmentation", str(slicer_files / "brain.seg.nrrd"), "--obstacles", "caudate,ventricle",
-                          "--markups", str(slicer_files / "points.mrk.json"), "--entry", "entry", "--target", "target", "--entry-radius", "2", "--out", str(scene_file)],
-                         capture_output=True, text=True, timeout=120)
-    assert run.returncode == 0, run.stderr
+    common = ["--segmentation", str(slicer_files / "brain.seg.nrrd"), "--markups", str(slicer_files / "points.mrk.json"), "--entry", "entry", "--target", "target"]
+    assert main(["scene", "from-slicer", *common, "--obstacles", "caudate,ventricle", "--entry-radius", "2", "--out", str(scene_file)]) == 0
     assert load_scene(scene_file).digest == planned[0].digest
     _, plan = planned
     plan.save(tmp_path / "plan.toml")
-    run = subprocess.run([sys.executable, "-m", "needle_opt", "export", "slicer", str(tmp_path / "plan.toml"), "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
-    assert run.returncode == 0, run.stderr
+    assert main(["export", "slicer", str(tmp_path / "plan.toml"), "--out", str(tmp_path / "out")]) == 0
     assert sorted(p.name for p in (tmp_path / "out" / "models").iterdir()) == ["00_caudate.vtk", "01_ventricle.vtk"]
-    run = subprocess.run([sys.executable, "-m", "needle_opt", "scene", "from-slicer", "--segmentation", str(slicer_files / "brain.seg.nrrd"), "--obstacles", "thalamus",
-                          "--markups", str(slicer_files / "points.mrk.json"), "--entry", "entry", "--target", "target", "--out", str(scene_file)], capture_output=True, text=True, timeout=120)
-    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and "thalamus" in run.stderr
+    capsys.readouterr()
+    assert main(["scene", "from-slicer", *common, "--obstacles", "thalamus", "--out", str(scene_file)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "thalamus" in err and "caudate" in err

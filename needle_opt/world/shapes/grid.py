@@ -334,9 +334,11 @@ def grid_surface(grid: DistanceGrid, max_cells: int = 2_000_000) -> tuple[np.nda
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=int)
     verts, faces, _, _ = marching_cubes(padded, level=0.0, step_size=stride, allow_degenerate=False)
     world = (verts - 1.0) @ grid.affine[:3, :3].T + grid.affine[:3, 3]
-    # scikit-image orients faces for values rising into the object; ours fall into it (negative
-    # inside). A mirroring affine needs nothing more: it mirrors the values with the vertices.
-    return world, np.ascontiguousarray(faces[:, ::-1], dtype=int)
+    # in index space scikit-image's faces already wind outwards for values negative inside; a
+    # mirroring affine (det < 0) reverses the winding in the world
+    if np.linalg.det(grid.affine[:3, :3]) < 0:
+        faces = faces[:, ::-1]
+    return world, np.ascontiguousarray(faces, dtype=int)
 
 
 def block_surface(grid: DistanceGrid, max_cells: int = 300_000) -> tuple[np.ndarray, np.ndarray]:
