@@ -182,3 +182,63 @@ def test_cli_serve_bad_input_is_one_line(tmp_path, capsys):
     assert main(["serve", str(tmp_path / "plan.toml"), "--port", "0", "--estimator", "kalman"]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "kalman" in err and "switch" in err
+
+
+def _read_message(sock):
+    """One OpenIGTLink message from a raw socket: (type, device, body)."""
+    import struct
+
+    def exactly(n):
+        data = b""
+        while len(data) < n:
+            chunk = sock.recv(n - len(data))
+            assert chunk, "connection closed"
+            data += chunk
+        return data
+
+    header = exactly(58)
+    _, kind, device, _, _, size, _ = struct.unpack("> H 12s 20s II Q Q", header)
+    return kind.rstrip(b"\0").decode(), device.rstrip(b"\0").decode(), header, exactly(size)
+
+
+def test_raw_socket_v2_header_damaged_message_and_other_devices(tmp_path):
+    """A version-2 header with metadata is read; a CRC mismatch and a foreign device are handled
+    (hold / ignored) without disturbing the loop."""
+    import socket
+
+    import pyigtl
+
+    plan = dbs_plan("A")
+    server = IGTServer(LiveSession(plan, LookAheadController(needle=plan.needle)), port=0)
+    stop = threading.Event()
+    thread = threading.Thread(target=lambda: server.serve(stop=stop.is_set), daemon=True)
+    thread.start()
+    try:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=10) as sock:
+            def command(message):
+                sock.sendall(message)
+                while True:
+                    kind, device, header, body = _read_message(sock)
+                    if device == "NeedleCommand":
+                        reply = pyigtl.StringMessage()
+                        reply.unpack(pyigtl.MessageBase.parse_header(header), body)
+                        return json.loads(reply.string)
+
+            other = pyigtl.TransformMessage(np.eye(4), device_name="Stylus").pack()
+            tip = np.eye(4)
+            tip[:3, 3] = plan.entry.position
+            v2 = pyigtl.TransformMessage(tip, device_name="NeedleTip", timestamp=100.0)
+            v2.header_version = 2
+            v2.metadata = {"robot": "test"}
+            first = command(other + v2.pack())  # the Stylus frame is ignored, the v2 frame answered
+            assert first["status"] == "continue" and first["step"] == 0
+            damaged = bytearray(pyigtl.TransformMessage(tip, device_name="NeedleTip", timestamp=101.0).pack())
+            damaged[-1] ^= 0xFF
+            held = command(bytes(damaged))
+            assert held["status"] == "hold" and "CRC" in held["reason"] and held["step"] == 1
+            again = command(pyigtl.TransformMessage(tip, device_name="NeedleTip", timestamp=102.0).pack())
+            assert again["status"] == "continue" and again["step"] == 1
+    finally:
+        stop.set()
+        thread.join(10)
+    assert server.summary.frames == 3 and server.summary.held == 1
