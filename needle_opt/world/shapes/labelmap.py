@@ -207,20 +207,30 @@ class LabelMap(Shape):
     _grid: DistanceGrid = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        check_name(self.kind, self.name)
-        where = f"labelmap{' ' + repr(self.name) if self.name else ''}"
-        if not isinstance(self.file, (str, os.PathLike)):
-            raise ScenarioError(f"{where} file must be a path, got {self.file!r:.80}")
-        file = FilePath(self.file).expanduser().resolve()
-        object.__setattr__(self, "file", file)
+        where, file = self._check_common()
         object.__setattr__(self, "labels", _labels_tuple(where, self.labels))
-        object.__setattr__(self, "dilate_mm", as_float(f"{where} dilate_mm", self.dilate_mm, ScenarioError, nonnegative=True))
         data, affine, sha = load_label_image(file)
         mask = np.isin(data, self.labels)
         if not mask.any():
             present = np.unique(data)
             raise ScenarioError(f"label map {str(file)!r} has no voxel with labels {list(self.labels)} (labels present: {present[:20].tolist()})")
         self._set_grid(mask, affine, sha, {"labels": self.labels})
+
+    def _check_common(self) -> tuple[str, FilePath]:
+        """Validate ``name``, ``file`` and ``dilate_mm`` (the fields every image kind has); returns
+        the kind's label for messages and the resolved file."""
+        check_name(self.kind, self.name)
+        where = f"{self.kind}{' ' + repr(self.name) if self.name else ''}"
+        if not isinstance(self.file, (str, os.PathLike)):
+            raise ScenarioError(f"{where} file must be a path, got {self.file!r:.80}")
+        file = FilePath(self.file).expanduser().resolve()
+        object.__setattr__(self, "file", file)
+        object.__setattr__(self, "dilate_mm", as_float(f"{where} dilate_mm", self.dilate_mm, ScenarioError, nonnegative=True))
+        return where, file
+
+    def _selection(self) -> dict[str, Any]:
+        """The TOML keys that choose the voxels (``labels`` here)."""
+        return {"labels": list(self.labels)}
 
     def _set_grid(self, mask: np.ndarray, affine: np.ndarray, sha: str, selection: dict[str, Any]) -> None:
         """Build (or read from the cache) the distance grid of ``mask`` in the world frame of ``affine``;
@@ -259,7 +269,7 @@ class LabelMap(Shape):
         return grid_surface(self._grid)
 
     def to_dict(self, base_dir: FilePath | None = None) -> dict[str, Any]:
-        d: dict[str, Any] = {"type": self.kind, "file": _relative(self.file, base_dir), "labels": list(self.labels)}
+        d: dict[str, Any] = {"type": self.kind, "file": _relative(self.file, base_dir), **self._selection()}
         if self.dilate_mm:
             d["dilate_mm"] = self.dilate_mm
         return {"name": self.name, **d} if self.name else d

@@ -31,10 +31,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from needle_opt._files import file_state, optional_import
-from needle_opt._validation import as_float
 from needle_opt.errors import ScenarioError
 from needle_opt.world.shapes.grid import file_sha256
-from needle_opt.world.shapes.labelmap import LabelMap, _relative, _resolve, check_affine
+from needle_opt.world.shapes.labelmap import LabelMap, check_affine
 from needle_opt.world.shapes.primitives import check_name
 
 __all__ = ["Segmentation", "SlicerSegment", "SlicerSegmentation", "read_segmentation", "LPS_TO_RAS"]
@@ -214,14 +213,8 @@ class Segmentation(LabelMap):
     optional_keys: ClassVar[frozenset[str]] = frozenset({"dilate_mm"})
 
     def __post_init__(self) -> None:
-        check_name(self.kind, self.name)
-        where = f"segmentation{' ' + repr(self.name) if self.name else ''}"
-        if not isinstance(self.file, (str, os.PathLike)):
-            raise ScenarioError(f"{where} file must be a path, got {self.file!r:.80}")
-        file = FilePath(self.file).expanduser().resolve()
-        object.__setattr__(self, "file", file)
+        where, file = self._check_common()
         object.__setattr__(self, "segments", _segments_tuple(where, self.segments))
-        object.__setattr__(self, "dilate_mm", as_float(f"{where} dilate_mm", self.dilate_mm, ScenarioError, nonnegative=True))
         seg = read_segmentation(file)
         chosen = [seg.segment(s, f"segmentation {str(file)!r}") for s in self.segments]
         object.__setattr__(self, "labels", tuple(sorted({s.label_value for s in chosen})))
@@ -234,17 +227,8 @@ class Segmentation(LabelMap):
         object.__setattr__(self, "_voxels", voxels)
         self._set_grid(mask, seg.affine, seg.sha256, {"segments": voxels})
 
-    def to_dict(self, base_dir: FilePath | None = None) -> dict[str, Any]:
-        d: dict[str, Any] = {"type": self.kind, "file": _relative(self.file, base_dir), "segments": list(self.segments)}
-        if self.dilate_mm:
-            d["dilate_mm"] = self.dilate_mm
-        return {"name": self.name, **d} if self.name else d
-
-    @classmethod
-    def from_dict(cls, table: dict[str, Any], where: str, base_dir: FilePath | None = None) -> "Segmentation":
-        kwargs = {k: v for k, v in table.items() if k != "type"}
-        kwargs["file"] = _resolve(where, kwargs["file"], base_dir)
-        return cls(**kwargs)
+    def _selection(self) -> dict[str, Any]:
+        return {"segments": list(self.segments)}
 
     def content(self) -> dict[str, Any]:
         # what the voxels are, not what they are called: renaming a segment keeps the digest
