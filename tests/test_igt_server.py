@@ -179,7 +179,9 @@ def test_cli_serve_bad_input_is_one_line(tmp_path, capsys):
     assert main(["serve", str(tmp_path / "no-such-plan.toml"), "--port", "0"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
     dbs_plan("A").save(tmp_path / "plan.toml")
-    assert main(["serve", str(tmp_path / "plan.toml"), "--port", "0", "--estimator", "kalman"]) == 2
+    with pytest.raises(SystemExit) as exit_info:  # argparse's choices: the estimator kinds of the folder
+        main(["serve", str(tmp_path / "plan.toml"), "--port", "0", "--estimator", "kalman"])
+    assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "kalman" in err and "switch" in err
 
