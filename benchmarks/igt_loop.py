@@ -66,7 +66,7 @@ def baseline_server(port: int, plan_file: str, estimator: str) -> None:
     from needle_opt.plan import load_plan
 
     plan = load_plan(plan_file)
-    session = LiveSession(plan, LookAheadController(needle=plan.needle), SimConfig(sensor=SensorOptions(noise=0.5), adaptive=estimator != "ekf"))
+    session = LiveSession(plan, LookAheadController.for_plan(plan), SimConfig(sensor=SensorOptions(noise=0.5), estimator=estimator))
     server = pyigtl.OpenIGTLinkServer(port=port)
     while True:
         message = server.wait_for_message("NeedleTip", timeout=60)

@@ -104,6 +104,25 @@ def test_logs_are_read_by_the_other_tools(served):
     np.testing.assert_allclose(matrix[:3, :3], quat_to_matrix(last[3:]), atol=1e-6)
 
 
+def test_view_trials_draws_the_live_insertion(served, tmp_path, capsys):
+    """``needle-opt view PLAN --trials OUT`` on the serve logs: the tracked tip is drawn (shown, not
+    hidden: a live insertion has no true tip) with the estimated one."""
+    from needle_opt.app.cli import main
+
+    plan, report, _, out = served
+    plan.save(tmp_path / "plan.toml")
+    html = tmp_path / "view.html"
+    assert main(["view", str(tmp_path / "plan.toml"), "--trials", str(out), "--out", str(html)]) == 0
+    assert html.is_file() and html.stat().st_size > 0
+    from needle_opt.app.view import view_figure
+
+    figure = view_figure(plan, load_trials(out))
+    measured = [t for t in figure.data if getattr(t, "legendgroup", None) == "measured"]
+    assert len(measured) == 1 and measured[0].visible is True
+    fused = sum(r["status"] != "hold" for r in report["replies"])
+    assert len(measured[0].x) == fused
+
+
 @pytest.mark.slow
 def test_cli_serve_end_to_end(tmp_path):
     """``needle-opt serve`` as a program (port 0: it prints the port), the client in another process."""

@@ -830,10 +830,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="write an interactive 3D view (one HTML file)",
         description="Write one self-contained HTML file (opens offline in any browser): the scene's obstacles (named on hover), "
         "entry zone and target, the plan as a tube of the needle's radius, an optional RRT seed, and the true and estimated "
-        "tip trajectories of simulated trials; every item toggles from the legend.",
+        "tip trajectories of simulated trials (or the tracked and estimated tip of a live insertion from 'serve'); every item toggles from the legend.",
     )
     view.add_argument("source", metavar="PLAN_OR_SCENE", help="a plan file (from 'plan' or 'smooth') or a scene TOML file")
-    view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' output directory or its trials CSV")
+    view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' or 'serve' output directory or its trials CSV")
     view.add_argument("--seed-plan", metavar="PLAN", default=None, help="the RRT seed plan file the plan was smoothed from (drawn dashed)")
     view.add_argument("--out", default="view.html", help="output HTML file (default: %(default)s)")
     view.set_defaults(func=cmd_view)

@@ -130,7 +130,7 @@ class IGTServer:
             self._jsonl = (folder / "serve.jsonl").open("w", encoding="utf-8")
             self._csv = TrialsCSV(folder / "trials.csv")
             plan = session.plan
-            self._log({"_key": "session", "plan_digest": plan.scene.digest, "controller": session.name,
+            self._log({"_key": "session", "scene_digest": plan.scene.digest, "controller": session.name,
                        "estimator": str(getattr(session.estimator, "name", type(session.estimator).__name__)),
                        "path_length_mm": plan.length, "target_mm": plan.target.tolist(), "host": self.host, "port": self.port})
 
