@@ -283,6 +283,23 @@ def test_missing_extras_name_the_pip_command(monkeypatch, tmp_path):
         _pyigtl()
 
 
+def test_cli_says_how_to_get_smooth_surfaces(slicer_files, planned, tmp_path, monkeypatch, capsys):
+    """Without scikit-image, view and export slicer say in one line how to install it."""
+    import importlib.util
+
+    from needle_opt.app.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "skimage" else real(name, *a))
+    planned[1].save(tmp_path / "plan.toml")
+    assert main(["view", str(tmp_path / "plan.toml"), "--out", str(tmp_path / "view.html")]) == 0
+    notes = capsys.readouterr().err.strip().splitlines()
+    assert len(notes) == 1 and "pip install 'needle-opt[anatomy]'" in notes[0]
+    monkeypatch.setattr(importlib.util, "find_spec", real)
+    assert main(["export", "slicer", str(tmp_path / "plan.toml"), "--out", str(tmp_path / "out")]) == 0
+    assert not capsys.readouterr().err.strip()
+
+
 def test_markups_errors_name_the_field(tmp_path):
     bad = tmp_path / "bad.mrk.json"
     bad.write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "XYZ", "controlPoints": []}]}))

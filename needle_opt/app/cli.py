@@ -592,10 +592,22 @@ def cmd_study(args: argparse.Namespace) -> int:
     return run_study(args.name, args.options, args.progress)
 
 
-def cmd_view(args: argparse.Namespace) -> int:
-    from needle_opt.app.view import view
+def _surface_note(scene) -> None:
+    """One line on stderr when label-map surfaces will be voxel blocks (scikit-image missing)."""
+    import importlib.util
 
-    out = view(args.source, trials=args.trials, seed_path=args.seed_plan, out=args.out)
+    from needle_opt.world.shapes.labelmap import LabelMap
+
+    if any(isinstance(o, LabelMap) for o in scene.obstacles) and importlib.util.find_spec("skimage") is None:
+        print("note: scikit-image is not installed, so label maps are drawn as voxel blocks; for smooth surfaces: pip install 'needle-opt[anatomy]'", file=sys.stderr)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from needle_opt.app.view import _load_plan_or_scene, view
+
+    scene, plan = _load_plan_or_scene(args.source)
+    _surface_note(scene)
+    out = view(scene if plan is None else plan, trials=args.trials, seed_path=args.seed_plan, out=args.out)
     print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
     return 0
 
@@ -643,6 +655,7 @@ def cmd_export_slicer(args: argparse.Namespace) -> int:
     from needle_opt.plan import load_plan
 
     plan = load_plan(args.plan)
+    _surface_note(plan.scene)
     written = export_slicer(plan, args.out, spacing=args.spacing)
     print(f"wrote {len(written)} files to {args.out} in LPS (as Slicer writes them): the plan as a Markups Curve (plan.mrk.json), "
           f"entry and target (entry_target.mrk.json), {len(plan.scene.obstacles)} obstacle model(s) in models/ and the needle tube (needle.vtk); "
