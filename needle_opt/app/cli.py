@@ -426,6 +426,52 @@ def _kinds_help(family: dict) -> str:
     """``kind: summary`` for every member of a family (the --help lists)."""
     return "; ".join(f"{kind}: {cls.summary}" if isinstance(getattr(cls, "summary", None), str) else kind for kind, cls in family.items())
 
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import signal
+
+    import numpy as np
+
+    from needle_opt.app.igt import IGTServer
+    from needle_opt.loop.config import SimConfig
+    from needle_opt.loop.live import LiveSession
+    from needle_opt.loop.sensor import SensorOptions
+    from needle_opt.plan import load_plan
+
+    plan = load_plan(args.plan)
+    config = SimConfig(sensor=SensorOptions(noise=args.noise), estimator=args.estimator)
+    session = LiveSession(plan, _controller(args.controller, plan, args), config)
+    try:
+        server = IGTServer(session, host=args.host, port=args.port, out=args.out)
+    except OSError as exc:
+        raise InvalidInputError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    stopping = []
+
+    def on_signal(signum, frame):  # finish the current frame, close the logs, then leave
+        stopping.append(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    estimator = str(getattr(session.estimator, "name", args.estimator))
+    print(f"needle-opt serve: OpenIGTLink on {server.host}:{server.port}; {session.name} with the {estimator} ({args.estimator}) on {args.plan} "
+          f"({plan.length:.1f} mm); waiting for TRANSFORM {'NeedleTip'!r} frames", flush=True)
+    try:
+        summary = server.serve(stop=lambda: bool(stopping), idle_timeout=args.idle_timeout, keep_serving=args.keep_serving)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    last = summary.last
+    where = "" if last is None else (f"; last estimate {last.estimated_error:.2f} mm from the path, "
+                                     f"{float(np.linalg.norm(last.estimate.position - plan.target)):.2f} mm from the target")
+    print(f"{summary.frames} frames from {summary.connections} connection(s): {summary.commands} commands, {summary.held} held; "
+          f"compute median {summary.compute_ms_median:.2f} ms; {summary.ended or 'interrupted'}{where}")
+    if args.out:
+        print(f"wrote {FilePath(args.out) / 'serve.jsonl'} (every frame and reply) and {FilePath(args.out) / 'trials.csv'} "
+              f"(see it in 3D: needle-opt view {args.plan} --trials {args.out})")
+    if stopping:
+        return 128 + stopping[0]
+    return 0 if summary.ended == "done" else 1
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -450,7 +496,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    _write_trials_csv(out / "trials.csv", trials)
+    from needle_opt.app.trials_csv import write_trials_csv
+
+    write_trials_csv(out / "trials.csv", trials)
     _write_metrics_csv(out / "metrics.csv", trials)
     _figure_backend()
     from needle_opt.app.plotting import trial_figure
@@ -460,22 +508,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
           f"see them in 3D: needle-opt view PLAN --trials {out}")
     print(args.progress.done())
     return 0
-
-
-def _write_trials_csv(file: FilePath, trials) -> None:
-    """Every trial's time series, one row per sensing instant, units in the header."""
-    import numpy as np
-
-    blocks = [
-        np.column_stack([np.full(len(t.inserted), k), t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors])
-        for k, t in enumerate(trials)
-    ]
-    header = (
-        "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame)\n"
-        "trial,inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
-        "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
-    )
-    np.savetxt(file, np.vstack(blocks), delimiter=",", header=header, comments="", fmt="%.10g")
 
 
 def _write_metrics_csv(file: FilePath, trials) -> None:
@@ -489,6 +521,27 @@ def _write_metrics_csv(file: FilePath, trials) -> None:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
+
+
+SERVE_PROTOCOL = """protocol (OpenIGTLink; units mm, rad, 1/mm; coordinates: the plan's scene frame, RAS for Slicer scenes):
+  client -> server  TRANSFORM 'NeedleTip': 4x4 tip pose, only the translation is used; once at the
+                    entry, then once after each executed command; header timestamps must increase
+  server -> client  STRING 'NeedleCommand' for every NeedleTip, JSON:
+                    {"step", "theta", "length", "curvature", "duty_cycle", "status", "inserted", "compute_ms"[, "reason"]}
+                    status: continue (execute it, then send a frame), done (plan length inserted),
+                    stop (see reason), hold (frame not used: not finite, out of order, after the end;
+                    do not move, send the next frame)
+  server -> all     TRANSFORM 'NeedleTipEstimate': the estimator's tip pose after each frame
+  Clients may disconnect and reconnect; the insertion goes on. The server exits when the insertion
+  has ended and no client is connected (exit code 0 after done, 1 after stop).
+  Logs: OUT/serve.jsonl (every frame and reply), OUT/trials.csv (view it: needle-opt view PLAN --trials OUT)."""
+
+
+def _port(text: str) -> int:
+    value = _integer(text, 0, "a TCP port number")
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"must be <= 65535, got {text}")
+    return value
 
 
 STUDIES = {
@@ -630,10 +683,22 @@ def cmd_study(args: argparse.Namespace) -> int:
     return run_study(args.name, args.options, args.progress)
 
 
-def cmd_view(args: argparse.Namespace) -> int:
-    from needle_opt.app.view import view
+def _surface_note(scene) -> None:
+    """One line on stderr when label-map surfaces will be voxel blocks (scikit-image missing)."""
+    import importlib.util
 
-    out = view(args.source, trials=args.trials, seed_path=args.seed_plan, out=args.out)
+    from needle_opt.world.shapes.labelmap import LabelMap
+
+    if any(isinstance(o, LabelMap) for o in scene.obstacles) and importlib.util.find_spec("skimage") is None:
+        print("note: scikit-image is not installed, so label maps are drawn as voxel blocks; for smooth surfaces: pip install 'needle-opt[anatomy]'", file=sys.stderr)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from needle_opt.app.view import _load_plan_or_scene, view
+
+    scene, plan = _load_plan_or_scene(args.source)
+    _surface_note(scene)
+    out = view(scene if plan is None else plan, trials=args.trials, seed_path=args.seed_plan, out=args.out)
     print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
     return 0
 
@@ -660,6 +725,32 @@ def cmd_scene_check(args: argparse.Namespace) -> int:
     scene = _load(args.file)
     print(f"{args.file or 'embedded DBS scene'}: valid")
     _print_summary(scene)
+    return 0
+
+
+def cmd_scene_from_slicer(args: argparse.Namespace) -> int:
+    from needle_opt.app.slicer import scene_from_slicer
+
+    names = [n.strip() for n in args.obstacles.split(",") if n.strip()]
+    scene = scene_from_slicer(args.segmentation, names, args.markups, args.entry, args.target, entry_radius=args.entry_radius, dilate_mm=args.dilate)
+    out = FilePath(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    scene.to_toml(out)
+    print(f"wrote {out} (segments {', '.join(names)} of {args.segmentation} as obstacles, RAS mm)")
+    _print_summary(scene)
+    return 0
+
+
+def cmd_export_slicer(args: argparse.Namespace) -> int:
+    from needle_opt.app.slicer import export_slicer
+    from needle_opt.plan import load_plan
+
+    plan = load_plan(args.plan)
+    _surface_note(plan.scene)
+    written = export_slicer(plan, args.out, spacing=args.spacing)
+    print(f"wrote {len(written)} files to {args.out} in LPS (as Slicer writes them): the plan as a Markups Curve (plan.mrk.json), "
+          f"entry and target (entry_target.mrk.json), {len(plan.scene.obstacles)} obstacle model(s) in models/ and the needle tube (needle.vtk); "
+          "drag them into 3D Slicer over the patient's images")
     return 0
 
 
@@ -805,6 +896,28 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
 
+    serve = sub.add_parser(
+        "serve",
+        help="steer a real needle live over OpenIGTLink (tracker + robot)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Follow PLAN live: an OpenIGTLink server (needs needle-opt[igt]) that fuses tracker frames in the estimator and answers each with the "
+        "controller's next command, the closed loop of 'simulate' with a real tracker and robot.",
+        epilog=SERVE_PROTOCOL,
+    )
+    serve.add_argument("plan", help="plan file (TOML) to follow, in its own scene with its own needle")
+    serve.add_argument("--port", type=_port, default=18944, help="TCP port, 0 = any free port (default: %(default)s, the OpenIGTLink port)")
+    serve.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: %(default)s, this machine only)")
+    serve.add_argument("--controller", choices=list(controller_kinds), default="lookahead", help=f"controller, by kind (every controller in mpc/): {_kinds_help(controller_kinds)} (default: %(default)s)")
+    serve.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
+    serve.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
+    serve.add_argument("--estimator", choices=list(estimator_kinds), default="switch",
+                       help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: %(default)s)")
+    serve.add_argument("--noise", type=_positive, default=1.0, help="tracker noise sigma per axis in mm, for the estimator (default: %(default)s)")
+    serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl and trials.csv (default: %(default)s)")
+    serve.add_argument("--idle-timeout", type=_positive, default=None, metavar="S", help="give up after S seconds without a frame (default: wait)")
+    serve.add_argument("--keep-serving", action="store_true", help="keep answering (hold) after the insertion ended, until interrupted")
+    serve.set_defaults(func=cmd_serve)
+
     study = sub.add_parser(
         "study",
         help="run a study (tables and figures)",
@@ -821,10 +934,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="write an interactive 3D view (one HTML file)",
         description="Write one self-contained HTML file (opens offline in any browser): the scene's obstacles (named on hover), "
         "entry zone and target, the plan as a tube of the needle's radius, an optional RRT seed, and the true and estimated "
-        "tip trajectories of simulated trials; every item toggles from the legend.",
+        "tip trajectories of simulated trials (or the tracked and estimated tip of a live insertion from 'serve'); every item toggles from the legend.",
     )
     view.add_argument("source", metavar="PLAN_OR_SCENE", help="a plan file (from 'plan' or 'smooth') or a scene TOML file")
-    view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' output directory or its trials CSV")
+    view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' or 'serve' output directory or its trials CSV")
     view.add_argument("--seed-plan", metavar="PLAN", default=None, help="the RRT seed plan file the plan was smoothed from (drawn dashed)")
     view.add_argument("--out", default="view.html", help="output HTML file (default: %(default)s)")
     view.set_defaults(func=cmd_view)
@@ -845,6 +958,36 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--side", choices=["left", "right"], default="left", help="hemisphere of the STN target (default: %(default)s)")
     build.add_argument("--out", default="mni_scene", help="output folder (default: %(default)s)")
     build.set_defaults(func=cmd_scene_build)
+    slicer_in = scene_sub.add_parser(
+        "from-slicer",
+        help="make a scene from a 3D Slicer segmentation and markups",
+        description="Make a scene (RAS mm) from a 3D Slicer segmentation (.seg.nrrd: segments by name, LPS or RAS space, any direction matrix) "
+        "and a Markups fiducial file (.mrk.json) holding the entry and target points; the workspace is the image's extent. "
+        "Needs needle-opt[anatomy].",
+    )
+    slicer_in.add_argument("--segmentation", required=True, help="Slicer segmentation file (.seg.nrrd)")
+    slicer_in.add_argument("--obstacles", required=True, help="comma-separated segment names to avoid, e.g. \"caudate,ventricle\"")
+    slicer_in.add_argument("--markups", required=True, help="Slicer markups file (.mrk.json) with the entry and target control points")
+    slicer_in.add_argument("--entry", required=True, help="control-point label of the entry point (centre of the entry zone)")
+    slicer_in.add_argument("--target", required=True, help="control-point label of the target")
+    slicer_in.add_argument("--entry-radius", type=_positive, default=5.0, help="radius of the spherical entry zone in mm (default: %(default)s)")
+    slicer_in.add_argument("--dilate", type=float, default=0.0, help="safety growth of every obstacle in mm (default: %(default)s)")
+    slicer_in.add_argument("--out", default="scene.toml", help="output scene file (default: %(default)s)")
+    slicer_in.set_defaults(func=cmd_scene_from_slicer)
+
+    export = sub.add_parser("export", help="export a plan for other software", description="Export a plan for other software.")
+    export_sub = export.add_subparsers(dest="export_command", metavar="TARGET", required=True)
+    slicer_out = export_sub.add_parser(
+        "slicer",
+        help="write a plan as 3D Slicer markups and models",
+        description="Write a plan for 3D Slicer, all in LPS: the path as a Markups Curve (control points at most --spacing mm apart along the exact arcs), "
+        "entry and target as a Markups Fiducial, one surface model per obstacle (label maps and segmentations by marching cubes; "
+        "legacy VTK with SPACE=LPS in the header) and the needle as a tube model.",
+    )
+    slicer_out.add_argument("plan", help="plan file (TOML)")
+    slicer_out.add_argument("--out", default="slicer", help="output folder (default: %(default)s)")
+    slicer_out.add_argument("--spacing", type=_positive, default=1.0, help="largest arc length between curve control points in mm (default: %(default)s)")
+    slicer_out.set_defaults(func=cmd_export_slicer)
     return parser
 
 
