@@ -202,6 +202,8 @@ class Segmentation(LabelMap):
     name : str
         Label for reports (default: the segment names joined by " + ").
 
+    Notes
+    -----
     Distances, their bound ``distance_error`` and the surface are those of
     :class:`~needle_opt.world.shapes.labelmap.LabelMap`; ``labels`` holds the segments' label values.
     """
