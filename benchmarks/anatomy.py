@@ -1,4 +1,4 @@
-"""Anatomy benchmark (issue 15): the MNI scene from NIfTI, grid distances, planner, smoother, MPC.
+"""Anatomy benchmark: the MNI scene from NIfTI, grid distances, planner, smoother, MPC.
 
 Prints medians; never fails on time. Uses a fresh cache folder for the "first build" figures
 (``--cache``, default a temporary folder) and then the same folder for the cached ones.
