@@ -60,6 +60,14 @@ def test_study_all_covers_every_study_and_takes_a_quick_size():
     assert set(QUICK_OPTIONS) == {name for name, _, _ in ALL_RUNS}
 
 
+def test_quick_sizes_replace_the_runs_own_sizes():
+    from needle_opt.app.cli import _override
+
+    assert _override(("--adaptive", "--trials", "10", "--targets", "6"), ("--trials", "1", "--targets", "0", "--faults", "nominal")) == [
+        "--adaptive", "--trials", "1", "--targets", "0", "--faults", "nominal"]
+    assert _override(("--scene", "mni"), ("--trials", "1", "--no-figures")) == ["--scene", "mni", "--trials", "1", "--no-figures"]
+
+
 def test_study_all_refuses_an_unknown_run_in_one_line(capsys):
     assert main(["study", "all", "--only", "table9"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

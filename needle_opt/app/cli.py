@@ -615,6 +615,22 @@ def _all_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _override(options: Sequence[str], changes: Sequence[str]) -> list[str]:
+    """``options`` with each option that ``changes`` sets replaced by it (``--trials 10`` and
+    ``--trials 1`` give ``--trials 1``): the command on a results page is the one that ran."""
+    changed = {token for token in changes if token.startswith("--")}
+    kept, index = [], 0
+    while index < len(options):
+        token = options[index]
+        takes_value = index + 1 < len(options) and not options[index + 1].startswith("--")
+        if token in changed:
+            index += 2 if takes_value else 1
+            continue
+        kept.append(token)
+        index += 1
+    return kept + list(changes)
+
+
 def run_all_studies(argv: Sequence[str], progress) -> int:
     """``needle-opt study all``: every run of :data:`ALL_RUNS`, each writing its results page."""
     import importlib
@@ -634,7 +650,7 @@ def run_all_studies(argv: Sequence[str], progress) -> int:
     for name, study, options in ALL_RUNS:
         if name not in chosen:
             continue
-        argv_study = list(options) + list(QUICK_OPTIONS[name] if args.quick else ())
+        argv_study = _override(options, QUICK_OPTIONS[name]) if args.quick else list(options)
         argv_study += ["--out", args.out]
         if args.pages is not None:
             argv_study += ["--pages", args.pages]
