@@ -143,3 +143,15 @@ def test_every_code_block_of_the_readme_and_getting_started_is_run_or_checked():
     for language, body in started:
         assert language == "python" or (language, body) in checked, ("getting-started", language, body[:60])
     assert sum(language == "python" for language, _ in started) >= 2
+
+
+def test_the_sources_whose_docstrings_and_messages_users_read_carry_no_development_history():
+    """The API reference is rendered from the docstrings, and error messages come from the same files."""
+    words = re.compile(r"\b(round \d+|this round|previous round|issue #?\d+|issues \d+|code review|hostile review|load average)\b", re.IGNORECASE)
+    found = []
+    for package in ("needle_opt", "rrt", "mpc", "studies"):
+        for file in sorted((ROOT / package).rglob("*.py")):
+            match = words.search(file.read_text())
+            if match:
+                found.append((str(file.relative_to(ROOT)), match.group(0)))
+    assert not found, found
