@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 
@@ -76,13 +77,24 @@ def test_study_all_refuses_an_unknown_run_in_one_line(capsys):
 
 @pytest.mark.slow
 def test_study_all_writes_each_page_with_the_command_that_made_it(tmp_path, capsys):
+    from studies import _readme
+
     pages = tmp_path / "out" / "pages"  # --quick never writes over docs/results: its pages go to OUT/pages
-    assert main(["study", "all", "--quick", "--only", "odds", "--out", str(tmp_path / "out")]) == 0
+    assert main(["study", "all", "--quick", "--only", "odds,table2,smoothing", "--out", str(tmp_path / "out")]) == 0
     text = (pages / "odds.md").read_text()
     rows = _provenance(text)
     assert rows["command"] == f"`needle-opt study odds --n 2 --plans A --out {tmp_path / 'out'} --pages {pages}`"
     assert "| A | nominal |" in text  # the table of the run itself
-    assert "== needle-opt study odds" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "== needle-opt study odds" in out and "== needle-opt study table2" in out
+    for run in ("odds", "table2", "smoothing"):  # each run's page, found as the README finds it
+        assert _readme.page_of(pages, run).exists(), run
+    readme = tmp_path / "README.md"
+    readme.write_text((Path(__file__).resolve().parents[1] / "README.md").read_text())
+    assert _readme.refresh(readme, pages)
+    section = _readme.section(readme.read_text())
+    assert "### Table 2: look-ahead path following\nFrom [docs/results/table2.md](docs/results/table2.md): `needle-opt study table2 --trials 1" in section
+    assert "| A | 0 |" in section and "no page yet; `needle-opt study controllers`" in section
 
 
 def test_the_commit_of_a_page_ignores_the_studies_own_outputs(tmp_path):
