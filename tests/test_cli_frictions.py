@@ -88,7 +88,7 @@ def test_planning_and_smoothing_show_progress_and_honest_wall_times(tmp_path, ca
     plan = tmp_path / "p.toml"
     assert main(["plan", "--seed", "4", "--out", str(plan)]) == 0
     captured = capsys.readouterr()
-    assert captured.err.startswith("planning (RRT, up to 30 s) ...\n")  # shown before the work ends
+    assert captured.err.startswith("planning (rrt, up to 30 s) ...\n")  # shown before the work ends
     stage, total = _times(captured.err)[0], _times(captured.out)[-1]
     assert total >= stage >= 0
     assert main(["smooth", str(plan), "--out", str(tmp_path / "s.toml")]) == 0
