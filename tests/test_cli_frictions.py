@@ -74,9 +74,20 @@ def test_condition_names_need_no_shell_quoting(capsys):
 
     assert all(re.fullmatch(r"[A-Za-z0-9.+%=-]+", name) for name in FAULTS), FAULTS
     assert "lag-30deg" in FAULTS
-    with pytest.raises(SystemExit) as exc:
-        main(["study", "controllers", "--faults", "lag 30deg", "--out", "unused"])
-    assert exc.value.code == 2 and "lag-30deg" in capsys.readouterr().err  # the error lists the names
+    assert main(["study", "controllers", "--faults", "lag 45deg", "--out", "unused"]) == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert len(errors) == 1 and "'lag 45deg'" in errors[0] and "lag-30deg" in errors[0]  # one line listing the names
+
+
+def test_a_fault_has_one_name_and_the_former_spelling_still_runs(capsys):
+    from studies.compare_controllers import ADAPTIVE_FAULTS, FAULTS, resolve_faults
+    from studies.adaptive_convergence import CONDITIONS
+
+    assert "lag-30deg" in FAULTS and "lag-30deg" in ADAPTIVE_FAULTS
+    assert not [name for name in (*FAULTS, *ADAPTIVE_FAULTS, *CONDITIONS) if "lag 30deg" in name]
+    assert resolve_faults("nominal,lag 30deg", ADAPTIVE_FAULTS) == ["nominal", "lag-30deg"]
+    assert "'lag 30deg' is written 'lag-30deg'" in capsys.readouterr().err
+    assert resolve_faults(None, FAULTS) == list(FAULTS)
 
 
 def _times(text: str) -> list[float]:
@@ -153,3 +164,17 @@ def test_argument_errors_are_one_line_with_exit_2(argv, capsys):
         main(argv)
     assert exc.value.code == 2
     _one_line(capsys.readouterr().err)
+
+
+def test_a_missing_extra_is_one_line_with_the_install_command(tmp_path, monkeypatch, capsys):
+    import sys
+
+    import needle_opt.world.scenes.mni as mni
+
+    monkeypatch.setitem(sys.modules, "nibabel", None)  # import nibabel raises ImportError, as when not installed
+    monkeypatch.setattr(mni, "_SEGMENTATION", {})
+    assert main(["scene", "build", "mni", "--out", str(tmp_path / "mni")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nibabel is not installed" in err[0] and err[0].endswith("pip install 'needle-opt[anatomy]'")
+    assert main(["study", "all", "--only", "mni"]) == 2
+    assert capsys.readouterr().err.strip().endswith("pip install 'needle-opt[anatomy]'")
