@@ -73,7 +73,8 @@ from needle_opt.plan import Plan
 from needle_opt.model.rotations import quat_to_matrix
 from needle_opt.world.scene import Scene
 
-from .base import NeedleSteering, check_estimate, check_gain, estimate_is_lost, position_sigma, steer
+from ._codegen import compiled_nlpsol
+from .base import NeedleSteering, check_estimate, check_gain, position_sigma, steer
 
 __all__ = ["MPCWeights", "RecedingHorizonController"]
 
@@ -157,7 +158,11 @@ class RecedingHorizonOptions:
         soft minimum over obstacles), ``"linearized"`` (per obstacle, linearised each step about
         the predicted tips from numpy distances; see the module docstring), or ``"auto"``
         (default: ``"linearized"`` when the scene has label-map or mesh obstacles, else ``"exact"``).
-
+    codegen : bool
+        Evaluate the problem's functions from compiled C (:mod:`mpc._codegen`: generated from the
+        same expressions, compiled once per problem and cached on disk by content; the same
+        solutions to rounding). Falls back to CasADi's symbolic evaluation, with one log line, when
+        no C compiler is available or the environment sets ``NEEDLE_OPT_MPC_CODEGEN=0``.
     """
 
     horizon: int = 10
@@ -170,6 +175,7 @@ class RecedingHorizonOptions:
     lost_position_sigma: float = 5.0
     one_way_rotation: bool = True
     clearance_model: str = "auto"
+    codegen: bool = True
 
     def __post_init__(self) -> None:
         as_int("horizon", self.horizon, OptionsError, low=1, high=200)
@@ -182,8 +188,9 @@ class RecedingHorizonOptions:
             raise OptionsError(f"solver must be one of {_SOLVERS}, got {self.solver!r}")
         as_int("max_iterations", self.max_iterations, OptionsError, low=1)
         check_gain("lost_position_sigma", self.lost_position_sigma, positive=True)
-        if not isinstance(self.one_way_rotation, bool):
-            raise OptionsError(f"one_way_rotation must be a bool, got {self.one_way_rotation!r}")
+        for name in ("one_way_rotation", "codegen"):
+            if not isinstance(getattr(self, name), bool):
+                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if not isinstance(self.clearance_model, str) or self.clearance_model not in _CLEARANCE_MODELS:
             raise OptionsError(f"clearance_model must be one of {_CLEARANCE_MODELS}, got {self.clearance_model!r}")
 
@@ -362,6 +369,12 @@ class RecedingHorizonController(NeedleSteering):
                 "calc_lam_p": False,
             }
         self._solver = ca.nlpsol("needle_mpc", self.solver, problem, options)
+        #: Whether the solver runs compiled C (False: CasADi's symbolic evaluation).
+        self.compiled = False
+        if self.options.codegen:
+            compiled = compiled_nlpsol("needle_mpc", self.solver, self._solver, options, ("hess_lag",) if "hess_lag" in options else ())
+            if compiled is not None:
+                self._solver, self.compiled = compiled, True
         self._n_x = x.shape[0]
         self._block = block
         self._lbg = np.array(lbg)
@@ -461,7 +474,8 @@ class RecedingHorizonController(NeedleSteering):
         if self._path is None:
             raise InvalidInputError("call reset(path) before step()")
         check_estimate(estimate)
-        if estimate_is_lost(estimate, self.lost_position_sigma):
+        sigma = position_sigma(estimate)
+        if sigma is not None and sigma > self.lost_position_sigma:  # estimate_is_lost, computed once
             return Command(0.0, 0.0, 0.0, LOST)
         n = self.horizon
         refs, tangents, w_pos, w_term, target, end_tangent = self._reference(estimate.position)
@@ -481,7 +495,6 @@ class RecedingHorizonController(NeedleSteering):
         if self._linear:
             params = np.concatenate([params, self._linearization(x0, refs, estimate.position, rot)])
         lbg = self._lbg
-        sigma = position_sigma(estimate)  # finite here: a non-finite covariance is "lost" above
         if self.uncertainty_factor > 0.0 and sigma is not None and self._clearance_rows.size:
             lbg = self._lbg.copy()
             lbg[self._clearance_rows] = self._need + self.uncertainty_factor * sigma

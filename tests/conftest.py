@@ -9,6 +9,9 @@ settings.register_profile("needle-opt", derandomize=True, deadline=None)
 settings.load_profile("needle-opt")
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# The suite builds dozens of distinct MPC problems: compiling each would cost seconds on a fresh
+# machine. The compiled path has its own tests (tests/test_mpc_codegen.py), which switch it back on.
+os.environ.setdefault("NEEDLE_OPT_MPC_CODEGEN", "0")
 
 
 def random_pose(rng: np.random.Generator):

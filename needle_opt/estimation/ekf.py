@@ -1,12 +1,14 @@
-r"""Extended Kalman filter for the 6-DOF needle tip pose from noisy tip positions (filterpy).
+r"""Extended Kalman filter for the 6-DOF needle tip pose from noisy tip positions.
 
 Only the tip *position* is imaged; orientation (including the bevel roll) becomes observable
 through the nonholonomic motion: the needle can only move along its body x-axis and bends
 towards its body y-axis.
 
 The filter is an error-state (multiplicative) EKF, so it never assumes the orientation deviation
-is small. Its nominal state is a :class:`~needle_opt.model.kinematics.Pose` ``(p, q)``. filterpy's
-``ExtendedKalmanFilter`` holds the 6-vector error state ``δx = [δp, δφ]`` and its covariance:
+is small. Its nominal state is a :class:`~needle_opt.model.kinematics.Pose` ``(p, q)``; the error
+state ``δx = [δp, δφ]`` and its covariance live in an
+:class:`~needle_opt.estimation._kalman.ErrorStateKalman` (filterpy's EKF arithmetic without its
+bookkeeping, the same results bit for bit):
 
 .. math::
 
@@ -34,11 +36,11 @@ from dataclasses import dataclass, field, fields
 from typing import Any, NamedTuple
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from needle_opt._validation import as_array, as_float, as_int, frozen, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt.estimation._kalman import ErrorStateKalman
 from needle_opt.estimation.jump_detection import JumpDetector
 from needle_opt.model.kinematics import Pose, _move_scalar, check_controls
 from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, quat_to_rotvec, quat_conjugate
@@ -47,7 +49,6 @@ __all__ = ["EKFOptions", "PoseEstimate", "UpdateResult", "NeedleEKF", "pose_erro
 
 _EX = np.array([1.0, 0.0, 0.0])
 _EZ = np.array([0.0, 0.0, 1.0])
-_H = np.hstack([np.eye(3), np.zeros((3, 3))])
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -222,7 +223,7 @@ def motion_jacobians(quaternion: np.ndarray, theta: float, length: float, curvat
 
 
 class NeedleEKF:
-    """Error-state EKF on filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter`.
+    """Error-state EKF of the tip pose (covariance products as filterpy's ``ExtendedKalmanFilter``).
 
     Parameters
     ----------
@@ -261,7 +262,7 @@ class NeedleEKF:
             raise OptionsError(f"options must be EKFOptions, got {type(options).__name__}")
         self.options = options
         self._gate = math.inf if options.gate_probability >= 1.0 else float(chi2.ppf(options.gate_probability, 3))
-        self._filter = ExtendedKalmanFilter(dim_x=6, dim_z=3)
+        self._filter = ErrorStateKalman(6)
         self._filter.R = np.eye(3) * options.measurement_sigma**2
         self._jumps = JumpDetector(self, options.jump_window, options.jump_probability, options.jump_rotation_sigma, options.measurement_sigma)
         self.reset(initial, initial_covariance)
@@ -331,7 +332,7 @@ class NeedleEKF:
         Q[3:, 3:] += np.eye(3) * (o.rotation_noise**2 * length)
         self._filter.F = F
         self._filter.Q = Q
-        self._filter.predict()  # the error state stays zero (F @ 0); filterpy propagates P
+        self._filter.predict()  # the error state stays zero (F @ 0); P <- F P F' + Q
         P = self._filter.P
         self._filter.P = 0.5 * (P + P.T)
         self._p, self._q = _move_scalar(self._p, self._q, theta, length, curvature)
@@ -367,7 +368,7 @@ class NeedleEKF:
         if d2 > self._gate:
             return UpdateResult(False, math.sqrt(d2))
         nominal = self._p
-        self._filter.update(z[:, None], lambda x: _H, lambda x: nominal[:, None] + x[:3])
+        self._filter.update(z[:, None], nominal)
         dx = self._filter.x[:, 0]
         self._correction = dx.copy()
         self._inject(dx)

@@ -61,7 +61,7 @@ _AGREEMENT = float(chi2.ppf(0.9999, 3))  # a frame agrees with its run's median 
 
 
 class Jumpable(Protocol):
-    """What a filter offers :class:`JumpDetector` (internal): its filterpy filter (``_filter.P``,
+    """What a filter offers :class:`JumpDetector` (internal): its Kalman core (``_filter.P``,
     the pose error first: ``[δp, δφ, ...]``), nominal position ``_p``, the correction ``_correction``
     its last fused frame injected, save/restore of its whole state, and the raw predict and update
     steps (no detector hooks) for the replay."""

@@ -48,12 +48,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from needle_opt._validation import as_array, as_float, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.estimation.ekf import EKFOptions, PoseEstimate, UpdateResult, motion_jacobians, pose_error
+from needle_opt.estimation._kalman import ErrorStateKalman
 from needle_opt.estimation.jump_detection import JumpDetector
 from needle_opt.model.kinematics import Pose, _move_scalar, check_controls
 from needle_opt.needle import Needle, check_needle
@@ -69,7 +69,6 @@ __all__ = [
 
 _DIM = 8
 _S, _L = 6, 7  # indices of the curvature scale and the lag in the error state
-_H = np.hstack([np.eye(3), np.zeros((3, _DIM - 3))])
 _TWO_PI = 2.0 * math.pi
 _SELECTIONS = ("switch", "mixture", "grid")
 _SCALE_GRID = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4)
@@ -330,7 +329,7 @@ def base_rotation_for(tip_rotation: float, estimate: Pose, one_way: bool) -> flo
 
 
 class AdaptiveNeedleEKF:
-    """Error-state EKF over pose, curvature scale and torsional lag (filterpy), an
+    """Error-state EKF over pose, curvature scale and torsional lag, an
     :class:`~needle_opt.interfaces.Estimator`.
 
     Parameters
@@ -361,7 +360,7 @@ class AdaptiveNeedleEKF:
         self.options = options
         pose = options.pose
         self._gate = math.inf if pose.gate_probability >= 1.0 else float(chi2.ppf(pose.gate_probability, 3))
-        self._filter = ExtendedKalmanFilter(dim_x=_DIM, dim_z=3)
+        self._filter = ErrorStateKalman(_DIM)
         self._filter.R = np.eye(3) * pose.measurement_sigma**2
         self._jumps = JumpDetector(self, pose.jump_window, pose.jump_probability, pose.jump_rotation_sigma, pose.measurement_sigma)
         self.last_update = UpdateResult(False, math.nan)
@@ -501,7 +500,7 @@ class AdaptiveNeedleEKF:
             new_offset, new_slope = -lag, -1.0
         self._filter.F = F
         self._filter.Q = Q
-        self._filter.predict()  # the error state stays zero; filterpy propagates P
+        self._filter.predict()  # the error state stays zero; P <- F P F' + Q
         P = self._filter.P
         self._filter.P = 0.5 * (P + P.T)
         self._p, self._q = p, q
@@ -514,7 +513,7 @@ class AdaptiveNeedleEKF:
         if d2 > self._gate:
             return UpdateResult(False, math.sqrt(d2))
         nominal = self._p
-        self._filter.update(z[:, None], lambda x: _H, lambda x: nominal[:, None] + x[:3])
+        self._filter.update(z[:, None], nominal)
         self._correction = self._filter.x[:, 0].copy()
         self._inject(self._filter.x[:, 0])
         return UpdateResult(True, math.sqrt(d2))

@@ -70,6 +70,8 @@ class Path(FrozenState):
         above ``MAX_NEEDLE_LENGTH``.
     """
 
+    _transient = ("_chords",)  # derived per process (cached on first nearest-point query)
+
     def __init__(self, positions: Any, quaternions: Any) -> None:
         positions = as_array("positions", positions, (None, 3), PathError)
         quaternions = as_array("quaternions", quaternions, (None, 4), PathError)
@@ -159,14 +161,14 @@ class Path(FrozenState):
             raise PathError(f"index must be an integer in [{-len(self)}, {len(self) - 1}], got {index!r:.40}")
         return Pose(self._positions[index], self._quaternions[index])
 
-    @property
+    @cached_property
     def entry(self) -> Pose:
         """First pose (the insertion entry)."""
         return self.pose(0)
 
-    @property
+    @cached_property
     def end(self) -> Pose:
-        """Last pose (at the target)."""
+        """Last pose (at the target; controllers ask every step)."""
         return self.pose(-1)
 
     @property
@@ -250,12 +252,17 @@ class Path(FrozenState):
         q[knots] = self._quaternions[seg[knots]]
         return Path(np.vstack([p, self._positions[-1:]]), np.vstack([q, self._quaternions[-1:]]))
 
+    @cached_property
+    def _chords(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Start (N-1, 3), vector (N-1, 3) and squared length (N-1,) of every chord (queried per step)."""
+        d = frozen(np.diff(self._positions, axis=0))
+        return self._positions[:-1], d, frozen(np.einsum("nk,nk->n", d, d))
+
     def _project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Closest chord point for points (M, 3): segment index, fraction, distance, closest point."""
-        a = self._positions[:-1]
-        d = np.diff(self._positions, axis=0)
+        a, d, dd = self._chords
         rel = points[:, None, :] - a[None, :, :]
-        t = np.clip(np.einsum("mnk,nk->mn", rel, d) / np.einsum("nk,nk->n", d, d), 0.0, 1.0)
+        t = np.clip(np.einsum("mnk,nk->mn", rel, d) / dd, 0.0, 1.0)
         closest = a[None] + t[..., None] * d[None]
         dist = np.linalg.norm(points[:, None, :] - closest, axis=-1)
         idx = np.argmin(dist, axis=1)

@@ -46,7 +46,7 @@ import numpy as np
 from needle_opt._validation import as_float
 from needle_opt.errors import InvalidInputError
 from needle_opt.model.motion import Motion
-from needle_opt.world.shapes.primitives import Box, Shape, group_by_kind
+from needle_opt.world.shapes.primitives import Box, Shape, group_by_kind, subset_params
 
 __all__ = ["Bound", "Verdict", "ClearanceJudge", "certified_minimum"]
 
@@ -214,8 +214,13 @@ class ClearanceJudge:
         self._groups = group_by_kind(self.obstacles)
         self._kinds = list(self._groups)
         self._kind_of = np.empty(len(self.obstacles), dtype=int)
+        self._row_of = np.empty(len(self.obstacles), dtype=int)  # index within its kind's group
         for number, idx in enumerate(self._groups.values()):
             self._kind_of[idx] = number
+            self._row_of[idx] = np.arange(idx.size)
+        # each kind's distance arrays, gathered once (the same values batch_sdf would gather per call)
+        self._params = [cls.batch_params([self.obstacles[i] for i in idx]) for cls, idx in self._groups.items()]
+        self._selections: dict[bytes, list] = {}  # per selection of obstacles: its kinds' parts
         # Last exact (conservative) clearance of each obstacle and where it was taken: a signed
         # distance is 1-Lipschitz, so it bounds the clearance anywhere else at no cost.
         self._references = np.zeros((len(self.obstacles), 3))
@@ -224,22 +229,30 @@ class ClearanceJudge:
         self._upper = math.inf  # smallest clearance actually evaluated (>= the true minimum)
         self.evaluations = 0
 
-    def _by_kind(self, selected: np.ndarray):
-        """(class, shapes, positions in ``selected``) for each kind among the obstacles ``selected``."""
-        kinds = self._kind_of[selected]
-        for number in np.unique(kinds):
-            where = np.flatnonzero(kinds == number)
-            yield self._kinds[number], [self.obstacles[i] for i in selected[where]], where
+    def _by_kind(self, selected: np.ndarray) -> list:
+        """(class, distance parameters, positions in ``selected``, distance errors (1, m)) for each
+        kind among the obstacles ``selected`` (remembered per selection: a trial asks for few)."""
+        key = selected.tobytes()
+        parts = self._selections.get(key)
+        if parts is None:
+            kinds = self._kind_of[selected]
+            parts = []
+            for number in np.unique(kinds):
+                where = np.flatnonzero(kinds == number)
+                params = subset_params(self._params[number], self._row_of[selected[where]])
+                parts.append((self._kinds[number], params, where, self._errors[selected[where]][None, :]))
+            self._selections[key] = parts
+        return parts
 
     def _clearance_function(self, selected: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """Conservative shaft clearance (N,) at points (N, 3) to the obstacles ``selected``."""
-        parts = [(cls, shapes, self._errors[selected[where]][None, :]) for cls, shapes, where in self._by_kind(selected)]
+        parts = self._by_kind(selected)
         radius = self.radius
 
         def clearance(points: np.ndarray) -> np.ndarray:
             out = None
-            for cls, shapes, errors in parts:
-                part = np.min(cls.batch_sdf(shapes, points) - errors, axis=1)
+            for cls, params, _, errors in parts:
+                part = np.min(cls.batch_sdf_with(params, points) - errors, axis=1)
                 out = part if out is None else np.minimum(out, part)
             return out - radius
 
@@ -259,8 +272,8 @@ class ClearanceJudge:
 
     def _clearance_each(self, selected: np.ndarray, point: np.ndarray) -> np.ndarray:
         out = np.empty(selected.size)
-        for cls, shapes, where in self._by_kind(selected):
-            out[where] = cls.batch_sdf(shapes, point[None])[0]
+        for cls, params, where, _ in self._by_kind(selected):
+            out[where] = cls.batch_sdf_with(params, point[None])[0]
         return out - self._errors[selected] - self.radius
 
     def check(self, motion: Motion) -> Verdict:

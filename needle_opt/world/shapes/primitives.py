@@ -140,6 +140,19 @@ class Shape(FrozenState, ABC):
         Kinds override this with one vectorised call (it is the planner's inner loop)."""
         return np.stack([s._sdf(p) for s in shapes], axis=-1)
 
+    @classmethod
+    def batch_params(cls, shapes: list["Shape"]) -> Any:
+        """What :meth:`batch_sdf_with` needs of ``shapes``, gathered once for repeated queries:
+        a tuple of arrays with one row per shape (kinds with a vectorised distance), or the list
+        of shapes itself. :func:`subset_params` selects rows of it."""
+        return list(shapes)
+
+    @classmethod
+    def batch_sdf_with(cls, params: Any, p: np.ndarray) -> np.ndarray:
+        """:meth:`batch_sdf` from :meth:`batch_params` (the same values, without gathering the
+        shapes' arrays again), shape (N, M)."""
+        return cls.batch_sdf(params, p)
+
     # -- files ----------------------------------------------------------------------------------
     @abstractmethod
     def to_dict(self, base_dir: FilePath | None = None) -> dict[str, Any]:
@@ -226,8 +239,15 @@ class Box(Shape):
 
     @classmethod
     def batch_sdf(cls, shapes: list["Shape"], p: np.ndarray) -> np.ndarray:
-        centers = np.array([s.center for s in shapes])
-        halves = np.array([0.5 * s.size for s in shapes])
+        return cls.batch_sdf_with(cls.batch_params(shapes), p)
+
+    @classmethod
+    def batch_params(cls, shapes: list["Shape"]) -> tuple[np.ndarray, np.ndarray]:
+        return np.array([s.center for s in shapes]), np.array([0.5 * s.size for s in shapes])
+
+    @classmethod
+    def batch_sdf_with(cls, params: tuple[np.ndarray, np.ndarray], p: np.ndarray) -> np.ndarray:
+        centers, halves = params
         q = np.abs(p[:, None, :] - centers[None]) - halves[None]
         return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(np.max(q, axis=-1), 0.0)
 
@@ -290,8 +310,15 @@ class Sphere(Shape):
 
     @classmethod
     def batch_sdf(cls, shapes: list["Shape"], p: np.ndarray) -> np.ndarray:
-        centers = np.array([s.center for s in shapes])
-        radii = np.array([s.radius for s in shapes])
+        return cls.batch_sdf_with(cls.batch_params(shapes), p)
+
+    @classmethod
+    def batch_params(cls, shapes: list["Shape"]) -> tuple[np.ndarray, np.ndarray]:
+        return np.array([s.center for s in shapes]), np.array([s.radius for s in shapes])
+
+    @classmethod
+    def batch_sdf_with(cls, params: tuple[np.ndarray, np.ndarray], p: np.ndarray) -> np.ndarray:
+        centers, radii = params
         return np.linalg.norm(p[:, None, :] - centers[None], axis=-1) - radii[None]
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -382,11 +409,21 @@ class _Revolved(Shape):
 
     @classmethod
     def batch_sdf(cls, shapes: list["Shape"], p: np.ndarray) -> np.ndarray:
-        starts = np.array([s.start for s in shapes])
-        axes = np.array([s.axis for s in shapes])
-        heights = np.array([s.height for s in shapes])
-        r0 = np.array([s.start_radius for s in shapes])
-        r1 = np.array([s.end_radius for s in shapes])
+        return cls.batch_sdf_with(cls.batch_params(shapes), p)
+
+    @classmethod
+    def batch_params(cls, shapes: list["Shape"]) -> tuple[np.ndarray, ...]:
+        return (
+            np.array([s.start for s in shapes]),
+            np.array([s.axis for s in shapes]),
+            np.array([s.height for s in shapes]),
+            np.array([s.start_radius for s in shapes]),
+            np.array([s.end_radius for s in shapes]),
+        )
+
+    @classmethod
+    def batch_sdf_with(cls, params: tuple[np.ndarray, ...], p: np.ndarray) -> np.ndarray:
+        starts, axes, heights, r0, r1 = params
         return frustum_sdf(p[:, None, :], starts[None], axes[None], heights, r0, r1)
 
     def contains(self, points: Any, margin: float = 0.0) -> np.ndarray:
@@ -548,6 +585,13 @@ def distances_by_kind(shapes: tuple[Shape, ...], p: np.ndarray, groups: dict[typ
     for cls, idx in groups.items():
         out[:, idx] = cls.batch_sdf([shapes[i] for i in idx], p)
     return out
+
+
+def subset_params(params: Any, rows: np.ndarray) -> Any:
+    """The :meth:`Shape.batch_params` of the shapes at ``rows`` (indices into the gathered ones)."""
+    if isinstance(params, tuple):
+        return tuple(a[rows] for a in params)
+    return [params[i] for i in rows]
 
 
 def group_by_kind(shapes: tuple[Shape, ...]) -> dict[type, np.ndarray]:
