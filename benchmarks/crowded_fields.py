@@ -1,0 +1,144 @@
+"""A second family of crowded scenes, generated unlike :mod:`needle_opt.world.planted`: clustered
+Poisson-disc obstacles of mixed kinds and sizes around a planted two-arc insertion.
+
+How it differs from the planted family (which the planner was tuned on): the obstacles are not
+placed relative to the planted line (no band of vessels lining a tube, no blockers on the chord);
+they fill the whole box around entry and target in clusters (cluster centres uniform, members
+Gaussian around them, radii 0.6–3.5 mm log-uniform), as spheres, capsule-like cylinders and boxes
+with random orientation, with Poisson-disc spacing (no two obstacle centres closer than the sum of
+their radii plus 0.3 mm), and only then those within ``keep`` mm of the planted line are dropped.
+
+Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/crowded_fields.py [--seeds 10] [--obstacles 500]``:
+planning CPU time and success per seed (each success re-verified by ``verify_plan``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import numpy as np
+
+from needle_opt import Needle
+from needle_opt.model.kinematics import Pose, move
+from needle_opt.world.scene import Scene
+from needle_opt.world.shapes import Box, Cylinder, Sphere
+
+__all__ = ["clustered_field"]
+
+
+def _planted_line(rng: np.random.Generator, depth: float, kmax: float) -> tuple[Pose, np.ndarray]:
+    """Entry pose at the origin heading +x (tilted up to 10°) and dense points of two arcs."""
+    tilt = rng.normal(size=3) * math.radians(5.0)
+    tilt[0] = 0.0
+    from needle_opt.model.rotations import quat_from_rotvec
+
+    pose = Pose(np.zeros(3), quat_from_rotvec(tilt))
+    entry = pose
+    points = [pose.position]
+    first = float(rng.uniform(0.35, 0.65)) * depth
+    for length in (first, depth - first):
+        theta = float(rng.uniform(-math.pi, math.pi))
+        kappa = float(rng.uniform(0.3, 0.8)) * kmax
+        for _ in range(int(length / 0.25)):
+            pose = move(pose, theta, 0.25, kappa)
+            theta = 0.0
+            points.append(pose.position)
+    return entry, np.array(points)
+
+
+def clustered_field(rng: np.random.Generator, n_obstacles: int = 500, depth: float = 70.0, keep: float = 2.5, kmax: float = 1.0 / 25.0) -> Scene:
+    """A crowded scene of ``n_obstacles`` clustered obstacles with a planted feasible insertion.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    n_obstacles : int
+        Obstacles kept (after the ones too close to the planted line are dropped).
+    depth : float
+        Arc length of the planted insertion, mm.
+    keep : float
+        Smallest distance from the planted line to any obstacle surface, mm.
+    kmax : float
+        The needle's largest curvature, 1/mm (the planted arcs use 30–80 % of it).
+    """
+    entry, line = _planted_line(rng, depth, kmax)
+    target = line[-1]
+    lo = np.minimum(line.min(axis=0), -6.0) - 12.0
+    hi = line.max(axis=0) + 12.0
+    n_clusters = max(8, n_obstacles // 25)
+    centres = rng.uniform(lo, hi, size=(n_clusters, 3))
+    spreads = rng.uniform(3.0, 9.0, size=n_clusters)
+    placed_c: list[np.ndarray] = []
+    placed_r: list[float] = []
+    obstacles: list = []
+    tries = 0
+    while len(obstacles) < n_obstacles and tries < 400 * n_obstacles:
+        tries += 1
+        k = int(rng.integers(n_clusters))
+        c = np.clip(centres[k] + rng.normal(size=3) * spreads[k], lo, hi)
+        r = float(math.exp(rng.uniform(math.log(0.6), math.log(3.5))))
+        if placed_c:
+            gap = np.linalg.norm(np.array(placed_c) - c, axis=1) - np.array(placed_r) - r
+            if float(gap.min()) < 0.3:  # Poisson-disc spacing
+                continue
+        kind = int(rng.integers(3))
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        name = f"o{len(obstacles)}"
+        if kind == 0:
+            shape = Sphere(c, r, name=name)
+            reach = r
+        elif kind == 1:
+            half = float(rng.uniform(1.0, 3.0)) * r
+            shape = Cylinder(c - half * axis, c + half * axis, 0.5 * r, name=name)
+            reach = math.hypot(half, 0.5 * r)
+        else:
+            shape = Box(c - 0.6 * r, c + 0.6 * r, name=name)
+            reach = 0.6 * r * math.sqrt(3.0)
+        if float(shape._sdf(line).min()) < keep or float(shape._sdf(np.zeros((1, 3)))[0]) < 6.0:
+            continue
+        obstacles.append(shape)
+        placed_c.append(c)
+        placed_r.append(reach)
+    workspace = Box(lo - 5.0, hi + 5.0, name="workspace")
+    return Scene(
+        workspace=workspace,
+        obstacles=tuple(obstacles),
+        entry_zone=Sphere([0.0, 0.0, 0.0], 5.0, name="entry zone"),
+        target=target,
+        name=f"clustered-{len(obstacles)}",
+        axes=("x: depth", "y", "z"),
+    )
+
+
+def main() -> None:
+    from needle_opt.world.verify import verify_plan
+    from rrt import RRTOptions, RRTPlanner
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--obstacles", type=int, default=500)
+    parser.add_argument("--time-limit", type=float, default=10.0)
+    args = parser.parse_args()
+    rows = []
+    for seed in range(args.seeds):
+        scene = clustered_field(np.random.default_rng(5000 + seed), args.obstacles)
+        planner = RRTPlanner(scene, Needle(), RRTOptions(time_limit=args.time_limit))
+        cpu = time.process_time()
+        result = planner.plan(np.random.default_rng(seed))
+        cpu = time.process_time() - cpu
+        ok = result.success and verify_plan(scene, result.entry, result.triplets, needle=planner.needle,
+                                           margin=planner.options.clearance_margin, entry_direction=planner._entry_dir,
+                                           entry_cone=planner.options.entry_cone).ok
+        rows.append((cpu, ok))
+        print(f"seed {seed}: {len(scene.obstacles)} obstacles, {'ok' if ok else 'FAILED'} in {cpu:.2f} s CPU ({result.message[:60]})")
+    cpus = [c for c, _ in rows]
+    print(f"median CPU {statistics.median(cpus):.2f} s, success {sum(ok for _, ok in rows)}/{len(rows)}, "
+          f"within 1 s: {sum(c <= 1.0 and ok for c, ok in rows)}/{len(rows)}")
+
+
+if __name__ == "__main__":
+    main()
