@@ -9,7 +9,7 @@ trials is compared array by array (``identical`` = bit for bit, else the largest
 Times are CPU seconds (``time.process_time``) of this process, so other load on the machine
 affects both sides alike; the figures printed are medians and the ratio baseline / current.
 
-Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/throughput.py [--baseline adeaec4] [--trials 10]``.
+Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/throughput.py [--baseline d031982] [--trials 10]``.
 Never fails on time.
 """
 
@@ -20,6 +20,7 @@ import contextlib
 import importlib
 import importlib.abc
 import importlib.machinery
+import os
 import statistics
 import subprocess
 import sys
@@ -60,12 +61,21 @@ class Side:
             sys.meta_path.insert(0, finder)
         try:
             for name in imports:
-                importlib.import_module(name)
+                try:
+                    importlib.import_module(name)
+                except ImportError:
+                    pass  # the other layout's name for the same role
         finally:
             if finder is not None:
                 sys.meta_path.remove(finder)
         self.modules = {k: sys.modules.pop(k) for k in list(sys.modules) if _ours(k)}
         sys.modules.update(saved)
+        home = Path(root if root is not None else ROOT).resolve()
+        for key, module in list(self.modules.items()):  # an editable install's finder may have filled a gap
+            file = getattr(module, "__file__", None)
+            if file is not None and home not in Path(file).resolve().parents:
+                del self.modules[key]
+        self.home = Path(self.modules["needle_opt"].__file__).resolve().parent.parent
 
     @contextlib.contextmanager
     def active(self):
@@ -79,13 +89,24 @@ class Side:
             sys.modules.update(saved)
 
     def __getitem__(self, name: str):
-        return self.modules[name]
+        for candidate in ROLES.get(name, (name,)):
+            if candidate in self.modules:
+                return self.modules[candidate]
+        raise KeyError(name)
 
 
-IMPORTS = (
-    "needle_opt", "needle_opt.loop.simulate", "needle_opt.experiments.odds", "needle_opt.experiments.runner",
-    "needle_opt.reference_paths", "mpc", "rrt",
-)
+#: Modules each side needs, by role: the first name that imports is used (the package's layout
+#: changed: ``needle_opt.sim`` became ``needle_opt.loop.simulate``, ``needle_opt.odds`` moved into
+#: ``needle_opt.experiments``).
+ROLES = {
+    "simulate": ("needle_opt.loop.simulate", "needle_opt.sim"),
+    "odds": ("needle_opt.experiments.odds", "needle_opt.odds"),
+    "paths": ("needle_opt.reference_paths",),
+    "needle_opt": ("needle_opt",),
+    "mpc": ("mpc",),
+    "rrt": ("rrt",),
+}
+IMPORTS = tuple(name for names in ROLES.values() for name in names)
 
 
 def baseline_side(commit: str, scratch: str) -> Side:
@@ -147,8 +168,8 @@ class Timed:
 def run_trials(side: Side, controller_factory, config_factory, seeds) -> tuple[list[float], list[dict], list[float]]:
     times, arrays, step_medians = [], [], []
     with side.active():
-        sim = side["needle_opt.loop.simulate"]
-        paths = side["needle_opt.reference_paths"]
+        sim = side["simulate"]
+        paths = side["paths"]
         scene, path = side["needle_opt"].dbs_scene(), paths.dbs_path("A")
         controller = Timed(controller_factory(side))
         config = config_factory(side)
@@ -181,26 +202,65 @@ def compare_trials(label: str, sides: list[Side], controller_factory, config_fac
     return base, cur
 
 
+def compare_odds(sides: list[Side], n: int) -> None:
+    """``estimate_success`` with the look-ahead law on the same plan and study seed: CPU per trial
+    and the per-trial records (timings left out) compared."""
+    out = {}
+    for side in sides:
+        with side.active():
+            plan = side["paths"].dbs_plan("A")
+            controller = side["mpc"].LookAheadController(lookahead=6.0)
+            config = side["simulate"].SimConfig()
+            seconds, estimate = cpu(side["odds"].estimate_success, plan, side["needle_opt"].dbs_scene(), controller, config, n,
+                                    np.random.default_rng(2026))
+            records = [{k: v for k, v in r.items() if "seconds" not in k} for r in estimate.records]
+            out[side.label] = (seconds / n, records)
+    (tb, rb), (tc, rc) = out.values()
+    same = sum(repr(sorted(a.items())) == repr(sorted(b.items())) for a, b in zip(rb, rc))
+    print(f"{'estimate_success, look-ahead (per trial)':38s} baseline {tb * 1e3:8.1f} ms  current {tc * 1e3:8.1f} ms  ratio {tb / tc:6.2f}x  "
+          f"identical records {same}/{len(rb)}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--baseline", default="adeaec4", help="commit to compare with")
+    parser.add_argument("--baseline", default="d031982", help="commit to compare with")
     parser.add_argument("--trials", type=int, default=10)
     parser.add_argument("--mpc-trials", type=int, default=4)
+    parser.add_argument("--odds-trials", type=int, default=8)
+    parser.add_argument("--fresh-compile", action="store_true",
+                        help="compile the MPC's C code into an empty cache (measures the one-off compile)")
     args = parser.parse_args()
+    if args.fresh_compile:
+        os.environ["NEEDLE_OPT_CACHE"] = tempfile.mkdtemp(prefix="needle-opt-cache-")
     with tempfile.TemporaryDirectory() as scratch:
         base = baseline_side(args.baseline, scratch)
-        current = Side("current", None, IMPORTS)
+        current = Side("current", str(ROOT), IMPORTS)
         sides = [base, current]
         seeds = list(range(args.trials))
+        for side in sides:
+            print(f"{side.label}: {side.home}")
         print(f"CPU time per trial on dbs path A, seeds 0..{args.trials - 1}, medians (baseline {args.baseline}):")
         compare_trials("look-ahead L=6, default loop", sides, lambda s: s["mpc"].LookAheadController(lookahead=6.0),
-                       lambda s: s["needle_opt.loop.simulate"].SimConfig(), seeds)
+                       lambda s: s["simulate"].SimConfig(), seeds)
         compare_trials("look-ahead L=6, plain EKF", sides, lambda s: s["mpc"].LookAheadController(lookahead=6.0),
-                       lambda s: s["needle_opt.loop.simulate"].SimConfig(adaptive=False), seeds)
+                       lambda s: s["simulate"].SimConfig(adaptive=False), seeds)
+        if args.mpc_trials < 1:
+            compare_odds(sides, args.odds_trials)
+            return
         b, c = compare_trials("receding-horizon MPC, default loop", sides, lambda s: s["mpc"].RecedingHorizonController(scene=s["needle_opt"].dbs_scene()),
-                              lambda s: s["needle_opt.loop.simulate"].SimConfig(), seeds[: args.mpc_trials])
+                              lambda s: s["simulate"].SimConfig(), seeds[: args.mpc_trials])
         mb, mc = statistics.median(b[2]), statistics.median(c[2])
         print(f"{'MPC step (median CPU inside trials)':38s} baseline {mb * 1e3:8.2f} ms  current {mc * 1e3:8.2f} ms  ratio {mb / mc:6.2f}x")
+        with current.active():
+            compiled = current["mpc._codegen"].compile_seconds
+            built = current["mpc"].RecedingHorizonController(scene=current["needle_opt"].dbs_scene(), needle=current["needle_opt"].Needle())
+        if not built.compiled:
+            print("MPC codegen: off (no C compiler or NEEDLE_OPT_MPC_CODEGEN=0); the symbolic solver ran")
+        elif compiled:
+            print("MPC codegen: compiled once in this run, " + ", ".join(f"{v:.1f} s wall" for v in compiled.values()))
+        else:
+            print("MPC codegen: loaded from the cache (compiled by an earlier run; --fresh-compile measures it)")
+        compare_odds(sides, args.odds_trials)
 
 
 if __name__ == "__main__":

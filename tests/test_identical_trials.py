@@ -1,0 +1,58 @@
+"""Closed-loop trials are the same as those of the code before the speed work, bit for bit.
+
+``tests/golden/trials.npz`` holds every array of a few trials (look-ahead law with the default
+adaptive loop and with the plain EKF, the receding-horizon MPC) run by the earlier code on fixed
+seeds (recorded by ``benchmarks/golden_trials.py``). On the platform they were recorded on the
+arrays must be equal bit for bit; elsewhere (another LAPACK may round differently) to 1e-9.
+"""
+
+import platform
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mpc
+from needle_opt import dbs_scene
+from needle_opt.loop.simulate import SimConfig, simulate
+from needle_opt.reference_paths import dbs_path
+
+GOLDEN = np.load(Path(__file__).parent / "golden" / "trials.npz")
+SAME_PLATFORM = str(GOLDEN["platform"][0]) == f"{platform.machine()} {platform.system()} numpy {np.__version__}"
+
+CASES = {
+    "lookahead": (lambda: mpc.LookAheadController(lookahead=6.0), SimConfig),
+    "plain_ekf": (lambda: mpc.LookAheadController(lookahead=6.0), lambda: SimConfig(adaptive=False)),
+    # the symbolic solver (conftest switches codegen off); the compiled one agrees to 1e-9 (test_mpc_codegen)
+    "mpc": (lambda: mpc.RecedingHorizonController(scene=dbs_scene(), codegen=False), SimConfig),
+}
+RECORDED = sorted({tuple(k.split("/")[:2]) for k in GOLDEN.files if "/" in k})
+NAMES = ("inserted", "true_poses", "estimated_poses", "covariances", "measurements", "measurement_status",
+         "injected_outliers", "commands", "trace")
+
+
+def _arrays(trial):
+    out = {n: np.asarray(getattr(trial, n)) for n in NAMES}
+    out["command_status"] = np.array(trial.command_status)
+    metrics = {k: v for k, v in trial.metrics.as_dict().items() if "seconds" not in k}
+    out["metrics"] = np.array([repr(sorted(metrics.items()))])
+    return out
+
+
+@pytest.mark.parametrize("case, seed", RECORDED)
+def test_trial_is_the_recorded_one(case, seed):
+    controller, config = CASES[case]
+    trial = simulate(dbs_scene(), dbs_path("A"), controller(), config(), rng=np.random.default_rng(int(seed)))
+    for name, value in _arrays(trial).items():
+        expected = GOLDEN[f"{case}/{seed}/{name}"]
+        assert value.shape == expected.shape, name
+        if value.dtype.kind == "f" and not SAME_PLATFORM:
+            np.testing.assert_allclose(value, expected, rtol=1e-9, atol=1e-9, err_msg=name)
+        elif name == "metrics" and not SAME_PLATFORM:
+            continue  # float reprs: covered by the arrays to 1e-9
+        else:
+            assert np.array_equal(value, expected, equal_nan=value.dtype.kind == "f"), name
+
+
+def test_every_case_was_recorded():
+    assert {c for c, _ in RECORDED} == set(CASES)
