@@ -49,7 +49,8 @@ def _planted_line(rng: np.random.Generator, depth: float, kmax: float) -> tuple[
     return entry, np.array(points)
 
 
-def clustered_field(rng: np.random.Generator, n_obstacles: int = 500, depth: float = 70.0, keep: float = 2.5, kmax: float = 1.0 / 25.0) -> Scene:
+def clustered_field(rng: np.random.Generator, n_obstacles: int = 500, depth: float = 70.0, keep: float = 2.5, kmax: float = 1.0 / 25.0,
+                    along: float = 0.0) -> Scene:
     """A crowded scene of ``n_obstacles`` clustered obstacles with a planted feasible insertion.
 
     Parameters
@@ -63,6 +64,9 @@ def clustered_field(rng: np.random.Generator, n_obstacles: int = 500, depth: flo
         Smallest distance from the planted line to any obstacle surface, mm.
     kmax : float
         The needle's largest curvature, 1/mm (the planted arcs use 30–80 % of it).
+    along : float
+        Share of the cluster centres placed within 6 mm of the planted line (the rest uniform in
+        the box): 0 fills the box evenly, 0.5 crowds the corridor the needle must use.
     """
     entry, line = _planted_line(rng, depth, kmax)
     target = line[-1]
@@ -70,6 +74,10 @@ def clustered_field(rng: np.random.Generator, n_obstacles: int = 500, depth: flo
     hi = line.max(axis=0) + 12.0
     n_clusters = max(8, n_obstacles // 25)
     centres = rng.uniform(lo, hi, size=(n_clusters, 3))
+    n_along = int(round(along * n_clusters))
+    if n_along:
+        picks = line[rng.integers(len(line), size=n_along)]
+        centres[:n_along] = picks + rng.normal(size=(n_along, 3)) * 6.0 / math.sqrt(3.0)
     spreads = rng.uniform(3.0, 9.0, size=n_clusters)
     placed_c: list[np.ndarray] = []
     placed_r: list[float] = []
@@ -122,10 +130,11 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--obstacles", type=int, default=500)
     parser.add_argument("--time-limit", type=float, default=10.0)
+    parser.add_argument("--along", type=float, default=0.0, help="share of clusters crowding the planted corridor")
     args = parser.parse_args()
     rows = []
     for seed in range(args.seeds):
-        scene = clustered_field(np.random.default_rng(5000 + seed), args.obstacles)
+        scene = clustered_field(np.random.default_rng(5000 + seed), args.obstacles, along=args.along)
         planner = RRTPlanner(scene, Needle(), RRTOptions(time_limit=args.time_limit))
         cpu = time.process_time()
         result = planner.plan(np.random.default_rng(seed))

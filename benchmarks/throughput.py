@@ -9,7 +9,12 @@ trials is compared array by array (``identical`` = bit for bit, else the largest
 Times are CPU seconds (``time.process_time``) of this process, so other load on the machine
 affects both sides alike; the figures printed are medians and the ratio baseline / current.
 
-Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/throughput.py [--baseline d031982] [--trials 10]``.
+Also (opt-in) planning on crowded 500-obstacle fields of a family the planner was not tuned on
+(``--fields N``: :mod:`crowded_fields`, loaded by each side from the same TOML files) and on the
+DBS scene, and re-smoothing a moved target on a scene reloaded from TOML (``--resmooth-scenes N``).
+
+Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/throughput.py [--baseline d031982] [--trials 10]
+[--fields 5] [--resmooth-scenes 4] [--only trials|planning|resmooth]``.
 Never fails on time.
 """
 
@@ -102,6 +107,9 @@ ROLES = {
     "simulate": ("needle_opt.loop.simulate", "needle_opt.sim"),
     "odds": ("needle_opt.experiments.odds", "needle_opt.odds"),
     "paths": ("needle_opt.reference_paths",),
+    "scene": ("needle_opt.world.scene", "needle_opt.scene"),
+    "verify": ("needle_opt.world.verify", "needle_opt.verify"),
+    "smoothing": ("needle_opt.smoothing",),
     "needle_opt": ("needle_opt",),
     "mpc": ("mpc",),
     "rrt": ("rrt",),
@@ -221,12 +229,99 @@ def compare_odds(sides: list[Side], n: int) -> None:
           f"identical records {same}/{len(rb)}")
 
 
+def _scene_files(scratch: str, seeds: int, obstacles: int) -> list[tuple[str, str]]:
+    """Crowded fields of the clustered family (benchmarks/crowded_fields.py), as TOML files each
+    side loads with its own ``load_scene`` (label, file)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from crowded_fields import clustered_field
+
+    files = []
+    for along in (0.0, 0.5):
+        for seed in range(seeds):
+            file = Path(scratch) / f"clustered-{along}-{seed}.toml"
+            clustered_field(np.random.default_rng(5000 + seed), obstacles, along=along).to_toml(file)
+            files.append((f"clustered along={along}", str(file)))
+    return files
+
+
+def compare_planning(sides: list[Side], files: list[tuple[str, str]], dbs_seeds: int) -> None:
+    """RRT planning CPU time and verified success on the crowded fields and on the DBS scene."""
+    rows: dict[str, dict[str, list]] = {}
+    for side in sides:
+        with side.active():
+            rrt, needle = side["rrt"], side["needle_opt"].Needle()
+            jobs = [(label, side["scene"].load_scene(file), seed) for label, file in files for seed in (0,)]
+            jobs += [("DBS scene", side["needle_opt"].dbs_scene(), seed) for seed in range(dbs_seeds)]
+            for label, scene, seed in jobs:
+                planner = rrt.RRTPlanner(scene, needle, rrt.RRTOptions(time_limit=10.0))
+                seconds, result = cpu(planner.plan, np.random.default_rng(seed))
+                ok = bool(result.success) and side["verify"].verify_plan(
+                    scene, result.entry, result.triplets, needle=planner.needle, margin=planner.options.clearance_margin,
+                    entry_direction=planner._entry_dir, entry_cone=planner.options.entry_cone).ok
+                rows.setdefault(label, {}).setdefault(side.label, []).append((seconds, ok))
+    for label, by_side in rows.items():
+        (rb, rc) = by_side.values()
+        tb, tc = statistics.median(t for t, _ in rb), statistics.median(t for t, _ in rc)
+        okc = sum(ok for _, ok in rc)
+        fast = sum(ok and t <= 1.0 for t, ok in rc)
+        print(f"{'planning, ' + label:38s} baseline {tb * 1e3:8.0f} ms  current {tc * 1e3:8.0f} ms  ratio {tb / tc:6.2f}x  "
+              f"verified {sum(ok for _, ok in rb)}/{len(rb)} vs {okc}/{len(rc)}, current within 1 s {fast}/{len(rc)}")
+
+
+def compare_resmooth(sides: list[Side], scratch: str, scenes: int, moves: int) -> None:
+    """Re-smoothing a moved target on a scene reloaded from TOML: CPU per re-smooth (the smoother of
+    that anatomy built and warm from the first smooth), each side on the same seed paths."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import scaling_smoothing as ss
+
+    rng = np.random.default_rng(2027)
+    cases = []
+    with sides[-1].active():  # scenes and seed paths made once, by the current code
+        rrt, needle = sides[-1]["rrt"], sides[-1]["needle_opt"].Needle()
+        for k in range(scenes):
+            description = ss.planted_scene(rng)
+            scene = ss.build_scene(description)
+            result = rrt.RRTPlanner(scene, needle, rrt.RRTOptions(time_limit=5.0)).plan(np.random.default_rng(k))
+            if not result.success:
+                continue
+            file = Path(scratch) / f"smooth-{k}.toml"
+            scene.to_toml(file)
+            moved = [ss.moved_target(rng, description["target"], description) for _ in range(moves)]
+            cases.append((str(file), result.path.positions.copy(), result.path.quaternions.copy(), moved))
+    out = {}
+    for side in sides:
+        times, good = [], 0
+        with side.active():
+            no, smoothing, load_scene = side["needle_opt"], side["smoothing"], side["scene"].load_scene
+            needle = no.Needle()
+            for file, positions, quaternions, moved in cases:
+                scene = load_scene(file)
+                first = smoothing.smooth(no.Path(positions, quaternions), scene, needle=needle)
+                if not first.success:
+                    continue
+                for target in moved:
+                    reloaded = load_scene(file).with_target(target)
+                    plan = no.Plan(first.plan.entry, first.plan.triplets, needle, reloaded.target, reloaded)
+                    seconds, again = cpu(smoothing.smooth, plan)
+                    times.append(seconds)
+                    good += bool(again.success) and float(np.linalg.norm(again.plan.end.position - np.asarray(target))) <= 0.1 + 1e-9
+        out[side.label] = (times, good)
+    (tb, gb), (tc, gc) = out.values()
+    mb, mc = statistics.median(tb), statistics.median(tc)
+    print(f"{'re-smooth, moved target, reloaded':38s} baseline {mb * 1e3:8.1f} ms  current {mc * 1e3:8.1f} ms  ratio {mb / mc:6.2f}x  "
+          f"verified {gb}/{len(tb)} vs {gc}/{len(tc)}, current max {max(tc) * 1e3:.0f} ms")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default="d031982", help="commit to compare with")
     parser.add_argument("--trials", type=int, default=10)
     parser.add_argument("--mpc-trials", type=int, default=4)
     parser.add_argument("--odds-trials", type=int, default=8)
+    parser.add_argument("--fields", type=int, default=0, help="crowded 500-obstacle fields per family (0: skip planning)")
+    parser.add_argument("--dbs-seeds", type=int, default=3)
+    parser.add_argument("--resmooth-scenes", type=int, default=0, help="scenes for the re-smoothing part (0: skip)")
+    parser.add_argument("--only", choices=("trials", "planning", "resmooth"), default=None)
     parser.add_argument("--fresh-compile", action="store_true",
                         help="compile the MPC's C code into an empty cache (measures the one-off compile)")
     args = parser.parse_args()
@@ -236,17 +331,25 @@ def main() -> None:
         base = baseline_side(args.baseline, scratch)
         current = Side("current", str(ROOT), IMPORTS)
         sides = [base, current]
-        seeds = list(range(args.trials))
         for side in sides:
             print(f"{side.label}: {side.home}")
-        print(f"CPU time per trial on dbs path A, seeds 0..{args.trials - 1}, medians (baseline {args.baseline}):")
-        compare_trials("look-ahead L=6, default loop", sides, lambda s: s["mpc"].LookAheadController(lookahead=6.0),
-                       lambda s: s["simulate"].SimConfig(), seeds)
-        compare_trials("look-ahead L=6, plain EKF", sides, lambda s: s["mpc"].LookAheadController(lookahead=6.0),
-                       lambda s: s["simulate"].SimConfig(adaptive=False), seeds)
-        if args.mpc_trials < 1:
-            compare_odds(sides, args.odds_trials)
-            return
+        if args.only in (None, "trials"):
+            trials(sides, current, args)
+        if args.only in (None, "planning") and args.fields > 0:
+            print(f"Planning CPU time, medians ({args.fields} clustered 500-obstacle fields per family, seed 0 each; DBS seeds 0..{args.dbs_seeds - 1}):")
+            compare_planning(sides, _scene_files(scratch, args.fields, 500), args.dbs_seeds)
+        if args.only in (None, "resmooth") and args.resmooth_scenes > 0:
+            compare_resmooth(sides, scratch, args.resmooth_scenes, 3)
+
+
+def trials(sides: list[Side], current: Side, args) -> None:
+    seeds = list(range(args.trials))
+    print(f"CPU time per trial on dbs path A, seeds 0..{args.trials - 1}, medians (baseline {args.baseline}):")
+    compare_trials("look-ahead L=6, default loop", sides, lambda s: s["mpc"].LookAheadController(lookahead=6.0),
+                   lambda s: s["simulate"].SimConfig(), seeds)
+    compare_trials("look-ahead L=6, plain EKF", sides, lambda s: s["mpc"].LookAheadController(lookahead=6.0),
+                   lambda s: s["simulate"].SimConfig(adaptive=False), seeds)
+    if args.mpc_trials > 0:
         b, c = compare_trials("receding-horizon MPC, default loop", sides, lambda s: s["mpc"].RecedingHorizonController(scene=s["needle_opt"].dbs_scene()),
                               lambda s: s["simulate"].SimConfig(), seeds[: args.mpc_trials])
         mb, mc = statistics.median(b[2]), statistics.median(c[2])
@@ -260,8 +363,8 @@ def main() -> None:
             print("MPC codegen: compiled once in this run, " + ", ".join(f"{v:.1f} s wall" for v in compiled.values()))
         else:
             print("MPC codegen: loaded from the cache (compiled by an earlier run; --fresh-compile measures it)")
+    if args.odds_trials > 0:
         compare_odds(sides, args.odds_trials)
-
 
 if __name__ == "__main__":
     main()

@@ -364,3 +364,22 @@ def test_slerp_property(a, b, t):
     # constant angular speed along the shorter arc
     total = quat_angle(a, b)
     assert quat_angle(a, q) == pytest.approx(t * total, abs=1e-6)
+
+
+def test_single_rotation_fast_paths_equal_the_vectorised_ones_bit_for_bit():
+    """cross, quat_multiply, quat_rotate and quat_to_matrix on one vector take a float path; it
+    performs the vectorised path's IEEE operations, so every row agrees exactly."""
+    from needle_opt.model import rotations as R
+
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(2000, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    p = rng.normal(size=(2000, 4))
+    v = rng.normal(size=(2000, 3)) * rng.choice([1e-9, 1.0, 1e4], size=(2000, 1))
+    w = rng.normal(size=(2000, 3))
+    many = (R.cross(v, w), R.quat_multiply(q, p), R.quat_rotate(q, v), R.quat_to_matrix(q))
+    for i in range(len(q)):
+        one = (R.cross(v[i], w[i]), R.quat_multiply(q[i], p[i]), R.quat_rotate(q[i], v[i]), R.quat_to_matrix(q[i]))
+        for a, b in zip(one, many):
+            assert a.shape == b[i].shape and np.array_equal(a, b[i])
+    assert np.array_equal(R.cross(v[0], w[0]), np.cross(v[0], w[0]))

@@ -34,9 +34,14 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (broadcast); much cheaper than ``np.cross`` on small arrays."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.shape == (3,) and b.shape == (3,):  # one pair (the control loop's case): the same IEEE operations on floats
+        a0, a1, a2 = a.tolist()
+        b0, b1, b2 = b.tolist()
+        return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    out = np.empty(np.broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (3,))  # filled in place: no stacking
+    shape = a.shape if a.shape == b.shape else np.broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (3,)
+    out = np.empty(shape)  # filled in place: no stacking
     out[..., 0] = a1 * b2 - a2 * b1
     out[..., 1] = a2 * b0 - a0 * b2
     out[..., 2] = a0 * b1 - a1 * b0
@@ -47,9 +52,19 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a ⊗ b`` of scalar-last quaternions, shapes ``(..., 4)`` broadcast."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.shape == (4,) and b.shape == (4,):  # one pair: the same IEEE operations on floats
+        ax, ay, az, aw = a.tolist()
+        bx, by, bz, bw = b.tolist()
+        return np.array([
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ])
     ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (4,))  # filled in place: no stacking
+    shape = a.shape if a.shape == b.shape else np.broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (4,)
+    out = np.empty(shape)  # filled in place: no stacking
     out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
     out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
     out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
@@ -73,6 +88,11 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)``: ``q ⊗ v ⊗ q*``."""
     q = np.asarray(q, dtype=float)
     v = np.asarray(v, dtype=float)
+    if q.shape == (4,) and v.shape == (3,):  # one rotation: the operations below, on floats
+        x, y, z, w = q.tolist()
+        v0, v1, v2 = v.tolist()
+        t0, t1, t2 = 2.0 * (y * v2 - z * v1), 2.0 * (z * v0 - x * v2), 2.0 * (x * v1 - y * v0)
+        return np.array([v0 + w * t0 + (y * t2 - z * t1), v1 + w * t1 + (z * t0 - x * t2), v2 + w * t2 + (x * t1 - y * t0)])
     u = q[..., :3]
     w = q[..., 3:]
     # Rodrigues form of q v q*, cheaper than two products: v + 2w (u × v) + 2 u × (u × v).
