@@ -129,7 +129,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--obstacles", type=int, default=500)
-    parser.add_argument("--time-limit", type=float, default=10.0)
+    parser.add_argument("--time-limit", type=float, default=None, help="wall-clock limit, s (default none: the iteration cap; deterministic under load)")
     parser.add_argument("--along", type=float, default=0.0, help="share of clusters crowding the planted corridor")
     args = parser.parse_args()
     rows = []

@@ -253,12 +253,14 @@ def compare_planning(sides: list[Side], files: list[tuple[str, str]], dbs_seeds:
             jobs = [(label, side["scene"].load_scene(file), seed) for label, file in files for seed in (0,)]
             jobs += [("DBS scene", side["needle_opt"].dbs_scene(), seed) for seed in range(dbs_seeds)]
             for label, scene, seed in jobs:
-                planner = rrt.RRTPlanner(scene, needle, rrt.RRTOptions(time_limit=10.0))
+                planner = rrt.RRTPlanner(scene, needle, rrt.RRTOptions())  # no wall-clock limit: deterministic under load
                 seconds, result = cpu(planner.plan, np.random.default_rng(seed))
                 ok = bool(result.success) and side["verify"].verify_plan(
                     scene, result.entry, result.triplets, needle=planner.needle, margin=planner.options.clearance_margin,
                     entry_direction=planner._entry_dir, entry_cone=planner.options.entry_cone).ok
                 rows.setdefault(label, {}).setdefault(side.label, []).append((seconds, ok))
+                if not ok:
+                    print(f"  {side.label}: {label} {scene.name} seed {seed} not verified after {seconds:.1f} s CPU: {result.message[:100]}")
     for label, by_side in rows.items():
         (rb, rc) = by_side.values()
         tb, tc = statistics.median(t for t, _ in rb), statistics.median(t for t, _ in rc)
@@ -281,7 +283,7 @@ def compare_resmooth(sides: list[Side], scratch: str, scenes: int, moves: int) -
         for k in range(scenes):
             description = ss.planted_scene(rng)
             scene = ss.build_scene(description)
-            result = rrt.RRTPlanner(scene, needle, rrt.RRTOptions(time_limit=5.0)).plan(np.random.default_rng(k))
+            result = rrt.RRTPlanner(scene, needle, rrt.RRTOptions()).plan(np.random.default_rng(k))
             if not result.success:
                 continue
             file = Path(scratch) / f"smooth-{k}.toml"

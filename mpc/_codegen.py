@@ -36,7 +36,8 @@ __all__ = ["compiled_nlpsol", "COMPILE_FLAGS", "compile_seconds"]
 log = logging.getLogger(__name__)
 
 #: Flags of the one compile (``-O1``: most of ``-O2``'s speed on this straight-line code in a
-#: third of the time).
+#: third of the time; measured on the DBS scene's problem, 3.9 MB of C: ``-O1`` compiles in about
+#: 20 s of CPU and steps in 1.06 ms median, ``-O0`` in 6 s and 1.55 ms, symbolic 2.41 ms).
 COMPILE_FLAGS = ("-O1", "-shared", "-fPIC")
 #: Set ``NEEDLE_OPT_MPC_CODEGEN=0`` to keep the symbolic solvers.
 _SWITCH = "NEEDLE_OPT_MPC_CODEGEN"
@@ -66,6 +67,28 @@ def _source(solver: Any, name: str) -> str:
     for function in solver.get_function():
         generator.add(solver.get_function(function))
     return generator.dump()
+
+
+def _exclusive(handle: Any) -> None:
+    """Block until this process holds an exclusive lock on ``handle`` (no-op without ``fcntl``)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: concurrent compiles stay correct (atomic rename), only wasteful
+        return
+    fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+
+
+def _compile(compiler: str, source: str, folder: FilePath, library: FilePath) -> None:
+    log.warning("compiling the MPC problem's C code once (about a minute, then cached in %s; NEEDLE_OPT_MPC_CODEGEN=0 skips it)", folder)
+    with tempfile.TemporaryDirectory(dir=folder) as scratch:
+        c_file = FilePath(scratch) / f"{library.stem}.c"
+        c_file.write_text(source)
+        partial = FilePath(scratch) / library.name
+        t0 = time.perf_counter()
+        subprocess.run([compiler, *COMPILE_FLAGS, str(c_file), "-o", str(partial), "-lm"], check=True, capture_output=True)
+        compile_seconds[library.name] = time.perf_counter() - t0
+        os.replace(partial, library)  # atomic: a process never loads half a file
+    log.info("compiled %s in %.1f s", library, compile_seconds[library.name])
 
 
 def compiled_nlpsol(name: str, plugin: str, solver: Any, options: dict[str, Any], externals: tuple[str, ...] = ()) -> Any:
@@ -104,15 +127,10 @@ def compiled_nlpsol(name: str, plugin: str, solver: Any, options: dict[str, Any]
         library = folder / f"{name}-{key}.so"
         if not library.exists():
             folder.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=folder) as scratch:
-                c_file = FilePath(scratch) / f"{name}.c"
-                c_file.write_text(source)
-                partial = FilePath(scratch) / library.name
-                t0 = time.perf_counter()
-                subprocess.run([compiler, *COMPILE_FLAGS, str(c_file), "-o", str(partial), "-lm"], check=True, capture_output=True)
-                compile_seconds[library.name] = time.perf_counter() - t0
-                os.replace(partial, library)  # atomic: concurrent workers never load half a file
-                log.info("compiled %s in %.1f s", library, compile_seconds[library.name])
+            with open(folder / f"{name}-{key}.lock", "w") as lock:
+                _exclusive(lock)  # workers starting together: one compiles, the others wait and load
+                if not library.exists():
+                    _compile(compiler, source, folder, library)
         loaded = dict(options)
         for option in externals:
             loaded[option] = ca.external(options[option].name(), str(library))

@@ -86,3 +86,27 @@ def test_closed_loop_same_to_1e9(monkeypatch):
     assert a.command_status == b.command_status
     np.testing.assert_allclose(b.commands, a.commands, rtol=0, atol=1e-9)
     np.testing.assert_allclose(b.true_poses, a.true_poses, rtol=0, atol=1e-9)
+
+
+@needs_cc
+def test_concurrent_builders_compile_once(tmp_path, monkeypatch):
+    """Workers that start together on a fresh cache: one compiles, the others load its library."""
+    import threading
+
+    monkeypatch.setenv("NEEDLE_OPT_CACHE", str(tmp_path))
+    monkeypatch.setenv("NEEDLE_OPT_MPC_CODEGEN", "1")
+    calls = []
+    real = _codegen._compile
+    monkeypatch.setattr(_codegen, "_compile", lambda *a: (calls.append(1), real(*a)))
+    results = []
+
+    def build():
+        symbolic, options = _tiny_solver()
+        results.append(_codegen.compiled_nlpsol("tiny", "sqpmethod", symbolic, options))
+
+    threads = [threading.Thread(target=build) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and all(r is not None for r in results)
