@@ -161,7 +161,9 @@ class RecedingHorizonOptions:
     codegen : bool
         Evaluate the problem's functions from compiled C (:mod:`mpc._codegen`: generated from the
         same expressions, compiled once per problem and cached on disk by content; the same
-        solutions to rounding). Falls back to CasADi's symbolic evaluation, with one log line, when
+        solutions to rounding). Off by default: the first compile of a scene takes about a
+        minute, which pays off over many trials on one anatomy (the controller study turns it
+        on), not for a few. Falls back to CasADi's symbolic evaluation, with one log line, when
         no C compiler is available or the environment sets ``NEEDLE_OPT_MPC_CODEGEN=0``.
     """
 
@@ -175,7 +177,7 @@ class RecedingHorizonOptions:
     lost_position_sigma: float = 5.0
     one_way_rotation: bool = True
     clearance_model: str = "auto"
-    codegen: bool = True
+    codegen: bool = False
 
     def __post_init__(self) -> None:
         as_int("horizon", self.horizon, OptionsError, low=1, high=200)
