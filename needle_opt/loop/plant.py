@@ -26,7 +26,7 @@ import numpy as np
 
 from needle_opt._validation import as_array, as_float, strict_options
 from needle_opt.errors import OptionsError
-from needle_opt.model.kinematics import Pose, _move_scalar
+from needle_opt.model.kinematics import Pose, _move_scalar, duty_cycle_stretches
 from needle_opt.model.motion import Motion
 from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_normalize
 from needle_opt.needle import Needle, check_needle
@@ -176,8 +176,11 @@ class NeedlePlant:
             p, q = _move_scalar(start.position, start.quaternion, roll, length, kappa)
             end = Pose._trusted(p, q)
             executed = Motion.arc(start, roll, length, kappa) if motion else None
-        else:
+        elif motion:
             executed, end = Motion.duty_cycled(start, roll, length, kappa, true_kmax, self.needle.spin_length)
+        else:  # the end pose alone (a replay): the very stretches of the motion, without building it
+            _, p, q = duty_cycle_stretches(start.position, start.quaternion, roll, length, kappa, true_kmax, self.needle.spin_length)
+            end, executed = Pose._trusted(np.array(p), np.array(q)), None
         if flip:
             p, q = _move_scalar(end.position, end.quaternion, -math.pi, 0.0, 0.0)
             end = Pose._trusted(p, q)

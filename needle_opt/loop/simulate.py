@@ -43,6 +43,7 @@ from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleModelBank
 from needle_opt.estimation import CurvatureScaleBank
 from needle_opt.estimation import EKFOptions, NeedleEKF
+from needle_opt.estimation.calibration import CalibratedScaleBank, Calibration
 from needle_opt.interfaces import FALLBACK, OK, STOP_STATUSES, Command
 from needle_opt.world.judge import ClearanceJudge
 from needle_opt.model.kinematics import Pose
@@ -120,6 +121,16 @@ class SimConfig:
         the core never imports a planner. False: follow the one plan, exactly as before.
     replan_policy : ReplanPolicy
         When to replan (margins, cooldown, largest number of replans).
+    calibration : Calibration or None
+        The needle calibrated in this tissue (:func:`~needle_opt.estimation.calibration.calibrate`,
+        a needle file from ``needle-opt calibrate``): the loop's prior. When set, the default
+        estimator is :class:`~needle_opt.estimation.calibration.CalibratedScaleBank` (the grid bank
+        centred on the calibrated scale with its width, the calibrated lag applied), whatever
+        ``adaptive`` says, and controllers use the calibrated κ and lag through its estimate. The
+        calibration belongs to the loop, not to :class:`~needle_opt.Needle`: the needle is the
+        instrument (what plans record and compare), the calibration how it behaves in one tissue,
+        with an uncertainty. A calibration of another needle radius or spin length, or made in
+        another scene, is an :class:`OptionsError` naming the field.
     clearance_tolerance : float
         Accuracy of the collision judge, mm (> 0, <= 0.005): ``min_clearance`` is never above the
         true minimum and at most this below it; contact closer than this counts as a collision.
@@ -144,8 +155,11 @@ class SimConfig:
     needle_filter: AdaptiveOptions = field(default_factory=AdaptiveOptions)
     replan: bool = False
     replan_policy: ReplanPolicy = field(default_factory=ReplanPolicy)
+    calibration: Calibration | None = None
 
     def __post_init__(self) -> None:
+        if self.calibration is not None and not isinstance(self.calibration, Calibration):
+            raise OptionsError(f"calibration must be a needle_opt.Calibration or None, got {type(self.calibration).__name__}")
         for name, kind in (("needle_filter", AdaptiveOptions), ("replan_policy", ReplanPolicy)):
             if not isinstance(getattr(self, name), kind):
                 raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
@@ -419,7 +433,12 @@ def simulate(
         raise OptionsError("SimConfig(replan=True) needs simulate(..., replanner=...): the core never imports a planner; pass rrt.TargetTreeReplanner() or rrt.ArcReplanner()")
     if config.replan:
         _check_protocol(replanner, "replanner", ("replan",), "replan(estimate, remaining_length, plan, rng)")
-    if estimator is None and config.adaptive:
+    if config.calibration is not None:
+        config.calibration.for_needle(needle)  # another radius or spin length: refused, naming the field
+        config.calibration.check_scene(scene)
+    if estimator is None and config.calibration is not None:
+        estimator = CalibratedScaleBank(needle, config.calibration, config.needle_filter_options())
+    elif estimator is None and config.adaptive:
         filter_options = config.needle_filter_options()
         if not filter_options.model_bank:
             estimator = AdaptiveNeedleEKF(needle, filter_options)
