@@ -69,10 +69,28 @@ def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=()
     return _save_figure(scene_figure(scene, title=title, paths=paths, labels=labels, roles=roles), out)
 
 
+def _calibration(args: argparse.Namespace):
+    """The calibrated needle of ``--needle FILE`` (None without it); the needle options contradict it."""
+    file = getattr(args, "needle", None)
+    if file is None:
+        return None
+    from needle_opt.errors import OptionsError
+    from needle_opt.estimation.calibration import load_needle
+
+    for option, value in (("--max-curvature", getattr(args, "max_curvature", None)), ("--needle-radius", getattr(args, "needle_radius", None)), ("--spin-length", getattr(args, "spin_length", None))):
+        if value is not None:
+            raise OptionsError(f"{option} contradicts --needle {file} (the needle file holds the needle); drop one of them")
+    return load_needle(file)
+
+
 def _needle(args: argparse.Namespace):
-    """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``)."""
+    """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``;
+    ``--needle FILE``: the calibrated needle, κmax times the calibrated scale, for planning)."""
     from needle_opt.needle import Needle
 
+    calibration = _calibration(args)
+    if calibration is not None:
+        return calibration.calibrated_needle()
     defaults = Needle()
     return Needle(
         max_curvature=defaults.max_curvature if getattr(args, "max_curvature", None) is None else args.max_curvature,
@@ -339,7 +357,8 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
     from needle_opt.loop.simulate import SimConfig
 
     controller = RecedingHorizonController(needle=plan.needle, scene=plan.scene) if args.odds_controller == "mpc" else LookAheadController(needle=plan.needle)
-    odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
+    # with --needle FILE the plan was made for the calibrated needle, and the loop starts from the calibration
+    odds = estimate_success(plan, plan.scene, controller, SimConfig(calibration=_calibration(args)), args.odds, np.random.default_rng([args.seed, 17]))
     low, high = odds.interval
     q = odds.final_error_quantiles
     return (
@@ -411,6 +430,7 @@ ESTIMATORS = {
     "switch": "model bank (switch)",
     "mixture": "model bank (mixture)",
     "grid": "curvature-scale bank",
+    "calibrated": "calibrated scale bank",
     "ekf": "plain EKF",
 }
 
@@ -427,12 +447,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
+    calibration = _calibration(args)
+    if args.estimator is None:
+        args.estimator = "switch" if calibration is None else "calibrated"
+    if (args.estimator == "calibrated") != (calibration is not None):
+        raise InvalidInputError("--estimator calibrated needs --needle FILE (needle-opt calibrate writes one)" if calibration is None
+                                else f"--needle {args.needle} starts the loop from the calibration: use --estimator calibrated (the default with --needle), not {args.estimator}")
+    args.needle = None  # the plan's needle stays the nominal one: the calibration is referred to it
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     config = SimConfig(
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
         adaptive=args.estimator != "ekf",
+        calibration=calibration,
     )
     if args.estimator in ("mixture", "grid"):
         config = replace(config, needle_filter=replace(config.needle_filter, model_selection=args.estimator))
@@ -448,12 +476,38 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     _write_trials_csv(out / "trials.csv", trials)
     _write_metrics_csv(out / "metrics.csv", trials)
+    from needle_opt.estimation.calibration import write_record_file
+
+    write_record_file(out, plan, measurement_sigma=max(config.sensor.noise, 1e-3), entry_position_sigma=config.initial_position_sigma,
+                      entry_heading_sigma=config.initial_heading_sigma, entry_roll_sigma=config.initial_roll_sigma, plant_model=config.plant.model)
     _figure_backend()
     from needle_opt.app.plotting import trial_figure
 
     _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), out / "trial.png")
-    print(f"wrote {out / 'trials.csv'} (time series of every trial), {out / 'metrics.csv'}, {out / 'trial.png'}; "
+    print(f"wrote {out / 'trials.csv'} (time series and commands of every trial), {out / 'metrics.csv'}, {out / 'record.toml'}, {out / 'trial.png'}; "
           f"see them in 3D: needle-opt view PLAN --trials {out}")
+    print(args.progress.done())
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import math
+
+    from needle_opt.estimation.calibration import calibrate, load_needle, read_records
+
+    records = [record for directory in args.records for record in read_records(directory)]
+    prior = load_needle(args.prior) if args.prior else None
+    with args.progress.stage(f"calibration ({len(records)} insertion(s))"):
+        calibration = calibrate(records, prior=prior)
+    c = calibration
+    print(f"calibrated from {len(records)} insertion(s) in scene {c.scene_name!r}{' and the prior ' + args.prior if prior else ''}: {c.frames} frames, "
+          f"{c.rejected_frames} left out as spurious, residual RMS {c.residual_rms:.2f} mm per axis")
+    print(f"curvature scale {c.curvature_scale:.3f} ± {c.curvature_scale_sigma:.3f} (kappa_max {c.effective_max_curvature:.5g} 1/mm = 1/{1.0 / c.effective_max_curvature:.4g})")
+    print(f"torsional lag {math.degrees(c.torsional_lag):.1f}° ± {math.degrees(c.torsional_lag_sigma):.1f}° (correlation with the scale {c.correlation:+.2f})")
+    if not c.converged:
+        print(f"warning: the fit stopped before converging ({c.message})")
+    c.save(args.out)
+    print(f"wrote {args.out} (use it with --needle {args.out} in simulate and plan)")
     print(args.progress.done())
     return 0
 
@@ -462,14 +516,21 @@ def _write_trials_csv(file: FilePath, trials) -> None:
     """Every trial's time series, one row per sensing instant, units in the header."""
     import numpy as np
 
+    def commands(t):  # the command executed after each instant (NaN on the last row)
+        rows = np.full((len(t.inserted), 3), np.nan)
+        rows[: len(t.commands)] = t.commands
+        return rows
+
     blocks = [
-        np.column_stack([np.full(len(t.inserted), k), t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors])
+        np.column_stack([np.full(len(t.inserted), k), t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors, commands(t)])
         for k, t in enumerate(trials)
     ]
     header = (
-        "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame)\n"
+        "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame); "
+        "cmd = command executed after the instant [theta rad, length mm, curvature 1/mm] (NaN: none)\n"
         "trial,inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
-        "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
+        "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm,"
+        "cmd_theta_rad,cmd_length_mm,cmd_curvature_per_mm"
     )
     np.savetxt(file, np.vstack(blocks), delimiter=",", header=header, comments="", fmt="%.10g")
 
@@ -663,6 +724,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
     plan.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions")
+    plan.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): plan with its kappa_max times the calibrated scale, and start the --odds loop from it")
     plan.add_argument("--odds-controller", choices=("lookahead", "mpc"), default="lookahead", help="controller of the --odds trials (default: %(default)s)")
     plan.set_defaults(func=cmd_plan)
 
@@ -695,13 +757,27 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
     simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
-    simulate.add_argument("--estimator", choices=list(ESTIMATORS), default="switch",
+    simulate.add_argument("--estimator", choices=list(ESTIMATORS), default=None,
                           help="switch: the model bank's switch (the library default); mixture: its mixture from the first frame; "
-                               "grid: the curvature-scale bank, for a needle not calibrated in the tissue; ekf: the plain pose EKF (default: %(default)s)")
+                               "grid: the curvature-scale bank, for a needle not calibrated in the tissue; calibrated: the bank started from --needle FILE; "
+                               "ekf: the plain pose EKF (default: switch, calibrated with --needle)")
+    simulate.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): the loop starts from its curvature scale and lag")
     simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
+
+    calibrate = sub.add_parser(
+        "calibrate",
+        help="estimate the needle's curvature scale and torsional lag from recorded insertions",
+        description="Fit the curvature scale and the torsional lag (with the entry pose as nuisance) to whole recorded insertions "
+        "(directories written by 'simulate --out': record.toml + trials.csv with commands), by maximum a posteriori over every frame; "
+        "prints the estimates with their standard deviations and writes a needle file for --needle.",
+    )
+    calibrate.add_argument("records", nargs="+", metavar="RECORD_DIR", help="record directories (every trial in them is one insertion; all of one needle and one scene)")
+    calibrate.add_argument("--prior", default=None, metavar="FILE", help="an earlier needle file of the same needle and tissue, fused with the new records")
+    calibrate.add_argument("--out", default="needle.toml", help="needle file to write (default: %(default)s)")
+    calibrate.set_defaults(func=cmd_calibrate)
 
     study = sub.add_parser(
         "study",
