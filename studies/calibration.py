@@ -40,7 +40,7 @@ import numpy as np
 from studies._common import markdown_table, out_dir, run_script, write_csv
 
 TISSUES = ("nominal", "kmax-20%", "lag 30deg")
-TRUTH = {"nominal": (1.0, 0.0), "kmax-20%": (0.8, 0.0), "lag 30deg": (1.0, math.radians(30.0))}
+TRUTH = {"nominal": (1.0, 0.0), "kmax-20%": (0.8, 0.0), "kmax+20%": (1.2, 0.0), "lag 30deg": (1.0, math.radians(30.0))}
 LOOPS = ("adaptive", "adaptive-grid", "calibrated")
 CALIBRATION_SEED = 28  # the recorded insertions of part 1
 RECORD_CONTROLLER = "look-ahead L=6"

@@ -41,7 +41,10 @@ at 15mm
 =================  ==========================================================
 
 The loops: ``EKF`` (today's), ``EKF+replan``, ``adaptive``, ``adaptive-mixture``,
-``adaptive-grid``, ``adaptive+replan``, ``adaptive-grid+replan`` (``--loops`` picks a subset), and for the shift conditions only the diagnosis
+``adaptive-grid``, ``calibrated`` (the loop started from a calibration of the needle in the same
+tissue, ``SimConfig(calibration=...)``: trial ``t`` uses the calibration from recorded insertion
+``t`` of path A in that tissue, :func:`studies.calibration.calibration_trial`; under
+``CALIBRATED_FAULTS`` only), ``adaptive+replan``, ``adaptive-grid+replan`` (``--loops`` picks a subset), and for the shift conditions only the diagnosis
 ``EKF told`` / ``EKF told+replan`` (:class:`ShiftToldEKF`, the EKF told the shift; the record's
 ``reach_error_bound`` is :func:`error_bound` at the displaced tip); replanning
 (``SimConfig(replan=True)``) uses ``rrt.TargetTreeReplanner`` (the tree from the target back to
@@ -89,7 +92,8 @@ STUDY_SEED = 6
 ADAPTIVE_CONTROLLERS = ("look-ahead L=6", "MPC")
 SHIFT_FAULTS = ("shift 3mm 5deg at 25mm", "shift 3mm 5deg at 25mm obstacle", "shift 3mm 5deg at 15mm")  # mid-insertion disturbances
 ADAPTIVE_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)
-LOOPS = ("EKF", "EKF+replan", "adaptive", "adaptive-mixture", "adaptive-grid", "adaptive+replan", "adaptive-grid+replan")
+LOOPS = ("EKF", "EKF+replan", "adaptive", "adaptive-mixture", "adaptive-grid", "calibrated", "adaptive+replan", "adaptive-grid+replan")
+CALIBRATED_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg")  # tissues a recorded insertion calibrates (not per-trial disturbances)
 _SELECTION_OF_LOOP = {"adaptive-mixture": "mixture", "adaptive-grid": "grid", "adaptive-grid+replan": "grid"}  # else the bank's default switch
 TOLD_LOOPS = ("EKF told", "EKF told+replan")  # diagnosis of the shift conditions: the EKF is told the shift
 REPLAN_FAULTS = ("nominal", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)  # where replanning is compared (on/off)
@@ -372,6 +376,14 @@ def run_trial(condition: dict, rng: np.random.Generator) -> dict:
 
     plan = _plan(condition["_paths"], condition["path"])
     config = sim_config(condition["fault"], condition.get("loop", "EKF"), plan.length, plan)
+    if condition.get("loop") == "calibrated":
+        from dataclasses import replace
+
+        from needle_opt.estimation.calibration import Calibration
+
+        pool = condition["_calibrations"][condition["fault"]]
+        calibration = Calibration.from_dict(pool[rng.bit_generator.seed_seq.spawn_key[-1] % len(pool)])  # trial t: record t's calibration
+        config = replace(config, calibration=calibration)
     scene_name = condition.get("scene", "dbs")
     controller = _controller_for(condition["controller"], plan, scene_name)
     estimator = None
@@ -516,10 +528,20 @@ def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out
     from needle_opt.experiments.runner import run_experiment
 
     replanner = {k: v for k, v in (("_replan_margin", args.replan_margin), ("_replan_iterations", args.replan_iterations)) if v is not None}
+    if "calibrated" in args.loops:  # one recorded insertion of path A per trial index and tissue, calibrated
+        from studies.calibration import CALIBRATION_SEED, calibration_trial
+
+        tissues = [f for f in faults if f in CALIBRATED_FAULTS]
+        made = run_experiment(
+            calibration_trial, [{"tissue": t} for t in tissues], trials=args.trials, seed=CALIBRATION_SEED,
+            results=out / "adaptive_calibrations.jsonl", workers=args.workers, scheduler=args.scheduler, description="calibrations",
+        )
+        replanner["_calibrations"] = {t: [r["calibration"] for r in sorted((r for r in made if r["tissue"] == t), key=lambda r: r["trial"])] for t in tissues}
     conditions = [
         {"controller": c, "path": p, "fault": f, "loop": loop, "_paths": str(paths_dir.resolve()), **replanner}
         for f in faults for p in names for c in ADAPTIVE_CONTROLLERS for loop in LOOPS + TOLD_LOOPS
         if loop in args.loops and (not loop.endswith("+replan") or f in REPLAN_FAULTS) and (loop not in TOLD_LOOPS or f in SHIFT_FAULTS)
+        and (loop != "calibrated" or f in CALIBRATED_FAULTS)
     ]
     records = run_experiment(
         run_trial, conditions, trials=args.trials, seed=STUDY_SEED, results=out / "adaptive.jsonl",
@@ -527,7 +549,7 @@ def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out
     )
     write_csv(out / "adaptive.csv", [{k: v for k, v in r.items() if not k.startswith("_")} for r in records])
     text = "# Closed loop beyond the paper: needle-learning EKF and replanning\n\n" + markdown_table(adaptive_summary(records))
-    for loop in ("adaptive", "adaptive-mixture", "adaptive-grid"):
+    for loop in ("adaptive", "adaptive-mixture", "adaptive-grid", "calibrated"):
         if any(r["loop"] == loop for r in records):
             against_ekf = paired_loops(records, loop)  # empty without the EKF loop in --loops
             if against_ekf:

@@ -1,4 +1,5 @@
-"""The estimation room: one module per estimator, each a class with a unique ``kind``.
+"""The estimation room: one module per estimator, each a class with a unique ``kind``, and the
+calibration of the needle from recorded insertions (:mod:`~needle_opt.estimation.calibration`).
 
 Every estimator satisfies :class:`needle_opt.interfaces.Estimator`; :func:`estimators` finds them
 by scanning this folder (a module dropped here is found by ``SimConfig(estimator=kind)`` and the
@@ -11,6 +12,7 @@ CLI's ``--estimator`` with no other edit).
 | ``switch`` | :class:`NeedleModelBank` | nominal EKF until the data engage the learning filter |
 | ``mixture`` | :class:`MixtureModelBank` | both, mixed by their posterior probability |
 | ``grid`` | :class:`CurvatureScaleBank` | one pose EKF per candidate curvature scale, by Bayes |
+| ``calibrated`` | :class:`~needle_opt.estimation.calibration.CalibratedScaleBank` | the grid bank started from a calibration (``SimConfig(calibration=...)``) |
 | ``dead-reckoning`` | :class:`DeadReckoningEstimator` | the commands through the model, no images |
 """
 
