@@ -48,13 +48,9 @@ RECORD_CONTROLLER = "look-ahead L=6"
 
 def tissue_config(tissue: str, loop: str = "adaptive", calibration=None):
     """The trial settings of ``tissue`` for ``loop`` (the controller study's, plus ``calibrated``)."""
-    from dataclasses import replace
-
     from studies.compare_controllers import sim_config
 
-    if loop == "calibrated":
-        return replace(sim_config(tissue, "adaptive"), calibration=calibration)
-    return sim_config(tissue, loop)
+    return sim_config(tissue, loop, calibration=calibration)
 
 
 def calibration_trial(condition: dict, rng: np.random.Generator) -> dict:

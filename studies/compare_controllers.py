@@ -94,7 +94,22 @@ SHIFT_FAULTS = ("shift 3mm 5deg at 25mm", "shift 3mm 5deg at 25mm obstacle", "sh
 ADAPTIVE_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)
 LOOPS = ("EKF", "EKF+replan", "adaptive", "adaptive-mixture", "adaptive-grid", "calibrated", "adaptive+replan", "adaptive-grid+replan")
 CALIBRATED_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag 30deg")  # tissues a recorded insertion calibrates (not per-trial disturbances)
-_SELECTION_OF_LOOP = {"adaptive-mixture": "mixture", "adaptive-grid": "grid", "adaptive-grid+replan": "grid"}  # else the bank's default switch
+#: The estimator kind of each named loop (its name without "+replan"); any other estimator kind found in
+#: needle_opt/estimation/ is a loop of its own name (``--loops ekf,grid,my-estimator``).
+_ESTIMATOR_OF_LOOP = {"EKF": "ekf", "EKF told": "ekf", "adaptive": "switch", "adaptive-mixture": "mixture", "adaptive-grid": "grid"}
+
+
+def loop_estimator(loop: str) -> str:
+    """The estimator ``kind`` a loop runs."""
+    base = loop.removesuffix("+replan")
+    return _ESTIMATOR_OF_LOOP.get(base, base)
+
+
+def known_loop(loop: str) -> bool:
+    """A named loop, or an estimator kind (optionally with "+replan")."""
+    from needle_opt.estimation import estimators
+
+    return loop in LOOPS + TOLD_LOOPS or loop_estimator(loop) in estimators()
 TOLD_LOOPS = ("EKF told", "EKF told+replan")  # diagnosis of the shift conditions: the EKF is told the shift
 REPLAN_FAULTS = ("nominal", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)  # where replanning is compared (on/off)
 
@@ -102,9 +117,9 @@ REPLAN_FAULTS = ("nominal", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstac
 ENTRY_SHIFT, ENTRY_TURN = 3.0, math.radians(5.0)  # the large entry deviation: mm sideways, rad turned
 
 
-def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=None):
+def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=None, calibration=None):
     """The trial settings of ``fault`` for ``loop`` ("EKF": today's loop; "EKF+replan"; "adaptive";
-    "adaptive-mixture"; "adaptive-grid"; "adaptive+replan"; "adaptive-grid+replan"); ``length`` is the plan's length (mm), where the tissue boundary lies at its
+    "adaptive-mixture"; "adaptive-grid"; "calibrated", which needs ``calibration``; "adaptive+replan"; "adaptive-grid+replan"); ``length`` is the plan's length (mm), where the tissue boundary lies at its
     half; ``plan`` is needed by "entry 3mm 5deg" (its deviation is aimed against the plan's bend)."""
     from dataclasses import replace
 
@@ -128,10 +143,7 @@ def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=Non
         config = SimConfig(entry_offset=worst_entry_offset(plan, "obstacle"))
     else:
         config = _fault_config("lag-30deg" if fault == "lag 30deg" else fault)  # the adaptive study's name of the same fault
-    config = replace(config, adaptive=loop.startswith("adaptive"), replan=loop.endswith("+replan"))
-    if loop in _SELECTION_OF_LOOP:  # the bank's mixture from the first frame, or the curvature-scale bank
-        config = replace(config, needle_filter=replace(config.needle_filter, model_selection=_SELECTION_OF_LOOP[loop]))
-    return config
+    return replace(config, estimator=loop_estimator(loop), replan=loop.endswith("+replan"), calibration=calibration)
 
 
 def _deviated(entry, direction: float, shift: float, turn: float):
@@ -375,15 +387,13 @@ def run_trial(condition: dict, rng: np.random.Generator) -> dict:
     from needle_opt.loop.simulate import simulate
 
     plan = _plan(condition["_paths"], condition["path"])
-    config = sim_config(condition["fault"], condition.get("loop", "EKF"), plan.length, plan)
+    calibration = None
     if condition.get("loop") == "calibrated":
-        from dataclasses import replace
-
         from needle_opt.estimation.calibration import Calibration
 
         pool = condition["_calibrations"][condition["fault"]]
         calibration = Calibration.from_dict(pool[rng.bit_generator.seed_seq.spawn_key[-1] % len(pool)])  # trial t: record t's calibration
-        config = replace(config, calibration=calibration)
+    config = sim_config(condition["fault"], condition.get("loop", "EKF"), plan.length, plan, calibration)
     scene_name = condition.get("scene", "dbs")
     controller = _controller_for(condition["controller"], plan, scene_name)
     estimator = None
@@ -418,7 +428,7 @@ def run_trial(condition: dict, rng: np.random.Generator) -> dict:
 def _replanner(margin: float | None = None, iterations: int | None = None):
     """The study's replanner: its default options, with ``clearance_margin=margin`` mm and
     ``tree_iterations=iterations`` (reproducible replans) when given."""
-    from rrt.replan import TargetTreeOptions, TargetTreeReplanner
+    from rrt import TargetTreeOptions, TargetTreeReplanner
 
     changes = {k: v for k, v in (("clearance_margin", margin), ("tree_iterations", iterations)) if v is not None}
     return TargetTreeReplanner(TargetTreeOptions(**changes))
@@ -539,7 +549,7 @@ def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out
         replanner["_calibrations"] = {t: [r["calibration"] for r in sorted((r for r in made if r["tissue"] == t), key=lambda r: r["trial"])] for t in tissues}
     conditions = [
         {"controller": c, "path": p, "fault": f, "loop": loop, "_paths": str(paths_dir.resolve()), **replanner}
-        for f in faults for p in names for c in ADAPTIVE_CONTROLLERS for loop in LOOPS + TOLD_LOOPS
+        for f in faults for p in names for c in ADAPTIVE_CONTROLLERS for loop in LOOPS + TOLD_LOOPS + tuple(x for x in args.loops if x not in LOOPS + TOLD_LOOPS)
         if loop in args.loops and (not loop.endswith("+replan") or f in REPLAN_FAULTS) and (loop not in TOLD_LOOPS or f in SHIFT_FAULTS)
         and (loop != "calibrated" or f in CALIBRATED_FAULTS)
     ]
@@ -740,8 +750,9 @@ def main(argv=None, prog=None) -> None:
     parser.add_argument("--loops", default=",".join(LOOPS + TOLD_LOOPS), help=f"with --adaptive: comma-separated subset of {', '.join(LOOPS + TOLD_LOOPS)} (the told loops run under the shift conditions only)")
     args = parser.parse_args(argv)
     args.loops = tuple(loop.strip() for loop in args.loops.split(",") if loop.strip())
-    if sorted(set(args.loops) - set(LOOPS + TOLD_LOOPS)):
-        parser.error(f"unknown loop(s) {sorted(set(args.loops) - set(LOOPS + TOLD_LOOPS))}; choose from {list(LOOPS + TOLD_LOOPS)}")
+    unknown = sorted(loop for loop in args.loops if not known_loop(loop))
+    if unknown:
+        parser.error(f"unknown loop(s) {unknown}; choose from {list(LOOPS + TOLD_LOOPS)} or an estimator kind")
     check_scene(args.scene)  # not argparse choices: a bad name is one line (exit 2)
     if args.adaptive and args.scene != "dbs":
         from needle_opt.errors import OptionsError

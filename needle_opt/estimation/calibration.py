@@ -692,6 +692,7 @@ class CalibratedScaleBank(CurvatureScaleBank):
 
     name = "calibrated scale bank"
     kind = "calibrated"
+    summary = "the curvature-scale bank started from a calibration of the needle in the tissue (--needle FILE), the calibrated lag applied"
     grid_points = 9
     grid_width = 3.0  # standard deviations each side
     min_half_width = 0.03  # a calibration tighter than this still leaves the bank room to correct
