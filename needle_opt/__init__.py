@@ -29,7 +29,8 @@ from needle_opt.model.path import NearestPoint, Path
 from needle_opt.plan import Plan, load_plan
 from needle_opt.world.scene import Box, Cylinder, Scene, Sphere, TruncatedCone, dbs_scene, load_scene
 from needle_opt.loop.simulate import SimConfig, Trial, simulate
-from needle_opt.estimation.calibration import Calibration, calibrate, load_needle
+from needle_opt.estimation.calibration import Calibration, load_needle
+from needle_opt.loop.calibrate import calibrate
 from needle_opt.smoothing import SmoothingOptions, smooth
 
 __version__ = "0.2.0"

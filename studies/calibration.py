@@ -55,7 +55,7 @@ def tissue_config(tissue: str, loop: str = "adaptive", calibration=None):
 
 def calibration_trial(condition: dict, rng: np.random.Generator) -> dict:
     """Record one insertion of path A in ``condition["tissue"]`` and calibrate from it."""
-    from needle_opt.estimation.calibration import InsertionRecord, calibrate, fisher_information
+    from needle_opt.loop.calibrate import InsertionRecord, calibrate, fisher_information
     from needle_opt.loop.simulate import simulate
     from needle_opt.model.kinematics import Pose
     from needle_opt.reference_paths import dbs_plan

@@ -12,13 +12,14 @@ import pytest
 from needle_opt import Calibration, calibrate, load_needle
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.estimation import CurvatureScaleBank
-from needle_opt.estimation.calibration import CalibratedScaleBank, InsertionRecord, _Problem, _replay, fisher_information, read_records
+from needle_opt.estimation.calibration import CalibratedScaleBank
+from needle_opt.loop.calibrate import InsertionRecord, _Problem, _replay, fisher_information, read_records
 from needle_opt.estimation.learning import AdaptiveOptions
 from needle_opt.loop.plant import NeedlePlant, PlantOptions
 from needle_opt.loop.sensor import SensorOptions
 from needle_opt.loop.simulate import SimConfig, simulate
 from needle_opt.model.kinematics import Pose
-from needle_opt.model.rotations import quat_from_rotvec, quat_multiply
+from needle_opt.model.rotations import quat_multiply
 from needle_opt.reference_paths import dbs_plan
 
 LAG = math.radians(30.0)
@@ -228,7 +229,7 @@ def test_command_line_records_calibrates_and_runs_from_the_needle_file(tmp_path,
     assert f"curvature scale {c.curvature_scale:.3f} ± {c.curvature_scale_sigma:.3f}" in out
     assert abs(c.curvature_scale - 0.8) < 3 * c.curvature_scale_sigma + 0.02
     assert main(["simulate", "--curvature-scale", "0.8", "--needle", str(tmp_path / "needle.toml"), "--plant", "ideal", "--out", str(tmp_path / "run")]) == 0
-    assert "calibrated scale bank" in capsys.readouterr().out
+    assert "with estimator calibrated" in capsys.readouterr().out
     assert main(["simulate", "--needle", str(tmp_path / "needle.toml"), "--estimator", "grid"]) == 2
     assert main(["simulate", "--estimator", "calibrated"]) == 2
     assert main(["plan", "--needle", str(tmp_path / "needle.toml"), "--max-curvature", "1/30"]) == 2

@@ -479,7 +479,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     _write_trials_csv(out / "trials.csv", trials)
     _write_metrics_csv(out / "metrics.csv", trials)
-    from needle_opt.estimation.calibration import write_record_file
+    from needle_opt.loop.calibrate import write_record_file
 
     write_record_file(out, plan, measurement_sigma=max(config.sensor.noise, 1e-3), entry_position_sigma=config.initial_position_sigma,
                       entry_heading_sigma=config.initial_heading_sigma, entry_roll_sigma=config.initial_roll_sigma, plant_model=config.plant.model)
@@ -496,7 +496,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import math
 
-    from needle_opt.estimation.calibration import calibrate, load_needle, read_records
+    from needle_opt.estimation.calibration import load_needle
+    from needle_opt.loop.calibrate import calibrate, read_records
 
     records = [record for directory in args.records for record in read_records(directory)]
     prior = load_needle(args.prior) if args.prior else None
