@@ -19,8 +19,8 @@ started from a calibration (``calibrated``: ``SimConfig(calibration=...)``). Tri
 path uses the calibration of record ``t`` of part 1 made in the same tissue, so the cell integrates
 over the calibration's own error.
 
-Writes ``OUT/calibration.md`` (and ``--page``, default ``docs/results/calibration.md``) with a
-provenance header, and ``calibration.csv`` / ``calibration_loop.csv``.
+Writes ``OUT/calibration.md`` (and ``--page``, default ``docs/results/calibration.md`` when
+``docs/results`` exists) with a provenance header, and ``calibration.csv`` / ``calibration_loop.csv``.
 
 Run: ``OPENBLAS_NUM_THREADS=1 python studies/calibration.py [--records 40] [--trials 10] [--targets 6] [--workers 2] [--out results]``.
 """
@@ -193,10 +193,12 @@ def main(argv=None, prog=None) -> None:
     parser.add_argument("--controllers", default=RECORD_CONTROLLER, help="comma-separated: 'look-ahead L=6', 'MPC'")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     parser.add_argument("--out", default="results")
-    parser.add_argument("--page", default="docs/results/calibration.md", help="the results page to write ('' : none)")
+    parser.add_argument("--page", default=None, help="the results page to write (default: docs/results/calibration.md when docs/results exists; '' : none)")
     args = parser.parse_args(argv)
     if not 1 <= args.trials <= args.records:
         parser.error(f"--trials must be in [1, --records={args.records}], got {args.trials}")
+    if args.page is None:
+        args.page = "docs/results/calibration.md" if Path("docs/results").is_dir() else ""
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     import needle_opt
     from needle_opt.experiments.runner import run_experiment
