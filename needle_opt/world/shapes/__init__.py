@@ -2,9 +2,10 @@
 
 ``primitives``: the :class:`Shape` interface and the analytic kinds (box, sphere, cylinder,
 truncated cone); ``mesh``: closed triangle meshes (STL/OBJ/PLY); ``labelmap``: structures of a
-labelled image (NIfTI); ``grid``: the signed-distance grid engine and its on-disk cache that the
-image kinds share. Importing this package imports every module of this folder, which registers
-every kind, including one dropped here (the image kinds load trimesh and nibabel lazily, on first use).
+labelled image (NIfTI); ``segmentation``: named segments of a 3D Slicer segmentation (``.seg.nrrd``,
+a label map chosen by segment name); ``grid``: the signed-distance grid engine and its on-disk cache that
+the image kinds share. Importing this package imports every module of this folder, which registers
+every kind, including one dropped here (the image kinds load trimesh and nibabel / pynrrd lazily, on first use).
 """
 
 import importlib as _importlib
