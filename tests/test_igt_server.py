@@ -95,6 +95,12 @@ def test_logs_are_read_by_the_other_tools(served):
     fused = [f for f in frames if f["reply"]["status"] != "hold"]
     assert len(tracks[0].estimated) == len(fused) and len(tracks[0].measured) == len(fused)
     np.testing.assert_allclose(tracks[0].estimated, [f["estimate"][:3] for f in fused], atol=1e-6)
+    # each fused row carries the command answered to it (the record a calibration reads; NaN after done)
+    table = np.genfromtxt(out / "trials.csv", delimiter=",", names=True, skip_header=1)
+    sent = [[f["reply"]["theta"], f["reply"]["length"], f["reply"]["curvature"]] for f in fused if f["reply"]["status"] == "continue"]
+    executed = np.column_stack([table["cmd_theta_rad"], table["cmd_length_mm"], table["cmd_curvature_per_mm"]])
+    np.testing.assert_allclose(executed[: len(sent)], sent, atol=1e-9)
+    assert np.isnan(executed[len(sent):]).all()
     # the NeedleTipEstimate transform the client holds last is the last frame's estimate (float32)
     from needle_opt.model.rotations import quat_to_matrix
 

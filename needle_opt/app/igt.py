@@ -151,8 +151,9 @@ class IGTServer:
             nan3, nan7 = np.full(3, np.nan), np.full(7, np.nan)
             from needle_opt.app.trials_csv import trial_rows
 
+            command = np.array([[reply.theta, reply.length, reply.curvature]]) if reply.status == CONTINUE else None
             row = trial_rows(0, np.array([reply.inserted - reply.length]), nan7[None], reply.estimate.as_vector()[None], position[None],
-                             np.array([np.nan]), np.array([reply.estimated_error]))
+                             np.array([np.nan]), np.array([reply.estimated_error]), command)
             self._csv.append(row[0] if finite else np.concatenate([row[0][:16], nan3, row[0][19:]]))
 
     # ------------------------------------------------------------------------------- messages

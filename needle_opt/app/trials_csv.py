@@ -13,24 +13,30 @@ __all__ = ["HEADER", "COLUMNS", "trial_rows", "write_trials_csv", "TrialsCSV"]
 
 COLUMNS = (
     "trial,inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
-    "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
+    "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm,"
+    "cmd_theta_rad,cmd_length_mm,cmd_curvature_per_mm"
 )
 HEADER = (
     "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame); "
-    "true = NaN where the truth is unknown (a live insertion)\n" + COLUMNS
+    "true = NaN where the truth is unknown (a live insertion); cmd = the command executed after the instant [theta rad, length mm, curvature 1/mm] "
+    "(NaN: none)\n" + COLUMNS
 )
 _FORMAT = "%.10g"
 
 
 def trial_rows(index: int, inserted: np.ndarray, true_poses: np.ndarray, estimated_poses: np.ndarray, measurements: np.ndarray,
-               true_errors: np.ndarray, estimated_errors: np.ndarray) -> np.ndarray:
-    """The rows of one trial, shape (K, 21): arrays (K,), (K, 7), (K, 7), (K, 3), (K,), (K,)."""
-    return np.column_stack([np.full(len(inserted), index), inserted, true_poses, estimated_poses, measurements, true_errors, estimated_errors])
+               true_errors: np.ndarray, estimated_errors: np.ndarray, commands: np.ndarray | None = None) -> np.ndarray:
+    """The rows of one trial, shape (K, 24): arrays (K,), (K, 7), (K, 7), (K, 3), (K,), (K,) and the
+    commands executed after each instant, (J, 3) with J <= K (the rows after the J-th get NaN)."""
+    executed = np.full((len(inserted), 3), np.nan)
+    if commands is not None and len(commands):
+        executed[: len(commands)] = np.asarray(commands, dtype=float).reshape(-1, 3)
+    return np.column_stack([np.full(len(inserted), index), inserted, true_poses, estimated_poses, measurements, true_errors, estimated_errors, executed])
 
 
 def write_trials_csv(file: str | os.PathLike, trials: Sequence[Any]) -> None:
     """Every simulated trial's time series (:class:`~needle_opt.loop.trial.Trial`), one row per sensing instant."""
-    blocks = [trial_rows(k, t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors) for k, t in enumerate(trials)]
+    blocks = [trial_rows(k, t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors, t.commands) for k, t in enumerate(trials)]
     np.savetxt(file, np.vstack(blocks), delimiter=",", header=HEADER, comments="", fmt=_FORMAT)
 
 

@@ -191,6 +191,9 @@ def simulate(
         raise OptionsError("SimConfig(replan=True) needs simulate(..., replanner=...): the core never imports a planner; pass rrt.TargetTreeReplanner() or rrt.ArcReplanner()")
     if config.replan:
         _check_protocol(replanner, "replanner", ("replan",), "replan(estimate, remaining_length, plan, rng)")
+    if config.calibration is not None:
+        config.calibration.for_needle(needle)  # another radius or spin length: refused, naming the field
+        config.calibration.check_scene(scene)
     if estimator is None:
         estimator = build_estimator(config, needle, path.entry)
     else:
