@@ -41,7 +41,10 @@ at 15mm
 =================  ==========================================================
 
 The loops: ``EKF`` (the plain EKF), ``EKF+replan``, ``adaptive``, ``adaptive-mixture``,
-``adaptive-grid``, ``adaptive+replan``, ``adaptive-grid+replan`` (``--loops`` picks a subset), and for the shift conditions only the diagnosis
+``adaptive-grid``, ``calibrated`` (the loop started from a calibration of the needle in the same
+tissue, ``SimConfig(calibration=...)``: trial ``t`` uses the calibration from recorded insertion
+``t`` of path A in that tissue, :func:`studies.calibration.calibration_trial`; under
+``CALIBRATED_FAULTS`` only), ``adaptive+replan``, ``adaptive-grid+replan`` (``--loops`` picks a subset), and for the shift conditions only the diagnosis
 ``EKF told`` / ``EKF told+replan`` (:class:`ShiftToldEKF`, the EKF told the shift; the record's
 ``reach_error_bound`` is :func:`error_bound` at the displaced tip); replanning
 (``SimConfig(replan=True)``) uses ``rrt.TargetTreeReplanner`` (the tree from the target back to
@@ -91,7 +94,8 @@ STUDY_SEED = 6
 ADAPTIVE_CONTROLLERS = ("look-ahead L=6", "MPC")
 SHIFT_FAULTS = ("shift 3mm 5deg at 25mm", "shift 3mm 5deg at 25mm obstacle", "shift 3mm 5deg at 15mm")  # mid-insertion disturbances
 ADAPTIVE_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag-30deg", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstacle", *SHIFT_FAULTS)
-LOOPS = ("EKF", "EKF+replan", "adaptive", "adaptive-mixture", "adaptive-grid", "adaptive+replan", "adaptive-grid+replan")
+LOOPS = ("EKF", "EKF+replan", "adaptive", "adaptive-mixture", "adaptive-grid", "calibrated", "adaptive+replan", "adaptive-grid+replan")
+CALIBRATED_FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag-30deg")  # tissues a recorded insertion calibrates (not per-trial disturbances)
 #: The estimator kind of each named loop (its name without "+replan"); any other estimator kind found in
 #: needle_opt/estimation/ is a loop of its own name (``--loops ekf,grid,my-estimator``).
 _ESTIMATOR_OF_LOOP = {"EKF": "ekf", "EKF told": "ekf", "adaptive": "switch", "adaptive-mixture": "mixture", "adaptive-grid": "grid"}
@@ -115,9 +119,9 @@ REPLAN_FAULTS = ("nominal", "boundary", "entry 3mm 5deg", "entry 3mm 5deg obstac
 ENTRY_SHIFT, ENTRY_TURN = 3.0, math.radians(5.0)  # the large entry deviation: mm sideways, rad turned
 
 
-def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=None):
+def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=None, calibration=None):
     """The trial settings of ``fault`` for ``loop`` ("EKF": the plain EKF; "EKF+replan"; "adaptive";
-    "adaptive-mixture"; "adaptive-grid"; "adaptive+replan"; "adaptive-grid+replan"); ``length`` is the plan's length (mm), where the tissue boundary lies at its
+    "adaptive-mixture"; "adaptive-grid"; "calibrated", which needs ``calibration``; "adaptive+replan"; "adaptive-grid+replan"); ``length`` is the plan's length (mm), where the tissue boundary lies at its
     half; ``plan`` is needed by "entry 3mm 5deg" (its deviation is aimed against the plan's bend)."""
     from dataclasses import replace
 
@@ -141,7 +145,7 @@ def sim_config(fault: str, loop: str = "EKF", length: float = math.nan, plan=Non
         config = SimConfig(entry_offset=worst_entry_offset(plan, "obstacle"))
     else:
         config = _fault_config(fault)
-    return replace(config, estimator=loop_estimator(loop), replan=loop.endswith("+replan"))
+    return replace(config, estimator=loop_estimator(loop), replan=loop.endswith("+replan"), calibration=calibration)
 
 
 def _deviated(entry, direction: float, shift: float, turn: float):
@@ -346,7 +350,7 @@ def _controller(name: str):
     from needle_opt import dbs_scene
 
     if name == "MPC":
-        return RecedingHorizonController(scene=dbs_scene())
+        return RecedingHorizonController(scene=dbs_scene(), codegen=True)  # thousands of trials on one anatomy: compile once
     return LookAheadController(lookahead=float(name.split("=")[1]))
 
 
@@ -362,7 +366,7 @@ def _controller_for(name: str, plan, scene_name: str = "dbs"):
     if key not in _SCENE_CONTROLLERS:
         from mpc import RecedingHorizonController
 
-        _SCENE_CONTROLLERS[key] = RecedingHorizonController(scene=plan.scene)
+        _SCENE_CONTROLLERS[key] = RecedingHorizonController(scene=plan.scene, codegen=True)
     return _SCENE_CONTROLLERS[key]
 
 
@@ -385,7 +389,13 @@ def run_trial(condition: dict, rng: np.random.Generator) -> dict:
     from needle_opt.loop.simulate import simulate
 
     plan = _plan(condition["_paths"], condition["path"])
-    config = sim_config(condition["fault"], condition.get("loop", "EKF"), plan.length, plan)
+    calibration = None
+    if condition.get("loop") == "calibrated":
+        from needle_opt.estimation.calibration import Calibration
+
+        pool = condition["_calibrations"][condition["fault"]]
+        calibration = Calibration.from_dict(pool[rng.bit_generator.seed_seq.spawn_key[-1] % len(pool)])  # trial t: record t's calibration
+    config = sim_config(condition["fault"], condition.get("loop", "EKF"), plan.length, plan, calibration)
     scene_name = condition.get("scene", "dbs")
     controller = _controller_for(condition["controller"], plan, scene_name)
     estimator = None
@@ -530,10 +540,20 @@ def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out
     from needle_opt.experiments.runner import run_experiment
 
     replanner = {k: v for k, v in (("_replan_margin", args.replan_margin), ("_replan_iterations", args.replan_iterations)) if v is not None}
+    if "calibrated" in args.loops:  # one recorded insertion of path A per trial index and tissue, calibrated
+        from studies.calibration import CALIBRATION_SEED, calibration_trial
+
+        tissues = [f for f in faults if f in CALIBRATED_FAULTS]
+        made = run_experiment(
+            calibration_trial, [{"tissue": t} for t in tissues], trials=args.trials, seed=CALIBRATION_SEED,
+            results=out / "adaptive_calibrations.jsonl", workers=args.workers, scheduler=args.scheduler, description="calibrations",
+        )
+        replanner["_calibrations"] = {t: [r["calibration"] for r in sorted((r for r in made if r["tissue"] == t), key=lambda r: r["trial"])] for t in tissues}
     conditions = [
         {"controller": c, "path": p, "fault": f, "loop": loop, "_paths": str(paths_dir.resolve()), **replanner}
         for f in faults for p in names for c in ADAPTIVE_CONTROLLERS for loop in LOOPS + TOLD_LOOPS + tuple(x for x in args.loops if x not in LOOPS + TOLD_LOOPS)
         if loop in args.loops and (not loop.endswith("+replan") or f in REPLAN_FAULTS) and (loop not in TOLD_LOOPS or f in SHIFT_FAULTS)
+        and (loop != "calibrated" or f in CALIBRATED_FAULTS)
     ]
     records = run_experiment(
         run_trial, conditions, trials=args.trials, seed=STUDY_SEED, results=out / "adaptive.jsonl",
@@ -541,7 +561,7 @@ def run_adaptive(args, faults: list[str], names: list[str], paths_dir: Path, out
     )
     write_csv(out / "adaptive.csv", [{k: v for k, v in r.items() if not k.startswith("_")} for r in records])
     text = "# Closed loop beyond the paper: needle-learning EKF and replanning\n\n" + markdown_table(adaptive_summary(records))
-    for loop in ("adaptive", "adaptive-mixture", "adaptive-grid"):
+    for loop in ("adaptive", "adaptive-mixture", "adaptive-grid", "calibrated"):
         if any(r["loop"] == loop for r in records):
             against_ekf = paired_loops(records, loop)  # empty without the EKF loop in --loops
             if against_ekf:

@@ -12,6 +12,9 @@ settings.load_profile("needle-opt")
 os.environ.setdefault("MPLBACKEND", "Agg")
 # Studies run by the tests write their results pages here, never over docs/results/ (nor the README).
 os.environ["NEEDLE_OPT_PAGES"] = tempfile.mkdtemp(prefix="needle-opt-pages-")
+# The suite builds dozens of distinct MPC problems: compiling each would cost seconds on a fresh
+# machine. The compiled path has its own tests (tests/test_mpc_codegen.py), which switch it back on.
+os.environ.setdefault("NEEDLE_OPT_MPC_CODEGEN", "0")
 
 
 def random_pose(rng: np.random.Generator):

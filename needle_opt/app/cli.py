@@ -69,10 +69,28 @@ def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=()
     return _save_figure(scene_figure(scene, title=title, paths=paths, labels=labels, roles=roles), out)
 
 
+def _calibration(args: argparse.Namespace):
+    """The calibrated needle of ``--needle FILE`` (None without it); the needle options contradict it."""
+    file = getattr(args, "needle", None)
+    if file is None:
+        return None
+    from needle_opt.errors import OptionsError
+    from needle_opt.estimation.calibration import load_needle
+
+    for option, value in (("--max-curvature", getattr(args, "max_curvature", None)), ("--needle-radius", getattr(args, "needle_radius", None)), ("--spin-length", getattr(args, "spin_length", None))):
+        if value is not None:
+            raise OptionsError(f"{option} contradicts --needle {file} (the needle file holds the needle); drop one of them")
+    return load_needle(file)
+
+
 def _needle(args: argparse.Namespace):
-    """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``)."""
+    """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``;
+    ``--needle FILE``: the calibrated needle, κmax times the calibrated scale, for planning)."""
     from needle_opt.needle import Needle
 
+    calibration = _calibration(args)
+    if calibration is not None:
+        return calibration.calibrated_needle()
     defaults = Needle()
     return Needle(
         max_curvature=defaults.max_curvature if getattr(args, "max_curvature", None) is None else args.max_curvature,
@@ -354,8 +372,9 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
     from needle_opt.experiments.odds import estimate_success
     from needle_opt.loop.simulate import SimConfig
 
+    # with --needle FILE the plan was made for the calibrated needle, and the loop starts from the calibration
     controller = _controller(args.odds_controller, plan, argparse.Namespace())
-    odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
+    odds = estimate_success(plan, plan.scene, controller, SimConfig(calibration=_calibration(args)), args.odds, np.random.default_rng([args.seed, 17]))
     low, high = odds.interval
     q = odds.final_error_quantiles
     return (
@@ -482,12 +501,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
+    calibration = _calibration(args)
+    if args.estimator is None:
+        args.estimator = "switch" if calibration is None else "calibrated"
+    if (args.estimator == "calibrated") != (calibration is not None):
+        raise InvalidInputError("--estimator calibrated needs --needle FILE (needle-opt calibrate writes one)" if calibration is None
+                                else f"--needle {args.needle} starts the loop from the calibration: use --estimator calibrated (the default with --needle), not {args.estimator}")
+    args.needle = None  # the plan's needle stays the nominal one: the calibration is referred to it
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     config = SimConfig(
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
         estimator=args.estimator,
+        calibration=calibration,
     )
     controller = _controller(args.controller, plan, args)
     seeds = range(args.trials)
@@ -500,12 +527,39 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     write_trials_csv(out / "trials.csv", trials)
     _write_metrics_csv(out / "metrics.csv", trials)
+    from needle_opt.loop.calibrate import write_record_file
+
+    write_record_file(out, plan, measurement_sigma=max(config.sensor.noise, 1e-3), entry_position_sigma=config.initial_position_sigma,
+                      entry_heading_sigma=config.initial_heading_sigma, entry_roll_sigma=config.initial_roll_sigma, plant_model=config.plant.model)
     _figure_backend()
     from needle_opt.app.plotting import trial_figure
 
     _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), out / "trial.png")
-    print(f"wrote {out / 'trials.csv'} (time series of every trial), {out / 'metrics.csv'}, {out / 'trial.png'}; "
+    print(f"wrote {out / 'trials.csv'} (time series and commands of every trial), {out / 'metrics.csv'}, {out / 'record.toml'}, {out / 'trial.png'}; "
           f"see them in 3D: needle-opt view PLAN --trials {out}")
+    print(args.progress.done())
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import math
+
+    from needle_opt.estimation.calibration import load_needle
+    from needle_opt.loop.calibrate import calibrate, read_records
+
+    records = [record for directory in args.records for record in read_records(directory)]
+    prior = load_needle(args.prior) if args.prior else None
+    with args.progress.stage(f"calibration ({len(records)} insertion(s))"):
+        calibration = calibrate(records, prior=prior)
+    c = calibration
+    print(f"calibrated from {len(records)} insertion(s) in scene {c.scene_name!r}{' and the prior ' + args.prior if prior else ''}: {c.frames} frames, "
+          f"{c.rejected_frames} left out as spurious, residual RMS {c.residual_rms:.2f} mm per axis")
+    print(f"curvature scale {c.curvature_scale:.3f} ± {c.curvature_scale_sigma:.3f} (kappa_max {c.effective_max_curvature:.5g} 1/mm = 1/{1.0 / c.effective_max_curvature:.4g})")
+    print(f"torsional lag {math.degrees(c.torsional_lag):.1f}° ± {math.degrees(c.torsional_lag_sigma):.1f}° (correlation with the scale {c.correlation:+.2f})")
+    if not c.converged:
+        print(f"warning: the fit stopped before converging ({c.message})")
+    c.save(args.out)
+    print(f"wrote {args.out} (use it with --needle {args.out} in simulate and plan)")
     print(args.progress.done())
     return 0
 
@@ -552,6 +606,7 @@ STUDIES = {
     "convergence": "studies.adaptive_convergence",
     "odds": "studies.validate_odds",
     "mni": "studies.mni_scene",
+    "calibration": "studies.calibration",
 }
 
 
@@ -563,14 +618,15 @@ STUDY_HELP = {
     "convergence": "how fast the needle-learning filter finds the needle's curvature scale and torsional lag",
     "odds": "a plan's predicted success probability against fresh simulated insertions",
     "mni": "plan, smooth and steer in the MNI-template brain (needs needle-opt[anatomy])",
+    "calibration": "how well one recorded insertion calibrates the needle in the tissue, and what the loop gains from it",
     "all": "every study (the list: needle-opt study all --help): regenerates every results page and figure (docs/results/)",
 }
 
 #: What ``needle-opt study all`` runs, in order: (run name, study, the study's options). Each run
 #: writes one results page; the runs on the MNI-template brain need the anatomy extra. Every study
 #: runs at its default size except two of the controller study's: the learning / replanning
-#: comparison on 8 paths x 10 trials (its 134 cells on the default 22 paths x 20 trials are
-#: 58 960 trials, hours on a workstation) and the MNI brain on 12 paths x 10 trials.
+#: comparison on 8 paths x 10 trials (its 142 cells on the default 22 paths x 20 trials are
+#: 62 480 trials, hours on a workstation) and the MNI brain on 12 paths x 10 trials.
 ALL_RUNS = (
     ("table1", "table1", ()),
     ("table1-mni", "table1", ("--scene", "mni")),
@@ -582,6 +638,7 @@ ALL_RUNS = (
     ("convergence", "convergence", ()),
     ("odds", "odds", ()),
     ("mni", "mni", ()),
+    ("calibration", "calibration", ()),
 )
 #: ``study all --quick``: the smallest sizes, to check the whole pipeline in minutes (not results).
 QUICK_OPTIONS = {
@@ -595,6 +652,7 @@ QUICK_OPTIONS = {
     "convergence": ("--trials", "1"),
     "odds": ("--n", "2", "--plans", "A"),
     "mni": ("--trials", "1", "--workers", "1", "--no-figure"),
+    "calibration": ("--records", "2", "--trials", "2", "--targets", "0"),
 }
 _MNI_RUNS = ("table1-mni", "controllers-mni", "mni")
 
@@ -873,6 +931,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
     plan.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions")
+    plan.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): plan with its kappa_max times the calibrated scale, and start the --odds loop from it")
     plan.add_argument("--odds-controller", choices=list(controller_kinds), default="lookahead", help="controller of the --odds trials, by kind (default: %(default)s)")
     plan.set_defaults(func=cmd_plan)
 
@@ -905,12 +964,25 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
     simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip torsional backlash, deg, 0 to 180 (the API: PlantOptions.torsional_lag, rad) (default: %(default)s)")
-    simulate.add_argument("--estimator", choices=list(estimator_kinds), default="switch",
-                          help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: %(default)s, the library default)")
+    simulate.add_argument("--estimator", choices=list(estimator_kinds), default=None,
+                          help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: switch, the library default; calibrated with --needle)")
+    simulate.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): the loop starts from its curvature scale and lag")
     simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
+
+    calibrate = sub.add_parser(
+        "calibrate",
+        help="estimate the needle's curvature scale and torsional lag from recorded insertions",
+        description="Fit the curvature scale and the torsional lag (with the entry pose as nuisance) to whole recorded insertions "
+        "(directories written by 'simulate --out': record.toml + trials.csv with commands), by maximum a posteriori over every frame; "
+        "prints the estimates with their standard deviations and writes a needle file for --needle.",
+    )
+    calibrate.add_argument("records", nargs="+", metavar="RECORD_DIR", help="record directories (every trial in them is one insertion; all of one needle and one scene)")
+    calibrate.add_argument("--prior", default=None, metavar="FILE", help="an earlier needle file of the same needle and tissue, fused with the new records")
+    calibrate.add_argument("--out", default="needle.toml", help="needle file to write (default: %(default)s)")
+    calibrate.set_defaults(func=cmd_calibrate)
 
     serve = sub.add_parser(
         "serve",
