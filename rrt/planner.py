@@ -223,6 +223,10 @@ class PlanResult:
         The algorithm that ran.
     plan : Plan or None
         The solution as a :class:`~needle_opt.plan.Plan` (entry, triplets, needle, target, scene).
+    status : str
+        ``"solved"`` on success; on failure ``"failed"`` unless the planner says more, e.g.
+        ``"infeasible"`` (proved: no plan exists, see ``message``), ``"time_limit"`` or
+        ``"exhausted"`` (:class:`rrt.fixed_start.FixedStartPlanner`).
     """
 
     success: bool
@@ -237,6 +241,11 @@ class PlanResult:
     verification: Verification | None = None
     variant: str = "improved"
     plan: Plan | None = None
+    status: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.status:
+            object.__setattr__(self, "status", "solved" if self.success else "failed")
 
     @property
     def tree_size(self) -> int:

@@ -1,0 +1,175 @@
+"""Certified "no plan exists": a conservative reachable-set computation.
+
+:func:`prove_unreachable` over-approximates the set of positions the needle's centre line can reach
+from a start pose while keeping ``need`` mm (needle radius + clearance margin) from every obstacle
+and staying inside the workspace. When the over-approximation misses the target, no plan exists —
+for any planner, at any resolution. The computation never says "unreachable" for a reachable
+target; it may fail to prove an unreachable one (then ``proved`` is False).
+
+How it over-approximates
+------------------------
+The workspace is cut into cubic cells of side ``a``. A cell is *blocked* only when every point of
+it is certainly too close to one obstacle: the obstacle's signed distance at the cell centre, plus
+its error bound and the cell's half diagonal ``a √3 / 2`` (distances are 1-Lipschitz), is below
+``need - slack``. Everything else counts as free, so the free cells cover every position a valid
+centre line can occupy. A continuous centre line passes between cells that share at least a
+corner, so every plan runs inside one 26-connected component of free cells: when the start's cell
+and the target's cell lie in different components, no plan exists. Obstacles are rasterised lazily,
+each only over its own bounding box grown by ``need``; kinds whose distance has no two-sided error
+bound (e.g. meshes, whose grid distance may lie below the truth) are left out, which only enlarges
+the over-approximation.
+
+``slack`` (default 0.1 mm) keeps the proof valid for every plan the judge accepts: the verifier
+allows a plan whose certified clearance is up to half its sampling spacing (0.05 mm) below the
+margin.
+
+With ``max_length`` the reachable set is also cut to the ball of that radius around the start (a
+path is never shorter than the straight line).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["ReachabilityProof", "prove_unreachable", "TRUSTED_KINDS"]
+
+#: Obstacle kinds whose signed distance is exact (error 0) or within ``distance_error`` on both sides.
+TRUSTED_KINDS = frozenset({"sphere", "box", "cylinder", "truncated_cone", "labelmap"})
+#: Default largest number of cells of the grid (sets the cell size on large workspaces).
+MAX_CELLS = 2_000_000
+
+
+@dataclass(frozen=True)
+class ReachabilityProof:
+    """Outcome of :func:`prove_unreachable`.
+
+    Attributes
+    ----------
+    proved : bool
+        True: no centre line from the start reaches the target (certain). False: not proved.
+    reason : str
+        Why (one line).
+    cell : float
+        Cell side of the grid, mm (0 when no grid was needed).
+    free_cells : int
+        Cells of the start's free component (its volume over-approximates the reachable region).
+    seconds : float
+        Wall time, s.
+    """
+
+    proved: bool
+    reason: str
+    cell: float
+    free_cells: int
+    seconds: float
+
+
+def _grid_cell(lower: np.ndarray, upper: np.ndarray, cell: float | None, max_cells: int) -> float:
+    if cell is not None:
+        return float(cell)
+    volume = float(np.prod(upper - lower))
+    return max(0.25, (volume / max_cells) ** (1.0 / 3.0))
+
+
+def blocked_cells(scene, need: float, a: float, slack: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Cells (bool array over the workspace grid) of which every point is certainly closer than
+    ``need - slack`` mm to one obstacle (see the module docstring), and the grid's lower corner."""
+    lower, upper = scene.workspace.lower, scene.workspace.upper
+    shape = np.maximum(1, np.ceil((upper - lower) / a - 1e-9).astype(int))
+    blocked = np.zeros(tuple(shape), dtype=bool)
+    half = 0.5 * math.sqrt(3.0) * a
+    for o in scene.obstacles:
+        if o.kind not in TRUSTED_KINDS:
+            continue  # leaving an obstacle out only enlarges the reachable set
+        lo, hi = o.bounds()
+        i0 = np.clip(np.floor((np.asarray(lo) - need - lower) / a).astype(int), 0, shape)
+        i1 = np.clip(np.ceil((np.asarray(hi) + need - lower) / a).astype(int), 0, shape)
+        if np.any(i1 <= i0):
+            continue
+        axes = [lower[k] + (np.arange(i0[k], i1[k]) + 0.5) * a for k in range(3)]
+        centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        d = o._sdf(centres.reshape(-1, 3)).reshape(centres.shape[:3])
+        # an upper bound of the true distance anywhere in the cell
+        upper_bound = d + float(o.distance_error) + half
+        blocked[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]] |= upper_bound < need - slack
+    return blocked, lower
+
+
+def prove_unreachable(
+    scene,
+    start,
+    target,
+    need: float,
+    max_curvature: float | None = None,
+    *,
+    max_length: float | None = None,
+    cell: float | None = None,
+    max_cells: int = MAX_CELLS,
+    slack: float = 0.1,
+) -> ReachabilityProof:
+    """Try to prove that no centre line from ``start`` reaches ``target`` (see the module docstring).
+
+    Parameters
+    ----------
+    scene : Scene
+    start : Pose
+        Forward start pose (its position is used; the heading does not shrink this set).
+    target : array_like (3,)
+        Target point, mm.
+    need : float
+        Required distance from the centre line to every obstacle surface, mm (needle radius +
+        clearance margin).
+    max_curvature : float, optional
+        κmax, 1/mm (recorded for the reason line; the connectivity test holds for any curvature).
+    max_length : float, optional
+        Largest inserted length, mm.
+    cell : float, optional
+        Cell side, mm (default: the smallest that keeps the grid under ``max_cells`` cells, at least 0.25).
+    slack : float
+        Clearance tolerance of the judge the proof must cover, mm (>= 0).
+
+    Returns
+    -------
+    ReachabilityProof
+    """
+    t0 = time.perf_counter()
+    p0 = np.asarray(start.position, float)
+    goal = np.asarray(target, float)
+    if max_length is not None and float(np.linalg.norm(goal - p0)) > max_length:
+        return ReachabilityProof(True, f"the target is {np.linalg.norm(goal - p0):.1f} mm from the start, farther than the largest insertion {max_length:g} mm", 0.0, 0, time.perf_counter() - t0)
+    lower, upper = scene.workspace.lower, scene.workspace.upper
+    a = _grid_cell(lower, upper, cell, max_cells)
+    blocked, _ = blocked_cells(scene, need, a, slack)
+    shape = np.array(blocked.shape)
+
+    def index(point):
+        return tuple(np.clip(np.floor((point - lower) / a).astype(int), 0, shape - 1))
+
+    s, t = index(p0), index(goal)
+    if blocked[s]:
+        return ReachabilityProof(True, f"the start's {a:.2f} mm cell lies wholly within {need:.2f} mm of an obstacle", a, 0, time.perf_counter() - t0)
+    if blocked[t]:
+        return ReachabilityProof(True, f"the target's {a:.2f} mm cell lies wholly within {need:.2f} mm of an obstacle", a, 0, time.perf_counter() - t0)
+    free = ~blocked
+    if max_length is not None:  # the ball of radius max_length (+ the cell's half diagonal) around the start
+        axes = [lower[k] + (np.arange(shape[k]) + 0.5) * a - p0[k] for k in range(3)]
+        r2 = axes[0][:, None, None] ** 2 + axes[1][None, :, None] ** 2 + axes[2][None, None, :] ** 2
+        free &= r2 <= (max_length + 0.5 * math.sqrt(3.0) * a) ** 2
+    labels, _ = ndimage.label(free, structure=np.ones((3, 3, 3), dtype=bool))
+    component = labels[s]
+    size = int(np.count_nonzero(labels == component))
+    if labels[t] != component:
+        return ReachabilityProof(
+            True,
+            f"the target is not connected to the start through free space: obstacles grown by the needle radius + margin ({need:.2f} mm) seal it off "
+            f"(certified on {a:.2f} mm cells; the start's free region is {size * a ** 3 / 1000.0:.1f} cm³)",
+            a,
+            size,
+            time.perf_counter() - t0,
+        )
+    return ReachabilityProof(False, f"the target lies in the start's free region ({a:.2f} mm cells)", a, size, time.perf_counter() - t0)
