@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path as FilePath
 from typing import Any, ClassVar
 
@@ -367,15 +368,15 @@ class _Revolved(Shape):
     start_radius: float
     end_radius: float
 
-    @property
+    @cached_property
     def height(self) -> float:
-        """Axis length, mm."""
+        """Axis length, mm (cached: the judge packs thousands of shapes per plan)."""
         return float(np.linalg.norm(self.end - self.start))
 
-    @property
+    @cached_property
     def axis(self) -> np.ndarray:
-        """Unit axis from start to end."""
-        return (self.end - self.start) / self.height
+        """Unit axis from start to end (read-only)."""
+        return frozen((self.end - self.start) / self.height)
 
     def _sdf(self, p: np.ndarray) -> np.ndarray:
         return frustum_sdf(p, self.start, self.axis, self.height, self.start_radius, self.end_radius)

@@ -56,6 +56,8 @@ __all__ = ["FixedStartOptions", "FixedStartPlanner", "merge_triplets"]
 _EX = np.array([1.0, 0.0, 0.0])
 #: Closing arcs are screened at points this far apart (mm), at most SCREEN_POINTS per arc.
 SCREEN_SPACING, SCREEN_POINTS = 1.5, 64
+#: Lengths (in steps) of the curved primitives from the start pose.
+ROOT_STEPS = (1, 2, 3, 4)
 
 
 @strict_options
@@ -342,10 +344,11 @@ class FixedStartPlanner:
         if not verification.ok:
             message = "solution rejected by verification: " + "; ".join(verification.reasons)
             return PlanResult(False, message, outcome.expanded, time.perf_counter() - t0, nodes.tree(), entry=start, triplets=tuple(triplets), verification=verification, variant=self.kind, status="rejected")
-        path = Path.from_triplets(start, triplets).interpolate(self.options.path_spacing, method="arc")
+        joints = Path.from_triplets(start, triplets)
+        path = joints.interpolate(self.options.path_spacing, method="arc")
         plan = Plan(start, tuple(triplets), self.needle, goal, self.scene)
         message = f"planned after {outcome.expanded} expansions ({nodes.n} nodes, {len(triplets)} arcs, {verification.length:.1f} mm{note})"
-        waypoints = np.vstack([start.position[None], Path.from_triplets(start, triplets).positions[1:]]) if triplets else np.zeros((0, 3))
+        waypoints = joints.positions.copy()
         return PlanResult(True, message, outcome.expanded, time.perf_counter() - t0, nodes.tree(), waypoints, start, tuple(triplets), path, verification, self.kind, plan, status="solved")
 
     def replay_and_verify(self, start: Pose, goal: np.ndarray, chain: list, scene: Scene):
@@ -404,8 +407,10 @@ class _Search:
         root = self.nodes.add(start.position[None], start.quaternion[None], np.zeros(1), np.zeros(1), np.array([-1]), np.zeros((1, 3)))
         self.seen.update(self._keys(start.position[None], start.quaternion[None]))
         self._connect(root)
-        if self.best is None or not self._done():
-            heapq.heappush(self.heap, (self._h(start.position[None])[0], 0))
+        if not self._done():
+            # the first bend decides most: the start also gets curved primitives of 2-4 steps
+            longer = [self.prims[:-1] * np.array([1.0, k, 1.0]) for k in ROOT_STEPS[1:]]
+            self._expand([0], np.vstack([self.prims, *longer]))
 
     def _h(self, p: np.ndarray) -> np.ndarray:
         return self.hscale * np.linalg.norm(self.goal - p, axis=-1)
@@ -467,9 +472,40 @@ class _Search:
             i = int(sel[k])
             self.best = _Found(float(cost[k]), int(idx[i]), (float(theta[i]), float(length[i]), float(curvature[i])))
 
+    def _expand(self, parents: list[int], primitives: np.ndarray) -> None:
+        """Apply every primitive to every parent (one batched certified check), keep the free
+        children of unseen cells, try their closing arcs and queue them."""
+        nodes, m = self.nodes, primitives.shape[0]
+        self.expanded += len(parents)
+        par = np.repeat(np.array(parents), m)
+        prims = np.tile(primitives, (len(parents), 1))
+        p0, q0 = nodes.p[par], nodes.q[par]
+        free = self.planner.arcs.free_lengths(p0, q0, prims[:, 0], prims[:, 1], prims[:, 2])
+        ok = (free >= prims[:, 1] - 1e-9) & (nodes.length[par] + prims[:, 1] <= self.max_length)
+        if not np.any(ok):
+            return
+        par, prims, p0, q0 = par[ok], prims[ok], p0[ok], q0[ok]
+        p1, q1 = move_arrays(p0, q0, prims[:, 0], prims[:, 1], prims[:, 2])
+        fresh = []
+        for k, key in enumerate(self._keys(p1, q1)):
+            if key not in self.seen:
+                self.seen.add(key)
+                fresh.append(k)
+        if not fresh:
+            return
+        fresh = np.array(fresh)
+        par, prims, p0, q0, p1, q1 = par[fresh], prims[fresh], p0[fresh], q0[fresh], p1[fresh], q1[fresh]
+        g = nodes.g[par] + self._arc_cost(p0, q0, prims[:, 0], prims[:, 1], prims[:, 2])
+        idx = nodes.add(p1, q1, g, nodes.length[par] + prims[:, 1], par, prims)
+        self._connect(idx)
+        h = self._h(p1)
+        f = g + self.weight * h
+        live = g + h < self._bound()
+        for i, fi in zip(idx[live].tolist(), f[live].tolist()):
+            heapq.heappush(self.heap, (fi, i))
+
     def run(self, deadline: float) -> SearchOutcome:
         opts, nodes = self.planner.options, self.nodes
-        m = self.prims.shape[0]
         while self.heap and not self._done():
             if time.perf_counter() > deadline:
                 break
@@ -486,34 +522,6 @@ class _Search:
                 self._connect(unchecked)
                 if self._done():
                     break
-            self.expanded += len(parents)
-            par = np.repeat(np.array(parents), m)
-            prims = np.tile(self.prims, (len(parents), 1))
-            p0, q0 = nodes.p[par], nodes.q[par]
-            free = self.planner.arcs.free_lengths(p0, q0, prims[:, 0], prims[:, 1], prims[:, 2])
-            ok = free >= prims[:, 1] - 1e-9
-            ok &= nodes.length[par] + prims[:, 1] <= self.max_length
-            if not np.any(ok):
-                continue
-            par, prims, p0, q0 = par[ok], prims[ok], p0[ok], q0[ok]
-            p1, q1 = move_arrays(p0, q0, prims[:, 0], prims[:, 1], prims[:, 2])
-            keys = self._keys(p1, q1)
-            fresh = []
-            for k, key in enumerate(keys):
-                if key not in self.seen:
-                    self.seen.add(key)
-                    fresh.append(k)
-            if not fresh:
-                continue
-            fresh = np.array(fresh)
-            par, prims, p0, q0, p1, q1 = par[fresh], prims[fresh], p0[fresh], q0[fresh], p1[fresh], q1[fresh]
-            g = nodes.g[par] + self._arc_cost(p0, q0, prims[:, 0], prims[:, 1], prims[:, 2])
-            idx = nodes.add(p1, q1, g, nodes.length[par] + prims[:, 1], par, prims)
-            self._connect(idx)
-            h = self._h(p1)
-            f = g + self.weight * h
-            live = g + h < self._bound()
-            for i, fi in zip(idx[live].tolist(), f[live].tolist()):
-                heapq.heappush(self.heap, (fi, i))
+            self._expand(parents, self.prims)
         self.exhausted = not self.heap and self.best is None
         return SearchOutcome(self.best, self.exhausted, self.expanded, self.nodes)
