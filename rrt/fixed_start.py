@@ -58,6 +58,8 @@ _EX = np.array([1.0, 0.0, 0.0])
 SCREEN_SPACING, SCREEN_POINTS = 1.5, 64
 #: Lengths (in steps) of the curved primitives from the start pose.
 ROOT_STEPS = (1, 2, 3, 4)
+#: Times an exhausted lattice is refined (half the step and cell, twice the rolls and heading cells).
+MAX_REFINE = 2
 
 
 @strict_options
@@ -279,21 +281,34 @@ class FixedStartPlanner:
             return early
         opts = self.options
         deadline = t0 + opts.time_limit
-        first = t0 + opts.proof_after * opts.time_limit if opts.prove_infeasible else deadline
+        first = t0 + opts.proof_after * opts.time_limit
+        level, expanded = 0, 0
         search = _Search(self, start, goal, weight=opts.weight)
-        outcome = search.run(first)
-        if outcome.found is None and opts.prove_infeasible:
-            from .reachability import prove_unreachable
+        proved = not opts.prove_infeasible  # the proof is tried once: when the search exhausts or at `first`
+        while True:
+            outcome = search.run(deadline if proved else min(first, deadline))
+            if outcome.found is not None:
+                break
+            if not proved and (outcome.exhausted or time.perf_counter() >= first):
+                proved = True
+                from .reachability import prove_unreachable
 
-            proof = prove_unreachable(scene, start, goal, self.need, self.needle.max_curvature, max_length=opts.max_length)
-            if proof.proved:
-                return self._failure(start, "infeasible", "no plan exists: " + proof.reason, outcome, t0)
-            if not outcome.exhausted:
-                outcome = search.run(deadline)
+                proof = prove_unreachable(scene, start, goal, self.need, self.needle.max_curvature, max_length=opts.max_length)
+                if proof.proved:
+                    return self._failure(start, "infeasible", "no plan exists: " + proof.reason, outcome, t0, expanded)
+                continue
+            if outcome.exhausted and level < MAX_REFINE and time.perf_counter() < deadline:
+                # resolution completeness: the coarse lattice is spent, refine it (half steps and cells, twice the directions)
+                level += 1
+                expanded += outcome.expanded
+                search = _Search(self, start, goal, weight=opts.weight, level=level)
+                continue
+            break
+        outcome.expanded += expanded
         if outcome.found is None:
             status = "exhausted" if outcome.exhausted else "time_limit"
             message = (
-                f"no plan at the lattice's resolution: all {outcome.expanded} reachable nodes expanded (not a proof of infeasibility)"
+                f"no plan at the lattice's finest resolution: all {outcome.expanded} reachable nodes expanded (not a proof of infeasibility)"
                 if outcome.exhausted
                 else f"time limit reached: {opts.time_limit:g} s without a plan ({outcome.expanded} nodes expanded)"
             )
@@ -333,8 +348,8 @@ class FixedStartPlanner:
                 )
         return None
 
-    def _failure(self, start: Pose, status: str, message: str, outcome: SearchOutcome, t0: float) -> PlanResult:
-        return PlanResult(False, message, outcome.expanded, time.perf_counter() - t0, outcome.nodes.tree(), entry=start, variant=self.kind, status=status)
+    def _failure(self, start: Pose, status: str, message: str, outcome: SearchOutcome, t0: float, expanded: int = 0) -> PlanResult:
+        return PlanResult(False, message, outcome.expanded + expanded, time.perf_counter() - t0, outcome.nodes.tree(), entry=start, variant=self.kind, status=status)
 
     def result(self, start: Pose, goal: np.ndarray, outcome: SearchOutcome, t0: float, scene: Scene | None = None, note: str = "") -> PlanResult:
         """Replay the found chain forward from ``start``, verify it, and build the result."""
@@ -385,18 +400,20 @@ ArcCost = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
 class _Search:
     """One best-first lattice search from ``start``; :meth:`run` can be resumed with a later deadline."""
 
-    def __init__(self, planner: FixedStartPlanner, start: Pose, goal: np.ndarray, weight: float, cost: ArcCost | None = None, bound: float = math.inf, heuristic_scale: float = 1.0, improve: bool = False) -> None:
+    def __init__(self, planner: FixedStartPlanner, start: Pose, goal: np.ndarray, weight: float, cost: ArcCost | None = None, bound: float = math.inf, heuristic_scale: float = 1.0, improve: bool = False, level: int = 0) -> None:
         self.planner, self.goal, self.weight = planner, goal, weight
         opts = planner.options
+        fine = 2**level
+        self.step, self.rolls, self.cell, self.heading_cells = opts.step / fine, opts.rolls * fine, opts.cell / fine, opts.heading_cells * fine
         self.kmax = planner.needle.max_curvature
         self.max_length = MAX_NEEDLE_LENGTH if opts.max_length is None else opts.max_length
         self.cost = cost
         self.bound = bound  # prune nodes whose cost lower bound reaches it (anytime)
         self.improve = improve  # keep searching after a plan for cheaper ones
         self.hscale = heuristic_scale  # cost per mm lower bound (h = hscale * distance)
-        rolls = 2.0 * math.pi * np.arange(opts.rolls) / opts.rolls
+        rolls = 2.0 * math.pi * np.arange(self.rolls) / self.rolls
         # primitives: (theta, length, curvature); the straight one keeps the roll
-        self.prims = np.vstack([np.column_stack([rolls, np.full(opts.rolls, opts.step), np.full(opts.rolls, self.kmax)]), [[0.0, opts.step, 0.0]]])
+        self.prims = np.vstack([np.column_stack([rolls, np.full(self.rolls, self.step), np.full(self.rolls, self.kmax)]), [[0.0, self.step, 0.0]]])
         self.nodes = _Nodes.empty()
         self.seen: set[tuple[int, ...]] = set()
         self.checked: set[int] = set()  # nodes whose closing arc was checked (or cannot exist)
@@ -416,9 +433,8 @@ class _Search:
         return self.hscale * np.linalg.norm(self.goal - p, axis=-1)
 
     def _keys(self, p: np.ndarray, q: np.ndarray) -> list[tuple[int, ...]]:
-        opts = self.planner.options
-        cells = np.floor(p / opts.cell).astype(np.int64)
-        heading = np.round(quat_rotate(q, _EX) * opts.heading_cells).astype(np.int64)
+        cells = np.floor(p / self.cell).astype(np.int64)
+        heading = np.round(quat_rotate(q, _EX) * self.heading_cells).astype(np.int64)
         return [tuple(r) for r in np.concatenate([cells, heading], axis=1).tolist()]
 
     def _arc_cost(self, p, q, theta, length, curvature) -> np.ndarray:

@@ -19,9 +19,19 @@ each only over its own bounding box grown by ``need``; kinds whose distance has 
 bound (e.g. meshes, whose grid distance may lie below the truth) are left out, which only enlarges
 the over-approximation.
 
-``slack`` (default 0.1 mm) keeps the proof valid for every plan the judge accepts: the verifier
+``slack`` (default 0.06 mm) keeps the proof valid for every plan the judge accepts: the verifier
 allows a plan whose certified clearance is up to half its sampling spacing (0.05 mm) below the
 margin.
+
+The heading's funnel
+--------------------
+Before any grid is built, the start heading gives a second, local certificate. A curve with
+curvature at most κ turns its tangent by at most κu over arc length u, so at arc length σ
+(κσ <= π) its displacement ``d`` from the start satisfies ``|d| <= σ`` and
+``d · t0 >= sin(κσ) / κ`` (the integral of cos κu): every plan longer than σ passes through this
+spherical cap. When, for some σ shorter than the straight distance to the target, cubes covering
+the whole cap are all blocked (as above, or wholly outside the workspace), no plan exists: the
+needle is aimed into an obstacle too close to steer around.
 
 With ``max_length`` the reachable set is also cut to the ball of that radius around the start (a
 path is never shorter than the straight line).
@@ -40,8 +50,10 @@ __all__ = ["ReachabilityProof", "prove_unreachable", "TRUSTED_KINDS"]
 
 #: Obstacle kinds whose signed distance is exact (error 0) or within ``distance_error`` on both sides.
 TRUSTED_KINDS = frozenset({"sphere", "box", "cylinder", "truncated_cone", "labelmap"})
+#: Arc lengths of the funnel's caps (mm): every FUNNEL_STEP up to FUNNEL_REACH.
+FUNNEL_STEP, FUNNEL_REACH = 0.25, 15.0
 #: Default largest number of cells of the grid (sets the cell size on large workspaces).
-MAX_CELLS = 2_000_000
+MAX_CELLS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -76,7 +88,7 @@ def _grid_cell(lower: np.ndarray, upper: np.ndarray, cell: float | None, max_cel
     return max(0.25, (volume / max_cells) ** (1.0 / 3.0))
 
 
-def blocked_cells(scene, need: float, a: float, slack: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+def blocked_cells(scene, need: float, a: float, slack: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
     """Cells (bool array over the workspace grid) of which every point is certainly closer than
     ``need - slack`` mm to one obstacle (see the module docstring), and the grid's lower corner."""
     lower, upper = scene.workspace.lower, scene.workspace.upper
@@ -100,6 +112,55 @@ def blocked_cells(scene, need: float, a: float, slack: float = 0.1) -> tuple[np.
     return blocked, lower
 
 
+def _upper_clearance(scene, points: np.ndarray, reach: float) -> np.ndarray:
+    """Upper bound of the true clearance (mm) at points (N, 3) from the trusted obstacles whose
+    bounding box comes within ``reach`` of them; ``inf`` where none does."""
+    out = np.full(points.shape[0], np.inf)
+    lo_p, hi_p = points.min(axis=0) - reach, points.max(axis=0) + reach
+    for o in scene.obstacles:
+        if o.kind not in TRUSTED_KINDS:
+            continue
+        lo, hi = o.bounds()
+        if np.any(np.asarray(lo) > hi_p) or np.any(np.asarray(hi) < lo_p):
+            continue
+        out = np.minimum(out, o._sdf(points) + float(o.distance_error))
+    return out
+
+
+def _funnel_blocked(scene, p0: np.ndarray, t0: np.ndarray, goal: np.ndarray, need: float, max_curvature: float | None, slack: float) -> str | None:
+    """The reason line when some cap of the heading's funnel (module docstring) is wholly blocked."""
+    if max_curvature is None or max_curvature <= 0.0:
+        return None
+    kappa = float(max_curvature)
+    distance = float(np.linalg.norm(goal - p0))
+    # an orthonormal frame with x along the start heading
+    helper = np.eye(3)[int(np.argmin(np.abs(t0)))]
+    y = helper - (helper @ t0) * t0
+    y /= np.linalg.norm(y)
+    z = np.cross(t0, y)
+    top = min(FUNNEL_REACH, 0.999 * distance, math.pi / kappa)
+    for sigma in np.arange(FUNNEL_STEP, top + 1e-9, FUNNEL_STEP):
+        depth = math.sin(kappa * sigma) / kappa
+        rho = math.sqrt(max(sigma * sigma - depth * depth, 0.0))
+        a = float(np.clip(rho / 4.0, 0.05, 0.5))
+        h = 0.5 * math.sqrt(3.0) * a
+        xs = np.arange(depth - h, sigma + h + 1e-12, a)
+        ls = np.arange(-rho - h, rho + h + 1e-12, a)
+        X, Y, Z = np.meshgrid(xs, ls, ls, indexing="ij")
+        local = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+        # cubes that may touch the cap
+        keep = (np.linalg.norm(local, axis=1) <= sigma + h) & (local[:, 0] >= depth - h)
+        centres = p0 + local[keep] @ np.stack([t0, y, z])
+        outside = scene.workspace._sdf(centres) > h
+        blocked = outside | (_upper_clearance(scene, centres, need + h) + h < need - slack)
+        if np.all(blocked):
+            return (
+                f"the start heading runs into an obstacle too close to steer around: every curvature-bounded path "
+                f"(κmax {kappa:.4g} 1/mm) is within {need:.2f} mm of an obstacle or outside the workspace at arc length {sigma:.2f} mm"
+            )
+    return None
+
+
 def prove_unreachable(
     scene,
     start,
@@ -110,7 +171,7 @@ def prove_unreachable(
     max_length: float | None = None,
     cell: float | None = None,
     max_cells: int = MAX_CELLS,
-    slack: float = 0.1,
+    slack: float = 0.06,
 ) -> ReachabilityProof:
     """Try to prove that no centre line from ``start`` reaches ``target`` (see the module docstring).
 
@@ -118,14 +179,14 @@ def prove_unreachable(
     ----------
     scene : Scene
     start : Pose
-        Forward start pose (its position is used; the heading does not shrink this set).
+        Forward start pose (position and heading).
     target : array_like (3,)
         Target point, mm.
     need : float
         Required distance from the centre line to every obstacle surface, mm (needle radius +
         clearance margin).
     max_curvature : float, optional
-        κmax, 1/mm (recorded for the reason line; the connectivity test holds for any curvature).
+        κmax, 1/mm (the heading's funnel needs it; the connectivity test holds for any curvature).
     max_length : float, optional
         Largest inserted length, mm.
     cell : float, optional
@@ -142,6 +203,9 @@ def prove_unreachable(
     goal = np.asarray(target, float)
     if max_length is not None and float(np.linalg.norm(goal - p0)) > max_length:
         return ReachabilityProof(True, f"the target is {np.linalg.norm(goal - p0):.1f} mm from the start, farther than the largest insertion {max_length:g} mm", 0.0, 0, time.perf_counter() - t0)
+    funnel = _funnel_blocked(scene, p0, np.asarray(start.tangent, float), goal, need, max_curvature, slack)
+    if funnel is not None:
+        return ReachabilityProof(True, funnel, 0.0, 0, time.perf_counter() - t0)
     lower, upper = scene.workspace.lower, scene.workspace.upper
     a = _grid_cell(lower, upper, cell, max_cells)
     blocked, _ = blocked_cells(scene, need, a, slack)
