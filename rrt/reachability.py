@@ -51,7 +51,7 @@ __all__ = ["ReachabilityProof", "prove_unreachable", "TRUSTED_KINDS"]
 #: Obstacle kinds whose signed distance is exact (error 0) or within ``distance_error`` on both sides.
 TRUSTED_KINDS = frozenset({"sphere", "box", "cylinder", "truncated_cone", "labelmap"})
 #: Arc lengths of the funnel's caps (mm): every FUNNEL_STEP up to FUNNEL_REACH.
-FUNNEL_STEP, FUNNEL_REACH = 0.25, 15.0
+FUNNEL_STEP, FUNNEL_REACH = 0.5, 15.0
 #: Default largest number of cells of the grid (sets the cell size on large workspaces).
 MAX_CELLS = 1_000_000
 
@@ -88,17 +88,16 @@ def _grid_cell(lower: np.ndarray, upper: np.ndarray, cell: float | None, max_cel
     return max(0.25, (volume / max_cells) ** (1.0 / 3.0))
 
 
-def blocked_cells(scene, need: float, a: float, slack: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
+def blocked_cells(scene, need: float, a: float, slack: float = 0.06, trusted: "_Trusted | None" = None) -> tuple[np.ndarray, np.ndarray]:
     """Cells (bool array over the workspace grid) of which every point is certainly closer than
     ``need - slack`` mm to one obstacle (see the module docstring), and the grid's lower corner."""
     lower, upper = scene.workspace.lower, scene.workspace.upper
     shape = np.maximum(1, np.ceil((upper - lower) / a - 1e-9).astype(int))
     blocked = np.zeros(tuple(shape), dtype=bool)
     half = 0.5 * math.sqrt(3.0) * a
-    for o in scene.obstacles:
-        if o.kind not in TRUSTED_KINDS:
-            continue  # leaving an obstacle out only enlarges the reachable set
-        lo, hi = o.bounds()
+    trusted = _Trusted(scene) if trusted is None else trusted
+    # obstacles of other kinds are left out: that only enlarges the reachable set
+    for o, lo, hi in zip(trusted.shapes, trusted.lo, trusted.hi):
         i0 = np.clip(np.floor((np.asarray(lo) - need - lower) / a).astype(int), 0, shape)
         i1 = np.clip(np.ceil((np.asarray(hi) + need - lower) / a).astype(int), 0, shape)
         if np.any(i1 <= i0):
@@ -112,22 +111,28 @@ def blocked_cells(scene, need: float, a: float, slack: float = 0.06) -> tuple[np
     return blocked, lower
 
 
-def _upper_clearance(scene, points: np.ndarray, reach: float) -> np.ndarray:
-    """Upper bound of the true clearance (mm) at points (N, 3) from the trusted obstacles whose
-    bounding box comes within ``reach`` of them; ``inf`` where none does."""
-    out = np.full(points.shape[0], np.inf)
-    lo_p, hi_p = points.min(axis=0) - reach, points.max(axis=0) + reach
-    for o in scene.obstacles:
-        if o.kind not in TRUSTED_KINDS:
-            continue
-        lo, hi = o.bounds()
-        if np.any(np.asarray(lo) > hi_p) or np.any(np.asarray(hi) < lo_p):
-            continue
-        out = np.minimum(out, o._sdf(points) + float(o.distance_error))
-    return out
+class _Trusted:
+    """The scene's obstacles of trusted kinds with their bounding boxes (computed once)."""
+
+    def __init__(self, scene) -> None:
+        self.shapes = [o for o in scene.obstacles if o.kind in TRUSTED_KINDS]
+        boxes = [o.bounds() for o in self.shapes]
+        self.lo = np.array([b[0] for b in boxes]).reshape(-1, 3)
+        self.hi = np.array([b[1] for b in boxes]).reshape(-1, 3)
+
+    def upper_clearance(self, points: np.ndarray, reach: float) -> np.ndarray:
+        """Upper bound of the true clearance (mm) at points (N, 3) from the obstacles whose bounding
+        box comes within ``reach`` of the points' box; ``inf`` where none does."""
+        out = np.full(points.shape[0], np.inf)
+        lo_p, hi_p = points.min(axis=0) - reach, points.max(axis=0) + reach
+        near = np.flatnonzero(np.all(self.lo <= hi_p, axis=1) & np.all(self.hi >= lo_p, axis=1))
+        for i in near:
+            o = self.shapes[i]
+            out = np.minimum(out, o._sdf(points) + float(o.distance_error))
+        return out
 
 
-def _funnel_blocked(scene, p0: np.ndarray, t0: np.ndarray, goal: np.ndarray, need: float, max_curvature: float | None, slack: float) -> str | None:
+def _funnel_blocked(scene, trusted: _Trusted, p0: np.ndarray, t0: np.ndarray, goal: np.ndarray, need: float, max_curvature: float | None, slack: float) -> str | None:
     """The reason line when some cap of the heading's funnel (module docstring) is wholly blocked."""
     if max_curvature is None or max_curvature <= 0.0:
         return None
@@ -152,7 +157,7 @@ def _funnel_blocked(scene, p0: np.ndarray, t0: np.ndarray, goal: np.ndarray, nee
         keep = (np.linalg.norm(local, axis=1) <= sigma + h) & (local[:, 0] >= depth - h)
         centres = p0 + local[keep] @ np.stack([t0, y, z])
         outside = scene.workspace._sdf(centres) > h
-        blocked = outside | (_upper_clearance(scene, centres, need + h) + h < need - slack)
+        blocked = outside | (trusted.upper_clearance(centres, need + h) + h < need - slack)
         if np.all(blocked):
             return (
                 f"the start heading runs into an obstacle too close to steer around: every curvature-bounded path "
@@ -203,12 +208,13 @@ def prove_unreachable(
     goal = np.asarray(target, float)
     if max_length is not None and float(np.linalg.norm(goal - p0)) > max_length:
         return ReachabilityProof(True, f"the target is {np.linalg.norm(goal - p0):.1f} mm from the start, farther than the largest insertion {max_length:g} mm", 0.0, 0, time.perf_counter() - t0)
-    funnel = _funnel_blocked(scene, p0, np.asarray(start.tangent, float), goal, need, max_curvature, slack)
+    trusted = _Trusted(scene)
+    funnel = _funnel_blocked(scene, trusted, p0, np.asarray(start.tangent, float), goal, need, max_curvature, slack)
     if funnel is not None:
         return ReachabilityProof(True, funnel, 0.0, 0, time.perf_counter() - t0)
     lower, upper = scene.workspace.lower, scene.workspace.upper
     a = _grid_cell(lower, upper, cell, max_cells)
-    blocked, _ = blocked_cells(scene, need, a, slack)
+    blocked, _ = blocked_cells(scene, need, a, slack, trusted)
     shape = np.array(blocked.shape)
 
     def index(point):
