@@ -108,7 +108,7 @@ def _shell(inner: float, thickness: float):
     return faces
 
 
-def run_lattice(problems, options: FixedStartOptions) -> dict:
+def run_lattice(problems, options: FixedStartOptions, budget: float) -> dict:
     planners, setup, rows = {}, [], []
     for scene, start, target in problems:
         key = id(scene)
@@ -120,10 +120,10 @@ def run_lattice(problems, options: FixedStartOptions) -> dict:
         t, c = time.perf_counter(), time.process_time()
         result = planners[key].plan(start, target=target)
         rows.append((result.success, time.perf_counter() - t, time.process_time() - c, result.status))
-    return _summary(rows, setup)
+    return _summary(rows, setup, budget)
 
 
-def run_rrt(problems, seconds: float) -> dict:
+def run_rrt(problems, seconds: float, budget: float) -> dict:
     planners, setup, rows = {}, [], []
     for k, (scene, start, target) in enumerate(problems):
         key = (id(scene), tuple(np.round(target, 9)))
@@ -134,11 +134,12 @@ def run_rrt(problems, seconds: float) -> dict:
         t, c = time.perf_counter(), time.process_time()
         result = planners[key].plan(np.random.default_rng(k), start=start)
         rows.append((result.success, time.perf_counter() - t, time.process_time() - c, result.status))
-    return _summary(rows, setup)
+    return _summary(rows, setup, budget)
 
 
-def _summary(rows, setup) -> dict:
-    ok = [r for r in rows if r[0]]
+def _summary(rows, setup, budget: float = 1.0) -> dict:
+    # success at the budget counts the process CPU time, which a busy shared machine does not inflate
+    ok = [r for r in rows if r[0] and r[2] <= budget]
     return {
         "solved": len(ok),
         "n": len(rows),
@@ -147,6 +148,7 @@ def _summary(rows, setup) -> dict:
         "setup": max(setup) if setup else 0.0,
         "statuses": [r[3] for r in rows],
         "times": [r[1] for r in rows],
+        "cpu": [r[2] for r in rows],
     }
 
 
@@ -169,36 +171,43 @@ def main() -> None:
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--no-anytime", action="store_true")
     parser.add_argument("--no-infeasible", action="store_true")
-    parser.add_argument("--time-limit", type=float, default=1.0)
+    parser.add_argument("--budget", type=float, default=1.0, help="success means a verified plan within this much process CPU time, s")
+    parser.add_argument("--wall-factor", type=float, default=5.0, help="wall-clock time limit = budget x this (a loaded machine stretches wall time)")
     args = parser.parse_args()
+    args.time_limit = args.budget * args.wall_factor
     options = FixedStartOptions(time_limit=args.time_limit)
-    print(f"fixed-start planning, {args.time_limit:g} s budget, kmax 1/25 1/mm, radius 0.5 mm, margin 1 mm; wall-clock medians of successes")
-    print(f"{'set':<15} {'lattice':>8} {'median':>9} {'(cpu)':>9} {'set-up':>8} | {'RRT':>6} {'median':>9} | {'UNC RCS':>8} {'median':>8} | {'ratio':>6}")
+    print(
+        f"fixed-start planning, success = verified plan within {args.budget:g} s CPU (wall limit {args.time_limit:g} s), kmax 1/25 1/mm, radius 0.5 mm, margin 1 mm;"
+        " medians of the successes, CPU and wall"
+    )
+    print(f"{'set':<15} {'lattice':>8} {'cpu':>9} {'wall':>9} {'set-up':>8} | {'RRT':>6} {'cpu':>9} {'wall':>9} | {'UNC RCS':>8} {'median':>8} | {'cpu ratio':>9}")
     for name in args.sets.split(","):
         problems = problem_set(name)
-        ours = run_lattice(problems, options)
-        base = run_rrt(problems, args.time_limit) if not args.no_baseline else None
+        ours = run_lattice(problems, options, args.budget)
+        base = run_rrt(problems, args.time_limit, args.budget) if not args.no_baseline else None
         unc = UNC_RCS.get(name)
-        base_text = f"{base['solved']:>2}/{base['n']:<3} {1e3 * base['median']:>7.1f}ms" if base else f"{'-':>6} {'-':>9}"
+        base_text = f"{base['solved']:>2}/{base['n']:<3} {1e3 * base['median_cpu']:>7.1f}ms {1e3 * base['median']:>7.1f}ms" if base else f"{'-':>6} {'-':>9} {'-':>9}"
         unc_text = f"{unc[0]:>3}/{unc[1]:<4} {1e3 * unc[2]:>6.1f}ms" if unc else ""
-        ratio = f"{ours['median'] / unc[2]:>5.2f}x" if unc else ""
+        ratio = f"{ours['median_cpu'] / unc[2]:>8.2f}x" if unc else ""
         print(
-            f"{name:<15} {ours['solved']:>3}/{ours['n']:<4} {1e3 * ours['median']:>7.1f}ms {1e3 * ours['median_cpu']:>7.1f}ms {1e3 * ours['setup']:>6.1f}ms | "
+            f"{name:<15} {ours['solved']:>3}/{ours['n']:<4} {1e3 * ours['median_cpu']:>7.1f}ms {1e3 * ours['median']:>7.1f}ms {1e3 * ours['setup']:>6.1f}ms | "
             f"{base_text} | {unc_text} | {ratio}"
         )
         failed = [s for s in ours["statuses"] if s != "solved"]
+        if base:
+            print(f"{'':<15} cpu times, lattice: {' '.join(f'{1e3 * t:.0f}' for t in ours['cpu'])} ms; RRT: {' '.join(f'{1e3 * t:.0f}' for t in base['cpu'])} ms")
         if failed:
             print(f"{'':<15} lattice failures: {', '.join(failed)}")
     if not args.no_infeasible:
         print("\nproblems with no plan (certified infeasibility):")
         for label, scene, start, target in infeasible_set():
-            planner = FixedStartPlanner(scene, Needle(), options)
-            t = time.perf_counter()
+            planner = FixedStartPlanner(scene, Needle(), FixedStartOptions(time_limit=args.budget))
+            t, c = time.perf_counter(), time.process_time()
             result = planner.plan(start, target=target)
-            seconds = time.perf_counter() - t
-            line = f"  {label:<11} status {result.status:<11} {seconds:6.3f} s  {result.message[:110]}"
+            seconds, cpu = time.perf_counter() - t, time.process_time() - c
+            line = f"  {label:<11} status {result.status:<11} {cpu:6.3f} s cpu {seconds:6.3f} s wall  {result.message[:100]}"
             if not args.no_baseline:
-                r = RRTPlanner(scene, Needle(), RRTOptions(time_limit=args.time_limit)).plan(np.random.default_rng(0), start=start)
+                r = RRTPlanner(scene, Needle(), RRTOptions(time_limit=args.budget)).plan(np.random.default_rng(0), start=start)
                 line += f"  | RRT: {'solved' if r.success else 'no plan'} after {r.seconds:.2f} s"
             print(line)
     if not args.no_anytime:

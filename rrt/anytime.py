@@ -225,16 +225,20 @@ class AnytimePlanner:
         need_to_surface = self.planner.need + self.planner.scene.distance_error - self.planner.needle.radius
         return lambda p, q, t, l, k: self.cost.arcs(p, q, t, l, k, arcs=self.planner.arcs, need=need_to_surface)
 
+    def plan_cost_of_arc(self, position, quaternion, theta: float, length: float, curvature: float) -> float:
+        """Cost of one arc from a pose (position (3,) or (1, 3) mm, quaternion) with its controls."""
+        fn = self._arc_cost()
+        if fn is None:
+            return float(length)
+        p, q = np.asarray(position, float).reshape(1, 3), np.asarray(quaternion, float).reshape(1, 4)
+        return float(fn(p, q, np.array([theta], float), np.array([length], float), np.array([curvature], float))[0])
+
     def plan_cost(self, plan) -> float:
         """Cost of a plan's forward arcs (the same quadrature the search uses)."""
         p, q = plan.entry.position, plan.entry.quaternion
         total = 0.0
-        fn = self._arc_cost()
         for theta, length, curvature in plan.triplets:
-            if fn is None:
-                total += length
-            else:
-                total += float(fn(p[None], q[None], np.array([theta]), np.array([length]), np.array([curvature]))[0])
+            total += self.plan_cost_of_arc(p, q, theta, length, curvature)
             p, q = move_arrays(p, q, theta, length, curvature)
         return total
 

@@ -109,7 +109,7 @@ class FixedStartOptions:
     heading_cells: int = 5
     weight: float = 2.0
     batch: int = 8
-    connect_checks: int = 8
+    connect_checks: int = 4
     max_arc_angle: float = math.pi / 2
     max_length: float | None = None
     prove_infeasible: bool = True

@@ -88,6 +88,8 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
     from rrt import RRTOptions, RRTPlanner
 
     needle = _needle(args) if needle is None else needle
+    if getattr(args, "start", None) is not None:
+        return _plan_from_start(scene, args, needle, progress), needle
     options = RRTOptions(
         goal_bias=args.goal_bias,
         segment_length=args.segment_length,
@@ -102,6 +104,24 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
         return planner.plan(np.random.default_rng(args.seed)), needle
 
 
+def _plan_from_start(scene, args: argparse.Namespace, needle, progress=None):
+    """Plan from ``--start`` (and ``--heading``, default: towards the target) with the lattice search."""
+    import numpy as np
+
+    from rrt.fixed_start import FixedStartOptions, FixedStartPlanner
+
+    from ..kinematics import Pose
+
+    start = np.array(args.start)
+    heading = np.array(args.heading) if args.heading is not None else scene.target - start
+    pose = Pose.looking_along(start, heading)
+    planner = FixedStartPlanner(scene, needle, FixedStartOptions(clearance_margin=args.margin, time_limit=args.time_limit))
+    if progress is None:
+        return planner.plan(pose)
+    with progress.stage(f"planning (from the given start, up to {args.time_limit:g} s)"):
+        return planner.plan(pose)
+
+
 def _print_plan(result, needle) -> None:
     if not result.success:
         print(f"no plan: {result.message} ({result.seconds:.3f} s)")
@@ -110,7 +130,7 @@ def _print_plan(result, needle) -> None:
     print(
         f"plan: {len(result.triplets)} arcs, {v.length:.1f} mm, max curvature {v.max_curvature:.4f} 1/mm "
         f"(limit {needle.max_curvature:.4f}), min needle clearance {v.min_clearance:.2f} mm, "
-        f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} samples; verified"
+        f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} {'expansions' if result.variant == 'fixed-start' else 'samples'}; verified"
     )
 
 
@@ -305,10 +325,19 @@ def _summary_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: Exit code of ``plan`` when no plan exists (proved), as opposed to 1: none found in the time.
+EXIT_INFEASIBLE = 3
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     _check_figure_file(args.plot, "--plot")
     scene = _load(args.scene)
+    if args.heading is not None and args.start is None:
+        raise InvalidInputError("--heading needs --start")
     result, needle = _plan(scene, args, progress=args.progress)
+    if getattr(result, "status", "") == "infeasible":
+        print(f"infeasible: {result.message} ({result.seconds:.3f} s)")
+        return EXIT_INFEASIBLE
     _print_plan(result, needle)
     if not result.success:
         print(args.progress.done())
@@ -599,6 +628,14 @@ def _integer(text: str, low: int, kind: str) -> int:
     return value
 
 
+def _vector3(text: str) -> tuple[float, float, float]:
+    """Three finite numbers separated by commas (mm or a direction)."""
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"must be three numbers X,Y,Z, got {text!r}")
+    return tuple(_number(p.strip()) for p in parts)  # type: ignore[return-value]
+
+
 def _seed(text: str) -> int:
     """A random seed: an integer >= 0 (numpy's generators take no negative seeds)."""
     return _integer(text, 0, "an integer >= 0")
@@ -659,6 +696,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write a self-contained plan file (TOML: needle, scene, target, entry, triplets with duty cycles).")
     plan.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
     _add_plan_options(plan)
+    plan.add_argument("--start", type=_vector3, default=None, metavar="X,Y,Z", help="plan from this tip position (mm) instead of the entry zone, with the fixed-start lattice search; exit code 3 when no plan exists (proved)")
+    plan.add_argument("--heading", type=_vector3, default=None, metavar="DX,DY,DZ", help="insertion direction at --start (default: towards the target)")
     plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
