@@ -30,9 +30,9 @@ import time
 import numpy as np
 
 from needle_opt import Needle, dbs_scene
-from needle_opt.kinematics import Pose
-from needle_opt.planted import crowded_scene
-from needle_opt.scene import Box
+from needle_opt.model.kinematics import Pose
+from needle_opt.world.planted import crowded_scene
+from needle_opt.world.scene import Box
 from rrt import RRTOptions, RRTPlanner
 from rrt.anytime import AnytimePlanner, PathCost, RiskMap
 from rrt.fixed_start import FixedStartOptions, FixedStartPlanner
@@ -60,7 +60,7 @@ def problem_set(name: str) -> list[tuple[object, Pose, np.ndarray]]:
             scene = planted.scene
             out.append((scene, planted.entry if name == "planted" else aimed(scene, scene.target), scene.target))
     elif name == "mni":
-        from needle_opt.scenes import mni_dbs_scene
+        from needle_opt.world.scenes import mni_dbs_scene
 
         for side, count in (("left", 3), ("right", 2)):
             scene = mni_dbs_scene(side)
@@ -118,7 +118,7 @@ def run_lattice(problems, options: FixedStartOptions, budget: float) -> dict:
             planners[key].arcs  # per-scene structures
             setup.append(time.perf_counter() - t)
         t, c = time.perf_counter(), time.process_time()
-        result = planners[key].plan(start, target=target)
+        result = planners[key].plan(start=start, target=target)
         rows.append((result.success, time.perf_counter() - t, time.process_time() - c, result.status))
     return _summary(rows, setup, budget)
 
@@ -156,8 +156,8 @@ def mni_risk_map():
     """Risk per mm from the MNI segmentation: exp(-d / 3 mm) of the distance d to sulcal CSF (label 3), as a NIfTI would hold it."""
     from scipy import ndimage
 
-    from needle_opt.scenes import mni_segmentation
-    from needle_opt.scenes.mni import LABELS
+    from needle_opt.world.scenes import mni_segmentation
+    from needle_opt.world.scenes.mni import LABELS
 
     seg = mni_segmentation()
     csf = seg.labels == LABELS["extra-ventricular CSF (sulci, cisterns)"]
@@ -203,7 +203,7 @@ def main() -> None:
         for label, scene, start, target in infeasible_set():
             planner = FixedStartPlanner(scene, Needle(), FixedStartOptions(time_limit=args.budget))
             t, c = time.perf_counter(), time.process_time()
-            result = planner.plan(start, target=target)
+            result = planner.plan(start=start, target=target)
             seconds, cpu = time.perf_counter() - t, time.process_time() - c
             line = f"  {label:<11} status {result.status:<11} {cpu:6.3f} s cpu {seconds:6.3f} s wall  {result.message[:100]}"
             if not args.no_baseline:
@@ -220,7 +220,7 @@ def main() -> None:
         for label, name, cost in costs:
             for scene, start, target in problem_set(name)[:3]:
                 planner = AnytimePlanner(scene, Needle(), options, cost)
-                r = planner.plan(start, 5.0, target=target)
+                r = planner.plan(start=start, budget=5.0, target=target)
                 if not r.success:
                     print(f"  {name:<4} {label:<26} no plan: {r.result.message}")
                     continue

@@ -44,11 +44,11 @@ from typing import Any
 from needle_opt._validation import strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import LOST, Command
-from needle_opt.kinematics import Pose
+from needle_opt.model.kinematics import Pose
 from needle_opt.needle import Needle
-from needle_opt.path import Path
+from needle_opt.model.path import Path
 from needle_opt.plan import Plan
-from needle_opt.rotations import quat_to_matrix
+from needle_opt.model.rotations import quat_to_matrix
 
 from .base import NeedleSteering, check_estimate, check_gain, estimate_is_lost, steer
 
@@ -124,6 +124,10 @@ class LookAheadController(NeedleSteering):
     needle : Needle, optional
         The needle (commands saturate at its κmax); ``None`` adopts the plan's at :meth:`reset`.
     """
+
+    kind = "lookahead"
+    summary = "the paper's look-ahead proportional law (Alg. 2)"
+    options_class = LookAheadOptions
 
     def __init__(self, options: LookAheadOptions | None = None, *, needle: Needle | None = None, **settings: Any) -> None:
         if options is None:

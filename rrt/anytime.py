@@ -28,7 +28,7 @@ import numpy as np
 
 from needle_opt._validation import as_array, as_float, strict_options
 from needle_opt.errors import OptionsError, ScenarioError
-from needle_opt.kinematics import Pose, move_arrays
+from needle_opt.model.kinematics import Pose, move_arrays
 
 from .arcs import FLOOR_REACH
 from .fixed_start import FixedStartOptions, FixedStartPlanner, SearchOutcome, _Search
@@ -184,6 +184,12 @@ class AnytimeResult:
     def success(self) -> bool:
         return self.result.success
 
+    def __getattr__(self, name: str) -> Any:
+        # the planner interface (status, message, plan, seconds, triplets, ...) is the best result's
+        if name.startswith("_") or name in ("result", "first", "history"):
+            raise AttributeError(name)
+        return getattr(self.result, name)
+
     @property
     def cost(self) -> float:
         """Cost of the best plan (nan on failure)."""
@@ -210,6 +216,8 @@ class AnytimePlanner:
 
     kind = "anytime-fixed-start"
     name = "anytime fixed-start lattice search"
+    summary = "the fixed-start search, then cheaper verified plans until the time limit"
+    options_class = FixedStartOptions
     #: Heuristic weights of the successive bounded searches, then the refinement levels.
     WEIGHTS = (1.5, 1.2, 1.0)
 
@@ -242,21 +250,26 @@ class AnytimePlanner:
             p, q = move_arrays(p, q, theta, length, curvature)
         return total
 
-    def plan(self, start: Pose, budget: float, target: Any = None) -> AnytimeResult:
+    def plan(self, rng: np.random.Generator | None = None, start: Pose | None = None, *, target: Any = None, budget: float | None = None) -> AnytimeResult:
         """Plan from ``start``, then improve the plan until ``budget`` seconds have passed.
 
         Parameters
         ----------
-        start : Pose
-        budget : float
-            Wall-clock budget, s (> 0), including the first search.
+        rng : numpy.random.Generator, optional
+            Accepted for the planner interface; no random numbers are drawn.
+        start : Pose, optional
+            Default: the entry-zone centre, heading at the target.
         target : array_like (3,), optional
+        budget : float, optional
+            Wall-clock budget, s (> 0), including the first search. Default: the options' time limit.
         """
-        budget = as_float("budget", budget, OptionsError, positive=True, high=1e6)
+        budget = self.planner.options.time_limit if budget is None else as_float("budget", budget, OptionsError, positive=True, high=1e6)
         t0 = time.perf_counter()
         deadline = t0 + budget
         planner = self.planner
-        first = planner.plan(start, target)
+        first = planner.plan(rng, start, target=target)
+        if first.entry is not None:
+            start = first.entry
         if not first.success:
             return AnytimeResult(first, first, ())
         goal = np.asarray(first.plan.target, float)

@@ -40,13 +40,13 @@ import numpy as np
 
 from needle_opt._validation import as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, ScenarioError
-from needle_opt.kinematics import Pose, Triplet, move_arrays, triplets_arrays
+from needle_opt.model.kinematics import Pose, Triplet, move_arrays, triplets_arrays
 from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle
-from needle_opt.path import Path
+from needle_opt.model.path import Path
 from needle_opt.plan import Plan
-from needle_opt.rotations import quat_rotate
-from needle_opt.scene import Scene, Sphere
-from needle_opt.verify import verify_plan
+from needle_opt.model.rotations import quat_rotate
+from needle_opt.world.scene import Scene, Sphere
+from needle_opt.world.verify import verify_plan
 
 from .arcs import ArcChecker
 from .planner import PlanResult, Tree
@@ -226,7 +226,7 @@ class FixedStartPlanner:
     >>> from rrt.fixed_start import FixedStartPlanner
     >>> scene = dbs_scene()
     >>> start = Pose.looking_along(scene.entry_center, scene.target - scene.entry_center)
-    >>> FixedStartPlanner(scene, Needle()).plan(start).success
+    >>> FixedStartPlanner(scene, Needle()).plan(start=start).success
     True
     """
 
@@ -234,6 +234,8 @@ class FixedStartPlanner:
     kind = "fixed-start"
     #: Display name.
     name = "fixed-start lattice search"
+    summary = "resolution-complete lattice search from a fixed pose (default with --start); proves infeasibility"
+    options_class = FixedStartOptions  #: the options this planner takes
 
     def __init__(self, scene: Scene, needle: Needle | None = None, options: FixedStartOptions | None = None) -> None:
         if not isinstance(scene, Scene):
@@ -256,13 +258,16 @@ class FixedStartPlanner:
         return self._arcs
 
     # ---------------------------------------------------------------------------------- public
-    def plan(self, start: Pose, target: Any = None) -> PlanResult:
+    def plan(self, rng: np.random.Generator | None = None, start: Pose | None = None, *, target: Any = None) -> PlanResult:
         """Search for a verified insertion from ``start``; never raises for an expected failure.
 
         Parameters
         ----------
-        start : Pose
-            Forward tip pose (position mm, body x = insertion direction).
+        rng : numpy.random.Generator, optional
+            Accepted for the planner interface; the search draws no random numbers.
+        start : Pose, optional
+            Forward tip pose (position mm, body x = insertion direction). Default: the entry-zone
+            centre, heading at the target.
         target : array_like (3,), optional
             Target point, mm (default ``scene.target``).
 
@@ -275,7 +280,11 @@ class FixedStartPlanner:
             proof). Planning is deterministic: no random numbers are drawn.
         """
         t0 = time.perf_counter()
+        if rng is not None and not isinstance(rng, np.random.Generator):
+            raise OptionsError(f"rng must be a numpy.random.Generator or None, got {type(rng).__name__} (the start pose goes in start=)")
         scene, goal = self._check(start, target)
+        if start is None:
+            start = Pose.looking_along(scene.entry_center, goal - scene.entry_center)
         early = self._precheck(start, goal, scene, t0)
         if early is not None:
             return early
@@ -317,7 +326,7 @@ class FixedStartPlanner:
 
     # ---------------------------------------------------------------------------------- helpers
     def _check(self, start: Any, target: Any) -> tuple[Scene, np.ndarray]:
-        if not isinstance(start, Pose):
+        if start is not None and not isinstance(start, Pose):
             raise OptionsError(f"start must be a needle_opt.Pose, got {type(start).__name__}")
         if target is None:
             return self.scene, np.asarray(self.scene.target, float)

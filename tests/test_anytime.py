@@ -11,9 +11,9 @@ import pytest
 
 from needle_opt import Needle, Pose, dbs_scene
 from needle_opt.errors import OptionsError, ScenarioError
-from needle_opt.kinematics import move_arrays
-from needle_opt.scene import Sphere
-from needle_opt.verify import verify_plan
+from needle_opt.model.kinematics import move_arrays
+from needle_opt.world.scene import Sphere
+from needle_opt.world.verify import verify_plan
 from rrt.anytime import AnytimePlanner, PathCost, RiskMap
 from rrt.fixed_start import FixedStartOptions
 
@@ -87,7 +87,7 @@ def test_bad_cost_options():
     with pytest.raises(OptionsError, match="risk"):
         PathCost(risk="vessels.nii.gz")
     with pytest.raises(OptionsError, match="budget"):
-        AnytimePlanner(dbs_scene()).plan(Pose.looking_along([0, 0, 0], [1, 0, 0]), 0.0)
+        AnytimePlanner(dbs_scene()).plan(start=Pose.looking_along([0, 0, 0], [1, 0, 0]), budget=0.0)
 
 
 def test_anytime_improves_and_every_plan_is_judged():
@@ -95,7 +95,7 @@ def test_anytime_improves_and_every_plan_is_judged():
     target = scene.sample_target(np.random.default_rng(1))
     start = Pose.looking_along(scene.entry_center, target - scene.entry_center)
     planner = AnytimePlanner(scene, Needle(), FixedStartOptions(), PathCost(clearance=2.0))
-    result = planner.plan(start, 3.0, target=target)
+    result = planner.plan(start=start, budget=3.0, target=target)
     assert result.success and result.first.success
     costs = [c for _, c in result.history]
     assert all(b < a for a, b in zip(costs, costs[1:]))  # strictly better each time

@@ -11,10 +11,10 @@ import pytest
 
 from needle_opt import Needle, Pose, dbs_scene
 from needle_opt.errors import OptionsError, UnknownOptionError
-from needle_opt.kinematics import move_arrays
-from needle_opt.planted import crowded_scene, walls_scene
-from needle_opt.scene import Box, Sphere
-from needle_opt.verify import verify_plan
+from needle_opt.model.kinematics import move_arrays
+from needle_opt.world.planted import crowded_scene, walls_scene
+from needle_opt.world.scene import Box, Sphere
+from needle_opt.world.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 from rrt.fixed_start import FixedStartOptions, FixedStartPlanner, merge_triplets
 
@@ -41,7 +41,7 @@ def test_plans_from_the_entry_centre_pass_the_judge(dbs, seed):
     scene, planner = dbs
     target = scene.sample_target(np.random.default_rng(seed))
     start = _aimed(scene, target)
-    result = planner.plan(start, target=target)
+    result = planner.plan(start=start, target=target)
     assert result.success and result.status == "solved"
     assert result.plan.entry == start or np.allclose(result.plan.entry.as_vector(), start.as_vector(), atol=0)
     assert np.allclose(result.plan.target, target, atol=0)
@@ -60,7 +60,7 @@ def test_plans_from_the_entry_centre_pass_the_judge(dbs, seed):
 def test_deterministic(dbs):
     scene, planner = dbs
     start = _aimed(scene)
-    a, b = planner.plan(start), FixedStartPlanner(scene, Needle()).plan(start)
+    a, b = planner.plan(start=start), FixedStartPlanner(scene, Needle()).plan(np.random.default_rng(5), start=start)
     assert a.success and b.success
     assert a.triplets == b.triplets
 
@@ -68,14 +68,14 @@ def test_deterministic(dbs):
 @pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_planted_fields_from_the_planted_entry(seed):
     planted = crowded_scene(np.random.default_rng(seed), 200)
-    result = FixedStartPlanner(planted.scene, Needle(), FixedStartOptions(time_limit=20.0)).plan(planted.entry)
+    result = FixedStartPlanner(planted.scene, Needle(), FixedStartOptions(time_limit=20.0)).plan(start=planted.entry)
     assert result.success, result.message
     assert _judge(planted.scene, planted.entry, result).ok
 
 
 def test_walls_with_offset_holes():
     planted = walls_scene(np.random.default_rng(0))
-    result = FixedStartPlanner(planted.scene, Needle(), FixedStartOptions(time_limit=20.0)).plan(planted.entry)
+    result = FixedStartPlanner(planted.scene, Needle(), FixedStartOptions(time_limit=20.0)).plan(start=planted.entry)
     assert result.success, result.message
     assert _judge(planted.scene, planted.entry, result).ok
 
@@ -108,7 +108,7 @@ def test_a_plan_needing_the_refined_lattice():
     target = np.array([20.0, 0.0, 0.0])
     walls = (Box([2.0, 2.0, -10.0], [30.0, 10.0, 10.0], name="a"), Box([2.0, -10.0, -10.0], [30.0, -2.0, 10.0], name="b"))
     corridor = dataclasses.replace(scene, obstacles=walls, target=target, target_region=None)
-    result = FixedStartPlanner(corridor, Needle()).plan(start)
+    result = FixedStartPlanner(corridor, Needle()).plan(start=start)
     assert result.success, result.message
     assert _judge(corridor, start, result).ok
     assert sum(t.length for t in result.triplets) == pytest.approx(20.0, abs=1e-6)  # the straight line
@@ -123,18 +123,30 @@ def test_bad_input():
     with pytest.raises(UnknownOptionError, match="step"):
         FixedStartOptions(stepp=1.0)
     with pytest.raises(OptionsError, match="start"):
-        FixedStartPlanner(scene).plan("entry")
+        FixedStartPlanner(scene).plan(start="entry")
+    with pytest.raises(OptionsError, match="rng"):
+        FixedStartPlanner(scene).plan(_aimed(scene))  # the pose belongs in start=
     with pytest.raises(OptionsError, match="target"):
-        FixedStartPlanner(scene).plan(_aimed(scene), target=[1.0, 2.0])
+        FixedStartPlanner(scene).plan(start=_aimed(scene), target=[1.0, 2.0])
     with pytest.raises(OptionsError, match="prove_infeasible"):
         FixedStartOptions(prove_infeasible=1)
 
 
-def test_family_keys():
+def test_family_keys_and_the_planner_interface():
+    import rrt
+    from needle_opt.interfaces import Planner
     from rrt.anytime import AnytimePlanner
 
-    assert FixedStartPlanner.kind == "fixed-start"
-    assert AnytimePlanner.kind != FixedStartPlanner.kind
+    family = rrt.planners()
+    assert family["fixed-start"] is FixedStartPlanner and family["anytime-fixed-start"] is AnytimePlanner
+    scene = dbs_scene()
+    for kind in ("fixed-start", "anytime-fixed-start"):
+        cls = family[kind]
+        planner = cls(scene, Needle(), cls.options_class(time_limit=1.0))
+        assert isinstance(planner, Planner)
+        result = planner.plan(np.random.default_rng(0))  # no start: the entry-zone centre aimed at the target
+        assert result.success and result.status == "solved" and result.plan is not None and result.seconds > 0
+        assert np.allclose(result.plan.entry.position, scene.entry_center)
 
 
 def test_status_of_rrt_results():
@@ -148,9 +160,9 @@ def test_status_of_rrt_results():
 def test_infeasible_when_the_start_or_target_is_outside_or_blocked():
     scene = dbs_scene()
     planner = FixedStartPlanner(scene)
-    outside = planner.plan(Pose.looking_along([500.0, 0.0, 0.0], [1.0, 0.0, 0.0]))
+    outside = planner.plan(start=Pose.looking_along([500.0, 0.0, 0.0], [1.0, 0.0, 0.0]))
     assert not outside.success and outside.status == "infeasible" and "outside the workspace" in outside.message
-    inside = planner.plan(_aimed(scene), target=scene.obstacles[0].center)  # the caudate head's centre
+    inside = planner.plan(start=_aimed(scene), target=scene.obstacles[0].center)  # the caudate head's centre
     assert inside.status == "infeasible" and "target's clearance" in inside.message
 
 
@@ -162,7 +174,7 @@ def test_sealed_wall_is_certified_infeasible():
     x = float(np.mean([o.bounds()[0][0] for o in scene.obstacles[:4]]))
     seal = Box([x - 0.2, -45.0, -45.0], [x + 0.8, 45.0, 45.0], name="seal")
     sealed = dataclasses.replace(scene, obstacles=scene.obstacles + (seal,))
-    result = FixedStartPlanner(sealed, Needle(), FixedStartOptions(time_limit=1.0)).plan(planted.entry)
+    result = FixedStartPlanner(sealed, Needle(), FixedStartOptions(time_limit=1.0)).plan(start=planted.entry)
     assert not result.success
     assert result.status == "infeasible", result.message
     assert "not connected" in result.message

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from needle_opt import Pose, dbs_scene
-from needle_opt.kinematics import move_arrays
-from needle_opt.planted import crowded_scene, uniform_scene, walls_scene
-from needle_opt.rotations import quat_rotate
-from needle_opt.scene import Box
+from needle_opt.model.kinematics import move_arrays
+from needle_opt.world.planted import crowded_scene, uniform_scene, walls_scene
+from needle_opt.model.rotations import quat_rotate
+from needle_opt.world.scene import Box
 from rrt.reachability import blocked_cells, prove_unreachable
 
 NEED, KMAX = 1.5, 1.0 / 25.0

@@ -7,9 +7,9 @@ import sys
 from pathlib import Path as FilePath
 from typing import Sequence
 
-from .. import __version__
-from ..errors import InvalidInputError
-from ..experiment import ExperimentInterrupted
+from needle_opt import __version__
+from needle_opt.errors import InvalidInputError
+from needle_opt.experiments.runner import ExperimentInterrupted
 
 
 def _figure_backend() -> None:
@@ -19,7 +19,7 @@ def _figure_backend() -> None:
 
 
 def _load(scene_file: str | None):
-    from ..scene import dbs_scene, load_scene
+    from needle_opt.world.scene import dbs_scene, load_scene
 
     return dbs_scene() if scene_file is None else load_scene(scene_file)
 
@@ -64,14 +64,14 @@ def _save_figure(fig, out: FilePath) -> FilePath:
 def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=(), labels=(), roles=()) -> FilePath:
     """Save :func:`~needle_opt.app.plotting.scene_figure` (scene plus optional paths) as a PNG."""
     _figure_backend()
-    from .plotting import scene_figure
+    from needle_opt.app.plotting import scene_figure
 
     return _save_figure(scene_figure(scene, title=title, paths=paths, labels=labels, roles=roles), out)
 
 
 def _needle(args: argparse.Namespace):
     """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``)."""
-    from ..needle import Needle
+    from needle_opt.needle import Needle
 
     defaults = Needle()
     return Needle(
@@ -81,45 +81,58 @@ def _needle(args: argparse.Namespace):
     )
 
 
+def _settings(options_class: type, candidates: dict) -> dict:
+    """The command-line settings that are fields of a family member's options dataclass."""
+    from dataclasses import fields
+
+    names = {f.name for f in fields(options_class)}
+    return {key: value for key, value in candidates.items() if key in names}
+
+
+def _controller(kind: str, plan, args: argparse.Namespace):
+    """The controller of ``kind`` (found in mpc/) for ``plan``, with the options the command line sets."""
+    from mpc import controllers
+
+    cls = controllers()[kind]
+    candidates = {"lookahead": getattr(args, "lookahead", None), "horizon": getattr(args, "horizon", None)}
+    return cls.for_plan(plan, **_settings(cls.options_class, {k: v for k, v in candidates.items() if v is not None}))
+
+
 def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
-    """Plan with the RRT (options validated first, so bad input fails before any progress line)."""
+    """Plan with the chosen planner (options validated first, so bad input fails before any progress line)."""
     import numpy as np
 
-    from rrt import RRTOptions, RRTPlanner
+    from rrt import planners
 
+    kind = getattr(args, "planner", None) or ("fixed-start" if getattr(args, "start", None) is not None else "rrt")
+    cls = planners()[kind]
     needle = _needle(args) if needle is None else needle
-    if getattr(args, "start", None) is not None:
-        return _plan_from_start(scene, args, needle, progress), needle
-    options = RRTOptions(
-        goal_bias=args.goal_bias,
-        segment_length=args.segment_length,
-        clearance_margin=args.margin,
-        variant=args.variant,
-        time_limit=args.time_limit,
-    )
-    planner = RRTPlanner(scene, needle, options)
+    options = cls.options_class(**_settings(cls.options_class, {
+        "goal_bias": args.goal_bias,
+        "segment_length": args.segment_length,
+        "clearance_margin": args.margin,
+        "variant": args.variant,
+        "time_limit": args.time_limit,
+    }))
+    planner = cls(scene, needle, options)
+    start = _start_pose(scene, args)
     if progress is None:
-        return planner.plan(np.random.default_rng(args.seed)), needle
-    with progress.stage(f"planning (RRT, up to {options.time_limit:g} s)"):
-        return planner.plan(np.random.default_rng(args.seed)), needle
+        return planner.plan(np.random.default_rng(args.seed), start=start), needle
+    with progress.stage(f"planning ({cls.kind}, up to {options.time_limit:g} s)"):
+        return planner.plan(np.random.default_rng(args.seed), start=start), needle
 
 
-def _plan_from_start(scene, args: argparse.Namespace, needle, progress=None):
-    """Plan from ``--start`` (and ``--heading``, default: towards the target) with the lattice search."""
+def _start_pose(scene, args: argparse.Namespace):
+    """The ``--start`` pose (heading ``--heading``, default: towards the target), or ``None``."""
+    if getattr(args, "start", None) is None:
+        return None
     import numpy as np
 
-    from rrt.fixed_start import FixedStartOptions, FixedStartPlanner
-
-    from ..kinematics import Pose
+    from ..model.kinematics import Pose
 
     start = np.array(args.start)
     heading = np.array(args.heading) if args.heading is not None else scene.target - start
-    pose = Pose.looking_along(start, heading)
-    planner = FixedStartPlanner(scene, needle, FixedStartOptions(clearance_margin=args.margin, time_limit=args.time_limit))
-    if progress is None:
-        return planner.plan(pose)
-    with progress.stage(f"planning (from the given start, up to {args.time_limit:g} s)"):
-        return planner.plan(pose)
+    return Pose.looking_along(start, heading)
 
 
 def _print_plan(result, needle) -> None:
@@ -140,8 +153,8 @@ def _write_plan_figure(scene, result, out: FilePath, title: str) -> FilePath:
 
 def _load_plan_checked(args: argparse.Namespace):
     """The plan file of ``smooth`` / ``simulate --plan``; a contradicting ``--scene`` or needle option is an error."""
-    from ..errors import OptionsError
-    from ..plan import load_plan
+    from needle_opt.errors import OptionsError
+    from needle_opt.plan import load_plan
 
     plan = load_plan(args.plan)
     if getattr(args, "scene", None) is not None:
@@ -171,7 +184,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not result.success:
         print(progress.done())
         return 1
-    from ..smoothing import SmoothingOptions, smooth
+    from needle_opt.smoothing import SmoothingOptions, smooth
 
     options = SmoothingOptions(clearance_margin=_PLAN_DEFAULTS.margin)
     with progress.stage("smoothing (CasADi/IPOPT)"):
@@ -197,7 +210,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             )
         )
     trials = _demo_closed_loop(plan, args.trials, out, written, progress)
-    from .view import track, view
+    from needle_opt.app.view import track, view
 
     with progress.stage("3D view"):
         shown = [track(runs[0], f"{name}: trial 0") for name, runs in trials.items()]
@@ -256,7 +269,7 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress)
 
     from mpc import LookAheadController, RecedingHorizonController
 
-    from ..sim import simulate
+    from needle_opt.loop.simulate import simulate
 
     scene = plan.scene
     controllers = {
@@ -271,8 +284,8 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress)
     _figure_backend()
     import matplotlib.pyplot as plt
 
-    from .colors import controller_color
-    from .plotting import SLIDE, legend_outside, plot_tracking_error, trial_figure
+    from needle_opt.app.colors import controller_color
+    from needle_opt.app.plotting import SLIDE, legend_outside, plot_tracking_error, trial_figure
 
     fig = trial_figure(scene, [(name, runs[0]) for name, runs in results.items()], "Closed loop on the smoothed plan: trial 0 of each controller (same noise)")
     written.append(_save_figure(fig, out / "tracking.png"))
@@ -289,7 +302,7 @@ def _demo_closed_loop(plan, trials: int, out: FilePath, written: list, progress)
 
 def outcome(metrics) -> str:
     """How a trial ended, in words that never call a miss a success."""
-    from ..sim import REACHED_DEPTH
+    from needle_opt.loop.simulate import REACHED_DEPTH
 
     if metrics.reached:
         return "reached target"
@@ -362,12 +375,10 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
     entry spread, literal duty cycling), look-ahead L=6 or the MPC."""
     import numpy as np
 
-    from mpc import LookAheadController, RecedingHorizonController
+    from needle_opt.experiments.odds import estimate_success
+    from needle_opt.loop.simulate import SimConfig
 
-    from ..odds import estimate_success
-    from ..sim import SimConfig
-
-    controller = RecedingHorizonController(needle=plan.needle, scene=plan.scene) if args.odds_controller == "mpc" else LookAheadController(needle=plan.needle)
+    controller = _controller(args.odds_controller, plan, argparse.Namespace())
     odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
     low, high = odds.interval
     q = odds.final_error_quantiles
@@ -379,7 +390,7 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
 
 
 def cmd_smooth(args: argparse.Namespace) -> int:
-    from ..smoothing import SmoothingOptions, smooth
+    from needle_opt.smoothing import SmoothingOptions, smooth
 
     _check_figure_file(args.plot, "--plot")
     plan = _load_plan_checked(args)
@@ -405,10 +416,10 @@ def cmd_smooth(args: argparse.Namespace) -> int:
 
 def _simulation_plan(args: argparse.Namespace):
     """What ``simulate`` follows: a plan file, a path file in ``--scene``, the DBS reference path, or a plan made on ``--scene``."""
-    from ..errors import OptionsError
-    from ..path import Path
-    from ..plan import Plan
-    from ..smoothing import smooth
+    from needle_opt.errors import OptionsError
+    from needle_opt.model.path import Path
+    from needle_opt.plan import Plan
+    from needle_opt.smoothing import smooth
 
     if args.plan:
         return _load_plan_checked(args), f"plan {args.plan}"
@@ -417,7 +428,7 @@ def _simulation_plan(args: argparse.Namespace):
             raise OptionsError(f"a path file carries no scene: pass --scene with --path {args.path}")
         return Plan.from_path(Path.from_csv(args.path), _needle(args), _load(args.scene)), f"path {args.path}"
     if args.reference is not None or args.scene is None:
-        from ..reference_paths import dbs_plan
+        from needle_opt.reference_paths import dbs_plan
 
         if args.scene is not None:
             raise OptionsError(f"--reference {args.reference} is a path in the embedded DBS scene, not in --scene {args.scene}")
@@ -435,24 +446,17 @@ def _simulation_plan(args: argparse.Namespace):
     return (smoothed.plan if smoothed.success else result.plan), f"a new plan on {args.scene}"
 
 
-#: ``simulate --estimator``: what each choice runs (``SimConfig.adaptive`` and ``AdaptiveOptions.model_selection``)
-ESTIMATORS = {
-    "switch": "model bank (switch)",
-    "mixture": "model bank (mixture)",
-    "grid": "curvature-scale bank",
-    "ekf": "plain EKF",
-}
+def _kinds_help(family: dict) -> str:
+    """``kind: summary`` for every member of a family (the --help lists)."""
+    return "; ".join(f"{kind}: {cls.summary}" if isinstance(getattr(cls, "summary", None), str) else kind for kind, cls in family.items())
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from mpc import LookAheadController, RecedingHorizonController
-
-    from dataclasses import replace
-
-    from ..plant import PlantOptions
-    from ..sensor import SensorOptions
-    from ..sim import SimConfig, simulate
+    from needle_opt.estimation import estimators
+    from needle_opt.loop.plant import PlantOptions
+    from needle_opt.loop.sensor import SensorOptions
+    from needle_opt.loop.simulate import SimConfig, simulate
 
     if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
@@ -461,24 +465,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     config = SimConfig(
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
-        adaptive=args.estimator != "ekf",
+        estimator=args.estimator,
     )
-    if args.estimator in ("mixture", "grid"):
-        config = replace(config, needle_filter=replace(config.needle_filter, model_selection=args.estimator))
-    if args.controller == "mpc":
-        controller = RecedingHorizonController(horizon=args.horizon, needle=plan.needle, scene=scene)
-    else:
-        controller = LookAheadController(lookahead=args.lookahead, needle=plan.needle)
+    controller = _controller(args.controller, plan, args)
     seeds = range(args.trials)
     trials = [simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k])) for k in args.progress.iterate(seeds, args.trials, f"closed loop, {controller.name}")]
-    print(f"{controller.name} with the {ESTIMATORS[args.estimator]} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
+    print(f"{controller.name} with estimator {args.estimator} ({estimators()[args.estimator].summary}) on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
     print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _write_trials_csv(out / "trials.csv", trials)
     _write_metrics_csv(out / "metrics.csv", trials)
     _figure_backend()
-    from .plotting import trial_figure
+    from needle_opt.app.plotting import trial_figure
 
     _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), out / "trial.png")
     print(f"wrote {out / 'trials.csv'} (time series of every trial), {out / 'metrics.csv'}, {out / 'trial.png'}; "
@@ -507,7 +506,7 @@ def _write_metrics_csv(file: FilePath, trials) -> None:
     """One row of metrics per trial (units in the column names) and how it ended."""
     import csv
 
-    from .units import with_units
+    from needle_opt.app.units import with_units
 
     rows = [with_units({"trial": k, **t.metrics.as_dict(), "outcome": outcome(t.metrics)}) for k, t in enumerate(trials)]
     with file.open("w", newline="") as handle:
@@ -548,7 +547,7 @@ def run_study(name: str, argv: Sequence[str], progress) -> int:
     if not progress.live:  # in a log, the experiment runner reports each tenth of the trials
         handler = logging.StreamHandler(progress.stream)
         handler.setFormatter(logging.Formatter("%(message)s"))
-        logger = logging.getLogger("needle_opt.experiment")
+        logger = logging.getLogger("needle_opt.experiments.runner")
         logger.addHandler(handler)
         logger.setLevel(logging.INFO)
     if {"-h", "--help"} & set(argv):  # just the study's own help
@@ -565,7 +564,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from .view import view
+    from needle_opt.app.view import view
 
     out = view(args.source, trials=args.trials, seed_path=args.seed_plan, out=args.out)
     print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
@@ -581,7 +580,7 @@ def cmd_scene_show(args: argparse.Namespace) -> int:
 
 
 def cmd_scene_build(args: argparse.Namespace) -> int:
-    from needle_opt.scenes.mni import write_mni_scene
+    from needle_opt.world.scenes.mni import write_mni_scene
 
     toml_file = write_mni_scene(args.side, args.out)
     scene = _load(str(toml_file))
@@ -661,7 +660,10 @@ def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False
 
 
 def _add_plan_options(parser: argparse.ArgumentParser) -> None:
+    from rrt import planners
+
     parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
+    parser.add_argument("--planner", choices=list(planners()), default=None, help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: rrt, or fixed-start with --start)")
     _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
@@ -670,7 +672,7 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-limit", type=_positive, default=30.0, help="planning time budget in s (default: %(default)s)")
 
 
-_PLAN_DEFAULTS = argparse.Namespace(seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
+_PLAN_DEFAULTS = argparse.Namespace(planner="rrt", seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -681,6 +683,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mpc import controllers
+
+    from needle_opt.estimation import estimators
+
+    controller_kinds, estimator_kinds = controllers(), estimators()
     parser = _Parser(
         prog="needle-opt",
         description="Plan, smooth and follow curved paths for bevel-tip steerable needles (units: mm, rad, 1/mm).",
@@ -702,7 +709,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
     plan.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions")
-    plan.add_argument("--odds-controller", choices=("lookahead", "mpc"), default="lookahead", help="controller of the --odds trials (default: %(default)s)")
+    plan.add_argument("--odds-controller", choices=list(controller_kinds), default="lookahead", help="controller of the --odds trials, by kind (default: %(default)s)")
     plan.set_defaults(func=cmd_plan)
 
     smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
@@ -724,7 +731,7 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--path", default=None, help="path CSV to follow (needs --scene)")
     source.add_argument("--reference", choices=["A", "B"], default=None, help="shipped DBS reference path (default without --scene: A)")
     simulate.add_argument("--scene", default=None, help="scene TOML file; without --plan/--path a plan is made on it (default: the embedded DBS scene)")
-    simulate.add_argument("--controller", choices=["lookahead", "mpc"], default="lookahead", help="controller (default: %(default)s)")
+    simulate.add_argument("--controller", choices=list(controller_kinds), default="lookahead", help=f"controller, by kind (every controller in mpc/): {_kinds_help(controller_kinds)} (default: %(default)s)")
     simulate.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
     simulate.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
     _add_needle_options(simulate, from_plan=True)
@@ -734,9 +741,8 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
     simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
-    simulate.add_argument("--estimator", choices=list(ESTIMATORS), default="switch",
-                          help="switch: the model bank's switch (the library default); mixture: its mixture from the first frame; "
-                               "grid: the curvature-scale bank, for a needle not calibrated in the tissue; ekf: the plain pose EKF (default: %(default)s)")
+    simulate.add_argument("--estimator", choices=list(estimator_kinds), default="switch",
+                          help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: %(default)s, the library default)")
     simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
@@ -791,7 +797,7 @@ def _error(message: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .progress import Progress, process_age
+    from needle_opt.app.progress import Progress, process_age
 
     # run as a program (`needle-opt`, `python -m needle_opt`: no argv given), the command's clock
     # starts with the process, imports included; called from Python, it starts here
