@@ -490,12 +490,18 @@ class _Search:
             return
         order = np.argsort(cost)[: self.planner.options.connect_checks]
         sel, cost = sel[order], cost[order]
-        free = self.planner.arcs.free_lengths(p[sel], q[sel], theta[sel], length[sel], curvature[sel])
-        good = np.flatnonzero(free >= length[sel] - 1e-9)
-        if good.size:
-            k = int(good[0])
-            i = int(sel[k])
-            self.best = _Found(float(cost[k]), int(idx[i]), (float(theta[i]), float(length[i]), float(curvature[i])))
+        # the cheapest screened arc is usually free: certify it alone first, then the others together
+        for part in (slice(0, 1), slice(1, None)):
+            cand = sel[part]
+            if not cand.size:
+                break
+            free = self.planner.arcs.free_lengths(p[cand], q[cand], theta[cand], length[cand], curvature[cand])
+            good = np.flatnonzero(free >= length[cand] - 1e-9)
+            if good.size:
+                k = int(good[0]) + part.start
+                i = int(sel[k])
+                self.best = _Found(float(cost[k]), int(idx[i]), (float(theta[i]), float(length[i]), float(curvature[i])))
+                break
 
     def _expand(self, parents: list[int], primitives: np.ndarray) -> None:
         """Apply every primitive to every parent (one batched certified check), keep the free
