@@ -225,9 +225,11 @@ def main() -> None:
                     print(f"  {name:<4} {label:<26} no plan: {r.result.message}")
                     continue
                 first = r.history[0][1]
+                # the straight line's length bounds every plan's length from below
+                bound = f" | straight line {float(np.linalg.norm(np.asarray(target) - start.position)):.2f}" if label == "length" else ""
                 print(
                     f"  {name:<4} {label:<26} first {first:8.2f} at {r.history[0][0]:.2f} s | 1 s {r.cost_at(1.0):8.2f} ({100 * (1 - r.cost_at(1.0) / first):4.1f}% lower)"
-                    f" | 5 s {r.cost:8.2f} ({100 * (1 - r.cost / first):4.1f}% lower), {len(r.history) - 1} improvements"
+                    f" | 5 s {r.cost:8.2f} ({100 * (1 - r.cost / first):4.1f}% lower), {len(r.history) - 1} improvements{bound}"
                 )
 
 

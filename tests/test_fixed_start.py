@@ -8,15 +8,19 @@ import math
 
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
+from scipy.spatial.transform import Rotation
 
 from needle_opt import Needle, Pose, dbs_scene
 from needle_opt.errors import OptionsError, UnknownOptionError
 from needle_opt.model.kinematics import move_arrays
-from needle_opt.world.planted import crowded_scene, walls_scene
+from needle_opt.world.planted import crowded_scene, uniform_scene, walls_scene
 from needle_opt.world.scene import Box, Sphere
 from needle_opt.world.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 from rrt.fixed_start import FixedStartOptions, FixedStartPlanner, merge_triplets
+
+from .judge_reference import _rhs
 
 
 def _aimed(scene, target=None):
@@ -24,10 +28,34 @@ def _aimed(scene, target=None):
     return Pose.looking_along(scene.entry_center, np.asarray(target) - scene.entry_center)
 
 
+def _reference(scene, start, triplets, target, margin=1.0, spacing=0.01):
+    """An independent replay of the controls (``solve_ivp`` of the needle ODE, positions every
+    ``spacing`` mm): the end meets the target and the sampled clearance keeps radius + margin,
+    less what the judge may accept (0.05 mm) and the scene's distance error."""
+    pose_p, rotation = np.asarray(start.position, float), Rotation.from_quat(start.quaternion).as_matrix()
+    points = [pose_p[None]]
+    for t in triplets:
+        rot = rotation @ Rotation.from_rotvec([t.theta, 0.0, 0.0]).as_matrix()
+        y = np.concatenate([pose_p, rot.ravel()])
+        sol = solve_ivp(_rhs, (0.0, t.length), y, method="DOP853", rtol=1e-12, atol=1e-12, dense_output=True, args=(np.array([0.0, 0.0, t.curvature]),))
+        grid = np.append(np.arange(0.0, t.length, spacing), t.length)
+        points.append(sol.sol(grid)[:3].T)
+        pose_p, rotation = sol.y[:3, -1], sol.y[3:, -1].reshape(3, 3)
+    points = np.vstack(points)
+    assert np.linalg.norm(points[-1] - np.asarray(target)) < 1e-6
+    if scene.obstacles:
+        need = Needle().radius + margin
+        assert float(scene.clearance(points).min()) >= need - 0.05 - scene.distance_error - 1e-9
+    assert bool(np.all(scene.workspace.contains(points)))
+
+
 def _judge(scene, start, result, margin=1.0):
-    """The judge on its own: the start as a point entry zone, the plan's target."""
+    """The judge on its own (the start as a point entry zone, the plan's target), and the
+    independent replay of :func:`_reference`."""
     check = dataclasses.replace(scene, entry_zone=Sphere(start.position, 1e-6, name="start"))
-    return verify_plan(check, start, result.triplets, needle=Needle(), margin=margin, target=result.plan.target)
+    verdict = verify_plan(check, start, result.triplets, needle=Needle(), margin=margin, target=result.plan.target)
+    _reference(scene, start, result.triplets, result.plan.target, margin)
+    return verdict
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +91,7 @@ def test_deterministic(dbs):
     a, b = planner.plan(start=start), FixedStartPlanner(scene, Needle()).plan(np.random.default_rng(5), start=start)
     assert a.success and b.success
     assert a.triplets == b.triplets
+    assert _judge(scene, start, a).ok
 
 
 @pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
@@ -147,6 +176,8 @@ def test_family_keys_and_the_planner_interface():
         result = planner.plan(np.random.default_rng(0))  # no start: the entry-zone centre aimed at the target
         assert result.success and result.status == "solved" and result.plan is not None and result.seconds > 0
         assert np.allclose(result.plan.entry.position, scene.entry_center)
+        verdict = _judge(scene, result.plan.entry, result)
+        assert verdict.ok, verdict.reasons
 
 
 def test_status_of_rrt_results():
@@ -191,7 +222,56 @@ def test_cli_start_and_infeasible_exit_code(tmp_path, capsys):
     lines = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
     assert code == EXIT_INFEASIBLE == 3
     assert len([line for line in lines if line.startswith("infeasible:")]) == 1
+    assert "outside the workspace" in lines[-1]
+    # proved by the reachable set, not by a clearance or workspace check: aimed at the caudate head
+    # (a sphere of radius 4.5 mm at (30, 1.8, -1.2)) from 2.5 mm before its surface
+    code = main(["plan", "--start", "23,1.8,-1.2", "--heading", "1,0,0", "--out", str(tmp_path / "r.toml")])
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
+    assert code == 3
+    assert [line for line in lines if line.startswith("infeasible:")] == lines[-1:]
+    assert "steer around" in lines[-1]
+    assert not (tmp_path / "r.toml").exists()
     assert main(["plan", "--heading", "1,0,0"]) == 2
     with pytest.raises(SystemExit) as exc:
         main(["plan", "--start", "1,2"])
     assert exc.value.code == 2
+
+
+def _planted(kind: str, seed: int):
+    rng = np.random.default_rng(seed)
+    if kind == "crowded":
+        return crowded_scene(rng, 200)
+    if kind == "uniform":
+        return uniform_scene(rng, 150)
+    return walls_scene(rng)
+
+
+def _never_infeasible_on_planted(cases, time_limits):
+    """Through the planner: a planted problem (its planted insertion keeps >= 2 mm of every
+    obstacle) is never answered "infeasible"; a tiny budget makes the planner try its proof, a
+    longer one lets it plan; every plan is judged. Returns the number solved per budget."""
+    solved = dict.fromkeys(time_limits, 0)
+    for kind, seed in cases:
+        planted = _planted(kind, seed)
+        assert planted.clearance >= Needle().radius + 1.0
+        for limit in time_limits:
+            result = FixedStartPlanner(planted.scene, Needle(), FixedStartOptions(time_limit=limit)).plan(start=planted.entry)
+            assert result.status != "infeasible", (kind, seed, limit, result.message)
+            assert result.status in ("solved", "time_limit", "exhausted"), (kind, seed, limit, result.status, result.message)
+            if result.success:
+                solved[limit] += 1
+                verdict = _judge(planted.scene, planted.entry, result)
+                assert verdict.ok, (kind, seed, verdict.reasons)
+    return solved
+
+
+def test_planner_never_claims_infeasible_on_planted_problems():
+    solved = _never_infeasible_on_planted([(k, s) for k in ("crowded", "uniform", "walls") for s in range(2)], (0.02, 2.0))
+    assert solved[2.0] >= 4  # it also plans them
+
+
+@pytest.mark.slow
+def test_planner_never_claims_infeasible_on_200_planted_problems():
+    cases = [("crowded", s) for s in range(100, 200)] + [("uniform", s) for s in range(100, 150)] + [("walls", s) for s in range(100, 150)]
+    solved = _never_infeasible_on_planted(cases, (0.02, 1.0))
+    assert solved[1.0] >= 150
