@@ -471,7 +471,8 @@ class _Search:
         nodes, opts = self.nodes, self.planner.options
         p, q = nodes.p[idx], nodes.q[idx]
         theta, length, curvature = triplets_arrays(p, q, self.goal)
-        ok = np.isfinite(length) & (curvature <= self.kmax) & (curvature * length <= opts.max_arc_angle) & (nodes.length[idx] + length <= self.max_length)
+        with np.errstate(invalid="ignore"):  # no closing arc: length inf (0 x inf); isfinite drops it
+            ok = np.isfinite(length) & (curvature <= self.kmax) & (curvature * length <= opts.max_arc_angle) & (nodes.length[idx] + length <= self.max_length)
         self.checked.update(idx[~ok].tolist())
         if not np.any(ok):
             return
