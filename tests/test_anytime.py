@@ -95,7 +95,7 @@ def test_anytime_improves_and_every_plan_is_judged():
     target = scene.sample_target(np.random.default_rng(1))
     start = Pose.looking_along(scene.entry_center, target - scene.entry_center)
     planner = AnytimePlanner(scene, Needle(), FixedStartOptions(), PathCost(clearance=2.0))
-    result = planner.plan(start=start, budget=3.0, target=target)
+    result = planner.plan(start=start, budget=2.0, target=target)
     assert result.success and result.first.success
     costs = [c for _, c in result.history]
     assert all(b < a for a, b in zip(costs, costs[1:]))  # strictly better each time
@@ -106,4 +106,4 @@ def test_anytime_improves_and_every_plan_is_judged():
         assert verify_plan(check, start, r.triplets, needle=Needle(), margin=1.0, target=target).ok
     # the reported cost is the plan's cost
     assert planner.plan_cost(result.result.plan) == pytest.approx(result.cost, rel=1e-12)
-    assert len(costs) >= 2  # a plan with 2 x clearance weight this close to the caudate improves in 3 s
+    assert len(costs) >= 2  # a plan with 2 x clearance weight this close to the caudate improves in 2 s

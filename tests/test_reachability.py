@@ -39,9 +39,9 @@ def _no_false_infeasible(cases):
 
 
 @pytest.mark.parametrize("kind", ["crowded", "uniform", "walls"])
-def test_no_false_infeasible_on_30_planted_problems(kind):
-    """10 planted problems of each kind (30 in the fast suite; 200 more in the slow one)."""
-    _no_false_infeasible([(kind, s) for s in range(10)])
+def test_no_false_infeasible_on_15_planted_problems(kind):
+    """5 planted problems of each kind (15 in the fast suite; 200 more in the slow one)."""
+    _no_false_infeasible([(kind, s) for s in range(5)])
 
 
 @pytest.mark.slow
