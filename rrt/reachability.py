@@ -33,6 +33,19 @@ spherical cap. When, for some σ shorter than the straight distance to the targe
 the whole cap are all blocked (as above, or wholly outside the workspace), no plan exists: the
 needle is aimed into an obstacle too close to steer around.
 
+Following the funnel
+--------------------
+When no single cap is wholly blocked, the funnel is followed cap by cap (every ``FLOOD_STEP`` =
+1 mm of arc length up to ``FLOOD_REACH`` = 15 mm): a set of lateral cells (``FLOOD_CELL`` =
+0.02 mm squares across the start heading) holds every lateral position a valid path can have at
+that arc length. Between arc lengths σ and σ' the tangent stays within κu of ``t0``, so the
+lateral position moves by at most ∫ sin κu du = (cos κσ − cos κσ') / κ (κσ' ≤ π/2); the next set
+is the previous one grown by that much plus √2 × the cell side (a cell centre lies within half a
+diagonal of the point it stands for, at both ends), cut to the cap, less the cells whose whole
+part of the cap (split into axial pieces of at most 0.25 mm) is blocked as above. When the set
+empties, no plan exists. Stopping early (a cap with more than ``FLOOD_MAX_CELLS`` candidate cells:
+the heading is wide open) proves nothing and claims nothing.
+
 With ``max_length`` the reachable set is also cut to the ball of that radius around the start (a
 path is never shorter than the straight line).
 """
@@ -52,6 +65,10 @@ __all__ = ["ReachabilityProof", "prove_unreachable", "TRUSTED_KINDS"]
 TRUSTED_KINDS = frozenset({"sphere", "box", "cylinder", "truncated_cone", "labelmap"})
 #: Arc lengths of the funnel's caps (mm): every FUNNEL_STEP up to FUNNEL_REACH.
 FUNNEL_STEP, FUNNEL_REACH = 0.5, 15.0
+#: Following the funnel: lateral cell side, arc-length step, farthest arc length, longest axial piece of a cell's box (mm).
+FLOOD_CELL, FLOOD_STEP, FLOOD_REACH, FLOOD_PIECE = 0.02, 1.0, 15.0, 0.25
+#: Following the funnel stops (unproved) when a cap holds more candidate cells than this.
+FLOOD_MAX_CELLS = 20_000
 #: Default largest number of cells of the grid (sets the cell size on large workspaces).
 MAX_CELLS = 1_000_000
 
@@ -166,6 +183,74 @@ def _funnel_blocked(scene, trusted: _Trusted, p0: np.ndarray, t0: np.ndarray, go
     return None
 
 
+def _funnel_flood(scene, trusted: _Trusted, p0: np.ndarray, t0: np.ndarray, goal: np.ndarray, need: float, max_curvature: float | None, slack: float) -> str | None:
+    """The reason line when the heading's funnel, followed cap by cap, runs out of free room
+    (module docstring, "Following the funnel"); ``None`` when it does not."""
+    if max_curvature is None or max_curvature <= 0.0:
+        return None
+    kappa = float(max_curvature)
+    distance = float(np.linalg.norm(goal - p0))
+    top = min(FLOOD_REACH, 0.999 * distance, 0.5 * math.pi / kappa)
+    sigmas = np.arange(FLOOD_STEP, top + 1e-9, FLOOD_STEP)
+    if sigmas.size == 0:
+        return None
+    a = FLOOD_CELL
+    helper = np.eye(3)[int(np.argmin(np.abs(t0)))]
+    y = helper - (helper @ t0) * t0
+    y /= np.linalg.norm(y)
+    z = np.cross(t0, y)
+    fudge = math.sqrt(2.0) * a  # two cell centres are at most this farther apart than the points they hold
+    # lateral grid (y, z), cell (0, 0) centred on the start; wide enough for every cap and the dilations
+    rho_top = math.sqrt(max(top * top - (math.sin(kappa * top) / kappa) ** 2, 0.0))
+    half = int(math.ceil((rho_top + sigmas.size * fudge) / a)) + 2
+    coords = (np.arange(2 * half + 1) - half) * a
+    reach = np.zeros((2 * half + 1,) * 2, dtype=bool)
+    reach[half, half] = True
+    previous = 0.0
+    for sigma in sigmas:
+        depth = math.sin(kappa * sigma) / kappa
+        rho = math.sqrt(max(sigma * sigma - depth * depth, 0.0))
+        # lateral move over (previous, sigma]: at most the integral of sin(kappa u) (the tangent is within kappa u of t0)
+        move = (math.cos(kappa * previous) - math.cos(kappa * sigma)) / kappa + fudge
+        rows, cols = np.nonzero(reach)
+        pad = int(math.ceil(move / a)) + 1
+        r0, r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, reach.shape[0])
+        c0, c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, reach.shape[1])
+        crop = reach[r0:r1, c0:c1]
+        near = ndimage.distance_transform_edt(~crop, sampling=a) <= move + 1e-12
+        yy, zz = np.meshgrid(coords[r0:r1], coords[c0:c1], indexing="ij")
+        radial = np.hypot(yy, zz)
+        candidate = near & (radial <= rho + a / math.sqrt(2.0))
+        ci, cj = np.nonzero(candidate)
+        if ci.size > FLOOD_MAX_CELLS:
+            return None  # wide open: stopping is always sound (nothing is claimed), and it bounds the work
+        if ci.size:
+            lat_lo = np.maximum(radial[ci, cj] - a / math.sqrt(2.0), 0.0)
+            x_hi = np.sqrt(np.maximum(sigma * sigma - lat_lo * lat_lo, depth * depth))
+            x_lo = np.full_like(x_hi, depth)
+            pieces = np.maximum(1, np.ceil((x_hi - x_lo) / FLOOD_PIECE - 1e-9).astype(int))
+            owner = np.repeat(np.arange(ci.size), pieces)
+            k = np.arange(owner.size) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+            length = (x_hi - x_lo)[owner] / pieces[owner]
+            x_mid = x_lo[owner] + (k + 0.5) * length
+            h = 0.5 * np.sqrt(2.0 * a * a + length * length)
+            centres = p0 + x_mid[:, None] * t0 + yy[ci, cj][owner, None] * y + zz[ci, cj][owner, None] * z
+            outside = scene.workspace._sdf(centres) > h
+            piece_blocked = outside | (trusted.upper_clearance(centres, need + float(h.max())) + h < need - slack)
+            free_cell = np.zeros(ci.size, dtype=bool)
+            np.logical_or.at(free_cell, owner, ~piece_blocked)
+            candidate[ci[~free_cell], cj[~free_cell]] = False
+        reach[:] = False
+        reach[r0:r1, c0:c1] = candidate
+        if not reach.any():
+            return (
+                f"the start heading leads into obstacles too close to steer around: every curvature-bounded path "
+                f"(κmax {kappa:.4g} 1/mm) is within {need:.2f} mm of an obstacle or outside the workspace by arc length {sigma:.1f} mm"
+            )
+        previous = sigma
+    return None
+
+
 def prove_unreachable(
     scene,
     start,
@@ -210,6 +295,8 @@ def prove_unreachable(
         return ReachabilityProof(True, f"the target is {np.linalg.norm(goal - p0):.1f} mm from the start, farther than the largest insertion {max_length:g} mm", 0.0, 0, time.perf_counter() - t0)
     trusted = _Trusted(scene)
     funnel = _funnel_blocked(scene, trusted, p0, np.asarray(start.tangent, float), goal, need, max_curvature, slack)
+    if funnel is None:
+        funnel = _funnel_flood(scene, trusted, p0, np.asarray(start.tangent, float), goal, need, max_curvature, slack)
     if funnel is not None:
         return ReachabilityProof(True, funnel, 0.0, 0, time.perf_counter() - t0)
     lower, upper = scene.workspace.lower, scene.workspace.upper

@@ -14,8 +14,8 @@ from needle_opt import Pose, dbs_scene
 from needle_opt.model.kinematics import move_arrays
 from needle_opt.world.planted import crowded_scene, uniform_scene, walls_scene
 from needle_opt.model.rotations import quat_rotate
-from needle_opt.world.scene import Box
-from rrt.reachability import blocked_cells, prove_unreachable
+from needle_opt.world.scene import Box, Sphere
+from rrt.reachability import _Trusted, _funnel_blocked, _funnel_flood, blocked_cells, prove_unreachable
 
 NEED, KMAX = 1.5, 1.0 / 25.0
 
@@ -150,3 +150,60 @@ def test_max_length():
     assert not prove_unreachable(scene, start, scene.target, NEED, KMAX, max_length=1.5 * far).proved
     # the heading of the funnel: the tangent is body x
     assert np.allclose(quat_rotate(start.quaternion, np.array([1.0, 0.0, 0.0])), start.tangent)
+
+
+def _hugged_path(rng, n_obstacles=400):
+    """A random curvature-bounded path from the origin along +x (mostly full-curvature arcs, random
+    rolls, 20 mm) and spheres grown to touch its need-tube: every one keeps the path NEED mm clear
+    (less 0.004 mm for the sampling), so a plan along it exists. Returns (scene, start, end)."""
+    q0 = np.array([0.0, 0.0, 0.0, 1.0])
+    p, q, dense = np.zeros(3), q0, [np.zeros((1, 3))]
+    for _ in range(int(rng.integers(1, 5))):
+        theta = float(rng.uniform(-math.pi, math.pi))
+        length = float(rng.uniform(2.0, 10.0))
+        kappa = KMAX if rng.random() < 0.7 else float(rng.uniform(0.0, KMAX))
+        pts, _ = move_arrays(p, q, theta, np.arange(0.005, length, 0.005), kappa)
+        dense.append(pts)
+        p, q = move_arrays(p, q, theta, length, kappa)
+    dense = np.vstack(dense)
+    centres = rng.uniform(dense.min(axis=0) - 6.0, dense.max(axis=0) + 6.0, size=(n_obstacles, 3))
+    from scipy.spatial import cKDTree
+
+    gap, _ = cKDTree(dense).query(centres)
+    radius = gap - NEED - 0.004
+    spheres = tuple(Sphere(c, float(r)) for c, r in zip(centres, radius) if r >= 0.2)
+    scene = dataclasses.replace(dbs_scene(), obstacles=spheres, target=dense[-1], target_region=None)
+    return scene, Pose.looking_along([0.0, 0.0, 0.0], [1.0, 0.0, 0.0]), dense[-1]
+
+
+def test_following_the_funnel_never_cuts_a_free_path():
+    """Obstacles hugging a free curvature-bounded path: nothing is proved (the lateral moves and
+    the cells' rounding are over-approximated, not under: halving the lateral move and dropping
+    the rounding gave false proofs on 14 of 20 such paths, dropping the rounding alone on 4)."""
+    rng = np.random.default_rng(0)
+    for k in range(6):
+        scene, start, end = _hugged_path(rng)
+        assert float(scene.clearance(end)) >= NEED - 0.01
+        assert _funnel_flood(scene, _Trusted(scene), start.position, start.tangent, end, NEED, KMAX, 0.06) is None
+        if k == 0:
+            assert not prove_unreachable(scene, start, end, NEED, KMAX).proved
+
+
+@pytest.mark.slow
+def test_following_the_funnel_never_cuts_a_free_path_200():
+    rng = np.random.default_rng(1000)
+    for _ in range(200):
+        scene, start, end = _hugged_path(rng)
+        assert _funnel_flood(scene, _Trusted(scene), start.position, start.tangent, end, NEED, KMAX, 0.06) is None
+
+
+def test_following_the_funnel_proves_a_cluttered_heading():
+    """A start aimed into clutter that no single cap of the funnel shows blocked (the planted
+    field of the benchmark's centre starts, seed 8): following the funnel cap by cap proves it."""
+    planted = crowded_scene(np.random.default_rng(8), 200)
+    scene = planted.scene
+    start = Pose.looking_along(scene.entry_center, scene.target - scene.entry_center)
+    trusted = _Trusted(scene)
+    assert _funnel_blocked(scene, trusted, start.position, start.tangent, scene.target, NEED, KMAX, 0.06) is None
+    proof = prove_unreachable(scene, start, scene.target, NEED, KMAX)
+    assert proof.proved and "steer around" in proof.reason
