@@ -122,7 +122,8 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
 
     from rrt import planners
 
-    cls = planners()[getattr(args, "planner", "rrt")]
+    kind = getattr(args, "planner", None) or ("fixed-start" if getattr(args, "start", None) is not None else "rrt")
+    cls = planners()[kind]
     needle = _needle(args) if needle is None else needle
     options = cls.options_class(**_settings(cls.options_class, {
         "goal_bias": args.goal_bias,
@@ -132,10 +133,24 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
         "time_limit": args.time_limit,
     }))
     planner = cls(scene, needle, options)
+    start = _start_pose(scene, args)
     if progress is None:
-        return planner.plan(np.random.default_rng(args.seed)), needle
+        return planner.plan(np.random.default_rng(args.seed), start=start), needle
     with progress.stage(f"planning ({cls.kind}, up to {options.time_limit:g} s)"):
-        return planner.plan(np.random.default_rng(args.seed)), needle
+        return planner.plan(np.random.default_rng(args.seed), start=start), needle
+
+
+def _start_pose(scene, args: argparse.Namespace):
+    """The ``--start`` pose (heading ``--heading``, default: towards the target), or ``None``."""
+    if getattr(args, "start", None) is None:
+        return None
+    import numpy as np
+
+    from ..model.kinematics import Pose
+
+    start = np.array(args.start)
+    heading = np.array(args.heading) if args.heading is not None else scene.target - start
+    return Pose.looking_along(start, heading)
 
 
 def _print_plan(result, needle) -> None:
@@ -146,7 +161,7 @@ def _print_plan(result, needle) -> None:
     print(
         f"plan: {len(result.triplets)} arcs, {v.length:.1f} mm, max curvature {v.max_curvature:.4f} 1/mm "
         f"(limit {needle.max_curvature:.4f}), min needle clearance {v.min_clearance:.2f} mm, "
-        f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} samples; verified"
+        f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} {'expansions' if result.variant == 'fixed-start' else 'samples'}; verified"
     )
 
 
@@ -341,10 +356,19 @@ def _summary_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: Exit code of ``plan`` when no plan exists (proved), as opposed to 1: none found in the time.
+EXIT_INFEASIBLE = 3
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     _check_figure_file(args.plot, "--plot")
     scene = _load(args.scene)
+    if args.heading is not None and args.start is None:
+        raise InvalidInputError("--heading needs --start")
     result, needle = _plan(scene, args, progress=args.progress)
+    if getattr(result, "status", "") == "infeasible":
+        print(f"infeasible: {result.message} ({result.seconds:.3f} s)")
+        return EXIT_INFEASIBLE
     _print_plan(result, needle)
     if not result.success:
         print(args.progress.done())
@@ -859,6 +883,14 @@ def _integer(text: str, low: int, kind: str) -> int:
     return value
 
 
+def _vector3(text: str) -> tuple[float, float, float]:
+    """Three finite numbers separated by commas (mm or a direction)."""
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"must be three numbers X,Y,Z, got {text!r}")
+    return tuple(_number(p.strip()) for p in parts)  # type: ignore[return-value]
+
+
 def _seed(text: str) -> int:
     """A random seed: an integer >= 0 (numpy's generators take no negative seeds)."""
     return _integer(text, 0, "an integer >= 0")
@@ -887,7 +919,7 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     from rrt import planners
 
     parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
-    parser.add_argument("--planner", choices=list(planners()), default="rrt", help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: %(default)s)")
+    parser.add_argument("--planner", choices=list(planners()), default=None, help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: rrt, or fixed-start with --start)")
     _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
@@ -927,6 +959,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write a self-contained plan file (TOML: needle, scene, target, entry, triplets with duty cycles).")
     plan.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
     _add_plan_options(plan)
+    plan.add_argument("--start", type=_vector3, default=None, metavar="X,Y,Z", help="plan from this tip position (mm) instead of the entry zone, with the fixed-start lattice search; exit code 3 when no plan exists (proved)")
+    plan.add_argument("--heading", type=_vector3, default=None, metavar="DX,DY,DZ", help="insertion direction at --start (default: towards the target)")
     plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
