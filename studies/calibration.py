@@ -2,8 +2,8 @@
 the torsional lag, and what the closed loop gains when it starts from that calibration.
 
 Part 1, the calibration (``OUT/calibration.jsonl``): in each tissue (``nominal``, ``kmax-20%``: the
-needle bends 20 % less than modelled, ``lag 30deg``: 30° of base-to-tip backlash) path A of the DBS
-scene is inserted ``--records`` times with today's loop (look-ahead L=6, the default model bank;
+needle bends 20 % less than modelled, ``lag-30deg``: 30° of base-to-tip backlash) path A of the DBS
+scene is inserted ``--records`` times with the default loop (look-ahead L=6, the default model bank;
 σ = 1 mm imaging, 1 mm / 0.05 rad entry spread), each recording calibrated on its own
 (:func:`needle_opt.calibrate`). Per tissue: the estimates against the truth, their reported
 standard deviation, the spread over the records, the Cramér–Rao bound at the truth
@@ -14,33 +14,30 @@ nominal 95 % intervals.
 Part 2, the loop (``OUT/calibration_loop.jsonl``): the eight paths of the controller study (A, B and
 six random targets, ``studies/compare_controllers.py``), ``--trials`` trials each, paired seeds
 (every loop sees the same entry error and noise per path, tissue and trial), in each tissue with
-today's default loop (``adaptive``), the curvature-scale bank (``adaptive-grid``) and the loop
+the default loop (``adaptive``), the curvature-scale bank (``adaptive-grid``) and the loop
 started from a calibration (``calibrated``: ``SimConfig(calibration=...)``). Trial ``t`` of every
 path uses the calibration of record ``t`` of part 1 made in the same tissue, so the cell integrates
 over the calibration's own error.
 
-Writes ``OUT/calibration.md`` (and ``--page``, default ``docs/results/calibration.md`` when
-``docs/results`` exists) with a provenance header, and ``calibration.csv`` / ``calibration_loop.csv``.
+Writes ``OUT/calibration.md``, ``calibration.csv`` / ``calibration_loop.csv`` and the results page
+``docs/results/calibration.md`` with its provenance.
 
-Run: ``OPENBLAS_NUM_THREADS=1 python studies/calibration.py [--records 40] [--trials 10] [--targets 6] [--workers 2] [--out results]``.
+Run: ``needle-opt study calibration [--records 40] [--trials 10] [--targets 6] [--workers 2] [--out results]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import math
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from studies._common import markdown_table, out_dir, run_script, write_csv
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
 
-TISSUES = ("nominal", "kmax-20%", "lag 30deg")
-TRUTH = {"nominal": (1.0, 0.0), "kmax-20%": (0.8, 0.0), "kmax+20%": (1.2, 0.0), "lag 30deg": (1.0, math.radians(30.0))}
+TISSUES = ("nominal", "kmax-20%", "lag-30deg")
+TRUTH = {"nominal": (1.0, 0.0), "kmax-20%": (0.8, 0.0), "kmax+20%": (1.2, 0.0), "lag-30deg": (1.0, math.radians(30.0))}
 LOOPS = ("adaptive", "adaptive-grid", "calibrated")
 CALIBRATION_SEED = 28  # the recorded insertions of part 1
 RECORD_CONTROLLER = "look-ahead L=6"
@@ -170,37 +167,33 @@ def loop_rows(records: list[dict], controllers) -> tuple[list[dict], list[dict]]
             row = {"tissue": tissue, "controller": controller, "pairs": len(keys)}
             for metric in ("mean_error", "final_error"):
                 d = np.array([cal[k][metric] - base[k][metric] for k in keys])
-                row[f"calibrated here − today's loop in nominal tissue, {metric.replace('_', ' ')} (mm)"] = f"{d.mean():+.4f} ± {d.std(ddof=1) / math.sqrt(d.size):.4f}"
+                row[f"calibrated here − the default loop in nominal tissue, {metric.replace('_', ' ')} (mm)"] = f"{d.mean():+.4f} ± {d.std(ddof=1) / math.sqrt(d.size):.4f}"
                 same = sorted(set(cal) & set(today))
                 d2 = np.array([cal[k][metric] - today[k][metric] for k in same])
-                row[f"calibrated − today's loop, same tissue, {metric.replace('_', ' ')} (mm)"] = f"{d2.mean():+.4f} ± {d2.std(ddof=1) / math.sqrt(d2.size):.4f}"
+                row[f"calibrated − the default loop, same tissue, {metric.replace('_', ' ')} (mm)"] = f"{d2.mean():+.4f} ± {d2.std(ddof=1) / math.sqrt(d2.size):.4f}"
             paired.append(row)
     return rows, paired
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+def build_parser(prog=None) -> argparse.ArgumentParser:
+    """The study's options."""
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--records", type=int, default=40, help="recorded insertions of path A per tissue (part 1; the first --trials are the loop's calibrations) (default: %(default)s)")
+    parser.add_argument("--trials", type=int, default=10, help="loop trials per path, tissue and loop (part 2; <= --records) (default: %(default)s)")
+    parser.add_argument("--targets", type=int, default=6, help="random targets besides paths A and B (default: %(default)s)")
+    parser.add_argument("--controllers", default=RECORD_CONTROLLER, help="comma-separated: 'look-ahead L=6', 'MPC' (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
+    add_page_option(parser)
+    return parser
 
 
 def main(argv=None, prog=None) -> None:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--records", type=int, default=40, help="recorded insertions of path A per tissue (part 1; the first --trials are the loop's calibrations)")
-    parser.add_argument("--trials", type=int, default=10, help="loop trials per path, tissue and loop (part 2; <= --records)")
-    parser.add_argument("--targets", type=int, default=6, help="random targets besides paths A and B")
-    parser.add_argument("--controllers", default=RECORD_CONTROLLER, help="comma-separated: 'look-ahead L=6', 'MPC'")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    parser.add_argument("--out", default="results")
-    parser.add_argument("--page", default=None, help="the results page to write (default: docs/results/calibration.md when docs/results exists; '' : none)")
+    parser = build_parser(prog)
     args = parser.parse_args(argv)
     if not 1 <= args.trials <= args.records:
         parser.error(f"--trials must be in [1, --records={args.records}], got {args.trials}")
-    if args.page is None:
-        args.page = "docs/results/calibration.md" if Path("docs/results").is_dir() else ""
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    import needle_opt
     from needle_opt.experiments.runner import run_experiment
     from studies.compare_controllers import STUDY_SEED, prepare_paths
 
@@ -225,33 +218,27 @@ def main(argv=None, prog=None) -> None:
     write_csv(out / "calibration_loop.csv", [{k: v for k, v in r.items() if not k.startswith("_")} for r in records])
     wall = time.perf_counter() - start
     rows, paired = loop_rows(records, controllers)
-    command = "OPENBLAS_NUM_THREADS=1 python studies/calibration.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = (
-        "# Calibrating the needle in the tissue\n\n"
-        f"- command: `{command}`\n"
-        f"- seeds: calibration records `SeedSequence({CALIBRATION_SEED})` by tissue and record; loop trials the controller study's "
-        f"`SeedSequence({STUDY_SEED})` by path and tissue (paired across loops)\n"
-        f"- needle-opt {needle_opt.__version__}, commit {_commit()}, {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
-        f"wall time {wall / 60:.1f} min (this run; resumed trials are not re-timed)\n\n"
-        "## One recorded insertion of path A: the estimates against the truth and the Cramér–Rao bound\n\n"
-        f"Each record: path A, {RECORD_CONTROLLER} with today's loop, σ = 1 mm imaging, entry spread 1 mm / 0.05 rad; "
-        "the calibration fits the scale, the lag and the entry pose (MAP, the entry's spread as its prior). "
-        "The CRB is at the truth with the true entry; 'lag known' is the bound when the lag is given (the relevant one when the true lag is 0, at its bound).\n\n"
-        + markdown_table(calibration_rows(calibrations))
-        + f"\n## The loop started from a calibration ({args.trials} trials × {len(names)} paths per cell, paired seeds)\n\n"
-        "Trial t of every path uses the calibration of record t made in the same tissue; 'own nominal' is the same loop in nominal tissue "
-        "(the calibrated loop with a calibration made in nominal tissue). Errors are mean ± standard error.\n\n"
-        + markdown_table(rows)
-        + "\n## Paired differences (± standard error)\n\n"
-        + markdown_table(paired)
-    )
+    seeds = (f"calibration records SeedSequence({CALIBRATION_SEED}) by tissue and record; loop trials the controller study's "
+             f"SeedSequence({STUDY_SEED}) by path and tissue (paired across loops)")
+    sections = [
+        ("One recorded insertion of path A: the estimates against the truth and the Cramér–Rao bound",
+         f"Each record: path A, {RECORD_CONTROLLER} with the default loop, σ = 1 mm imaging, entry spread 1 mm / 0.05 rad; "
+         "the calibration fits the scale, the lag and the entry pose (MAP, the entry's spread as its prior). "
+         "The CRB is at the truth with the true entry; 'lag known' is the bound when the lag is given (the relevant one when the true lag is 0, at its bound).\n\n"
+         + markdown_table(calibration_rows(calibrations))),
+        (f"The loop started from a calibration ({args.trials} trials × {len(names)} paths per cell, paired seeds)",
+         "Trial t of every path uses the calibration of record t made in the same tissue; 'own nominal' is the same loop in nominal tissue "
+         "(the calibrated loop with a calibration made in nominal tissue). Errors are mean ± standard error.\n\n"
+         + markdown_table(rows)),
+        ("Paired differences (± standard error)", markdown_table(paired)),
+    ]
+    text = "# Calibrating the needle in the tissue\n\n" + "\n".join(f"## {h}\n\n{body}\n" for h, body in sections)
     (out / "calibration.md").write_text(text)
-    if args.page:
-        Path(args.page).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.page).write_text(text)
+    page = write_results_page("calibration", "Calibrating the needle in the tissue", sections, command=study_command("calibration", argv),
+                              seeds=seeds, wall_seconds=wall, pages_dir=args.pages,
+                              intro="How well one recorded insertion pins the needle's curvature scale and torsional lag, and what the closed loop gains when it starts from that calibration.")
     print(text)
-    print(f"wrote {out}/calibration.md, calibration.csv, calibration_loop.csv" + (f", {args.page}" if args.page else "") + f"; study time {wall:.1f} s")
-
+    print(f"wrote {out}/calibration.md, calibration.csv, calibration_loop.csv; results page {page}; study time {wall:.1f} s")
 
 if __name__ == "__main__":
     run_script(main)
