@@ -8,6 +8,13 @@ The everyday API::
     from needle_opt import Needle, dbs_scene, smooth, simulate, SimConfig, load_plan
 """
 
+import time as _time
+
+#: ``time.perf_counter()`` when needle_opt was first imported: where the command line's "done in"
+#: clock starts (this process's imports included; whatever ran before it in the same process id,
+#: such as a shell that ``exec``-ed the command, not).
+_IMPORTED_AT = _time.perf_counter()
+
 from needle_opt.errors import InvalidInputError, OptionsError, PathError, PlanningError, ScenarioError, UnknownOptionError
 from needle_opt.interfaces import Command, Controller, Estimator
 from needle_opt.estimation.dead_reckoning import DeadReckoningEstimator
@@ -29,6 +36,8 @@ from needle_opt.model.path import NearestPoint, Path
 from needle_opt.plan import Plan, load_plan
 from needle_opt.world.scene import Box, Cylinder, Scene, Sphere, TruncatedCone, dbs_scene, load_scene
 from needle_opt.loop.simulate import SimConfig, Trial, simulate
+from needle_opt.estimation.calibration import Calibration, load_needle
+from needle_opt.loop.calibrate import calibrate
 from needle_opt.smoothing import SmoothingOptions, smooth
 
 __version__ = "0.2.0"
@@ -70,6 +79,9 @@ __all__ = [
     "SimConfig",
     "Trial",
     "simulate",
+    "Calibration",
+    "calibrate",
+    "load_needle",
     "SmoothingOptions",
     "smooth",
 ]

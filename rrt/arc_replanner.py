@@ -115,6 +115,8 @@ class ArcReplanner:
     ----------
     options : ReplanOptions, optional
 
+    Notes
+    -----
     The scene, needle and target are the current plan's; the curvature limit is the estimate's
     effective κmax (``curvature_scale × κmax`` when the estimate carries one, capped at the
     needle's nominal κmax, the largest a :class:`~needle_opt.Plan` may hold) less the reserve.

@@ -70,10 +70,28 @@ def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=()
     return _save_figure(scene_figure(scene, title=title, paths=paths, labels=labels, roles=roles), out)
 
 
+def _calibration(args: argparse.Namespace):
+    """The calibrated needle of ``--needle FILE`` (None without it); the needle options contradict it."""
+    file = getattr(args, "needle", None)
+    if file is None:
+        return None
+    from needle_opt.errors import OptionsError
+    from needle_opt.estimation.calibration import load_needle
+
+    for option, value in (("--max-curvature", getattr(args, "max_curvature", None)), ("--needle-radius", getattr(args, "needle_radius", None)), ("--spin-length", getattr(args, "spin_length", None))):
+        if value is not None:
+            raise OptionsError(f"{option} contradicts --needle {file} (the needle file holds the needle); drop one of them")
+    return load_needle(file)
+
+
 def _needle(args: argparse.Namespace):
-    """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``)."""
+    """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``;
+    ``--needle FILE``: the calibrated needle, κmax times the calibrated scale, for planning)."""
     from needle_opt.needle import Needle
 
+    calibration = _calibration(args)
+    if calibration is not None:
+        return calibration.calibrated_needle()
     defaults = Needle()
     return Needle(
         max_curvature=defaults.max_curvature if getattr(args, "max_curvature", None) is None else args.max_curvature,
@@ -106,7 +124,8 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
 
     from rrt import planners
 
-    cls = planners()[getattr(args, "planner", "rrt")]
+    kind = getattr(args, "planner", None) or ("fixed-start" if getattr(args, "start", None) is not None else "rrt")
+    cls = planners()[kind]
     needle = _needle(args) if needle is None else needle
     options = cls.options_class(**_settings(cls.options_class, {
         "goal_bias": args.goal_bias,
@@ -116,10 +135,24 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
         "time_limit": args.time_limit,
     }))
     planner = cls(scene, needle, options)
+    start = _start_pose(scene, args)
     if progress is None:
-        return planner.plan(np.random.default_rng(args.seed)), needle
+        return planner.plan(np.random.default_rng(args.seed), start=start), needle
     with progress.stage(f"planning ({cls.kind}, up to {options.time_limit:g} s)"):
-        return planner.plan(np.random.default_rng(args.seed)), needle
+        return planner.plan(np.random.default_rng(args.seed), start=start), needle
+
+
+def _start_pose(scene, args: argparse.Namespace):
+    """The ``--start`` pose (heading ``--heading``, default: towards the target), or ``None``."""
+    if getattr(args, "start", None) is None:
+        return None
+    import numpy as np
+
+    from ..model.kinematics import Pose
+
+    start = np.array(args.start)
+    heading = np.array(args.heading) if args.heading is not None else scene.target - start
+    return Pose.looking_along(start, heading)
 
 
 def _print_plan(result, needle) -> None:
@@ -130,7 +163,7 @@ def _print_plan(result, needle) -> None:
     print(
         f"plan: {len(result.triplets)} arcs, {v.length:.1f} mm, max curvature {v.max_curvature:.4f} 1/mm "
         f"(limit {needle.max_curvature:.4f}), min needle clearance {v.min_clearance:.2f} mm, "
-        f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} samples; verified"
+        f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} {'expansions' if result.variant == 'fixed-start' else 'samples'}; verified"
     )
 
 
@@ -329,6 +362,10 @@ def _summary_table(results: dict) -> str:
 FAULT_MODEL = "SimConfig defaults: sigma 1 mm imaging, 1 mm / 0.05 rad entry spread, literal duty cycling"
 
 
+#: Exit code of ``plan`` when no plan exists (proved), as opposed to 1: none found in the time.
+EXIT_INFEASIBLE = 3
+
+
 def _check_plan_file(file: str, option: str) -> None:
     """A plan file is TOML: refuse another extension (``--out x.csv``) before any work is done."""
     suffix = FilePath(file).suffix.lower()
@@ -359,7 +396,7 @@ def _smooth_step(plan, args: argparse.Namespace):
         print(f"smoothing failed after {wall:.1f} s ({result.message}); keeping the RRT plan")
         return plan
     print(
-        f"smoothed in {wall:.2f} s wall (IPOPT solve {result.seconds:.2f} s): length {result.length:.1f} mm, "
+        f"smoothed in {wall:.2f} s wall (IPOPT solve {result.seconds:.2f} s; the rest builds the NLP and verifies): length {result.length:.1f} mm, "
         f"max curvature {result.max_curvature:.4f} 1/mm, min needle clearance {result.min_clearance:.2f} mm; verified"
     )
     return result.plan
@@ -373,6 +410,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if args.budget is not None and args.candidates == 1:
         raise InvalidInputError("--budget limits --candidates; give --candidates N > 1 with it")
     scene = _load(args.scene)
+    if args.heading is not None and args.start is None:
+        raise InvalidInputError("--heading needs --start")
     needle = _needle(args)
     if args.candidates > 1:
         from needle_opt.experiments.odds import choose_by_odds
@@ -393,7 +432,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
             return plan
 
         with args.progress.stage(f"candidates (up to {args.candidates}, {n} simulated insertions each)"):
-            choice = choose_by_odds(make, args.candidates, _odds_controller(needle, scene, args), SimConfig(), n, np.random.default_rng([args.seed, 17]), time_budget=args.budget)
+            choice = choose_by_odds(make, args.candidates, _odds_controller(needle, scene, args), SimConfig(calibration=_calibration(args)), n, np.random.default_rng([args.seed, 17]), time_budget=args.budget)
         print(choice.message)
         if not choice.success:
             print(args.progress.done())
@@ -404,6 +443,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
         result = first["result"]
     else:
         result, needle = _plan(scene, args, needle, progress=args.progress)
+        if getattr(result, "status", "") == "infeasible":
+            print(f"infeasible: {result.message} ({result.seconds:.3f} s)")
+            return EXIT_INFEASIBLE
         _print_plan(result, needle)
         if not result.success:
             print(args.progress.done())
@@ -449,7 +491,8 @@ def _estimate(plan, args: argparse.Namespace, n: int):
     from needle_opt.experiments.odds import estimate_success
     from needle_opt.loop.simulate import SimConfig
 
-    return estimate_success(plan, plan.scene, _odds_controller(plan.needle, plan.scene, args), SimConfig(), n, np.random.default_rng([args.seed, 17]))
+    # with --needle FILE the plan was made for the calibrated needle, and the loop starts from the calibration
+    return estimate_success(plan, plan.scene, _odds_controller(plan.needle, plan.scene, args), SimConfig(calibration=_calibration(args)), n, np.random.default_rng([args.seed, 17]))
 
 
 def _odds_record(estimate, args: argparse.Namespace) -> dict:
@@ -576,6 +619,51 @@ def _follow_warning(plan, source: str) -> str:
     return ""
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    import signal
+
+    import numpy as np
+
+    from needle_opt.app.igt import IGTServer
+    from needle_opt.loop.config import SimConfig
+    from needle_opt.loop.live import LiveSession
+    from needle_opt.loop.sensor import SensorOptions
+    from needle_opt.plan import load_plan
+
+    plan = load_plan(args.plan)
+    config = SimConfig(sensor=SensorOptions(noise=args.noise), estimator=args.estimator)
+    session = LiveSession(plan, _controller(args.controller, plan, args), config)
+    try:
+        server = IGTServer(session, host=args.host, port=args.port, out=args.out)
+    except OSError as exc:
+        raise InvalidInputError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    stopping = []
+
+    def on_signal(signum, frame):  # finish the current frame, close the logs, then leave
+        stopping.append(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    estimator = str(getattr(session.estimator, "name", args.estimator))
+    print(f"needle-opt serve: OpenIGTLink on {server.host}:{server.port}; {session.name} with the {estimator} ({args.estimator}) on {args.plan} "
+          f"({plan.length:.1f} mm); waiting for TRANSFORM {'NeedleTip'!r} frames", flush=True)
+    try:
+        summary = server.serve(stop=lambda: bool(stopping), idle_timeout=args.idle_timeout, keep_serving=args.keep_serving)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    last = summary.last
+    where = "" if last is None else (f"; last estimate {last.estimated_error:.2f} mm from the path, "
+                                     f"{float(np.linalg.norm(last.estimate.position - plan.target)):.2f} mm from the target")
+    print(f"{summary.frames} frames from {summary.connections} connection(s): {summary.commands} commands, {summary.held} held; "
+          f"compute median {summary.compute_ms_median:.2f} ms; {summary.ended or 'interrupted'}{where}")
+    if args.out:
+        print(f"wrote {FilePath(args.out) / 'serve.jsonl'} (every frame and reply) and {FilePath(args.out) / 'trials.csv'} "
+              f"(see it in 3D: needle-opt view {args.plan} --trials {args.out})")
+    if stopping:
+        return 128 + stopping[0]
+    return 0 if summary.ended == "done" else 1
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -586,6 +674,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
+    calibration = _calibration(args)
+    if args.estimator is None:
+        args.estimator = "switch" if calibration is None else "calibrated"
+    if (args.estimator == "calibrated") != (calibration is not None):
+        raise InvalidInputError("--estimator calibrated needs --needle FILE (needle-opt calibrate writes one)" if calibration is None
+                                else f"--needle {args.needle} starts the loop from the calibration: use --estimator calibrated (the default with --needle), not {args.estimator}")
+    args.needle = None  # the plan's needle stays the nominal one: the calibration is referred to it
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     warning = _follow_warning(plan, source)
@@ -595,6 +690,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
         estimator=args.estimator,
+        calibration=calibration,
     )
     controller = _controller(args.controller, plan, args)
     seeds = range(args.trials)
@@ -603,32 +699,45 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    _write_trials_csv(out / "trials.csv", trials)
+    from needle_opt.app.trials_csv import write_trials_csv
+
+    write_trials_csv(out / "trials.csv", trials)
     _write_metrics_csv(out / "metrics.csv", trials)
+    from needle_opt.loop.calibrate import write_record_file
+
+    write_record_file(out, plan, measurement_sigma=max(config.sensor.noise, 1e-3), entry_position_sigma=config.initial_position_sigma,
+                      entry_heading_sigma=config.initial_heading_sigma, entry_roll_sigma=config.initial_roll_sigma, plant_model=config.plant.model)
     _figure_backend()
     from needle_opt.app.plotting import trial_figure
 
     _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), out / "trial.png")
-    print(f"wrote {out / 'trials.csv'} (time series of every trial), {out / 'metrics.csv'}, {out / 'trial.png'}; "
+    print(f"wrote {out / 'trials.csv'} (time series and commands of every trial), {out / 'metrics.csv'}, {out / 'record.toml'}, {out / 'trial.png'}; "
           f"see them in 3D: needle-opt view PLAN --trials {out}")
     print(args.progress.done())
     return 0
 
 
-def _write_trials_csv(file: FilePath, trials) -> None:
-    """Every trial's time series, one row per sensing instant, units in the header."""
-    import numpy as np
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import math
 
-    blocks = [
-        np.column_stack([np.full(len(t.inserted), k), t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors])
-        for k, t in enumerate(trials)
-    ]
-    header = (
-        "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame)\n"
-        "trial,inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
-        "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
-    )
-    np.savetxt(file, np.vstack(blocks), delimiter=",", header=header, comments="", fmt="%.10g")
+    from needle_opt.estimation.calibration import load_needle
+    from needle_opt.loop.calibrate import calibrate, read_records
+
+    records = [record for directory in args.records for record in read_records(directory)]
+    prior = load_needle(args.prior) if args.prior else None
+    with args.progress.stage(f"calibration ({len(records)} insertion(s))"):
+        calibration = calibrate(records, prior=prior)
+    c = calibration
+    print(f"calibrated from {len(records)} insertion(s) in scene {c.scene_name!r}{' and the prior ' + args.prior if prior else ''}: {c.frames} frames, "
+          f"{c.rejected_frames} left out as spurious, residual RMS {c.residual_rms:.2f} mm per axis")
+    print(f"curvature scale {c.curvature_scale:.3f} ± {c.curvature_scale_sigma:.3f} (kappa_max {c.effective_max_curvature:.5g} 1/mm = 1/{1.0 / c.effective_max_curvature:.4g})")
+    print(f"torsional lag {math.degrees(c.torsional_lag):.1f}° ± {math.degrees(c.torsional_lag_sigma):.1f}° (correlation with the scale {c.correlation:+.2f})")
+    if not c.converged:
+        print(f"warning: the fit stopped before converging ({c.message})")
+    c.save(args.out)
+    print(f"wrote {args.out} (use it with --needle {args.out} in simulate and plan)")
+    print(args.progress.done())
+    return 0
 
 
 def _write_metrics_csv(file: FilePath, trials) -> None:
@@ -644,32 +753,163 @@ def _write_metrics_csv(file: FilePath, trials) -> None:
         writer.writerows(rows)
 
 
+SERVE_PROTOCOL = """protocol (OpenIGTLink; units mm, rad, 1/mm; coordinates: the plan's scene frame, RAS for Slicer scenes):
+  client -> server  TRANSFORM 'NeedleTip': 4x4 tip pose, only the translation is used; once at the
+                    entry, then once after each executed command; header timestamps must increase
+  server -> client  STRING 'NeedleCommand' for every NeedleTip, JSON:
+                    {"step", "theta", "length", "curvature", "duty_cycle", "status", "inserted", "compute_ms"[, "reason"]}
+                    status: continue (execute it, then send a frame), done (plan length inserted),
+                    stop (see reason), hold (frame not used: not finite, out of order, after the end;
+                    do not move, send the next frame)
+  server -> all     TRANSFORM 'NeedleTipEstimate': the estimator's tip pose after each frame
+  Clients may disconnect and reconnect; the insertion goes on. The server exits when the insertion
+  has ended and no client is connected (exit code 0 after done, 1 after stop).
+  Logs: OUT/serve.jsonl (every frame and reply), OUT/trials.csv (view it: needle-opt view PLAN --trials OUT)."""
+
+
+def _port(text: str) -> int:
+    value = _integer(text, 0, "a TCP port number")
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"must be <= 65535, got {text}")
+    return value
+
+
 STUDIES = {
     "table1": "studies.table1_planner",
     "table2": "studies.table2_lookahead",
     "controllers": "studies.compare_controllers",
     "smoothing": "studies.smoothing_effect",
+    "convergence": "studies.adaptive_convergence",
+    "odds": "studies.validate_odds",
     "mni": "studies.mni_scene",
+    "calibration": "studies.calibration",
 }
 
 
 STUDY_HELP = {
     "table1": "planner success and time (the paper's Table 1) and a goal-bias / step-length sweep",
     "table2": "look-ahead path following (the paper's Table 2)",
-    "controllers": "look-ahead law vs MPC, nominal and under faults",
+    "controllers": "look-ahead law vs MPC, nominal and under faults (--adaptive: learning the needle and replanning)",
     "smoothing": "what smoothing changes in RRT plans (length, curvature, clearance)",
+    "convergence": "how fast the needle-learning filter finds the needle's curvature scale and torsional lag",
+    "odds": "a plan's predicted success probability against fresh simulated insertions",
     "mni": "plan, smooth and steer in the MNI-template brain (needs needle-opt[anatomy])",
+    "calibration": "how well one recorded insertion calibrates the needle in the tissue, and what the loop gains from it",
+    "all": "every study (the list: needle-opt study all --help): regenerates every results page and figure (docs/results/)",
 }
 
+#: What ``needle-opt study all`` runs, in order: (run name, study, the study's options). Each run
+#: writes one results page; the runs on the MNI-template brain need the anatomy extra. Every study
+#: runs at its default size except two of the controller study's: the learning / replanning
+#: comparison on 8 paths x 10 trials (its 142 cells on the default 22 paths x 20 trials are
+#: 62 480 trials, hours on a workstation) and the MNI brain on 12 paths x 10 trials.
+ALL_RUNS = (
+    ("table1", "table1", ()),
+    ("table1-mni", "table1", ("--scene", "mni")),
+    ("table2", "table2", ()),
+    ("smoothing", "smoothing", ()),
+    ("controllers", "controllers", ()),
+    ("adaptive", "controllers", ("--adaptive", "--trials", "10", "--targets", "6")),
+    ("controllers-mni", "controllers", ("--scene", "mni", "--trials", "10", "--targets", "10")),
+    ("convergence", "convergence", ()),
+    ("odds", "odds", ()),
+    ("mni", "mni", ()),
+    ("calibration", "calibration", ()),
+)
+#: ``study all --quick``: the smallest sizes, to check the whole pipeline in minutes (not results).
+QUICK_OPTIONS = {
+    "table1": ("--trials", "1", "--sweep-trials", "0"),
+    "table1-mni": ("--trials", "1", "--sweep-trials", "0", "--no-figures"),
+    "table2": ("--trials", "1"),
+    "smoothing": ("--trials", "1", "--no-ablation"),
+    "controllers": ("--trials", "1", "--targets", "0", "--faults", "nominal"),
+    "adaptive": ("--trials", "1", "--targets", "0", "--faults", "nominal", "--loops", "EKF,adaptive"),
+    "controllers-mni": ("--trials", "1", "--targets", "0", "--faults", "nominal"),
+    "convergence": ("--trials", "1"),
+    "odds": ("--n", "2", "--plans", "A"),
+    "mni": ("--trials", "1", "--workers", "1", "--no-figure"),
+    "calibration": ("--records", "2", "--trials", "2", "--targets", "0"),
+}
+_MNI_RUNS = ("table1-mni", "controllers-mni", "mni")
 
-def run_study(name: str, argv: Sequence[str], progress) -> int:
+
+def _all_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="needle-opt study all",
+        description="Run every study, one after the other, at its default size (the sizes of two controller runs are "
+        "in the list below), and regenerate every results page "
+        "and figure (docs/results/ of a source checkout) and the README's headline tables. Trials resume from OUT/*.jsonl after an interruption.",
+        epilog="runs: " + "; ".join(f"{name}: needle-opt study {study} {' '.join(options)}".rstrip() for name, study, options in ALL_RUNS),
+    )
+    parser.add_argument("--out", default="results", help="output folder of every study (default: %(default)s)")
+    parser.add_argument("--pages", default=None, help="folder of the results pages (default: $NEEDLE_OPT_PAGES if set, else docs/results of the source checkout)")
+    parser.add_argument("--workers", type=_count, default=None, help="processes of the studies that run in parallel (default: all cores)")
+    parser.add_argument("--only", default=None, metavar="RUNS", help="comma-separated subset of the runs (names in the list below)")
+    parser.add_argument("--quick", action="store_true", help="the smallest sizes, to check the pipeline in minutes: the pages go to OUT/pages unless --pages is given, never over the results pages")
+    return parser
+
+
+def _override(options: Sequence[str], changes: Sequence[str]) -> list[str]:
+    """``options`` with each option that ``changes`` sets replaced by it (``--trials 10`` and
+    ``--trials 1`` give ``--trials 1``): the command on a results page is the one that ran."""
+    changed = {token for token in changes if token.startswith("--")}
+    kept, index = [], 0
+    while index < len(options):
+        token = options[index]
+        takes_value = index + 1 < len(options) and not options[index + 1].startswith("--")
+        if token in changed:
+            index += 2 if takes_value else 1
+            continue
+        kept.append(token)
+        index += 1
+    return kept + list(changes)
+
+
+def run_all_studies(argv: Sequence[str], progress) -> int:
+    """``needle-opt study all``: every run of :data:`ALL_RUNS`, each writing its results page."""
+    import importlib
+
+    args = _all_parser().parse_args(list(argv))
+    names = [name for name, _, _ in ALL_RUNS]
+    chosen = names if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
+    unknown = [n for n in chosen if n not in names]
+    if unknown:
+        raise InvalidInputError(f"--only: unknown run(s) {unknown}; choose from {names}")
+    if args.quick and args.pages is None:
+        args.pages = str(FilePath(args.out) / "pages")  # a smoke test never overwrites the results of a full run
+    if any(n in _MNI_RUNS for n in chosen):
+        from needle_opt.world.scenes import require_anatomy
+
+        require_anatomy("the MNI-brain runs of 'study all'; leave them out with --only")
+    for name, study, options in ALL_RUNS:
+        if name not in chosen:
+            continue
+        argv_study = _override(options, QUICK_OPTIONS[name]) if args.quick else list(options)
+        argv_study += ["--out", args.out]
+        if args.pages is not None:
+            argv_study += ["--pages", args.pages]
+        parser = importlib.import_module(STUDIES[study]).build_parser()
+        if args.workers is not None and "--workers" not in argv_study and any("--workers" in a.option_strings for a in parser._actions):
+            argv_study += ["--workers", str(args.workers)]
+        print(f"== needle-opt study {study} {' '.join(argv_study)}", flush=True)
+        run_study(study, argv_study, progress, closing=False)
+    print(progress.done())
+    return 0
+
+
+def run_study(name: str, argv: Sequence[str], progress, closing: bool = True) -> int:
     """``needle-opt study NAME [options]``: the study parses its own options (``--help`` lists them)."""
     import importlib
     import logging
 
+    if name == "all":
+        return run_all_studies(argv, progress)
+
     try:
         module = importlib.import_module(STUDIES[name])
     except ModuleNotFoundError as exc:
+        if exc.name in ("nibabel", "nilearn", "trimesh"):
+            raise InvalidInputError(f"{exc.name} is not installed (study {name}): install the anatomy extra with pip install 'needle-opt[anatomy]'") from None
         raise InvalidInputError(f"study {name!r} needs the studies package of a source install ({exc})") from None
     argv = [a for a in argv if a != "--"]  # 'study NAME -- OPTIONS' (the old form) still works
     _figure_backend()
@@ -684,7 +924,8 @@ def run_study(name: str, argv: Sequence[str], progress) -> int:
         return 0
     with progress.stage(f"study {name}"):
         module.main(list(argv), prog=f"needle-opt study {name}")
-    print(progress.done())
+    if closing:
+        print(progress.done())
     return 0
 
 
@@ -692,10 +933,22 @@ def cmd_study(args: argparse.Namespace) -> int:
     return run_study(args.name, args.options, args.progress)
 
 
-def cmd_view(args: argparse.Namespace) -> int:
-    from needle_opt.app.view import view
+def _surface_note(scene) -> None:
+    """One line on stderr when label-map surfaces will be voxel blocks (scikit-image missing)."""
+    import importlib.util
 
-    out = view(args.source, trials=args.trials, seed_path=args.seed_plan, out=args.out)
+    from needle_opt.world.shapes.labelmap import LabelMap
+
+    if any(isinstance(o, LabelMap) for o in scene.obstacles) and importlib.util.find_spec("skimage") is None:
+        print("note: scikit-image is not installed, so label maps are drawn as voxel blocks; for smooth surfaces: pip install 'needle-opt[anatomy]'", file=sys.stderr)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from needle_opt.app.view import _load_plan_or_scene, view
+
+    scene, plan = _load_plan_or_scene(args.source)
+    _surface_note(scene)
+    out = view(scene if plan is None else plan, trials=args.trials, seed_path=args.seed_plan, out=args.out)
     print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
     return 0
 
@@ -722,6 +975,32 @@ def cmd_scene_check(args: argparse.Namespace) -> int:
     scene = _load(args.file)
     print(f"{args.file or 'embedded DBS scene'}: valid")
     _print_summary(scene)
+    return 0
+
+
+def cmd_scene_from_slicer(args: argparse.Namespace) -> int:
+    from needle_opt.app.slicer import scene_from_slicer
+
+    names = [n.strip() for n in args.obstacles.split(",") if n.strip()]
+    scene = scene_from_slicer(args.segmentation, names, args.markups, args.entry, args.target, entry_radius=args.entry_radius, dilate_mm=args.dilate)
+    out = FilePath(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    scene.to_toml(out)
+    print(f"wrote {out} (segments {', '.join(names)} of {args.segmentation} as obstacles, RAS mm)")
+    _print_summary(scene)
+    return 0
+
+
+def cmd_export_slicer(args: argparse.Namespace) -> int:
+    from needle_opt.app.slicer import export_slicer
+    from needle_opt.plan import load_plan
+
+    plan = load_plan(args.plan)
+    _surface_note(plan.scene)
+    written = export_slicer(plan, args.out, spacing=args.spacing)
+    print(f"wrote {len(written)} files to {args.out} in LPS (as Slicer writes them): the plan as a Markups Curve (plan.mrk.json), "
+          f"entry and target (entry_target.mrk.json), {len(plan.scene.obstacles)} obstacle model(s) in models/ and the needle tube (needle.vtk); "
+          "drag them into 3D Slicer over the patient's images")
     return 0
 
 
@@ -754,6 +1033,14 @@ def _integer(text: str, low: int, kind: str) -> int:
     if value < low:
         raise argparse.ArgumentTypeError(f"must be >= {low}, got {text}")
     return value
+
+
+def _vector3(text: str) -> tuple[float, float, float]:
+    """Three finite numbers separated by commas (mm or a direction)."""
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"must be three numbers X,Y,Z, got {text!r}")
+    return tuple(_number(p.strip()) for p in parts)  # type: ignore[return-value]
 
 
 def _seed(text: str) -> int:
@@ -794,7 +1081,7 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     from rrt import planners
 
     parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
-    parser.add_argument("--planner", choices=list(planners()), default="rrt", help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: %(default)s)")
+    parser.add_argument("--planner", choices=list(planners()), default=None, help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: rrt, or fixed-start with --start)")
     _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
@@ -834,6 +1121,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write a self-contained plan file (TOML: needle, scene, target, entry, triplets with duty cycles).")
     plan.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
     _add_plan_options(plan)
+    plan.add_argument("--start", type=_vector3, default=None, metavar="X,Y,Z", help="plan from this tip position (mm) instead of the entry zone, with the fixed-start lattice search; exit code 3 when no plan exists (proved)")
+    plan.add_argument("--heading", type=_vector3, default=None, metavar="DX,DY,DZ", help="insertion direction at --start (default: towards the target)")
     plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
@@ -841,6 +1130,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_odds_options(plan)
     plan.add_argument("--candidates", type=_count, default=1, metavar="K", help="make K candidates (RRT seeds, each smoothed) and keep the one with the best predicted odds (--odds N trials each, default 20)")
     plan.add_argument("--budget", type=_positive, default=None, metavar="S", help="with --candidates: start no new candidate after S seconds")
+    plan.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): plan with its kappa_max times the calibrated scale, and start the --odds loop from it")
     plan.set_defaults(func=cmd_plan)
 
     smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
@@ -874,13 +1164,48 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
-    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
-    simulate.add_argument("--estimator", choices=list(estimator_kinds), default="switch",
-                          help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: %(default)s, the library default)")
+    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip torsional backlash, deg, 0 to 180 (the API: PlantOptions.torsional_lag, rad) (default: %(default)s)")
+    simulate.add_argument("--estimator", choices=list(estimator_kinds), default=None,
+                          help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: switch, the library default; calibrated with --needle)")
+    simulate.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): the loop starts from its curvature scale and lag")
     simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
+
+    calibrate = sub.add_parser(
+        "calibrate",
+        help="estimate the needle's curvature scale and torsional lag from recorded insertions",
+        description="Fit the curvature scale and the torsional lag (with the entry pose as nuisance) to whole recorded insertions "
+        "(directories written by 'simulate --out': record.toml + trials.csv with commands), by maximum a posteriori over every frame; "
+        "prints the estimates with their standard deviations and writes a needle file for --needle.",
+    )
+    calibrate.add_argument("records", nargs="+", metavar="RECORD_DIR", help="record directories (every trial in them is one insertion; all of one needle and one scene)")
+    calibrate.add_argument("--prior", default=None, metavar="FILE", help="an earlier needle file of the same needle and tissue, fused with the new records")
+    calibrate.add_argument("--out", default="needle.toml", help="needle file to write (default: %(default)s)")
+    calibrate.set_defaults(func=cmd_calibrate)
+
+    serve = sub.add_parser(
+        "serve",
+        help="steer a real needle live over OpenIGTLink (tracker + robot)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Follow PLAN live: an OpenIGTLink server (needs needle-opt[igt]) that fuses tracker frames in the estimator and answers each with the "
+        "controller's next command, the closed loop of 'simulate' with a real tracker and robot.",
+        epilog=SERVE_PROTOCOL,
+    )
+    serve.add_argument("plan", help="plan file (TOML) to follow, in its own scene with its own needle")
+    serve.add_argument("--port", type=_port, default=18944, help="TCP port, 0 = any free port (default: %(default)s, the OpenIGTLink port)")
+    serve.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: %(default)s, this machine only)")
+    serve.add_argument("--controller", choices=list(controller_kinds), default="lookahead", help=f"controller, by kind (every controller in mpc/): {_kinds_help(controller_kinds)} (default: %(default)s)")
+    serve.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
+    serve.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
+    serve.add_argument("--estimator", choices=list(estimator_kinds), default="switch",
+                       help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: %(default)s)")
+    serve.add_argument("--noise", type=_positive, default=1.0, help="tracker noise sigma per axis in mm, for the estimator (default: %(default)s)")
+    serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl and trials.csv (default: %(default)s)")
+    serve.add_argument("--idle-timeout", type=_positive, default=None, metavar="S", help="give up after S seconds without a frame (default: wait)")
+    serve.add_argument("--keep-serving", action="store_true", help="keep answering (hold) after the insertion ended, until interrupted")
+    serve.set_defaults(func=cmd_serve)
 
     study = sub.add_parser(
         "study",
@@ -889,7 +1214,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Trials run in parallel and resume from OUT/*.jsonl after an interruption.",
         epilog="studies: " + "; ".join(f"{k}: {v}" for k, v in STUDY_HELP.items()),
     )
-    study.add_argument("name", choices=sorted(STUDIES), help="which study")
+    study.add_argument("name", choices=sorted(STUDIES) + ["all"], help="which study ('all': every study, every results page)")
     study.add_argument("options", nargs=argparse.REMAINDER, help="the study's options (see needle-opt study NAME --help)")
     study.set_defaults(func=cmd_study)
 
@@ -898,10 +1223,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="write an interactive 3D view (one HTML file)",
         description="Write one self-contained HTML file (opens offline in any browser): the scene's obstacles (named on hover), "
         "entry zone and target, the plan as a tube of the needle's radius, an optional RRT seed, and the true and estimated "
-        "tip trajectories of simulated trials; every item toggles from the legend.",
+        "tip trajectories of simulated trials (or the tracked and estimated tip of a live insertion from 'serve'); every item toggles from the legend.",
     )
     view.add_argument("source", metavar="PLAN_OR_SCENE", help="a plan file (from 'plan' or 'smooth') or a scene TOML file")
-    view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' output directory or its trials CSV")
+    view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' or 'serve' output directory or its trials CSV")
     view.add_argument("--seed-plan", metavar="PLAN", default=None, help="the RRT seed plan file the plan was smoothed from (drawn dashed)")
     view.add_argument("--out", default="view.html", help="output HTML file (default: %(default)s)")
     view.set_defaults(func=cmd_view)
@@ -922,6 +1247,36 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--side", choices=["left", "right"], default="left", help="hemisphere of the STN target (default: %(default)s)")
     build.add_argument("--out", default="mni_scene", help="output folder (default: %(default)s)")
     build.set_defaults(func=cmd_scene_build)
+    slicer_in = scene_sub.add_parser(
+        "from-slicer",
+        help="make a scene from a 3D Slicer segmentation and markups",
+        description="Make a scene (RAS mm) from a 3D Slicer segmentation (.seg.nrrd: segments by name, LPS or RAS space, any direction matrix) "
+        "and a Markups fiducial file (.mrk.json) holding the entry and target points; the workspace is the image's extent. "
+        "Needs needle-opt[anatomy].",
+    )
+    slicer_in.add_argument("--segmentation", required=True, help="Slicer segmentation file (.seg.nrrd)")
+    slicer_in.add_argument("--obstacles", required=True, help="comma-separated segment names to avoid, e.g. \"caudate,ventricle\"")
+    slicer_in.add_argument("--markups", required=True, help="Slicer markups file (.mrk.json) with the entry and target control points")
+    slicer_in.add_argument("--entry", required=True, help="control-point label of the entry point (centre of the entry zone)")
+    slicer_in.add_argument("--target", required=True, help="control-point label of the target")
+    slicer_in.add_argument("--entry-radius", type=_positive, default=5.0, help="radius of the spherical entry zone in mm (default: %(default)s)")
+    slicer_in.add_argument("--dilate", type=float, default=0.0, help="safety growth of every obstacle in mm (default: %(default)s)")
+    slicer_in.add_argument("--out", default="scene.toml", help="output scene file (default: %(default)s)")
+    slicer_in.set_defaults(func=cmd_scene_from_slicer)
+
+    export = sub.add_parser("export", help="export a plan for other software", description="Export a plan for other software.")
+    export_sub = export.add_subparsers(dest="export_command", metavar="TARGET", required=True)
+    slicer_out = export_sub.add_parser(
+        "slicer",
+        help="write a plan as 3D Slicer markups and models",
+        description="Write a plan for 3D Slicer, all in LPS: the path as a Markups Curve (control points at most --spacing mm apart along the exact arcs), "
+        "entry and target as a Markups Fiducial, one surface model per obstacle (label maps and segmentations by marching cubes; "
+        "legacy VTK with SPACE=LPS in the header) and the needle as a tube model.",
+    )
+    slicer_out.add_argument("plan", help="plan file (TOML)")
+    slicer_out.add_argument("--out", default="slicer", help="output folder (default: %(default)s)")
+    slicer_out.add_argument("--spacing", type=_positive, default=1.0, help="largest arc length between curve control points in mm (default: %(default)s)")
+    slicer_out.set_defaults(func=cmd_export_slicer)
     return parser
 
 
@@ -938,7 +1293,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     progress = Progress(age=process_age() if argv is None else 0.0)
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        if len(argv) >= 2 and argv[0] == "study" and argv[1] in STUDIES:
+        if len(argv) >= 2 and argv[0] == "study" and (argv[1] in STUDIES or argv[1] == "all"):
             # the study owns its options (and their --help); nothing of them is parsed here
             return run_study(argv[1], argv[2:], progress)
         parser = build_parser()

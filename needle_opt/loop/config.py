@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, replace
 from needle_opt._validation import as_array, as_float, strict_options
 from needle_opt.errors import OptionsError
 from needle_opt.estimation import AdaptiveOptions, EKFOptions, estimators
+from needle_opt.estimation.calibration import Calibration
 from needle_opt.loop.plant import PlantOptions
 from needle_opt.loop.replanning import ReplanPolicy
 from needle_opt.loop.sensor import SensorOptions
@@ -68,8 +69,8 @@ class SimConfig:
         filter alone), whose :class:`~needle_opt.estimation.NeedleEstimate` lets the
         controllers use the estimated κ and roll once the data show the needle is off-nominal
         (``needle_filter.model_selection``; ``"grid"`` runs
-        :class:`~needle_opt.estimation.CurvatureScaleBank` instead). False: the plain pose EKF,
-        exactly as before the switch existed.
+        :class:`~needle_opt.estimation.CurvatureScaleBank` instead). False: the plain pose EKF
+        (the paper's loop).
     needle_filter : AdaptiveOptions
         Priors and random walks of the needle parameters (its ``pose`` part is replaced by
         :meth:`filter_options`, as for the plain EKF).
@@ -81,6 +82,16 @@ class SimConfig:
         the core never imports a planner. False: follow the one plan, exactly as before.
     replan_policy : ReplanPolicy
         When to replan (margins, cooldown, largest number of replans).
+    calibration : Calibration or None
+        The needle calibrated in this tissue (:func:`~needle_opt.estimation.calibration.calibrate`,
+        a needle file from ``needle-opt calibrate``): the loop's prior. With ``estimator=None`` it
+        selects :class:`~needle_opt.estimation.calibration.CalibratedScaleBank` (kind
+        ``"calibrated"``: the grid bank centred on the calibrated scale with its width, the
+        calibrated lag applied), whatever ``adaptive`` says, and controllers use the calibrated κ
+        and lag through its estimate. It belongs to the loop, not to :class:`~needle_opt.Needle`:
+        the needle is the instrument (what plans record and compare bit for bit), the calibration
+        how it behaves in one tissue, with an uncertainty. A calibration of another needle radius
+        or spin length, or made in another scene, is an :class:`OptionsError` naming the field.
     clearance_tolerance : float
         Accuracy of the collision judge, mm (> 0, <= 0.005): ``min_clearance`` is never above the
         true minimum and at most this below it; contact closer than this counts as a collision.
@@ -106,8 +117,13 @@ class SimConfig:
     needle_filter: AdaptiveOptions = field(default_factory=AdaptiveOptions)
     replan: bool = False
     replan_policy: ReplanPolicy = field(default_factory=ReplanPolicy)
+    calibration: Calibration | None = None
 
     def __post_init__(self) -> None:
+        if self.calibration is not None and not isinstance(self.calibration, Calibration):
+            raise OptionsError(f"calibration must be a needle_opt.Calibration or None, got {type(self.calibration).__name__}")
+        if self.estimator == "calibrated" and self.calibration is None:
+            raise OptionsError("estimator 'calibrated' needs SimConfig(calibration=...) (needle_opt.calibrate, or a needle file from needle-opt calibrate)")
         for name, kind in (("needle_filter", AdaptiveOptions), ("replan_policy", ReplanPolicy)):
             if not isinstance(getattr(self, name), kind):
                 raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
@@ -136,10 +152,12 @@ class SimConfig:
 
     def estimator_kind(self) -> str:
         """The ``kind`` of the trial's estimator: ``estimator``, or what ``adaptive`` and
-        ``needle_filter`` choose (``"ekf"``; ``"learning"`` without a model bank; else the
-        ``model_selection``: ``"switch"``, ``"mixture"`` or ``"grid"``)."""
+        ``needle_filter`` choose (``"calibrated"`` with a ``calibration``; ``"ekf"``; ``"learning"``
+        without a model bank; else the ``model_selection``: ``"switch"``, ``"mixture"`` or ``"grid"``)."""
         if self.estimator is not None:
             return self.estimator
+        if self.calibration is not None:
+            return "calibrated"
         if not self.adaptive:
             return "ekf"
         return self.needle_filter.model_selection if self.needle_filter.model_bank else "learning"
