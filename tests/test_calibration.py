@@ -132,11 +132,13 @@ def test_records_of_another_needle_or_scene_are_refused_naming_the_field(plan):
     b = dataclasses.replace(a, plan=Plan(plan.entry, plan.triplets, other, plan.target, plan.scene), source="b")
     with pytest.raises(InvalidInputError, match="needle radius 0.6"):
         calibrate([a, b])
-    moved = plan.scene.with_target(plan.scene.target + np.array([0.0, 0.5, 0.0]))
+    retargeted = plan.scene.with_target(plan.scene.target + np.array([0.0, 0.5, 0.0]))  # same tissue, another target
+    assert Calibration(plan.needle, 0.9, 0.05, scene_digest=plan.scene.anatomy_digest).check_scene(retargeted) is None
+    moved = dataclasses.replace(plan.scene, obstacles=plan.scene.obstacles[:-1])  # another anatomy
     c = dataclasses.replace(a, plan=Plan(plan.entry, plan.triplets, plan.needle, plan.target, moved), source="c")
     with pytest.raises(InvalidInputError, match="field 'scene'"):
         calibrate([a, c])
-    calibration = Calibration(plan.needle, 0.9, 0.05, scene_digest=moved.digest, scene_name="moved")
+    calibration = Calibration(plan.needle, 0.9, 0.05, scene_digest=moved.anatomy_digest, scene_name="moved")
     with pytest.raises(OptionsError, match="field 'scene'"):
         simulate(None, plan, _Steer(), SimConfig(calibration=calibration), rng=np.random.default_rng(0))
     with pytest.raises(OptionsError, match="radius"):
@@ -150,7 +152,7 @@ def test_records_of_another_needle_or_scene_are_refused_naming_the_field(plan):
 
 
 def test_needle_file_round_trip_and_bad_files(tmp_path, plan):
-    c = Calibration(plan.needle, 0.8123456789, 0.0312, 0.51, 0.07, correlation=-0.3, scene_digest=plan.scene.digest, scene_name="dbs", records=2, frames=143, residual_rms=0.97)
+    c = Calibration(plan.needle, 0.8123456789, 0.0312, 0.51, 0.07, correlation=-0.3, scene_digest=plan.scene.anatomy_digest, scene_name="dbs", records=2, frames=143, residual_rms=0.97)
     c.save(tmp_path / "n.toml")
     again = load_needle(tmp_path / "n.toml")
     assert again == c and Calibration.load(tmp_path / "n.toml") == c
@@ -198,7 +200,7 @@ def test_calibrated_bank_applies_the_lag_as_the_plant_does(plan):
 
 
 def test_simulate_with_a_calibration_runs_the_calibrated_bank(plan):
-    calibration = Calibration(plan.needle, 0.8, 0.04, 0.0, 0.05, scene_digest=plan.scene.digest)
+    calibration = Calibration(plan.needle, 0.8, 0.04, 0.0, 0.05, scene_digest=plan.scene.anatomy_digest)
     seen = {}
 
     class Spy:

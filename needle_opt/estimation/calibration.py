@@ -60,7 +60,8 @@ class Calibration:
     correlation : float
         Correlation of the two estimates, in (-1, 1).
     scene_digest : str
-        Digest of the scene (the tissue) the records were made in ("" when unknown).
+        Anatomy digest of the scene (the tissue: workspace, entry zone and obstacles, not the
+        target) the records were made in ("" when unknown); plans to any target in it may use it.
     scene_name : str
     records, frames : int
         How many insertions and measured frames the calibration rests on.
@@ -142,10 +143,10 @@ class Calibration:
 
     def check_scene(self, scene: Any, where: str = "the plan") -> None:
         """:class:`OptionsError` when ``scene`` is not the tissue this calibration was made in."""
-        if self.scene_digest and getattr(scene, "digest", None) != self.scene_digest:
+        if self.scene_digest and getattr(scene, "anatomy_digest", None) != self.scene_digest:
             raise OptionsError(
                 f"the calibration was made in scene {self.scene_name!r} ({self.scene_digest[:12]}) but {where} is in scene "
-                f"{getattr(scene, 'name', '?')!r} ({str(getattr(scene, 'digest', ''))[:12]}): field 'scene' differs; calibrate in this tissue")
+                f"{getattr(scene, 'name', '?')!r} ({str(getattr(scene, 'anatomy_digest', ''))[:12]}): field 'scene' differs; calibrate in this tissue")
 
     def describe(self) -> str:
         """One line: ``curvature scale 0.812 ± 0.031, torsional lag 29.1° ± 2.4° (1 record, 71 frames)``."""

@@ -355,10 +355,10 @@ def _check_same(records: Sequence[InsertionRecord]) -> None:
             a, b = getattr(first.plan.needle, f.name), getattr(record.plan.needle, f.name)
             if a != b:
                 raise InvalidInputError(f"{record.source} was made with another needle: needle {f.name} {b:.6g}, not {a:.6g} as in {first.source}")
-        if record.plan.scene.digest != first.plan.scene.digest:
+        if record.plan.scene.anatomy_digest != first.plan.scene.anatomy_digest:  # the tissue, whatever the target
             raise InvalidInputError(
-                f"{record.source} was made in another scene: field 'scene' is {record.plan.scene.name!r} ({record.plan.scene.digest[:12]}), "
-                f"not {first.plan.scene.name!r} ({first.plan.scene.digest[:12]}) as in {first.source}; a calibration holds for one tissue")
+                f"{record.source} was made in another scene: field 'scene' is {record.plan.scene.name!r} ({record.plan.scene.anatomy_digest[:12]}), "
+                f"not {first.plan.scene.name!r} ({first.plan.scene.anatomy_digest[:12]}) as in {first.source}; a calibration holds for one tissue")
         if record.plant_model != first.plant_model:
             raise InvalidInputError(f"{record.source} has plant_model {record.plant_model!r}, not {first.plant_model!r} as in {first.source}")
 
@@ -468,7 +468,7 @@ def calibrate(records: Any, *, prior: Calibration | None = None, gate: float = 2
         torsional_lag=float(x[1]),
         torsional_lag_sigma=float(sd[1]),
         correlation=float(np.clip(correlation, -0.999999, 0.999999)),
-        scene_digest=first.plan.scene.digest,
+        scene_digest=first.plan.scene.anatomy_digest,
         scene_name=first.plan.scene.name,
         records=len(expanded) + (prior.records if prior is not None else 0),
         frames=int(sum(int(np.count_nonzero(m)) for m in masks)) + (prior.frames if prior is not None else 0),
