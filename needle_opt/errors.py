@@ -7,11 +7,28 @@ but result objects with ``success=False``.
 
 from __future__ import annotations
 
-__all__ = ["InvalidInputError", "ScenarioError", "PathError", "OptionsError", "UnknownOptionError", "PlanningError"]
+import re
+
+__all__ = ["InvalidInputError", "ScenarioError", "PathError", "OptionsError", "UnknownOptionError", "PlanningError", "PluginError"]
+
+
+_NUMPY_SCALAR = re.compile(r"np\.(?:float|int|uint|complex|bool|str|bytes|longdouble|double|half|single)\w*\(([^()]*)\)")
+_NUMPY_BOOL = re.compile(r"np\.(True|False)_")
+
+
+def plain_message(text: str) -> str:
+    """``text`` with numpy's scalar reprs (``np.float64(0.5)``, ``np.True_``) written as plain
+    numbers and booleans: messages are for people, not for ``eval``."""
+    return _NUMPY_BOOL.sub(r"\1", _NUMPY_SCALAR.sub(r"\1", text))
 
 
 class InvalidInputError(ValueError):
     """Base class of every bad-input error in needle-opt (a :class:`ValueError`)."""
+
+    def __init__(self, *args: object) -> None:
+        if args and isinstance(args[0], str):
+            args = (plain_message(args[0]), *args[1:])
+        super().__init__(*args)
 
 
 class ScenarioError(InvalidInputError):
@@ -24,6 +41,11 @@ class PathError(InvalidInputError):
 
 class OptionsError(InvalidInputError):
     """An options/settings object holds an invalid value."""
+
+
+class PluginError(InvalidInputError):
+    """A plug-in (controller, estimator, replanner) returned something its protocol does not allow,
+    or raised; the message names the plug-in."""
 
 
 class PlanningError(RuntimeError):

@@ -2,15 +2,22 @@
 the needle, the target and the scene it was planned in, in one value.
 
 Files: :meth:`Plan.save` / :func:`load_plan` write and read a self-contained, versioned TOML file
-(needle, scene inline, target, entry, triplets with duty cycles) that round-trips bit for bit;
+(needle, scene inline, target, entry, triplets with duty cycles) that round-trips bit for bit. The
+file is tamper-evident as a whole: ``plan_digest`` is the sha256 of every other value in it
+(canonical JSON of the parsed TOML, so any field a later version adds is covered too), checked on
+load; a file without it, or whose content does not match it, is refused. A deliberate edit is
+re-signed with :func:`sign_plan_file` (``needle-opt sign FILE``), which checks the edited plan first;
 :meth:`Plan.to_csv` writes the robot's table (per step: bevel roll, length, curvature, duty cycle,
 spin length and the expected tip pose, with units in the header).
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 import math
+import os
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path as FilePath
@@ -27,7 +34,7 @@ from needle_opt.model.path import Path
 from needle_opt._files import parse_toml
 from needle_opt.world.scene import Scene, read_text_file, scene_from_dict
 
-__all__ = ["Plan", "load_plan", "PLAN_FORMAT", "PLAN_VERSION"]
+__all__ = ["Plan", "load_plan", "sign_plan_file", "plan_digest", "PLAN_FORMAT", "PLAN_VERSION"]
 
 PLAN_FORMAT = "needle-opt plan"
 PLAN_VERSION = 1
@@ -140,6 +147,19 @@ class Plan(FrozenState):
         kmax = self.needle.max_curvature
         return np.array([duty_cycle_from_curvature(min(t.curvature, kmax), kmax) for t in self.triplets])
 
+    @cached_property
+    def digest(self) -> str:
+        """Content hash (hex sha256) of the motion, needle, target and scene: equal for equal plans
+        (the key under which results of this plan are stored)."""
+        content = {
+            "entry": self.entry.as_vector().tolist(),
+            "triplets": [list(map(float, t)) for t in self.triplets],
+            "needle": self.needle.to_dict(),
+            "target": self.target.tolist(),
+            "scene": self.scene.digest,
+        }
+        return hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
     def with_scene(self, scene: Scene) -> "Plan":
         """The same motion in another (e.g. reloaded) scene."""
         return Plan(self.entry, self.triplets, self.needle, self.target, scene)
@@ -160,13 +180,13 @@ class Plan(FrozenState):
         }
 
     def to_toml(self, base_dir: FilePath | None = None) -> str:
-        """The plan file's text (see :meth:`save`)."""
-        return _toml.dumps(self.to_dict(base_dir))
+        """The plan file's text (see :meth:`save`), signed with its ``plan_digest``."""
+        return _signed_toml(self.to_dict(base_dir))
 
     def save(self, file: str | FilePath) -> str:
-        """Write the self-contained plan file (TOML) and return its text; :func:`load_plan` reads it."""
+        """Write the self-contained plan file (TOML) atomically and return its text; :func:`load_plan` reads it."""
         text = self.to_toml(FilePath(file).resolve().parent)
-        FilePath(file).write_text(text, encoding="utf-8")
+        _write_atomic(FilePath(file), text)
         return text
 
     def to_csv(self, file: str | FilePath | None = None) -> str:
@@ -184,15 +204,55 @@ class Plan(FrozenState):
             buf.write(f"{i}," + ",".join(repr(float(v)) for v in row) + "\n")
         text = buf.getvalue()
         if file is not None:
-            FilePath(file).write_text(text, encoding="utf-8")
+            _write_atomic(FilePath(file), text)
         return text
 
     def __repr__(self) -> str:
         return f"Plan({len(self.triplets)} steps, {self.length:.1f} mm, end error {self.end_error:.3g} mm, scene {self.scene.name!r} {self.scene.digest[:8]})"
 
 
-def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = None) -> Plan:
-    """Build a :class:`Plan` from the plan file's plain data."""
+def plan_digest(data: dict) -> str:
+    """sha256 of a plan file's parsed data without its ``plan_digest`` (canonical JSON: sorted keys,
+    exact floats), the value :meth:`Plan.save` records and :func:`load_plan` checks."""
+    body = {k: v for k, v in data.items() if k != "plan_digest"}
+    try:
+        text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=True, default=str)
+    except (TypeError, ValueError, RecursionError) as exc:
+        raise PathError(f"plan data cannot be hashed: {exc}") from None
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _signed_toml(data: dict) -> str:
+    """``data`` as TOML with its ``plan_digest`` (computed on the text as it reads back)."""
+    import tomllib
+
+    body = {k: v for k, v in data.items() if k != "plan_digest"}
+    digest = plan_digest(tomllib.loads(_toml.dumps(body)))
+    keys = list(body)
+    at = keys.index("version") + 1 if "version" in keys else 0
+    signed = dict([*list(body.items())[:at], ("plan_digest", digest), *list(body.items())[at:]])
+    return _toml.dumps(signed)
+
+
+def _write_atomic(file: FilePath, text: str) -> None:
+    """Write ``text`` to ``file`` through a temporary file and a rename: a failure or a kill
+    leaves the old file (or none), never a half-written one."""
+    import tempfile
+
+    directory = file.resolve().parent
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{file.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+        os.replace(tmp, file)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = None, *, check_digest: bool = True) -> Plan:
+    """Build a :class:`Plan` from the plan file's plain data (``check_digest``: refuse data whose
+    ``plan_digest`` is missing or does not match its content)."""
     if not isinstance(data, dict):
         raise PathError(f"{where} must be a table")
     if data.get("format") != PLAN_FORMAT:
@@ -200,7 +260,7 @@ def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = N
     version = data.get("version")
     if type(version) is not int or version != PLAN_VERSION:  # not True or 1.0, which equal 1
         raise PathError(f"{where} has plan format version {version!r}; this needle-opt reads version {PLAN_VERSION}")
-    allowed = {"format", "version", "units", "target", "scene_digest", "needle", "entry", "steps", "scene"}
+    allowed = {"format", "version", "plan_digest", "units", "target", "scene_digest", "needle", "entry", "steps", "scene"}
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise PathError(f"unknown key {unknown[0]!r} in {where} (allowed: {', '.join(sorted(allowed))})")
@@ -237,8 +297,16 @@ def plan_from_dict(data: Any, where: str = "plan", base_dir: FilePath | None = N
                 f"(eq. 3 gives {plan.duty_cycles[i]!r} for max_curvature {needle.max_curvature!r})"
             )
     digest = data.get("scene_digest")
+    if digest is None and check_digest:
+        raise PathError(f"missing key 'scene_digest' in {where}")
     if digest is not None and digest != scene.digest:
         raise PathError(f"{where}: the inline scene's digest {scene.digest[:12]} does not match the recorded scene_digest {str(digest)[:12]} (the file was edited)")
+    if check_digest:
+        recorded = data.get("plan_digest")
+        if recorded is None:
+            raise PathError(f"{where} has no plan_digest, so an edit cannot be told from the plan as written; if its content is what you mean, sign it: needle-opt sign FILE")
+        if not isinstance(recorded, str) or recorded != plan_digest(data):
+            raise PathError(f"{where} was edited after it was written (its content does not match plan_digest {str(recorded)[:12]}); if the edit was deliberate, re-sign it: needle-opt sign FILE")
     return plan
 
 
@@ -247,7 +315,27 @@ def _target(where: str, value: Any) -> np.ndarray:
 
 
 def load_plan(file: str | FilePath) -> Plan:
-    """Read a plan file written by :meth:`Plan.save` (an old CSV plan is refused with a clear message)."""
+    """Read a plan file written by :meth:`Plan.save` (an old CSV plan is refused with a clear message).
+
+    Raises
+    ------
+    PathError
+        The file is unreadable, malformed, or its content does not match its ``plan_digest``
+        (edited by hand: re-sign a deliberate edit with :func:`sign_plan_file`).
+    """
+    return _read_plan(file, check_digest=True)
+
+
+def sign_plan_file(file: str | FilePath) -> Plan:
+    """Re-sign a deliberately edited plan file: check the plan it holds (every rule of
+    :func:`load_plan` but the digests), then rewrite it with fresh ``scene_digest`` and
+    ``plan_digest``. Returns the plan."""
+    plan = _read_plan(file, check_digest=False)
+    plan.save(file)
+    return plan
+
+
+def _read_plan(file: str | FilePath, check_digest: bool) -> Plan:
     text = read_text_file(file, "plan file", PathError)
     if text.lstrip().startswith("# needle-opt plan v1"):
         raise PathError(
@@ -255,4 +343,6 @@ def load_plan(file: str | FilePath) -> Plan:
             "`needle-opt plan --out plan.toml` (or build one with needle_opt.Plan.from_path)"
         )
     data = parse_toml(text, f"plan file {str(file)!r}", PathError)
-    return plan_from_dict(data, f"plan file {str(file)!r}", FilePath(file).resolve().parent)
+    if not check_digest and isinstance(data, dict):
+        data = {k: v for k, v in data.items() if k not in ("plan_digest", "scene_digest")}
+    return plan_from_dict(data, f"plan file {str(file)!r}", FilePath(file).resolve().parent, check_digest=check_digest)

@@ -219,7 +219,9 @@ def test_rotated_anisotropic_affine_and_dilation(tmp_path):
     assert np.max(np.abs(error[in_grid])) <= obstacle.distance_error
     assert np.max(error) <= obstacle.distance_error  # beyond the grid: a lower bound
     ug = grown.grid.to_index(p)
-    outside = (cells > 2.5) & in_grid & np.all((ug >= 0) & (ug <= np.array(grown.grid.values.shape) - 1), axis=1)
+    # (nodes within the grown structure's error bound of it hold an interval's midpoint)
+    outside = (cells > 2.0 + 2.0 * grown.distance_error + 1.0) & in_grid & np.all((ug >= 0) & (ug <= np.array(grown.grid.values.shape) - 1), axis=1)
+    assert outside.sum() > 50
     np.testing.assert_allclose(grown.distance(p)[outside], obstacle.distance(p)[outside] - 2.0, atol=1e-5)
 
 
@@ -312,7 +314,8 @@ def test_grid_spline_derivatives_equal_casadis_differentiation_of_the_bspline():
 
 
 def test_grid_cache_round_trip(tmp_path):
-    values = np.random.default_rng(6).normal(size=(5, 6, 7))
+    nodes = 0.5 * np.stack(np.meshgrid(np.arange(5), np.arange(6), np.arange(7), indexing="ij"), axis=-1)
+    values = np.linalg.norm(nodes - [1.0, 1.2, 1.7], axis=-1) - 0.8 + np.random.default_rng(6).uniform(-0.1, 0.1, size=(5, 6, 7))
     grid = DistanceGrid(values, np.diag([0.5, 0.5, 0.5, 1.0]), 0.1, np.zeros(3), np.ones(3))
     grid.save(tmp_path / "g.npz")
     back = DistanceGrid.load(tmp_path / "g.npz")
@@ -380,7 +383,8 @@ def test_swept_checks_and_verification_on_image_obstacles(tmp_path):
     # grazing the label map: free only with the distance bound subtracted
     d = float(scene.obstacles[0].distance([[30.0, 0.0, 9.5]])[0])
     graze = Pose(np.array([0.0, 0.0, 9.5]), np.array([0.0, 0.0, 0.0, 1.0]))
-    assert scene.arc_is_free(graze, (0.0, 45.0, 0.0), needle=needle, margin=d - needle.radius - 0.7, method="fcl")
+    bound = scene.obstacles[0].distance_error
+    assert scene.arc_is_free(graze, (0.0, 45.0, 0.0), needle=needle, margin=d - needle.radius - bound - 0.2, method="fcl")
     assert not scene.arc_is_free(graze, (0.0, 45.0, 0.0), needle=needle, margin=d - needle.radius - 0.1, method="fcl")
     zone_scene = Scene(scene.workspace, scene.obstacles, Sphere([0.0, 0.0, 15.0], 1.0), [70.0, 0.0, 15.0])
     result = verify_plan(zone_scene, entry, [(0.0, 70.0, 0.0)], needle=needle, margin=1.0, target=zone_scene.target)

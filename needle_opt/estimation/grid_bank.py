@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from needle_opt._validation import as_array
+from needle_opt._validation import _fmt, as_array
 from needle_opt.estimation.learning import AdaptiveOptions, NeedleEstimate, _log_likelihood, command_triple
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.estimation.ekf import NeedleEKF, UpdateResult, pose_error
@@ -93,7 +93,7 @@ class CurvatureScaleBank:
         self.prior = prior / np.sum(prior)
         self.prior.setflags(write=False)
         self.members: list[NeedleEKF] = []
-        self.weights = self.prior.copy()
+        self._set_weights(self.prior.copy())
         self.last_update = UpdateResult(False, math.nan)
         self._detections: list = []
         self._cached: NeedleEstimate | None = None
@@ -104,7 +104,7 @@ class CurvatureScaleBank:
         if not isinstance(entry_pose, Pose):
             raise InvalidInputError(f"entry_pose must be a needle_opt.Pose, got {type(entry_pose).__name__}")
         self.members = [NeedleEKF(entry_pose, self.options.pose, covariance) for _ in self.scales]
-        self.weights = self.prior.copy()
+        self._set_weights(self.prior.copy())
         self.last_update = UpdateResult(False, math.nan)
         self._history: list[np.ndarray] = []  # the weights before each of the last frames
         self._detections = []
@@ -167,7 +167,7 @@ class CurvatureScaleBank:
                     onset = max(jump.onset, member._jumps._starts[0][0])
                     replayed = member._jumps.recover(onset, jump.displacement, jump.spread)
                     member.last_update = member.last_update._replace(accepted=replayed is not None and replayed.accepted, jump=True)
-            self.weights = self._history[0]
+            self._set_weights(self._history[0])
             self._history.clear()
             self._found = {}
         elif any(member.last_update.accepted for member in self.members):
@@ -178,7 +178,7 @@ class CurvatureScaleBank:
             with np.errstate(divide="ignore"):  # a candidate without prior weight stays at exactly 0
                 log_w = np.log(prior) + log_p
             w = np.exp(log_w - np.max(log_w))
-            self.weights = w / np.sum(w)
+            self._set_weights(w / np.sum(w))
         self.last_update = self.members[int(np.argmax(self.weights))].last_update._replace(jump=jumped)
         return self.estimate
 
@@ -196,6 +196,22 @@ class CurvatureScaleBank:
 
     @weights.setter
     def weights(self, value: np.ndarray) -> None:
+        # set from outside (a user, a study resuming a bank): a probability vector over the members
+        # or a clear refusal; NaN, negative or all-zero weights would make every estimate NaN
+        try:
+            w = np.array(value, dtype=float)
+        except (TypeError, ValueError):
+            raise InvalidInputError(f"CurvatureScaleBank.weights must be {len(self.scales)} non-negative numbers, got {_fmt(value)}") from None
+        if w.shape != (len(self.scales),):
+            raise InvalidInputError(f"CurvatureScaleBank.weights must have shape ({len(self.scales)},), one per candidate scale, got shape {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0.0):
+            raise InvalidInputError(f"CurvatureScaleBank.weights must be finite and >= 0, got {_fmt(w)}")
+        total = float(w.sum())
+        if not total > 0.0:
+            raise InvalidInputError(f"CurvatureScaleBank.weights must not all be zero, got {_fmt(w)}")
+        self._set_weights(w / total)
+
+    def _set_weights(self, value: np.ndarray) -> None:
         self._weights = value
         self._cached = None  # the estimate is the weights' mixture
 

@@ -93,6 +93,58 @@ def _is_factory(controller: Any) -> bool:
     return isinstance(controller, type) or (callable(controller) and not callable(getattr(controller, "step", None)))
 
 
+def settings(obj: Any, depth: int = 0) -> Any:
+    """Plain, JSON-able description of an object's settings (what defines a trial it takes part
+    in): dataclass fields and public attributes, recursively; scenes and plans by their digests,
+    arrays as lists. An object with nothing to describe is its ``repr`` (which for a plain object
+    includes its address: its records are then never reused by another run, only resumed within one)."""
+    import dataclasses
+    from enum import Enum
+
+    if obj is None or isinstance(obj, (bool, int, str)):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else repr(obj)
+    if isinstance(obj, (np.integer, np.floating, np.bool_)):
+        return settings(obj.item(), depth)
+    if isinstance(obj, np.ndarray):
+        return settings(obj.tolist(), depth) if obj.size <= 10_000 else {"sha256": __import__("hashlib").sha256(np.ascontiguousarray(obj).tobytes()).hexdigest()}
+    if isinstance(obj, Enum):
+        return f"{type(obj).__name__}.{obj.name}"
+    digest = getattr(type(obj), "digest", None)
+    if isinstance(digest, (property, __import__("functools").cached_property)):
+        return {"type": type(obj).__name__, "digest": obj.digest}
+    if depth > 6:
+        return type(obj).__name__
+    if isinstance(obj, (list, tuple)):
+        return [settings(v, depth + 1) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): settings(v, depth + 1) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {"type": type(obj).__qualname__, **{f.name: settings(getattr(obj, f.name), depth + 1) for f in dataclasses.fields(obj) if not f.name.startswith("_")}}
+    options = getattr(obj, "options", None)
+    if dataclasses.is_dataclass(options) and not isinstance(options, type):
+        # a plug-in with an options object (the controllers, the replanners): its settings are
+        # the options and what it steers, not its counters or warm starts
+        extra = {k: settings(getattr(obj, k), depth + 1) for k in ("needle", "scene") if getattr(obj, k, None) is not None}
+        return {"type": type(obj).__qualname__, "options": settings(options, depth + 1), **extra}
+    if callable(obj) and not hasattr(obj, "__dict__"):
+        return getattr(obj, "__qualname__", repr(obj))
+    public = {k: v for k, v in vars(obj).items() if not k.startswith("_")} if hasattr(obj, "__dict__") else {}
+    if isinstance(obj, type) or callable(obj) and not public:
+        return f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', type(obj).__qualname__)}"
+    if public:
+        return {"type": type(obj).__qualname__, **{k: settings(v, depth + 1) for k, v in sorted(public.items())}}
+    return repr(obj)
+
+
+def _fingerprint(obj: Any) -> str:
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(settings(obj), sort_keys=True, separators=(",", ":"), default=repr).encode()).hexdigest()[:32]
+
+
 def _trial(condition: dict, rng: np.random.Generator) -> dict:
     from needle_opt.loop.simulate import simulate
 
@@ -145,7 +197,10 @@ def estimate_success(
     workers, scheduler
         As for :func:`~needle_opt.experiments.runner.run_experiment` (``scheduler="local"``: Dask).
     results : path, optional
-        JSON-lines file of the trials (resumable); a temporary file by default.
+        JSON-lines file of the trials (resumable); a temporary file by default. Records are keyed
+        by everything that defines a trial: the plan's digest, the scene's, the study seed, the
+        fault model (``config``) and the controller's and replanner's settings; records of any other
+        trial in the file are left alone and never counted.
 
     Returns
     -------
@@ -161,9 +216,19 @@ def estimate_success(
         raise OptionsError(f"config must be a SimConfig, got {type(config).__name__}")
     if not _is_factory(controller) and not callable(getattr(controller, "step", None)):
         raise InvalidInputError(f"controller must be a Controller or a factory returning one, got {type(controller).__name__}")
+    from needle_opt.plan import Plan
+
+    if not isinstance(plan, Plan):
+        raise InvalidInputError(f"plan must be a needle_opt.Plan, got {type(plan).__name__}")
     seed = int(rng.integers(0, 2**62))
     condition = {
         "odds": "plan",
+        "plan_digest": plan.digest,
+        "scene_digest": getattr(scene, "digest", None) if scene is not None else plan.scene.digest,
+        "seed": seed,
+        "config": _fingerprint(config),
+        "controller": _fingerprint(controller),
+        "replanner": _fingerprint(replanner),
         "_plan": plan,
         "_scene": scene,
         "_controller": controller,

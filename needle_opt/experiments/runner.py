@@ -74,8 +74,9 @@ class TrialSpec:
 
     @property
     def key(self) -> str:
-        """Stable identity of the trial (used to resume); context keys (``_name``) are left out."""
-        return json.dumps([_public(self.condition), self.trial], sort_keys=True, default=_jsonable)
+        """Stable identity of the trial (used to resume): its public condition, index and study
+        seed (a run with another seed never reuses these records); context keys (``_name``) are left out."""
+        return json.dumps([_public(self.condition), self.trial, self.entropy], sort_keys=True, default=_jsonable)
 
     def generator(self) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence(self.entropy, spawn_key=self.spawn_key))

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from needle_opt._validation import as_float, as_int, strict_options
-from needle_opt.errors import OptionsError
+from needle_opt.errors import InvalidInputError, OptionsError, PluginError
 from needle_opt.interfaces import Replanner, ReplanResult
 from needle_opt.model.kinematics import Pose
 
@@ -226,6 +226,22 @@ class ReplanSession:
             clearance = np.full(len(self.path), math.inf)
         self._ahead = np.minimum.accumulate(clearance[::-1])[::-1]  # min over the rest of the plan
 
+    def _check_plan(self, plan: Any, name: str) -> None:
+        """A successful replan's plan must be a Plan for the same scene, needle and target."""
+        from needle_opt.plan import Plan
+
+        if not isinstance(plan, Plan):
+            raise PluginError(f"replanner {name!r} returned success with a {type(plan).__name__}, not a needle_opt.Plan")
+        if plan.scene.digest != self.plan.scene.digest:
+            raise PluginError(
+                f"replanner {name!r} returned a plan made in scene {plan.scene.name!r} ({plan.scene.digest[:12]}), "
+                f"not the insertion's scene {self.plan.scene.name!r} ({self.plan.scene.digest[:12]})"
+            )
+        if plan.needle != self.plan.needle:
+            raise PluginError(f"replanner {name!r} returned a plan for another needle ({plan.needle.describe()}), not {self.plan.needle.describe()}")
+        if not np.allclose(plan.target, self.plan.target, rtol=0.0, atol=1e-9):
+            raise PluginError(f"replanner {name!r} returned a plan to target {np.round(plan.target, 4).tolist()}, not the insertion's {np.round(self.plan.target, 4).tolist()}")
+
     def tip_jumped(self) -> None:
         """The estimator found a jump of the tip (``last_update.jump``): the estimate the current
         plan was made from is stale, so the next step may replan at once (no cooldown) and a
@@ -250,11 +266,22 @@ class ReplanSession:
             return None
         self._last = inserted
         t0 = time.perf_counter()
-        result = self.replanner.replan(estimate, budget, self.plan, self.rng)
+        name = str(getattr(self.replanner, "name", type(self.replanner).__name__))
+        try:
+            result = self.replanner.replan(estimate, budget, self.plan, self.rng)
+        except InvalidInputError:
+            raise
+        except Exception as exc:
+            raise PluginError(f"replanner {name!r} raised {type(exc).__name__} in replan(): {' '.join(str(exc).split())[:200]}") from exc
         self.seconds.append(time.perf_counter() - t0)
-        if not getattr(result, "success", False) or result.plan is None:
+        if not isinstance(result, ReplanResult) and not (hasattr(result, "success") and hasattr(result, "plan")):
+            raise PluginError(f"replanner {name!r} must return a needle_opt.interfaces.ReplanResult(success, message, plan, seconds), got {type(result).__name__}")
+        if not isinstance(result.success, (bool, np.bool_)):
+            raise PluginError(f"replanner {name!r} returned success={result.success!r:.40}; it must be True or False")
+        if not result.success:
             self.failures += 1
             return None
+        self._check_plan(result.plan, name)
         self._adopt(result.plan)
         self.history.append((inserted, result.plan))
         return result.plan

@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from needle_opt._validation import as_array, as_float, strict_options
-from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt._validation import _fmt, as_array, as_float, as_int, strict_options
+from needle_opt.errors import InvalidInputError, OptionsError, PluginError
 from needle_opt.estimation import AdaptiveNeedleEKF, AdaptiveOptions, NeedleModelBank
 from needle_opt.estimation import CurvatureScaleBank
 from needle_opt.estimation import EKFOptions, NeedleEKF
@@ -63,6 +63,8 @@ COLLISION = "collision"
 LEFT_WORKSPACE = "left workspace"
 ESTIMATE_LOST = "estimate lost"
 INSERTION_LIMIT = "insertion limit"
+STEP_LIMIT = "step limit"
+_STATUSES = frozenset({OK, FALLBACK, *STOP_STATUSES})
 
 
 @strict_options
@@ -125,6 +127,10 @@ class SimConfig:
         true minimum and at most this below it; contact closer than this counts as a collision.
     trace_spacing : float
         Spacing of the points of :attr:`Trial.trace` (display only; the judge does not sample), mm.
+    max_steps : int
+        Safety stop: at most this many controller steps per trial (a controller commanding ever
+        smaller lengths would otherwise never reach the insertion limit); the trial then ends
+        with ``stop_reason = "step limit"``.
     """
 
     needle: Needle | None = None
@@ -144,6 +150,7 @@ class SimConfig:
     needle_filter: AdaptiveOptions = field(default_factory=AdaptiveOptions)
     replan: bool = False
     replan_policy: ReplanPolicy = field(default_factory=ReplanPolicy)
+    max_steps: int = 20_000
 
     def __post_init__(self) -> None:
         for name, kind in (("needle_filter", AdaptiveOptions), ("replan_policy", ReplanPolicy)):
@@ -165,7 +172,8 @@ class SimConfig:
         object.__setattr__(self, "entry_offset", tuple(float(v) for v in offset))
         as_float("target_tolerance", self.target_tolerance, OptionsError, positive=True)
         as_float("max_insertion_factor", self.max_insertion_factor, OptionsError, low=1.0, high=100.0)
-        as_float("clearance_tolerance", self.clearance_tolerance, OptionsError, positive=True, high=0.005)
+        as_float("clearance_tolerance", self.clearance_tolerance, OptionsError, low=1e-6, high=0.005)
+        as_int("max_steps", self.max_steps, OptionsError, low=1, high=1_000_000)
         as_float("trace_spacing", self.trace_spacing, OptionsError, low=1e-3, high=100.0)
 
     def needle_filter_options(self) -> AdaptiveOptions:
@@ -314,23 +322,57 @@ def _remaining(path: Path, position: np.ndarray, end_tangent: np.ndarray) -> flo
     return float(np.dot(path.end.position - position, end_tangent))
 
 
+def _number(value: Any) -> float:
+    """A real number of a command (bools, strings and arrays of more than one value refused)."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or (isinstance(value, np.ndarray) and value.ndim) or value is None:
+        raise TypeError
+    return float(value)
+
+
 def _validate_command(command: Any, name: str, kmax: float) -> Command:
     if not isinstance(command, Command):
-        raise InvalidInputError(f"controller {name!r} must return a needle_opt.interfaces.Command(theta, length, curvature), got {command!r:.80}")
+        raise PluginError(f"controller {name!r} must return a needle_opt.interfaces.Command(theta, length, curvature), got {_fmt(command)}")
     try:
-        theta, length, curvature = (float(command.theta), float(command.length), float(command.curvature))
+        theta, length, curvature = (_number(command.theta), _number(command.length), _number(command.curvature))
     except (TypeError, ValueError):
-        raise InvalidInputError(f"controller {name!r} must return a Command(theta, length, curvature) of numbers, got {command!r:.80}") from None
-    status = getattr(command, "status", OK)
+        raise PluginError(f"controller {name!r} must return a Command(theta, length, curvature) of real numbers, got {_fmt(tuple(command))}") from None
+    status = command.status
+    if not isinstance(status, str) or status not in _STATUSES:
+        raise PluginError(f"controller {name!r} returned a Command with status {_fmt(status)}; it must be one of {', '.join(sorted(_STATUSES))}")
     if status in STOP_STATUSES:
         return Command(0.0, 0.0, 0.0, status)
     if not (math.isfinite(theta) and math.isfinite(curvature) and math.isfinite(length)):
-        raise InvalidInputError(f"controller {name!r} returned a non-finite command {command!r}")
+        raise PluginError(f"controller {name!r} returned a non-finite command (theta {theta}, length {length}, curvature {curvature})")
     if curvature < 0.0 or curvature > kmax * (1.0 + 1e-9):
-        raise InvalidInputError(f"controller {name!r} returned curvature {curvature} outside [0, {kmax}]")
+        raise PluginError(f"controller {name!r} returned curvature {curvature} outside [0, {kmax}]")
     if length <= 0.0:
-        raise InvalidInputError(f"controller {name!r} returned a non-positive length {length}")
+        raise PluginError(f"controller {name!r} returned a non-positive length {length}")
     return Command(theta, length, min(curvature, kmax), status)
+
+
+def _checked_estimate(estimate: Any, name: str, call: str) -> Any:
+    """The estimator's result, refused when it is not a finite pose (no position (3,) and unit
+    quaternion (4,)); the message names the estimator and the call."""
+    position, quaternion = getattr(estimate, "position", None), getattr(estimate, "quaternion", None)
+    try:
+        p = np.asarray(position, dtype=float)
+        q = np.asarray(quaternion, dtype=float)
+        ok = p.shape == (3,) and q.shape == (4,) and bool(np.all(np.isfinite(p)) and np.all(np.isfinite(q))) and abs(float(q @ q) - 1.0) < 1e-6
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or not callable(getattr(estimate, "as_vector", None)):
+        raise PluginError(f"estimator {name!r} {call} must return a pose (finite position (3,), unit quaternion (4,), as needle_opt.Pose), got {_fmt(estimate)}")
+    return estimate
+
+
+def _call(what: str, name: str, method: Any, *args: Any) -> Any:
+    """Call a plug-in's method; an exception it raises becomes a PluginError naming it."""
+    try:
+        return method(*args)
+    except InvalidInputError:
+        raise
+    except Exception as exc:
+        raise PluginError(f"{what} {name!r} raised {type(exc).__name__} in {getattr(method, '__name__', 'a call')}(): {' '.join(str(exc).split())[:200]}") from exc
 
 
 def _resolve(scene: Scene | None, plan: Plan | Path, config: SimConfig) -> tuple[Scene, Path, Needle, np.ndarray, Plan | Path]:
@@ -441,8 +483,9 @@ def simulate(
     kmax = needle.max_curvature
     plant = NeedlePlant(_perturbed_entry(path.entry, config, init_rng), needle, config.plant, plant_rng)
     sensor = TipSensor(config.sensor, sensor_rng)
-    estimate = estimator.reset(path.entry)
-    controller.reset(reference)
+    estimator_name = str(getattr(estimator, "name", type(estimator).__name__))
+    estimate = _checked_estimate(_call("estimator", estimator_name, estimator.reset, path.entry), estimator_name, "reset()")
+    _call("controller", name, controller.reset, reference)
     end_tangent = path.end.tangent
     limit = config.max_insertion_factor * path.length
 
@@ -470,7 +513,7 @@ def simulate(
 
     while True:
         measurement = sensor.measure(plant.pose.position)
-        estimate = estimator.update(measurement.position)
+        estimate = _checked_estimate(_call("estimator", estimator_name, estimator.update, measurement.position), estimator_name, "update()")
         last = getattr(estimator, "last_update", None)
         accepted = True if last is None else bool(last.accepted)
         jumped_estimate = bool(getattr(last, "jump", False))
@@ -493,10 +536,13 @@ def simulate(
             path = new_plan.path(0.5)  # a replanned arc can be long: exact distances need its samples
             end_tangent = path.end.tangent
             segments.append((len(true_rows) - 1, path))
-            controller.reset(new_plan)
+            _call("controller", name, controller.reset, new_plan)
             remaining = _remaining(path, estimate.position, end_tangent)
+        if len(commands) >= config.max_steps:
+            stop_reason = STEP_LIMIT
+            break
         t0 = time.perf_counter()
-        raw = controller.step(estimate, inserted)
+        raw = _call("controller", name, controller.step, estimate, inserted)
         times.append(time.perf_counter() - t0)
         command = _validate_command(raw, name, kmax)
         if command.status in STOP_STATUSES:
@@ -517,7 +563,7 @@ def simulate(
         commands.append((command.theta, length, command.curvature))
         statuses.append(command.status)
         inserted += length
-        estimate = estimator.predict(command._replace(length=length))
+        estimate = _checked_estimate(_call("estimator", estimator_name, estimator.predict, command._replace(length=length)), estimator_name, "predict()")
         verdict = judge.check(executed)
         hit, outside = verdict.collided, verdict.left_workspace
         if jumped:

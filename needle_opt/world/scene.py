@@ -116,8 +116,16 @@ class Scene(FrozenState):
         if not bool(self.workspace.contains(target)):
             raise ScenarioError(f"target {target.tolist()} lies outside the workspace {self.workspace.lower.tolist()}..{self.workspace.upper.tolist()}")
         for obstacle in obstacles:
-            if float(obstacle._sdf(target[None])[0]) < 0.0:
+            at_target = float(obstacle._sdf(target[None])[0])
+            if at_target < 0.0:
                 raise ScenarioError(f"target {target.tolist()} lies inside obstacle {obstacle.label!r}")
+            if at_target - obstacle.distance_error < 0.0:
+                # the obstacle's distance is only known within distance_error: the target may be inside
+                raise ScenarioError(
+                    f"target {target.tolist()} may lie inside obstacle {obstacle.label!r}: its distance {at_target:.3g} mm "
+                    f"is within that obstacle's error bound {obstacle.distance_error:.3g} mm of its surface; move the target away"
+                )
+        _check_units(self.workspace, target, self.entry_zone)
         center = self.entry_zone.center
         if float(np.linalg.norm(target - center)) <= 1e-6:
             raise ScenarioError(f"target {target.tolist()} coincides with the entry-zone centre {center.tolist()}: there is nothing to insert")
@@ -321,6 +329,27 @@ def _check_arc_query(pose: Any, triplet: Any, margin: Any, method: Any, needle: 
 def _check_rng(rng: Any) -> None:
     if not isinstance(rng, np.random.Generator):
         raise ScenarioError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+
+
+#: Smallest workspace extent (mm) a scene may have: a needle insertion is millimetres to decimetres
+#: long, so a scene smaller than this was written in metres (a 90 mm brain as 0.09).
+MIN_SCENE_EXTENT_MM = 5.0
+#: Largest plausible entry-to-target distance, mm (longer: metres written as millimetres ... or a
+#: typing mistake; a needle is at most this long).
+MAX_SCENE_DEPTH_MM = 2000.0
+
+
+def _check_units(workspace: Box, target: np.ndarray, entry_zone: Any) -> None:
+    """Refuse a scene whose sizes say another unit than mm (see the two limits above)."""
+    extent = float(np.max(workspace.upper - workspace.lower))
+    if extent < MIN_SCENE_EXTENT_MM:
+        raise ScenarioError(
+            f"the workspace is only {extent:.3g} mm across (largest side); needle-opt works in millimetres: "
+            f"a scene written in metres must be scaled by 1000 (a brain is about 150 mm, not 0.15)"
+        )
+    depth = float(np.linalg.norm(target - entry_zone.center))
+    if depth > MAX_SCENE_DEPTH_MM:
+        raise ScenarioError(f"the target lies {depth:.4g} mm from the entry zone, more than any needle ({MAX_SCENE_DEPTH_MM:g} mm); are the sizes in mm?")
 
 
 def _hash(data: Any) -> str:

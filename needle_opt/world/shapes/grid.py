@@ -21,7 +21,13 @@ three kinds of question:
     distance grows by the distance to the domain (the optimisers only need it to be large there).
 ``save`` / :func:`cached_grid`
     Grids are built once per content and cached on disk (``$NEEDLE_OPT_CACHE``, default
-    ``~/.cache/needle-opt``) under a content hash, so a reload costs a file read.
+    ``~/.cache/needle-opt``) under a content hash, so a reload costs a file read. A cache file is
+    never trusted: it records the sha256 of its inputs (the key) and of its own arrays, and a load
+    checks both, that every number is finite and that neighbouring nodes differ by no more than a
+    signed distance can (1-Lipschitz: node spacing plus twice the node error); the obstacle kind
+    adds a spot check against its own inputs (exact distances at sampled nodes for a mesh, the sign
+    at sampled voxels for a label map). An entry that fails any of these (truncated, zero bytes,
+    flipped bits, NaN or shifted values, another input's grid) is rebuilt, with one warning line.
 """
 
 from __future__ import annotations
@@ -36,12 +42,18 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["DistanceGrid", "cache_dir", "cached_grid", "file_sha256", "CACHE_VERSION"]
+__all__ = ["DistanceGrid", "CacheEntryError", "cache_dir", "cached_grid", "file_sha256", "CACHE_VERSION"]
 
 _log = logging.getLogger(__name__)
 
-#: Bumped whenever the way grids are computed changes (invalidates old cache entries).
-CACHE_VERSION = 1
+#: Bumped whenever the way grids are computed or stored changes (invalidates old cache entries).
+CACHE_VERSION = 2
+#: Largest grid a cache file may declare (nodes): a larger one is damage, not a grid.
+MAX_CACHE_NODES = 200_000_000
+
+
+class CacheEntryError(ValueError):
+    """A grid cache file that fails its checks (the cache rebuilds it; never raised to users)."""
 #: Largest number of spline coefficients per obstacle; finer grids are subsampled for CasADi.
 MAX_SPLINE_NODES = 1_500_000
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
@@ -255,55 +267,140 @@ class DistanceGrid:
         return ca.Function("sdf_grid", [p], [dist], {"never_inline": True})
 
     # ------------------------------------------------------------------ files
-    def save(self, file: str | os.PathLike[str]) -> None:
-        """Write the grid to an ``.npz`` file atomically (float32 values)."""
+    def save(self, file: str | os.PathLike[str], key: str = "") -> None:
+        """Write the grid to an ``.npz`` file atomically (float32 values), with the sha256 of its
+        arrays and the ``key`` of its inputs (both checked by :meth:`load`)."""
         file = FilePath(file)
         file.parent.mkdir(parents=True, exist_ok=True)
+        arrays = _stored_arrays(self)
         fd, tmp = tempfile.mkstemp(dir=file.parent, suffix=".tmp.npz")
         os.close(fd)
         try:
-            np.savez(
-                tmp,
-                values=self.values.astype(np.float32),
-                affine=self.affine,
-                node_error=np.float64(self.node_error),
-                structure_lower=self.structure_lower,
-                structure_upper=self.structure_upper,
-            )
+            np.savez(tmp, **arrays, key=np.array(key), content_sha256=np.array(_arrays_sha256(arrays)))
             os.replace(tmp, file)
         finally:
             if os.path.exists(tmp):
                 os.remove(tmp)
 
     @classmethod
-    def load(cls, file: str | os.PathLike[str]) -> "DistanceGrid":
-        """Read a grid written by :meth:`save` (float32 rounding, < 1e-5 relative, is added to the bound)."""
-        with np.load(file) as data:
-            values = data["values"]
-            rounding = float(np.abs(values).max(initial=0.0)) * 2.0**-23
-            return cls(values, data["affine"], float(data["node_error"]) + rounding, data["structure_lower"], data["structure_upper"])
+    def load(cls, file: str | os.PathLike[str], key: str | None = None) -> "DistanceGrid":
+        """Read and check a grid written by :meth:`save` (float32 rounding, < 1e-5 relative, is
+        added to the bound).
+
+        Raises
+        ------
+        CacheEntryError
+            The file is unreadable (truncated, not a zip, damaged), lacks an array, its arrays do
+            not match their recorded sha256, ``key`` (when given) differs from the recorded one,
+            a number is not finite, or the values are not the samples of a signed distance.
+        """
+        try:
+            with np.load(file, allow_pickle=False) as data:
+                missing = [k for k in (*_ARRAY_NAMES, "key", "content_sha256") if k not in data.files]
+                if missing:
+                    raise CacheEntryError(f"no {missing[0]!r} array")
+                arrays = {k: data[k] for k in _ARRAY_NAMES}
+                recorded_key, recorded_sha = str(data["key"]), str(data["content_sha256"])
+        except CacheEntryError:
+            raise
+        except Exception as exc:  # BadZipFile, EOFError, zlib.error, ValueError, OSError ...: damage
+            raise CacheEntryError(f"unreadable ({type(exc).__name__}: {' '.join(str(exc).split())[:120]})") from None
+        if key is not None and recorded_key != key:
+            raise CacheEntryError("it holds the grid of other inputs (key mismatch)")
+        _check_arrays(arrays)
+        if _arrays_sha256(arrays) != recorded_sha:
+            raise CacheEntryError("its arrays do not match their recorded sha256 (damaged or edited)")
+        values = arrays["values"]
+        rounding = float(np.abs(values).max(initial=0.0)) * 2.0**-23
+        grid = cls(values, arrays["affine"], float(arrays["node_error"]) + rounding, arrays["structure_lower"], arrays["structure_upper"])
+        _check_lipschitz(grid, rounding)
+        return grid
 
 
-def cached_grid(key_parts: dict[str, Any], build: Callable[[], DistanceGrid]) -> DistanceGrid:
+_ARRAY_NAMES = ("values", "affine", "node_error", "structure_lower", "structure_upper")
+
+
+def _stored_arrays(grid: DistanceGrid) -> dict[str, np.ndarray]:
+    return {
+        "values": np.ascontiguousarray(grid.values, dtype=np.float32),
+        "affine": np.ascontiguousarray(grid.affine, dtype=np.float64),
+        "node_error": np.array(float(grid.node_error), dtype=np.float64),
+        "structure_lower": np.ascontiguousarray(grid.structure_lower, dtype=np.float64),
+        "structure_upper": np.ascontiguousarray(grid.structure_upper, dtype=np.float64),
+    }
+
+
+def _arrays_sha256(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 over every stored array's name, dtype, shape and bytes."""
+    digest = hashlib.sha256()
+    for name in _ARRAY_NAMES:
+        a = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
+def _check_arrays(arrays: dict[str, np.ndarray]) -> None:
+    """Shapes, dtypes and finiteness of a cache file's arrays (CacheEntryError naming the first fault)."""
+    expected = {"values": (3, np.float32), "affine": (2, np.float64), "node_error": (0, np.float64), "structure_lower": (1, np.float64), "structure_upper": (1, np.float64)}
+    for name, (ndim, dtype) in expected.items():
+        a = arrays[name]
+        if a.dtype != dtype or a.ndim != ndim:
+            raise CacheEntryError(f"array {name!r} is {a.dtype} with {a.ndim} dimensions, expected {np.dtype(dtype)} with {ndim}")
+    values = arrays["values"]
+    if min(values.shape) < 2 or values.size > MAX_CACHE_NODES:
+        raise CacheEntryError(f"values have shape {values.shape}")
+    if arrays["affine"].shape != (4, 4) or arrays["structure_lower"].shape != (3,) or arrays["structure_upper"].shape != (3,):
+        raise CacheEntryError("affine or structure box has the wrong shape")
+    for name in _ARRAY_NAMES:
+        if not np.all(np.isfinite(arrays[name])):
+            raise CacheEntryError(f"array {name!r} holds non-finite numbers")
+    linear = arrays["affine"][:3, :3]
+    if float(arrays["node_error"]) < 0.0 or abs(float(np.linalg.det(linear))) <= 1e-12 * float(np.prod(np.linalg.norm(linear, axis=0))) + 1e-300:
+        raise CacheEntryError("negative node error or singular affine")
+    if np.any(arrays["structure_lower"] > arrays["structure_upper"]):
+        raise CacheEntryError("structure box is empty")
+
+
+def _check_lipschitz(grid: DistanceGrid, rounding: float) -> None:
+    """Neighbouring nodes of a signed distance differ by at most their spacing plus twice the node
+    error (the function is 1-Lipschitz): a single flipped or edited node breaks this."""
+    values = grid.values
+    spacing = grid.spacing
+    slack = 2.0 * grid.node_error + 4.0 * rounding + 1e-9
+    for axis in range(3):
+        step = float(np.abs(np.diff(values, axis=axis)).max(initial=0.0))
+        if step > spacing[axis] + slack:
+            raise CacheEntryError(f"neighbouring nodes differ by {step:.4g} mm along axis {axis}, more than a signed distance can ({spacing[axis] + slack:.4g} mm)")
+
+
+def cached_grid(key_parts: dict[str, Any], build: Callable[[], DistanceGrid], check: Callable[[DistanceGrid], str | None] | None = None) -> DistanceGrid:
     """The grid for ``key_parts`` from the disk cache, or ``build()`` it and store it.
 
     ``key_parts`` must identify the content completely (file hashes, labels, options); the cache
-    file name is its sha256 together with :data:`CACHE_VERSION`. An unwritable cache only logs.
+    file name is a sha256 of them together with :data:`CACHE_VERSION`, and the file records the
+    full sha256 as well. A cached grid is checked on load (see the module docstring) and, when
+    given, by ``check(grid)`` (a reason string when the grid contradicts its inputs, else None);
+    an entry failing a check is rebuilt and rewritten, with one warning. An unwritable cache only logs.
     """
     text = repr(sorted(key_parts.items())) + f"|v{CACHE_VERSION}"
-    key = hashlib.sha256(text.encode()).hexdigest()[:32]
-    file = cache_dir() / f"grid-{key}.npz"
+    key = hashlib.sha256(text.encode()).hexdigest()
+    file = cache_dir() / f"grid-{key[:32]}.npz"
     if file.exists():
         try:
-            return DistanceGrid.load(file)
-        except (OSError, ValueError, KeyError) as exc:  # a truncated or foreign file: rebuild
-            _log.warning("ignoring unreadable grid cache %s: %s", file, exc)
+            grid = DistanceGrid.load(file, key)
+            reason = check(grid) if check is not None else None
+            if reason is None:
+                return grid
+            raise CacheEntryError(reason)
+        except CacheEntryError as exc:
+            _log.warning("grid cache entry %s is damaged (%s); rebuilding it", file, exc)
     grid = build()
     try:
-        grid.save(file)
+        grid.save(file, key)
         # the saved grid is float32: hand back what a reload would give, so first and cached runs agree
-        return DistanceGrid.load(file)
-    except OSError as exc:
+        return DistanceGrid.load(file, key)
+    except (OSError, CacheEntryError) as exc:
         _log.warning("cannot write grid cache %s: %s", file, exc)
         return grid
 

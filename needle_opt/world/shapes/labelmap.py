@@ -20,8 +20,10 @@ half diagonal ``δ'`` (of the distance grid, see :mod:`needle_opt.world.shapes.g
 ``refine`` times along every axis (each voxel split into ``refine³`` equal sub-voxels of the same
 label: the union of cells is unchanged), which divides the bound by ``refine``: for 1 mm voxels it
 is 1.049 mm unrefined and 0.524 mm with the default ``refine = 2``. Verification subtracts it.
-Dilation subtracts ``dilate_mm`` from the distance: exact outside the grown structure, and never
-above the truth inside it.
+Dilation by ``r = dilate_mm`` subtracts ``r`` from the distance outside the grown structure (exact
+there); inside it, where growth fills concavities, each node holds the midpoint of an interval
+certain to contain the true depth (distance transforms to the nodes certainly and possibly
+outside, see :func:`_dilated_values`), and ``distance_error`` grows by that interval's half-width.
 
 The data beyond the image are unlabelled: a structure touching the image border ends there, so a
 scene's workspace should stay inside the image.
@@ -76,12 +78,19 @@ def check_affine(affine: Any, where: str) -> np.ndarray:
     return a
 
 
-_IMAGE_CACHE: dict[tuple[str, float, int], tuple[np.ndarray, np.ndarray, str]] = {}
+_IMAGE_CACHE: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, str]] = {}
+_INT64_MAX = np.iinfo(np.int64).max
 
 
 def load_label_image(file: FilePath) -> tuple[np.ndarray, np.ndarray, str]:
-    """``(labels (nx, ny, nz) int, affine (4, 4), sha256)`` of a NIfTI label map (memoised per file state)."""
-    key = file_state(file, "label map")
+    """``(labels (nx, ny, nz) int, affine (4, 4), sha256)`` of a NIfTI label map (memoised by the
+    file's content hash: a file rewritten in place, even with the same size and time stamp, is read again)."""
+    file_state(file, "label map")  # one-line error for a missing or unreadable file
+    try:
+        sha = file_sha256(file)
+    except OSError as exc:
+        raise ScenarioError(f"cannot read label map {str(file)!r}: {exc.strerror or exc}") from None
+    key = (str(file), sha)
     if key in _IMAGE_CACHE:
         return _IMAGE_CACHE[key]
     nibabel = optional_import("nibabel", "label maps")
@@ -89,7 +98,7 @@ def load_label_image(file: FilePath) -> tuple[np.ndarray, np.ndarray, str]:
         image = nibabel.load(str(file))
         data = np.asanyarray(image.dataobj)
     except Exception as exc:  # nibabel raises many types for a bad file
-        raise ScenarioError(f"cannot read label map {str(file)!r} as NIfTI: {exc}") from None
+        raise ScenarioError(f"cannot read label map {str(file)!r} as NIfTI: {' '.join(str(exc).split())[:200]}") from None
     if data.ndim == 4 and data.shape[3] == 1:
         data = data[..., 0]
     if data.ndim != 3:
@@ -97,10 +106,14 @@ def load_label_image(file: FilePath) -> tuple[np.ndarray, np.ndarray, str]:
     if data.dtype.kind == "f":
         if not np.all(np.isfinite(data)) or not np.all(data == np.round(data)):
             raise ScenarioError(f"label map {str(file)!r} must hold integer labels, got non-integer values")
+        if data.size and float(np.abs(data).max()) > 2.0**53:
+            raise ScenarioError(f"label map {str(file)!r} holds labels beyond 2^53, which floating-point voxels cannot store exactly")
     elif data.dtype.kind not in "iub":
         raise ScenarioError(f"label map {str(file)!r} must hold integer labels, got dtype {data.dtype}")
+    elif data.dtype == np.uint64 and data.size and int(data.max()) > _INT64_MAX:
+        raise ScenarioError(f"label map {str(file)!r} holds label {int(data.max())}, above the largest label needle-opt reads (2^63 - 1)")
     affine = check_affine(image.affine, f"label map {str(file)!r}")
-    entry = (np.asarray(data).astype(np.int64), affine, file_sha256(file))
+    entry = (np.asarray(data).astype(np.int64), affine, sha)
     _IMAGE_CACHE.clear()  # keep one image: label maps are large and scenes reuse one file
     _IMAGE_CACHE[key] = entry
     return entry
@@ -151,7 +164,10 @@ def labelmap_grid(mask: np.ndarray, affine: np.ndarray, dilate_mm: float = 0.0, 
     delta = 0.5 * float(np.linalg.norm(sub))
     eta = 0.5 * float(sub.min())
     correction = 0.5 * (delta + eta)
-    values = np.where(window, -(inside - correction), outside - correction) - dilate_mm
+    values = np.where(window, -(inside - correction), outside - correction)
+    node_error = 0.5 * (delta - eta)
+    if dilate_mm > 0.0:
+        values, node_error = _dilated_values(values, node_error, dilate_mm, sub, delta)
     # refined node (a, b, c) of the window sits at voxel index lo - 1/2 + (a + 1/2) / refine
     shift = lo - 0.5 + 0.5 / refine
     grid_affine = np.eye(4)
@@ -160,7 +176,67 @@ def labelmap_grid(mask: np.ndarray, affine: np.ndarray, dilate_mm: float = 0.0, 
     corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
     cell_box = idx.min(axis=0) - 0.5 + corners * (idx.max(axis=0) - idx.min(axis=0) + 1.0)
     world = cell_box @ linear.T + affine[:3, 3]
-    return DistanceGrid(values.astype(np.float32), grid_affine, 0.5 * (delta - eta), world.min(axis=0) - dilate_mm, world.max(axis=0) + dilate_mm)
+    return DistanceGrid(values.astype(np.float32), grid_affine, node_error, world.min(axis=0) - dilate_mm, world.max(axis=0) + dilate_mm)
+
+
+def _dilated_values(values: np.ndarray, error: float, r: float, sub: np.ndarray, delta: float) -> tuple[np.ndarray, float]:
+    """Node values and their error bound for the structure grown by ``r`` mm (see below).
+
+    ``values`` are the signed distances ``f`` to the structure ``O`` at the nodes, within
+    ``error`` of the truth. The grown set is ``D = {p: sd_O(p) <= r}``. Outside ``D`` its signed
+    distance is exactly ``sd_O - r``; inside, it is ``-dist(p, complement of D)``, deeper than
+    ``sd_O - r`` wherever ``r`` fills a concavity, so ``f - r`` alone is no lower bound there. Each
+    node gets an interval that holds the truth:
+
+    * upper ``U = min(f + error - r, δ - EDT'(n))``: ``sd_D <= sd_O - r`` always, and the point of
+      the complement nearest ``n`` has a node within ``δ`` (half the node cell's diagonal) where
+      ``f > r - δ - error`` (``EDT'``: distance to the nearest such node);
+    * lower ``L = f - error - r`` where ``f - error > r`` (certainly outside ``D``), else
+      ``-EDT''(n)``, the distance to the nearest node certainly outside ``D`` (``f - error > r``).
+
+    The value is the interval's midpoint and the error its largest half-width.
+    """
+    from scipy import ndimage
+
+    certain_out = values - error > r
+    maybe_out = values > r - delta - error
+    edt_certain = ndimage.distance_transform_edt(~certain_out, sampling=sub) if certain_out.any() else np.full(values.shape, np.inf)
+    edt_maybe = ndimage.distance_transform_edt(~maybe_out, sampling=sub) if maybe_out.any() else np.full(values.shape, np.inf)
+    # the depth bound only applies at nodes inside D; one that may lie outside keeps f + error - r
+    upper = np.where(values + error > r, values + error - r, np.minimum(values + error - r, delta - edt_maybe))
+    lower = np.where(certain_out, values - error - r, -edt_certain)
+    if not np.all(np.isfinite(lower)):
+        # nothing certainly outside the grown structure in the window: no finite bound inside it
+        raise ScenarioError(f"dilate_mm {r:g} grows the structure over its whole distance grid; use a smaller dilation")
+    return 0.5 * (lower + upper), float(np.max(0.5 * (upper - lower)))
+
+
+def _spot_check(grid: DistanceGrid, mask: np.ndarray, affine: np.ndarray, dilate_mm: float, samples: int = 128) -> str | None:
+    """Why a cached grid contradicts the label map (the sign at sampled voxel centres), or None.
+
+    A labelled voxel's centre lies at least half the smallest voxel size (plus the dilation) inside
+    the obstacle, an unlabelled one at least that far outside the original structure; the grid's
+    value there must agree within its error bound.
+    """
+    sizes = np.linalg.norm(affine[:3, :3], axis=0)
+    eta = 0.5 * float(sizes.min())
+    slack = grid.max_error + 1e-6
+    inside = np.argwhere(mask)
+    pick = inside[np.linspace(0, len(inside) - 1, min(samples, len(inside))).astype(np.intp)]
+    centres = pick @ affine[:3, :3].T + affine[:3, 3]
+    worst = float(np.max(grid.value(centres) - (-eta - dilate_mm)))
+    if worst > slack:
+        return f"labelled voxels read {worst:.3g} mm outside where they must be inside"
+    lo, hi = np.maximum(inside.min(axis=0) - 2, 0), np.minimum(inside.max(axis=0) + 3, mask.shape)
+    rng = np.random.default_rng(len(inside))
+    probe = np.stack([rng.integers(a, b, 4 * samples) for a, b in zip(lo, hi)], axis=1)
+    probe = probe[~mask[probe[:, 0], probe[:, 1], probe[:, 2]]][:samples]
+    if len(probe):
+        centres = probe @ affine[:3, :3].T + affine[:3, 3]
+        worst = float(np.max((eta - dilate_mm) - grid.value(centres)))
+        if worst > slack:
+            return f"unlabelled voxels read {worst:.3g} mm inside where they must be outside"
+    return None
 
 
 def _labels_tuple(where: str, labels: Any) -> tuple[int, ...]:
@@ -172,6 +248,8 @@ def _labels_tuple(where: str, labels: Any) -> tuple[int, ...]:
     for value in labels:
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise ScenarioError(f"{where} labels must be integers, got {value!r:.80}")
+        if not -_INT64_MAX - 1 <= int(value) <= _INT64_MAX:
+            raise ScenarioError(f"{where} label {int(value)} is outside the 64-bit range of label values")
         out.append(int(value))
     if not out:
         raise ScenarioError(f"{where} labels must not be empty")
@@ -222,7 +300,7 @@ class LabelMap(Shape):
             raise ScenarioError(f"label map {str(file)!r} has no voxel with labels {list(self.labels)} (labels present: {present[:20].tolist()})")
         object.__setattr__(self, "_sha256", sha)
         key = {"kind": "labelmap", "sha256": sha, "labels": self.labels, "dilate_mm": self.dilate_mm, "pad": PAD_MM, "max_nodes": MAX_GRID_NODES}
-        grid = cached_grid(key, lambda: labelmap_grid(mask, affine, self.dilate_mm))
+        grid = cached_grid(key, lambda: labelmap_grid(mask, affine, self.dilate_mm), lambda g: _spot_check(g, mask, affine, self.dilate_mm))
         object.__setattr__(self, "_grid", grid)
 
     @property

@@ -30,6 +30,8 @@ needle wholly inside the mesh.
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path as FilePath
@@ -39,13 +41,16 @@ import fcl
 import numpy as np
 from scipy.spatial import cKDTree
 
-from needle_opt._files import file_state, optional_import
+from needle_opt._files import optional_import
+from needle_opt._validation import MAX_COORDINATE
 from needle_opt.errors import ScenarioError
 from needle_opt.world.shapes.labelmap import _relative, _resolve
-from needle_opt.world.shapes.grid import DistanceGrid, cached_grid, file_sha256
+from needle_opt.world.shapes.grid import DistanceGrid, cached_grid
 from needle_opt.world.shapes.primitives import Shape, check_name
 
-__all__ = ["Mesh", "TriangleSurface", "mesh_signed_distance", "load_triangle_mesh", "EXACT_BAND"]
+__all__ = ["Mesh", "TriangleSurface", "mesh_signed_distance", "load_triangle_mesh", "winding_numbers", "EXACT_BAND"]
+
+_log = logging.getLogger(__name__)
 
 #: Points whose grid interval comes within this distance (mm) of the surface get exact distances.
 EXACT_BAND = 6.0
@@ -191,63 +196,212 @@ class TriangleSurface:
         return model
 
 
-def _self_intersections(surface: TriangleSurface, limit: int = 1) -> int:
-    """Number (up to ``limit``) of triangle pairs that intersect without sharing a vertex (python-fcl)."""
-    model = surface.fcl_model()
-    obj_a, obj_b = fcl.CollisionObject(model), fcl.CollisionObject(surface.fcl_model())
-    request = fcl.CollisionRequest(num_max_contacts=40 * len(surface.faces) + 100, enable_contact=True)
-    result = fcl.CollisionResult()
-    fcl.collide(obj_a, obj_b, request, result)
+#: Largest mesh accepted (triangles): a finer surface adds nothing at needle scale; decimate it.
+MAX_MESH_TRIANGLES = 2_000_000
+#: Largest mesh file read (bytes).
+MAX_MESH_FILE_BYTES = 1_000_000_000
+
+
+def _triangle_pairs_near(tri: np.ndarray) -> np.ndarray:
+    """Candidate pairs (P, 2) of triangles whose bounding balls about their centroids overlap."""
+    centroids = tri.mean(axis=1)
+    radius = np.linalg.norm(tri - centroids[:, None], axis=2).max(axis=1)
+    tree = cKDTree(centroids)
+    # most triangles are small: pairs among them come from one fixed-radius query; the few large
+    # ones (above the 99th percentile) search their own, larger balls
+    typical = float(np.quantile(radius, 0.99)) if len(radius) > 100 else float(radius.max())
+    pairs = [tree.query_pairs(2.0 * typical + 1e-12, output_type="ndarray")]
+    large = np.flatnonzero(radius > typical)
+    if large.size:
+        balls = tree.query_ball_point(centroids[large], radius[large] + radius.max() + 1e-12, return_sorted=False)
+        counts = np.fromiter((len(b) for b in balls), dtype=np.intp, count=large.size)
+        others = np.fromiter((j for b in balls for j in b), dtype=np.intp, count=int(counts.sum()))
+        pairs.append(np.column_stack([np.repeat(large, counts), others]))
+    pairs = np.concatenate(pairs).astype(np.intp)
+    pairs = np.sort(pairs, axis=1)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    return np.unique(pairs, axis=0) if pairs.size else pairs.reshape(0, 2)
+
+
+def _triangles_overlap(t1: np.ndarray, t2: np.ndarray, tol: float) -> np.ndarray:
+    """Whether triangle pairs (N, 3, 3) intersect, by the separating-axis test (17 axes: both
+    normals, the 9 edge-edge cross products and the 6 in-plane edge normals, which cover coplanar
+    pairs). Pairs closer than ``tol`` (mm) count as touching, i.e. intersecting."""
+    e1 = np.roll(t1, -1, axis=1) - t1
+    e2 = np.roll(t2, -1, axis=1) - t2
+    n1 = np.cross(e1[:, 0], e1[:, 1])
+    n2 = np.cross(e2[:, 0], e2[:, 1])
+    axes = [n1, n2]
+    axes += [np.cross(e1[:, i], e2[:, j]) for i in range(3) for j in range(3)]
+    axes += [np.cross(n1, e1[:, i]) for i in range(3)] + [np.cross(n2, e2[:, i]) for i in range(3)]
+    separated = np.zeros(len(t1), dtype=bool)
+    for axis in axes:
+        norm = np.linalg.norm(axis, axis=1)
+        ok = norm > 1e-300
+        unit = np.where(ok[:, None], axis / np.where(ok, norm, 1.0)[:, None], 0.0)
+        p1 = np.einsum("nkj,nj->nk", t1, unit)
+        p2 = np.einsum("nkj,nj->nk", t2, unit)
+        gap = np.maximum(p2.min(axis=1) - p1.max(axis=1), p1.min(axis=1) - p2.max(axis=1))
+        separated |= ok & (gap > tol)
+    return ~separated
+
+
+def _self_intersections(vertices: np.ndarray, faces: np.ndarray, limit: int = 1, chunk: int = 200_000) -> int:
+    """Number (up to ``limit``) of triangle pairs without a shared vertex that intersect or touch.
+
+    A broad phase of centroid balls (KD-tree) and bounding boxes, then the exact separating-axis
+    test on the survivors: O(F log F) time and O(F) memory (a 1.3 M-triangle mesh takes seconds)."""
+    tri = vertices[faces]
+    pairs = _triangle_pairs_near(tri)
+    if not pairs.size:
+        return 0
+    scale = float(np.ptp(vertices, axis=0).max()) or 1.0
     found = 0
-    faces = surface.faces
-    for contact in result.contacts:
-        i, j = contact.b1, contact.b2
-        if i == j or np.intersect1d(faces[i], faces[j]).size:
-            continue
-        found += 1
+    for start in range(0, len(pairs), chunk):
+        i, j = pairs[start : start + chunk].T
+        fi, fj = faces[i], faces[j]
+        shared = (fi[:, :, None] == fj[:, None, :]).any(axis=(1, 2))
+        lo_i, hi_i, lo_j, hi_j = tri[i].min(1), tri[i].max(1), tri[j].min(1), tri[j].max(1)
+        boxes = np.all((lo_i <= hi_j) & (lo_j <= hi_i), axis=1)
+        keep = ~shared & boxes
+        if keep.any():
+            found += int(np.count_nonzero(_triangles_overlap(tri[i[keep]], tri[j[keep]], -1e-12 * scale)))
         if found >= limit:
-            break
+            return limit
     return found
 
 
-_MESH_CACHE: dict[tuple[str, float, int], tuple[TriangleSurface, str]] = {}
+def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Generalised winding number of closed triangle surfaces at points (M, 3) (Jacobson et al.
+    2013; the solid angle of every triangle by Van Oosterom & Strackee): +1 inside an outward
+    surface, -1 inside an inward one, 0 outside, the sum over nested surfaces."""
+    points = np.atleast_2d(np.asarray(points, dtype=float))
+    out = np.zeros(len(points))
+    tri = vertices[faces]
+    for start in range(0, len(tri), 20_000):
+        t = tri[start : start + 20_000]
+        a = t[None, :, 0] - points[:, None]
+        b = t[None, :, 1] - points[:, None]
+        c = t[None, :, 2] - points[:, None]
+        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+        det = np.einsum("mfi,mfi->mf", a, np.cross(b, c))
+        dot = lambda u, v: np.einsum("mfi,mfi->mf", u, v)  # noqa: E731
+        denominator = la * lb * lc + dot(a, b) * lc + dot(b, c) * la + dot(c, a) * lb
+        out += np.arctan2(det, denominator).sum(axis=1) / (2.0 * np.pi)
+    return out
+
+
+def _outermost_outward(vertices: np.ndarray, faces: np.ndarray, where: str) -> tuple[np.ndarray, int]:
+    """The faces of the components no other component encloses, each oriented outwards, and the
+    number of enclosed components left out.
+
+    The obstacle of a mesh is the union of the solids its closed components bound, whatever the
+    orientation each was saved with (an inverted shell, a shell inside another): the sign of the
+    distance never depends on the normals of one body alone. Components cannot cross (checked
+    before), so each is either outside every other or wholly inside one; an enclosed component
+    adds nothing to the union and its surface is not part of the union's boundary.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(vertices)
+    edges = faces[:, [0, 1, 1, 2]].reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, vertex_labels = connected_components(graph, directed=False)
+    _, labels = np.unique(vertex_labels[faces[:, 0]], return_inverse=True)
+    count = int(labels.max()) + 1
+    tri = vertices[faces]
+    signed = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+    volume = np.bincount(labels, weights=signed, minlength=count)
+    if np.any(np.abs(volume) <= 1e-12 * float(np.ptp(vertices, axis=0).max()) ** 3):
+        raise ScenarioError(f"{where} has a closed component of zero volume (a flat or degenerate shell)")
+    flip = volume[labels] < 0.0
+    faces = np.where(flip[:, None], faces[:, ::-1], faces)
+    if count == 1:
+        return faces, 0
+    lo = np.full((count, 3), np.inf)
+    hi = np.full((count, 3), -np.inf)
+    np.minimum.at(lo, labels, tri.min(axis=1))
+    np.maximum.at(hi, labels, tri.max(axis=1))
+    probe = faces[np.unique(labels, return_index=True)[1], 0]  # one vertex of each component
+    enclosed = np.zeros(count, dtype=bool)
+    for inner in range(count):
+        for outer in np.flatnonzero(np.all((lo <= lo[inner]) & (hi >= hi[inner]), axis=1)):
+            if outer == inner:
+                continue
+            if abs(winding_numbers(vertices, faces[labels == outer], vertices[probe[inner]][None])[0]) > 0.5:
+                enclosed[inner] = True
+                break
+    return faces[~enclosed[labels]], int(enclosed.sum())
+
+
+_MESH_CACHE: dict[tuple[str, str], tuple[TriangleSurface, str]] = {}
 
 
 def load_triangle_mesh(file: FilePath) -> tuple[TriangleSurface, str]:
     """Load and validate a closed triangle mesh; ``(surface, sha256 of the file)``.
 
+    The file is read once and memoised by its content hash (a file rewritten in place, even with
+    the same size and time stamp, is read again). Each closed component is oriented outwards and
+    components enclosed by another are left out (see :func:`_outermost_outward`).
+
     Raises
     ------
     ScenarioError
-        The file cannot be read, or the mesh is empty, open (not watertight), inconsistently
-        oriented, degenerate or self-intersecting; the message names the file.
+        The file cannot be read, is too large, or the mesh is empty, has non-finite or huge
+        coordinates, is open (not watertight), inconsistently oriented, degenerate or
+        self-intersecting; the message names the file.
     """
-    key = file_state(file, "mesh")
+    import io
+
+    where = f"mesh {str(file)!r}"
+    try:
+        size = os.stat(file).st_size
+        if size > MAX_MESH_FILE_BYTES:
+            raise ScenarioError(f"{where} is {size} bytes; at most {MAX_MESH_FILE_BYTES} bytes are read (decimate the mesh)")
+        with open(file, "rb") as handle:
+            raw = handle.read(MAX_MESH_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ScenarioError(f"cannot read {where}: {exc.strerror or exc}") from None
+    sha = hashlib.sha256(raw).hexdigest()
+    key = (str(file), sha)
     if key in _MESH_CACHE:
         return _MESH_CACHE[key]
     trimesh = optional_import("trimesh", "mesh obstacles")
     try:
-        mesh = trimesh.load(str(file), force="mesh", process=True)
+        mesh = trimesh.load(io.BytesIO(raw), file_type=FilePath(file).suffix.lstrip(".").lower() or None, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for a bad file
-        raise ScenarioError(f"cannot read mesh {str(file)!r}: {exc}") from None
-    where = f"mesh {str(file)!r}"
+        raise ScenarioError(f"cannot read {where}: {' '.join(str(exc).split())[:200]}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ScenarioError(f"{where} holds no triangles")
-    if not np.all(np.isfinite(mesh.vertices)):
-        raise ScenarioError(f"{where} has non-finite vertex coordinates")
+    if len(mesh.faces) > MAX_MESH_TRIANGLES:
+        raise ScenarioError(f"{where} has {len(mesh.faces)} triangles; at most {MAX_MESH_TRIANGLES} are accepted (decimate it, e.g. in 3D Slicer's Surface Toolbox)")
+    raw_vertices = np.asarray(mesh.vertices, dtype=float)
+    if not np.all(np.isfinite(raw_vertices)):
+        raise ScenarioError(f"{where} has non-finite (NaN or infinite) vertex coordinates")
+    largest = float(np.abs(raw_vertices).max(initial=0.0))
+    if largest > MAX_COORDINATE:
+        raise ScenarioError(f"{where} has a vertex coordinate of {largest:.3g} mm, beyond the {MAX_COORDINATE:g} mm needle-opt accepts (wrong units or a damaged file)")
+    mesh.merge_vertices()
+    mesh.update_faces(mesh.unique_faces())
+    mesh.remove_unreferenced_vertices()
     if np.any(mesh.area_faces <= 1e-12 * max(1.0, float(mesh.area))):
         raise ScenarioError(f"{where} has degenerate (zero-area) triangles")
     if not mesh.is_watertight:
         raise ScenarioError(f"{where} is not closed (watertight): an obstacle needs an inside; close the holes in your mesh tool")
     if not mesh.is_winding_consistent:
         raise ScenarioError(f"{where} has inconsistently oriented triangles")
-    vertices, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
-    if mesh.volume < 0:  # inward normals: flip so the pseudonormals point outwards
-        faces = faces[:, ::-1]
-    surface = TriangleSurface(vertices, faces)
-    if _self_intersections(surface):
-        raise ScenarioError(f"{where} intersects itself (two triangles cross); repair it (e.g. remesh) before use")
-    entry = (surface, file_sha256(file))
+    vertices, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, dtype=np.intp)
+    if _self_intersections(vertices, faces):
+        raise ScenarioError(f"{where} intersects itself (two triangles cross or touch); repair it (e.g. remesh) before use")
+    faces, enclosed = _outermost_outward(vertices, faces, where)
+    if enclosed:
+        _log.info("%s: %d closed component(s) lie inside another and add nothing to the obstacle", where, enclosed)
+    used = np.unique(faces)
+    remap = np.full(len(vertices), -1, dtype=np.intp)
+    remap[used] = np.arange(used.size)
+    surface = TriangleSurface(vertices[used], remap[faces])
+    entry = (surface, sha)
     _MESH_CACHE.clear()
     _MESH_CACHE[key] = entry
     return entry
@@ -258,19 +412,41 @@ def mesh_signed_distance(vertices: np.ndarray, faces: np.ndarray, points: np.nda
     return TriangleSurface(vertices, faces).signed_distance(points)
 
 
-def mesh_grid(surface: TriangleSurface, nodes: int = MESH_GRID_NODES, pad_mm: float = MESH_PAD_MM) -> DistanceGrid:
-    """Exact signed distances of ``surface`` on an axis-aligned grid of about ``nodes`` nodes."""
+def mesh_grid_axes(surface: TriangleSurface, nodes: int = MESH_GRID_NODES, pad_mm: float = MESH_PAD_MM) -> tuple[tuple[int, int, int], np.ndarray]:
+    """Shape and affine (4, 4) of the distance grid of ``surface`` (about ``nodes`` nodes)."""
     lo = surface.vertices.min(axis=0) - pad_mm
     hi = surface.vertices.max(axis=0) + pad_mm
     spacing = float(np.prod(hi - lo) / nodes) ** (1.0 / 3.0)
     shape = np.maximum(np.ceil((hi - lo) / spacing).astype(int) + 1, 4)
-    axes = [lo[i] + spacing * np.arange(shape[i]) for i in range(3)]
-    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    values = surface.signed_distance(points).reshape(tuple(shape))
     affine = np.eye(4)
     affine[:3, :3] *= spacing
     affine[:3, 3] = lo
+    return tuple(int(n) for n in shape), affine
+
+
+def mesh_grid(surface: TriangleSurface, nodes: int = MESH_GRID_NODES, pad_mm: float = MESH_PAD_MM) -> DistanceGrid:
+    """Exact signed distances of ``surface`` on an axis-aligned grid of about ``nodes`` nodes."""
+    shape, affine = mesh_grid_axes(surface, nodes, pad_mm)
+    spacing, lo = affine[0, 0], affine[:3, 3]
+    axes = [lo[i] + spacing * np.arange(shape[i]) for i in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    values = surface.signed_distance(points).reshape(shape)
     return DistanceGrid(values, affine, 0.0, surface.vertices.min(axis=0), surface.vertices.max(axis=0))
+
+
+def _spot_check(surface: TriangleSurface, grid: DistanceGrid, samples: int = 96) -> str | None:
+    """Why a cached grid contradicts ``surface`` (exact distances at sampled nodes), or None."""
+    expected = mesh_grid_axes(surface)
+    if expected is None or grid.values.shape != expected[0] or not np.allclose(grid.affine, expected[1], rtol=0, atol=1e-9):
+        return "its grid does not have this mesh's nodes"
+    rng = np.random.default_rng(int(grid.values.size))
+    idx = np.stack([rng.integers(0, n, samples) for n in grid.values.shape], axis=1)
+    points = idx @ grid.affine[:3, :3].T + grid.affine[:3, 3]
+    exact = surface.signed_distance(points)
+    off = np.abs(grid.values[idx[:, 0], idx[:, 1], idx[:, 2]] - exact)
+    if float(off.max()) > grid.node_error + 1e-6:
+        return f"node values are up to {float(off.max()):.3g} mm from the mesh's exact distances"
+    return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -296,7 +472,7 @@ class Mesh(Shape):
         object.__setattr__(self, "_surface", surface)
         object.__setattr__(self, "_sha256", sha)
         key = {"kind": "mesh", "sha256": sha, "nodes": MESH_GRID_NODES, "pad": MESH_PAD_MM}
-        object.__setattr__(self, "_grid", cached_grid(key, lambda: mesh_grid(surface)))
+        object.__setattr__(self, "_grid", cached_grid(key, lambda: mesh_grid(surface), lambda grid: _spot_check(surface, grid)))
 
     @property
     def surface(self) -> TriangleSurface:
