@@ -51,6 +51,65 @@ def _check_figure_file(file: str | None, option: str) -> None:
         raise InvalidInputError(f"{option} {file}: cannot write a figure as .{suffix}; use one of {', '.join('.' + f for f in sorted(formats))}")
 
 
+def _check_output_file(file: str | None, option: str) -> None:
+    """Refuse, before any work, an output file that cannot be written: a directory, a missing or
+    non-directory parent, or a place without write permission."""
+    import os
+
+    if file is None:
+        return
+    path = FilePath(file)
+    if path.is_dir():
+        raise InvalidInputError(f"{option} {file}: is a directory, not a file")
+    parent = path.resolve().parent
+    probe = parent
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InvalidInputError(f"{option} {file}: {probe} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise InvalidInputError(f"{option} {file}: no permission to write there")
+
+
+def _check_output_dir(directory: str, option: str) -> None:
+    """Refuse, before any work, an output directory that is a file or cannot be created or written."""
+    import os
+
+    path = FilePath(directory)
+    if path.exists() and not path.is_dir():
+        raise InvalidInputError(f"{option} {directory}: exists and is not a directory")
+    probe = path
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InvalidInputError(f"{option} {directory}: {probe} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise InvalidInputError(f"{option} {directory}: no permission to write there")
+
+
+class _Outputs:
+    """Files a command writes, removed again when the command fails after writing some: a command
+    leaves its outputs only when it succeeds."""
+
+    def __init__(self) -> None:
+        self.written: list[FilePath] = []
+
+    def add(self, file) -> FilePath:
+        self.written.append(FilePath(file))
+        return FilePath(file)
+
+    def __enter__(self) -> "_Outputs":
+        return self
+
+    def __exit__(self, kind, exc, tb) -> None:
+        if kind is not None:
+            for file in self.written:
+                try:
+                    FilePath(file).unlink()
+                except OSError:
+                    pass
+
+
 def _save_figure(fig, out: FilePath) -> FilePath:
     """Write a matplotlib figure as a PNG (slide-sized figures at 130 dpi) and release it."""
     import matplotlib.pyplot as plt
@@ -139,6 +198,7 @@ def _load_plan_checked(args: argparse.Namespace):
 
 def cmd_demo(args: argparse.Namespace) -> int:
     progress = args.progress
+    _check_output_dir(args.out, "--out")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scene = _load(None)
@@ -307,22 +367,30 @@ def _summary_table(results: dict) -> str:
 
 def cmd_plan(args: argparse.Namespace) -> int:
     _check_figure_file(args.plot, "--plot")
+    for option, file in (("--out", args.out), ("--table", args.table), ("--plot", args.plot)):
+        _check_output_file(file, option)
     scene = _load(args.scene)
     result, needle = _plan(scene, args, progress=args.progress)
     _print_plan(result, needle)
     if not result.success:
         print(args.progress.done())
         return 1
-    result.plan.save(args.out)
-    print(f"wrote {args.out} (plan file: needle, scene, target, entry, triplets)")
-    if args.table:
-        result.plan.to_csv(args.table)
-        print(f"wrote {args.table} (the robot's step table)")
-    if args.plot:
-        print(f"wrote {_write_plan_figure(scene, result, FilePath(args.plot), f'{scene.name}: verified RRT plan (seed {args.seed})')}")
-    if args.odds:
+    line = None
+    if args.odds:  # before any file is written: a failure here leaves no plan file behind
         with args.progress.stage(f"odds ({args.odds} simulated insertions)"):
             line = _odds_line(result.plan, args)
+    with _Outputs() as outputs:
+        result.plan.save(outputs.add(args.out))
+        if args.table:
+            result.plan.to_csv(outputs.add(args.table))
+        if args.plot:
+            _write_plan_figure(scene, result, outputs.add(args.plot), f"{scene.name}: verified RRT plan (seed {args.seed})")
+    print(f"wrote {args.out} (plan file: needle, scene, target, entry, triplets)")
+    if args.table:
+        print(f"wrote {args.table} (the robot's step table)")
+    if args.plot:
+        print(f"wrote {args.plot}")
+    if line is not None:
         print(line)
     print(args.progress.done())
     return 0
@@ -353,6 +421,8 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     from needle_opt.smoothing import SmoothingOptions, smooth
 
     _check_figure_file(args.plot, "--plot")
+    _check_output_file(args.out, "--out")
+    _check_output_file(args.plot, "--plot")
     plan = _load_plan_checked(args)
     stage, options = "smoothing (CasADi/IPOPT)", SmoothingOptions(clearance_margin=args.margin)
     with args.progress.stage(stage):
@@ -366,10 +436,13 @@ def cmd_smooth(args: argparse.Namespace) -> int:
         f"smoothed in {wall:.2f} s wall (IPOPT solve {result.seconds:.2f} s; the rest builds the NLP and verifies): length {result.length:.1f} mm, "
         f"max curvature {result.max_curvature:.4f} 1/mm, min needle clearance {result.min_clearance:.2f} mm; verified"
     )
-    result.plan.save(args.out)
+    with _Outputs() as outputs:
+        result.plan.save(outputs.add(args.out))
+        if args.plot:
+            _write_scene_figure(plan.scene, outputs.add(args.plot), f"{plan.scene.name}: seed and smoothed plan", [plan.path(1.0), result.path], ["seed", "smoothed plan"], ["seed", "plan"])
     print(f"wrote {args.out}")
     if args.plot:
-        print(f"wrote {_write_scene_figure(plan.scene, FilePath(args.plot), f'{plan.scene.name}: seed and smoothed plan', [plan.path(1.0), result.path], ['seed', 'smoothed plan'], ['seed', 'plan'])}")
+        print(f"wrote {args.plot}")
     print(args.progress.done())
     return 0
 
@@ -427,6 +500,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
+    _check_output_dir(args.out, "--out")
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     config = SimConfig(
@@ -440,51 +514,86 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         controller = RecedingHorizonController(horizon=args.horizon, needle=plan.needle, scene=scene)
     else:
         controller = LookAheadController(lookahead=args.lookahead, needle=plan.needle)
-    seeds = range(args.trials)
-    trials = [simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k])) for k in args.progress.iterate(seeds, args.trials, f"closed loop, {controller.name}")]
-    print(f"{controller.name} with the {ESTIMATORS[args.estimator]} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
-    print(_summary_table({controller.name: trials}), end="")
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    _write_trials_csv(out / "trials.csv", trials)
-    _write_metrics_csv(out / "metrics.csv", trials)
+    files = [out / "trials.csv", out / "metrics.csv", out / "trial.png"]
+    for file in files:  # this run's results only: an old figure or table must not pass for them
+        if file.is_dir():
+            raise InvalidInputError(f"--out {args.out}: {file.name} there is a directory")
+        file.unlink(missing_ok=True)
+    trials = []
+    writer = _TrialWriter(files[0], files[1])
+    try:
+        for k in args.progress.iterate(range(args.trials), args.trials, f"closed loop, {controller.name}"):
+            trial = simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k]))
+            writer.add(k, trial)  # on disk as soon as it finished
+            trials.append(trial)
+    except KeyboardInterrupt as stop:
+        writer.close()
+        number = getattr(stop, "signal_number", 2)
+        import signal
+
+        print(f"needle-opt: stopped by {signal.Signals(number).name}: {len(trials)} of {args.trials} trial(s) saved in {files[0]} and {files[1]}", file=sys.stderr)
+        return 128 + number
+    except BaseException:
+        writer.close()
+        for file in files[:2]:  # a failed run leaves no results that look finished
+            file.unlink(missing_ok=True)
+        raise
+    writer.close()
+    print(f"{controller.name} with the {ESTIMATORS[args.estimator]} on {source} ({path.length:.1f} mm), {args.trials} trial(s):")
+    print(_summary_table({controller.name: trials}), end="")
     _figure_backend()
     from needle_opt.app.plotting import trial_figure
 
-    _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), out / "trial.png")
-    print(f"wrote {out / 'trials.csv'} (time series of every trial), {out / 'metrics.csv'}, {out / 'trial.png'}; "
+    _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), files[2])
+    print(f"wrote {files[0]} (time series of every trial), {files[1]}, {files[2]}; "
           f"see them in 3D: needle-opt view PLAN --trials {out}")
     print(args.progress.done())
     return 0
 
 
-def _write_trials_csv(file: FilePath, trials) -> None:
-    """Every trial's time series, one row per sensing instant, units in the header."""
-    import numpy as np
-
-    blocks = [
-        np.column_stack([np.full(len(t.inserted), k), t.inserted, t.true_poses, t.estimated_poses, t.measurements, t.errors, t.estimated_errors])
-        for k, t in enumerate(trials)
-    ]
-    header = (
-        "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame)\n"
-        "trial,inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
-        "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
-    )
-    np.savetxt(file, np.vstack(blocks), delimiter=",", header=header, comments="", fmt="%.10g")
+_TRIALS_HEADER = (
+    "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame)\n"
+    "trial,inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
+    "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
+)
 
 
-def _write_metrics_csv(file: FilePath, trials) -> None:
-    """One row of metrics per trial (units in the column names) and how it ended."""
-    import csv
+class _TrialWriter:
+    """Appends each finished trial to ``trials.csv`` and ``metrics.csv`` (flushed per trial, so an
+    interrupted run keeps every trial that finished)."""
 
-    from needle_opt.app.units import with_units
+    def __init__(self, trials_file: FilePath, metrics_file: FilePath) -> None:
+        self.trials = trials_file.open("w", newline="")
+        self.metrics = metrics_file.open("w", newline="")
+        self.trials.write(_TRIALS_HEADER + "\n")
+        self.trials.flush()
+        self.writer = None
 
-    rows = [with_units({"trial": k, **t.metrics.as_dict(), "outcome": outcome(t.metrics)}) for k, t in enumerate(trials)]
-    with file.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    def add(self, k: int, trial) -> None:
+        import csv
+        import io
+
+        import numpy as np
+
+        from needle_opt.app.units import with_units
+
+        block = np.column_stack([np.full(len(trial.inserted), k), trial.inserted, trial.true_poses, trial.estimated_poses, trial.measurements, trial.errors, trial.estimated_errors])
+        buffer = io.StringIO()
+        np.savetxt(buffer, block, delimiter=",", fmt="%.10g")
+        row = with_units({"trial": k, **trial.metrics.as_dict(), "outcome": outcome(trial.metrics)})
+        if self.writer is None:
+            self.writer = csv.DictWriter(self.metrics, fieldnames=list(row))
+            self.writer.writeheader()
+        self.trials.write(buffer.getvalue())
+        self.writer.writerow(row)
+        self.trials.flush()
+        self.metrics.flush()
+
+    def close(self) -> None:
+        self.trials.close()
+        self.metrics.close()
 
 
 STUDIES = {
@@ -535,9 +644,18 @@ def cmd_study(args: argparse.Namespace) -> int:
     return run_study(args.name, args.options, args.progress)
 
 
+def cmd_sign(args: argparse.Namespace) -> int:
+    from needle_opt.plan import sign_plan_file
+
+    plan = sign_plan_file(args.file)
+    print(f"signed {args.file}: {plan!r} (plan_digest and scene_digest rewritten; the plan passed every check)")
+    return 0
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     from needle_opt.app.view import view
 
+    _check_output_file(args.out, "--out")
     out = view(args.source, trials=args.trials, seed_path=args.seed_plan, out=args.out)
     print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
     return 0
@@ -545,6 +663,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 def cmd_scene_show(args: argparse.Namespace) -> int:
     _check_figure_file(args.out, "--out")
+    _check_output_file(args.out, "--out")
     scene = _load(args.file)
     figure = _write_scene_figure(scene, FilePath(args.out))
     print(f"wrote {figure}")
@@ -662,7 +781,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
-    plan.add_argument("--odds", type=_count, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions")
+    plan.add_argument("--odds", type=_trials, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions, 1 to 10000")
     plan.add_argument("--odds-controller", choices=("lookahead", "mpc"), default="lookahead", help="controller of the --odds trials (default: %(default)s)")
     plan.set_defaults(func=cmd_plan)
 
@@ -702,6 +821,15 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
     simulate.set_defaults(func=cmd_simulate)
+
+    sign = sub.add_parser(
+        "sign",
+        help="re-sign a plan file after a deliberate edit",
+        description="Check an edited plan file (every rule of loading it but its digests) and rewrite it with fresh scene_digest and plan_digest. "
+        "A plan file whose content does not match its plan_digest is refused by every command: sign only an edit you made on purpose.",
+    )
+    sign.add_argument("file", help="plan file (TOML)")
+    sign.set_defaults(func=cmd_sign)
 
     study = sub.add_parser(
         "study",
@@ -758,6 +886,43 @@ def main(argv: Sequence[str] | None = None) -> int:
     # starts with the process, imports included; called from Python, it starts here
     progress = Progress(age=process_age() if argv is None else 0.0)
     argv = list(sys.argv[1:] if argv is None else argv)
+    with _stop_on_sigterm():
+        return _main(argv, progress)
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped a command (``signal_number``)."""
+
+    def __init__(self, signal_number: int) -> None:
+        super().__init__(signal_number)
+        self.signal_number = signal_number
+
+
+def _stop_on_sigterm():
+    """SIGTERM stops a command as SIGINT does (one line, exit status 143), not silently."""
+    import contextlib
+    import signal
+    import threading
+
+    @contextlib.contextmanager
+    def installed():
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(number, _frame):
+            raise Stopped(number)
+
+        previous = signal.signal(signal.SIGTERM, handler)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    return installed()
+
+
+def _main(argv: list[str], progress) -> int:
     try:
         if len(argv) >= 2 and argv[0] == "study" and argv[1] in STUDIES:
             # the study owns its options (and their --help); nothing of them is parsed here
@@ -780,9 +945,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ExperimentInterrupted as exc:  # SIGINT/SIGTERM during a study: finished trials are saved
         print(f"needle-opt: {exc}", file=sys.stderr)
         return 128 + exc.signal_number
-    except KeyboardInterrupt:
-        print("needle-opt: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        import signal
+
+        number = getattr(exc, "signal_number", signal.SIGINT)
+        print(f"needle-opt: stopped by {signal.Signals(number).name}" if number != signal.SIGINT else "needle-opt: interrupted", file=sys.stderr)
+        return 128 + number
 
 
 if __name__ == "__main__":  # pragma: no cover

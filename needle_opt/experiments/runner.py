@@ -302,33 +302,35 @@ def run_experiment(
     file = file_name(results, "results", InvalidInputError)
     file.parent.mkdir(parents=True, exist_ok=True)
     signals = _Signals()
-    with results_file.lock(file), signals.installed():
-        existing = results_file.repair(file).records
-        wanted = {s.key for s in specs}
-        done = {r["_key"]: r for r in existing if r["_key"] in wanted}
-        todo = [s for s in specs if s.key not in done]
-        bar = _progress(len(specs), len(done), description)
-        try:
-            with file.open("a") as out:
+    wanted = {s.key for s in specs}
+    done: dict[str, dict] = {}
+    try:
+        with results_file.lock(file), signals.installed():
+            existing = results_file.repair(file).records
+            done.update((r["_key"], r) for r in existing if r["_key"] in wanted)
+            todo = [s for s in specs if s.key not in done]
+            bar = _progress(len(specs), len(done), description)
+            try:
+                with file.open("a") as out:
 
-                def store(record: dict) -> None:
-                    with signals.writing_record():
-                        out.write(json.dumps(record, default=_jsonable) + "\n")
-                        out.flush()
-                        done[record["_key"]] = record
-                    bar.update(1)
+                    def store(record: dict) -> None:
+                        with signals.writing_record():
+                            out.write(json.dumps(record, default=_jsonable) + "\n")
+                            out.flush()
+                            done[record["_key"]] = record
+                        bar.update(1)
 
-                if todo and scheduler is not None:
-                    _run_dask(fn, todo, workers, scheduler, store)
-                elif todo and workers == 1:
-                    for spec in todo:
-                        store(_run_one(fn, spec))
-                elif todo:
-                    _run_pool(fn, todo, workers, store)
-        except _Stop as stop:
-            raise ExperimentInterrupted(stop.signal_number, sum(k in wanted for k in done), len(specs), str(file)) from None
-        finally:
-            bar.close()
+                    if todo and scheduler is not None:
+                        _run_dask(fn, todo, workers, scheduler, store)
+                    elif todo and workers == 1:
+                        for spec in todo:
+                            store(_run_one(fn, spec))
+                    elif todo:
+                        _run_pool(fn, todo, workers, store)
+            finally:
+                bar.close()
+    except _Stop as stop:  # anywhere, set-up included: one clean exception, never a bare _Stop
+        raise ExperimentInterrupted(stop.signal_number, sum(k in wanted for k in done), len(specs), str(file)) from None
     order = {s.key: i for i, s in enumerate(specs)}
     return sorted((done[k] for k in wanted), key=lambda r: order[r["_key"]])
 

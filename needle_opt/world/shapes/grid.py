@@ -402,7 +402,10 @@ def cached_grid(key_parts: dict[str, Any], build: Callable[[], DistanceGrid], ch
         return DistanceGrid.load(file, key)
     except (OSError, CacheEntryError) as exc:
         _log.warning("cannot write grid cache %s: %s", file, exc)
-        return grid
+        # what a cached run would hand back: float32 values, their rounding added to the bound
+        values = grid.values.astype(np.float32)
+        rounding = float(np.abs(values).max(initial=0.0)) * 2.0**-23
+        return DistanceGrid(values, grid.affine, grid.node_error + rounding, grid.structure_lower, grid.structure_upper)
 
 
 def grid_surface(grid: DistanceGrid, max_cells: int = 300_000) -> tuple[np.ndarray, np.ndarray]:

@@ -78,8 +78,8 @@ class TriangleSurface:
         normal = np.cross(self.b - self.a, self.c - self.a)
         self.face_normals = normal / np.linalg.norm(normal, axis=1, keepdims=True)
         # edge pseudonormals: sum of the two adjacent face normals
-        edges = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        _, edge_id = np.unique(edges, axis=0, return_inverse=True)
+        edges = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
+        _, edge_id = np.unique(edges[:, 0] * np.int64(len(self.vertices)) + edges[:, 1], return_inverse=True)
         self.edge_id = edge_id.reshape(-1, 3)  # AB, BC, CA
         self.edge_normals = np.zeros((int(edge_id.max()) + 1, 3))
         np.add.at(self.edge_normals, self.edge_id.ravel(), np.repeat(self.face_normals, 3, axis=0))
@@ -118,6 +118,20 @@ class TriangleSurface:
         # a triangle outside the k nearest centroids is at least (k-th centroid distance - r_max)
         # away: points whose best candidate beats that are settled; the rest search a ball
         open_ = np.flatnonzero(upper > centroid_dist[:, -1] - self.r_max) if k < len(self.faces) else np.zeros(0, np.intp)
+        if open_.size and len(self.faces) > 2000:
+            # far from a fine surface the ball holds most triangles (the centre of a sphere is equally
+            # far from all of them): those points ask fcl's BVH for their exact nearest triangle
+            far = upper[open_] > 6.0 * self.r_max
+            if far.any():
+                far_points = open_[far]
+                f_face = self._nearest_faces_fcl(p[far_points])
+                f2, f_closest, f_region = self._pair_closest(p[far_points], f_face)
+                pair_point = np.concatenate([pair_point, far_points])
+                pair_face = np.concatenate([pair_face, f_face])
+                d2 = np.concatenate([d2, f2])
+                closest = np.concatenate([closest, f_closest])
+                region = np.concatenate([region, f_region])
+                open_ = open_[~far]
         if open_.size:
             balls = self.tree.query_ball_point(p[open_], upper[open_] + self.r_max + 1e-9, return_sorted=False)
             counts = np.fromiter((len(b) for b in balls), dtype=np.intp, count=open_.size)
@@ -138,6 +152,20 @@ class TriangleSurface:
         side = np.einsum("ij,ij->i", p - closest[chosen], normal)
         dist = np.sqrt(best)
         return np.where(side < 0.0, -dist, dist)
+
+    def _nearest_faces_fcl(self, points: np.ndarray) -> np.ndarray:
+        """Index of the nearest triangle of each point (M, 3), by fcl's exact BVH distance."""
+        if getattr(self, "_fcl_object", None) is None:
+            self._fcl_object = fcl.CollisionObject(self.fcl_model(), fcl.Transform())
+        probe = fcl.CollisionObject(fcl.Sphere(1e-12), fcl.Transform())
+        request = fcl.DistanceRequest(enable_nearest_points=False)
+        out = np.empty(len(points), dtype=np.intp)
+        for i, point in enumerate(points):
+            probe.setTranslation(point)
+            result = fcl.DistanceResult()
+            fcl.distance(probe, self._fcl_object, request, result)
+            out[i] = result.b2
+        return out
 
     def _feature_normals(self, face: np.ndarray, region: np.ndarray) -> np.ndarray:
         f = self.faces[face]
@@ -217,10 +245,14 @@ def _triangle_pairs_near(tri: np.ndarray) -> np.ndarray:
         counts = np.fromiter((len(b) for b in balls), dtype=np.intp, count=large.size)
         others = np.fromiter((j for b in balls for j in b), dtype=np.intp, count=int(counts.sum()))
         pairs.append(np.column_stack([np.repeat(large, counts), others]))
-    pairs = np.concatenate(pairs).astype(np.intp)
+    pairs = np.concatenate(pairs).astype(np.int64)
     pairs = np.sort(pairs, axis=1)
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-    return np.unique(pairs, axis=0) if pairs.size else pairs.reshape(0, 2)
+    if not pairs.size:
+        return pairs.reshape(0, 2)
+    n = np.int64(len(tri))
+    code = np.unique(pairs[:, 0] * n + pairs[:, 1])  # 1-D unique: far faster than unique rows
+    return np.column_stack([code // n, code % n])
 
 
 def _triangles_overlap(t1: np.ndarray, t2: np.ndarray, tol: float) -> np.ndarray:
@@ -256,14 +288,14 @@ def _self_intersections(vertices: np.ndarray, faces: np.ndarray, limit: int = 1,
     if not pairs.size:
         return 0
     scale = float(np.ptp(vertices, axis=0).max()) or 1.0
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
     found = 0
     for start in range(0, len(pairs), chunk):
         i, j = pairs[start : start + chunk].T
+        boxes = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
+        i, j = i[boxes], j[boxes]
         fi, fj = faces[i], faces[j]
-        shared = (fi[:, :, None] == fj[:, None, :]).any(axis=(1, 2))
-        lo_i, hi_i, lo_j, hi_j = tri[i].min(1), tri[i].max(1), tri[j].min(1), tri[j].max(1)
-        boxes = np.all((lo_i <= hi_j) & (lo_j <= hi_i), axis=1)
-        keep = ~shared & boxes
+        keep = ~(fi[:, :, None] == fj[:, None, :]).any(axis=(1, 2))
         if keep.any():
             found += int(np.count_nonzero(_triangles_overlap(tri[i[keep]], tri[j[keep]], -1e-12 * scale)))
         if found >= limit:
@@ -336,6 +368,60 @@ def _outermost_outward(vertices: np.ndarray, faces: np.ndarray, where: str) -> t
 
 
 _MESH_CACHE: dict[tuple[str, str], tuple[TriangleSurface, str]] = {}
+#: Bumped whenever the mesh checks or the kept components change (invalidates cached verdicts).
+MESH_CHECK_VERSION = 1
+
+
+def _verdict_file(sha: str) -> FilePath:
+    from needle_opt.world.shapes.grid import cache_dir
+
+    return cache_dir() / f"mesh-{sha[:32]}-v{MESH_CHECK_VERSION}.npz"
+
+
+def _faces_digest(sha: str, vertices: np.ndarray, faces: np.ndarray) -> str:
+    digest = hashlib.sha256(f"{sha}|{MESH_CHECK_VERSION}|".encode())
+    digest.update(np.ascontiguousarray(vertices, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
+    return digest.hexdigest()
+
+
+def _checked_faces(sha: str, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
+    """The faces a previous load of this file content kept after the self-intersection and nesting
+    checks (the slow part of a load), or None. The entry records the sha256 of the file, the
+    vertices and the kept faces; anything that does not match is ignored (and rebuilt)."""
+    file = _verdict_file(sha)
+    if not file.exists():
+        return None
+    try:
+        with np.load(file, allow_pickle=False) as data:
+            kept = np.asarray(data["faces"], dtype=np.intp)
+            recorded = str(data["digest"])
+        if kept.ndim != 2 or kept.shape[1] != 3 or not len(kept) or kept.min() < 0 or kept.max() >= len(vertices) or len(kept) > len(faces):
+            raise ValueError("faces do not fit the mesh")
+        if recorded != _faces_digest(sha, vertices, kept):
+            raise ValueError("digest mismatch")
+        return kept
+    except Exception as exc:  # damaged, truncated or foreign: check the mesh again
+        _log.warning("mesh check cache entry %s is damaged (%s); checking the mesh again", file, ' '.join(str(exc).split())[:120])
+        return None
+
+
+def _store_checked_faces(sha: str, vertices: np.ndarray, faces: np.ndarray) -> None:
+    import tempfile
+
+    file = _verdict_file(sha)
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=file.parent, suffix=".tmp.npz")
+        os.close(fd)
+        try:
+            np.savez(tmp, faces=np.asarray(faces, dtype=np.int64), digest=np.array(_faces_digest(sha, vertices, faces)))
+            os.replace(tmp, file)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+    except OSError as exc:
+        _log.warning("cannot write mesh check cache %s: %s", file, exc)
 
 
 def load_triangle_mesh(file: FilePath) -> tuple[TriangleSurface, str]:
@@ -392,11 +478,15 @@ def load_triangle_mesh(file: FilePath) -> tuple[TriangleSurface, str]:
     if not mesh.is_winding_consistent:
         raise ScenarioError(f"{where} has inconsistently oriented triangles")
     vertices, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, dtype=np.intp)
-    if _self_intersections(vertices, faces):
-        raise ScenarioError(f"{where} intersects itself (two triangles cross or touch); repair it (e.g. remesh) before use")
-    faces, enclosed = _outermost_outward(vertices, faces, where)
-    if enclosed:
-        _log.info("%s: %d closed component(s) lie inside another and add nothing to the obstacle", where, enclosed)
+    checked = _checked_faces(sha, vertices, faces)
+    if checked is None:
+        if _self_intersections(vertices, faces):
+            raise ScenarioError(f"{where} intersects itself (two triangles cross or touch); repair it (e.g. remesh) before use")
+        checked, enclosed = _outermost_outward(vertices, faces, where)
+        if enclosed:
+            _log.info("%s: %d closed component(s) lie inside another and add nothing to the obstacle", where, enclosed)
+        _store_checked_faces(sha, vertices, checked)
+    faces = checked
     used = np.unique(faces)
     remap = np.full(len(vertices), -1, dtype=np.intp)
     remap[used] = np.arange(used.size)
