@@ -3,7 +3,7 @@ plan files, ``simulate`` and the plug-in seams. Nothing may lie (a wrong verdict
 and nothing may be lost (records, finished trials); bad input is one clear error naming the field.
 
 Each table row is one case; the brute-force references are independent of the code under test
-(freshly built grids, ray parity and trimesh's closest points for meshes, sampled complements for
+(freshly built grids, ray parity and every-triangle closest points for meshes, sampled complements for
 dilated label maps).
 """
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
 from pathlib import Path as FilePath
 
@@ -251,9 +252,39 @@ def _ray_inside(vertices, faces, points, direction=(0.5773, 0.5774, 0.5775)) -> 
     return np.array(out)
 
 
+def _brute_triangle_distance(points, vertices, faces):
+    """Distance of each point (M, 3) to the nearest of the triangles (every pair tried, by
+    Ericson's closest-point regions), mm."""
+    a, b, c = (np.asarray(vertices, float)[np.asarray(faces)[:, k]][None] for k in range(3))
+    p = np.asarray(points, float)[:, None]
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("...i,...i", ab, ap), np.einsum("...i,...i", ac, ap)
+    bp, cp = p - b, p - c
+    d3, d4 = np.einsum("...i,...i", ab, bp), np.einsum("...i,...i", ac, bp)
+    d5, d6 = np.einsum("...i,...i", ab, cp), np.einsum("...i,...i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v, w = vb / denom, vc / denom
+        closest = a + ab * v[..., None] + ac * w[..., None]  # the face
+        t_ab = np.clip(d1 / (d1 - d3), 0, 1)
+        t_ac = np.clip(d2 / (d2 - d6), 0, 1)
+        t_bc = np.clip((d4 - d3) / ((d4 - d3) + (d5 - d6)), 0, 1)
+    on_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    on_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    on_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    closest = np.where(on_bc[..., None], b + (c - b) * t_bc[..., None], closest)
+    closest = np.where(on_ac[..., None], a + ac * t_ac[..., None], closest)
+    closest = np.where(on_ab[..., None], a + ab * t_ab[..., None], closest)
+    closest = np.where(((d6 >= 0) & (d5 <= d6))[..., None], c, closest)
+    closest = np.where(((d3 >= 0) & (d4 <= d3))[..., None], b, closest)
+    closest = np.where(((d1 <= 0) & (d2 <= 0))[..., None], a, closest)
+    return np.linalg.norm(closest - p, axis=2).min(axis=1)
+
+
 def _brute_union(spheres, points):
     """Signed distance to the union of solid balls given as shells (orientation ignored), by
-    ray parity per shell and trimesh's closest points on the shells no other shell encloses."""
+    ray parity per shell and the brute-force closest points on the shells no other shell encloses."""
     meshes = []
     for center, radius, _ in spheres:
         s = trimesh.creation.icosphere(subdivisions=2, radius=radius)
@@ -262,7 +293,7 @@ def _brute_union(spheres, points):
     inside_each = np.array([_ray_inside(np.asarray(m.vertices), np.asarray(m.faces), points) for m in meshes])
     enclosed = [any(_ray_inside(np.asarray(o.vertices), np.asarray(o.faces), np.asarray(m.vertices[:1]))[0] for o in meshes if o is not m) for m in meshes]
     kept = [m for m, e in zip(meshes, enclosed) if not e]
-    distance = np.min([np.linalg.norm(trimesh.proximity.closest_point(m, points)[0] - points, axis=1) for m in kept], axis=0)
+    distance = np.min([_brute_triangle_distance(points, m.vertices, m.faces) for m in kept], axis=0)
     return np.where(inside_each.any(axis=0), -distance, distance)
 
 
@@ -298,7 +329,7 @@ def test_mesh_inside_is_the_union_of_its_shells(tmp_path, case):
     brute = _brute_union(spheres, points)
     sure = np.abs(brute) > 1e-6
     np.testing.assert_array_equal(np.sign(ours[sure]), np.sign(brute[sure]))
-    np.testing.assert_allclose(ours, brute, atol=1e-9)
+    np.testing.assert_allclose(ours, brute, atol=1e-5)  # the STL stores float32 coordinates
 
 
 @settings(max_examples=10)
@@ -324,7 +355,7 @@ def test_property_mesh_sign_matches_ray_parity(tmp_path_factory, radii, inverted
     brute = _brute_union(spheres, points)
     sure = np.abs(brute) > 1e-6
     np.testing.assert_array_equal(np.sign(ours[sure]), np.sign(brute[sure]))
-    np.testing.assert_allclose(ours, brute, atol=1e-9)
+    np.testing.assert_allclose(ours, brute, atol=1e-5)  # the STL stores float32 coordinates
 
 
 def _stl(vertices, faces, d: FilePath, name="bad") -> FilePath:
@@ -434,7 +465,8 @@ def test_a_file_rewritten_in_place_with_the_same_size_and_time_is_read_again(tmp
 
 # ---------------------------------------------------------------------------------- label maps
 def _nifti(d: FilePath, data, name="lab.nii") -> FilePath:
-    image = nibabel.Nifti1Image(data, np.eye(4))
+    data = np.asarray(data)
+    image = nibabel.Nifti1Image(data, np.eye(4), dtype=data.dtype)  # uint64 too (nibabel asks for it explicitly)
     nibabel.save(image, str(d / name))
     return d / name
 
@@ -485,7 +517,8 @@ def _slabs(d: FilePath) -> FilePath:
 
 
 def _brute_dilated(points, r):
-    """Signed distance to the two slabs grown by r: sampled complement of the grown set (0.2 mm)."""
+    """Signed distance to the two slabs grown by r: depth to the sampled complement of the grown
+    set (0.25 mm grid over every place within reach of the points), mm; and the sampling error."""
     from scipy.spatial import cKDTree
 
     def box(q, lo, hi):
@@ -495,12 +528,15 @@ def _brute_dilated(points, r):
 
     b1 = (np.array([4.5, 4.5, 4.5]), np.array([11.5, 24.5, 24.5]))
     b2 = (np.array([13.5, 4.5, 4.5]), np.array([20.5, 24.5, 24.5]))
-    xs = np.arange(-1.0, 34.0, 0.2)
-    g = np.stack(np.meshgrid(xs, np.arange(4.0, 26.0, 0.2), np.arange(8.0, 22.0, 0.2), indexing="ij"), -1).reshape(-1, 3)
-    outside_grown = g[np.minimum(box(g, *b1), box(g, *b2)) > r]
+    step = 0.25
+    axes = [np.arange(lo - 12.0, hi + 12.0, step) for lo, hi in zip(points.min(0), points.max(0))]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    sd = np.minimum(box(g, *b1), box(g, *b2))
+    boundary = g[(sd > r) & (sd <= r + 2 * step)]  # the complement's nearest points lie on its boundary
     sd_o = np.minimum(box(points, *b1), box(points, *b2))
-    depth = cKDTree(outside_grown).query(points)[0]
-    return np.where(sd_o > r, sd_o - r, -depth), 0.2 * np.sqrt(3) / 2
+    depth = cKDTree(boundary).query(points)[0]
+    assert np.all(depth[sd_o <= r] < 11.0)  # every inside point's nearest exit lies in the sampled region
+    return np.where(sd_o > r, sd_o - r, -depth), step * np.sqrt(3) / 2
 
 
 @pytest.mark.parametrize("dilate", [0.5, 1.0, 2.0, 3.0])
@@ -645,7 +681,7 @@ def test_an_edited_plan_file_is_refused_and_a_signed_one_loads(tmp_path, plan_te
 
 @pytest.mark.parametrize("harmless", ["a comment line", "blank lines", "reordered spaces"])
 def test_formatting_that_keeps_the_content_loads(tmp_path, plan_text, harmless):
-    text = {"a comment line": "# reviewed by hand\n" + plan_text, "blank lines": plan_text.replace("\n[", "\n\n\n["), "reordered spaces": plan_text.replace(" = ", "   =   ")}[harmless]
+    text = {"a comment line": "# reviewed by hand\n" + plan_text, "blank lines": plan_text.replace("\n[", "\n\n\n["), "reordered spaces": re.sub(r"(?m)^(\w+) = ", r"\1   =   ", plan_text)}[harmless]
     (tmp_path / "p.toml").write_text(text)
     assert load_plan(tmp_path / "p.toml").digest == dbs_plan("A").digest
 
@@ -664,9 +700,18 @@ def test_sign_command_and_its_refusals(tmp_path, plan_text, capsys):
 
 # ------------------------------------------------------------------------- CLI: outputs, limits
 def _cli(argv, capsys):
-    code = main(argv)
+    """Exit code, standard output and standard error of the CLI (an option error exits 2 from argparse)."""
+    try:
+        code = main(argv)
+    except SystemExit as exit_:
+        code = exit_.code
     captured = capsys.readouterr()
     return code, captured.out, captured.err
+
+
+def _said(err: str) -> list[str]:
+    """The CLI's own lines on standard error (progress lines, "closed loop ...: 3/6", aside)."""
+    return [line for line in err.splitlines() if line.startswith("needle-opt")]
 
 
 @pytest.mark.parametrize(
@@ -724,7 +769,8 @@ def test_simulate_streams_trials_and_keeps_them_on_a_stop(tmp_path, capsys, monk
 
     monkeypatch.setattr(simulate_module, "simulate", stopping)
     code, out, err = _cli(["simulate", "--trials", "6", "--estimator", "ekf", "--out", str(tmp_path / "o")], capsys)
-    assert code == 143 and err.count("\n") == 1 and "SIGTERM" in err and "2 of 6" in err
+    said = _said(err)
+    assert code == 143 and len(said) == 1 and "SIGTERM" in said[0] and "2 of 6" in said[0] and "Traceback" not in err
     metrics = (tmp_path / "o" / "metrics.csv").read_text().splitlines()
     assert len(metrics) == 3  # header + two trials
     trials = np.loadtxt(tmp_path / "o" / "trials.csv", delimiter=",", skiprows=2)
@@ -753,7 +799,8 @@ def test_simulate_process_stops_cleanly_on_a_signal(tmp_path, signal_name):
     process.send_signal(getattr(signal, signal_name))
     _, err = process.communicate(timeout=60)
     assert process.returncode == 128 + getattr(signal, signal_name), err
-    assert "Traceback" not in err and err.strip().count("\n") == 0 and "saved" in err
+    said = _said(err)
+    assert "Traceback" not in err and len(said) == 1 and "saved" in said[0], err
     kept = len((out / "metrics.csv").read_text().splitlines()) - 1
     assert kept >= 2 and f"{kept} of 400" in err
 

@@ -215,8 +215,11 @@ def _spot_check(grid: DistanceGrid, mask: np.ndarray, affine: np.ndarray, dilate
     """Why a cached grid contradicts the label map (the sign at sampled voxel centres), or None.
 
     A labelled voxel's centre lies at least half the smallest voxel size (plus the dilation) inside
-    the obstacle, an unlabelled one at least that far outside the original structure; the grid's
-    value there must agree within its error bound.
+    the obstacle. An unlabelled voxel whose neighbours within ``m_i = ceil(r / size_i)`` voxels
+    along every axis are all unlabelled lies at least ``min_i (m_i + 1/2) size_i`` from the original
+    structure (the affine is orthogonal), hence at least that minus ``r`` outside the grown one
+    (growth can fill a gap, so an unlabelled voxel nearer the structure may well be inside). The
+    grid's value at those centres must agree within its error bound.
     """
     sizes = np.linalg.norm(affine[:3, :3], axis=0)
     eta = 0.5 * float(sizes.min())
@@ -227,13 +230,18 @@ def _spot_check(grid: DistanceGrid, mask: np.ndarray, affine: np.ndarray, dilate
     worst = float(np.max(grid.value(centres) - (-eta - dilate_mm)))
     if worst > slack:
         return f"labelled voxels read {worst:.3g} mm outside where they must be inside"
-    lo, hi = np.maximum(inside.min(axis=0) - 2, 0), np.minimum(inside.max(axis=0) + 3, mask.shape)
+    reach = np.ceil(dilate_mm / sizes - 1e-9).astype(np.intp)  # m_i
+    clear = float(np.min((reach + 0.5) * sizes)) - dilate_mm  # >= eta
+    lo, hi = np.maximum(inside.min(axis=0) - 2 - reach, 0), np.minimum(inside.max(axis=0) + 3 + reach, mask.shape)
     rng = np.random.default_rng(len(inside))
     probe = np.stack([rng.integers(a, b, 4 * samples) for a, b in zip(lo, hi)], axis=1)
-    probe = probe[~mask[probe[:, 0], probe[:, 1], probe[:, 2]]][:samples]
+    probe = probe[~mask[probe[:, 0], probe[:, 1], probe[:, 2]]]
+    lo_n, hi_n = np.maximum(probe - reach, 0), probe + reach + 1
+    isolated = np.fromiter((not mask[a[0]:b[0], a[1]:b[1], a[2]:b[2]].any() for a, b in zip(lo_n, hi_n)), dtype=bool, count=len(probe))
+    probe = probe[isolated][:samples]
     if len(probe):
         centres = probe @ affine[:3, :3].T + affine[:3, 3]
-        worst = float(np.max((eta - dilate_mm) - grid.value(centres)))
+        worst = float(np.max(clear - grid.value(centres)))
         if worst > slack:
             return f"unlabelled voxels read {worst:.3g} mm inside where they must be outside"
     return None
