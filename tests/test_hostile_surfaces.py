@@ -442,6 +442,44 @@ def test_self_intersection_test_against_brute_force(tmp_path):
         assert mesh_module._self_intersections(vertices, faces, limit=10_000) == int(brute.sum())
 
 
+VERDICT_DAMAGE = {
+    "zero bytes": lambda file, raw: file.write_bytes(b""),
+    "truncated": lambda file, raw: file.write_bytes(raw[: len(raw) // 2]),
+    "bit flip": lambda file, raw: file.write_bytes(raw[: len(raw) // 2] + bytes([raw[len(raw) // 2] ^ 4]) + raw[len(raw) // 2 + 1 :]),
+    "another mesh's digest": lambda file, raw: np.savez(file, digest=np.array("0" * 64)),
+    "a directory instead": lambda file, raw: (file.unlink(), file.mkdir()),
+}
+
+
+@pytest.mark.parametrize("damage", list(VERDICT_DAMAGE))
+def test_a_damaged_mesh_check_entry_means_checking_again(tmp_path, damage, caplog, monkeypatch):
+    """The on-disk record that a mesh file has no self-intersection: a damaged or foreign one is
+    ignored with one warning line and the mesh is checked again (the nesting is recomputed on every
+    load, so the inverted inner shell is still dropped)."""
+    file = _shells(tmp_path, "verdict", [((0, 0, 0), 10.0, False), ((0.5, 0, 0), 4.0, True)])
+    mesh_module._MESH_CACHE.clear()
+    load_triangle_mesh(file)
+    entry = mesh_module._verdict_file(grid_module.file_sha256(file))
+    assert entry.is_file()
+    raw = entry.read_bytes()
+    checks = []
+    real = mesh_module._self_intersections
+    monkeypatch.setattr(mesh_module, "_self_intersections", lambda *a, **k: checks.append(1) or real(*a, **k))
+    try:
+        VERDICT_DAMAGE[damage](entry, raw)
+        mesh_module._MESH_CACHE.clear()
+        with caplog.at_level(logging.WARNING):
+            surface, _ = load_triangle_mesh(file)
+        assert checks == [1]
+        assert all("\n" not in r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING)
+        assert float(surface.signed_distance(np.array([[0.5, 0.0, 0.0]]))[0]) == pytest.approx(-10.0 + 0.5, abs=0.2)
+    finally:
+        if entry.is_dir():
+            entry.rmdir()
+        entry.write_bytes(raw)
+        mesh_module._MESH_CACHE.clear()
+
+
 @pytest.mark.parametrize("kind", ["mesh", "labelmap"])
 def test_a_file_rewritten_in_place_with_the_same_size_and_time_is_read_again(tmp_path, kind):
     if kind == "mesh":

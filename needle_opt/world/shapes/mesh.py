@@ -369,7 +369,7 @@ def _outermost_outward(vertices: np.ndarray, faces: np.ndarray, where: str) -> t
 
 _MESH_CACHE: dict[tuple[str, str], tuple[TriangleSurface, str]] = {}
 #: Bumped whenever the mesh checks or the kept components change (invalidates cached verdicts).
-MESH_CHECK_VERSION = 1
+MESH_CHECK_VERSION = 2
 
 
 def _verdict_file(sha: str) -> FilePath:
@@ -385,28 +385,27 @@ def _faces_digest(sha: str, vertices: np.ndarray, faces: np.ndarray) -> str:
     return digest.hexdigest()
 
 
-def _checked_faces(sha: str, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
-    """The faces a previous load of this file content kept after the self-intersection and nesting
-    checks (the slow part of a load), or None. The entry records the sha256 of the file, the
-    vertices and the kept faces; anything that does not match is ignored (and rebuilt)."""
+def _known_free_of_crossings(sha: str, vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """Whether a previous load of this file content found no self-intersection (the slow part of a
+    load). The entry holds the sha256 of the file content, the check version, the vertices and the
+    faces; anything else (damaged, truncated, another mesh) is ignored with a warning and the mesh
+    is checked again. Only this verdict is kept: the orientation and nesting of the components are
+    worked out on every load (they are cheap), so no entry can drop or flip a component."""
     file = _verdict_file(sha)
     if not file.exists():
-        return None
+        return False
     try:
         with np.load(file, allow_pickle=False) as data:
-            kept = np.asarray(data["faces"], dtype=np.intp)
             recorded = str(data["digest"])
-        if kept.ndim != 2 or kept.shape[1] != 3 or not len(kept) or kept.min() < 0 or kept.max() >= len(vertices) or len(kept) > len(faces):
-            raise ValueError("faces do not fit the mesh")
-        if recorded != _faces_digest(sha, vertices, kept):
-            raise ValueError("digest mismatch")
-        return kept
+        if recorded != _faces_digest(sha, vertices, faces):
+            raise ValueError("its digest does not match this mesh")
+        return True
     except Exception as exc:  # damaged, truncated or foreign: check the mesh again
-        _log.warning("mesh check cache entry %s is damaged (%s); checking the mesh again", file, ' '.join(str(exc).split())[:120])
-        return None
+        _log.warning("mesh check cache entry %s is damaged (%s); checking the mesh again", file, " ".join(str(exc).split())[:120])
+        return False
 
 
-def _store_checked_faces(sha: str, vertices: np.ndarray, faces: np.ndarray) -> None:
+def _store_free_of_crossings(sha: str, vertices: np.ndarray, faces: np.ndarray) -> None:
     import tempfile
 
     file = _verdict_file(sha)
@@ -415,7 +414,7 @@ def _store_checked_faces(sha: str, vertices: np.ndarray, faces: np.ndarray) -> N
         fd, tmp = tempfile.mkstemp(dir=file.parent, suffix=".tmp.npz")
         os.close(fd)
         try:
-            np.savez(tmp, faces=np.asarray(faces, dtype=np.int64), digest=np.array(_faces_digest(sha, vertices, faces)))
+            np.savez(tmp, digest=np.array(_faces_digest(sha, vertices, faces)))
             os.replace(tmp, file)
         finally:
             if os.path.exists(tmp):
@@ -478,15 +477,13 @@ def load_triangle_mesh(file: FilePath) -> tuple[TriangleSurface, str]:
     if not mesh.is_winding_consistent:
         raise ScenarioError(f"{where} has inconsistently oriented triangles")
     vertices, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, dtype=np.intp)
-    checked = _checked_faces(sha, vertices, faces)
-    if checked is None:
+    if not _known_free_of_crossings(sha, vertices, faces):
         if _self_intersections(vertices, faces):
             raise ScenarioError(f"{where} intersects itself (two triangles cross or touch); repair it (e.g. remesh) before use")
-        checked, enclosed = _outermost_outward(vertices, faces, where)
-        if enclosed:
-            _log.info("%s: %d closed component(s) lie inside another and add nothing to the obstacle", where, enclosed)
-        _store_checked_faces(sha, vertices, checked)
-    faces = checked
+        _store_free_of_crossings(sha, vertices, faces)
+    faces, enclosed = _outermost_outward(vertices, faces, where)
+    if enclosed:
+        _log.info("%s: %d closed component(s) lie inside another and add nothing to the obstacle", where, enclosed)
     used = np.unique(faces)
     remap = np.full(len(vertices), -1, dtype=np.intp)
     remap[used] = np.arange(used.size)
