@@ -769,6 +769,8 @@ def _said(err: str) -> list[str]:
         (lambda d: ["view", str(d / "missing.toml"), "--out", str(d)], "directory"),
         (lambda d: ["scene", "show", "--out", str(d)], "directory"),
         (lambda d: ["demo", "--out", str(d / "file.txt")], "not a directory"),
+        pytest.param(lambda d: ["simulate", "--out", "/proc/needle-opt-out"], "cannot write", marks=pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")),
+        pytest.param(lambda d: ["plan", "--out", "/proc/needle-opt-plan.toml"], "cannot write", marks=pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")),
     ],
 )
 def test_cli_refuses_before_work_and_leaves_no_file(tmp_path, capsys, argv_fn, fragment):
@@ -789,6 +791,27 @@ def test_plan_with_failing_odds_writes_no_plan_file(tmp_path, capsys, monkeypatc
     code, out, err = _cli(["plan", "--odds", "3", "--out", str(tmp_path / "p.toml"), "--table", str(tmp_path / "t.csv"), "--time-limit", "10"], capsys)
     assert code == 2 and "on purpose" in err
     assert not (tmp_path / "p.toml").exists() and not (tmp_path / "t.csv").exists()
+
+
+def test_a_stop_of_odds_without_a_results_file_claims_nothing_saved(tmp_path, capsys, monkeypatch):
+    """Odds without a results file run in a scratch file that goes away: a stop says none were kept
+    (never "saved in /tmp/...; run again to resume"), and `plan --odds` leaves no plan file."""
+    from needle_opt.experiments import runner
+
+    def stopped(fn, conditions, trials, seed, results, **kwargs):
+        raise ExperimentInterrupted(15, 2, trials, str(results))
+
+    monkeypatch.setattr(runner, "run_experiment", stopped)
+    plan = dbs_plan("A")
+    with pytest.raises(ExperimentInterrupted) as info:
+        estimate_success(plan, plan.scene, LookAheadController(), SimConfig(adaptive=False), 50, np.random.default_rng(0))
+    assert info.value.results is None and "none were kept" in str(info.value) and "resume" not in str(info.value)
+    with pytest.raises(ExperimentInterrupted) as info:
+        estimate_success(plan, plan.scene, LookAheadController(), SimConfig(adaptive=False), 50, np.random.default_rng(0), results=tmp_path / "r.jsonl")
+    assert info.value.results == str(tmp_path / "r.jsonl") and "resume" in str(info.value)
+    code, out, err = _cli(["plan", "--odds", "50", "--out", str(tmp_path / "p.toml"), "--time-limit", "10"], capsys)
+    said = _said(err)
+    assert code == 143 and len(said) == 1 and "none were kept" in said[0] and not (tmp_path / "p.toml").exists()
 
 
 def test_simulate_streams_trials_and_keeps_them_on_a_stop(tmp_path, capsys, monkeypatch):

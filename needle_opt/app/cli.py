@@ -67,8 +67,8 @@ def _check_output_file(file: str | None, option: str) -> None:
         probe = probe.parent
     if not probe.is_dir():
         raise InvalidInputError(f"{option} {file}: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise InvalidInputError(f"{option} {file}: no permission to write there")
+    if not _can_create_in(probe) or (path.exists() and not os.access(path, os.W_OK)):
+        raise InvalidInputError(f"{option} {file}: cannot write there ({probe} does not take new files)")
 
 
 def _check_output_dir(directory: str, option: str) -> None:
@@ -83,8 +83,23 @@ def _check_output_dir(directory: str, option: str) -> None:
         probe = probe.parent
     if not probe.is_dir():
         raise InvalidInputError(f"{option} {directory}: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise InvalidInputError(f"{option} {directory}: no permission to write there")
+    if not _can_create_in(probe):
+        raise InvalidInputError(f"{option} {directory}: cannot write there ({probe} does not take new files)")
+
+
+def _can_create_in(directory: FilePath) -> bool:
+    """Whether a file can be created in an existing directory: tried, not inferred from permission
+    bits (root passes every permission check, yet /proc, /sys or a read-only mount refuse)."""
+    import os
+    import tempfile
+
+    if not os.access(directory, os.W_OK | os.X_OK):
+        return False
+    try:
+        with tempfile.TemporaryFile(dir=directory):
+            return True
+    except OSError:
+        return False
 
 
 class _Outputs:

@@ -206,7 +206,7 @@ def estimate_success(
     -------
     SuccessEstimate
     """
-    from needle_opt.experiments.runner import run_experiment
+    from needle_opt.experiments.runner import ExperimentInterrupted, run_experiment
     from needle_opt.loop.simulate import SimConfig
 
     n = as_int("n", n, OptionsError, low=1)
@@ -238,7 +238,13 @@ def estimate_success(
     }
     with tempfile.TemporaryDirectory() as scratch:
         file = FilePath(results) if results is not None else FilePath(scratch) / "odds.jsonl"
-        records = run_experiment(_trial, [condition], trials=n, seed=seed, results=file, workers=workers, scheduler=scheduler, description="odds")
+        try:
+            records = run_experiment(_trial, [condition], trials=n, seed=seed, results=file, workers=workers, scheduler=scheduler, description="odds")
+        except ExperimentInterrupted as stop:
+            if results is not None:
+                raise
+            # the scratch file goes with its directory: say so, never "saved ... run again to resume"
+            raise ExperimentInterrupted(stop.signal_number, stop.done, stop.total, None) from None
     reached = sum(bool(r["reached"]) for r in records)
     finals = np.array([float(r["final_error"]) for r in records])
     quantiles = {f"q{int(q * 100):02d}": float(np.quantile(finals, q)) for q in (0.05, 0.5, 0.95)}

@@ -154,14 +154,17 @@ class ExperimentInterrupted(KeyboardInterrupt):
     signal_number : int
     done, total : int
         Trials saved in the results file and trials of the run.
-    results : str
-        The results file.
+    results : str or None
+        The results file; None when the trials were not being kept (a scratch file, now gone).
     """
 
-    def __init__(self, signal_number: int, done: int, total: int, results: str) -> None:
+    def __init__(self, signal_number: int, done: int, total: int, results: str | None) -> None:
         self.signal_number, self.done, self.total, self.results = signal_number, done, total, results
         name = signal.Signals(signal_number).name
-        super().__init__(f"stopped by {name}: {done} of {total} trials saved in {results}; run again to resume")
+        if results is None:
+            super().__init__(f"stopped by {name} after {done} of {total} trials; none were kept (no results file was given)")
+        else:
+            super().__init__(f"stopped by {name}: {done} of {total} trials saved in {results}; run again to resume")
 
     def __str__(self) -> str:
         return str(self.args[0])
