@@ -18,9 +18,26 @@ def file_name(file: str | FilePath, what: str, error: type[Exception] = Scenario
     return FilePath(file)
 
 
+def check_regular_file(file: str | FilePath, what: str, error: type[Exception] = ScenarioError) -> os.stat_result:
+    """``os.stat`` of an input file, or ``error`` in one line when it is missing, unreadable or not
+    a regular file: a named pipe would block the read forever and a device (``/dev/zero``,
+    ``/dev/urandom``) never ends, so neither is opened."""
+    import stat as stat_module
+
+    try:
+        stat = os.stat(file)
+    except OSError as exc:
+        raise error(f"cannot read {what} {str(file)!r}: {exc.strerror or exc}") from None
+    if not stat_module.S_ISREG(stat.st_mode):
+        kind = "a directory" if stat_module.S_ISDIR(stat.st_mode) else "a named pipe" if stat_module.S_ISFIFO(stat.st_mode) else "a device or socket"
+        raise error(f"cannot read {what} {str(file)!r}: it is {kind}, not a regular file")
+    return stat
+
+
 def read_text_file(file: str | FilePath, what: str, error: type[Exception] = ScenarioError, max_bytes: int = MAX_TEXT_FILE_BYTES) -> str:
     """Read a UTF-8 text file (a byte-order mark is accepted) or raise ``error`` in one line."""
     path = file_name(file, what, error)
+    check_regular_file(path, what, error)
     try:
         # read at most max_bytes + 1: a device such as /dev/zero reports size 0 and never ends
         with path.open("rb") as handle:
@@ -38,10 +55,7 @@ def read_text_file(file: str | FilePath, what: str, error: type[Exception] = Sce
 def file_state(file: str | FilePath, what: str, error: type[Exception] = ScenarioError) -> tuple[str, float, int]:
     """``(path, mtime, size)`` of an input file, the key of the per-file memo caches (a changed file
     is read again); raises ``error`` in one line when it cannot be read."""
-    try:
-        stat = os.stat(file)
-    except OSError as exc:
-        raise error(f"cannot read {what} {str(file)!r}: {exc.strerror or exc}") from None
+    stat = check_regular_file(file, what, error)
     return (str(file), stat.st_mtime, stat.st_size)
 
 

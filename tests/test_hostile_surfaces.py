@@ -480,6 +480,31 @@ def test_a_damaged_mesh_check_entry_means_checking_again(tmp_path, damage, caplo
         mesh_module._MESH_CACHE.clear()
 
 
+SPECIAL_FILES = {
+    "a named pipe": lambda d: (os.mkfifo(d / "pipe"), d / "pipe")[1],
+    "/dev/zero": lambda d: FilePath("/dev/zero"),
+    "/dev/urandom": lambda d: FilePath("/dev/urandom"),
+    "a directory": lambda d: d,
+}
+SPECIAL_READERS = {
+    "mesh": lambda f: load_triangle_mesh(f),
+    "label map": lambda f: LabelMap(f, [1]),
+    "scene file": lambda f: __import__("needle_opt").load_scene(f),
+    "plan file": lambda f: load_plan(f),
+}
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo") or not os.path.exists("/dev/zero"), reason="needs POSIX special files")
+@pytest.mark.parametrize("special", list(SPECIAL_FILES))
+@pytest.mark.parametrize("reader", list(SPECIAL_READERS))
+def test_a_pipe_or_device_as_an_input_file_is_refused_without_reading(tmp_path, special, reader):
+    """A named pipe blocks a read forever, /dev/zero never ends: refused by their kind, at once."""
+    file = SPECIAL_FILES[special](tmp_path)
+    with pytest.raises((ScenarioError, PathError)) as info:
+        SPECIAL_READERS[reader](file)
+    assert "not a regular file" in str(info.value) and "\n" not in str(info.value)
+
+
 @pytest.mark.parametrize("kind", ["mesh", "labelmap"])
 def test_a_file_rewritten_in_place_with_the_same_size_and_time_is_read_again(tmp_path, kind):
     if kind == "mesh":

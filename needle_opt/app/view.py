@@ -72,6 +72,9 @@ def _load_plan_or_scene(source: Any) -> tuple[Scene, Plan | None]:
 
 
 def _head(file: FilePath, size: int = 4096) -> str:
+    from needle_opt._files import check_regular_file
+
+    check_regular_file(file, "input file", InvalidInputError)
     try:
         with file.open("rb") as handle:
             return handle.read(size).decode("utf-8", errors="replace")

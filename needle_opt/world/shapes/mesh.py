@@ -41,7 +41,7 @@ import fcl
 import numpy as np
 from scipy.spatial import cKDTree
 
-from needle_opt._files import optional_import
+from needle_opt._files import check_regular_file, optional_import
 from needle_opt._validation import MAX_COORDINATE
 from needle_opt.errors import ScenarioError
 from needle_opt.world.shapes.labelmap import _relative, _resolve
@@ -440,8 +440,8 @@ def load_triangle_mesh(file: FilePath) -> tuple[TriangleSurface, str]:
     import io
 
     where = f"mesh {str(file)!r}"
+    size = check_regular_file(file, "mesh").st_size
     try:
-        size = os.stat(file).st_size
         if size > MAX_MESH_FILE_BYTES:
             raise ScenarioError(f"{where} is {size} bytes; at most {MAX_MESH_FILE_BYTES} bytes are read (decimate the mesh)")
         with open(file, "rb") as handle:
