@@ -142,7 +142,17 @@ CORRUPTIONS = {
     "another input's key": _arrays(_other_key),
     "values missing": _arrays(lambda arrays: arrays.pop("values")),
     "a directory instead": lambda file, raw: (file.unlink(), file.mkdir()),
+    "a named pipe instead": lambda file, raw: (file.unlink(), os.mkfifo(file)),
+    "a link to /dev/zero instead": lambda file, raw: (file.unlink(), os.symlink("/dev/zero", file)),
 }
+
+
+def _restore(file: FilePath, raw: bytes) -> None:
+    if file.is_symlink() or (file.exists() and not file.is_dir()):
+        file.unlink()
+    elif file.is_dir():
+        file.rmdir()
+    file.write_bytes(raw)
 
 
 @pytest.mark.parametrize("kind", ["labelmap", "mesh"])
@@ -159,9 +169,7 @@ def test_a_damaged_cache_entry_is_rebuilt_never_trusted(data, kind, corruption, 
         if corruption != "a directory instead":
             assert file.is_file() and build().grid.values.tobytes() == fresh.tobytes()  # rewritten: the next load is clean
     finally:
-        if file.is_dir():
-            file.rmdir()
-        file.write_bytes(raw)
+        _restore(file, raw)
 
 
 def test_a_forged_cache_entry_never_frees_a_blocked_line(data):
@@ -448,6 +456,7 @@ VERDICT_DAMAGE = {
     "bit flip": lambda file, raw: file.write_bytes(raw[: len(raw) // 2] + bytes([raw[len(raw) // 2] ^ 4]) + raw[len(raw) // 2 + 1 :]),
     "another mesh's digest": lambda file, raw: np.savez(file, digest=np.array("0" * 64)),
     "a directory instead": lambda file, raw: (file.unlink(), file.mkdir()),
+    "a named pipe instead": lambda file, raw: (file.unlink(), os.mkfifo(file)),
 }
 
 
@@ -474,9 +483,7 @@ def test_a_damaged_mesh_check_entry_means_checking_again(tmp_path, damage, caplo
         assert all("\n" not in r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING)
         assert float(surface.signed_distance(np.array([[0.5, 0.0, 0.0]]))[0]) == pytest.approx(-10.0 + 0.5, abs=0.2)
     finally:
-        if entry.is_dir():
-            entry.rmdir()
-        entry.write_bytes(raw)
+        _restore(entry, raw)
         mesh_module._MESH_CACHE.clear()
 
 

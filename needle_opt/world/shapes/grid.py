@@ -294,7 +294,11 @@ class DistanceGrid:
             not match their recorded sha256, ``key`` (when given) differs from the recorded one,
             a number is not finite, or the values are not the samples of a signed distance.
         """
+        import stat
+
         try:
+            if not stat.S_ISREG(os.stat(file).st_mode):  # a named pipe would block np.load forever
+                raise CacheEntryError("it is not a regular file")
             with np.load(file, allow_pickle=False) as data:
                 missing = [k for k in (*_ARRAY_NAMES, "key", "content_sha256") if k not in data.files]
                 if missing:

@@ -391,10 +391,14 @@ def _known_free_of_crossings(sha: str, vertices: np.ndarray, faces: np.ndarray) 
     faces; anything else (damaged, truncated, another mesh) is ignored with a warning and the mesh
     is checked again. Only this verdict is kept: the orientation and nesting of the components are
     worked out on every load (they are cheap), so no entry can drop or flip a component."""
+    import stat
+
     file = _verdict_file(sha)
     if not file.exists():
         return False
     try:
+        if not stat.S_ISREG(os.stat(file).st_mode):  # a named pipe would block np.load forever
+            raise ValueError("it is not a regular file")
         with np.load(file, allow_pickle=False) as data:
             recorded = str(data["digest"])
         if recorded != _faces_digest(sha, vertices, faces):
