@@ -676,6 +676,23 @@ def test_run_experiment_with_another_seed_starts_fresh(tmp_path):
     assert [r["x"] for r in a] != [r["x"] for r in b] and _lines(tmp_path / "r.jsonl") == 6
 
 
+@pytest.mark.skipif(not hasattr(os, "mkfifo") or not os.path.exists("/dev/zero"), reason="needs POSIX special files")
+@pytest.mark.parametrize("special", [*SPECIAL_FILES, "/dev/null"])
+def test_a_results_file_that_cannot_keep_records_is_refused_before_any_trial(tmp_path, special):
+    """A named pipe (blocks), /dev/zero (an endless read), /dev/null (keeps nothing) or a directory
+    as the results file: refused at once, naming it; no trial runs."""
+    file = FilePath("/dev/null") if special == "/dev/null" else SPECIAL_FILES[special](tmp_path)
+    ran = []
+
+    def never(condition, rng):
+        ran.append(1)
+        return {}
+
+    with pytest.raises(InvalidInputError, match="results file.*not a regular file"):
+        run_experiment(never, [{"a": 1}], trials=2, seed=0, results=file, workers=1)
+    assert not ran
+
+
 def test_a_stop_during_set_up_is_one_clean_interruption(tmp_path, monkeypatch):
     from needle_opt.experiments import results_file, runner
 

@@ -49,7 +49,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from needle_opt.experiments import results_file
-from needle_opt._files import file_name
+from needle_opt._files import check_regular_file, file_name
 from needle_opt._validation import as_int
 from needle_opt.errors import InvalidInputError, OptionsError
 
@@ -303,6 +303,8 @@ def run_experiment(
         workers = os.cpu_count() or 1
     workers = as_int("workers", workers, OptionsError, low=1, high=1024)
     file = file_name(results, "results", InvalidInputError)
+    if os.path.lexists(file):  # a pipe or device would block or swallow the records: nothing kept
+        check_regular_file(file, "results file", InvalidInputError)
     file.parent.mkdir(parents=True, exist_ok=True)
     signals = _Signals()
     wanted = {s.key for s in specs}
