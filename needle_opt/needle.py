@@ -17,6 +17,9 @@ __all__ = ["Needle", "check_needle", "check_same_needle", "MAX_NEEDLE_LENGTH", "
 
 #: Longest insertion (mm) any needle-opt function accepts: a needle is not a kilometre long.
 MAX_NEEDLE_LENGTH = 2000.0
+#: Smallest shaft radius (mm) accepted: the thinnest steerable needles are about 0.1 mm across, so a
+#: smaller radius is a size written in metres.
+MIN_RADIUS = 0.01
 #: Largest curvature (1/mm) any needle-opt function accepts: a radius of curvature of 1 mm.
 MAX_CURVATURE = 1.0
 #: Shortest duty-cycle spin (mm): below it a 2 m insertion would take more than 10^5 spins.
@@ -33,7 +36,7 @@ class Needle:
         Natural curvature κmax of the bevel tip with no rotation, 1/mm (> 0, < 1: a radius of
         curvature above 1 mm). Duty cycling reaches any effective curvature in ``[0, κmax]`` (eq. 3).
     radius : float
-        Shaft radius, mm (> 0, <= 5). Clearances are measured from the shaft's surface.
+        Shaft radius, mm (0.01 to 5: smaller is a size written in metres). Clearances are measured from the shaft's surface.
     spin_length : float
         Insertion length over which the literal duty cycle spins the shaft one full turn, mm
         (``MIN_SPIN_LENGTH`` = 0.01 to 100).
@@ -46,6 +49,11 @@ class Needle:
     def __post_init__(self) -> None:
         object.__setattr__(self, "max_curvature", as_float("needle max_curvature", self.max_curvature, OptionsError, positive=True, high=MAX_CURVATURE))
         object.__setattr__(self, "radius", as_float("needle radius", self.radius, OptionsError, positive=True, high=5.0))
+        if self.radius < MIN_RADIUS:
+            raise OptionsError(
+                f"needle radius must be >= {MIN_RADIUS:g} mm, got {self.radius:g} mm; needle-opt works in millimetres "
+                f"(a 0.5 mm shaft written in metres reads 0.0005)"
+            )
         object.__setattr__(self, "spin_length", as_float("needle spin_length", self.spin_length, OptionsError, low=MIN_SPIN_LENGTH, high=100.0))
 
     @property

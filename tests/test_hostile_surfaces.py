@@ -1138,6 +1138,14 @@ UNITS = {
 }
 
 
+@pytest.mark.parametrize("radius", [0.0005, 0.001, 0.009])
+def test_a_needle_radius_in_metres_is_refused_in_words(radius):
+    with pytest.raises(OptionsError, match="millimetres") as info:
+        Needle(radius=radius)
+    assert "np." not in str(info.value)
+    assert Needle(radius=0.01).radius == 0.01 and Needle(radius=0.1).radius == 0.1
+
+
 @pytest.mark.parametrize("case", list(UNITS))
 def test_scenes_whose_sizes_say_another_unit_are_refused(case):
     with pytest.raises(ScenarioError, match="mm"):
