@@ -913,6 +913,8 @@ def test_simulate_process_stops_cleanly_on_a_signal(tmp_path, signal_name):
     assert "Traceback" not in err and len(said) == 1 and "saved" in said[0], err
     kept = len((out / "metrics.csv").read_text().splitlines()) - 1
     assert kept >= 2 and f"{kept} of 400" in err
+    trials = np.loadtxt(out / "trials.csv", delimiter=",", skiprows=2)
+    assert set(trials[:, 0].astype(int)) == set(range(kept))  # the two files hold the same trials
 
 
 # ------------------------------------------------------------------------------ plug-in seams

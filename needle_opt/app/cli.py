@@ -579,6 +579,26 @@ _TRIALS_HEADER = (
 )
 
 
+def _signals_held():
+    """SIGINT and SIGTERM held back (delivered on exit) in the main thread, where the OS allows it."""
+    import contextlib
+    import signal
+    import threading
+
+    @contextlib.contextmanager
+    def held():
+        if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+    return held()
+
+
 class _TrialWriter:
     """Appends each finished trial to ``trials.csv`` and ``metrics.csv`` (flushed per trial, so an
     interrupted run keeps every trial that finished)."""
@@ -602,13 +622,14 @@ class _TrialWriter:
         buffer = io.StringIO()
         np.savetxt(buffer, block, delimiter=",", fmt="%.10g")
         row = with_units({"trial": k, **trial.metrics.as_dict(), "outcome": outcome(trial.metrics)})
-        if self.writer is None:
-            self.writer = csv.DictWriter(self.metrics, fieldnames=list(row))
-            self.writer.writeheader()
-        self.trials.write(buffer.getvalue())
-        self.writer.writerow(row)
-        self.trials.flush()
-        self.metrics.flush()
+        with _signals_held():  # both files get the trial, or neither: a stop waits for the two writes
+            if self.writer is None:
+                self.writer = csv.DictWriter(self.metrics, fieldnames=list(row))
+                self.writer.writeheader()
+            self.trials.write(buffer.getvalue())
+            self.writer.writerow(row)
+            self.trials.flush()
+            self.metrics.flush()
 
     def close(self) -> None:
         self.trials.close()
