@@ -1019,6 +1019,43 @@ def test_estimator_garbage_is_refused_naming_the_estimator(where, case):
     assert "hostile-estimator" in str(info.value) and "\n" not in str(info.value)
 
 
+class _Reporting(DeadReckoningEstimator):
+    """Dead reckoning whose ``last_update`` is whatever the test sets."""
+
+    def __init__(self, last) -> None:
+        super().__init__()
+        self.report = last
+
+    @property
+    def last_update(self):
+        if isinstance(self.report, Exception):
+            raise self.report
+        return self.report
+
+    @last_update.setter
+    def last_update(self, value) -> None:
+        pass
+
+
+LAST_UPDATES = {
+    "a string": ("yes", "last_update"),
+    "accepted an array": (__import__("types").SimpleNamespace(accepted=np.array([1, 0])), "last_update.accepted"),
+    "accepted None": (__import__("types").SimpleNamespace(accepted=None), "last_update.accepted"),
+    "accepted the string 'False'": (__import__("types").SimpleNamespace(accepted="False"), "last_update.accepted"),
+    "jump an array": (__import__("types").SimpleNamespace(accepted=True, jump=np.array([1, 0])), "last_update.jump"),
+    "reading it raises": (RuntimeError("no state yet"), "last_update"),
+}
+
+
+@pytest.mark.parametrize("case", list(LAST_UPDATES))
+def test_estimator_last_update_garbage_is_refused_naming_the_field(case):
+    last, field = LAST_UPDATES[case]
+    plan = dbs_plan("A")
+    with pytest.raises(PluginError) as info:
+        simulate(None, plan, LookAheadController(), SimConfig(adaptive=False), rng=np.random.default_rng(0), estimator=_Reporting(last))
+    assert "dead reckoning" in str(info.value) and field in str(info.value) and "\n" not in str(info.value)
+
+
 class _Replanner:
     name = "hostile-replanner"
 

@@ -126,6 +126,32 @@ def _checked_estimate(estimate: Any, name: str, call: str) -> Any:
     return estimate
 
 
+def _flag(value: Any) -> bool | None:
+    """A true/false value (bool, numpy bool or a 0-d bool array), or None for anything else."""
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, np.ndarray) and value.shape == () and value.dtype == bool):
+        return bool(value)
+    return None
+
+
+def _last_update(estimator: Any, name: str) -> tuple[bool, bool]:
+    """``(accepted, jump)`` of the estimator's ``last_update`` (``(True, False)`` without one),
+    refused in words naming the estimator and the field when they are not true/false values."""
+    try:
+        last = getattr(estimator, "last_update", None)
+    except Exception as exc:
+        raise PluginError(f"estimator {name!r} raised {type(exc).__name__} reading last_update: {' '.join(str(exc).split())[:200]}") from exc
+    if last is None:
+        return True, False
+    try:
+        accepted, jump = getattr(last, "accepted"), getattr(last, "jump", False)
+    except Exception:
+        raise PluginError(f"estimator {name!r} last_update must have accepted (bool) and optionally jump (bool), got {_fmt(last)}") from None
+    for field_name, value in (("accepted", accepted), ("jump", jump)):
+        if _flag(value) is None:
+            raise PluginError(f"estimator {name!r} last_update.{field_name} must be True or False, got {_fmt(value)}")
+    return bool(accepted), bool(jump)
+
+
 def _call(what: str, name: str, method: Any, *args: Any) -> Any:
     """Call a plug-in's method; an exception it raises becomes a PluginError naming it."""
     try:
@@ -251,9 +277,7 @@ def simulate(
     while True:
         measurement = sensor.measure(plant.pose.position)
         estimate = _checked_estimate(_call("estimator", estimator_name, estimator.update, measurement.position), estimator_name, "update()")
-        last = getattr(estimator, "last_update", None)
-        accepted = True if last is None else bool(last.accepted)
-        jumped_estimate = bool(getattr(last, "jump", False))
+        accepted, jumped_estimate = _last_update(estimator, estimator_name)
         rec.jumps += jumped_estimate
         if jumped_estimate and session is not None:
             session.tip_jumped()
