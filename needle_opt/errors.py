@@ -48,6 +48,16 @@ class PluginError(InvalidInputError):
     or raised; the message names the plug-in."""
 
 
+def plugin_name(plugin: object) -> str:
+    """The name a message gives a plug-in: its ``name`` when that is a string, else its class name
+    (a ``name`` that raises or is not text never hides the real error)."""
+    try:
+        name = getattr(plugin, "name", None)
+    except Exception:
+        name = None
+    return name if isinstance(name, str) and name else type(plugin).__name__
+
+
 class PlanningError(RuntimeError):
     """An internal inconsistency in a planner or solver (a bug, never an expected failure)."""
 

@@ -1056,6 +1056,64 @@ def test_estimator_last_update_garbage_is_refused_naming_the_field(case):
     assert "dead reckoning" in str(info.value) and field in str(info.value) and "\n" not in str(info.value)
 
 
+class _Bare:
+    """A controller with only what the test gives it (name, needle) and a stop on the first step."""
+
+    def __init__(self, **attributes) -> None:
+        self.__dict__.update(attributes)
+
+    def reset(self, plan) -> None:
+        pass
+
+    def step(self, estimate, inserted):
+        return Command(0.0, 0.0, 0.0, "lost")
+
+
+class _NameRaises(_Bare):
+    @property
+    def name(self):
+        raise RuntimeError("no name yet")
+
+
+class _Preparing:
+    name = "preparing"
+
+    def __init__(self, prepare) -> None:
+        self.prepare = prepare
+
+    def replan(self, estimate, remaining, plan, rng):
+        return ReplanResult(False, "none", None, 0.0)
+
+
+def _boom(plan):
+    raise RuntimeError("NLP build failed")
+
+
+SEAM_ATTRIBUTES = {
+    "controller needle a string": (dict(controller=_Bare(name="bare", needle="abc")), ["'bare'", "needle"]),
+    "controller needle a dict": (dict(controller=_Bare(name="bare", needle={"radius": 0.5})), ["'bare'", "needle"]),
+    "controller name raises": (dict(controller=_NameRaises()), None),
+    "replanner prepare raises": (dict(replanner=_Preparing(_boom)), ["'preparing'", "prepare()", "NLP build failed"]),
+    "replanner prepare an int": (dict(replanner=_Preparing(5)), ["'preparing'", "prepare"]),
+}
+
+
+@pytest.mark.parametrize("case", list(SEAM_ATTRIBUTES))
+def test_plug_in_attributes_are_checked_naming_the_plug_in(case):
+    """A plug-in's needle, name and prepare: garbage is a PluginError naming it, never an
+    AttributeError from deep inside (a name that raises falls back to the class name)."""
+    given, fragments = SEAM_ATTRIBUTES[case]
+    plan = dbs_plan("A")
+    controller = given.get("controller", LookAheadController())
+    config = SimConfig(adaptive=False, replan="replanner" in given)
+    try:
+        trial = simulate(None, plan, controller, config, rng=np.random.default_rng(0), replanner=given.get("replanner"))
+    except PluginError as exc:
+        assert fragments is not None and all(f in str(exc) for f in fragments), str(exc)
+        return
+    assert fragments is None and trial.controller == "_NameRaises" and trial.metrics.stop_reason == "estimate lost"
+
+
 class _Replanner:
     name = "hostile-replanner"
 

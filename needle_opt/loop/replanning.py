@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from needle_opt._validation import as_float, as_int, strict_options
-from needle_opt.errors import InvalidInputError, OptionsError, PluginError
+from needle_opt.errors import InvalidInputError, OptionsError, PluginError, plugin_name
 from needle_opt.interfaces import Replanner, ReplanResult
 from needle_opt.model.kinematics import Pose
 
@@ -205,9 +205,17 @@ class ReplanSession:
         self.seconds: list[float] = []
         self.failures = 0
         self._last = -math.inf
+        name = plugin_name(replanner)
         prepare = getattr(replanner, "prepare", None)
-        if callable(prepare):  # build what replans need (e.g. a smoothing NLP) before the insertion, not in the loop
-            prepare(plan)
+        if prepare is not None and not callable(prepare):
+            raise PluginError(f"replanner {name!r} has a prepare attribute that is not a method ({type(prepare).__name__}); it must be prepare(plan) or absent")
+        if prepare is not None:  # build what replans need (e.g. a smoothing NLP) before the insertion, not in the loop
+            try:
+                prepare(plan)
+            except InvalidInputError:
+                raise
+            except Exception as exc:
+                raise PluginError(f"replanner {name!r} raised {type(exc).__name__} in prepare(): {' '.join(str(exc).split())[:200]}") from exc
         self._adopt(plan)
 
     def _adopt(self, plan: Any) -> None:
@@ -266,7 +274,7 @@ class ReplanSession:
             return None
         self._last = inserted
         t0 = time.perf_counter()
-        name = str(getattr(self.replanner, "name", type(self.replanner).__name__))
+        name = plugin_name(self.replanner)
         try:
             result = self.replanner.replan(estimate, budget, self.plan, self.rng)
         except InvalidInputError:

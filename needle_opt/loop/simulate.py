@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from needle_opt._validation import _fmt
-from needle_opt.errors import InvalidInputError, OptionsError, PluginError
+from needle_opt.errors import InvalidInputError, OptionsError, PluginError, plugin_name
 from needle_opt.estimation import estimators
 from needle_opt.interfaces import FALLBACK, OK, STOP_STATUSES, Command
 from needle_opt.loop.config import COLLISION, ESTIMATE_LOST, INSERTION_LIMIT, LEFT_WORKSPACE, REACHED_DEPTH, STEP_LIMIT, SimConfig
@@ -240,8 +240,13 @@ def simulate(
     if not isinstance(rng, np.random.Generator):
         raise InvalidInputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     _check_protocol(controller, "controller", ("reset", "step"), "reset(plan_or_path) and step(estimate, inserted_length)")
-    name = str(getattr(controller, "name", type(controller).__name__))
-    controller_needle = getattr(controller, "needle", None)
+    name = plugin_name(controller)
+    try:
+        controller_needle = getattr(controller, "needle", None)
+    except Exception as exc:
+        raise PluginError(f"controller {name!r} raised {type(exc).__name__} reading its needle: {' '.join(str(exc).split())[:200]}") from exc
+    if controller_needle is not None and not isinstance(controller_needle, Needle):
+        raise PluginError(f"controller {name!r} has needle {_fmt(controller_needle)}; it must be a needle_opt.Needle or None")
     if controller_needle is not None:
         check_same_needle(controller_needle, f"controller {name!r}", needle, "the simulation")
     if config.replan and replanner is None:
@@ -261,7 +266,7 @@ def simulate(
     kmax = needle.max_curvature
     plant = NeedlePlant(_perturbed_entry(path.entry, config, init_rng), needle, config.plant, plant_rng)
     sensor = TipSensor(config.sensor, sensor_rng)
-    estimator_name = str(getattr(estimator, "name", type(estimator).__name__))
+    estimator_name = plugin_name(estimator)
     estimate = _checked_estimate(_call("estimator", estimator_name, estimator.reset, path.entry), estimator_name, "reset()")
     _call("controller", name, controller.reset, reference)
     end_tangent = path.end.tangent
