@@ -340,6 +340,37 @@ def test_mesh_inside_is_the_union_of_its_shells(tmp_path, case):
     np.testing.assert_allclose(ours, brute, atol=1e-5)  # the STL stores float32 coordinates
 
 
+def test_far_points_of_a_fine_mesh_match_brute_force(tmp_path):
+    """Far from a fine mesh (> 2000 triangles) the nearest triangle comes from fcl's BVH: its
+    distances equal the every-triangle brute force, near and far, inside and out."""
+    spheres = [((0.0, 0.0, 0.0), 10.0, False), ((30.0, 0.0, 0.0), 6.0, True)]
+    parts = []
+    for center, radius, inverted in spheres:
+        s = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+        s.apply_translation(center)
+        if inverted:
+            s.invert()
+        parts.append(s)
+    file = tmp_path / "fine.stl"
+    trimesh.util.concatenate(parts).export(file)
+    surface, _ = load_triangle_mesh(file)
+    assert len(surface.faces) > 2000
+    rng = np.random.default_rng(5)
+    directions = rng.normal(size=(150, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    points = np.concatenate([
+        directions * rng.uniform(0.0, 9.5, (150, 1)),  # inside the first ball (centre included)
+        directions * rng.uniform(40.0, 200.0, (150, 1)),  # far outside
+        np.array([30.0, 0.0, 0.0]) + directions * rng.uniform(0.0, 5.0, (150, 1)),  # inside the inverted one
+    ])
+    ours = surface.signed_distance(points)
+    loaded = [np.asarray(surface.vertices), np.asarray(surface.faces)]
+    brute = _brute_triangle_distance(points, *loaded)
+    inside = np.concatenate([np.ones(150, bool), np.zeros(150, bool), np.ones(150, bool)])
+    np.testing.assert_allclose(np.abs(ours), brute, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(ours < 0, inside)
+
+
 @settings(max_examples=10)
 @given(
     radii=st.lists(st.floats(2.0, 9.0), min_size=1, max_size=3),
