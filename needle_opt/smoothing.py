@@ -65,7 +65,7 @@ import casadi as ca
 import numpy as np
 
 from needle_opt.model import casadi_model as cm
-from needle_opt._validation import as_array, as_float, as_int, strict_options
+from needle_opt._validation import _fmt, as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, PathError, ScenarioError
 from needle_opt.model.kinematics import Pose, Triplet, get_triplet, move_arrays, triplets_arrays
 from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle, check_same_needle
@@ -199,14 +199,16 @@ class SmoothingOptions:
         if self.max_seconds is not None:
             set_(self, "max_seconds", as_float("max_seconds", self.max_seconds, E, positive=True))
         set_(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, low=1e-3, high=100.0))
-        if self.solver not in _SOLVERS:
-            raise OptionsError(f"solver must be one of {', '.join(_SOLVERS)}, got {self.solver!r}")
+        if not isinstance(self.solver, str) or self.solver not in _SOLVERS:
+            raise OptionsError(f"solver must be one of {', '.join(_SOLVERS)}, got {_fmt(self.solver)}")
         if not isinstance(self.graph, str) or self.graph not in _GRAPHS:
-            raise OptionsError(f"graph must be one of {', '.join(_GRAPHS)}, got {self.graph!r}")
-        if self.barrier not in _BARRIERS:
-            raise OptionsError(f"barrier must be one of {', '.join(_BARRIERS)}, got {self.barrier!r}")
+            raise OptionsError(f"graph must be one of {', '.join(_GRAPHS)}, got {_fmt(self.graph)}")
+        if not isinstance(self.barrier, str) or self.barrier not in _BARRIERS:
+            raise OptionsError(f"barrier must be one of {', '.join(_BARRIERS)}, got {_fmt(self.barrier)}")
+        if isinstance(self.warm_start, np.bool_):
+            set_(self, "warm_start", bool(self.warm_start))
         if not isinstance(self.warm_start, bool):
-            raise OptionsError(f"warm_start must be True or False, got {self.warm_start!r}")
+            raise OptionsError(f"warm_start must be True or False, got {_fmt(self.warm_start)}")
         if isinstance(self.entry_direction, str):
             if self.entry_direction != "target":
                 raise OptionsError(f"entry_direction must be a (3,) vector, 'target' or None, got {self.entry_direction!r}")
@@ -639,7 +641,7 @@ class Smoother:
             seed_plan = Plan(seed_plan.entry, seed_plan.triplets, self.needle, target, scene)
             seed_path = None  # made when needed (a cold start or the fallback): a warm re-solve does not
         if not isinstance(fixed_start, bool):
-            raise OptionsError(f"fixed_start must be a bool, got {fixed_start!r}")
+            raise OptionsError(f"fixed_start must be a bool, got {_fmt(fixed_start)}")
         state = self._states.get(_plan_key(seed_plan)) if options.warm_start else None
         warm = state is not None
         if warm:

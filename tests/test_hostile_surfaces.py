@@ -1291,6 +1291,9 @@ NUMPY_MESSAGES = {
     "plan curvature": lambda: Plan(_plan().entry, [(0.0, 1.0, np.float64(9.0))], Needle(), _plan().target, _plan().scene),
     "odds n": lambda: estimate_success(_plan(), _plan().scene, LookAheadController(), SimConfig(), np.float64(2.5), np.random.default_rng(0)),
     "odds plan type": lambda: estimate_success(_plan().path(), _plan().scene, LookAheadController(), SimConfig(), 2, np.random.default_rng(0)),
+    "smoothing warm_start": lambda: __import__("needle_opt.smoothing", fromlist=["x"]).SmoothingOptions(warm_start=np.float64(1.0)),
+    "smoothing solver an array": lambda: __import__("needle_opt.smoothing", fromlist=["x"]).SmoothingOptions(solver=np.array(["ipopt", "x"])),
+    "smoothing barrier numpy text": lambda: __import__("needle_opt.smoothing", fromlist=["x"]).SmoothingOptions(barrier=np.str_("x")),
 }
 
 
