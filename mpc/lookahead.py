@@ -41,7 +41,7 @@ import numpy as np
 from dataclasses import dataclass, replace
 from typing import Any
 
-from needle_opt._validation import strict_options
+from needle_opt._validation import _fmt, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import LOST, Command
 from needle_opt.model.kinematics import Pose
@@ -111,7 +111,7 @@ class LookAheadOptions:
         check_gain("lost_position_sigma", self.lost_position_sigma, positive=True)
         for name in ("feedforward", "one_way_rotation"):
             if not isinstance(getattr(self, name), bool):
-                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r}")
+                raise OptionsError(f"{name} must be a bool, got {_fmt(getattr(self, name))}")
 
 
 class LookAheadController(NeedleSteering):

@@ -62,7 +62,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from needle_opt._validation import as_float, as_int, strict_options
+from needle_opt._validation import _fmt, as_float, as_int, strict_options
 from needle_opt.model.casadi_model import arc, distances, soft_min
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import FALLBACK, LOST, OK, Command
@@ -178,14 +178,14 @@ class RecedingHorizonOptions:
             raise OptionsError(f"weights must be MPCWeights, got {type(self.weights).__name__}")
         check_gain("clearance_margin", self.clearance_margin)
         check_gain("uncertainty_factor", self.uncertainty_factor)
-        if self.solver not in _SOLVERS:
-            raise OptionsError(f"solver must be one of {_SOLVERS}, got {self.solver!r}")
+        if not isinstance(self.solver, str) or self.solver not in _SOLVERS:
+            raise OptionsError(f"solver must be one of {_SOLVERS}, got {_fmt(self.solver)}")
         as_int("max_iterations", self.max_iterations, OptionsError, low=1)
         check_gain("lost_position_sigma", self.lost_position_sigma, positive=True)
         if not isinstance(self.one_way_rotation, bool):
-            raise OptionsError(f"one_way_rotation must be a bool, got {self.one_way_rotation!r}")
+            raise OptionsError(f"one_way_rotation must be a bool, got {_fmt(self.one_way_rotation)}")
         if not isinstance(self.clearance_model, str) or self.clearance_model not in _CLEARANCE_MODELS:
-            raise OptionsError(f"clearance_model must be one of {_CLEARANCE_MODELS}, got {self.clearance_model!r}")
+            raise OptionsError(f"clearance_model must be one of {_CLEARANCE_MODELS}, got {_fmt(self.clearance_model)}")
 
 
 class RecedingHorizonController(NeedleSteering):

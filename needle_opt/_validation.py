@@ -19,6 +19,8 @@ _REAL_TYPES = (int, float, np.integer, np.floating)
 
 def _fmt(value: Any) -> str:
     """A one-line, at most 80-character rendering of a bad value for an error message."""
+    if isinstance(value, np.bool_):
+        return f"numpy.bool {bool(value)}"  # "must be a bool, got True" would puzzle
     if isinstance(value, np.generic):
         value = value.item()
     elif isinstance(value, np.ndarray) and value.size <= 24:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from importlib import resources
 
+from needle_opt._validation import _fmt
 from needle_opt.errors import InvalidInputError
 from needle_opt.model.path import Path
 
@@ -23,7 +24,7 @@ SEEDS = {"A": 1, "B": 4}
 def reference_file(name: str):
     """The packaged CSV file of reference path ``name`` ("A" or "B")."""
     if name not in SEEDS:
-        raise InvalidInputError(f"reference path must be one of {sorted(SEEDS)}, got {name!r}")
+        raise InvalidInputError(f"reference path must be one of {sorted(SEEDS)}, got {_fmt(name)}")
     return resources.files("needle_opt") / "world" / "scenes" / f"dbs_path_{name}.csv"
 
 

@@ -23,7 +23,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from needle_opt._validation import as_float
+from needle_opt._validation import _fmt, as_float
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.model.kinematics import Pose
 from needle_opt.plan import Plan
@@ -54,7 +54,7 @@ def _sigma(estimate: Pose) -> float:
 def _check_best_effort(options) -> None:
     """Validate the ``best_effort`` / ``max_target_miss`` pair both option classes share."""
     if not isinstance(options.best_effort, bool):
-        raise OptionsError(f"best_effort must be a bool, got {options.best_effort!r}")
+        raise OptionsError(f"best_effort must be a bool, got {_fmt(options.best_effort)}")
     as_float("max_target_miss", options.max_target_miss, OptionsError, nonnegative=True, high=1000.0)
     as_float("best_effort_reserve", options.best_effort_reserve, OptionsError, low=0.0, high=0.99)
 

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from needle_opt._validation import as_array, as_float, as_int, strict_options
+from needle_opt._validation import _fmt, as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, ScenarioError
 from needle_opt.model.kinematics import Pose, Triplet, move_arrays, reachable_arrays, triplets_arrays
 from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle
@@ -150,11 +150,11 @@ class RRTOptions:
         object.__setattr__(self, "greedy", as_int("greedy", self.greedy, E, low=0))
         object.__setattr__(self, "forward_every", as_int("forward_every", self.forward_every, E, low=2))
         if not isinstance(self.bidirectional, bool):
-            raise OptionsError(f"bidirectional must be True or False, got {self.bidirectional!r}")
+            raise OptionsError(f"bidirectional must be True or False, got {_fmt(self.bidirectional)}")
         if self.time_limit is not None:
             object.__setattr__(self, "time_limit", as_float("time_limit", self.time_limit, E, positive=True))
-        if self.variant not in _VARIANTS:
-            raise OptionsError(f"variant must be one of {', '.join(_VARIANTS)}, got {self.variant!r}")
+        if not isinstance(self.variant, str) or self.variant not in _VARIANTS:
+            raise OptionsError(f"variant must be one of {', '.join(_VARIANTS)}, got {_fmt(self.variant)}")
         object.__setattr__(self, "max_arc_angle", as_float("max_arc_angle", self.max_arc_angle, E, positive=True, high=math.pi))
         if isinstance(self.entry_direction, str):
             if self.entry_direction != "target":

@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from needle_opt._validation import as_float, as_int, strict_options
+from needle_opt._validation import _fmt, as_float, as_int, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import ReplanResult
 from needle_opt.model.kinematics import Pose
@@ -119,7 +119,7 @@ class TargetTreeOptions:
         as_float("tree_time_limit", self.tree_time_limit, E, positive=True, high=self.time_limit)
         for name in ("smooth", "smooth_single_arcs"):
             if not isinstance(getattr(self, name), bool):
-                raise E(f"{name} must be a bool, got {getattr(self, name)!r}")
+                raise E(f"{name} must be a bool, got {_fmt(getattr(self, name))}")
         as_float("smoothing_reserve", self.smoothing_reserve, E, nonnegative=True)
         as_float("smoothing_seconds", self.smoothing_seconds, E, positive=True)
         as_int("smoothing_segments", self.smoothing_segments, E, low=2)

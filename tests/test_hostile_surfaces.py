@@ -1297,6 +1297,51 @@ NUMPY_MESSAGES = {
 }
 
 
+def _options_classes() -> dict:
+    from mpc import controllers
+    from rrt import planners
+
+    from needle_opt.estimation import AdaptiveOptions, EKFOptions
+    from needle_opt.loop.plant import PlantOptions
+    from needle_opt.loop.sensor import SensorOptions
+    from needle_opt.smoothing import SmoothingOptions
+
+    found = {c.__name__: c for c in (SimConfig, PlantOptions, SensorOptions, ReplanPolicy, AdaptiveOptions, EKFOptions, SmoothingOptions)}
+    for family in (planners(), controllers()):
+        for member in family.values():
+            options = getattr(member, "options_class", None)
+            if options is not None:
+                found[options.__name__] = options
+    return found
+
+
+SWEEP_VALUES = {
+    "NaN": float("nan"), "inf": float("inf"), "-1": -1, "'1'": "1", "True": True, "an array (2,)": np.array([1.0, 2.0]),
+    "None": None, "1e308": 1e308, "np.float64(-1)": np.float64(-1.0), "an object": object(), "1j": 1j,
+    "np.True_": np.True_, "np.str_('x')": np.str_("x"),
+}
+
+
+@pytest.mark.parametrize("name", list(_options_classes()))
+def test_every_options_field_refuses_garbage_in_one_plain_line(name):
+    """Every field of every options class (loop, estimation, smoothing, each planner's and
+    controller's) given NaN, inf, text, bools, arrays, None, objects, complex or numpy scalars:
+    accepted, or an InvalidInputError in one line with plain values (never a numpy repr or
+    another exception type)."""
+    import dataclasses
+
+    cls = _options_classes()[name]
+    for field in dataclasses.fields(cls):
+        for label, value in SWEEP_VALUES.items():
+            try:
+                cls(**{field.name: value})
+            except InvalidInputError as exc:
+                message = str(exc)
+                assert "\n" not in message and "np." not in message and "array(" not in message, (field.name, label, message)
+            except Exception as exc:  # pragma: no cover - the failure being tested for
+                pytest.fail(f"{name}({field.name}={label}) raised {type(exc).__name__}: {exc}")
+
+
 @pytest.mark.parametrize("case", list(NUMPY_MESSAGES))
 def test_messages_show_plain_numbers_not_numpy_reprs(case):
     with pytest.raises(InvalidInputError) as info:

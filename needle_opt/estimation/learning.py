@@ -51,7 +51,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-from needle_opt._validation import as_array, as_float, strict_options
+from needle_opt._validation import _fmt, as_array, as_float, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.estimation.ekf import EKFOptions, PoseEstimate, UpdateResult, motion_jacobians, pose_error
 from needle_opt.estimation.jump_detection import JumpDetector
@@ -163,7 +163,7 @@ class AdaptiveOptions:
         as_float("switch_probability", self.switch_probability, OptionsError, nonnegative=True, high=0.5)
         as_float("engage_threshold", self.engage_threshold, OptionsError, positive=True)
         if not isinstance(self.model_selection, str) or self.model_selection not in _SELECTIONS:
-            raise OptionsError(f"model_selection must be one of {_SELECTIONS}, got {self.model_selection!r:.40}")
+            raise OptionsError(f"model_selection must be one of {_SELECTIONS}, got {_fmt(self.model_selection)}")
         grid = self.scale_grid
         if isinstance(grid, np.ndarray) and grid.ndim == 1:
             grid = tuple(grid.tolist())
@@ -177,7 +177,7 @@ class AdaptiveOptions:
         object.__setattr__(self, "scale_grid", tuple(values))
         for name in ("certainty_weighting", "model_bank"):
             if not isinstance(getattr(self, name), bool):
-                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r:.40}")
+                raise OptionsError(f"{name} must be a bool, got {_fmt(getattr(self, name))}")
         if self.model_selection == "grid" and not self.model_bank:
             raise OptionsError("model_selection='grid' runs the curvature-scale bank: it needs model_bank=True (model_bank=False runs the learning filter alone)")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from needle_opt._validation import as_array, as_float, as_int, strict_options
+from needle_opt._validation import _fmt, as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError
 from needle_opt.estimation import AdaptiveOptions, EKFOptions, estimators
 from needle_opt.loop.plant import PlantOptions
@@ -119,16 +119,16 @@ class SimConfig:
                 raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         for name in ("adaptive", "replan"):
             if not isinstance(getattr(self, name), bool):
-                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r}")
+                raise OptionsError(f"{name} must be a bool, got {_fmt(getattr(self, name))}")
         for name, kind in (("plant", PlantOptions), ("sensor", SensorOptions), ("ekf", EKFOptions)):
             if not isinstance(getattr(self, name), kind):
                 raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         if self.estimator is not None and (not isinstance(self.estimator, str) or not self.estimator):
-            raise OptionsError(f"estimator must be an estimator kind (a non-empty string) or None, got {self.estimator!r:.60}")
+            raise OptionsError(f"estimator must be an estimator kind (a non-empty string) or None, got {_fmt(self.estimator)}")
         if self.estimator is not None and self.estimator not in estimators():
             raise OptionsError(f"estimator {self.estimator!r:.60} is not an estimator kind; known: {', '.join(estimators())}")
         if not isinstance(self.matched_filter, bool):
-            raise OptionsError(f"matched_filter must be a bool, got {self.matched_filter!r}")
+            raise OptionsError(f"matched_filter must be a bool, got {_fmt(self.matched_filter)}")
         if self.needle is not None and not isinstance(self.needle, Needle):
             raise OptionsError(f"needle must be a needle_opt.Needle or None, got {type(self.needle).__name__}")
         for name in ("initial_position_sigma", "initial_heading_sigma", "initial_roll_sigma"):

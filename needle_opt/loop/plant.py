@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needle_opt._validation import as_array, as_float, strict_options
+from needle_opt._validation import _fmt, as_array, as_float, strict_options
 from needle_opt.errors import OptionsError
 from needle_opt.model.kinematics import Pose, _move_scalar
 from needle_opt.model.motion import Motion
@@ -82,7 +82,7 @@ class PlantOptions:
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, str) or self.model not in _MODELS:
-            raise OptionsError(f"model must be one of {_MODELS}, got {self.model!r}")
+            raise OptionsError(f"model must be one of {_MODELS}, got {_fmt(self.model)}")
         as_float("curvature_scale", self.curvature_scale, OptionsError, positive=True, high=10.0)
         as_float("curvature_noise", self.curvature_noise, OptionsError, nonnegative=True)
         as_float("roll_noise", self.roll_noise, OptionsError, nonnegative=True)
@@ -99,7 +99,7 @@ class PlantOptions:
 def _depth_or_never(name: str, value: object, never: str) -> None:
     """An inserted length: a positive number of mm, ``inf`` for never (``as_float`` refuses inf)."""
     if not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0.0):
-        raise OptionsError(f"{name} must be a positive number of mm (inf: {never}), got {value!r}")
+        raise OptionsError(f"{name} must be a positive number of mm (inf: {never}), got {_fmt(value)}")
 
 
 class NeedlePlant:

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import fcl
 import numpy as np
 
-from needle_opt._validation import as_float
+from needle_opt._validation import _fmt, as_float
 from needle_opt.errors import InvalidInputError
 from needle_opt.model.kinematics import Pose, Triplet, move_arrays
 from needle_opt.needle import MAX_CURVATURE, MAX_NEEDLE_LENGTH
@@ -43,8 +43,8 @@ _METHODS = ("hybrid", "fcl")
 
 def _check_request(radius: float, margin: float, method: str) -> float:
     """Validated ``radius + margin`` (mm) of a public check."""
-    if method not in _METHODS:
-        raise InvalidInputError(f"method must be one of {_METHODS}, got {method!r:.80}")
+    if not isinstance(method, str) or method not in _METHODS:
+        raise InvalidInputError(f"method must be one of {_METHODS}, got {_fmt(method)}")
     radius = as_float("needle radius", radius, positive=True)
     margin = as_float("margin", margin, nonnegative=True, high=100.0)
     return radius + margin

@@ -33,7 +33,7 @@ import casadi as ca
 import fcl
 import numpy as np
 
-from needle_opt._validation import MAX_COORDINATE, FrozenState, as_array, as_float, as_points, frozen
+from needle_opt._validation import _fmt, MAX_COORDINATE, FrozenState, as_array, as_float, as_points, frozen
 from needle_opt.errors import ScenarioError
 
 __all__ = ["Shape", "SHAPES", "Box", "Sphere", "Cylinder", "TruncatedCone", "shape_from_dict", "check_name"]
@@ -170,7 +170,7 @@ def shape_from_dict(where: str, table: Any, allowed: tuple[str, ...] | None = No
         raise ScenarioError(f"{where} needs a 'type' (one of {', '.join(kinds)})")
     kind = table["type"]
     if not isinstance(kind, str) or kind not in kinds:
-        raise ScenarioError(f"{where} type must be one of {', '.join(kinds)}, got {kind!r}")
+        raise ScenarioError(f"{where} type must be one of {', '.join(kinds)}, got {_fmt(kind)}")
     cls = SHAPES[kind]
     allowed_keys = cls.required_keys | cls.optional_keys | {"type", "name"}
     unknown = sorted(set(table) - allowed_keys)
