@@ -1342,6 +1342,44 @@ def test_every_options_field_refuses_garbage_in_one_plain_line(name):
                 pytest.fail(f"{name}({field.name}={label}) raised {type(exc).__name__}: {exc}")
 
 
+CONSTRUCTOR_VALUES = {
+    **SWEEP_VALUES, "three strings": ["a", "b", "c"], "nested": [[1, 2, 3]], "three bools": [True, False, True],
+    "three 1e300": [1e300] * 3, "empty": [],
+}
+CONSTRUCTORS = {
+    "Needle max_curvature": lambda v: Needle(max_curvature=v),
+    "Needle radius": lambda v: Needle(radius=v),
+    "Needle spin_length": lambda v: Needle(spin_length=v),
+    "Sphere center": lambda v: Sphere(v, 1.0),
+    "Sphere radius": lambda v: Sphere([0, 0, 0], v),
+    "Box corner": lambda v: Box(v, [1, 1, 1]),
+    "Pose position": lambda v: Pose(v),
+    "Pose quaternion": lambda v: Pose([0, 0, 0], v),
+    "Plan triplets": lambda v: Plan(_plan().entry, v, _plan().needle, _plan().target, _plan().scene),
+    "Plan target": lambda v: Plan(_plan().entry, _plan().triplets, _plan().needle, v, _plan().scene),
+    "Plan needle": lambda v: Plan(_plan().entry, _plan().triplets, v, _plan().target, _plan().scene),
+    "Plan entry": lambda v: Plan(v, _plan().triplets, _plan().needle, _plan().target, _plan().scene),
+    "Scene target": lambda v: Scene(_plan().scene.workspace, _plan().scene.obstacles, _plan().scene.entry_zone, v),
+    "Scene obstacles": lambda v: Scene(_plan().scene.workspace, v, _plan().scene.entry_zone, _plan().scene.target),
+    "Scene name": lambda v: Scene(_plan().scene.workspace, _plan().scene.obstacles, _plan().scene.entry_zone, _plan().scene.target, name=v),
+    "arc_is_free arc": lambda v: _plan().scene.arc_is_free(_plan().entry, v, needle=_plan().needle),
+    "clearance points": lambda v: _plan().scene.clearance(v),
+}
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("name", list(CONSTRUCTORS))
+def test_constructors_refuse_garbage_in_one_plain_line(name):
+    for label, value in CONSTRUCTOR_VALUES.items():
+        try:
+            CONSTRUCTORS[name](value)
+        except InvalidInputError as exc:
+            message = str(exc)
+            assert "\n" not in message and "np." not in message and "array(" not in message, (label, message)
+        except Exception as exc:  # pragma: no cover - the failure being tested for
+            pytest.fail(f"{name}={label} raised {type(exc).__name__}: {exc}")
+
+
 @pytest.mark.parametrize("case", list(NUMPY_MESSAGES))
 def test_messages_show_plain_numbers_not_numpy_reprs(case):
     with pytest.raises(InvalidInputError) as info:

@@ -58,7 +58,7 @@ def _check_arc(pose: Pose, triplet) -> tuple[float, float, float]:
     try:
         theta, length, curvature = triplet
     except (TypeError, ValueError):
-        raise InvalidInputError(f"triplet must be (theta, length, curvature), got {triplet!r:.80}") from None
+        raise InvalidInputError(f"triplet must be (theta, length, curvature), got {_fmt(triplet)}") from None
     return (
         as_float("theta", theta),
         as_float("length", length, nonnegative=True, high=MAX_NEEDLE_LENGTH),

@@ -23,7 +23,7 @@ import numpy as np
 
 from needle_opt import _toml
 from needle_opt._files import MAX_TEXT_FILE_BYTES, parse_toml, read_text_file
-from needle_opt._validation import MAX_COORDINATE, FrozenState, as_array, as_float, as_int, frozen
+from needle_opt._validation import _fmt, MAX_COORDINATE, FrozenState, as_array, as_float, as_int, frozen
 from needle_opt.errors import ScenarioError
 from needle_opt.needle import Needle
 from needle_opt.world.shapes.primitives import SHAPES, Box, Cylinder, Shape, Sphere, TruncatedCone, check_name, distances_by_kind, group_by_kind, points_array, shape_from_dict
@@ -311,7 +311,7 @@ def _check_arc_query(pose: Any, triplet: Any, margin: Any, method: Any, needle: 
         raise ScenarioError(f"pose must be a needle_opt.Pose, got {type(pose).__name__}")
     if triplet is not None:
         if isinstance(triplet, (str, bytes)) or not hasattr(triplet, "__len__") or len(triplet) != 3:
-            raise ScenarioError(f"triplet must be (theta, length, curvature), got {triplet!r:.80}")
+            raise ScenarioError(f"triplet must be (theta, length, curvature), got {_fmt(triplet)}")
         try:
             triplet = Triplet(*check_controls(*triplet, where="triplet "))
         except ValueError as exc:

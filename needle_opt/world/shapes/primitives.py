@@ -49,7 +49,7 @@ _EPS = 1e-12
 def check_name(where: str, name: Any) -> str:
     """A name that survives TOML and reports: a string of printable characters (no newlines)."""
     if not isinstance(name, str):
-        raise ScenarioError(f"{where} name must be a string, got {name!r}")
+        raise ScenarioError(f"{where} name must be a string, got {_fmt(name)}")
     if any((not ch.isprintable()) for ch in name):
         raise ScenarioError(f"{where} name must be printable text on one line, got {name!r}")
     return name
