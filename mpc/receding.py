@@ -144,7 +144,7 @@ class RecedingHorizonOptions:
     solver : {"sqpmethod", "ipopt"}
         ``sqpmethod`` with ``qrqp`` (default) or IPOPT.
     max_iterations : int
-        SQP (or IPOPT) iteration limit per control step.
+        SQP (or IPOPT) iteration limit per control step (1 to 100 000).
     lost_position_sigma : float
         Refuse to steer (status ``"lost"``) when the estimate's 1-sigma position uncertainty
         exceeds this, mm.
@@ -180,7 +180,7 @@ class RecedingHorizonOptions:
         check_gain("uncertainty_factor", self.uncertainty_factor)
         if not isinstance(self.solver, str) or self.solver not in _SOLVERS:
             raise OptionsError(f"solver must be one of {_SOLVERS}, got {_fmt(self.solver)}")
-        as_int("max_iterations", self.max_iterations, OptionsError, low=1)
+        as_int("max_iterations", self.max_iterations, OptionsError, low=1, high=100_000)
         check_gain("lost_position_sigma", self.lost_position_sigma, positive=True)
         if not isinstance(self.one_way_rotation, bool):
             raise OptionsError(f"one_way_rotation must be a bool, got {_fmt(self.one_way_rotation)}")

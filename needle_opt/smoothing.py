@@ -148,7 +148,7 @@ class SmoothingOptions:
     solver : {"ipopt"}
         CasADi NLP solver (IPOPT with MUMPS, silent).
     max_iterations : int
-        Solver iteration limit per solve (>= 1).
+        Solver iteration limit per solve (1 to 10^6).
     max_seconds : float or None
         Solver wall-time limit per solve, s (> 0; IPOPT's ``max_wall_time``); ``None``: no limit. A
         solve stopped by it is a failure (the seed is the fallback).
@@ -194,7 +194,7 @@ class SmoothingOptions:
             set_(self, "pruning_window", as_float("pruning_window", self.pruning_window, E, positive=True))
         set_(self, "intermediate_points", as_int("intermediate_points", self.intermediate_points, E, low=0))
         set_(self, "pruning_rounds", as_int("pruning_rounds", self.pruning_rounds, E, low=0))
-        set_(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
+        set_(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1, high=1_000_000))
         set_(self, "tolerance", as_float("tolerance", self.tolerance, E, positive=True))
         if self.max_seconds is not None:
             set_(self, "max_seconds", as_float("max_seconds", self.max_seconds, E, positive=True))

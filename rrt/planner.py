@@ -82,7 +82,7 @@ class RRTOptions:
     goal_bias : float
         Probability λ in [0, 1] of sampling inside the entry zone.
     max_iterations : int
-        Largest number of samples K drawn (>= 1); each sample is one iteration.
+        Largest number of samples K drawn (1 to 10^8); each sample is one iteration.
     clearance_margin : float
         Required gap between the needle surface and any obstacle, mm (>= 0).
     entry_direction : array_like (3,) or "target"
@@ -102,15 +102,15 @@ class RRTOptions:
     path_spacing : float
         Arc-length spacing of the returned interpolated :class:`~needle_opt.model.path.Path`, mm (> 0).
     connect_candidates : int
-        Random entry-zone points tried by the improved variant's connection step (>= 0).
+        Random entry-zone points tried by the improved variant's connection step (0 to 10 000).
     sampling_padding : float
         Padding of the improved variant's sampling box around entry zone and target, mm (>= 0).
     passage_bias : float
         Improved variant: probability in [0, 1] that a sample is retracted into a narrow passage.
     batch : int
-        Improved variant: samples per batched round (>= 1).
+        Improved variant: samples per batched round (1 to 100 000: each round allocates them).
     greedy : int
-        Improved variant: extra segments an extension may run towards its sample (>= 0).
+        Improved variant: extra segments an extension may run towards its sample (0 to 10 000).
     bidirectional : bool
         Improved variant: also grow a tree forwards from the entry zone, joined by biarcs.
     forward_every : int
@@ -140,15 +140,15 @@ class RRTOptions:
         E = OptionsError
         object.__setattr__(self, "segment_length", as_float("segment_length", self.segment_length, E, positive=True, high=MAX_NEEDLE_LENGTH))
         object.__setattr__(self, "goal_bias", as_float("goal_bias", self.goal_bias, E, low=0.0, high=1.0))
-        object.__setattr__(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
+        object.__setattr__(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1, high=100_000_000))
         object.__setattr__(self, "clearance_margin", as_float("clearance_margin", self.clearance_margin, E, nonnegative=True))
         object.__setattr__(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, low=1e-3, high=100.0))
-        object.__setattr__(self, "connect_candidates", as_int("connect_candidates", self.connect_candidates, E, low=0))
+        object.__setattr__(self, "connect_candidates", as_int("connect_candidates", self.connect_candidates, E, low=0, high=10_000))
         object.__setattr__(self, "sampling_padding", as_float("sampling_padding", self.sampling_padding, E, nonnegative=True))
         object.__setattr__(self, "passage_bias", as_float("passage_bias", self.passage_bias, E, low=0.0, high=1.0))
-        object.__setattr__(self, "batch", as_int("batch", self.batch, E, low=1))
-        object.__setattr__(self, "greedy", as_int("greedy", self.greedy, E, low=0))
-        object.__setattr__(self, "forward_every", as_int("forward_every", self.forward_every, E, low=2))
+        object.__setattr__(self, "batch", as_int("batch", self.batch, E, low=1, high=100_000))
+        object.__setattr__(self, "greedy", as_int("greedy", self.greedy, E, low=0, high=10_000))
+        object.__setattr__(self, "forward_every", as_int("forward_every", self.forward_every, E, low=2, high=1_000_000))
         if not isinstance(self.bidirectional, bool):
             raise OptionsError(f"bidirectional must be True or False, got {_fmt(self.bidirectional)}")
         if self.time_limit is not None:
