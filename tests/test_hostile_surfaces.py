@@ -1380,6 +1380,26 @@ def test_constructors_refuse_garbage_in_one_plain_line(name):
             pytest.fail(f"{name}={label} raised {type(exc).__name__}: {exc}")
 
 
+SIZE_LIMITS = {
+    "RRT batch 10^9": ("rrt.planner", "RRTOptions", dict(batch=10**9), "batch"),
+    "RRT max_iterations 10^12": ("rrt.planner", "RRTOptions", dict(max_iterations=10**12), "max_iterations"),
+    "RRT connect_candidates 10^8": ("rrt.planner", "RRTOptions", dict(connect_candidates=10**8), "connect_candidates"),
+    "RRT greedy 10^8": ("rrt.planner", "RRTOptions", dict(greedy=10**8), "greedy"),
+    "MPC iterations 10^9": ("mpc.receding", "RecedingHorizonOptions", dict(max_iterations=10**9), "max_iterations"),
+    "smoothing iterations 10^9": ("needle_opt.smoothing", "SmoothingOptions", dict(max_iterations=10**9), "max_iterations"),
+    "simulation steps 10^9": ("needle_opt.loop.config", "SimConfig", dict(max_steps=10**9), "max_steps"),
+}
+
+
+@pytest.mark.parametrize("case", list(SIZE_LIMITS))
+def test_sizes_that_drive_a_loop_or_an_allocation_are_capped(case):
+    import importlib
+
+    module, name, kwargs, field = SIZE_LIMITS[case]
+    with pytest.raises(OptionsError, match=field):
+        getattr(importlib.import_module(module), name)(**kwargs)
+
+
 @pytest.mark.parametrize("case", list(NUMPY_MESSAGES))
 def test_messages_show_plain_numbers_not_numpy_reprs(case):
     with pytest.raises(InvalidInputError) as info:
