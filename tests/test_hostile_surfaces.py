@@ -345,8 +345,8 @@ def test_far_points_of_a_fine_mesh_match_brute_force(tmp_path):
     distances equal the every-triangle brute force, near and far, inside and out."""
     spheres = [((0.0, 0.0, 0.0), 10.0, False), ((30.0, 0.0, 0.0), 6.0, True)]
     parts = []
-    for center, radius, inverted in spheres:
-        s = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    for (center, radius, inverted), subdivisions in zip(spheres, (4, 2)):
+        s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
         s.apply_translation(center)
         if inverted:
             s.invert()

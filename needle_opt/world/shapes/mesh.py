@@ -562,7 +562,7 @@ class Mesh(Shape):
         surface, sha = load_triangle_mesh(file)
         object.__setattr__(self, "_surface", surface)
         object.__setattr__(self, "_sha256", sha)
-        key = {"kind": "mesh", "sha256": sha, "nodes": MESH_GRID_NODES, "pad": MESH_PAD_MM}
+        key = {"kind": "mesh", "sha256": sha, "nodes": MESH_GRID_NODES, "pad": MESH_PAD_MM, "checks": MESH_CHECK_VERSION}
         object.__setattr__(self, "_grid", cached_grid(key, lambda: mesh_grid(surface), lambda grid: _spot_check(surface, grid)))
 
     @property
