@@ -47,7 +47,13 @@ class Needle:
     spin_length: float = 1.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "max_curvature", as_float("needle max_curvature", self.max_curvature, OptionsError, positive=True, high=MAX_CURVATURE))
+        curvature = as_float("needle max_curvature", self.max_curvature, OptionsError, positive=True)
+        if curvature > MAX_CURVATURE:
+            raise OptionsError(
+                f"needle max_curvature must be <= {MAX_CURVATURE:g} 1/mm (a radius of curvature of at least 1 mm), got {curvature:g}; "
+                f"needle-opt works in 1/mm (40 1/m is 0.04 1/mm)"
+            )
+        object.__setattr__(self, "max_curvature", curvature)
         object.__setattr__(self, "radius", as_float("needle radius", self.radius, OptionsError, positive=True, high=5.0))
         if self.radius < MIN_RADIUS:
             raise OptionsError(
