@@ -50,7 +50,7 @@ class Needle:
         curvature = as_float("needle max_curvature", self.max_curvature, OptionsError, positive=True)
         if curvature > MAX_CURVATURE:
             raise OptionsError(
-                f"needle max_curvature must be <= {MAX_CURVATURE:g} 1/mm (a radius of curvature of at least 1 mm), got {curvature:g}; "
+                f"needle max_curvature must be <= {MAX_CURVATURE:g} 1/mm (a radius of curvature of at least 1 mm), got {curvature}; "
                 f"needle-opt works in 1/mm (40 1/m is 0.04 1/mm)"
             )
         object.__setattr__(self, "max_curvature", curvature)
