@@ -78,7 +78,7 @@ class Plan(FrozenState):
         check_needle(self.needle, "plan needle")
         if not isinstance(self.scene, Scene):
             raise PathError(f"plan scene must be a needle_opt.Scene, got {type(self.scene).__name__}")
-        if isinstance(self.triplets, (str, bytes)) or not isinstance(self.triplets, np.ndarray) and not hasattr(self.triplets, "__iter__"):
+        if not isinstance(self.triplets, (np.ndarray, str, bytes)) and not hasattr(self.triplets, "__iter__"):
             raise PathError(f"plan triplets must be a sequence of (theta, length, curvature), got {type(self.triplets).__name__}")
         raw = list(self.triplets) if not isinstance(self.triplets, np.ndarray) else self.triplets
         controls = as_array("plan triplets", raw, (None, 3), PathError)
