@@ -143,10 +143,28 @@ def _write_scene_figure(scene, out: FilePath, title: str | None = None, paths=()
     return _save_figure(scene_figure(scene, title=title, paths=paths, labels=labels, roles=roles), out)
 
 
+def _calibration(args: argparse.Namespace):
+    """The calibrated needle of ``--needle FILE`` (None without it); the needle options contradict it."""
+    file = getattr(args, "needle", None)
+    if file is None:
+        return None
+    from needle_opt.errors import OptionsError
+    from needle_opt.estimation.calibration import load_needle
+
+    for option, value in (("--max-curvature", getattr(args, "max_curvature", None)), ("--needle-radius", getattr(args, "needle_radius", None)), ("--spin-length", getattr(args, "spin_length", None))):
+        if value is not None:
+            raise OptionsError(f"{option} contradicts --needle {file} (the needle file holds the needle); drop one of them")
+    return load_needle(file)
+
+
 def _needle(args: argparse.Namespace):
-    """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``)."""
+    """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``;
+    ``--needle FILE``: the calibrated needle, κmax times the calibrated scale, for planning)."""
     from needle_opt.needle import Needle
 
+    calibration = _calibration(args)
+    if calibration is not None:
+        return calibration.calibrated_needle()
     defaults = Needle()
     return Needle(
         max_curvature=defaults.max_curvature if getattr(args, "max_curvature", None) is None else args.max_curvature,
@@ -437,8 +455,9 @@ def _odds_line(plan, args: argparse.Namespace) -> str:
     from needle_opt.experiments.odds import estimate_success
     from needle_opt.loop.simulate import SimConfig
 
+    # with --needle FILE the plan was made for the calibrated needle, and the loop starts from the calibration
     controller = _controller(args.odds_controller, plan, argparse.Namespace())
-    odds = estimate_success(plan, plan.scene, controller, SimConfig(), args.odds, np.random.default_rng([args.seed, 17]))
+    odds = estimate_success(plan, plan.scene, controller, SimConfig(calibration=_calibration(args)), args.odds, np.random.default_rng([args.seed, 17]))
     low, high = odds.interval
     q = odds.final_error_quantiles
     return (
@@ -514,6 +533,52 @@ def _kinds_help(family: dict) -> str:
     """``kind: summary`` for every member of a family (the --help lists)."""
     return "; ".join(f"{kind}: {cls.summary}" if isinstance(getattr(cls, "summary", None), str) else kind for kind, cls in family.items())
 
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import signal
+
+    import numpy as np
+
+    from needle_opt.app.igt import IGTServer
+    from needle_opt.loop.config import SimConfig
+    from needle_opt.loop.live import LiveSession
+    from needle_opt.loop.sensor import SensorOptions
+    from needle_opt.plan import load_plan
+
+    plan = load_plan(args.plan)
+    config = SimConfig(sensor=SensorOptions(noise=args.noise), estimator=args.estimator)
+    session = LiveSession(plan, _controller(args.controller, plan, args), config)
+    try:
+        server = IGTServer(session, host=args.host, port=args.port, out=args.out)
+    except OSError as exc:
+        raise InvalidInputError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    stopping = []
+
+    def on_signal(signum, frame):  # finish the current frame, close the logs, then leave
+        stopping.append(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    estimator = str(getattr(session.estimator, "name", args.estimator))
+    print(f"needle-opt serve: OpenIGTLink on {server.host}:{server.port}; {session.name} with the {estimator} ({args.estimator}) on {args.plan} "
+          f"({plan.length:.1f} mm); waiting for TRANSFORM {'NeedleTip'!r} frames", flush=True)
+    try:
+        summary = server.serve(stop=lambda: bool(stopping), idle_timeout=args.idle_timeout, keep_serving=args.keep_serving)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    last = summary.last
+    where = "" if last is None else (f"; last estimate {last.estimated_error:.2f} mm from the path, "
+                                     f"{float(np.linalg.norm(last.estimate.position - plan.target)):.2f} mm from the target")
+    print(f"{summary.frames} frames from {summary.connections} connection(s): {summary.commands} commands, {summary.held} held; "
+          f"compute median {summary.compute_ms_median:.2f} ms; {summary.ended or 'interrupted'}{where}")
+    if args.out:
+        print(f"wrote {FilePath(args.out) / 'serve.jsonl'} (every frame and reply) and {FilePath(args.out) / 'trials.csv'} "
+              f"(see it in 3D: needle-opt view {args.plan} --trials {args.out})")
+    if stopping:
+        return 128 + stopping[0]
+    return 0 if summary.ended == "done" else 1
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -525,17 +590,27 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
     _check_output_dir(args.out, "--out")
+    calibration = _calibration(args)
+    if args.estimator is None:
+        args.estimator = "switch" if calibration is None else "calibrated"
+    if (args.estimator == "calibrated") != (calibration is not None):
+        raise InvalidInputError("--estimator calibrated needs --needle FILE (needle-opt calibrate writes one)" if calibration is None
+                                else f"--needle {args.needle} starts the loop from the calibration: use --estimator calibrated (the default with --needle), not {args.estimator}")
+    args.needle = None  # the plan's needle stays the nominal one: the calibration is referred to it
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     config = SimConfig(
         plant=PlantOptions(model=args.plant, curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)),
         sensor=SensorOptions(noise=args.noise, dropout_probability=args.dropout, outlier_probability=args.outliers),
         estimator=args.estimator,
+        calibration=calibration,
     )
     controller = _controller(args.controller, plan, args)
     out = FilePath(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    files = [out / "trials.csv", out / "metrics.csv", out / "trial.png"]
+    from needle_opt.loop.calibrate import write_record_file
+
+    files = [out / "trials.csv", out / "metrics.csv", out / "record.toml", out / "trial.png"]
     for file in files:  # this run's results only: an old figure or table must not pass for them
         if file.is_dir():
             raise InvalidInputError(f"--out {args.out}: {file.name} there is a directory")
@@ -543,6 +618,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     trials = []
     writer = _TrialWriter(files[0], files[1])
     try:
+        # the record first: the trials kept by an interrupted run can still be calibrated from
+        write_record_file(out, plan, measurement_sigma=max(config.sensor.noise, 1e-3), entry_position_sigma=config.initial_position_sigma,
+                          entry_heading_sigma=config.initial_heading_sigma, entry_roll_sigma=config.initial_roll_sigma, plant_model=config.plant.model)
         for k in args.progress.iterate(range(args.trials), args.trials, f"closed loop, {controller.name}"):
             trial = simulate(None, plan, controller, config, rng=np.random.default_rng([args.seed, k]))
             writer.add(k, trial)  # on disk as soon as it finished
@@ -556,7 +634,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         return 128 + number
     except BaseException:
         writer.close()
-        for file in files[:2]:  # a failed run leaves no results that look finished
+        for file in files[:3]:  # a failed run leaves no results that look finished
             file.unlink(missing_ok=True)
         raise
     writer.close()
@@ -565,18 +643,35 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     _figure_backend()
     from needle_opt.app.plotting import trial_figure
 
-    _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), files[2])
-    print(f"wrote {files[0]} (time series of every trial), {files[1]}, {files[2]}; "
+    _save_figure(trial_figure(scene, [(controller.name, trials[0])], f"{controller.name} on {source}: trial 0"), files[3])
+    print(f"wrote {files[0]} (time series and commands of every trial), {files[1]}, {files[2]}, {files[3]}; "
           f"see them in 3D: needle-opt view PLAN --trials {out}")
     print(args.progress.done())
     return 0
 
 
-_TRIALS_HEADER = (
-    "# needle-opt closed-loop trials; lengths in mm, quaternions [qx, qy, qz, qw] body-to-world; meas = measured tip (NaN = dropped frame)\n"
-    "trial,inserted_mm,true_x_mm,true_y_mm,true_z_mm,true_qx,true_qy,true_qz,true_qw,"
-    "est_x_mm,est_y_mm,est_z_mm,est_qx,est_qy,est_qz,est_qw,meas_x_mm,meas_y_mm,meas_z_mm,true_error_mm,est_error_mm"
-)
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import math
+
+    from needle_opt.estimation.calibration import load_needle
+    from needle_opt.loop.calibrate import calibrate, read_records
+
+    _check_output_file(args.out, "--out")
+    records = [record for directory in args.records for record in read_records(directory)]
+    prior = load_needle(args.prior) if args.prior else None
+    with args.progress.stage(f"calibration ({len(records)} insertion(s))"):
+        calibration = calibrate(records, prior=prior)
+    c = calibration
+    print(f"calibrated from {len(records)} insertion(s) in scene {c.scene_name!r}{' and the prior ' + args.prior if prior else ''}: {c.frames} frames, "
+          f"{c.rejected_frames} left out as spurious, residual RMS {c.residual_rms:.2f} mm per axis")
+    print(f"curvature scale {c.curvature_scale:.3f} ± {c.curvature_scale_sigma:.3f} (kappa_max {c.effective_max_curvature:.5g} 1/mm = 1/{1.0 / c.effective_max_curvature:.4g})")
+    print(f"torsional lag {math.degrees(c.torsional_lag):.1f}° ± {math.degrees(c.torsional_lag_sigma):.1f}° (correlation with the scale {c.correlation:+.2f})")
+    if not c.converged:
+        print(f"warning: the fit stopped before converging ({c.message})")
+    c.save(args.out)
+    print(f"wrote {args.out} (use it with --needle {args.out} in simulate and plan)")
+    print(args.progress.done())
+    return 0
 
 
 def _signals_held():
@@ -606,7 +701,9 @@ class _TrialWriter:
     def __init__(self, trials_file: FilePath, metrics_file: FilePath) -> None:
         self.trials = trials_file.open("w", newline="")
         self.metrics = metrics_file.open("w", newline="")
-        self.trials.write(_TRIALS_HEADER + "\n")
+        from needle_opt.app.trials_csv import HEADER
+
+        self.trials.write(HEADER + "\n")
         self.trials.flush()
         self.writer = None
 
@@ -618,7 +715,9 @@ class _TrialWriter:
 
         from needle_opt.app.units import with_units
 
-        block = np.column_stack([np.full(len(trial.inserted), k), trial.inserted, trial.true_poses, trial.estimated_poses, trial.measurements, trial.errors, trial.estimated_errors])
+        from needle_opt.app.trials_csv import trial_rows
+
+        block = trial_rows(k, trial.inserted, trial.true_poses, trial.estimated_poses, trial.measurements, trial.errors, trial.estimated_errors, trial.commands)
         buffer = io.StringIO()
         np.savetxt(buffer, block, delimiter=",", fmt="%.10g")
         row = with_units({"trial": k, **trial.metrics.as_dict(), "outcome": outcome(trial.metrics)})
@@ -634,6 +733,27 @@ class _TrialWriter:
     def close(self) -> None:
         self.trials.close()
         self.metrics.close()
+
+
+SERVE_PROTOCOL = """protocol (OpenIGTLink; units mm, rad, 1/mm; coordinates: the plan's scene frame, RAS for Slicer scenes):
+  client -> server  TRANSFORM 'NeedleTip': 4x4 tip pose, only the translation is used; once at the
+                    entry, then once after each executed command; header timestamps must increase
+  server -> client  STRING 'NeedleCommand' for every NeedleTip, JSON:
+                    {"step", "theta", "length", "curvature", "duty_cycle", "status", "inserted", "compute_ms"[, "reason"]}
+                    status: continue (execute it, then send a frame), done (plan length inserted),
+                    stop (see reason), hold (frame not used: not finite, out of order, after the end;
+                    do not move, send the next frame)
+  server -> all     TRANSFORM 'NeedleTipEstimate': the estimator's tip pose after each frame
+  Clients may disconnect and reconnect; the insertion goes on. The server exits when the insertion
+  has ended and no client is connected (exit code 0 after done, 1 after stop).
+  Logs: OUT/serve.jsonl (every frame and reply), OUT/trials.csv (view it: needle-opt view PLAN --trials OUT)."""
+
+
+def _port(text: str) -> int:
+    value = _integer(text, 0, "a TCP port number")
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"must be <= 65535, got {text}")
+    return value
 
 
 STUDIES = {
@@ -692,11 +812,23 @@ def cmd_sign(args: argparse.Namespace) -> int:
     return 0
 
 
+def _surface_note(scene) -> None:
+    """One line on stderr when label-map surfaces will be voxel blocks (scikit-image missing)."""
+    import importlib.util
+
+    from needle_opt.world.shapes.labelmap import LabelMap
+
+    if any(isinstance(o, LabelMap) for o in scene.obstacles) and importlib.util.find_spec("skimage") is None:
+        print("note: scikit-image is not installed, so label maps are drawn as voxel blocks; for smooth surfaces: pip install 'needle-opt[anatomy]'", file=sys.stderr)
+
+
 def cmd_view(args: argparse.Namespace) -> int:
-    from needle_opt.app.view import view
+    from needle_opt.app.view import _load_plan_or_scene, view
 
     _check_output_file(args.out, "--out")
-    out = view(args.source, trials=args.trials, seed_path=args.seed_plan, out=args.out)
+    scene, plan = _load_plan_or_scene(args.source)
+    _surface_note(scene)
+    out = view(scene if plan is None else plan, trials=args.trials, seed_path=args.seed_plan, out=args.out)
     print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
     return 0
 
@@ -724,6 +856,32 @@ def cmd_scene_check(args: argparse.Namespace) -> int:
     scene = _load(args.file)
     print(f"{args.file or 'embedded DBS scene'}: valid")
     _print_summary(scene)
+    return 0
+
+
+def cmd_scene_from_slicer(args: argparse.Namespace) -> int:
+    from needle_opt.app.slicer import scene_from_slicer
+
+    names = [n.strip() for n in args.obstacles.split(",") if n.strip()]
+    scene = scene_from_slicer(args.segmentation, names, args.markups, args.entry, args.target, entry_radius=args.entry_radius, dilate_mm=args.dilate)
+    out = FilePath(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    scene.to_toml(out)
+    print(f"wrote {out} (segments {', '.join(names)} of {args.segmentation} as obstacles, RAS mm)")
+    _print_summary(scene)
+    return 0
+
+
+def cmd_export_slicer(args: argparse.Namespace) -> int:
+    from needle_opt.app.slicer import export_slicer
+    from needle_opt.plan import load_plan
+
+    plan = load_plan(args.plan)
+    _surface_note(plan.scene)
+    written = export_slicer(plan, args.out, spacing=args.spacing)
+    print(f"wrote {len(written)} files to {args.out} in LPS (as Slicer writes them): the plan as a Markups Curve (plan.mrk.json), "
+          f"entry and target (entry_target.mrk.json), {len(plan.scene.obstacles)} obstacle model(s) in models/ and the needle tube (needle.vtk); "
+          "drag them into 3D Slicer over the patient's images")
     return 0
 
 
@@ -830,6 +988,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
     plan.add_argument("--odds", type=_trials, default=None, metavar="N", help="also estimate the plan's success probability from N simulated insertions, 1 to 10000")
+    plan.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): plan with its kappa_max times the calibrated scale, and start the --odds loop from it")
     plan.add_argument("--odds-controller", choices=list(controller_kinds), default="lookahead", help="controller of the --odds trials, by kind (default: %(default)s)")
     plan.set_defaults(func=cmd_plan)
 
@@ -862,8 +1021,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
     simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
-    simulate.add_argument("--estimator", choices=list(estimator_kinds), default="switch",
-                          help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: %(default)s, the library default)")
+    simulate.add_argument("--estimator", choices=list(estimator_kinds), default=None,
+                          help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: switch, the library default; calibrated with --needle)")
+    simulate.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): the loop starts from its curvature scale and lag")
     simulate.add_argument("--trials", type=_trials, default=1, help="number of trials, 1 to 10000 (default: %(default)s)")
     simulate.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     simulate.add_argument("--out", default="needle-opt-simulate", help="output directory (default: %(default)s)")
@@ -877,6 +1037,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sign.add_argument("file", help="plan file (TOML)")
     sign.set_defaults(func=cmd_sign)
+
+    calibrate = sub.add_parser(
+        "calibrate",
+        help="estimate the needle's curvature scale and torsional lag from recorded insertions",
+        description="Fit the curvature scale and the torsional lag (with the entry pose as nuisance) to whole recorded insertions "
+        "(directories written by 'simulate --out': record.toml + trials.csv with commands), by maximum a posteriori over every frame; "
+        "prints the estimates with their standard deviations and writes a needle file for --needle.",
+    )
+    calibrate.add_argument("records", nargs="+", metavar="RECORD_DIR", help="record directories (every trial in them is one insertion; all of one needle and one scene)")
+    calibrate.add_argument("--prior", default=None, metavar="FILE", help="an earlier needle file of the same needle and tissue, fused with the new records")
+    calibrate.add_argument("--out", default="needle.toml", help="needle file to write (default: %(default)s)")
+    calibrate.set_defaults(func=cmd_calibrate)
+
+    serve = sub.add_parser(
+        "serve",
+        help="steer a real needle live over OpenIGTLink (tracker + robot)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Follow PLAN live: an OpenIGTLink server (needs needle-opt[igt]) that fuses tracker frames in the estimator and answers each with the "
+        "controller's next command, the closed loop of 'simulate' with a real tracker and robot.",
+        epilog=SERVE_PROTOCOL,
+    )
+    serve.add_argument("plan", help="plan file (TOML) to follow, in its own scene with its own needle")
+    serve.add_argument("--port", type=_port, default=18944, help="TCP port, 0 = any free port (default: %(default)s, the OpenIGTLink port)")
+    serve.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: %(default)s, this machine only)")
+    serve.add_argument("--controller", choices=list(controller_kinds), default="lookahead", help=f"controller, by kind (every controller in mpc/): {_kinds_help(controller_kinds)} (default: %(default)s)")
+    serve.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
+    serve.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
+    serve.add_argument("--estimator", choices=list(estimator_kinds), default="switch",
+                       help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: %(default)s)")
+    serve.add_argument("--noise", type=_positive, default=1.0, help="tracker noise sigma per axis in mm, for the estimator (default: %(default)s)")
+    serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl and trials.csv (default: %(default)s)")
+    serve.add_argument("--idle-timeout", type=_positive, default=None, metavar="S", help="give up after S seconds without a frame (default: wait)")
+    serve.add_argument("--keep-serving", action="store_true", help="keep answering (hold) after the insertion ended, until interrupted")
+    serve.set_defaults(func=cmd_serve)
 
     study = sub.add_parser(
         "study",
@@ -894,10 +1088,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="write an interactive 3D view (one HTML file)",
         description="Write one self-contained HTML file (opens offline in any browser): the scene's obstacles (named on hover), "
         "entry zone and target, the plan as a tube of the needle's radius, an optional RRT seed, and the true and estimated "
-        "tip trajectories of simulated trials; every item toggles from the legend.",
+        "tip trajectories of simulated trials (or the tracked and estimated tip of a live insertion from 'serve'); every item toggles from the legend.",
     )
     view.add_argument("source", metavar="PLAN_OR_SCENE", help="a plan file (from 'plan' or 'smooth') or a scene TOML file")
-    view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' output directory or its trials CSV")
+    view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' or 'serve' output directory or its trials CSV")
     view.add_argument("--seed-plan", metavar="PLAN", default=None, help="the RRT seed plan file the plan was smoothed from (drawn dashed)")
     view.add_argument("--out", default="view.html", help="output HTML file (default: %(default)s)")
     view.set_defaults(func=cmd_view)
@@ -918,6 +1112,36 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--side", choices=["left", "right"], default="left", help="hemisphere of the STN target (default: %(default)s)")
     build.add_argument("--out", default="mni_scene", help="output folder (default: %(default)s)")
     build.set_defaults(func=cmd_scene_build)
+    slicer_in = scene_sub.add_parser(
+        "from-slicer",
+        help="make a scene from a 3D Slicer segmentation and markups",
+        description="Make a scene (RAS mm) from a 3D Slicer segmentation (.seg.nrrd: segments by name, LPS or RAS space, any direction matrix) "
+        "and a Markups fiducial file (.mrk.json) holding the entry and target points; the workspace is the image's extent. "
+        "Needs needle-opt[anatomy].",
+    )
+    slicer_in.add_argument("--segmentation", required=True, help="Slicer segmentation file (.seg.nrrd)")
+    slicer_in.add_argument("--obstacles", required=True, help="comma-separated segment names to avoid, e.g. \"caudate,ventricle\"")
+    slicer_in.add_argument("--markups", required=True, help="Slicer markups file (.mrk.json) with the entry and target control points")
+    slicer_in.add_argument("--entry", required=True, help="control-point label of the entry point (centre of the entry zone)")
+    slicer_in.add_argument("--target", required=True, help="control-point label of the target")
+    slicer_in.add_argument("--entry-radius", type=_positive, default=5.0, help="radius of the spherical entry zone in mm (default: %(default)s)")
+    slicer_in.add_argument("--dilate", type=float, default=0.0, help="safety growth of every obstacle in mm (default: %(default)s)")
+    slicer_in.add_argument("--out", default="scene.toml", help="output scene file (default: %(default)s)")
+    slicer_in.set_defaults(func=cmd_scene_from_slicer)
+
+    export = sub.add_parser("export", help="export a plan for other software", description="Export a plan for other software.")
+    export_sub = export.add_subparsers(dest="export_command", metavar="TARGET", required=True)
+    slicer_out = export_sub.add_parser(
+        "slicer",
+        help="write a plan as 3D Slicer markups and models",
+        description="Write a plan for 3D Slicer, all in LPS: the path as a Markups Curve (control points at most --spacing mm apart along the exact arcs), "
+        "entry and target as a Markups Fiducial, one surface model per obstacle (label maps and segmentations by marching cubes; "
+        "legacy VTK with SPACE=LPS in the header) and the needle as a tube model.",
+    )
+    slicer_out.add_argument("plan", help="plan file (TOML)")
+    slicer_out.add_argument("--out", default="slicer", help="output folder (default: %(default)s)")
+    slicer_out.add_argument("--spacing", type=_positive, default=1.0, help="largest arc length between curve control points in mm (default: %(default)s)")
+    slicer_out.set_defaults(func=cmd_export_slicer)
     return parser
 
 

@@ -78,8 +78,13 @@ def _perturbed_entry(entry: Pose, config: SimConfig, rng: np.random.Generator) -
 def _remaining(path: Path, position: np.ndarray, end_tangent: np.ndarray) -> float:
     """Insertion left to the target depth, judged from a tip position (mm; < 0 past the end)."""
     s, _ = path.distances(position[None])
-    if s[0] < path.length - 1e-9:
-        return float(path.length - s[0])
+    return _remaining_at(path, position, float(s[0]), end_tangent)
+
+
+def _remaining_at(path: Path, position: np.ndarray, arc_length: float, end_tangent: np.ndarray) -> float:
+    """:func:`_remaining` given the arc length of the tip's nearest path point (mm)."""
+    if arc_length < path.length - 1e-9:
+        return float(path.length - arc_length)
     return float(np.dot(path.end.position - position, end_tangent))
 
 
@@ -253,6 +258,9 @@ def simulate(
         raise OptionsError("SimConfig(replan=True) needs simulate(..., replanner=...): the core never imports a planner; pass rrt.TargetTreeReplanner() or rrt.ArcReplanner()")
     if config.replan:
         _check_protocol(replanner, "replanner", ("replan",), "replan(estimate, remaining_length, plan, rng)")
+    if config.calibration is not None:
+        config.calibration.for_needle(needle)  # another radius or spin length: refused, naming the field
+        config.calibration.check_scene(scene)
     if estimator is None:
         estimator = build_estimator(config, needle, path.entry)
     else:
