@@ -130,7 +130,7 @@ def test_simulate_command(tmp_path, capsys, controller):
     text = capsys.readouterr().out
     assert "mean error" in text and "2/2" in text
     series = np.loadtxt(out / "trials.csv", delimiter=",", skiprows=2)
-    assert series.shape[1] == 21 and series.shape[0] > 120 and set(series[:, 0]) == {0.0, 1.0}
+    assert series.shape[1] == 24 and series.shape[0] > 120 and set(series[:, 0]) == {0.0, 1.0}
     assert "inserted_mm" in (out / "trials.csv").read_text().splitlines()[1]
     assert (out / "metrics.csv").read_text().count("\n") == 3
     assert (out / "trial.png").exists()

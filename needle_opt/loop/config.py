@@ -128,7 +128,7 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.calibration is not None and not isinstance(self.calibration, Calibration):
             raise OptionsError(f"calibration must be a needle_opt.Calibration or None, got {type(self.calibration).__name__}")
-        if self.estimator == "calibrated" and self.calibration is None:
+        if isinstance(self.estimator, str) and self.estimator == "calibrated" and self.calibration is None:
             raise OptionsError("estimator 'calibrated' needs SimConfig(calibration=...) (needle_opt.calibrate, or a needle file from needle-opt calibrate)")
         for name, kind in (("needle_filter", AdaptiveOptions), ("replan_policy", ReplanPolicy)):
             if not isinstance(getattr(self, name), kind):
