@@ -37,6 +37,8 @@ replay is deterministic); such records show up as a residual RMS above the imagi
 
 from __future__ import annotations
 
+import tomllib
+
 import logging
 import math
 from dataclasses import dataclass, fields
@@ -176,7 +178,7 @@ def write_record_file(directory: str | FilePath, plan: Plan, *, measurement_sigm
         "entry_heading_sigma_rad": float(entry_heading_sigma),
         "entry_roll_sigma_rad": float(entry_roll_sigma),
         "plant_model": str(plant_model),
-        "plan": plan.to_dict(directory.resolve()),
+        "plan": tomllib.loads(plan.to_toml(directory.resolve())),  # signed (plan_digest), as a plan file is
     }
     file = directory / RECORD_FILE
     file.write_text(_toml.dumps(record), encoding="utf-8")
