@@ -916,6 +916,13 @@ def test_simulate_streams_trials_and_keeps_them_on_a_stop(tmp_path, capsys, monk
     assert len(metrics) == 3  # header + two trials
     trials = np.loadtxt(tmp_path / "o" / "trials.csv", delimiter=",", skiprows=2)
     assert set(trials[:, 0].astype(int)) == {0, 1}
+    from needle_opt.loop.calibrate import read_records
+
+    assert len(read_records(tmp_path / "o")) == 2  # the kept trials are insertion records (record.toml written first)
+    record = tmp_path / "o" / "record.toml"
+    record.write_text(_edit_first_number("length_mm")(record.read_text()))
+    with pytest.raises(InvalidInputError, match="plan_digest|edited"):
+        read_records(tmp_path / "o")  # the plan inside a record is tamper-evident too
 
 
 @pytest.mark.slow
