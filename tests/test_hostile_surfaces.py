@@ -134,6 +134,12 @@ CORRUPTIONS = {
     "+20 mm values": _arrays(_set("values", lambda v: v + np.float32(20.0))),
     "+20 mm values, forged sha": _arrays(_set("values", lambda v: v + np.float32(20.0)), forge=True),
     "-20 mm values, forged sha": _arrays(_set("values", lambda v: v - np.float32(20.0)), forge=True),
+    "+1 mm values, forged sha": _arrays(_set("values", lambda v: v + np.float32(1.0)), forge=True),
+    "-1 mm values, forged sha": _arrays(_set("values", lambda v: v - np.float32(1.0)), forge=True),
+    "+0.5 mm values, forged sha": _arrays(_set("values", lambda v: v + np.float32(0.5)), forge=True),
+    "values x 1.5, forged sha": _arrays(_set("values", lambda v: v * np.float32(1.5)), forge=True),
+    "values moved 3 nodes along x, forged sha": _arrays(_set("values", lambda v: np.ascontiguousarray(np.roll(v, 3, axis=0))), forge=True),
+    "values moved 1 node along y, forged sha": _arrays(_set("values", lambda v: np.ascontiguousarray(np.roll(v, 1, axis=1))), forge=True),
     "one node +5 mm, forged sha": _arrays(_one_node, forge=True),
     "values float64, forged sha": _arrays(_set("values", lambda v: v.astype(np.float64)), forge=True),
     "node error negative, forged sha": _arrays(_set("node_error", lambda v: np.array(-1.0)), forge=True),
@@ -170,6 +176,44 @@ def test_a_damaged_cache_entry_is_rebuilt_never_trusted(data, kind, corruption, 
             assert file.is_file() and build().grid.values.tobytes() == fresh.tobytes()  # rewritten: the next load is clean
     finally:
         _restore(file, raw)
+
+
+def _spot_maps():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    blob = (rng.random((26, 26, 26)) < 0.3).astype(np.int16)
+    sparse = (rng.random((26, 26, 26)) < 0.05).astype(np.int16)
+    tilted = np.eye(4)
+    tilted[:3, :3] = Rotation.from_euler("xyz", [0.3, -0.2, 0.7]).as_matrix() @ np.diag([0.7, 1.2, 2.0])
+    tilted[:3, 3] = [5.0, -3.0, 2.0]
+    edge = np.zeros((20, 20, 20), np.int16)
+    edge[0:6, 5:15, 5:15] = 1
+    return {
+        "random blob": (blob, np.eye(4), 0.0),
+        "random blob, tilted anisotropic voxels": (blob, tilted, 0.0),
+        "sparse, dilated 1.5 mm": (sparse, np.eye(4), 1.5),
+        "touching the image border": (edge, np.eye(4), 0.0),
+    }
+
+
+@pytest.mark.parametrize("case", list(_spot_maps()))
+def test_the_exact_spot_check_passes_every_valid_grid_and_catches_small_forgeries(tmp_path, case):
+    """At sampled nodes a cached label-map grid is compared with the exact distance of the
+    labelled cells (boxes, brute force over a window): valid grids (dilated, tilted, anisotropic,
+    at the border) pass; a grid moved by one node or shifted by 0.3 mm (with a recomputed checksum,
+    so only the content can tell) is caught."""
+    from needle_opt.world.shapes.labelmap import _spot_check, load_label_image
+
+    data, affine, dilate = _spot_maps()[case]
+    file = _nifti(tmp_path, data, "spot.nii")
+    grid = LabelMap(file, [1], dilate_mm=dilate).grid
+    labels, affine, _ = load_label_image(file)
+    mask = labels == 1
+    assert _spot_check(grid, mask, affine, dilate) is None
+    for forged in (np.roll(grid.values, 1, axis=1), grid.values + np.float32(0.3), grid.values - np.float32(0.3)):
+        moved = DistanceGrid(np.ascontiguousarray(forged), grid.affine, grid.node_error, grid.structure_lower, grid.structure_upper)
+        assert _spot_check(moved, mask, affine, dilate) is not None
 
 
 def test_a_forged_cache_entry_never_frees_a_blocked_line(data):

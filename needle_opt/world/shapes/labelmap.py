@@ -244,6 +244,82 @@ def _spot_check(grid: DistanceGrid, mask: np.ndarray, affine: np.ndarray, dilate
         worst = float(np.max(clear - grid.value(centres)))
         if worst > slack:
             return f"unlabelled voxels read {worst:.3g} mm inside where they must be outside"
+    return _exact_spot_check(grid, mask, affine, dilate_mm)
+
+
+def _exact_spot_check(grid: DistanceGrid, mask: np.ndarray, affine: np.ndarray, dilate_mm: float, samples: int = 64) -> str | None:
+    """Why a cached grid's node values contradict the exact signed distance of the labelled cells
+    at sampled nodes, or None.
+
+    The exact value at a node is the distance to the nearest cell of the other class (a box of the
+    voxel size; beyond the image every cell is unlabelled), found among the cells of a window
+    around the node large enough to hold it (cells outside lie farther than the node's value plus
+    a margin, so a value the window cannot explain is wrong). Without dilation the node must be
+    within ``node_error`` of it; with dilation ``r`` the grown distance is at most the original one
+    minus ``r`` (``s`` is 1-Lipschitz) and equal to it where the original distance exceeds ``r``.
+    Most nodes are drawn near the surface (|value| < 3 mm), where a shifted or moved grid shows.
+    """
+    values = grid.values
+    linear = affine[:3, :3]
+    sizes = np.linalg.norm(linear, axis=0)
+    half = 0.5 * sizes
+    to_voxel = np.linalg.inv(linear)
+    margin = max(1.0, 2.0 * grid.node_error)
+    # outside the grown structure the nodes keep the undilated transform's error (of the refined
+    # sub-voxels), far tighter than the bound inside a dilated structure
+    refine = max(1, int(round(float(sizes[0] / np.linalg.norm(grid.affine[:3, 0])))))
+    sub = sizes / refine
+    rounding = float(np.abs(values).max(initial=0.0)) * 2.0**-23
+    outside_error = 0.5 * (0.5 * float(np.linalg.norm(sub)) - 0.5 * float(sub.min())) + rounding
+    rng = np.random.default_rng(values.size)
+    near = np.flatnonzero(np.abs(values.ravel()) < 3.0 + dilate_mm)
+    picks = [rng.choice(near, min(samples * 3 // 4, near.size), replace=False)] if near.size else []
+    picks.append(rng.integers(0, values.size, samples // 4))
+    flat = np.unique(np.concatenate(picks))
+    nodes = np.column_stack(np.unravel_index(flat, values.shape))
+    node_values = values.ravel()[flat].astype(float)
+    world = nodes @ grid.affine[:3, :3].T + grid.affine[:3, 3]
+    voxel = (world - affine[:3, 3]) @ to_voxel.T  # fractional voxel index of every node
+    shape = np.array(mask.shape)
+    worst = 0.0
+    for u, value in zip(voxel, node_values):
+        reach = abs(value) + dilate_mm + margin
+        w = np.ceil(reach / sizes + 1.5).astype(np.intp)
+        if np.prod(2 * w + 2) > 200_000:
+            continue  # a far node of a fine image: the cells near the surface tell more
+        base = np.floor(u).astype(np.intp)
+        lo, hi = base - w, base + w + 2
+        # the window's cells, unlabelled beyond the image
+        cells = np.zeros(tuple(hi - lo), dtype=bool)
+        src_lo, src_hi = np.maximum(lo, 0), np.minimum(hi, shape)
+        if np.all(src_hi > src_lo):
+            dst = src_lo - lo
+            cells[tuple(slice(a, a + (c - b)) for a, b, c in zip(dst, src_lo, src_hi))] = mask[tuple(slice(b, c) for b, c in zip(src_lo, src_hi))]
+        centre = np.rint(u).astype(np.intp)
+        inside = bool(np.all(centre >= 0) and np.all(centre < shape) and mask[tuple(centre)])
+        other = np.argwhere(~cells if inside else cells) + lo
+        if len(other):
+            gap = np.maximum(np.abs(u - other) * sizes - half, 0.0)
+            exact = float(np.sqrt(np.min(np.einsum("ij,ij->i", gap, gap))))
+        else:
+            exact = np.inf
+        limit = float(np.min((w - 0.5) * sizes))  # any cell outside the window is at least this far
+        tol = grid.node_error + 2e-4 * abs(value) + 1e-5 * (1.0 + abs(value))
+        if exact > limit:  # the truth is beyond the window: farther than the value allows
+            sdf_low = limit
+            miss = (sdf_low - abs(value) - dilate_mm) if not dilate_mm or not inside else 0.0
+            worst = max(worst, miss - tol)
+            continue
+        sdf = -exact if inside else exact
+        if dilate_mm == 0.0:
+            worst = max(worst, abs(value - sdf) - tol)
+        else:
+            worst = max(worst, value - (sdf - dilate_mm) - tol)  # growth only deepens
+            tight = outside_error + 2e-4 * abs(value) + 1e-5 * (1.0 + abs(value))
+            if sdf > dilate_mm + 2.0 * tight:
+                worst = max(worst, abs(value - (sdf - dilate_mm)) - tight)
+    if worst > 0.0:
+        return f"grid nodes differ from the exact distance of the labelled cells by {worst:.3g} mm beyond their bound"
     return None
 
 
