@@ -893,6 +893,8 @@ def _said(err: str) -> list[str]:
         (lambda d: ["view", str(d / "missing.toml"), "--out", str(d)], "directory"),
         (lambda d: ["scene", "show", "--out", str(d)], "directory"),
         (lambda d: ["demo", "--out", str(d / "file.txt")], "not a directory"),
+        (lambda d: ["serve", str(d / "missing.toml"), "--out", str(d / "file.txt")], "not a directory"),
+        (lambda d: ["calibrate", str(d), "--out", str(d)], "directory"),
         pytest.param(lambda d: ["simulate", "--out", "/proc/needle-opt-out"], "cannot write", marks=pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")),
         pytest.param(lambda d: ["plan", "--out", "/proc/needle-opt-plan.toml"], "cannot write", marks=pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")),
     ],

@@ -545,6 +545,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from needle_opt.loop.sensor import SensorOptions
     from needle_opt.plan import load_plan
 
+    _check_output_dir(args.out, "--out")  # before the port opens: a live insertion must not lose its logs
     plan = load_plan(args.plan)
     config = SimConfig(sensor=SensorOptions(noise=args.noise), estimator=args.estimator)
     session = LiveSession(plan, _controller(args.controller, plan, args), config)
