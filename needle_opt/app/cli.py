@@ -196,7 +196,8 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
 
     from rrt import planners
 
-    cls = planners()[getattr(args, "planner", "rrt")]
+    kind = getattr(args, "planner", None) or ("fixed-start" if getattr(args, "start", None) is not None else "rrt")
+    cls = planners()[kind]
     needle = _needle(args) if needle is None else needle
     options = cls.options_class(**_settings(cls.options_class, {
         "goal_bias": args.goal_bias,
@@ -206,10 +207,24 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
         "time_limit": args.time_limit,
     }))
     planner = cls(scene, needle, options)
+    start = _start_pose(scene, args)
     if progress is None:
-        return planner.plan(np.random.default_rng(args.seed)), needle
+        return planner.plan(np.random.default_rng(args.seed), start=start), needle
     with progress.stage(f"planning ({cls.kind}, up to {options.time_limit:g} s)"):
-        return planner.plan(np.random.default_rng(args.seed)), needle
+        return planner.plan(np.random.default_rng(args.seed), start=start), needle
+
+
+def _start_pose(scene, args: argparse.Namespace):
+    """The ``--start`` pose (heading ``--heading``, default: towards the target), or ``None``."""
+    if getattr(args, "start", None) is None:
+        return None
+    import numpy as np
+
+    from ..model.kinematics import Pose
+
+    start = np.array(args.start)
+    heading = np.array(args.heading) if args.heading is not None else scene.target - start
+    return Pose.looking_along(start, heading)
 
 
 def _print_plan(result, needle) -> None:
@@ -220,7 +235,7 @@ def _print_plan(result, needle) -> None:
     print(
         f"plan: {len(result.triplets)} arcs, {v.length:.1f} mm, max curvature {v.max_curvature:.4f} 1/mm "
         f"(limit {needle.max_curvature:.4f}), min needle clearance {v.min_clearance:.2f} mm, "
-        f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} samples; verified"
+        f"found in {1e3 * result.seconds:.0f} ms after {result.iterations} {'expansions' if result.variant == 'fixed-start' else 'samples'}; verified"
     )
 
 
@@ -416,12 +431,21 @@ def _summary_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: Exit code of ``plan`` when no plan exists (proved), as opposed to 1: none found in the time.
+EXIT_INFEASIBLE = 3
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     _check_figure_file(args.plot, "--plot")
     for option, file in (("--out", args.out), ("--table", args.table), ("--plot", args.plot)):
         _check_output_file(file, option)
     scene = _load(args.scene)
+    if args.heading is not None and args.start is None:
+        raise InvalidInputError("--heading needs --start")
     result, needle = _plan(scene, args, progress=args.progress)
+    if getattr(result, "status", "") == "infeasible":
+        print(f"infeasible: {result.message} ({result.seconds:.3f} s)")
+        return EXIT_INFEASIBLE
     _print_plan(result, needle)
     if not result.success:
         print(args.progress.done())
@@ -762,27 +786,137 @@ STUDIES = {
     "table2": "studies.table2_lookahead",
     "controllers": "studies.compare_controllers",
     "smoothing": "studies.smoothing_effect",
+    "convergence": "studies.adaptive_convergence",
+    "odds": "studies.validate_odds",
     "mni": "studies.mni_scene",
+    "calibration": "studies.calibration",
 }
 
 
 STUDY_HELP = {
     "table1": "planner success and time (the paper's Table 1) and a goal-bias / step-length sweep",
     "table2": "look-ahead path following (the paper's Table 2)",
-    "controllers": "look-ahead law vs MPC, nominal and under faults",
+    "controllers": "look-ahead law vs MPC, nominal and under faults (--adaptive: learning the needle and replanning)",
     "smoothing": "what smoothing changes in RRT plans (length, curvature, clearance)",
+    "convergence": "how fast the needle-learning filter finds the needle's curvature scale and torsional lag",
+    "odds": "a plan's predicted success probability against fresh simulated insertions",
     "mni": "plan, smooth and steer in the MNI-template brain (needs needle-opt[anatomy])",
+    "calibration": "how well one recorded insertion calibrates the needle in the tissue, and what the loop gains from it",
+    "all": "every study (the list: needle-opt study all --help): regenerates every results page and figure (docs/results/)",
 }
 
+#: What ``needle-opt study all`` runs, in order: (run name, study, the study's options). Each run
+#: writes one results page; the runs on the MNI-template brain need the anatomy extra. Every study
+#: runs at its default size except two of the controller study's: the learning / replanning
+#: comparison on 8 paths x 10 trials (its 142 cells on the default 22 paths x 20 trials are
+#: 62 480 trials, hours on a workstation) and the MNI brain on 12 paths x 10 trials.
+ALL_RUNS = (
+    ("table1", "table1", ()),
+    ("table1-mni", "table1", ("--scene", "mni")),
+    ("table2", "table2", ()),
+    ("smoothing", "smoothing", ()),
+    ("controllers", "controllers", ()),
+    ("adaptive", "controllers", ("--adaptive", "--trials", "10", "--targets", "6")),
+    ("controllers-mni", "controllers", ("--scene", "mni", "--trials", "10", "--targets", "10")),
+    ("convergence", "convergence", ()),
+    ("odds", "odds", ()),
+    ("mni", "mni", ()),
+    ("calibration", "calibration", ()),
+)
+#: ``study all --quick``: the smallest sizes, to check the whole pipeline in minutes (not results).
+QUICK_OPTIONS = {
+    "table1": ("--trials", "1", "--sweep-trials", "0"),
+    "table1-mni": ("--trials", "1", "--sweep-trials", "0", "--no-figures"),
+    "table2": ("--trials", "1"),
+    "smoothing": ("--trials", "1", "--no-ablation"),
+    "controllers": ("--trials", "1", "--targets", "0", "--faults", "nominal"),
+    "adaptive": ("--trials", "1", "--targets", "0", "--faults", "nominal", "--loops", "EKF,adaptive"),
+    "controllers-mni": ("--trials", "1", "--targets", "0", "--faults", "nominal"),
+    "convergence": ("--trials", "1"),
+    "odds": ("--n", "2", "--plans", "A"),
+    "mni": ("--trials", "1", "--workers", "1", "--no-figure"),
+    "calibration": ("--records", "2", "--trials", "2", "--targets", "0"),
+}
+_MNI_RUNS = ("table1-mni", "controllers-mni", "mni")
 
-def run_study(name: str, argv: Sequence[str], progress) -> int:
+
+def _all_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="needle-opt study all",
+        description="Run every study, one after the other, at its default size (the sizes of two controller runs are "
+        "in the list below), and regenerate every results page "
+        "and figure (docs/results/ of a source checkout) and the README's headline tables. Trials resume from OUT/*.jsonl after an interruption.",
+        epilog="runs: " + "; ".join(f"{name}: needle-opt study {study} {' '.join(options)}".rstrip() for name, study, options in ALL_RUNS),
+    )
+    parser.add_argument("--out", default="results", help="output folder of every study (default: %(default)s)")
+    parser.add_argument("--pages", default=None, help="folder of the results pages (default: $NEEDLE_OPT_PAGES if set, else docs/results of the source checkout)")
+    parser.add_argument("--workers", type=_count, default=None, help="processes of the studies that run in parallel (default: all cores)")
+    parser.add_argument("--only", default=None, metavar="RUNS", help="comma-separated subset of the runs (names in the list below)")
+    parser.add_argument("--quick", action="store_true", help="the smallest sizes, to check the pipeline in minutes: the pages go to OUT/pages unless --pages is given, never over the results pages")
+    return parser
+
+
+def _override(options: Sequence[str], changes: Sequence[str]) -> list[str]:
+    """``options`` with each option that ``changes`` sets replaced by it (``--trials 10`` and
+    ``--trials 1`` give ``--trials 1``): the command on a results page is the one that ran."""
+    changed = {token for token in changes if token.startswith("--")}
+    kept, index = [], 0
+    while index < len(options):
+        token = options[index]
+        takes_value = index + 1 < len(options) and not options[index + 1].startswith("--")
+        if token in changed:
+            index += 2 if takes_value else 1
+            continue
+        kept.append(token)
+        index += 1
+    return kept + list(changes)
+
+
+def run_all_studies(argv: Sequence[str], progress) -> int:
+    """``needle-opt study all``: every run of :data:`ALL_RUNS`, each writing its results page."""
+    import importlib
+
+    args = _all_parser().parse_args(list(argv))
+    names = [name for name, _, _ in ALL_RUNS]
+    chosen = names if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
+    unknown = [n for n in chosen if n not in names]
+    if unknown:
+        raise InvalidInputError(f"--only: unknown run(s) {unknown}; choose from {names}")
+    if args.quick and args.pages is None:
+        args.pages = str(FilePath(args.out) / "pages")  # a smoke test never overwrites the results of a full run
+    if any(n in _MNI_RUNS for n in chosen):
+        from needle_opt.world.scenes import require_anatomy
+
+        require_anatomy("the MNI-brain runs of 'study all'; leave them out with --only")
+    for name, study, options in ALL_RUNS:
+        if name not in chosen:
+            continue
+        argv_study = _override(options, QUICK_OPTIONS[name]) if args.quick else list(options)
+        argv_study += ["--out", args.out]
+        if args.pages is not None:
+            argv_study += ["--pages", args.pages]
+        parser = importlib.import_module(STUDIES[study]).build_parser()
+        if args.workers is not None and "--workers" not in argv_study and any("--workers" in a.option_strings for a in parser._actions):
+            argv_study += ["--workers", str(args.workers)]
+        print(f"== needle-opt study {study} {' '.join(argv_study)}", flush=True)
+        run_study(study, argv_study, progress, closing=False)
+    print(progress.done())
+    return 0
+
+
+def run_study(name: str, argv: Sequence[str], progress, closing: bool = True) -> int:
     """``needle-opt study NAME [options]``: the study parses its own options (``--help`` lists them)."""
     import importlib
     import logging
 
+    if name == "all":
+        return run_all_studies(argv, progress)
+
     try:
         module = importlib.import_module(STUDIES[name])
     except ModuleNotFoundError as exc:
+        if exc.name in ("nibabel", "nilearn", "trimesh"):
+            raise InvalidInputError(f"{exc.name} is not installed (study {name}): install the anatomy extra with pip install 'needle-opt[anatomy]'") from None
         raise InvalidInputError(f"study {name!r} needs the studies package of a source install ({exc})") from None
     argv = [a for a in argv if a != "--"]  # 'study NAME -- OPTIONS' (the old form) still works
     _figure_backend()
@@ -797,7 +931,8 @@ def run_study(name: str, argv: Sequence[str], progress) -> int:
         return 0
     with progress.stage(f"study {name}"):
         module.main(list(argv), prog=f"needle-opt study {name}")
-    print(progress.done())
+    if closing:
+        print(progress.done())
     return 0
 
 
@@ -917,6 +1052,14 @@ def _integer(text: str, low: int, kind: str) -> int:
     return value
 
 
+def _vector3(text: str) -> tuple[float, float, float]:
+    """Three finite numbers separated by commas (mm or a direction)."""
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"must be three numbers X,Y,Z, got {text!r}")
+    return tuple(_number(p.strip()) for p in parts)  # type: ignore[return-value]
+
+
 def _seed(text: str) -> int:
     """A random seed: an integer >= 0 (numpy's generators take no negative seeds)."""
     return _integer(text, 0, "an integer >= 0")
@@ -945,7 +1088,7 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     from rrt import planners
 
     parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
-    parser.add_argument("--planner", choices=list(planners()), default="rrt", help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: %(default)s)")
+    parser.add_argument("--planner", choices=list(planners()), default=None, help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: rrt, or fixed-start with --start)")
     _add_needle_options(parser)
     parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
     parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
@@ -985,6 +1128,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan = sub.add_parser("plan", help="plan a verified insertion with the RRT", description="Plan an insertion with the arc-based RRT and write a self-contained plan file (TOML: needle, scene, target, entry, triplets with duty cycles).")
     plan.add_argument("--scene", default=None, help="scene TOML file (default: the embedded DBS scene)")
     _add_plan_options(plan)
+    plan.add_argument("--start", type=_vector3, default=None, metavar="X,Y,Z", help="plan from this tip position (mm) instead of the entry zone, with the fixed-start lattice search; exit code 3 when no plan exists (proved)")
+    plan.add_argument("--heading", type=_vector3, default=None, metavar="DX,DY,DZ", help="insertion direction at --start (default: towards the target)")
     plan.add_argument("--out", default="plan.toml", help="output plan file (default: %(default)s)")
     plan.add_argument("--table", default=None, help="also write the robot's step table as CSV")
     plan.add_argument("--plot", default=None, help="also write a PNG figure of the plan")
@@ -1021,7 +1166,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
     simulate.add_argument("--plant", choices=["duty_cycled", "ideal"], default="duty_cycled", help="true needle model (default: %(default)s)")
     simulate.add_argument("--curvature-scale", type=_positive, default=1.0, help="true / modelled kmax (default: %(default)s)")
-    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip backlash in degrees, 0 to 180 (default: %(default)s)")
+    simulate.add_argument("--torsional-lag", type=_number, default=0.0, help="base-to-tip torsional backlash, deg, 0 to 180 (the API: PlantOptions.torsional_lag, rad) (default: %(default)s)")
     simulate.add_argument("--estimator", choices=list(estimator_kinds), default=None,
                           help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: switch, the library default; calibrated with --needle)")
     simulate.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): the loop starts from its curvature scale and lag")
@@ -1080,7 +1225,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Trials run in parallel and resume from OUT/*.jsonl after an interruption.",
         epilog="studies: " + "; ".join(f"{k}: {v}" for k, v in STUDY_HELP.items()),
     )
-    study.add_argument("name", choices=sorted(STUDIES), help="which study")
+    study.add_argument("name", choices=sorted(STUDIES) + ["all"], help="which study ('all': every study, every results page)")
     study.add_argument("options", nargs=argparse.REMAINDER, help="the study's options (see needle-opt study NAME --help)")
     study.set_defaults(func=cmd_study)
 
@@ -1196,7 +1341,7 @@ def _stop_on_sigterm():
 
 def _main(argv: list[str], progress) -> int:
     try:
-        if len(argv) >= 2 and argv[0] == "study" and argv[1] in STUDIES:
+        if len(argv) >= 2 and argv[0] == "study" and (argv[1] in STUDIES or argv[1] == "all"):
             # the study owns its options (and their --help); nothing of them is parsed here
             return run_study(argv[1], argv[2:], progress)
         parser = build_parser()
