@@ -38,7 +38,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from needle_opt._validation import as_float, as_int, strict_options
+from needle_opt._validation import _fmt, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, ScenarioError
 from needle_opt.model.kinematics import Pose, Triplet, move_arrays, triplets_arrays
 from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle
@@ -132,7 +132,7 @@ class FixedStartOptions:
         if self.max_length is not None:
             set_("max_length", as_float("max_length", self.max_length, E, positive=True, high=MAX_NEEDLE_LENGTH))
         if not isinstance(self.prove_infeasible, bool):
-            raise OptionsError(f"prove_infeasible must be True or False, got {self.prove_infeasible!r}")
+            raise OptionsError(f"prove_infeasible must be True or False, got {_fmt(self.prove_infeasible)}")
         set_("proof_after", as_float("proof_after", self.proof_after, E, positive=True, high=1.0))
         set_("path_spacing", as_float("path_spacing", self.path_spacing, E, low=1e-3, high=100.0))
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from needle_opt import _toml
 from needle_opt._files import parse_toml, read_text_file
-from needle_opt._validation import as_float
+from needle_opt._validation import _fmt, as_float
 from needle_opt.errors import OptionsError
 from needle_opt.estimation.grid_bank import CurvatureScaleBank
 from needle_opt.estimation.learning import AdaptiveOptions, NeedleEstimate, backlash, command_triple
@@ -98,14 +98,14 @@ class Calibration:
         object.__setattr__(self, "correlation", as_float("calibration correlation", self.correlation, OptionsError, low=-0.999999, high=0.999999))
         for name in ("scene_digest", "scene_name", "message"):
             if not isinstance(getattr(self, name), str):
-                raise OptionsError(f"calibration {name} must be a string, got {getattr(self, name)!r:.40}")
+                raise OptionsError(f"calibration {name} must be a string, got {_fmt(getattr(self, name))}")
         for name in ("records", "frames", "rejected_frames"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-                raise OptionsError(f"calibration {name} must be an integer >= 0, got {value!r:.40}")
+                raise OptionsError(f"calibration {name} must be an integer >= 0, got {_fmt(value)}")
             object.__setattr__(self, name, int(value))
         if not isinstance(self.converged, bool):
-            raise OptionsError(f"calibration converged must be a bool, got {self.converged!r:.40}")
+            raise OptionsError(f"calibration converged must be a bool, got {_fmt(self.converged)}")
         object.__setattr__(self, "residual_rms", float(self.residual_rms))
 
     @property

@@ -49,7 +49,7 @@ import numpy as np
 
 from needle_opt import _toml
 from needle_opt._files import file_name, parse_toml, read_text_file
-from needle_opt._validation import as_array, as_float
+from needle_opt._validation import _fmt, as_array, as_float
 from needle_opt.errors import InvalidInputError
 from needle_opt.estimation.calibration import SCALE_BOUNDS, Calibration
 from needle_opt.estimation.learning import command_triple
@@ -131,7 +131,7 @@ class InsertionRecord:
         for name in ("measurement_sigma", "entry_position_sigma", "entry_heading_sigma", "entry_roll_sigma"):
             object.__setattr__(self, name, as_float(f"{self.source} {name}", getattr(self, name), positive=True))
         if self.plant_model not in _PLANT_MODELS:
-            raise InvalidInputError(f"{self.source} plant_model must be one of {_PLANT_MODELS}, got {self.plant_model!r:.40}")
+            raise InvalidInputError(f"{self.source} plant_model must be one of {_PLANT_MODELS}, got {_fmt(self.plant_model)}")
         commands.setflags(write=False)
         measurements.setflags(write=False)
         object.__setattr__(self, "commands", commands)
@@ -394,7 +394,7 @@ def calibrate(records: Any, *, prior: Calibration | None = None, gate: float = 2
     if isinstance(records, (InsertionRecord, str, FilePath)):
         records = [records]
     if not isinstance(records, (list, tuple)) or not records:
-        raise InvalidInputError(f"records must be an InsertionRecord, a record directory or a non-empty sequence of them, got {records!r:.80}")
+        raise InvalidInputError(f"records must be an InsertionRecord, a record directory or a non-empty sequence of them, got {_fmt(records)}")
     expanded: list[InsertionRecord] = []
     for item in records:
         if isinstance(item, InsertionRecord):
