@@ -49,7 +49,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from needle_opt.experiments import results_file
-from needle_opt._files import file_name
+from needle_opt._files import check_regular_file, file_name
 from needle_opt._validation import as_int
 from needle_opt.errors import InvalidInputError, OptionsError
 
@@ -74,8 +74,9 @@ class TrialSpec:
 
     @property
     def key(self) -> str:
-        """Stable identity of the trial (used to resume); context keys (``_name``) are left out."""
-        return json.dumps([_public(self.condition), self.trial], sort_keys=True, default=_jsonable)
+        """Stable identity of the trial (used to resume): its public condition, index and study
+        seed (a run with another seed never reuses these records); context keys (``_name``) are left out."""
+        return json.dumps([_public(self.condition), self.trial, self.entropy], sort_keys=True, default=_jsonable)
 
     def generator(self) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence(self.entropy, spawn_key=self.spawn_key))
@@ -153,14 +154,17 @@ class ExperimentInterrupted(KeyboardInterrupt):
     signal_number : int
     done, total : int
         Trials saved in the results file and trials of the run.
-    results : str
-        The results file.
+    results : str or None
+        The results file; None when the trials were not being kept (a scratch file, now gone).
     """
 
-    def __init__(self, signal_number: int, done: int, total: int, results: str) -> None:
+    def __init__(self, signal_number: int, done: int, total: int, results: str | None) -> None:
         self.signal_number, self.done, self.total, self.results = signal_number, done, total, results
         name = signal.Signals(signal_number).name
-        super().__init__(f"stopped by {name}: {done} of {total} trials saved in {results}; run again to resume")
+        if results is None:
+            super().__init__(f"stopped by {name} after {done} of {total} trials; none were kept (no results file was given)")
+        else:
+            super().__init__(f"stopped by {name}: {done} of {total} trials saved in {results}; run again to resume")
 
     def __str__(self) -> str:
         return str(self.args[0])
@@ -299,35 +303,39 @@ def run_experiment(
         workers = os.cpu_count() or 1
     workers = as_int("workers", workers, OptionsError, low=1, high=1024)
     file = file_name(results, "results", InvalidInputError)
+    if os.path.lexists(file):  # a pipe or device would block or swallow the records: nothing kept
+        check_regular_file(file, "results file", InvalidInputError)
     file.parent.mkdir(parents=True, exist_ok=True)
     signals = _Signals()
-    with results_file.lock(file), signals.installed():
-        existing = results_file.repair(file).records
-        wanted = {s.key for s in specs}
-        done = {r["_key"]: r for r in existing if r["_key"] in wanted}
-        todo = [s for s in specs if s.key not in done]
-        bar = _progress(len(specs), len(done), description)
-        try:
-            with file.open("a") as out:
+    wanted = {s.key for s in specs}
+    done: dict[str, dict] = {}
+    try:
+        with results_file.lock(file), signals.installed():
+            existing = results_file.repair(file).records
+            done.update((r["_key"], r) for r in existing if r["_key"] in wanted)
+            todo = [s for s in specs if s.key not in done]
+            bar = _progress(len(specs), len(done), description)
+            try:
+                with file.open("a") as out:
 
-                def store(record: dict) -> None:
-                    with signals.writing_record():
-                        out.write(json.dumps(record, default=_jsonable) + "\n")
-                        out.flush()
-                        done[record["_key"]] = record
-                    bar.update(1)
+                    def store(record: dict) -> None:
+                        with signals.writing_record():
+                            out.write(json.dumps(record, default=_jsonable) + "\n")
+                            out.flush()
+                            done[record["_key"]] = record
+                        bar.update(1)
 
-                if todo and scheduler is not None:
-                    _run_dask(fn, todo, workers, scheduler, store)
-                elif todo and workers == 1:
-                    for spec in todo:
-                        store(_run_one(fn, spec))
-                elif todo:
-                    _run_pool(fn, todo, workers, store)
-        except _Stop as stop:
-            raise ExperimentInterrupted(stop.signal_number, sum(k in wanted for k in done), len(specs), str(file)) from None
-        finally:
-            bar.close()
+                    if todo and scheduler is not None:
+                        _run_dask(fn, todo, workers, scheduler, store)
+                    elif todo and workers == 1:
+                        for spec in todo:
+                            store(_run_one(fn, spec))
+                    elif todo:
+                        _run_pool(fn, todo, workers, store)
+            finally:
+                bar.close()
+    except _Stop as stop:  # anywhere, set-up included: one clean exception, never a bare _Stop
+        raise ExperimentInterrupted(stop.signal_number, sum(k in wanted for k in done), len(specs), str(file)) from None
     order = {s.key: i for i, s in enumerate(specs)}
     return sorted((done[k] for k in wanted), key=lambda r: order[r["_key"]])
 

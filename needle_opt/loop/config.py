@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from needle_opt._validation import as_array, as_float, strict_options
+from needle_opt._validation import _fmt, as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError
 from needle_opt.estimation import AdaptiveOptions, EKFOptions, estimators
 from needle_opt.estimation.calibration import Calibration
@@ -13,13 +13,14 @@ from needle_opt.loop.replanning import ReplanPolicy
 from needle_opt.loop.sensor import SensorOptions
 from needle_opt.needle import Needle
 
-__all__ = ["SimConfig", "REACHED_DEPTH", "COLLISION", "LEFT_WORKSPACE", "ESTIMATE_LOST", "INSERTION_LIMIT"]
+__all__ = ["SimConfig", "REACHED_DEPTH", "COLLISION", "LEFT_WORKSPACE", "ESTIMATE_LOST", "INSERTION_LIMIT", "STEP_LIMIT"]
 
 REACHED_DEPTH = "reached depth"
 COLLISION = "collision"
 LEFT_WORKSPACE = "left workspace"
 ESTIMATE_LOST = "estimate lost"
 INSERTION_LIMIT = "insertion limit"
+STEP_LIMIT = "step limit"
 
 
 @strict_options
@@ -93,10 +94,14 @@ class SimConfig:
         how it behaves in one tissue, with an uncertainty. A calibration of another needle radius
         or spin length, or made in another scene, is an :class:`OptionsError` naming the field.
     clearance_tolerance : float
-        Accuracy of the collision judge, mm (> 0, <= 0.005): ``min_clearance`` is never above the
+        Accuracy of the collision judge, mm (1e-6 to 0.005): ``min_clearance`` is never above the
         true minimum and at most this below it; contact closer than this counts as a collision.
     trace_spacing : float
         Spacing of the points of :attr:`Trial.trace` (display only; the judge does not sample), mm.
+    max_steps : int
+        Safety stop: at most this many controller steps per trial (a controller commanding ever
+        smaller lengths would otherwise never reach the insertion limit); the trial then ends
+        with ``stop_reason = "step limit"``.
     """
 
     needle: Needle | None = None
@@ -118,27 +123,28 @@ class SimConfig:
     replan: bool = False
     replan_policy: ReplanPolicy = field(default_factory=ReplanPolicy)
     calibration: Calibration | None = None
+    max_steps: int = 20_000
 
     def __post_init__(self) -> None:
         if self.calibration is not None and not isinstance(self.calibration, Calibration):
             raise OptionsError(f"calibration must be a needle_opt.Calibration or None, got {type(self.calibration).__name__}")
-        if self.estimator == "calibrated" and self.calibration is None:
+        if isinstance(self.estimator, str) and self.estimator == "calibrated" and self.calibration is None:
             raise OptionsError("estimator 'calibrated' needs SimConfig(calibration=...) (needle_opt.calibrate, or a needle file from needle-opt calibrate)")
         for name, kind in (("needle_filter", AdaptiveOptions), ("replan_policy", ReplanPolicy)):
             if not isinstance(getattr(self, name), kind):
                 raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         for name in ("adaptive", "replan"):
             if not isinstance(getattr(self, name), bool):
-                raise OptionsError(f"{name} must be a bool, got {getattr(self, name)!r}")
+                raise OptionsError(f"{name} must be a bool, got {_fmt(getattr(self, name))}")
         for name, kind in (("plant", PlantOptions), ("sensor", SensorOptions), ("ekf", EKFOptions)):
             if not isinstance(getattr(self, name), kind):
                 raise OptionsError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         if self.estimator is not None and (not isinstance(self.estimator, str) or not self.estimator):
-            raise OptionsError(f"estimator must be an estimator kind (a non-empty string) or None, got {self.estimator!r:.60}")
+            raise OptionsError(f"estimator must be an estimator kind (a non-empty string) or None, got {_fmt(self.estimator)}")
         if self.estimator is not None and self.estimator not in estimators():
             raise OptionsError(f"estimator {self.estimator!r:.60} is not an estimator kind; known: {', '.join(estimators())}")
         if not isinstance(self.matched_filter, bool):
-            raise OptionsError(f"matched_filter must be a bool, got {self.matched_filter!r}")
+            raise OptionsError(f"matched_filter must be a bool, got {_fmt(self.matched_filter)}")
         if self.needle is not None and not isinstance(self.needle, Needle):
             raise OptionsError(f"needle must be a needle_opt.Needle or None, got {type(self.needle).__name__}")
         for name in ("initial_position_sigma", "initial_heading_sigma", "initial_roll_sigma"):
@@ -147,7 +153,8 @@ class SimConfig:
         object.__setattr__(self, "entry_offset", tuple(float(v) for v in offset))
         as_float("target_tolerance", self.target_tolerance, OptionsError, positive=True)
         as_float("max_insertion_factor", self.max_insertion_factor, OptionsError, low=1.0, high=100.0)
-        as_float("clearance_tolerance", self.clearance_tolerance, OptionsError, positive=True, high=0.005)
+        as_float("clearance_tolerance", self.clearance_tolerance, OptionsError, low=1e-6, high=0.005)
+        as_int("max_steps", self.max_steps, OptionsError, low=1, high=1_000_000)
         as_float("trace_spacing", self.trace_spacing, OptionsError, low=1e-3, high=100.0)
 
     def estimator_kind(self) -> str:
