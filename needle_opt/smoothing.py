@@ -69,7 +69,7 @@ import casadi as ca
 import numpy as np
 
 from needle_opt.model import casadi_model as cm
-from needle_opt._validation import as_array, as_float, as_int, strict_options
+from needle_opt._validation import _fmt, as_array, as_float, as_int, strict_options
 from needle_opt.errors import OptionsError, PathError, ScenarioError
 from needle_opt.model.kinematics import Pose, Triplet, get_triplet, move_arrays, triplets_arrays
 from needle_opt.needle import MAX_NEEDLE_LENGTH, Needle, check_needle, check_same_needle
@@ -169,7 +169,7 @@ class SmoothingOptions:
     solver : {"ipopt"}
         CasADi NLP solver (IPOPT with MUMPS, silent).
     max_iterations : int
-        Solver iteration limit per solve (>= 1).
+        Solver iteration limit per solve (1 to 10^6).
     max_seconds : float or None
         Solver wall-time limit per solve, s (> 0; IPOPT's ``max_wall_time``); ``None``: no limit. A
         solve stopped by it is a failure (the seed is the fallback).
@@ -219,22 +219,24 @@ class SmoothingOptions:
             set_(self, "pruning_window", as_float("pruning_window", self.pruning_window, E, positive=True))
         set_(self, "intermediate_points", as_int("intermediate_points", self.intermediate_points, E, low=0))
         set_(self, "pruning_rounds", as_int("pruning_rounds", self.pruning_rounds, E, low=0))
-        set_(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1))
+        set_(self, "max_iterations", as_int("max_iterations", self.max_iterations, E, low=1, high=1_000_000))
         set_(self, "tolerance", as_float("tolerance", self.tolerance, E, positive=True))
         if self.max_seconds is not None:
             set_(self, "max_seconds", as_float("max_seconds", self.max_seconds, E, positive=True))
         set_(self, "path_spacing", as_float("path_spacing", self.path_spacing, E, low=1e-3, high=100.0))
-        if self.solver not in _SOLVERS:
-            raise OptionsError(f"solver must be one of {', '.join(_SOLVERS)}, got {self.solver!r}")
+        if not isinstance(self.solver, str) or self.solver not in _SOLVERS:
+            raise OptionsError(f"solver must be one of {', '.join(_SOLVERS)}, got {_fmt(self.solver)}")
         if not isinstance(self.graph, str) or self.graph not in _GRAPHS:
-            raise OptionsError(f"graph must be one of {', '.join(_GRAPHS)}, got {self.graph!r}")
+            raise OptionsError(f"graph must be one of {', '.join(_GRAPHS)}, got {_fmt(self.graph)}")
         set_(self, "terminal_reserve", as_float("terminal_reserve", self.terminal_reserve, E, low=0.0, high=0.9))
         if not isinstance(self.reserve_mode, str) or self.reserve_mode not in _RESERVE_MODES:
-            raise OptionsError(f"reserve_mode must be one of {', '.join(_RESERVE_MODES)}, got {self.reserve_mode!r}")
-        if self.barrier not in _BARRIERS:
-            raise OptionsError(f"barrier must be one of {', '.join(_BARRIERS)}, got {self.barrier!r}")
+            raise OptionsError(f"reserve_mode must be one of {', '.join(_RESERVE_MODES)}, got {_fmt(self.reserve_mode)}")
+        if not isinstance(self.barrier, str) or self.barrier not in _BARRIERS:
+            raise OptionsError(f"barrier must be one of {', '.join(_BARRIERS)}, got {_fmt(self.barrier)}")
+        if isinstance(self.warm_start, np.bool_):
+            set_(self, "warm_start", bool(self.warm_start))
         if not isinstance(self.warm_start, bool):
-            raise OptionsError(f"warm_start must be True or False, got {self.warm_start!r}")
+            raise OptionsError(f"warm_start must be True or False, got {_fmt(self.warm_start)}")
         if isinstance(self.entry_direction, str):
             if self.entry_direction != "target":
                 raise OptionsError(f"entry_direction must be a (3,) vector, 'target' or None, got {self.entry_direction!r}")
@@ -718,7 +720,7 @@ class Smoother:
             seed_plan = Plan(seed_plan.entry, seed_plan.triplets, self.needle, target, scene)
             seed_path = None  # made when needed (a cold start or the fallback): a warm re-solve does not
         if not isinstance(fixed_start, bool):
-            raise OptionsError(f"fixed_start must be a bool, got {fixed_start!r}")
+            raise OptionsError(f"fixed_start must be a bool, got {_fmt(fixed_start)}")
         state = self._states.get(_plan_key(seed_plan)) if options.warm_start else None
         warm = state is not None
         if warm:

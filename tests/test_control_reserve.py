@@ -114,7 +114,7 @@ def test_odds_round_trip_and_tampered_tables(tmp_path):
     ):
         (tmp_path / "bad.toml").write_text(text.replace(old, new, 1))
         with pytest.raises(PathError) as info:
-            load_plan(tmp_path / "bad.toml")
+            load_plan(tmp_path / "bad.toml")  # the [odds] table is checked before the file's digest
         for word in words:
             assert word in str(info.value)
 

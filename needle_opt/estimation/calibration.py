@@ -28,7 +28,7 @@ import numpy as np
 
 from needle_opt import _toml
 from needle_opt._files import parse_toml, read_text_file
-from needle_opt._validation import as_float
+from needle_opt._validation import _fmt, as_float
 from needle_opt.errors import OptionsError
 from needle_opt.estimation.grid_bank import CurvatureScaleBank
 from needle_opt.estimation.learning import AdaptiveOptions, NeedleEstimate, backlash, command_triple
@@ -60,7 +60,8 @@ class Calibration:
     correlation : float
         Correlation of the two estimates, in (-1, 1).
     scene_digest : str
-        Digest of the scene (the tissue) the records were made in ("" when unknown).
+        Anatomy digest of the scene (the tissue: workspace, entry zone and obstacles, not the
+        target) the records were made in ("" when unknown); plans to any target in it may use it.
     scene_name : str
     records, frames : int
         How many insertions and measured frames the calibration rests on.
@@ -98,14 +99,14 @@ class Calibration:
         object.__setattr__(self, "correlation", as_float("calibration correlation", self.correlation, OptionsError, low=-0.999999, high=0.999999))
         for name in ("scene_digest", "scene_name", "message"):
             if not isinstance(getattr(self, name), str):
-                raise OptionsError(f"calibration {name} must be a string, got {getattr(self, name)!r:.40}")
+                raise OptionsError(f"calibration {name} must be a string, got {_fmt(getattr(self, name))}")
         for name in ("records", "frames", "rejected_frames"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-                raise OptionsError(f"calibration {name} must be an integer >= 0, got {value!r:.40}")
+                raise OptionsError(f"calibration {name} must be an integer >= 0, got {_fmt(value)}")
             object.__setattr__(self, name, int(value))
         if not isinstance(self.converged, bool):
-            raise OptionsError(f"calibration converged must be a bool, got {self.converged!r:.40}")
+            raise OptionsError(f"calibration converged must be a bool, got {_fmt(self.converged)}")
         object.__setattr__(self, "residual_rms", float(self.residual_rms))
 
     @property
@@ -142,10 +143,10 @@ class Calibration:
 
     def check_scene(self, scene: Any, where: str = "the plan") -> None:
         """:class:`OptionsError` when ``scene`` is not the tissue this calibration was made in."""
-        if self.scene_digest and getattr(scene, "digest", None) != self.scene_digest:
+        if self.scene_digest and getattr(scene, "anatomy_digest", None) != self.scene_digest:
             raise OptionsError(
                 f"the calibration was made in scene {self.scene_name!r} ({self.scene_digest[:12]}) but {where} is in scene "
-                f"{getattr(scene, 'name', '?')!r} ({str(getattr(scene, 'digest', ''))[:12]}): field 'scene' differs; calibrate in this tissue")
+                f"{getattr(scene, 'name', '?')!r} ({str(getattr(scene, 'anatomy_digest', ''))[:12]}): field 'scene' differs; calibrate in this tissue")
 
     def describe(self) -> str:
         """One line: ``curvature scale 0.812 ± 0.031, torsional lag 29.1° ± 2.4° (1 record, 71 frames)``."""

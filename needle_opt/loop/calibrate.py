@@ -37,6 +37,8 @@ replay is deterministic); such records show up as a residual RMS above the imagi
 
 from __future__ import annotations
 
+import tomllib
+
 import logging
 import math
 from dataclasses import dataclass, fields
@@ -47,7 +49,7 @@ import numpy as np
 
 from needle_opt import _toml
 from needle_opt._files import file_name, parse_toml, read_text_file
-from needle_opt._validation import as_array, as_float
+from needle_opt._validation import _fmt, as_array, as_float
 from needle_opt.errors import InvalidInputError
 from needle_opt.estimation.calibration import SCALE_BOUNDS, Calibration
 from needle_opt.estimation.learning import command_triple
@@ -129,7 +131,7 @@ class InsertionRecord:
         for name in ("measurement_sigma", "entry_position_sigma", "entry_heading_sigma", "entry_roll_sigma"):
             object.__setattr__(self, name, as_float(f"{self.source} {name}", getattr(self, name), positive=True))
         if self.plant_model not in _PLANT_MODELS:
-            raise InvalidInputError(f"{self.source} plant_model must be one of {_PLANT_MODELS}, got {self.plant_model!r:.40}")
+            raise InvalidInputError(f"{self.source} plant_model must be one of {_PLANT_MODELS}, got {_fmt(self.plant_model)}")
         commands.setflags(write=False)
         measurements.setflags(write=False)
         object.__setattr__(self, "commands", commands)
@@ -176,7 +178,7 @@ def write_record_file(directory: str | FilePath, plan: Plan, *, measurement_sigm
         "entry_heading_sigma_rad": float(entry_heading_sigma),
         "entry_roll_sigma_rad": float(entry_roll_sigma),
         "plant_model": str(plant_model),
-        "plan": plan.to_dict(directory.resolve()),
+        "plan": tomllib.loads(plan.to_toml(directory.resolve())),  # signed (plan_digest), as a plan file is
     }
     file = directory / RECORD_FILE
     file.write_text(_toml.dumps(record), encoding="utf-8")
@@ -355,10 +357,10 @@ def _check_same(records: Sequence[InsertionRecord]) -> None:
             a, b = getattr(first.plan.needle, f.name), getattr(record.plan.needle, f.name)
             if a != b:
                 raise InvalidInputError(f"{record.source} was made with another needle: needle {f.name} {b:.6g}, not {a:.6g} as in {first.source}")
-        if record.plan.scene.digest != first.plan.scene.digest:
+        if record.plan.scene.anatomy_digest != first.plan.scene.anatomy_digest:  # the tissue, whatever the target
             raise InvalidInputError(
-                f"{record.source} was made in another scene: field 'scene' is {record.plan.scene.name!r} ({record.plan.scene.digest[:12]}), "
-                f"not {first.plan.scene.name!r} ({first.plan.scene.digest[:12]}) as in {first.source}; a calibration holds for one tissue")
+                f"{record.source} was made in another scene: field 'scene' is {record.plan.scene.name!r} ({record.plan.scene.anatomy_digest[:12]}), "
+                f"not {first.plan.scene.name!r} ({first.plan.scene.anatomy_digest[:12]}) as in {first.source}; a calibration holds for one tissue")
         if record.plant_model != first.plant_model:
             raise InvalidInputError(f"{record.source} has plant_model {record.plant_model!r}, not {first.plant_model!r} as in {first.source}")
 
@@ -392,7 +394,7 @@ def calibrate(records: Any, *, prior: Calibration | None = None, gate: float = 2
     if isinstance(records, (InsertionRecord, str, FilePath)):
         records = [records]
     if not isinstance(records, (list, tuple)) or not records:
-        raise InvalidInputError(f"records must be an InsertionRecord, a record directory or a non-empty sequence of them, got {records!r:.80}")
+        raise InvalidInputError(f"records must be an InsertionRecord, a record directory or a non-empty sequence of them, got {_fmt(records)}")
     expanded: list[InsertionRecord] = []
     for item in records:
         if isinstance(item, InsertionRecord):
@@ -468,7 +470,7 @@ def calibrate(records: Any, *, prior: Calibration | None = None, gate: float = 2
         torsional_lag=float(x[1]),
         torsional_lag_sigma=float(sd[1]),
         correlation=float(np.clip(correlation, -0.999999, 0.999999)),
-        scene_digest=first.plan.scene.digest,
+        scene_digest=first.plan.scene.anatomy_digest,
         scene_name=first.plan.scene.name,
         records=len(expanded) + (prior.records if prior is not None else 0),
         frames=int(sum(int(np.count_nonzero(m)) for m in masks)) + (prior.frames if prior is not None else 0),

@@ -37,10 +37,11 @@ from typing import Any
 
 import numpy as np
 
-from needle_opt.errors import InvalidInputError, OptionsError
+from needle_opt._validation import _fmt
+from needle_opt.errors import InvalidInputError, OptionsError, PluginError, plugin_name
 from needle_opt.estimation import estimators
 from needle_opt.interfaces import FALLBACK, OK, STOP_STATUSES, Command
-from needle_opt.loop.config import COLLISION, ESTIMATE_LOST, INSERTION_LIMIT, LEFT_WORKSPACE, REACHED_DEPTH, SimConfig
+from needle_opt.loop.config import COLLISION, ESTIMATE_LOST, INSERTION_LIMIT, LEFT_WORKSPACE, REACHED_DEPTH, STEP_LIMIT, SimConfig
 from needle_opt.loop.trial import Recorder, Trial, TrialMetrics
 from needle_opt.world.judge import ClearanceJudge
 from needle_opt.model.kinematics import Pose
@@ -56,7 +57,8 @@ from needle_opt.loop.sensor import TipSensor
 
 __all__ = ["simulate", "build_estimator", "SimConfig", "Trial", "TrialMetrics"]
 
-__all__ = ["SimConfig", "TrialMetrics", "Trial", "simulate"]
+_STATUSES = frozenset({OK, FALLBACK, *STOP_STATUSES})
+
 
 def _check_protocol(obj: Any, what: str, methods: tuple[str, ...], signature: str) -> None:
     for attr in methods:
@@ -86,23 +88,83 @@ def _remaining_at(path: Path, position: np.ndarray, arc_length: float, end_tange
     return float(np.dot(path.end.position - position, end_tangent))
 
 
+def _number(value: Any) -> float:
+    """A real number of a command (bools, strings and arrays of more than one value refused)."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or (isinstance(value, np.ndarray) and value.ndim) or value is None:
+        raise TypeError
+    return float(value)
+
+
 def _validate_command(command: Any, name: str, kmax: float) -> Command:
     if not isinstance(command, Command):
-        raise InvalidInputError(f"controller {name!r} must return a needle_opt.interfaces.Command(theta, length, curvature), got {command!r:.80}")
+        raise PluginError(f"controller {name!r} must return a needle_opt.interfaces.Command(theta, length, curvature), got {_fmt(command)}")
     try:
-        theta, length, curvature = (float(command.theta), float(command.length), float(command.curvature))
+        theta, length, curvature = (_number(command.theta), _number(command.length), _number(command.curvature))
     except (TypeError, ValueError):
-        raise InvalidInputError(f"controller {name!r} must return a Command(theta, length, curvature) of numbers, got {command!r:.80}") from None
-    status = getattr(command, "status", OK)
+        raise PluginError(f"controller {name!r} must return a Command(theta, length, curvature) of real numbers, got {_fmt(tuple(command))}") from None
+    status = command.status
+    if not isinstance(status, str) or status not in _STATUSES:
+        raise PluginError(f"controller {name!r} returned a Command with status {_fmt(status)}; it must be one of {', '.join(sorted(_STATUSES))}")
     if status in STOP_STATUSES:
         return Command(0.0, 0.0, 0.0, status)
     if not (math.isfinite(theta) and math.isfinite(curvature) and math.isfinite(length)):
-        raise InvalidInputError(f"controller {name!r} returned a non-finite command {command!r}")
+        raise PluginError(f"controller {name!r} returned a non-finite command (theta {theta}, length {length}, curvature {curvature})")
     if curvature < 0.0 or curvature > kmax * (1.0 + 1e-9):
-        raise InvalidInputError(f"controller {name!r} returned curvature {curvature} outside [0, {kmax}]")
+        raise PluginError(f"controller {name!r} returned curvature {curvature} outside [0, {kmax}]")
     if length <= 0.0:
-        raise InvalidInputError(f"controller {name!r} returned a non-positive length {length}")
+        raise PluginError(f"controller {name!r} returned a non-positive length {length}")
     return Command(theta, length, min(curvature, kmax), status)
+
+
+def _checked_estimate(estimate: Any, name: str, call: str) -> Any:
+    """The estimator's result, refused when it is not a finite pose (no position (3,) and unit
+    quaternion (4,)); the message names the estimator and the call."""
+    position, quaternion = getattr(estimate, "position", None), getattr(estimate, "quaternion", None)
+    try:
+        p = np.asarray(position, dtype=float)
+        q = np.asarray(quaternion, dtype=float)
+        ok = p.shape == (3,) and q.shape == (4,) and bool(np.all(np.isfinite(p)) and np.all(np.isfinite(q))) and abs(float(q @ q) - 1.0) < 1e-6
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or not callable(getattr(estimate, "as_vector", None)):
+        raise PluginError(f"estimator {name!r} {call} must return a pose (finite position (3,), unit quaternion (4,), as needle_opt.Pose), got {_fmt(estimate)}")
+    return estimate
+
+
+def _flag(value: Any) -> bool | None:
+    """A true/false value (bool, numpy bool or a 0-d bool array), or None for anything else."""
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, np.ndarray) and value.shape == () and value.dtype == bool):
+        return bool(value)
+    return None
+
+
+def _last_update(estimator: Any, name: str) -> tuple[bool, bool]:
+    """``(accepted, jump)`` of the estimator's ``last_update`` (``(True, False)`` without one),
+    refused in words naming the estimator and the field when they are not true/false values."""
+    try:
+        last = getattr(estimator, "last_update", None)
+    except Exception as exc:
+        raise PluginError(f"estimator {name!r} raised {type(exc).__name__} reading last_update: {' '.join(str(exc).split())[:200]}") from exc
+    if last is None:
+        return True, False
+    try:
+        accepted, jump = getattr(last, "accepted"), getattr(last, "jump", False)
+    except Exception:
+        raise PluginError(f"estimator {name!r} last_update must have accepted (bool) and optionally jump (bool), got {_fmt(last)}") from None
+    for field_name, value in (("accepted", accepted), ("jump", jump)):
+        if _flag(value) is None:
+            raise PluginError(f"estimator {name!r} last_update.{field_name} must be True or False, got {_fmt(value)}")
+    return bool(accepted), bool(jump)
+
+
+def _call(what: str, name: str, method: Any, *args: Any) -> Any:
+    """Call a plug-in's method; an exception it raises becomes a PluginError naming it."""
+    try:
+        return method(*args)
+    except InvalidInputError:
+        raise
+    except Exception as exc:
+        raise PluginError(f"{what} {name!r} raised {type(exc).__name__} in {getattr(method, '__name__', 'a call')}(): {' '.join(str(exc).split())[:200]}") from exc
 
 
 def _resolve(scene: Scene | None, plan: Plan | Path, config: SimConfig) -> tuple[Scene, Path, Needle, np.ndarray, Plan | Path]:
@@ -184,8 +246,13 @@ def simulate(
     if not isinstance(rng, np.random.Generator):
         raise InvalidInputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     _check_protocol(controller, "controller", ("reset", "step"), "reset(plan_or_path) and step(estimate, inserted_length)")
-    name = str(getattr(controller, "name", type(controller).__name__))
-    controller_needle = getattr(controller, "needle", None)
+    name = plugin_name(controller)
+    try:
+        controller_needle = getattr(controller, "needle", None)
+    except Exception as exc:
+        raise PluginError(f"controller {name!r} raised {type(exc).__name__} reading its needle: {' '.join(str(exc).split())[:200]}") from exc
+    if controller_needle is not None and not isinstance(controller_needle, Needle):
+        raise PluginError(f"controller {name!r} has needle {_fmt(controller_needle)}; it must be a needle_opt.Needle or None")
     if controller_needle is not None:
         check_same_needle(controller_needle, f"controller {name!r}", needle, "the simulation")
     if config.replan and replanner is None:
@@ -208,8 +275,9 @@ def simulate(
     kmax = needle.max_curvature
     plant = NeedlePlant(_perturbed_entry(path.entry, config, init_rng), needle, config.plant, plant_rng)
     sensor = TipSensor(config.sensor, sensor_rng)
-    estimate = estimator.reset(path.entry)
-    controller.reset(reference)
+    estimator_name = plugin_name(estimator)
+    estimate = _checked_estimate(_call("estimator", estimator_name, estimator.reset, path.entry), estimator_name, "reset()")
+    _call("controller", name, controller.reset, reference)
     end_tangent = path.end.tangent
     limit = config.max_insertion_factor * path.length
     rec = Recorder(path, plant.pose.position)
@@ -222,10 +290,8 @@ def simulate(
 
     while True:
         measurement = sensor.measure(plant.pose.position)
-        estimate = estimator.update(measurement.position)
-        last = getattr(estimator, "last_update", None)
-        accepted = True if last is None else bool(last.accepted)
-        jumped_estimate = bool(getattr(last, "jump", False))
+        estimate = _checked_estimate(_call("estimator", estimator_name, estimator.update, measurement.position), estimator_name, "update()")
+        accepted, jumped_estimate = _last_update(estimator, estimator_name)
         rec.jumps += jumped_estimate
         if jumped_estimate and session is not None:
             session.tip_jumped()
@@ -245,10 +311,13 @@ def simulate(
             path = new_plan.path(0.5)  # a replanned arc can be long: exact distances need its samples
             end_tangent = path.end.tangent
             rec.new_plan(path)
-            controller.reset(new_plan)
+            _call("controller", name, controller.reset, new_plan)
             remaining = _remaining(path, estimate.position, end_tangent)
+        if len(rec.commands) >= config.max_steps:
+            stop_reason = STEP_LIMIT
+            break
         t0 = time.perf_counter()
-        raw = controller.step(estimate, inserted)
+        raw = _call("controller", name, controller.step, estimate, inserted)
         seconds = time.perf_counter() - t0
         command = _validate_command(raw, name, kmax)
         if command.status in STOP_STATUSES:
@@ -267,7 +336,7 @@ def simulate(
             trace = np.vstack([trace, plant.pose.position[None]])
         rec.step((command.theta, length, command.curvature), command.status, seconds, trace)
         inserted += length
-        estimate = estimator.predict(command._replace(length=length))
+        estimate = _checked_estimate(_call("estimator", estimator_name, estimator.predict, command._replace(length=length)), estimator_name, "predict()")
         verdict = judge.check(executed)
         hit, outside = verdict.collided, verdict.left_workspace
         if jumped:

@@ -23,7 +23,7 @@ import numpy as np
 
 from needle_opt import _toml
 from needle_opt._files import MAX_TEXT_FILE_BYTES, parse_toml, read_text_file
-from needle_opt._validation import MAX_COORDINATE, FrozenState, as_array, as_float, as_int, frozen
+from needle_opt._validation import _fmt, MAX_COORDINATE, FrozenState, as_array, as_float, as_int, frozen
 from needle_opt.errors import ScenarioError
 from needle_opt.needle import Needle
 from needle_opt.world.shapes.primitives import SHAPES, Box, Cylinder, Shape, Sphere, TruncatedCone, check_name, distances_by_kind, group_by_kind, points_array, shape_from_dict
@@ -116,8 +116,16 @@ class Scene(FrozenState):
         if not bool(self.workspace.contains(target)):
             raise ScenarioError(f"target {target.tolist()} lies outside the workspace {self.workspace.lower.tolist()}..{self.workspace.upper.tolist()}")
         for obstacle in obstacles:
-            if float(obstacle._sdf(target[None])[0]) < 0.0:
+            at_target = float(obstacle._sdf(target[None])[0])
+            if at_target < 0.0:
                 raise ScenarioError(f"target {target.tolist()} lies inside obstacle {obstacle.label!r}")
+            if at_target - obstacle.distance_error < 0.0:
+                # the obstacle's distance is only known within distance_error: the target may be inside
+                raise ScenarioError(
+                    f"target {target.tolist()} may lie inside obstacle {obstacle.label!r}: its distance {at_target:.3g} mm "
+                    f"is within that obstacle's error bound {obstacle.distance_error:.3g} mm of its surface; move the target away"
+                )
+        _check_units(self.workspace, target, self.entry_zone)
         center = self.entry_zone.center
         if float(np.linalg.norm(target - center)) <= 1e-6:
             raise ScenarioError(f"target {target.tolist()} coincides with the entry-zone centre {center.tolist()}: there is nothing to insert")
@@ -303,7 +311,7 @@ def _check_arc_query(pose: Any, triplet: Any, margin: Any, method: Any, needle: 
         raise ScenarioError(f"pose must be a needle_opt.Pose, got {type(pose).__name__}")
     if triplet is not None:
         if isinstance(triplet, (str, bytes)) or not hasattr(triplet, "__len__") or len(triplet) != 3:
-            raise ScenarioError(f"triplet must be (theta, length, curvature), got {triplet!r:.80}")
+            raise ScenarioError(f"triplet must be (theta, length, curvature), got {_fmt(triplet)}")
         try:
             triplet = Triplet(*check_controls(*triplet, where="triplet "))
         except ValueError as exc:
@@ -321,6 +329,27 @@ def _check_arc_query(pose: Any, triplet: Any, margin: Any, method: Any, needle: 
 def _check_rng(rng: Any) -> None:
     if not isinstance(rng, np.random.Generator):
         raise ScenarioError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+
+
+#: Smallest workspace extent (mm) a scene may have: a needle insertion is millimetres to decimetres
+#: long, so a scene smaller than this was written in metres (a 90 mm brain as 0.09).
+MIN_SCENE_EXTENT_MM = 5.0
+#: Largest plausible entry-to-target distance, mm (longer: metres written as millimetres ... or a
+#: typing mistake; a needle is at most this long).
+MAX_SCENE_DEPTH_MM = 2000.0
+
+
+def _check_units(workspace: Box, target: np.ndarray, entry_zone: Any) -> None:
+    """Refuse a scene whose sizes say another unit than mm (see the two limits above)."""
+    extent = float(np.max(workspace.upper - workspace.lower))
+    if extent < MIN_SCENE_EXTENT_MM:
+        raise ScenarioError(
+            f"the workspace is only {extent:.3g} mm across (largest side); needle-opt works in millimetres: "
+            f"a scene written in metres must be scaled by 1000 (a brain is about 150 mm, not 0.15)"
+        )
+    depth = float(np.linalg.norm(target - entry_zone.center))
+    if depth > MAX_SCENE_DEPTH_MM:
+        raise ScenarioError(f"the target lies {depth:.4g} mm from the entry zone, more than any needle ({MAX_SCENE_DEPTH_MM:g} mm); are the sizes in mm?")
 
 
 def _hash(data: Any) -> str:

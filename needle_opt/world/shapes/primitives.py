@@ -34,7 +34,7 @@ import casadi as ca
 import fcl
 import numpy as np
 
-from needle_opt._validation import MAX_COORDINATE, FrozenState, as_array, as_float, as_points, frozen
+from needle_opt._validation import _fmt, MAX_COORDINATE, FrozenState, as_array, as_float, as_points, frozen
 from needle_opt.errors import ScenarioError
 
 __all__ = ["Shape", "SHAPES", "Box", "Sphere", "Cylinder", "TruncatedCone", "shape_from_dict", "check_name"]
@@ -50,7 +50,7 @@ _EPS = 1e-12
 def check_name(where: str, name: Any) -> str:
     """A name that survives TOML and reports: a string of printable characters (no newlines)."""
     if not isinstance(name, str):
-        raise ScenarioError(f"{where} name must be a string, got {name!r}")
+        raise ScenarioError(f"{where} name must be a string, got {_fmt(name)}")
     if any((not ch.isprintable()) for ch in name):
         raise ScenarioError(f"{where} name must be printable text on one line, got {name!r}")
     return name
@@ -184,7 +184,7 @@ def shape_from_dict(where: str, table: Any, allowed: tuple[str, ...] | None = No
         raise ScenarioError(f"{where} needs a 'type' (one of {', '.join(kinds)})")
     kind = table["type"]
     if not isinstance(kind, str) or kind not in kinds:
-        raise ScenarioError(f"{where} type must be one of {', '.join(kinds)}, got {kind!r}")
+        raise ScenarioError(f"{where} type must be one of {', '.join(kinds)}, got {_fmt(kind)}")
     cls = SHAPES[kind]
     allowed_keys = cls.required_keys | cls.optional_keys | {"type", "name"}
     unknown = sorted(set(table) - allowed_keys)
