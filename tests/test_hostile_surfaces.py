@@ -910,10 +910,10 @@ def test_cli_refuses_before_work_and_leaves_no_file(tmp_path, capsys, argv_fn, f
 def test_plan_with_failing_odds_writes_no_plan_file(tmp_path, capsys, monkeypatch):
     from needle_opt.app import cli
 
-    def broken(plan, args):
+    def broken(plan, args, n):
         raise OptionsError("odds failed on purpose")
 
-    monkeypatch.setattr(cli, "_odds_line", broken)
+    monkeypatch.setattr(cli, "_estimate", broken)
     code, out, err = _cli(["plan", "--odds", "3", "--out", str(tmp_path / "p.toml"), "--table", str(tmp_path / "t.csv"), "--time-limit", "10"], capsys)
     assert code == 2 and "on purpose" in err
     assert not (tmp_path / "p.toml").exists() and not (tmp_path / "t.csv").exists()

@@ -481,9 +481,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
     import numpy as np
 
     _check_figure_file(args.plot, "--plot")
-    _check_plan_file(args.out, "--out")
     for option, file in (("--out", args.out), ("--table", args.table), ("--plot", args.plot)):
         _check_output_file(file, option)
+    _check_plan_file(args.out, "--out")
     if args.budget is not None and args.candidates == 1:
         raise InvalidInputError("--budget limits --candidates; give --candidates N > 1 with it")
     scene = _load(args.scene)
@@ -623,9 +623,9 @@ def _loop_clearance_step(seed, smoothed, args: argparse.Namespace):
 
 def cmd_smooth(args: argparse.Namespace) -> int:
     _check_figure_file(args.plot, "--plot")
-    _check_plan_file(args.out, "--out")
     _check_output_file(args.out, "--out")
     _check_output_file(args.plot, "--plot")
+    _check_plan_file(args.out, "--out")
     if args.loop_clearance is not None and args.deviation_trials < 2:
         raise InvalidInputError(f"--deviation-trials must be >= 2 (a deviation needs a spread), got {args.deviation_trials}")
     plan = _load_plan_checked(args)
