@@ -137,7 +137,7 @@ def best_effort_plan(
         return None, f"best effort refused: its arc is {arc.length:.1f} mm, longer than the {remaining_length:.1f} mm left"
     if arc.curvature * arc.length > max_arc_angle:
         return None, f"best effort refused: its arc turns {arc.curvature * arc.length:.3f} rad, above max_arc_angle {max_arc_angle:.3f} rad"
-    needle = replace(plan.needle, max_curvature=max_curvature)
+    needle = replace(plan.needle, max_curvature=max_curvature, control_reserve=0.0)  # the replanner keeps its own reserve
     # from a tip inside the tissue the verifier's "entry zone" is the tip itself (as the tree's)
     scene = dataclasses.replace(plan.scene, entry_zone=Sphere(start.position, 1e-6, name="start"))
     # the 1 nm slack: the replayed end may differ from the closed-form point by rounding

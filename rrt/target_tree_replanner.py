@@ -176,7 +176,7 @@ class TargetTreeReplanner:
         o = self.options
         key = (plan.scene.anatomy_digest, plan.needle)
         if key not in self._smoothers:
-            reduced = replace(plan.needle, max_curvature=plan.needle.max_curvature * (1.0 - o.curvature_reserve))
+            reduced = replace(plan.needle, max_curvature=plan.needle.max_curvature * (1.0 - o.curvature_reserve), control_reserve=0.0)
             # no pruning re-solves and no inner points: one bounded solve (a violation found by the
             # verification keeps the tree's plan)
             options = SmoothingOptions(
@@ -195,7 +195,7 @@ class TargetTreeReplanner:
         if key not in self._planners:
             if len(self._planners) >= 16:
                 self._planners.pop(next(iter(self._planners)))
-            needle = replace(plan.needle, max_curvature=kmax)
+            needle = replace(plan.needle, max_curvature=kmax, control_reserve=0.0)  # curvature_reserve is in kmax already
             o = self.options
             budget = {"time_limit": o.tree_time_limit} if o.tree_iterations is None else {"time_limit": None, "max_iterations": o.tree_iterations}
             self._planners[key] = RRTPlanner(scene, needle, RRTOptions(clearance_margin=margin, **budget))
