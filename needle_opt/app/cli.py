@@ -972,6 +972,7 @@ ALL_RUNS = (
     ("odds", "odds", ()),
     ("mni", "mni", ()),
     ("calibration", "calibration", ()),
+    ("tight-needle", "controllers", ("--tight",)),
 )
 #: ``study all --quick``: the smallest sizes, to check the whole pipeline in minutes (not results).
 QUICK_OPTIONS = {
@@ -986,6 +987,7 @@ QUICK_OPTIONS = {
     "odds": ("--n", "2", "--plans", "A"),
     "mni": ("--trials", "1", "--workers", "1", "--no-figure"),
     "calibration": ("--records", "2", "--trials", "2", "--targets", "0"),
+    "tight-needle": ("--targets", "1", "--trials", "1"),
 }
 _MNI_RUNS = ("table1-mni", "controllers-mni", "mni")
 
