@@ -136,3 +136,19 @@ def test_rrt_first_level_keeps_the_reserve_clearance(tight_field):
     assert "within the control reserve" in plans[0.15].message and "clearance >=" not in plans[0.15].message
     with pytest.raises(OptionsError, match="reserve_clearance"):
         RRTOptions(reserve_clearance=-1.0)
+
+
+def test_a_controller_built_for_a_needle_follows_its_plans_whatever_their_reserve():
+    """The reserve is a planning setting: a controller built for the needle takes a plan of the same
+    needle planned with another reserve, and still refuses another kappa_max."""
+    import dataclasses
+
+    import mpc
+
+    base = dbs_plan("A")
+    needle = base.needle
+    controller = mpc.LookAheadController(needle=needle)
+    controller.reset(dataclasses.replace(base, needle=dataclasses.replace(needle, control_reserve=0.0)))
+    assert controller.needle.control_reserve == 0.0 and controller.needle.max_curvature == needle.max_curvature
+    with pytest.raises(OptionsError, match="kappa_max"):
+        controller.reset(dataclasses.replace(base, needle=dataclasses.replace(needle, max_curvature=needle.max_curvature * 1.25)))
