@@ -14,13 +14,14 @@ from scipy.spatial.transform import Rotation
 from needle_opt import Needle, Pose, dbs_scene
 from needle_opt.errors import OptionsError, UnknownOptionError
 from needle_opt.model.kinematics import move_arrays
-from needle_opt.world.planted import crowded_scene, uniform_scene, walls_scene
+from needle_opt.world.planted import crowded_scene, walls_scene
 from needle_opt.world.scene import Box, Sphere
 from needle_opt.world.verify import verify_plan
 from rrt import RRTOptions, RRTPlanner
 from rrt.fixed_start import FixedStartOptions, FixedStartPlanner, merge_triplets
 
 from .judge_reference import _rhs
+from .planted_cases import planted_problem
 
 
 def _aimed(scene, target=None):
@@ -237,22 +238,15 @@ def test_cli_start_and_infeasible_exit_code(tmp_path, capsys):
     assert exc.value.code == 2
 
 
-def _planted(kind: str, seed: int):
-    rng = np.random.default_rng(seed)
-    if kind == "crowded":
-        return crowded_scene(rng, 200)
-    if kind == "uniform":
-        return uniform_scene(rng, 150)
-    return walls_scene(rng)
 
 
-def _never_infeasible_on_planted(cases, time_limits):
+def _never_infeasible_onplanted(cases, time_limits):
     """Through the planner: a planted problem (its planted insertion keeps >= 2 mm of every
     obstacle) is never answered "infeasible"; a tiny budget makes the planner try its proof, a
     longer one lets it plan; every plan is judged. Returns the number solved per budget."""
     solved = dict.fromkeys(time_limits, 0)
     for kind, seed in cases:
-        planted = _planted(kind, seed)
+        planted = planted_problem(kind, seed)
         assert planted.clearance >= Needle().radius + 1.0
         for limit in time_limits:
             result = FixedStartPlanner(planted.scene, Needle(), FixedStartOptions(time_limit=limit)).plan(start=planted.entry)
@@ -266,12 +260,12 @@ def _never_infeasible_on_planted(cases, time_limits):
 
 
 def test_planner_never_claims_infeasible_on_planted_problems():
-    solved = _never_infeasible_on_planted([(k, 1) for k in ("crowded", "uniform", "walls")], (0.02, 2.0))
+    solved = _never_infeasible_onplanted([(k, 1) for k in ("crowded", "uniform", "walls")], (0.02, 2.0))
     assert solved[2.0] >= 2  # it also plans them
 
 
 @pytest.mark.slow
 def test_planner_never_claims_infeasible_on_200_planted_problems():
     cases = [("crowded", s) for s in range(100, 200)] + [("uniform", s) for s in range(100, 150)] + [("walls", s) for s in range(100, 150)]
-    solved = _never_infeasible_on_planted(cases, (0.02, 1.0))
+    solved = _never_infeasible_onplanted(cases, (0.02, 1.0))
     assert solved[1.0] >= 150

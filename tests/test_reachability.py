@@ -12,26 +12,21 @@ import pytest
 
 from needle_opt import Pose, dbs_scene
 from needle_opt.model.kinematics import move_arrays
-from needle_opt.world.planted import crowded_scene, uniform_scene, walls_scene
 from needle_opt.model.rotations import quat_rotate
+from needle_opt.world.planted import crowded_scene, walls_scene
 from needle_opt.world.scene import Box, Sphere
+
+from .planted_cases import planted_problem
 from rrt.reachability import _Trusted, _funnel_blocked, _funnel_flood, blocked_cells, prove_unreachable
 
 NEED, KMAX = 1.5, 1.0 / 25.0
 
 
-def _planted(kind: str, seed: int):
-    rng = np.random.default_rng(seed)
-    if kind == "crowded":
-        return crowded_scene(rng, 200)
-    if kind == "uniform":
-        return uniform_scene(rng, 150)
-    return walls_scene(rng)
 
 
 def _no_false_infeasible(cases):
     for kind, seed in cases:
-        planted = _planted(kind, seed)
+        planted = planted_problem(kind, seed)
         proof = prove_unreachable(planted.scene, planted.entry, planted.scene.target, NEED, KMAX)
         # the planted insertion keeps at least 2 mm (crowded: 3 mm) of the obstacles: a plan exists
         assert planted.clearance >= NEED
