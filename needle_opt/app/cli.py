@@ -972,7 +972,7 @@ ALL_RUNS = (
     ("odds", "odds", ()),
     ("mni", "mni", ()),
     ("calibration", "calibration", ()),
-    ("tight-needle", "controllers", ("--tight",)),
+    ("tight-needle", "controllers", ("--tight", "--targets", "12", "--trials", "4")),
 )
 #: ``study all --quick``: the smallest sizes, to check the whole pipeline in minutes (not results).
 QUICK_OPTIONS = {
