@@ -6,8 +6,6 @@ imports this package.
 
 from __future__ import annotations
 
-import dataclasses
-
 import math
 from typing import Any
 
@@ -18,7 +16,7 @@ from needle_opt.estimation import base_rotation_for
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.interfaces import FALLBACK, LOST, OK, Command, Controller
 from needle_opt.model.kinematics import Pose
-from needle_opt.needle import Needle, check_needle
+from needle_opt.needle import Needle, check_needle, same_instrument
 from needle_opt.model.path import Path
 from needle_opt.plan import Plan
 
@@ -73,13 +71,13 @@ class NeedleSteering:
             path = plan_or_path
         else:
             raise InvalidInputError(f"reset needs a plan or path (needle_opt.Plan or Path), got {type(plan_or_path).__name__}")
-        if self._needle_given and _physical(wanted) != _physical(self.needle):  # the reserve is the planner's, not the needle's
+        if self._needle_given and not same_instrument(wanted, self.needle):  # the reserve is the planner's, not the needle's
             raise OptionsError(
                 f"{type(self).__name__} was built for needle kappa_max {self.needle.max_curvature:.6g} 1/mm, radius {self.needle.radius:g} mm, "
                 f"but the plan is for kappa_max {wanted.max_curvature:.6g} 1/mm, radius {wanted.radius:g} mm"
             )
         if wanted != self.needle:
-            rebuild = self.needle is None or _physical(wanted) != _physical(self.needle)
+            rebuild = self.needle is None or not same_instrument(wanted, self.needle)
             self.needle = wanted
             if rebuild:
                 self._needle_changed()
@@ -87,11 +85,6 @@ class NeedleSteering:
 
     def _needle_changed(self) -> None:
         """Hook: the needle was (re)adopted (the MPC rebuilds its NLP)."""
-
-
-def _physical(needle: Needle) -> Needle:
-    """``needle`` without its control reserve (a planning setting): the needle a controller steers."""
-    return dataclasses.replace(needle, control_reserve=0.0)
 
 
 def position_sigma(estimate: Pose) -> float | None:

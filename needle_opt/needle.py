@@ -7,7 +7,7 @@ needles into an :class:`~needle_opt.errors.OptionsError` naming both values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from needle_opt._validation import as_float
@@ -114,6 +114,22 @@ def check_needle(needle: Any, where: str = "needle") -> Needle:
     if not isinstance(needle, Needle):
         raise OptionsError(f"{where} must be a needle_opt.Needle, got {type(needle).__name__}")
     return needle
+
+
+#: The fields that describe the instrument itself; ``control_reserve`` is a planning setting.
+INSTRUMENT_FIELDS = tuple(f.name for f in fields(Needle) if f.name != "control_reserve")
+
+
+def same_instrument(a: Needle, b: Needle) -> bool:
+    """Whether ``a`` and ``b`` are the same physical needle (every field but the control reserve)."""
+    return all(getattr(a, name) == getattr(b, name) for name in INSTRUMENT_FIELDS)
+
+
+def check_same_instrument(a: Needle, a_owner: str, b: Needle, b_owner: str) -> None:
+    """Like :func:`check_same_needle`, for parts that steer or execute the needle and do not plan
+    with it (controllers, the plant, calibration records): their control reserves may differ."""
+    if not same_instrument(a, b):
+        check_same_needle(replace(a, control_reserve=b.control_reserve), a_owner, b, b_owner)
 
 
 def check_same_needle(a: Needle, a_owner: str, b: Needle, b_owner: str) -> None:

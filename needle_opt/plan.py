@@ -403,11 +403,35 @@ def load_plan(file: str | FilePath) -> Plan:
     return _read_plan(file, check_digest=True)
 
 
+#: How close (mm) the replayed end of a plan must come to its target to be signed.
+SIGN_TARGET_TOLERANCE = 1e-3
+
+
 def sign_plan_file(file: str | FilePath) -> Plan:
     """Re-sign a deliberately edited plan file: check the plan it holds (every rule of
-    :func:`load_plan` but the digests), then rewrite it with fresh ``scene_digest`` and
-    ``plan_digest``. Returns the plan."""
+    :func:`load_plan` but the digests) and verify it (:func:`~needle_opt.world.verify.verify_plan`:
+    its replayed end within :data:`SIGN_TARGET_TOLERANCE` mm of its target, every curvature within
+    the needle's κmax, the needle's shaft clear of every obstacle along the exact arcs, inside the
+    workspace, starting in the entry zone or, for a plan that continues from a tip, at its start),
+    then rewrite it with fresh ``scene_digest`` and ``plan_digest``. Returns the plan.
+
+    Raises
+    ------
+    PathError
+        When the file breaks a rule of :func:`load_plan` or the plan fails verification (the
+        file is left as it was)."""
+    from dataclasses import replace
+
+    from needle_opt.world.shapes.primitives import Sphere
+    from needle_opt.world.verify import verify_plan
+
     plan = _read_plan(file, check_digest=False)
+    scene = plan.scene
+    if not bool(scene.in_entry_zone(plan.entry.position, tolerance=1e-6)):  # a plan that continues from a tip
+        scene = replace(scene, entry_zone=Sphere(plan.entry.position, 1e-6, name="start"))
+    verification = verify_plan(scene, plan.entry, plan.triplets, needle=plan.needle, margin=0.0, target=plan.target, target_tolerance=SIGN_TARGET_TOLERANCE)
+    if not verification.ok:
+        raise PathError(f"plan file {str(file)!r} was not signed: the plan fails verification ({'; '.join(verification.reasons)})")
     plan.save(file)
     return plan
 

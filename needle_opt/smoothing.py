@@ -973,7 +973,8 @@ def smoother_for(scene: Scene, needle: Needle, target: Any = None, options: Smoo
     return smoother, built
 
 
-def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: SmoothingOptions | None = None, *, needle: Needle | None = None, comfort: Any = None) -> SmoothingResult:
+def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: SmoothingOptions | None = None, *, needle: Needle | None = None, comfort: Any = None,
+           fixed_start: bool = False) -> SmoothingResult:
     """Smooth a forward seed (entry → target); see the module docstring.
 
     Parameters
@@ -993,6 +994,10 @@ def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: Smoot
         Extra clearance comfort along the plan, ``comfort(s) -> e`` (arc lengths (M,) mm -> (M,) mm
         >= 0), e.g. the closed loop's predicted deviation in units of σ
         (:meth:`needle_opt.experiments.deviation.DeviationProfile.comfort`); see :meth:`Smoother.solve`.
+    fixed_start : bool
+        Keep the seed's first pose (position and orientation) as it is, for a plan from a fixed tip
+        pose (``rrt.FixedStartPlanner``, ``needle-opt plan --start``); by default the start is free
+        in the entry zone (see :meth:`Smoother.solve`).
 
     Raises
     ------
@@ -1031,7 +1036,7 @@ def smooth(plan_or_path: Plan | Path, scene: Scene | None = None, options: Smoot
     else:
         raise PathError(f"smooth needs a plan or path (needle_opt.Plan or Path), got {type(plan_or_path).__name__}")
     smoother, built = smoother_for(seed.scene, seed.needle, seed.target, options, seed=seed)
-    result = smoother.solve(seed, comfort=comfort)
+    result = smoother.solve(seed, comfort=comfort, fixed_start=fixed_start)
     return replace(result, build_seconds=built) if built else result
 
 

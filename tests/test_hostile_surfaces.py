@@ -850,7 +850,11 @@ def test_formatting_that_keeps_the_content_loads(tmp_path, plan_text, harmless):
 
 def test_sign_command_and_its_refusals(tmp_path, plan_text, capsys):
     file = tmp_path / "p.toml"
-    file.write_text(_edit_first_number("length_mm")(plan_text))
+    file.write_text(_edit_first_number("length_mm")(plan_text))  # the plan no longer ends at its target
+    assert main(["sign", str(file)]) == 2 and "was not signed" in capsys.readouterr().err
+    renamed = re.sub(r'(?m)^name = "([^"]*)"', lambda m: f'name = "{m.group(1)} (reviewed)"', plan_text, count=1)  # a deliberate, harmless edit
+    assert renamed != plan_text
+    file.write_text(renamed)
     assert main(["sign", str(file)]) == 0 and "signed" in capsys.readouterr().out
     load_plan(file)
     (tmp_path / "scene.toml").write_text("[workspace]\n")

@@ -8,7 +8,7 @@ from pathlib import Path as FilePath
 from typing import Sequence
 
 from needle_opt import __version__
-from needle_opt.needle import DEFAULT_CONTROL_RESERVE
+from needle_opt.needle import DEFAULT_CONTROL_RESERVE, same_instrument
 from needle_opt.errors import InvalidInputError
 from needle_opt.experiments.runner import ExperimentInterrupted
 
@@ -74,8 +74,6 @@ def _check_output_file(file: str | None, option: str) -> None:
 
 def _check_output_dir(directory: str, option: str) -> None:
     """Refuse, before any work, an output directory that is a file or cannot be created or written."""
-    import os
-
     path = FilePath(directory)
     if path.exists() and not path.is_dir():
         raise InvalidInputError(f"{option} {directory}: exists and is not a directory")
@@ -455,8 +453,14 @@ def _reserve_line(plan) -> str:
     beyond = plan.length_beyond_reserve
     use = f"peak curvature {100 * plan.peak_curvature_share:.0f} % of kappa_max"
     if beyond > 0.0:
-        return f"{use}: {beyond:.1f} mm of {plan.length:.1f} mm bend beyond the {100 * needle.control_reserve:g} % control reserve (the anatomy forced it)"
+        return f"{use}: {beyond:.1f} mm of {plan.length:.1f} mm bend beyond the {100 * needle.control_reserve:g} % control reserve"
     return f"{use}, within the {100 * needle.control_reserve:g} % control reserve"
+
+
+def _fixed_start(args: argparse.Namespace) -> bool:
+    """Whether the plan's first pose is given (``plan --start``, ``smooth --fixed-start``), so
+    smoothing must keep it instead of choosing a start in the entry zone."""
+    return getattr(args, "start", None) is not None or bool(getattr(args, "fixed_start", False))
 
 
 def _smooth_step(plan, args: argparse.Namespace):
@@ -465,7 +469,7 @@ def _smooth_step(plan, args: argparse.Namespace):
 
     stage = "smoothing (CasADi/IPOPT)"
     with args.progress.stage(stage):
-        result = smooth(plan, options=SmoothingOptions(clearance_margin=args.margin))
+        result = smooth(plan, options=SmoothingOptions(clearance_margin=args.margin), fixed_start=_fixed_start(args))
     wall = args.progress.stages[stage]
     if not result.success:
         print(f"smoothing failed after {wall:.1f} s ({result.message}); keeping the RRT plan")
@@ -489,6 +493,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
     scene = _load(args.scene)
     if args.heading is not None and args.start is None:
         raise InvalidInputError("--heading needs --start")
+    inside = args.start is not None and not bool(scene.in_entry_zone(np.asarray(args.start, dtype=float), tolerance=1e-6))
+    if inside and (args.odds or args.candidates > 1):
+        raise InvalidInputError(f"--start {','.join(f'{v:g}' for v in args.start)} is outside the entry zone of scene {scene.name!r}, "
+                                "and --odds / --candidates simulate whole insertions from the entry zone: plan without them")
     needle = _needle(args)
     if args.candidates > 1:
         from needle_opt.experiments.odds import choose_by_odds
@@ -535,6 +543,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
             print(_odds_text(estimate, args))
             plan = plan.with_odds(_odds_record(estimate, args))
     what = "RRT plan" if args.no_smooth else "smoothed plan"
+    if inside:
+        print("note: the start is outside the entry zone, so this plan continues an insertion from the tip "
+              "(simulate follows plans that start in the entry zone)")
     with _Outputs() as outputs:
         plan.save(outputs.add(args.out))
         if args.table:
@@ -610,7 +621,7 @@ def _loop_clearance_step(seed, smoothed, args: argparse.Namespace):
           f"{sigma[-1]:.2f} mm at the target (per axis, across the plan)")
     options = SmoothingOptions(clearance_margin=args.margin)
     with args.progress.stage("smoothing with loop clearance (CasADi/IPOPT)"):
-        result = smooth(seed, options=options, comfort=profile.comfort(args.loop_clearance, options.comfort_distance))
+        result = smooth(seed, options=options, comfort=profile.comfort(args.loop_clearance, options.comfort_distance), fixed_start=_fixed_start(args))
     if not result.success:
         print(f"smoothing with loop clearance failed ({result.message}); keeping the plain smoothing")
         return smoothed
@@ -671,7 +682,7 @@ def _simulation_plan(args: argparse.Namespace):
         if args.scene is not None:
             raise OptionsError(f"--reference {args.reference} is a path in the embedded DBS scene, not in --scene {args.scene}")
         plan = dbs_plan(args.reference or "A")
-        if _needle(args) != plan.needle:
+        if not same_instrument(_needle(args), plan.needle):
             raise OptionsError(f"the DBS reference paths were planned for kappa_max {plan.needle.max_curvature:.6g} 1/mm and radius {plan.needle.radius:g} mm; plan your own with --scene")
         return plan, f"reference path {args.reference or 'A'}"
     scene = _load(args.scene)
@@ -1096,7 +1107,8 @@ def cmd_sign(args: argparse.Namespace) -> int:
     from needle_opt.plan import sign_plan_file
 
     plan = sign_plan_file(args.file)
-    print(f"signed {args.file}: {plan!r} (plan_digest and scene_digest rewritten; the plan passed every check)")
+    print(f"signed {args.file}: {plan!r} (plan_digest and scene_digest rewritten; the plan file passed every rule of loading and the plan was verified: "
+          f"it reaches its target, bends within kappa_max and its shaft is clear of every obstacle)")
     return 0
 
 
@@ -1309,6 +1321,7 @@ def build_parser() -> argparse.ArgumentParser:
     smooth.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
     smooth.add_argument("--out", default="smoothed.toml", help="output plan file (default: %(default)s)")
     smooth.add_argument("--plot", default=None, help="also write a PNG figure of seed and smoothed plan")
+    smooth.add_argument("--fixed-start", action="store_true", help="keep the plan's first pose (a plan made from a tip pose with plan --start); by default smoothing may move the start within the entry zone")
     _add_odds_options(smooth)
     smooth.add_argument("--loop-clearance", type=_positive, default=None, metavar="K", help="predict the closed loop's deviation along the smoothed plan (--deviation-trials insertions, --odds-controller) and smooth again asking for K sigma of clearance where the corridor allows")
     smooth.add_argument("--deviation-trials", type=_count, default=20, metavar="N", help="with --loop-clearance: simulated insertions of the deviation prediction (default: %(default)s)")

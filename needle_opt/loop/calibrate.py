@@ -41,7 +41,7 @@ import tomllib
 
 import logging
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path as FilePath
 from typing import Any, Sequence
 
@@ -56,7 +56,7 @@ from needle_opt.estimation.learning import command_triple
 from needle_opt.loop.plant import NeedlePlant, PlantOptions
 from needle_opt.model.kinematics import Pose
 from needle_opt.model.rotations import quat_conjugate, quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, quat_to_rotvec
-from needle_opt.needle import Needle
+from needle_opt.needle import INSTRUMENT_FIELDS
 from needle_opt.plan import Plan, plan_from_dict
 
 logger = logging.getLogger(__name__)
@@ -353,10 +353,10 @@ def _check_same(records: Sequence[InsertionRecord]) -> None:
     """Records that combine: one needle and one tissue (scene); else an error naming the field."""
     first = records[0]
     for record in records[1:]:
-        for f in fields(Needle):
-            a, b = getattr(first.plan.needle, f.name), getattr(record.plan.needle, f.name)
+        for name in INSTRUMENT_FIELDS:  # the control reserve is the planner's, not the instrument's
+            a, b = getattr(first.plan.needle, name), getattr(record.plan.needle, name)
             if a != b:
-                raise InvalidInputError(f"{record.source} was made with another needle: needle {f.name} {b:.6g}, not {a:.6g} as in {first.source}")
+                raise InvalidInputError(f"{record.source} was made with another needle: needle {name} {b:.6g}, not {a:.6g} as in {first.source}")
         if record.plan.scene.anatomy_digest != first.plan.scene.anatomy_digest:  # the tissue, whatever the target
             raise InvalidInputError(
                 f"{record.source} was made in another scene: field 'scene' is {record.plan.scene.name!r} ({record.plan.scene.anatomy_digest[:12]}), "

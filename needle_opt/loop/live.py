@@ -28,7 +28,7 @@ from needle_opt.interfaces import STOP_STATUSES, Command
 from needle_opt.loop.config import SimConfig
 from needle_opt.loop.simulate import _remaining_at, _validate_command, build_estimator
 from needle_opt.model.kinematics import Pose, duty_cycle_from_curvature
-from needle_opt.needle import check_same_needle
+from needle_opt.needle import check_same_instrument
 from needle_opt.plan import Plan
 
 __all__ = ["LiveSession", "LiveReply", "CONTINUE", "DONE", "STOP", "HOLD"]
@@ -125,7 +125,7 @@ class LiveSession:
         self.plan = plan
         self.name = str(getattr(controller, "name", type(controller).__name__))
         if getattr(controller, "needle", None) is not None:
-            check_same_needle(controller.needle, f"controller {self.name!r}", plan.needle, "the plan")
+            check_same_instrument(controller.needle, f"controller {self.name!r}", plan.needle, "the plan")
         self.controller = controller
         self.path = plan.path()
         self._end_tangent = self.path.end.tangent

@@ -46,7 +46,7 @@ from needle_opt.loop.trial import Recorder, Trial, TrialMetrics
 from needle_opt.world.judge import ClearanceJudge
 from needle_opt.model.kinematics import Pose
 from needle_opt.model.motion import Motion
-from needle_opt.needle import Needle, check_same_needle
+from needle_opt.needle import Needle, check_same_instrument
 from needle_opt.model.path import Path
 from needle_opt.plan import Plan
 from needle_opt.loop.plant import NeedlePlant
@@ -181,7 +181,7 @@ def _resolve(scene: Scene | None, plan: Plan | Path, config: SimConfig) -> tuple
             )
         needle = plan.needle
         if config.needle is not None:
-            check_same_needle(config.needle, "SimConfig.needle", needle, "the plan")
+            check_same_instrument(config.needle, "SimConfig.needle", needle, "the plan")
         return scene, plan.path(), needle, plan.target.copy(), plan
     if isinstance(plan, Path):
         if not isinstance(scene, Scene):
@@ -254,7 +254,7 @@ def simulate(
     if controller_needle is not None and not isinstance(controller_needle, Needle):
         raise PluginError(f"controller {name!r} has needle {_fmt(controller_needle)}; it must be a needle_opt.Needle or None")
     if controller_needle is not None:
-        check_same_needle(controller_needle, f"controller {name!r}", needle, "the simulation")
+        check_same_instrument(controller_needle, f"controller {name!r}", needle, "the simulation")
     if config.replan and replanner is None:
         raise OptionsError("SimConfig(replan=True) needs simulate(..., replanner=...): the core never imports a planner; pass rrt.TargetTreeReplanner() or rrt.ArcReplanner()")
     if config.replan:
