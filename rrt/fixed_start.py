@@ -12,11 +12,11 @@ primitives, in the spirit of resolution-complete search (RCS):
   dropped, so the search visits finitely many nodes and ends, at its resolution, either with a
   plan or with every cell pair explored;
 * every new node tries the exact closed-form connection to the target: the one arc tangent to its
-  heading through the target (:func:`~needle_opt.kinematics.get_triplet`), kept when its curvature
+  heading through the target (:func:`~needle_opt.model.kinematics.get_triplet`), kept when its curvature
   is at most κmax and it turns by at most ``max_arc_angle``;
 * all arcs (primitives and connections) are checked in batches by the certified checker
   :class:`rrt.arcs.ArcChecker`, and the returned plan passes the independent judge
-  (:func:`needle_opt.verify.verify_plan`).
+  (:func:`needle_opt.world.verify.verify_plan`).
 
 Nodes are expanded in order of ``g + weight · h``: ``g`` the cost so far (inserted length unless a
 :class:`rrt.anytime.PathCost` is given), ``h`` the straight-line distance to the target (a lower

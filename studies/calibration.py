@@ -7,7 +7,7 @@ scene is inserted ``--records`` times with the default loop (look-ahead L=6, the
 σ = 1 mm imaging, 1 mm / 0.05 rad entry spread), each recording calibrated on its own
 (:func:`needle_opt.calibrate`). Per tissue: the estimates against the truth, their reported
 standard deviation, the spread over the records, the Cramér–Rao bound at the truth
-(:func:`~needle_opt.estimation.calibration.fisher_information` with the true entry pose; with the
+(:func:`~needle_opt.loop.calibrate.fisher_information` with the true entry pose; with the
 lag free, and with the lag known, the bound for a lag at its bound 0) and the coverage of the
 nominal 95 % intervals.
 

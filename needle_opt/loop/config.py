@@ -59,7 +59,8 @@ class SimConfig:
         Safety stop: never insert more than this times the path length.
     estimator : str or None
         The estimator by its ``kind`` (:func:`needle_opt.estimation.estimators`: ``"ekf"``,
-        ``"learning"``, ``"switch"``, ``"mixture"``, ``"grid"``, ``"dead-reckoning"``, or any class
+        ``"learning"``, ``"switch"``, ``"mixture"``, ``"grid"``, ``"calibrated"`` (needs
+        ``calibration``), ``"dead-reckoning"``, or any class
         dropped into ``needle_opt/estimation/``). ``None`` (default): chosen by ``adaptive`` and
         ``needle_filter`` as below (:meth:`estimator_kind`).
     adaptive : bool
@@ -84,7 +85,7 @@ class SimConfig:
     replan_policy : ReplanPolicy
         When to replan (margins, cooldown, largest number of replans).
     calibration : Calibration or None
-        The needle calibrated in this tissue (:func:`~needle_opt.estimation.calibration.calibrate`,
+        The needle calibrated in this tissue (:func:`~needle_opt.loop.calibrate.calibrate`,
         a needle file from ``needle-opt calibrate``): the loop's prior. With ``estimator=None`` it
         selects :class:`~needle_opt.estimation.calibration.CalibratedScaleBank` (kind
         ``"calibrated"``: the grid bank centred on the calibrated scale with its width, the
