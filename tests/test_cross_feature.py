@@ -90,3 +90,42 @@ def test_sign_verifies_the_plan_first(tmp_path, capsys):
     assert file.read_text() == bent  # left as it was
     assert main(["sign", str(file)]) == 2
     assert "was not signed" in capsys.readouterr().err
+
+
+def test_plan_with_a_needle_file_keeps_the_reserve_asked_for_and_checks_the_tissue(tmp_path, capsys):
+    from needle_opt import Calibration
+
+    plan = dbs_plan("A")
+    needle_file = tmp_path / "needle.toml"
+    Calibration(plan.needle, 0.9, 0.03, 0.0, 0.05, scene_digest=plan.scene.anatomy_digest, scene_name="dbs").save(needle_file)
+    out = tmp_path / "p.toml"
+    assert main(["plan", "--needle", str(needle_file), "--control-reserve", "0.1", "--no-smooth", "--out", str(out)]) == 0
+    made = load_plan(out)
+    assert made.needle.control_reserve == 0.1 and made.needle.max_curvature == pytest.approx(0.9 * plan.needle.max_curvature, rel=1e-12)
+    other = tmp_path / "other.toml"
+    other.write_text(_liver_scene())
+    capsys.readouterr()
+    assert main(["plan", "--needle", str(needle_file), "--scene", str(other), "--out", str(tmp_path / "q.toml")]) == 2
+    assert "field 'scene' differs" in capsys.readouterr().err and not (tmp_path / "q.toml").exists()
+
+
+def _liver_scene() -> str:
+    return """name = "liver"
+target = [90.0, 3.0, -2.0]
+
+[workspace]
+lower = [-10.0, -40.0, -40.0]
+upper = [110.0, 40.0, 40.0]
+
+[entry_zone]
+type = "sphere"
+center = [0.0, 0.0, 0.0]
+radius = 5.0
+
+[[obstacles]]
+name = "hepatic vein"
+type = "cylinder"
+start = [45.0, -30.0, 0.0]
+end = [45.0, 30.0, 0.0]
+radius = 5.0
+"""

@@ -159,11 +159,16 @@ def _calibration(args: argparse.Namespace):
 def _needle(args: argparse.Namespace):
     """The needle the command line asks for (``--max-curvature``, ``--needle-radius``, ``--spin-length``;
     ``--needle FILE``: the calibrated needle, κmax times the calibrated scale, for planning)."""
+    from dataclasses import replace
+
     from needle_opt.needle import Needle
 
     calibration = _calibration(args)
     if calibration is not None:
-        return calibration.calibrated_needle()
+        needle = calibration.calibrated_needle()
+        if getattr(args, "control_reserve", None) is not None:  # a planning setting: it combines with a needle file
+            needle = replace(needle, control_reserve=args.control_reserve)
+        return needle
     defaults = Needle()
     return Needle(
         max_curvature=defaults.max_curvature if getattr(args, "max_curvature", None) is None else args.max_curvature,
@@ -493,6 +498,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
     scene = _load(args.scene)
     if args.heading is not None and args.start is None:
         raise InvalidInputError("--heading needs --start")
+    if _calibration(args) is not None:
+        _calibration(args).check_scene(scene, f"--scene {args.scene or 'dbs'}")
     inside = args.start is not None and not bool(scene.in_entry_zone(np.asarray(args.start, dtype=float), tolerance=1e-6))
     if inside and (args.odds or args.candidates > 1):
         raise InvalidInputError(f"--start {','.join(f'{v:g}' for v in args.start)} is outside the entry zone of scene {scene.name!r}, "

@@ -122,8 +122,9 @@ class Calibration:
         return self.curvature_scale * self.needle.max_curvature
 
     def calibrated_needle(self) -> Needle:
-        """The needle a planner plans with: the nominal one with κmax times the calibrated scale."""
-        return Needle(max_curvature=self.effective_max_curvature, radius=self.needle.radius, spin_length=self.needle.spin_length)
+        """The needle a planner plans with: the nominal one with κmax times the calibrated scale
+        (its radius, spin length and control reserve kept)."""
+        return replace(self.needle, max_curvature=self.effective_max_curvature)
 
     def for_needle(self, needle: Needle) -> "Calibration":
         """This calibration referred to ``needle``: the same needle, or one that differs only in its
