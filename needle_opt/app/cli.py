@@ -723,6 +723,21 @@ def _follow_warning(plan, source: str) -> str:
     return ""
 
 
+def _loop_calibration(args: argparse.Namespace):
+    """The calibration of ``--needle FILE`` for a closed loop (None without it), with
+    ``args.estimator`` set to its default (``switch``, or ``calibrated`` with a needle file) and
+    checked against it; ``args.needle`` is cleared, as the plan's needle stays the nominal one
+    (the calibration is referred to it)."""
+    calibration = _calibration(args)
+    if args.estimator is None:
+        args.estimator = "switch" if calibration is None else "calibrated"
+    if (args.estimator == "calibrated") != (calibration is not None):
+        raise InvalidInputError("--estimator calibrated needs --needle FILE (needle-opt calibrate writes one)" if calibration is None
+                                else f"--needle {args.needle} starts the loop from the calibration: use --estimator calibrated (the default with --needle), not {args.estimator}")
+    args.needle = None
+    return calibration
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import signal
 
@@ -735,8 +750,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from needle_opt.plan import load_plan
 
     _check_output_dir(args.out, "--out")  # before the port opens: a live insertion must not lose its logs
+    calibration = _loop_calibration(args)
     plan = load_plan(args.plan)
-    config = SimConfig(sensor=SensorOptions(noise=args.noise), estimator=args.estimator)
+    if calibration is not None:
+        calibration.check_scene(plan.scene, f"plan {args.plan}")
+    config = SimConfig(sensor=SensorOptions(noise=args.noise), estimator=args.estimator, calibration=calibration)
     session = LiveSession(plan, _controller(args.controller, plan, args), config)
     try:
         server = IGTServer(session, host=args.host, port=args.port, out=args.out)
@@ -780,13 +798,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if not 0.0 <= args.torsional_lag <= 180.0:  # checked here: the option is in degrees, PlantOptions in radians
         raise InvalidInputError(f"--torsional-lag must be in [0, 180] degrees, got {args.torsional_lag:g} degrees")
     _check_output_dir(args.out, "--out")
-    calibration = _calibration(args)
-    if args.estimator is None:
-        args.estimator = "switch" if calibration is None else "calibrated"
-    if (args.estimator == "calibrated") != (calibration is not None):
-        raise InvalidInputError("--estimator calibrated needs --needle FILE (needle-opt calibrate writes one)" if calibration is None
-                                else f"--needle {args.needle} starts the loop from the calibration: use --estimator calibrated (the default with --needle), not {args.estimator}")
-    args.needle = None  # the plan's needle stays the nominal one: the calibration is referred to it
+    calibration = _loop_calibration(args)
     plan, source = _simulation_plan(args)
     scene, path = plan.scene, plan.path()
     warning = _follow_warning(plan, source)
@@ -1397,8 +1409,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--controller", choices=list(controller_kinds), default="lookahead", help=f"controller, by kind (every controller in mpc/): {_kinds_help(controller_kinds)} (default: %(default)s)")
     serve.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
     serve.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
-    serve.add_argument("--estimator", choices=list(estimator_kinds), default="switch",
-                       help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: %(default)s)")
+    serve.add_argument("--needle", default=None, metavar="FILE", help="a calibrated needle file (needle-opt calibrate): the loop starts from its curvature scale and lag")
+    serve.add_argument("--estimator", choices=list(estimator_kinds), default=None,
+                       help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: switch; calibrated with --needle)")
     serve.add_argument("--noise", type=_positive, default=1.0, help="tracker noise sigma per axis in mm, for the estimator (default: %(default)s)")
     serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl and trials.csv (default: %(default)s)")
     serve.add_argument("--idle-timeout", type=_positive, default=None, metavar="S", help="give up after S seconds without a frame (default: wait)")
