@@ -873,8 +873,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     print(f"torsional lag {math.degrees(c.torsional_lag):.1f}° ± {math.degrees(c.torsional_lag_sigma):.1f}° (correlation with the scale {c.correlation:+.2f})")
     if not c.converged:
         print(f"warning: the fit stopped before converging ({c.message})")
+    FilePath(args.out).parent.mkdir(parents=True, exist_ok=True)  # as the other commands' outputs
     c.save(args.out)
-    print(f"wrote {args.out} (use it with --needle {args.out} in simulate and plan)")
+    print(f"wrote {args.out} (use it with --needle {args.out} in simulate, plan and serve)")
     print(args.progress.done())
     return 0
 
