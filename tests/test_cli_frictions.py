@@ -142,7 +142,8 @@ def test_simulate_csv_headers_carry_units(tmp_path, capsys):
     numeric = {k: float(v) for k, v in row.items() if re.fullmatch(r"-?[0-9.eE+-]+|inf|nan", v)}
     assert missing_units(numeric) == [] and "final_error_mm" in row and row["outcome"] in ("reached target", "missed target (end of plan)")
     header = (out / "trials.csv").read_text().splitlines()[1].split(",")
-    assert all(c == "trial" or c.endswith("_mm") or c[-2:] in ("qx", "qy", "qz", "qw") for c in header), header
+    assert all(c == "trial" or c.endswith(("_mm", "_rad")) or c[-2:] in ("qx", "qy", "qz", "qw") for c in header), header
+    assert {"cmd_theta_rad", "cmd_length_mm", "cmd_curvature_per_mm"} <= set(header)  # the executed commands, for calibrate
 
 
 def test_study_csvs_name_units(tmp_path):
