@@ -222,6 +222,17 @@ def motion_jacobians(quaternion: np.ndarray, theta: float, length: float, curvat
     return F, G
 
 
+def prior_covariance(name: str, covariance: Any, dim: int, options: Any) -> np.ndarray:
+    """A filter's starting covariance: ``options.initial_covariance()`` when ``covariance`` is None,
+    else ``covariance`` checked as a symmetric positive semi-definite (dim, dim) array (field ``name``)."""
+    if covariance is None:
+        return options.initial_covariance()
+    cov = as_array(name, covariance, (dim, dim))
+    if not np.allclose(cov, cov.T, atol=1e-12) or np.linalg.eigvalsh(cov)[0] < -1e-12:
+        raise InvalidInputError(f"{name} must be symmetric positive semi-definite")
+    return cov
+
+
 class NeedleEKF:
     """Error-state EKF of the tip pose (covariance products as filterpy's ``ExtendedKalmanFilter``).
 
@@ -273,12 +284,7 @@ class NeedleEKF:
         """Restart from ``pose`` with ``covariance`` (6, 6) or the options' prior; returns the estimate."""
         if not isinstance(pose, Pose):
             raise InvalidInputError(f"pose must be a needle_opt.Pose, got {type(pose).__name__}")
-        if covariance is None:
-            cov = self.options.initial_covariance()
-        else:
-            cov = as_array("initial_covariance", covariance, (6, 6))
-            if not np.allclose(cov, cov.T, atol=1e-12) or np.linalg.eigvalsh(cov)[0] < -1e-12:
-                raise InvalidInputError("initial_covariance must be symmetric positive semi-definite")
+        cov = prior_covariance("initial_covariance", covariance, 6, self.options)
         self._p = np.array(pose.position, dtype=float)
         self._q = np.array(pose.quaternion, dtype=float)
         self._filter.x = np.zeros((6, 1))

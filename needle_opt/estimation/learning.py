@@ -52,7 +52,7 @@ from scipy.stats import chi2
 
 from needle_opt._validation import _fmt, as_array, as_float, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
-from needle_opt.estimation.ekf import EKFOptions, PoseEstimate, UpdateResult, motion_jacobians, pose_error
+from needle_opt.estimation.ekf import EKFOptions, PoseEstimate, UpdateResult, motion_jacobians, pose_error, prior_covariance
 from needle_opt.estimation._kalman import ErrorStateKalman
 from needle_opt.estimation.jump_detection import JumpDetector
 from needle_opt.model.kinematics import Pose, _move_scalar, check_controls
@@ -376,12 +376,7 @@ class AdaptiveNeedleEKF:
         """Start an insertion at ``entry_pose`` with the prior (8, 8) ``covariance`` or the options'."""
         if not isinstance(entry_pose, Pose):
             raise InvalidInputError(f"entry_pose must be a needle_opt.Pose, got {type(entry_pose).__name__}")
-        if covariance is None:
-            cov = self.options.initial_covariance()
-        else:
-            cov = as_array("covariance", covariance, (_DIM, _DIM))
-            if not np.allclose(cov, cov.T, atol=1e-12) or np.linalg.eigvalsh(cov)[0] < -1e-12:
-                raise InvalidInputError("covariance must be symmetric positive semi-definite")
+        cov = prior_covariance("covariance", covariance, _DIM, self.options)
         self._p = np.array(entry_pose.position, dtype=float)
         self._q = np.array(entry_pose.quaternion, dtype=float)
         self._scale = float(self.options.initial_scale)
