@@ -197,6 +197,31 @@ class RecedingHorizonOptions:
             raise OptionsError(f"clearance_model must be one of {_CLEARANCE_MODELS}, got {_fmt(self.clearance_model)}")
 
 
+class _BoundSolver:
+    """An ``nlpsol`` called through CasADi's :class:`FunctionBuffer`: its inputs and outputs are
+    numpy arrays bound once, so a solve costs no dictionary, ``DM`` or array conversions (about a
+    tenth of a millisecond per step otherwise). The same function, so the same solutions bit for bit.
+
+    ``inputs`` and ``outputs`` map the solver's argument names (``x0``, ``p``, ``lbg``, ...; ``x``,
+    ``g``, ``lam_x``, ...) to the bound arrays: write the inputs in place, read (and copy what must
+    outlive the next solve) the outputs."""
+
+    def __init__(self, solver: Any) -> None:
+        self.solver = solver
+        self._buffer, self._evaluate = solver.buffer()
+        self.inputs = {name: np.zeros(solver.nnz_in(i)) for i, name in enumerate(solver.name_in())}
+        self.outputs = {name: np.zeros(solver.nnz_out(i)) for i, name in enumerate(solver.name_out())}
+        for i, array in enumerate(self.inputs.values()):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self.outputs.values()):
+            self._buffer.set_res(i, memoryview(array))
+
+    def solve(self) -> dict[str, Any]:
+        """Solve with the current inputs; the solver's statistics (``success``, ``iter_count``, ...)."""
+        self._evaluate()
+        return self._buffer.stats()
+
+
 class RecedingHorizonController(NeedleSteering):
     """Receding-horizon needle steering controller (CasADi NMPC).
 
@@ -399,6 +424,19 @@ class RecedingHorizonController(NeedleSteering):
         # circle at (1, 0) would make the active constraint gradients parallel (SQP stalls)
         self._lbx = np.concatenate([np.full(2 * n, -np.inf), np.zeros(n)])
         self._ubx = np.full(3 * n, np.inf)
+        self._bound: _BoundSolver | None = None  # bound on the first solve (and again after unpickling)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_bound"] = None  # a FunctionBuffer cannot be pickled; rebound on the next solve
+        return state
+
+    def _bind(self) -> _BoundSolver:
+        bound = _BoundSolver(self._solver)
+        bound.inputs["lbx"][:] = self._lbx
+        bound.inputs["ubx"][:] = self._ubx
+        self._bound = bound
+        return bound
 
     # ------------------------------------------------------------------------------ protocol
     @property
@@ -450,12 +488,6 @@ class RecedingHorizonController(NeedleSteering):
         violation = max(np.max(lbg - g, initial=0.0), np.max(g - ubg, initial=0.0), np.max(self._lbx - x, initial=0.0))
         return violation <= tolerance
 
-    def _shift(self, values: np.ndarray, block: int, count: int) -> np.ndarray:
-        """Drop the first of ``count`` blocks of ``block`` entries and repeat the last one."""
-        head = values[: block * count].reshape(count, block)
-        shifted = np.vstack([head[1:], head[-1:]]).ravel()
-        return np.concatenate([shifted, values[block * count :]])
-
     def _linearization(self, x0: np.ndarray, refs: np.ndarray, position: np.ndarray, rot: np.ndarray) -> np.ndarray:
         """Parameters of the linearised clearance rows: distances (n_obs, N), gradients (3 n_obs, N)
         and anchors (3, N), flattened column-major (CasADi's order).
@@ -491,40 +523,43 @@ class RecedingHorizonController(NeedleSteering):
         n = self.horizon
         refs, tangents, w_pos, w_term, target, end_tangent = self._reference(estimate.position)
         rot = quat_to_matrix(estimate.quaternion)
-        params = np.concatenate(
-            [estimate.position, rot.ravel(order="F"), self._u_last, refs.ravel(), tangents.ravel(), w_pos, w_term, target, end_tangent]
-        )
+        bound = self._bound if self._bound is not None else self._bind()
+        inputs, outputs = bound.inputs, bound.outputs
+        x0, lam_x0, lam_g0 = inputs["x0"], inputs["lam_x0"], inputs["lam_g0"]
         if self._warm:
-            x0 = self._x.copy()
-            x0[: 2 * n] = self._shift(x0[: 2 * n], 2, n)[: 2 * n]
+            # the previous solution shifted by one step (the last control repeated), slacks cleared
+            x0[: 2 * n - 2] = self._x[2 : 2 * n]
+            x0[2 * n - 2 : 2 * n] = self._x[2 * n - 2 : 2 * n]
             x0[2 * n :] = 0.0
-            lam_x0 = self._lam_x.copy()
-            lam_x0[: 2 * n] = self._shift(lam_x0[: 2 * n], 2, n)[: 2 * n]
-            lam_g0 = self._shift(self._lam_g, self._block, n)
+            lam_x0[: 2 * n - 2] = self._lam_x[2 : 2 * n]
+            lam_x0[2 * n - 2 :] = self._lam_x[2 * n - 2 :]
+            block = self._block
+            lam_g0[: block * (n - 1)] = self._lam_g[block:]
+            lam_g0[block * (n - 1) :] = self._lam_g[block * (n - 1) :]
         else:
-            x0, lam_x0, lam_g0 = self._x, self._lam_x, self._lam_g
+            x0[:], lam_x0[:], lam_g0[:] = self._x, self._lam_x, self._lam_g
+        parts = [estimate.position, rot.ravel(order="F"), self._u_last, refs.ravel(), tangents.ravel(), w_pos, w_term, target, end_tangent]
         if self._linear:
-            params = np.concatenate([params, self._linearization(x0, refs, estimate.position, rot)])
-        lbg = self._lbg
+            parts.append(self._linearization(x0, refs, estimate.position, rot))
+        np.concatenate(parts, out=inputs["p"])
+        lbg, ubg = inputs["lbg"], inputs["ubg"]
+        lbg[:] = self._lbg
         if self.uncertainty_factor > 0.0 and sigma is not None and self._clearance_rows.size:
-            lbg = self._lbg.copy()
             lbg[self._clearance_rows] = self._need + self.uncertainty_factor * sigma
-        ubg = self._ubg
+        ubg[:] = self._ubg
         scale = getattr(estimate, "applied_curvature_scale", None)
         if scale is not None:
             # an estimated (certainty-weighted) curvature scale s moves the reach of the true curvature vectors to
             # |u| <= s kmax: only the bounds of the |v|^2 rows change, never the problem
-            ubg = self._ubg.copy()
             ubg[:: self._block] = scale * scale
         t0 = time.perf_counter()
-        solution = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=lbg, ubg=ubg, lam_x0=lam_x0, lam_g0=lam_g0)
+        stats = bound.solve()
         self.last_solve_seconds = time.perf_counter() - t0
         self.solves += 1
-        stats = self._solver.stats()
         self.last_iterations = int(stats.get("iter_count", -1))
-        x = np.array(solution["x"]).ravel()
+        x = outputs["x"]  # the bound output: copied below before the next solve overwrites it
         status = OK
-        if not stats["success"] and self._usable(x, np.array(solution["g"]).ravel(), lbg, ubg):
+        if not stats["success"] and self._usable(x, outputs["g"], lbg, ubg):
             # the iteration limit hit a feasible iterate (typically converging linearly while a
             # clearance slack is active): in a real-time loop it beats the shifted old plan
             self.inexact += 1
@@ -534,8 +569,8 @@ class RecedingHorizonController(NeedleSteering):
             # the shifted previous plan (or a straight step before the first good solve)
             x = x0.copy() if self._warm else np.zeros(self._n_x)
         if status == OK:
-            self._lam_x = np.array(solution["lam_x"]).ravel()
-            self._lam_g = np.array(solution["lam_g"]).ravel()
+            self._lam_x = outputs["lam_x"].copy()
+            self._lam_g = outputs["lam_g"].copy()
             self._warm = True
         u = self.max_curvature * x[:2]  # the true curvature vector of the first step
         magnitude = math.hypot(u[0], u[1])
@@ -544,8 +579,9 @@ class RecedingHorizonController(NeedleSteering):
         # roll-free frame rolled by theta: express the stored plan (and the applied control) in it.
         c, s_ = math.cos(theta), math.sin(theta)
         plan = x.copy()
-        u_plan = plan[: 2 * n].reshape(n, 2)
-        plan[: 2 * n] = np.column_stack([c * u_plan[:, 0] + s_ * u_plan[:, 1], -s_ * u_plan[:, 0] + c * u_plan[:, 1]]).ravel()
+        u_y, u_z = x[0 : 2 * n : 2], x[1 : 2 * n : 2]
+        plan[0 : 2 * n : 2] = c * u_y + s_ * u_z
+        plan[1 : 2 * n : 2] = -s_ * u_y + c * u_z
         self._x = plan
         self._u_last = np.array([magnitude / self.max_curvature, 0.0])
         if magnitude < 1e-12:
