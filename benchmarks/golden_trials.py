@@ -2,8 +2,9 @@
 
 The baseline's packages are extracted and imported as in :mod:`throughput` (its own module table),
 a few trials run on fixed seeds, and every array of each trial is written to
-``tests/golden/trials.npz`` with the platform they were recorded on (the test compares bit for bit
-on the same platform, to 1e-9 elsewhere: another LAPACK may round differently).
+``tests/golden/trials.npz`` with the platform and the arithmetic fingerprint they were recorded with
+(``tests/arithmetic.py``: the test compares bit for bit where both match, to 1e-9 elsewhere — another
+CPU makes numpy and OpenBLAS pick other kernels that round differently).
 
 Run: ``OPENBLAS_NUM_THREADS=1 NEEDLE_OPT_MPC_CODEGEN=0 python benchmarks/golden_trials.py [--baseline d031982]``.
 """
@@ -21,6 +22,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from throughput import ROOT, baseline_side, trial_arrays  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "tests"))
+from arithmetic import arithmetic_fingerprint  # noqa: E402
+
 #: (case, seed): the controller and loop of each recorded trial (names the test shares).
 CASES = {
     "lookahead": (lambda s: s["mpc"].LookAheadController(lookahead=6.0), lambda s: s["simulate"].SimConfig(), (0, 1)),
@@ -34,7 +38,7 @@ def platform_key() -> str:
 
 
 def record(side) -> dict[str, np.ndarray]:
-    out = {"platform": np.array([platform_key()])}
+    out = {"platform": np.array([platform_key()]), "arithmetic": np.array([arithmetic_fingerprint()])}
     with side.active():
         scene, path = side["needle_opt"].dbs_scene(), side["paths"].dbs_path("A")
         for case, (controller, config, seeds) in CASES.items():

@@ -2,8 +2,9 @@
 
 ``tests/golden/trials.npz`` holds every array of a few trials (look-ahead law with the default
 adaptive loop and with the plain EKF, the receding-horizon MPC) run by the earlier code on fixed
-seeds (recorded by ``benchmarks/golden_trials.py``). On the platform they were recorded on the
-arrays must be equal bit for bit; elsewhere (another LAPACK may round differently) to 1e-9.
+seeds (recorded by ``benchmarks/golden_trials.py``). Where the platform and the arithmetic
+fingerprint (:mod:`tests.arithmetic`) are those they were recorded with, the arrays must be equal bit
+for bit; elsewhere (another CPU makes numpy and OpenBLAS round differently: 1e-14 mm seen) to 1e-9.
 """
 
 import platform
@@ -17,8 +18,11 @@ from needle_opt import dbs_scene
 from needle_opt.loop.simulate import SimConfig, simulate
 from needle_opt.reference_paths import dbs_path
 
+from .arithmetic import arithmetic_fingerprint
+
 GOLDEN = np.load(Path(__file__).parent / "golden" / "trials.npz")
-SAME_PLATFORM = str(GOLDEN["platform"][0]) == f"{platform.machine()} {platform.system()} numpy {np.__version__}"
+SAME_PLATFORM = (str(GOLDEN["platform"][0]) == f"{platform.machine()} {platform.system()} numpy {np.__version__}"
+                 and str(GOLDEN["arithmetic"][0]) == arithmetic_fingerprint())
 
 CASES = {
     "lookahead": (lambda: mpc.LookAheadController(lookahead=6.0), SimConfig),
@@ -27,6 +31,12 @@ CASES = {
     "mpc": (lambda: mpc.RecedingHorizonController(scene=dbs_scene(), codegen=False), SimConfig),
 }
 RECORDED = sorted({tuple(k.split("/")[:2]) for k in GOLDEN.files if "/" in k})
+
+
+def test_the_fingerprint_sees_rounding():
+    """The fingerprint is the same on every call (no threading or state leaks into it)."""
+    assert arithmetic_fingerprint() == arithmetic_fingerprint()
+    assert len(GOLDEN["arithmetic"][0]) == 16
 NAMES = ("inserted", "true_poses", "estimated_poses", "covariances", "measurements", "measurement_status",
          "injected_outliers", "commands", "trace")
 
