@@ -30,6 +30,8 @@ CASES = {
     # the symbolic solver (conftest switches codegen off); the compiled one agrees to 1e-9 (test_mpc_codegen)
     "mpc": (lambda: mpc.RecedingHorizonController(scene=dbs_scene(), codegen=False), SimConfig),
 }
+#: Cases whose arithmetic changed on purpose since the recording (see the module docstring).
+ROUNDED = {"mpc"}
 RECORDED = sorted({tuple(k.split("/")[:2]) for k in GOLDEN.files if "/" in k})
 
 
@@ -53,12 +55,13 @@ def _arrays(trial):
 def test_trial_is_the_recorded_one(case, seed):
     controller, config = CASES[case]
     trial = simulate(dbs_scene(), dbs_path("A"), controller(), config(), rng=np.random.default_rng(int(seed)))
+    exact = SAME_PLATFORM and case not in ROUNDED
     for name, value in _arrays(trial).items():
         expected = GOLDEN[f"{case}/{seed}/{name}"]
         assert value.shape == expected.shape, name
-        if value.dtype.kind == "f" and not SAME_PLATFORM:
+        if value.dtype.kind == "f" and not exact:
             np.testing.assert_allclose(value, expected, rtol=1e-9, atol=1e-9, err_msg=name)
-        elif name == "metrics" and not SAME_PLATFORM:
+        elif name == "metrics" and not exact:
             continue  # float reprs: covered by the arrays to 1e-9
         else:
             assert np.array_equal(value, expected, equal_nan=value.dtype.kind == "f"), name

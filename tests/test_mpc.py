@@ -160,3 +160,72 @@ def test_mpc_protocol_lost_estimate_and_bad_options():
             RecedingHorizonController(**kwargs)
     with pytest.raises(OptionsError, match="weights.position"):
         MPCWeights(position=-1.0)
+
+
+def _problem_functions(controller):
+    """The solver's NLP (x, p) -> (f, g) and its derivative functions, and a random point."""
+    solver = controller._solver
+    nlp = solver.oracle()
+    rng = np.random.default_rng(5)
+    x = rng.normal(scale=0.5, size=nlp.size1_in(0))
+    p = np.concatenate([[10.0, -3.0, 40.0], np.eye(3).ravel(), rng.normal(scale=0.3, size=nlp.size1_in(1) - 12)])
+    return solver, nlp, x, p
+
+
+@pytest.mark.parametrize("scene", [None, "dbs"])
+def test_reverse_constraint_jacobian_is_the_forward_one(scene):
+    """The solver's constraint Jacobian (one reverse sweep per row) against CasADi's forward-mode
+    Jacobian of the same constraints and against central differences of them."""
+    import casadi as ca
+
+    controller = RecedingHorizonController(scene=dbs_scene() if scene else None, needle=Needle())
+    solver, nlp, x, p = _problem_functions(controller)
+    xs, ps = nlp.sx_in()
+    g = nlp.call([xs, ps])[1]
+    forward = ca.Function("forward", [xs, ps], [ca.jacobian(g, xs)])
+    f_val, grad_f, g_val, jac_g = solver.get_function("nlp_jac_fg")(x, p)
+    reference = forward(x, p)
+    assert jac_g.sparsity() == reference.sparsity()
+    np.testing.assert_allclose(np.array(jac_g), np.array(reference), rtol=1e-12, atol=1e-12)
+    h = 1e-6
+    columns = [(np.array(nlp(x + h * e, p)[1]) - np.array(nlp(x - h * e, p)[1])).ravel() / (2 * h) for e in np.eye(x.size)]
+    np.testing.assert_allclose(np.array(jac_g), np.column_stack(columns), rtol=1e-5, atol=1e-5)
+    f_ref, g_ref = nlp(x, p)
+    assert float(f_val) == float(f_ref) and np.array_equal(np.array(g_val), np.array(g_ref))
+
+
+def test_gauss_newton_hessian_is_symmetric_and_convex():
+    """The mirrored upper triangle of 2 J^T J: exactly symmetric, positive semi-definite, and the
+    exact Hessian of the cost along the slack variables (whose residuals are linear)."""
+    controller = RecedingHorizonController(scene=dbs_scene(), needle=Needle())
+    solver, nlp, x, p = _problem_functions(controller)
+    lam_g = np.zeros(nlp.size1_out(1))
+    hessian = np.array(solver.get_function("nlp_hess_l")(x, p, 1.0, lam_g))
+    assert np.array_equal(hessian, hessian.T)
+    assert np.min(np.linalg.eigvalsh(hessian)) > -1e-9 * np.max(np.abs(hessian))
+    n = controller.horizon
+    np.testing.assert_allclose(np.diag(hessian)[2 * n :], 2.0 * controller.weights.slack, rtol=1e-12)
+
+
+def test_bound_solver_calls_give_the_dictionary_calls_solutions():
+    """A controller steps through numpy buffers bound to the solver once; the same solver called
+    with a dictionary of arguments gives the same numbers, and the controller pickles (the
+    binding is rebuilt)."""
+    import pickle
+
+    scene, path = dbs_scene(), dbs_path("A")
+    controller = RecedingHorizonController(scene=scene, needle=Needle())
+    original = controller._solver
+    trial = simulate(scene, path, controller, rng=np.random.default_rng(2))
+    bound = controller._bound
+    assert bound is not None and controller.solves == trial.metrics.steps
+    arguments = {name: value.copy() for name, value in bound.inputs.items()}
+    last = {name: value.copy() for name, value in bound.outputs.items()}
+    again = original(**arguments)
+    for name in ("x", "g", "lam_x", "lam_g"):
+        assert np.array_equal(np.array(again[name]).ravel(), last[name]), name
+    clone = pickle.loads(pickle.dumps(controller))
+    assert clone._bound is None
+    a = simulate(scene, path, controller, rng=np.random.default_rng(3))
+    b = simulate(scene, path, clone, rng=np.random.default_rng(3))
+    assert np.array_equal(a.commands, b.commands) and a.command_status == b.command_status
