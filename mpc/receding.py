@@ -204,6 +204,59 @@ def _reverse_jacobian(expr: Any, x: Any) -> Any:
     return ca.project(rows, ca.jacobian_sparsity(expr, x))
 
 
+class _ReferenceTable:
+    """A reference path's chords and segment frames, computed once per :meth:`reset`, so that each
+    step's reference (the nearest point and the exact arc frames ``ds`` apart beyond it) costs a
+    few vectorised operations instead of :meth:`Path.nearest` and :meth:`Path.frames_at` (a third
+    of a compiled step). The same geometry: the nearest point on the chords between poses, and the
+    arc of segment ``i`` from pose ``i``, whose end point and tangent are
+    ``p_i + forward e0_i + sideways e1_i`` and ``cos(phi) e0_i + sin(phi) e1_i`` with ``e0_i`` the
+    pose's tangent and ``e1_i`` its bending direction after the segment's bevel rotation (rounded
+    differently from the quaternion route: 1e-15 mm)."""
+
+    def __init__(self, path: Path) -> None:
+        positions = path.positions
+        self.starts = positions[:-1]
+        self.chords = np.diff(positions, axis=0)
+        self.chord_squares = np.einsum("nk,nk->n", self.chords, self.chords)
+        self.arc_lengths = path.arc_lengths
+        self.segment_lengths = path.segment_lengths
+        self.curvatures = path.curvatures
+        self.length = path.length
+        self.end_position, self.end_tangent = path.end.position, path.end.tangent
+        theta = np.array([t.theta for t in path.triplets()])
+        frames = quat_to_matrix(path.quaternions[:-1])  # (N-1, 3, 3): columns = body axes
+        self.tangents = frames[:, :, 0]
+        self.bending = np.cos(theta)[:, None] * frames[:, :, 1] + np.sin(theta)[:, None] * frames[:, :, 2]
+
+    def nearest_arc_length(self, point: np.ndarray) -> float:
+        """Arc length (mm) of the point of the chords nearest to ``point`` (3,)."""
+        rel = point - self.starts
+        t = np.minimum(np.maximum(np.einsum("nk,nk->n", rel, self.chords) / self.chord_squares, 0.0), 1.0)
+        offset = rel - t[:, None] * self.chords
+        i = int(np.argmin(np.einsum("nk,nk->n", offset, offset)))
+        return float(self.arc_lengths[i] + t[i] * self.segment_lengths[i])
+
+    def frames_at(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points (M, 3) and unit tangents (M, 3) of the path at arc lengths ``depth`` (M,) > 0, mm,
+        clamped to the path's length."""
+        s = np.minimum(depth, self.length)  # depths are positive (s0 >= 0, ds > 0)
+        i = np.minimum(np.searchsorted(self.arc_lengths, s, side="right") - 1, len(self.curvatures) - 1)
+        along = s - self.arc_lengths[i]
+        phi = self.curvatures[i] * along
+        # the in-plane arc end: sin(phi) / kappa ahead, 2 sin^2(phi / 2) / kappa sideways (no
+        # cancellation for small phi); a straight stretch (phi = 0) goes straight ahead
+        straight = phi == 0.0
+        ratio = along / np.where(straight, 1.0, phi)
+        half, sin_phi = np.sin(0.5 * phi), np.sin(phi)
+        forward = np.where(straight, along, sin_phi * ratio)
+        sideways = 2.0 * half * half * ratio
+        e0, e1 = self.tangents[i], self.bending[i]
+        points = self.starts[i] + forward[:, None] * e0 + sideways[:, None] * e1
+        tangents = np.cos(phi)[:, None] * e0 + sin_phi[:, None] * e1
+        return points, tangents
+
+
 class _BoundSolver:
     """An ``nlpsol`` called through CasADi's :class:`FunctionBuffer`: its inputs and outputs are
     numpy arrays bound once, so a solve costs no dictionary, ``DM`` or array conversions (about a
@@ -474,6 +527,7 @@ class RecedingHorizonController(NeedleSteering):
                 f"{plan_or_path.scene.name!r} ({plan_or_path.scene.anatomy_digest[:12]})"
             )
         self._path = self._adopt(plan_or_path, 0.5)
+        self._table = _ReferenceTable(self._path)
         self._x = np.zeros(self._n_x)
         self._lam_x = np.zeros(self._n_x)
         self._lam_g = np.zeros(self._lbg.size)
@@ -482,20 +536,19 @@ class RecedingHorizonController(NeedleSteering):
         self.solves = self.fallbacks = self.inexact = 0
 
     def _reference(self, position: np.ndarray) -> tuple[np.ndarray, ...]:
-        path, n, ds = self._path, self.horizon, self.step_length
-        s0 = path.nearest(position).arc_length
+        n, ds, table = self.horizon, self.step_length, self._table
+        s0 = table.nearest_arc_length(position)
         depth = s0 + ds * np.arange(1, n + 1)
-        points, quats, _ = path.frames_at(depth)
-        tangents = quat_to_matrix(quats)[:, :, 0]
-        end = path.end
-        beyond = depth > path.length
-        points[beyond] = end.position + np.outer(depth[beyond] - path.length, end.tangent)  # straight extension
-        w_pos = np.where(depth <= path.length + 0.5 * ds, 1.0, 0.0)
+        points, tangents = table.frames_at(depth)
+        beyond = depth > table.length
+        if beyond[-1]:  # straight extension past the target
+            points[beyond] = table.end_position + np.outer(depth[beyond] - table.length, table.end_tangent)
+        w_pos = np.where(depth <= table.length + 0.5 * ds, 1.0, 0.0)
         w_term = np.zeros(n)
-        reach = np.flatnonzero(depth >= path.length - 0.5 * ds)
+        reach = np.flatnonzero(depth >= table.length - 0.5 * ds)
         if reach.size:
             w_term[reach[0]] = 1.0
-        return points, tangents, w_pos, w_term, end.position, end.tangent
+        return points, tangents, w_pos, w_term, table.end_position, table.end_tangent
 
     def _usable(self, x: np.ndarray, g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray, tolerance: float = 1e-4) -> bool:
         """Whether an unconverged iterate is finite and feasible (bounds and constraints)."""

@@ -229,3 +229,27 @@ def test_bound_solver_calls_give_the_dictionary_calls_solutions():
     a = simulate(scene, path, controller, rng=np.random.default_rng(3))
     b = simulate(scene, path, clone, rng=np.random.default_rng(3))
     assert np.array_equal(a.commands, b.commands) and a.command_status == b.command_status
+
+
+def test_reference_table_is_the_paths_geometry():
+    """The controller's per-reset table gives Path.nearest's arc length and Path.frames_at's points
+    and tangents (to rounding) at estimates around the path, beyond its end included."""
+    from mpc.receding import _ReferenceTable
+    from needle_opt.model.rotations import quat_to_matrix
+
+    controller = RecedingHorizonController(needle=Needle())
+    controller.reset(dbs_path("B"))
+    path = controller._path
+    table = _ReferenceTable(path)
+    rng = np.random.default_rng(11)
+    for s in rng.uniform(-2.0, path.length + 3.0, 40):
+        point = path.point_at(s).position + rng.normal(scale=1.5, size=3)
+        s0 = table.nearest_arc_length(point)
+        assert abs(s0 - path.nearest(point).arc_length) < 1e-9
+        depth = s0 + np.arange(1, 11, dtype=float)
+        points, tangents = table.frames_at(depth)
+        ref_points, ref_quats, _ = path.frames_at(depth)
+        np.testing.assert_allclose(points, ref_points, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(tangents, quat_to_matrix(ref_quats)[:, :, 0], rtol=0, atol=1e-12)
+    refs = controller._reference(path.end.position)
+    np.testing.assert_allclose(refs[0][-1], path.end.position + 10.0 * path.end.tangent, atol=1e-9)  # straight on past the end
