@@ -135,7 +135,9 @@ def trial_arrays(trial) -> dict[str, np.ndarray]:
     out = {n: np.asarray(getattr(trial, n)) for n in names}
     out["command_status"] = np.array(trial.command_status)
     metrics = {k: v for k, v in trial.metrics.as_dict().items() if "seconds" not in k}
-    out["metrics"] = np.array([repr(sorted(metrics.items()))])
+    numbers = {k: v for k, v in metrics.items() if isinstance(v, float)}
+    out["metrics"] = np.array([repr(sorted((k, v) for k, v in metrics.items() if k not in numbers))])
+    out["metric_values"] = np.array([numbers[k] for k in sorted(numbers)])  # compared as numbers
     return out
 
 
@@ -344,6 +346,26 @@ def main() -> None:
             compare_resmooth(sides, scratch, args.resmooth_scenes, 3)
 
 
+#: Compile of the MPC's C code measured by :func:`_mpc` (wall s, CPU s of the compiler processes).
+_COMPILE: dict[str, float] = {}
+
+
+def _mpc(side: Side):
+    """The default receding-horizon controller on the DBS scene; one that compiles its C code in the
+    background is waited for, so every timed step runs the code that a long run uses."""
+    controller = side["mpc"].RecedingHorizonController(scene=side["needle_opt"].dbs_scene())
+    if hasattr(controller, "wait_for_compiled"):
+        controller.reset(side["paths"].dbs_path("A"))  # adopts the plan's needle: builds the problem
+        t0, c0 = time.perf_counter(), os.times()
+        compiling = controller._compiling is not None and not controller.compiled
+        controller.wait_for_compiled()
+        if compiling:
+            c1 = os.times()
+            _COMPILE["wall"] = time.perf_counter() - t0
+            _COMPILE["cpu"] = c1.children_user + c1.children_system - c0.children_user - c0.children_system
+    return controller
+
+
 def trials(sides: list[Side], current: Side, args) -> None:
     seeds = list(range(args.trials))
     print(f"CPU time per trial on dbs path A, seeds 0..{args.trials - 1}, medians (baseline {args.baseline}):")
@@ -352,17 +374,15 @@ def trials(sides: list[Side], current: Side, args) -> None:
     compare_trials("look-ahead L=6, plain EKF", sides, lambda s: s["mpc"].LookAheadController(lookahead=6.0),
                    lambda s: s["simulate"].SimConfig(adaptive=False), seeds)
     if args.mpc_trials > 0:
-        b, c = compare_trials("receding-horizon MPC, default loop", sides, lambda s: s["mpc"].RecedingHorizonController(scene=s["needle_opt"].dbs_scene()),
-                              lambda s: s["simulate"].SimConfig(), seeds[: args.mpc_trials])
+        b, c = compare_trials("receding-horizon MPC, default loop", sides, _mpc, lambda s: s["simulate"].SimConfig(), seeds[: args.mpc_trials])
         mb, mc = statistics.median(b[2]), statistics.median(c[2])
         print(f"{'MPC step (median CPU inside trials)':38s} baseline {mb * 1e3:8.2f} ms  current {mc * 1e3:8.2f} ms  ratio {mb / mc:6.2f}x")
         with current.active():
-            compiled = current["mpc._codegen"].compile_seconds
-            built = current["mpc"].RecedingHorizonController(scene=current["needle_opt"].dbs_scene(), needle=current["needle_opt"].Needle())
+            built = _mpc(current)
         if not built.compiled:
             print("MPC codegen: off (no C compiler or NEEDLE_OPT_MPC_CODEGEN=0); the symbolic solver ran")
-        elif compiled:
-            print("MPC codegen: compiled once in this run, " + ", ".join(f"{v:.1f} s wall" for v in compiled.values()))
+        elif _COMPILE:
+            print(f"MPC codegen: compiled once in this run, {_COMPILE['wall']:.1f} s wall, {_COMPILE['cpu']:.1f} s CPU of the compiler")
         else:
             print("MPC codegen: loaded from the cache (compiled by an earlier run; --fresh-compile measures it)")
     if args.odds_trials > 0:

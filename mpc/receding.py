@@ -73,7 +73,7 @@ from needle_opt.plan import Plan
 from needle_opt.model.rotations import quat_to_matrix
 from needle_opt.world.scene import Scene
 
-from ._codegen import compiled_nlpsol
+from ._codegen import compile_in_background
 from .base import NeedleSteering, check_estimate, check_gain, position_sigma, steer
 
 __all__ = ["MPCWeights", "RecedingHorizonController"]
@@ -160,11 +160,13 @@ class RecedingHorizonOptions:
         (default: ``"linearized"`` when the scene has label-map or mesh obstacles, else ``"exact"``).
     codegen : bool
         Evaluate the problem's functions from compiled C (:mod:`mpc._codegen`: generated from the
-        same expressions, compiled once per problem and cached on disk by content; the same
-        solutions to rounding). Off by default: the first compile of a scene takes about a
-        minute, which pays off over many trials on one anatomy (the controller study turns it
-        on), not for a few. Falls back to CasADi's symbolic evaluation, with one log line, when
-        no C compiler is available or the environment sets ``NEEDLE_OPT_MPC_CODEGEN=0``.
+        same expressions, compiled once per problem and installation and cached on disk by
+        content; the same numbers bit for bit, checked when the library is loaded). The first
+        compile of a problem (about 15 s of CPU) runs in a background process while the
+        controller solves with CasADi's symbolic functions, and it switches to the compiled ones
+        between two steps once they are ready (:meth:`RecedingHorizonController.wait_for_compiled`
+        waits for them). Falls back to the symbolic evaluation, with one log line, when no C
+        compiler is available or the environment sets ``NEEDLE_OPT_MPC_CODEGEN=0``.
     """
 
     horizon: int = 10
@@ -177,7 +179,7 @@ class RecedingHorizonOptions:
     lost_position_sigma: float = 5.0
     one_way_rotation: bool = True
     clearance_model: str = "auto"
-    codegen: bool = False
+    codegen: bool = True
 
     def __post_init__(self) -> None:
         as_int("horizon", self.horizon, OptionsError, low=1, high=200)
@@ -307,6 +309,8 @@ class RecedingHorizonController(NeedleSteering):
         Wall time of the last solve, s.
     last_iterations : int
         SQP (or IPOPT) iterations of the last solve.
+    compiled : bool
+        Whether the solver runs compiled C now (see ``codegen``).
     """
 
     builds = 0
@@ -474,12 +478,15 @@ class RecedingHorizonController(NeedleSteering):
                 "calc_lam_p": False,
             }
         self._solver = ca.nlpsol("needle_mpc", self.solver, problem, options)
-        #: Whether the solver runs compiled C (False: CasADi's symbolic evaluation).
+        #: Whether the solver runs compiled C (False: CasADi's symbolic evaluation, the same numbers).
         self.compiled = False
+        self._bound: _BoundSolver | None = None  # bound on the first solve (and again after a swap or unpickling)
+        self._compiling = None
         if self.options.codegen:
-            compiled = compiled_nlpsol("needle_mpc", self.solver, self._solver, options, tuple(k for k in ("hess_lag", "jac_fg") if k in options))
-            if compiled is not None:
-                self._solver, self.compiled = compiled, True
+            externals = tuple(k for k in ("hess_lag", "jac_fg") if k in options)
+            self._compiling = compile_in_background("needle_mpc", self.solver, self._solver, options, externals)
+            if self._compiling is not None:
+                self._adopt_compiled()  # a cached library is used at once
         self._n_x = x.shape[0]
         self._block = block
         self._lbg = np.array(lbg)
@@ -493,12 +500,29 @@ class RecedingHorizonController(NeedleSteering):
         # circle at (1, 0) would make the active constraint gradients parallel (SQP stalls)
         self._lbx = np.concatenate([np.full(2 * n, -np.inf), np.zeros(n)])
         self._ubx = np.full(3 * n, np.inf)
-        self._bound: _BoundSolver | None = None  # bound on the first solve (and again after unpickling)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_bound"] = None  # a FunctionBuffer cannot be pickled; rebound on the next solve
+        state["_compiling"] = None  # nor a child process: a copy keeps the solver it was pickled with
         return state
+
+    def _adopt_compiled(self) -> None:
+        """Switch to the compiled solver if its background compile has finished (it gives the same
+        numbers as the symbolic one, so a switch between two steps changes no result)."""
+        solver = self._compiling.poll()
+        if self._compiling.finished:
+            self._compiling = None
+        if solver is not None:
+            self._solver, self.compiled, self._bound = solver, True, None
+
+    def wait_for_compiled(self, timeout: float | None = None) -> bool:
+        """Wait (at most ``timeout`` s) for a background compile of the problem's C code to finish
+        and switch to it; whether the controller now runs compiled code."""
+        if self._compiling is not None:
+            self._compiling.wait(timeout)
+            self._adopt_compiled()
+        return self.compiled
 
     def _bind(self) -> _BoundSolver:
         bound = _BoundSolver(self._solver)
@@ -589,6 +613,8 @@ class RecedingHorizonController(NeedleSteering):
         sigma = position_sigma(estimate)
         if sigma is not None and sigma > self.lost_position_sigma:  # estimate_is_lost, computed once
             return Command(0.0, 0.0, 0.0, LOST)
+        if self._compiling is not None:
+            self._adopt_compiled()
         n = self.horizon
         refs, tangents, w_pos, w_term, target, end_tangent = self._reference(estimate.position)
         rot = quat_to_matrix(estimate.quaternion)

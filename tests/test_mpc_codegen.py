@@ -1,5 +1,6 @@
-"""The MPC's compiled C functions: cached by content, the same solutions as the symbolic solver,
-and a symbolic fallback when codegen is off or impossible."""
+"""The MPC's compiled C functions: cached by content, the same numbers as the symbolic solver (bit
+for bit, checked at load), compiled in a background process that outlives its parent, and a
+symbolic fallback when codegen is off or impossible."""
 
 import logging
 import shutil
@@ -10,7 +11,7 @@ import pytest
 
 import mpc
 from mpc import _codegen
-from needle_opt import Needle, dbs_scene
+from needle_opt import Needle, Pose, dbs_scene
 from needle_opt.errors import OptionsError
 from needle_opt.loop.simulate import SimConfig, simulate
 from needle_opt.reference_paths import dbs_path
@@ -42,7 +43,7 @@ def test_compiled_once_and_same_solution(tmp_path, monkeypatch):
     for p in (0.3, 1.0, 1.7):
         args = {"x0": [0.5, 0.5], "p": p, "lbg": -10.0, "ubg": 1.5}
         a, b, c = (np.array(s(**args)["x"]).ravel() for s in (symbolic, compiled, again))
-        np.testing.assert_allclose(b, a, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(b, a)  # no fused multiply-adds: the virtual machine's rounding
         np.testing.assert_array_equal(b, c)
 
 
@@ -72,20 +73,84 @@ def test_codegen_option_must_be_a_bool():
 
 @pytest.mark.slow
 @needs_cc
-def test_closed_loop_same_to_1e9(monkeypatch):
-    """A whole MPC trial with the compiled functions against the symbolic ones (the first run on a
-    machine compiles the problem: about a minute)."""
+def test_closed_loop_same_bit_for_bit(monkeypatch):
+    """A whole MPC trial on the DBS scene with the compiled functions against the symbolic ones (the
+    first run on a machine compiles the problem: about 15 s of CPU)."""
     monkeypatch.setenv("NEEDLE_OPT_MPC_CODEGEN", "1")
     runs = []
     for codegen in (False, True):
-        controller = mpc.RecedingHorizonController(scene=dbs_scene(), codegen=codegen)
+        controller = mpc.RecedingHorizonController(scene=dbs_scene(), needle=Needle(), codegen=codegen)
+        assert controller.wait_for_compiled() is codegen
         trial = simulate(dbs_scene(), dbs_path("A"), controller, SimConfig(), rng=np.random.default_rng(7))
-        assert controller.compiled is codegen
         runs.append(trial)
     a, b = runs
     assert a.command_status == b.command_status
-    np.testing.assert_allclose(b.commands, a.commands, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(b.true_poses, a.true_poses, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(b.commands, a.commands)
+    np.testing.assert_array_equal(b.true_poses, a.true_poses)
+
+
+def test_the_arithmetic_check_sees_a_different_function():
+    """The load-time check compares every problem function bit for bit: a solver of another problem
+    fails it, the same problem passes."""
+    symbolic, options = _tiny_solver()
+    x = ca.SX.sym("x", 2)
+    p = ca.SX.sym("p")
+    other = ca.nlpsol("tiny", "sqpmethod", {"x": x, "p": p, "f": (x[0] - p) ** 2 + 10 * (x[1] - x[0] ** 2) ** 2 + 1e-15 * x[0], "g": x[0] + x[1]}, options)
+    assert _codegen.same_arithmetic(symbolic, _tiny_solver()[0])
+    assert not _codegen.same_arithmetic(symbolic, other)
+
+
+@needs_cc
+def test_background_compile_switches_between_steps_without_changing_a_number(tmp_path, monkeypatch):
+    """On an empty cache the controller starts symbolic while a child process compiles; after the
+    switch (between two steps) every command is the one the symbolic solver gives, and a second
+    controller of the same problem loads the library at once."""
+    monkeypatch.setenv("NEEDLE_OPT_CACHE", str(tmp_path))
+    monkeypatch.setenv("NEEDLE_OPT_MPC_CODEGEN", "1")
+    scene, path = dbs_scene(), dbs_path("A")
+    settings = {"horizon": 3, "needle": Needle()}
+    background = mpc.RecedingHorizonController(**settings)  # no obstacles: a small problem, a quick compile
+    symbolic = mpc.RecedingHorizonController(codegen=False, **settings)
+    assert background.compiled is False and background._compiling is not None
+    trial = simulate(scene, path, symbolic, SimConfig(), rng=np.random.default_rng(1))
+    estimates = [Pose(p, q) for p, q in zip(trial.estimated_poses[:, :3], trial.estimated_poses[:, 3:])][:-1]
+    for controller in (background, symbolic):
+        controller.reset(path)
+    commands = {id(background): [], id(symbolic): []}
+    for k, estimate in enumerate(estimates):
+        if k == len(estimates) // 2:
+            assert background.wait_for_compiled(timeout=300) is True
+        for controller in (background, symbolic):
+            commands[id(controller)].append(tuple(controller.step(estimate, 0.0)))
+    assert background.compiled
+    assert commands[id(background)] == commands[id(symbolic)]
+    assert mpc.RecedingHorizonController(**settings).compiled is True
+    assert not [p for p in (tmp_path / "casadi").iterdir() if p.is_dir()]  # the scratch folder is gone
+
+
+@needs_cc
+def test_background_compile_outlives_its_process(tmp_path):
+    """A process that starts the compile and exits at once still leaves the library in the cache."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "import casadi as ca\n"
+        "from mpc import _codegen\n"
+        "x = ca.SX.sym('x', 2); p = ca.SX.sym('p')\n"
+        "o = {'print_time': False, 'print_header': False, 'print_iteration': False, 'print_status': False, 'qpsol': 'qrqp',"
+        " 'qpsol_options': {'print_iter': False, 'print_header': False, 'error_on_fail': False}}\n"
+        "s = ca.nlpsol('tiny', 'sqpmethod', {'x': x, 'p': p, 'f': (x[0] - p) ** 2 + x[1] ** 2, 'g': x[0] + x[1]}, o)\n"
+        "assert _codegen.compile_in_background('tiny', 'sqpmethod', s, o) is not None\n"
+    )
+    env = dict(os.environ, NEEDLE_OPT_CACHE=str(tmp_path), NEEDLE_OPT_MPC_CODEGEN="1")
+    subprocess.run([sys.executable, "-c", script], env=env, check=True, timeout=120)
+    deadline = time.monotonic() + 120
+    while not list((tmp_path / "casadi").glob("tiny-*.so")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert len(list((tmp_path / "casadi").glob("tiny-*.so"))) == 1
 
 
 @needs_cc
