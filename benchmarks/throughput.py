@@ -357,9 +357,8 @@ def _mpc(side: Side):
     if hasattr(controller, "wait_for_compiled"):
         controller.reset(side["paths"].dbs_path("A"))  # adopts the plan's needle: builds the problem
         t0, c0 = time.perf_counter(), os.times()
-        compiling = controller._compiling is not None and not controller.compiled
-        controller.wait_for_compiled()
-        if compiling:
+        cached = controller.compiled
+        if controller.wait_for_compiled() and not cached:
             c1 = os.times()
             _COMPILE["wall"] = time.perf_counter() - t0
             _COMPILE["cpu"] = c1.children_user + c1.children_system - c0.children_user - c0.children_system

@@ -355,7 +355,7 @@ def _controller(name: str):
     from needle_opt import dbs_scene
 
     if name == "MPC":
-        return RecedingHorizonController(scene=dbs_scene(), codegen=True)  # thousands of trials on one anatomy: compile once
+        return RecedingHorizonController(scene=dbs_scene())
     return LookAheadController(lookahead=float(name.split("=")[1]))
 
 
@@ -371,7 +371,7 @@ def _controller_for(name: str, plan, scene_name: str = "dbs"):
     if key not in _SCENE_CONTROLLERS:
         from mpc import RecedingHorizonController
 
-        _SCENE_CONTROLLERS[key] = RecedingHorizonController(scene=plan.scene, codegen=True)
+        _SCENE_CONTROLLERS[key] = RecedingHorizonController(scene=plan.scene)
     return _SCENE_CONTROLLERS[key]
 
 
