@@ -54,6 +54,7 @@ solve (infeasible, diverged, non-finite) falls back to the shifted previous plan
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field, fields, replace
@@ -228,8 +229,10 @@ class _ReferenceTable:
         self.end_position, self.end_tangent = path.end.position, path.end.tangent
         theta = np.array([t.theta for t in path.triplets()])
         frames = quat_to_matrix(path.quaternions[:-1])  # (N-1, 3, 3): columns = body axes
-        self.tangents = frames[:, :, 0]
-        self.bending = np.cos(theta)[:, None] * frames[:, :, 1] + np.sin(theta)[:, None] * frames[:, :, 2]
+        bending = np.cos(theta)[:, None] * frames[:, :, 1] + np.sin(theta)[:, None] * frames[:, :, 2]
+        #: per segment: start (3), tangent e0 (3), bending direction e1 (3), curvature, mm and 1/mm
+        self.segments = np.column_stack([self.starts, frames[:, :, 0], bending, self.curvatures])
+        self._kernels: dict[int, _BoundSolver] = {}  # the bound arc-frame function, by point count
 
     def nearest_arc_length(self, point: np.ndarray) -> float:
         """Arc length (mm) of the point of the chords nearest to ``point`` (3,)."""
@@ -244,25 +247,45 @@ class _ReferenceTable:
         clamped to the path's length."""
         s = np.minimum(depth, self.length)  # depths are positive (s0 >= 0, ds > 0)
         i = np.minimum(np.searchsorted(self.arc_lengths, s, side="right") - 1, len(self.curvatures) - 1)
-        along = s - self.arc_lengths[i]
-        phi = self.curvatures[i] * along
+        kernel = self._kernels.get(len(s))
+        if kernel is None:
+            kernel = self._kernels[len(s)] = _BoundSolver(_arc_frames(len(s)))
+        np.take(self.segments, i, axis=0, out=kernel.inputs["segments"].reshape(len(s), -1))
+        np.subtract(s, self.arc_lengths[i], out=kernel.inputs["along"])
+        kernel.evaluate()
+        return kernel.outputs["points"].reshape(-1, 3).copy(), kernel.outputs["tangents"].reshape(-1, 3).copy()
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_kernels": {}}  # bound buffers are rebuilt after unpickling
+
+
+@functools.lru_cache(maxsize=None)
+def _arc_frames(count: int) -> Any:
+    """CasADi function (segments (10, M), along (M,)) -> (points (3, M), tangents (3, M)): the end
+    points and tangents of ``M`` arcs, each given by its start, start tangent ``e0``, bending
+    direction ``e1`` and curvature (a column of ``segments``) and its length ``along``. Evaluated by
+    CasADi's virtual machine in one call (a few microseconds) instead of some thirty numpy calls."""
+    segments, along = ca.SX.sym("segments", 10, count), ca.SX.sym("along", count)
+    points, tangents = [], []
+    for k in range(count):
+        start, e0, e1, kappa = segments[0:3, k], segments[3:6, k], segments[6:9, k], segments[9, k]
+        phi = kappa * along[k]
         # the in-plane arc end: sin(phi) / kappa ahead, 2 sin^2(phi / 2) / kappa sideways (no
         # cancellation for small phi); a straight stretch (phi = 0) goes straight ahead
-        straight = phi == 0.0
-        ratio = along / np.where(straight, 1.0, phi)
-        half, sin_phi = np.sin(0.5 * phi), np.sin(phi)
-        forward = np.where(straight, along, sin_phi * ratio)
-        sideways = 2.0 * half * half * ratio
-        e0, e1 = self.tangents[i], self.bending[i]
-        points = self.starts[i] + forward[:, None] * e0 + sideways[:, None] * e1
-        tangents = np.cos(phi)[:, None] * e0 + sin_phi[:, None] * e1
-        return points, tangents
+        straight = phi == 0
+        ratio = along[k] / ca.if_else(straight, 1.0, phi)
+        half = ca.sin(0.5 * phi)
+        forward = ca.if_else(straight, along[k], ca.sin(phi) * ratio)
+        points.append(start + forward * e0 + 2.0 * half * half * ratio * e1)
+        tangents.append(ca.cos(phi) * e0 + ca.sin(phi) * e1)
+    return ca.Function("mpc_arc_frames", [segments, along], [ca.horzcat(*points), ca.horzcat(*tangents)], ["segments", "along"], ["points", "tangents"])
 
 
 class _BoundSolver:
-    """An ``nlpsol`` called through CasADi's :class:`FunctionBuffer`: its inputs and outputs are
-    numpy arrays bound once, so a solve costs no dictionary, ``DM`` or array conversions (about a
-    tenth of a millisecond per step otherwise). The same function, so the same solutions bit for bit.
+    """A CasADi function (the ``nlpsol``, the arc-frame kernel) called through CasADi's
+    :class:`FunctionBuffer`: its inputs and outputs are numpy arrays bound once, so a call costs no
+    dictionary, ``DM`` or array conversions (about a tenth of a millisecond per solve otherwise).
+    The same function, so the same numbers bit for bit.
 
     ``inputs`` and ``outputs`` map the solver's argument names (``x0``, ``p``, ``lbg``, ...; ``x``,
     ``g``, ``lam_x``, ...) to the bound arrays: write the inputs in place, read (and copy what must
@@ -277,6 +300,10 @@ class _BoundSolver:
             self._buffer.set_arg(i, memoryview(array))
         for i, array in enumerate(self.outputs.values()):
             self._buffer.set_res(i, memoryview(array))
+
+    def evaluate(self) -> None:
+        """Evaluate the function on the current inputs (into :attr:`outputs`)."""
+        self._evaluate()
 
     def solve(self) -> dict[str, Any]:
         """Solve with the current inputs; the solver's statistics (``success``, ``iter_count``, ...)."""
