@@ -509,11 +509,8 @@ class RecedingHorizonController(NeedleSteering):
         self.compiled = False
         self._bound: _BoundSolver | None = None  # bound on the first solve (and again after a swap or unpickling)
         self._compiling = None
-        if self.options.codegen:
-            externals = tuple(k for k in ("hess_lag", "jac_fg") if k in options)
-            self._compiling = compile_in_background("needle_mpc", self.solver, self._solver, options, externals)
-            if self._compiling is not None:
-                self._adopt_compiled()  # a cached library is used at once
+        self._solver_options = options
+        self._start_compile()
         self._n_x = x.shape[0]
         self._block = block
         self._lbg = np.array(lbg)
@@ -531,8 +528,25 @@ class RecedingHorizonController(NeedleSteering):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_bound"] = None  # a FunctionBuffer cannot be pickled; rebound on the next solve
-        state["_compiling"] = None  # nor a child process: a copy keeps the solver it was pickled with
+        state["_compiling"] = None  # nor a child process: a symbolic copy asks for the library again
+        if self.compiled:
+            state["_solver_options"] = None  # only needed to compile
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if getattr(self, "_solver_options", None) is not None and not self.compiled:
+            self._start_compile()  # a worker's copy: loads the library (or waits for it in the background)
+
+    def _start_compile(self) -> None:
+        """With ``codegen``: load the problem's compiled code from the cache, or start compiling it."""
+        if not self.options.codegen:
+            return
+        options = self._solver_options
+        externals = tuple(k for k in ("hess_lag", "jac_fg") if k in options)
+        self._compiling = compile_in_background("needle_mpc", self.solver, self._solver, options, externals)
+        if self._compiling is not None:
+            self._adopt_compiled()  # a cached library is used at once
 
     def _adopt_compiled(self) -> None:
         """Switch to the compiled solver if its background compile has finished (it gives the same

@@ -175,3 +175,20 @@ def test_concurrent_builders_compile_once(tmp_path, monkeypatch):
     for t in threads:
         t.join()
     assert len(calls) == 1 and all(r is not None for r in results)
+
+
+@needs_cc
+def test_a_pickled_copy_picks_up_the_compiled_code(tmp_path, monkeypatch):
+    """A controller pickled while its compile runs (as for a worker) asks for the library again when
+    unpickled and switches to it; a compiled controller pickles small (without the symbolic options)."""
+    import pickle
+
+    monkeypatch.setenv("NEEDLE_OPT_CACHE", str(tmp_path))
+    monkeypatch.setenv("NEEDLE_OPT_MPC_CODEGEN", "1")
+    controller = mpc.RecedingHorizonController(horizon=2, needle=Needle())
+    assert controller.compiled is False
+    copy = pickle.loads(pickle.dumps(controller))
+    assert copy.wait_for_compiled(timeout=300) is True
+    assert controller.wait_for_compiled(timeout=300) is True
+    compiled_copy = pickle.loads(pickle.dumps(controller))
+    assert compiled_copy.compiled and compiled_copy._solver_options is None
