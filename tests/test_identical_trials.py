@@ -5,6 +5,14 @@ adaptive loop and with the plain EKF, the receding-horizon MPC) run by the earli
 seeds (recorded by ``benchmarks/golden_trials.py``). Where the platform and the arithmetic
 fingerprint (:mod:`tests.arithmetic`) are those they were recorded with, the arrays must be equal bit
 for bit; elsewhere (another CPU makes numpy and OpenBLAS round differently: 1e-14 mm seen) to 1e-9.
+
+The MPC's trials are compared to 1e-9 everywhere: its constraint Jacobian is now taken by reverse
+sweeps (2.3 times fewer operations than CasADi's default forward ones) and its reference from a
+per-path table, which round differently: 2e-15 in a solution on the same inputs, 1e-13 mm over
+the recorded trial, with the same iterations, statuses and counts. (On other seeds the last two
+or three solves at the target, where the horizon runs past the path's end, can take another
+branch on such rounding, as they can on another CPU: 8 of 40 trials on paths A and B differed
+there, by up to 1.9 mm in the final pose.)
 """
 
 import platform
