@@ -84,7 +84,7 @@ def _exclusive(handle: Any) -> None:
 
 
 def _compile(compiler: str, source: str, folder: FilePath, library: FilePath) -> None:
-    log.warning("compiling the MPC problem's C code once (about 15 s of CPU, then cached in %s; NEEDLE_OPT_MPC_CODEGEN=0 skips it)", folder)
+    log.warning("compiling the MPC problem's C code once (about 12 s of CPU, then cached in %s; NEEDLE_OPT_MPC_CODEGEN=0 skips it)", folder)
     with tempfile.TemporaryDirectory(dir=folder) as scratch:
         c_file = FilePath(scratch) / f"{library.stem}.c"
         c_file.write_text(source)
@@ -294,7 +294,7 @@ def compile_in_background(name: str, plugin: str, solver: Any, options: dict[str
             scratch = FilePath(tempfile.mkdtemp(prefix=f"{library.stem}-", dir=library.parent))
             c_file = scratch / f"{library.stem}.c"
             c_file.write_text(source)
-            log.warning("compiling the MPC problem's C code once, in the background (about 15 s of CPU, then cached in %s); "
+            log.warning("compiling the MPC problem's C code once, in the background (about 12 s of CPU, then cached in %s); "
                         "until then it solves with CasADi's symbolic functions, which give the same numbers", library.parent)
             process = subprocess.Popen(
                 [sys.executable, "-c", _CHILD, compiler, str(c_file), str(library), str(library.with_suffix(".lock")), *COMPILE_FLAGS],

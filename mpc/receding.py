@@ -163,7 +163,7 @@ class RecedingHorizonOptions:
         Evaluate the problem's functions from compiled C (:mod:`mpc._codegen`: generated from the
         same expressions, compiled once per problem and installation and cached on disk by
         content; the same numbers bit for bit, checked when the library is loaded). The first
-        compile of a problem (about 15 s of CPU) runs in a background process while the
+        compile of a problem (about 12 s of CPU) runs in a background process while the
         controller solves with CasADi's symbolic functions, and it switches to the compiled ones
         between two steps once they are ready (:meth:`RecedingHorizonController.wait_for_compiled`
         waits for them). Falls back to the symbolic evaluation, with one log line, when no C

@@ -75,7 +75,7 @@ def test_codegen_option_must_be_a_bool():
 @needs_cc
 def test_closed_loop_same_bit_for_bit(monkeypatch):
     """A whole MPC trial on the DBS scene with the compiled functions against the symbolic ones (the
-    first run on a machine compiles the problem: about 15 s of CPU)."""
+    first run on a machine compiles the problem: about 12 s of CPU)."""
     monkeypatch.setenv("NEEDLE_OPT_MPC_CODEGEN", "1")
     runs = []
     for codegen in (False, True):
