@@ -192,3 +192,31 @@ def test_a_pickled_copy_picks_up_the_compiled_code(tmp_path, monkeypatch):
     assert controller.wait_for_compiled(timeout=300) is True
     compiled_copy = pickle.loads(pickle.dumps(controller))
     assert compiled_copy.compiled and compiled_copy._solver_options is None
+
+
+@needs_cc
+def test_background_compiles_of_concurrent_workers_install_one_library(tmp_path):
+    """Workers starting together on an empty cache each start a background compile of the same
+    problem: the children take turns on the lock, one compiles, every worker loads that library."""
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import casadi as ca\n"
+        "from mpc import _codegen\n"
+        "x = ca.SX.sym('x', 2); p = ca.SX.sym('p')\n"
+        "o = {'print_time': False, 'print_header': False, 'print_iteration': False, 'print_status': False, 'qpsol': 'qrqp',"
+        " 'qpsol_options': {'print_iter': False, 'print_header': False, 'error_on_fail': False}}\n"
+        "s = ca.nlpsol('tiny', 'sqpmethod', {'x': x, 'p': p, 'f': (x[0] - p) ** 2 + 3 * x[1] ** 2, 'g': x[0] + x[1]}, o)\n"
+        "job = _codegen.compile_in_background('tiny', 'sqpmethod', s, o)\n"
+        "again = _codegen.compile_in_background('tiny', 'sqpmethod', s, o)\n"
+        "assert len(_codegen._running) <= 1  # one child per problem in a process\n"
+        "assert job.wait(timeout=120) is not None and again.wait(timeout=120) is not None\n"
+    )
+    env = dict(os.environ, NEEDLE_OPT_CACHE=str(tmp_path), NEEDLE_OPT_MPC_CODEGEN="1")
+    workers = [subprocess.Popen([sys.executable, "-c", script], env=env) for _ in range(3)]
+    assert [w.wait(timeout=300) for w in workers] == [0, 0, 0]
+    folder = tmp_path / "casadi"
+    assert len(list(folder.glob("tiny-*.so"))) == 1
+    assert not [p for p in folder.iterdir() if p.is_dir()]  # every scratch folder removed
