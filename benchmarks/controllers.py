@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import fmt  # noqa: E402
 
 from mpc import LookAheadController, RecedingHorizonController  # noqa: E402
-from needle_opt import dbs_scene  # noqa: E402
+from needle_opt import Needle, dbs_scene  # noqa: E402
 from needle_opt.reference_paths import dbs_path  # noqa: E402
 from needle_opt.loop.simulate import simulate  # noqa: E402
 
@@ -32,8 +32,9 @@ def main() -> None:
     args = parser.parse_args()
     scene = dbs_scene()
     t0 = time.perf_counter()
-    mpc = RecedingHorizonController(scene=scene, horizon=args.horizon)
+    mpc = RecedingHorizonController(scene=scene, horizon=args.horizon, needle=Needle())
     build = time.perf_counter() - t0
+    mpc.wait_for_compiled()  # a first compile runs in the background: time the compiled steps
     controllers = {"look-ahead L=6": LookAheadController(lookahead=6.0), f"MPC N={args.horizon} (sqpmethod+qrqp)": mpc}
     iterations = []
     original = mpc.step
