@@ -22,6 +22,7 @@ from rrt.fixed_start import FixedStartOptions, FixedStartPlanner, merge_triplets
 
 from .judge_reference import _rhs
 from .planted_cases import planted_problem
+from .sweeps import sweep
 
 
 def _aimed(scene, target=None):
@@ -266,6 +267,7 @@ def test_planner_never_claims_infeasible_on_planted_problems():
 
 @pytest.mark.slow
 def test_planner_never_claims_infeasible_on_200_planted_problems():
-    cases = [("crowded", s) for s in range(100, 200)] + [("uniform", s) for s in range(100, 150)] + [("walls", s) for s in range(100, 150)]
+    """200 planted problems with NEEDLE_OPT_FULL_SWEEPS=1, an even 60 of them otherwise."""
+    cases = sweep([("crowded", s) for s in range(100, 200)] + [("uniform", s) for s in range(100, 150)] + [("walls", s) for s in range(100, 150)], 60)
     solved = _never_infeasible_onplanted(cases, (0.02, 1.0))
-    assert solved[1.0] >= 150
+    assert solved[1.0] >= 0.75 * len(cases)

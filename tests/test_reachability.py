@@ -17,6 +17,7 @@ from needle_opt.world.planted import crowded_scene, walls_scene
 from needle_opt.world.scene import Box, Sphere
 
 from .planted_cases import planted_problem
+from .sweeps import FULL_SWEEPS, sweep
 from rrt.reachability import _Trusted, _funnel_blocked, _funnel_flood, blocked_cells, prove_unreachable
 
 NEED, KMAX = 1.5, 1.0 / 25.0
@@ -41,7 +42,8 @@ def test_no_false_infeasible_on_15_planted_problems(kind):
 
 @pytest.mark.slow
 def test_no_false_infeasible_on_200_planted_problems():
-    _no_false_infeasible([("crowded", s) for s in range(100, 200)] + [("uniform", s) for s in range(100, 150)] + [("walls", s) for s in range(100, 150)])
+    """200 planted problems with NEEDLE_OPT_FULL_SWEEPS=1, an even 60 of them otherwise."""
+    _no_false_infeasible(sweep([("crowded", s) for s in range(100, 200)] + [("uniform", s) for s in range(100, 150)] + [("walls", s) for s in range(100, 150)], 60))
 
 
 def test_funnel_lemma_against_random_curves(rng):
@@ -186,8 +188,9 @@ def test_following_the_funnel_never_cuts_a_free_path():
 
 @pytest.mark.slow
 def test_following_the_funnel_never_cuts_a_free_path_200():
+    """200 hugged paths with NEEDLE_OPT_FULL_SWEEPS=1, the first 60 otherwise."""
     rng = np.random.default_rng(1000)
-    for _ in range(200):
+    for _ in range(200 if FULL_SWEEPS else 60):
         scene, start, end = _hugged_path(rng)
         assert _funnel_flood(scene, _Trusted(scene), start.position, start.tangent, end, NEED, KMAX, 0.06) is None
 
