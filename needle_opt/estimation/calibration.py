@@ -30,15 +30,23 @@ from needle_opt import _toml
 from needle_opt._files import parse_toml, read_text_file
 from needle_opt._validation import _fmt, as_float
 from needle_opt.errors import OptionsError
+from needle_opt.estimation.ekf import EKFOptions, NeedleEKF, PoseEstimate
 from needle_opt.estimation.grid_bank import CurvatureScaleBank
 from needle_opt.estimation.learning import AdaptiveOptions, NeedleEstimate, backlash, command_triple
+from needle_opt.estimation.model_bank import NeedleModelBank, _with_needle
 from needle_opt.model.kinematics import Pose
 from needle_opt.needle import Needle, check_needle
 
-__all__ = ["Calibration", "CalibratedScaleBank", "load_needle", "NEEDLE_FORMAT", "SCALE_BOUNDS"]
+__all__ = ["Calibration", "CalibratedModelBank", "CalibratedNeedleEKF", "CalibratedScaleBank", "load_needle", "LAG_EVIDENCE", "SCALE_EVIDENCE", "NEEDLE_FORMAT", "SCALE_BOUNDS"]
 
 NEEDLE_FORMAT = "needle-opt needle"
 NEEDLE_VERSION = 1
+#: A fitted calibration moves the loop off the nominal needle (a curvature scale of 1, no lag) only
+#: where its data show a difference, by a chi-square test with 1 dof (:meth:`Calibration.loop_prior`):
+#: the scale's statistic above the 5 % point, the lag's above the 1 % point (the lag's statistic is
+#: heavier-tailed than chi-square when there is no lag: on simulated insertions in nominal tissue
+#: 7.5 % of records passed the 5 % point 3.84, 2.5 % the 1 % point).
+SCALE_EVIDENCE, LAG_EVIDENCE = 3.841, 6.635
 #: The curvature scales a calibration may hold (a needle that bends 5x less or 3x more than modelled is another needle).
 SCALE_BOUNDS = (0.2, 3.0)
 
@@ -70,6 +78,12 @@ class Calibration:
         holds; well above it for a record the plant model cannot replay: a shift, process noise).
     rejected_frames : int
         Frames left out as spurious (beyond the gate).
+    lag_evidence : float or None
+        The data's evidence for a lag: twice the log likelihood ratio of the fit against the same
+        fit without a lag (0 when the fit puts the lag at 0; chi-square with 1 dof when there is no
+        lag). None when unknown (a calibration not made by :func:`~needle_opt.calibrate`).
+    curvature_scale_no_lag, curvature_scale_no_lag_sigma : float or None
+        The scale fitted with the lag held at 0, and its standard deviation (None when unknown).
     converged : bool
         The optimiser met its tolerance (False: the estimates are where it stopped, ``message`` says why).
     message : str
@@ -87,6 +101,9 @@ class Calibration:
     frames: int = 0
     residual_rms: float = math.nan
     rejected_frames: int = 0
+    lag_evidence: float | None = None
+    curvature_scale_no_lag: float | None = None
+    curvature_scale_no_lag_sigma: float | None = None
     converged: bool = True
     message: str = ""
 
@@ -108,6 +125,11 @@ class Calibration:
         if not isinstance(self.converged, bool):
             raise OptionsError(f"calibration converged must be a bool, got {_fmt(self.converged)}")
         object.__setattr__(self, "residual_rms", float(self.residual_rms))
+        for name in ("lag_evidence", "curvature_scale_no_lag", "curvature_scale_no_lag_sigma"):  # None: unknown
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, as_float(f"calibration {name}", getattr(self, name), OptionsError, nonnegative=True, high=1e9))
+        if (self.curvature_scale_no_lag is None) != (self.curvature_scale_no_lag_sigma is None):
+            raise OptionsError("calibration curvature_scale_no_lag and curvature_scale_no_lag_sigma go together: give both or neither")
 
     @property
     def covariance(self) -> np.ndarray:
@@ -115,6 +137,37 @@ class Calibration:
         a, b = max(self.curvature_scale_sigma, 1e-9), max(self.torsional_lag_sigma, 1e-9)
         c = self.correlation * a * b
         return np.array([[a * a, c], [c, b * b]])
+
+    def loop_prior(self) -> tuple[float, float, float, float]:
+        """``(scale, scale_sigma, lag, lag_sigma)`` the closed loop starts from (units 1 and rad).
+
+        A fitted calibration (one with :attr:`lag_evidence`) moves the loop off the nominal needle
+        only where its data show a difference, each by a chi-square test with 1 dof:
+
+        * the lag, when :attr:`lag_evidence` (twice the log likelihood ratio of a lag against
+          none) exceeds :data:`LAG_EVIDENCE` (1 %); otherwise the loop starts from the fit
+          without a lag (:attr:`curvature_scale_no_lag` with its sd, lag 0). Without a lag, noise
+          alone fits a few degrees of one, sometimes 15–20° with a Laplace sd of 5° (the lag sits
+          at the bound of the fit, where the backlash's kink makes its likelihood far from
+          Gaussian), and a needle steered with a spurious lag is steered worse than with none;
+        * the scale, when ``((scale - 1) / scale_sigma)²`` exceeds :data:`SCALE_EVIDENCE` (5 %;
+          its likelihood is close to Gaussian); otherwise 1, the lag then conditioned on it
+          (Gaussian, with the fit's correlation).
+
+        The standard deviations stay the calibration's (the learning model's prior). A
+        calibration without :attr:`lag_evidence` (written by hand) is taken as it is.
+        """
+        scale, scale_sigma = self.curvature_scale, self.curvature_scale_sigma
+        lag, lag_sigma = self.torsional_lag, self.torsional_lag_sigma
+        if self.lag_evidence is None:
+            return scale, scale_sigma, lag, lag_sigma
+        if self.lag_evidence <= LAG_EVIDENCE and self.curvature_scale_no_lag is not None:
+            scale, scale_sigma, lag = float(np.clip(self.curvature_scale_no_lag, *SCALE_BOUNDS)), self.curvature_scale_no_lag_sigma, 0.0
+        if scale_sigma > 0.0 and ((scale - 1.0) / scale_sigma) ** 2 <= SCALE_EVIDENCE:
+            if lag > 0.0:
+                lag = float(np.clip(lag + self.correlation * lag_sigma / scale_sigma * (1.0 - scale), 0.0, math.pi))
+            scale = 1.0
+        return scale, scale_sigma, lag, lag_sigma
 
     @property
     def effective_max_curvature(self) -> float:
@@ -160,7 +213,7 @@ class Calibration:
     # ------------------------------------------------------------------ files
     def to_dict(self) -> dict:
         """Plain data: the needle file's tables (``[needle]``, ``[calibration]``)."""
-        calibration = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "needle"}
+        calibration = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "needle" and getattr(self, f.name) is not None}
         return {"format": NEEDLE_FORMAT, "version": NEEDLE_VERSION, "units": "mm, rad, 1/mm", "needle": self.needle.to_dict(), "calibration": calibration}
 
     @classmethod
@@ -232,7 +285,7 @@ class CalibratedScaleBank(CurvatureScaleBank):
     """
 
     name = "calibrated scale bank"
-    kind = "calibrated"
+    kind = "calibrated-grid"
     summary = "the curvature-scale bank started from a calibration of the needle in the tissue (--needle FILE), the calibrated lag applied"
     grid_points = 9
     grid_width = 3.0  # standard deviations each side
@@ -290,4 +343,127 @@ class CalibratedScaleBank(CurvatureScaleBank):
         estimate = super().estimate
         object.__setattr__(estimate, "torsional_lag", self.lag)
         object.__setattr__(estimate, "roll_offset", self._offset)
+        return estimate
+
+
+# ---------------------------------------------------------------------------------------- the calibrated switch bank
+class CalibratedNeedleEKF(NeedleEKF):
+    """The plain pose EKF of a calibrated needle: a command of curvature ``κ`` bends ``scale * κ``
+    and the bevel turns through the backlash of half-width ``lag`` (the backlash of
+    :func:`~needle_opt.estimation.learning.backlash` before the arc, the take-up of a spinning step
+    after it, as :class:`~needle_opt.loop.plant.NeedlePlant` executes it). With ``scale = 1`` and
+    ``lag = 0`` it is :class:`~needle_opt.estimation.NeedleEKF` bit for bit.
+
+    Parameters
+    ----------
+    initial : Pose
+    options : EKFOptions
+    initial_covariance : array_like (6, 6), optional
+    needle : Needle
+        The nominal needle the commands refer to (its κmax decides which steps spin).
+    scale : float
+        True / nominal natural curvature.
+    lag : float
+        Backlash half-width, rad (>= 0).
+    """
+
+    def __init__(self, initial: Pose, options: EKFOptions | None, initial_covariance: Any, needle: Needle, scale: float, lag: float) -> None:
+        self.needle = check_needle(needle)
+        self.scale = as_float("scale", scale, OptionsError, low=SCALE_BOUNDS[0], high=SCALE_BOUNDS[1])
+        self.lag = as_float("lag", lag, OptionsError, low=0.0, high=math.pi)
+        self.roll_offset = 0.0
+        super().__init__(initial, options, initial_covariance)
+
+    def reset(self, pose: Pose, covariance: Any = None) -> PoseEstimate:
+        self.roll_offset = 0.0  # the shaft starts unwound, as the plant
+        return super().reset(pose, covariance)
+
+    def predict(self, command: Any, length: float | None = None, curvature: float | None = None) -> PoseEstimate:
+        """Propagate an executed command ``(theta, length, curvature)`` as the calibrated needle executes it."""
+        theta, length, curvature = command_triple(command if length is None and curvature is None else (command, length, curvature))
+        tip, offset = backlash(theta, self.roll_offset, self.lag)
+        super().predict(tip, length, self.scale * curvature)
+        if self.lag > 0.0 and length > 0.0 and curvature < self.needle.max_curvature * (1.0 - 1e-12):
+            super().predict(-self.lag - offset, 0.0, 0.0)  # the spin winds the shaft: the tip trails by the lag
+            offset = -self.lag
+        self.roll_offset = offset
+        return self.estimate
+
+
+class CalibratedModelBank(NeedleModelBank):
+    """The default switch bank (:class:`~needle_opt.estimation.NeedleModelBank`) started from a
+    calibration, an :class:`~needle_opt.interfaces.Estimator` (``SimConfig(calibration=...)``).
+
+    Its nominal model is the calibrated needle: a :class:`CalibratedNeedleEKF` that bends the
+    calibrated scale times the commanded curvature and applies the calibrated lag (controllers get
+    that scale, lag and roll bias, and undo them); the learning model is the
+    :class:`~needle_opt.estimation.AdaptiveNeedleEKF` whose prior is the calibration (its scale and
+    lag, with their standard deviations). Until Page's CUSUM test of the learning model against
+    the calibrated one passes ``options.engage_threshold``, controllers steer the calibrated
+    needle exactly; after it, the learning model (a tissue unlike the one calibrated in).
+
+    The loop's prior is :meth:`Calibration.loop_prior`: a lag the calibration does not tell apart
+    from 0 is taken as 0.
+
+    Parameters
+    ----------
+    needle : Needle
+        The nominal needle of the trial (the calibration is re-based to it, :meth:`Calibration.for_needle`).
+    calibration : Calibration
+    options : AdaptiveOptions, optional
+        The pose filter, the CUSUM threshold and the learning filter's random walks (its scale and
+        lag priors are replaced by the calibration's).
+    """
+
+    name = "calibrated model bank"
+    kind = "calibrated"
+    summary = "the switch bank started from a calibration of the needle in the tissue (--needle FILE): the calibrated needle until the data show otherwise"
+    selection = "switch"
+
+    @classmethod
+    def for_trial(cls, needle: Needle, config: Any, entry: Pose) -> "CalibratedModelBank":
+        """The calibrated bank for one trial: ``config.calibration`` and ``config.needle_filter_options()``."""
+        calibration = getattr(config, "calibration", None)
+        if calibration is None:
+            raise OptionsError("the calibrated estimator needs SimConfig(calibration=...) (needle-opt calibrate, then --needle FILE)")
+        return cls(needle, calibration, config.needle_filter_options())
+
+    def __init__(self, needle: Needle, calibration: Calibration, options: AdaptiveOptions | None = None) -> None:
+        if not isinstance(calibration, Calibration):
+            raise OptionsError(f"calibration must be a Calibration, got {type(calibration).__name__}")
+        calibration = calibration.for_needle(check_needle(needle))
+        options = AdaptiveOptions() if options is None else options
+        if not isinstance(options, AdaptiveOptions):
+            raise OptionsError(f"options must be AdaptiveOptions, got {type(options).__name__}")
+        scale, scale_sigma, lag, lag_sigma = calibration.loop_prior()
+        options = replace(options, model_bank=True, model_selection=self.selection, initial_scale=scale, initial_scale_sigma=scale_sigma,
+                          initial_lag=lag, initial_lag_sigma=lag_sigma)
+        super().__init__(needle, options)
+        self.calibration = calibration
+        self.scale, self.lag = scale, lag
+
+    def reset(self, entry_pose: Pose, covariance: Any = None) -> NeedleEstimate:
+        """Start an insertion at ``entry_pose``; the learning model's prior (8, 8) is ``covariance``,
+        or the options' pose prior with the calibration's covariance of the scale and the lag."""
+        if covariance is None:
+            covariance = self.options.initial_covariance()
+            if self.lag > 0.0:  # the lag was kept: so is its correlation with the scale
+                covariance[6, 7] = covariance[7, 6] = self.calibration.correlation * self.options.initial_scale_sigma * self.options.initial_lag_sigma
+        return super().reset(entry_pose, covariance)
+
+    def _nominal_filter(self, entry_pose: Pose, covariance: np.ndarray) -> CalibratedNeedleEKF:
+        return CalibratedNeedleEKF(entry_pose, self.options.pose, covariance, self.needle, self.scale, self.lag)
+
+    @property
+    def estimate(self) -> NeedleEstimate:
+        """The calibrated needle's estimate (its pose, the calibrated scale and lag, its roll bias
+        now) until the learning model is engaged, then the learning model's."""
+        self._require_started()
+        if self.engaged:
+            return self.learning.estimate
+        nominal = self.nominal.estimate
+        estimate = _with_needle(np.asarray(nominal.position), np.asarray(nominal.quaternion), np.asarray(nominal.covariance), self.learning.estimate, 0.0)
+        for name, value in (("curvature_scale", self.scale), ("prior_scale", self.scale), ("torsional_lag", self.lag), ("prior_lag", self.lag),
+                            ("roll_offset", self.nominal.roll_offset)):
+            object.__setattr__(estimate, name, value)  # model weight 0: controllers apply these as they are
         return estimate

@@ -89,7 +89,7 @@ class NeedleModelBank:
     def reset(self, entry_pose: Pose, covariance: Any = None) -> NeedleEstimate:
         """Start an insertion at ``entry_pose`` (``covariance``: the learning filter's (8, 8) prior)."""
         learnt = self.learning.reset(entry_pose, covariance)
-        self.nominal = NeedleEKF(entry_pose, self.options.pose, learnt.state_covariance[:6, :6])
+        self.nominal = self._nominal_filter(entry_pose, learnt.state_covariance[:6, :6])
         self.model_probability = float(self.options.initial_model_probability)
         self.evidence = 0.0  # CUSUM statistic of the learning model's log likelihood ratio, nats
         self.engaged = False
@@ -97,6 +97,10 @@ class NeedleModelBank:
         self._history: list[tuple[float, float, bool]] = []  # (μ, evidence, engaged) before each of the last frames
         self._detections: list = []
         return self.estimate
+
+    def _nominal_filter(self, entry_pose: Pose, covariance: np.ndarray) -> NeedleEKF:
+        """The nominal model's pose filter, started at ``entry_pose`` with the (6, 6) ``covariance``."""
+        return NeedleEKF(entry_pose, self.options.pose, covariance)
 
     def predict(self, command: Any) -> NeedleEstimate:
         """Propagate both models through the executed command ``(theta, length, curvature)``."""

@@ -268,6 +268,10 @@ class _Problem:
 
     def __init__(self, records: Sequence[InsertionRecord], prior: "Calibration | None") -> None:
         self.records = list(records)
+        # the scale refers to the first record's needle; a record planned with another kappa_max of
+        # the same instrument (a plan made with a calibrated needle) bends scale * its factor
+        reference = self.records[0].plan.needle.max_curvature
+        self.factors = [reference / r.plan.needle.max_curvature for r in self.records]
         self.masks = [np.isfinite(r.measurements).all(axis=1) for r in self.records]
         self._cache: dict = {}
         self.prior_root = None
@@ -286,7 +290,7 @@ class _Problem:
         if key not in self._cache:
             if len(self._cache) > 64 * len(self.records):
                 self._cache.clear()
-            self._cache[key] = _replay(record, float(x[0]), float(x[1]))
+            self._cache[key] = _replay(record, float(x[0]) * self.factors[k], float(x[1]))
         base = self._cache[key]
         offset = x[2 + 6 * k: 8 + 6 * k]
         p0 = record.plan.entry.position
@@ -307,17 +311,17 @@ class _Problem:
         return np.concatenate(parts)
 
 
-def _jacobian(problem: _Problem, x: np.ndarray, masks=None) -> np.ndarray:
-    """Forward differences of the whitened residuals: steps of 1e-5 (scale, rad, mm), far above
-    the replay's round-off (1e-12) and far below the estimates' spread (1e-2); the lag steps up
-    from its bound."""
+def _jacobian(problem: _Problem, x: np.ndarray, masks=None, columns: Sequence[int] | None = None) -> np.ndarray:
+    """Forward differences of the whitened residuals in the parameters ``columns`` (default all):
+    steps of 1e-5 (scale, rad, mm), far above the replay's round-off (1e-12) and far below the
+    estimates' spread (1e-2); the lag steps up from its bound."""
     base = problem.residuals(x, masks)
-    columns = []
-    for i in range(problem.size):
+    derivatives = []
+    for i in (range(problem.size) if columns is None else columns):
         step = x.copy()
         step[i] += 1e-5
-        columns.append((problem.residuals(step, masks) - base) / 1e-5)
-    return np.column_stack(columns)
+        derivatives.append((problem.residuals(step, masks) - base) / 1e-5)
+    return np.column_stack(derivatives)
 
 
 def fisher_information(record: InsertionRecord, scale: float, lag: float, entry: Pose | None = None) -> np.ndarray:
@@ -350,10 +354,12 @@ def fisher_information(record: InsertionRecord, scale: float, lag: float, entry:
 
 
 def _check_same(records: Sequence[InsertionRecord]) -> None:
-    """Records that combine: one needle and one tissue (scene); else an error naming the field."""
+    """Records that combine: one needle and one tissue (scene); else an error naming the field.
+    The plans' kappa_max may differ (a plan made with a calibrated needle): the scale is re-based."""
     first = records[0]
     for record in records[1:]:
-        for name in INSTRUMENT_FIELDS:  # the control reserve is the planner's, not the instrument's
+        # the control reserve is the planner's, not the instrument's; so is the kappa_max planned with
+        for name in (f for f in INSTRUMENT_FIELDS if f != "max_curvature"):
             a, b = getattr(first.plan.needle, name), getattr(record.plan.needle, name)
             if a != b:
                 raise InvalidInputError(f"{record.source} was made with another needle: needle {name} {b:.6g}, not {a:.6g} as in {first.source}")
@@ -415,12 +421,20 @@ def calibrate(records: Any, *, prior: Calibration | None = None, gate: float = 2
     upper = np.full(problem.size, np.inf)
     lower[:2], upper[:2] = (SCALE_BOUNDS[0], _LAG_BOUNDS[0]), (SCALE_BOUNDS[1], _LAG_BOUNDS[1])
 
-    def fit(masks, x_starts):
+    free, no_lag = np.arange(problem.size), np.delete(np.arange(problem.size), 1)
+
+    def fit(masks, x_starts, columns):
+        """The lowest-cost fit over ``x_starts`` of the parameters ``columns`` (the others fixed at their start)."""
         best = None
         for x0 in x_starts:
+            def full(y, x0=x0):
+                x = x0.copy()
+                x[columns] = y
+                return x
             result = least_squares(
-                lambda x: problem.residuals(x, masks), x0, jac=lambda x: _jacobian(problem, x, masks), bounds=(lower, upper),
-                method="trf", x_scale="jac", xtol=1e-8, ftol=1e-8, gtol=1e-8, max_nfev=40)
+                lambda y: problem.residuals(full(y), masks), x0[columns], jac=lambda y: _jacobian(problem, full(y), masks, columns),
+                bounds=(lower[columns], upper[columns]), method="trf", x_scale="jac", xtol=1e-8, ftol=1e-8, gtol=1e-8, max_nfev=40)
+            result.x = full(result.x)
             logger.debug("start %s: cost %.6g after %d evaluations (%s)", x0[:2], result.cost, result.nfev, result.message)
             if best is None or result.cost < best.cost:
                 best = result
@@ -435,7 +449,18 @@ def calibrate(records: Any, *, prior: Calibration | None = None, gate: float = 2
         x0 = np.zeros(problem.size)
         x0[:2] = prior.curvature_scale, prior.torsional_lag
         x_starts.append(x0)
-    result = fit(problem.masks, x_starts)
+    no_lag_starts = []
+    for x0 in x_starts:
+        if not any(x0[0] == y[0] for y in no_lag_starts):
+            no_lag_starts.append(np.where(np.arange(problem.size) == 1, 0.0, x0))
+
+    def fits(masks, x_starts, no_lag_starts):
+        """The free fit and the fit without a lag (its profile at 0). A free fit can stop in a lag's
+        valley above the no-lag optimum, which lies in its domain: then the no-lag fit is the MAP."""
+        result, profile = fit(masks, x_starts, free), fit(masks, no_lag_starts, no_lag)
+        return (profile if profile.cost <= result.cost else result), profile
+
+    result, profile = fits(problem.masks, x_starts, no_lag_starts)
     masks, rejected = [], 0
     for k, record in enumerate(expanded):
         d2 = np.sum(((record.measurements - problem.positions(k, result.x)) / record.measurement_sigma) ** 2, axis=1)
@@ -443,19 +468,21 @@ def calibrate(records: Any, *, prior: Calibration | None = None, gate: float = 2
         rejected += int(np.count_nonzero(problem.masks[k] & ~keep))
         masks.append(keep)
     if rejected:
-        result = fit(masks, [result.x])
+        result, profile = fits(masks, [result.x], [profile.x])
+    # 2 log likelihood ratio of a lag against none (chi-square, 1 dof, when there is none)
+    evidence = max(2.0 * (profile.cost - result.cost), 0.0)
     x = result.x
-    J = _jacobian(problem, x, masks)
-    information = J.T @ J
+    information = (lambda J: J.T @ J)(_jacobian(problem, x, masks))
     covariance = np.linalg.pinv(information)[:2, :2]
     sd = np.sqrt(np.maximum(np.diag(covariance), 0.0))
     if x[1] <= 1e-3:
         # the lag sits at its bound (the data would take a negative backlash): the scale is then
         # estimated as if the lag were known to be 0, so its spread is the conditional one; the
         # lag's own sd stays the marginal (one-sided) one
-        rest = [i for i in range(problem.size) if i != 1]
-        sd[0] = math.sqrt(max(np.linalg.pinv(information[np.ix_(rest, rest)])[0, 0], 0.0))
+        sd[0] = _conditional_sd(information, no_lag)
         covariance[0, 1] = covariance[1, 0] = 0.0
+    profile_information = (lambda J: J.T @ J)(_jacobian(problem, profile.x, masks, no_lag))
+    scale_no_lag_sd = math.sqrt(max(np.linalg.pinv(profile_information)[0, 0], 0.0))
     correlation = float(covariance[0, 1] / (sd[0] * sd[1])) if sd[0] > 0 and sd[1] > 0 else 0.0
     squares, count = 0.0, 0
     for k, record in enumerate(expanded):
@@ -476,8 +503,17 @@ def calibrate(records: Any, *, prior: Calibration | None = None, gate: float = 2
         frames=int(sum(int(np.count_nonzero(m)) for m in masks)) + (prior.frames if prior is not None else 0),
         residual_rms=math.sqrt(squares / max(count, 1)),
         rejected_frames=rejected,
+        lag_evidence=float(evidence),
+        curvature_scale_no_lag=float(profile.x[0]),
+        curvature_scale_no_lag_sigma=float(scale_no_lag_sd),
         converged=bool(result.success),
         message=str(result.message),
     )
+
+
+def _conditional_sd(information: np.ndarray, columns: np.ndarray) -> float:
+    """Standard deviation of the first parameter given the parameters not in ``columns`` (the inverse
+    of the information restricted to ``columns``)."""
+    return math.sqrt(max(np.linalg.pinv(information[np.ix_(columns, columns)])[0, 0], 0.0))
 
 
