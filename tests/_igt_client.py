@@ -6,6 +6,7 @@ frames, executes every ``NeedleCommand`` and writes a JSON report. Faults on req
 a stale (out-of-order) frame, a reconnect, at given command steps.
 
     python tests/_igt_client.py PORT PLAN REPORT [--seed S] [--noise MM] [--nan-at K] [--stale-at K] [--reconnect-at K]
+                                [--curvature-scale S] [--torsional-lag DEG]
 """
 
 from __future__ import annotations
@@ -52,11 +53,13 @@ def main(argv=None) -> int:
     parser.add_argument("--stale-at", type=int, default=-1)
     parser.add_argument("--reconnect-at", type=int, default=-1)
     parser.add_argument("--after-done", action="store_true", help="send one more frame after done")
+    parser.add_argument("--curvature-scale", type=float, default=1.0, help="the true needle bends this times the modelled curvature")
+    parser.add_argument("--torsional-lag", type=float, default=0.0, help="the true needle's base-to-tip backlash, degrees")
     args = parser.parse_args(argv)
 
     plan = load_plan(args.plan)
     init_rng, sensor_rng, plant_rng = np.random.default_rng([args.seed, 99]).spawn(3)
-    plant = NeedlePlant(_perturbed_entry(plan.entry, SimConfig(), init_rng), plan.needle, PlantOptions(), plant_rng)
+    plant = NeedlePlant(_perturbed_entry(plan.entry, SimConfig(), init_rng), plan.needle, PlantOptions(curvature_scale=args.curvature_scale, torsional_lag=np.radians(args.torsional_lag)), plant_rng)
     sensor = TipSensor(SensorOptions(noise=args.noise), sensor_rng)
     client = connect(args.port)
     replies, round_trips, sent = [], [], []

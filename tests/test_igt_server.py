@@ -129,6 +129,41 @@ def test_view_trials_draws_the_live_insertion(served, tmp_path, capsys):
     assert len(measured[0].x) == fused
 
 
+def test_a_served_insertion_is_a_record_the_calibration_reads(tmp_path, capsys):
+    """A live insertion of a needle that bends 20 % less than modelled, through the real server
+    (default estimator) with a NaN and a stale frame: OUT is a record (record.toml + trials.csv) whose
+    commands are the ones the robot executed, one imaged frame before each, and needle-opt calibrate
+    recovers the scale within ±0.1 from it, as from a simulated record."""
+    from needle_opt import calibrate
+    from needle_opt.app.cli import main
+    from needle_opt.estimation.calibration import load_needle
+    from needle_opt.loop.calibrate import read_records
+
+    plan = dbs_plan("A")
+    plan.save(tmp_path / "plan.toml")
+    session = LiveSession(plan, LookAheadController(needle=plan.needle), SimConfig())
+    server = IGTServer(session, port=0, out=tmp_path / "out")
+    box = {}
+    thread = threading.Thread(target=lambda: box.setdefault("summary", server.serve(idle_timeout=60.0)), daemon=True)
+    thread.start()
+    report = run_client(server.port, tmp_path / "plan.toml", tmp_path / "report.json", "--seed", "5", "--curvature-scale", "0.8", "--nan-at", "12", "--stale-at", "25")
+    thread.join(30.0)
+    assert not thread.is_alive() and report["final_status"] == "done" and report["faults"] == ["nan", "stale"]
+    (record,) = read_records(tmp_path / "out")
+    executed = [[r["theta"], r["length"], r["curvature"]] for r in report["replies"] if r["status"] == "continue"]
+    np.testing.assert_allclose(record.commands, executed, rtol=1e-9, atol=1e-9)  # the table holds 10 digits
+    assert record.measurements.shape == (len(executed) + 1, 3) and record.frames == len(executed) + 1  # the held frames are not in it
+    assert record.plan.digest == plan.digest and record.measurement_sigma == 1.0 and record.plant_model == "duty_cycled"
+    session_line = results_file.read(tmp_path / "out" / "serve.jsonl").records[0]
+    assert session_line["plan_digest"] == plan.digest and session_line["scene_digest"] == plan.scene.digest
+    c = calibrate(tmp_path / "out")
+    print(c.describe())
+    assert abs(c.curvature_scale - 0.8) <= 0.1 and 0.01 < c.curvature_scale_sigma < 0.1, c.describe()
+    assert main(["calibrate", str(tmp_path / "out"), "--out", str(tmp_path / "needle.toml")]) == 0
+    assert load_needle(tmp_path / "needle.toml") == c
+    assert f"curvature scale {c.curvature_scale:.3f}" in capsys.readouterr().out
+
+
 @pytest.mark.slow
 def test_cli_serve_end_to_end(tmp_path):
     """``needle-opt serve`` as a program (port 0: it prints the port), the client in another process."""

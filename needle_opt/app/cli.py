@@ -780,8 +780,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     print(f"{summary.frames} frames from {summary.connections} connection(s): {summary.commands} commands, {summary.held} held; "
           f"compute median {summary.compute_ms_median:.2f} ms; {summary.ended or 'interrupted'}{where}")
     if args.out:
-        print(f"wrote {FilePath(args.out) / 'serve.jsonl'} (every frame and reply) and {FilePath(args.out) / 'trials.csv'} "
-              f"(see it in 3D: needle-opt view {args.plan} --trials {args.out})")
+        print(f"wrote {FilePath(args.out) / 'serve.jsonl'} (every frame and reply), {FilePath(args.out) / 'trials.csv'} "
+              f"(see it in 3D: needle-opt view {args.plan} --trials {args.out}) and {FilePath(args.out) / 'record.toml'} "
+              f"(calibrate from it: needle-opt calibrate {args.out})")
     if stopping:
         return 128 + stopping[0]
     return 0 if summary.ended == "done" else 1
@@ -952,7 +953,8 @@ SERVE_PROTOCOL = """protocol (OpenIGTLink; units mm, rad, 1/mm; coordinates: the
   server -> all     TRANSFORM 'NeedleTipEstimate': the estimator's tip pose after each frame
   Clients may disconnect and reconnect; the insertion goes on. The server exits when the insertion
   has ended and no client is connected (exit code 0 after done, 1 after stop).
-  Logs: OUT/serve.jsonl (every frame and reply), OUT/trials.csv (view it: needle-opt view PLAN --trials OUT)."""
+  Logs: OUT/serve.jsonl (every frame and reply), OUT/trials.csv (view it: needle-opt view PLAN --trials OUT),
+  OUT/record.toml (the plan followed: calibrate the needle from the insertion with needle-opt calibrate OUT)."""
 
 
 def _port(text: str) -> int:
@@ -1388,7 +1390,7 @@ def build_parser() -> argparse.ArgumentParser:
         "calibrate",
         help="estimate the needle's curvature scale and torsional lag from recorded insertions",
         description="Fit the curvature scale and the torsional lag (with the entry pose as nuisance) to whole recorded insertions "
-        "(directories written by 'simulate --out': record.toml + trials.csv with commands), by maximum a posteriori over every frame; "
+        "(directories written by 'simulate --out' or 'serve --out': record.toml + trials.csv with commands), by maximum a posteriori over every frame; "
         "prints the estimates with their standard deviations and writes a needle file for --needle.",
     )
     calibrate.add_argument("records", nargs="+", metavar="RECORD_DIR", help="record directories (every trial in them is one insertion; all of one needle and one scene)")
@@ -1414,7 +1416,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--estimator", choices=list(estimator_kinds), default=None,
                        help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: switch; calibrated with --needle)")
     serve.add_argument("--noise", type=_positive, default=1.0, help="tracker noise sigma per axis in mm, for the estimator (default: %(default)s)")
-    serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl and trials.csv (default: %(default)s)")
+    serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl, trials.csv and record.toml (a record needle-opt calibrate reads) (default: %(default)s)")
     serve.add_argument("--idle-timeout", type=_positive, default=None, metavar="S", help="give up after S seconds without a frame (default: wait)")
     serve.add_argument("--keep-serving", action="store_true", help="keep answering (hold) after the insertion ended, until interrupted")
     serve.set_defaults(func=cmd_serve)

@@ -20,8 +20,12 @@ The server is its own socket loop (``selectors``, one thread): a frame is answer
 is read. pyigtl's message classes only pack and unpack.
 
 Every frame and reply is logged to ``OUT/serve.jsonl`` (JSON lines with a ``_key``, read by
-:func:`needle_opt.experiments.results_file.read`), and every fused frame to ``OUT/trials.csv`` (the format of
-``simulate --out``: ``needle-opt view PLAN --trials OUT`` shows the tracked and estimated tip).
+:func:`needle_opt.experiments.results_file.read`; the ``session`` line names the plan by its
+``plan_digest``, :attr:`~needle_opt.Plan.digest`), every fused frame with the command answered to it
+to ``OUT/trials.csv`` (the format of ``simulate --out``: ``needle-opt view PLAN --trials OUT`` shows
+the tracked and estimated tip), and ``OUT/record.toml`` holds the plan followed, the tracker's noise
+and the entry's spread: the folder is a record ``needle-opt calibrate OUT`` reads
+(:func:`needle_opt.loop.calibrate.read_records`), as one written by ``simulate --out``.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ import numpy as np
 
 from needle_opt._files import optional_import
 from needle_opt.errors import InvalidInputError
+from needle_opt.loop.calibrate import write_record_file
 from needle_opt.loop.live import CONTINUE, DONE, HOLD, STOP, LiveReply, LiveSession
 from needle_opt.model.kinematics import Pose
 from needle_opt.model.rotations import quat_to_matrix
@@ -104,7 +109,7 @@ class IGTServer:
     port : int
         TCP port; 0 lets the system choose (read :attr:`port`).
     out : path, optional
-        Folder of the logs (``serve.jsonl``, ``trials.csv``); None: no files.
+        Folder of the logs (``serve.jsonl``, ``trials.csv``, ``record.toml``); None: no files.
     """
 
     def __init__(self, session: LiveSession, host: str = "127.0.0.1", port: int = DEFAULT_PORT, out: str | FilePath | None = None) -> None:
@@ -127,10 +132,14 @@ class IGTServer:
 
             folder = FilePath(out)
             folder.mkdir(parents=True, exist_ok=True)
+            plan, config = session.plan, session.config
+            # the record first (as simulate --out): an insertion cut short can still be calibrated from
+            write_record_file(folder, plan, measurement_sigma=max(config.sensor.noise, 1e-3), entry_position_sigma=max(config.initial_position_sigma, 1e-3),
+                              entry_heading_sigma=max(config.initial_heading_sigma, 1e-4), entry_roll_sigma=max(config.initial_roll_sigma, 1e-4),
+                              plant_model=config.plant.model)
             self._jsonl = (folder / "serve.jsonl").open("w", encoding="utf-8")
             self._csv = TrialsCSV(folder / "trials.csv")
-            plan = session.plan
-            self._log({"_key": "session", "scene_digest": plan.scene.digest, "controller": session.name,
+            self._log({"_key": "session", "plan_digest": plan.digest, "scene_digest": plan.scene.digest, "record": "record.toml", "controller": session.name,
                        "estimator": str(getattr(session.estimator, "name", type(session.estimator).__name__)),
                        "path_length_mm": plan.length, "target_mm": plan.target.tolist(), "host": self.host, "port": self.port})
 

@@ -4,7 +4,8 @@ Online, a needle's curvature scale is learnt late: over the first ~35 mm at 1 mm
 and a 20 % softer needle are indistinguishable. A recorded insertion holds the whole path's
 evidence at once. :func:`calibrate` fits, by maximum a posteriori over every frame of one or more
 recorded insertions (:class:`InsertionRecord`; :func:`read_records` reads the directories
-``needle-opt simulate --out`` writes: ``record.toml`` and ``trials.csv`` with the executed commands),
+``needle-opt simulate --out`` and ``needle-opt serve --out`` write: ``record.toml`` and ``trials.csv``
+with the executed commands),
 
 * the curvature scale ``s`` (true / nominal natural curvature) and the torsional lag ``λ`` (rad;
   the backlash of :class:`~needle_opt.loop.plant.NeedlePlant`), shared by all records, flat priors
@@ -191,7 +192,7 @@ def read_records(directory: str | FilePath) -> list[InsertionRecord]:
     directory = file_name(directory, "record directory", InvalidInputError)
     record_file = directory / RECORD_FILE
     if not record_file.is_file():
-        raise InvalidInputError(f"record directory {str(directory)!r} has no {RECORD_FILE} (write one with `needle-opt simulate --out DIR`)")
+        raise InvalidInputError(f"record directory {str(directory)!r} has no {RECORD_FILE} (`needle-opt simulate --out DIR` and `needle-opt serve --out DIR` write one)")
     where = f"record file {str(record_file)!r}"
     data = parse_toml(read_text_file(record_file, "record file", InvalidInputError), where, InvalidInputError)
     if data.get("format") != RECORD_FORMAT:

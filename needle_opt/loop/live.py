@@ -123,6 +123,7 @@ class LiveSession:
             if not callable(getattr(controller, attr, None)):
                 raise InvalidInputError(f"controller must have reset(plan) and step(estimate, inserted_length); {type(controller).__name__} has no {attr}()")
         self.plan = plan
+        self.config = config
         self.name = str(getattr(controller, "name", type(controller).__name__))
         if getattr(controller, "needle", None) is not None:
             check_same_instrument(controller.needle, f"controller {self.name!r}", plan.needle, "the plan")
