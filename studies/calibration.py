@@ -99,6 +99,8 @@ def loop_trial(condition: dict, rng: np.random.Generator) -> dict:
 
 
 def calibration_rows(records: list[dict]) -> list[dict]:
+    from needle_opt.estimation.calibration import Calibration
+
     rows = []
     for tissue in TISSUES:
         cell = [r for r in records if r["tissue"] == tissue]
@@ -112,6 +114,7 @@ def calibration_rows(records: list[dict]) -> list[dict]:
         crb = np.array([r["scale_crb"] for r in cell])
         crb_known = np.array([r["scale_crb_lag_known"] for r in cell])
         lag_crb = np.array([r["lag_crb_deg"] for r in cell])
+        loop = np.array([Calibration.from_dict(r["calibration"]).loop_prior() for r in cell])  # what the calibrated loop starts from
         rows.append({
             "tissue": tissue,
             "records": len(cell),
@@ -125,6 +128,7 @@ def calibration_rows(records: list[dict]) -> list[dict]:
             "lag within ±10°": f"{np.mean(np.abs(l - math.degrees(lag)) <= 10.0) * 100:.0f} %",
             "lag sd reported / CRB (median, deg)": f"{np.median(l_sd):.1f} / {np.median(lag_crb):.1f}",
             "lag 95 % coverage": f"{np.mean(np.abs(l - math.degrees(lag)) <= 1.96 * l_sd) * 100:.0f} %",
+            "the loop's scale (mean ± sd) / keeps the lag": f"{loop[:, 0].mean():.3f} ± {loop[:, 0].std(ddof=1):.3f} / {np.mean(loop[:, 2] > 0) * 100:.0f} %",
             "fit time median (s)": f"{np.median([r['calibrate_seconds'] for r in cell]):.2f}",
         })
     return rows
@@ -224,7 +228,9 @@ def main(argv=None, prog=None) -> None:
         ("One recorded insertion of path A: the estimates against the truth and the Cramér–Rao bound",
          f"Each record: path A, {RECORD_CONTROLLER} with the default loop, σ = 1 mm imaging, entry spread 1 mm / 0.05 rad; "
          "the calibration fits the scale, the lag and the entry pose (MAP, the entry's spread as its prior). "
-         "The CRB is at the truth with the true entry; 'lag known' is the bound when the lag is given (the relevant one when the true lag is 0, at its bound).\n\n"
+         "The CRB is at the truth with the true entry; 'lag known' is the bound when the lag is given (the relevant one when the true lag is 0, at its bound). "
+         "'The loop's scale / keeps the lag': what the calibrated loop starts from (Calibration.loop_prior: the lag only when its likelihood-ratio evidence passes "
+         "the chi-square 1 % point, else the scale fitted without a lag; the scale only when it differs from 1 at 5 %).\n\n"
          + markdown_table(calibration_rows(calibrations))),
         (f"The loop started from a calibration ({args.trials} trials × {len(names)} paths per cell, paired seeds)",
          "Trial t of every path uses the calibration of record t made in the same tissue; 'own nominal' is the same loop in nominal tissue "

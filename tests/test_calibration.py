@@ -11,8 +11,8 @@ import pytest
 
 from needle_opt import Calibration, calibrate, load_needle
 from needle_opt.errors import InvalidInputError, OptionsError
-from needle_opt.estimation import CurvatureScaleBank
-from needle_opt.estimation.calibration import CalibratedScaleBank
+from needle_opt.estimation import NeedleModelBank
+from needle_opt.estimation.calibration import LAG_EVIDENCE, SCALE_EVIDENCE, CalibratedModelBank
 from needle_opt.loop.calibrate import InsertionRecord, _Problem, _replay, fisher_information, read_records
 from needle_opt.estimation.learning import AdaptiveOptions
 from needle_opt.loop.plant import NeedlePlant, PlantOptions
@@ -124,6 +124,26 @@ def test_records_combine_and_a_prior_fuses_like_a_joint_fit(plan):
     assert fused.curvature_scale_sigma == pytest.approx(joint.curvature_scale_sigma, rel=0.1)
 
 
+def test_records_of_one_needle_planned_with_another_kappa_max_fuse(plan):
+    """A plan made with a calibrated needle (kappa_max 0.85 times the nominal one) records the same
+    instrument: its record fuses with one of the nominal plan, the scale referred to the first
+    record's needle, and either order gives the same needle in the tissue."""
+    from needle_opt.plan import Plan
+
+    a, _ = _record(plan, PlantOptions(curvature_scale=0.85), 31, source="a")
+    planned = dataclasses.replace(plan.needle, max_curvature=0.85 * plan.needle.max_curvature)
+    b_plan = Plan(plan.entry, plan.triplets, planned, plan.target, plan.scene)
+    config = SimConfig(sensor=SensorOptions(noise=1.0))  # the plant bends the planned needle's kappa_max: the same needle
+    b = InsertionRecord.from_trial(simulate(None, b_plan, _Steer(), config, rng=np.random.default_rng(32)), b_plan, config, source="b")
+    ab, ba, ca = calibrate([a, b]), calibrate([b, a]), calibrate(a)
+    assert ab.needle == plan.needle and ba.needle == planned and ab.records == ba.records == 2
+    assert abs(ab.curvature_scale - 0.85) < 3 * ab.curvature_scale_sigma and ab.curvature_scale_sigma < 0.9 * ca.curvature_scale_sigma
+    again = ba.for_needle(plan.needle)
+    assert again.curvature_scale == pytest.approx(ab.curvature_scale, abs=0.05 * ab.curvature_scale_sigma)
+    assert again.curvature_scale_sigma == pytest.approx(ab.curvature_scale_sigma, rel=0.02)
+    assert ba.torsional_lag == pytest.approx(ab.torsional_lag, abs=0.05 * ab.torsional_lag_sigma + 1e-6)
+
+
 def test_records_of_another_needle_or_scene_are_refused_naming_the_field(plan):
     a, _ = _record(plan, PlantOptions(), 1, source="a")
     other = dataclasses.replace(plan.needle, radius=0.6)
@@ -171,32 +191,58 @@ def test_needle_file_round_trip_and_bad_files(tmp_path, plan):
         load_needle(tmp_path / "plan.toml")
 
 
-def test_calibrated_bank_applies_the_lag_as_the_plant_does(plan):
-    """Noise-free ideal plant with a lag: the bank's predicted pose (no frames fused) is the plant's."""
-    calibration = Calibration(plan.needle, 1.0, 0.0, LAG, 0.0)
-    bank = CalibratedScaleBank(plan.needle, calibration)
-    plant = NeedlePlant(plan.entry, plan.needle, PlantOptions(model="ideal", torsional_lag=LAG), np.random.default_rng(0))
+def test_calibrated_bank_applies_the_scale_and_the_lag_as_the_plant_does(plan):
+    """Noise-free ideal plant with a scale and a lag: the bank's predicted pose (no frames fused) is
+    the plant's, and controllers are handed that scale, lag and roll bias."""
+    calibration = Calibration(plan.needle, 0.85, 0.0, LAG, 0.0)
+    bank = CalibratedModelBank(plan.needle, calibration)
+    plant = NeedlePlant(plan.entry, plan.needle, PlantOptions(model="ideal", curvature_scale=0.85, torsional_lag=LAG), np.random.default_rng(0))
     estimate = bank.reset(plan.entry)
     steer = _Steer()
     for _ in range(40):
         command = steer.step(estimate, 0.0)
         true = plant.execute(command.theta, command.length, command.curvature)
         estimate = bank.predict(command)
-        assert estimate.torsional_lag == LAG and -LAG - 1e-12 <= estimate.roll_offset <= LAG + 1e-12
+        assert estimate.torsional_lag == LAG and estimate.applied_torsional_lag == LAG and estimate.applied_curvature_scale == 0.85
+        assert estimate.applied_roll_offset == plant._offset  # the plant's own tip-minus-base angle
         np.testing.assert_allclose(estimate.position, true.position, atol=1e-9)
         assert abs(abs(float(np.dot(estimate.quaternion, true.quaternion))) - 1.0) < 1e-12
-    # without a lag and with the grid bank's own grid and prior it is the grid bank, frame for frame
-    options = AdaptiveOptions(model_selection="grid")
-    calibrated = CalibratedScaleBank(plan.needle, Calibration(plan.needle, 1.0, 0.2), options)
-    grid = CurvatureScaleBank(plan.needle, dataclasses.replace(options, scale_grid=tuple(calibrated.scales)))
+
+
+def test_a_calibration_of_the_nominal_needle_is_the_default_bank_frame_for_frame(plan):
+    """Scale 1, no lag and the default priors: the calibrated bank is NeedleModelBank bit for bit."""
+    options = AdaptiveOptions()
+    calibrated = CalibratedModelBank(plan.needle, Calibration(plan.needle, 1.0, options.initial_scale_sigma, 0.0, options.initial_lag_sigma), options)
+    default = NeedleModelBank(plan.needle, options)
     rng = np.random.default_rng(4)
-    a, b = calibrated.reset(plan.entry), grid.reset(plan.entry)
-    for k in range(30):
-        z = a.position + rng.standard_normal(3)
-        a, b = calibrated.update(z), grid.update(z)
+    a, b = calibrated.reset(plan.entry), default.reset(plan.entry)
+    for k in range(60):
+        z = a.position + rng.standard_normal(3) + (0.3 * k / 60) * np.array([0.0, 1.0, 0.0])  # a drift engages the learning model
+        a, b = calibrated.update(z), default.update(z)
         np.testing.assert_array_equal(a.as_vector(), b.as_vector())
-        a, b = calibrated.predict((0.1, 1.0, 0.02)), grid.predict((0.1, 1.0, 0.02))
-    np.testing.assert_array_equal(calibrated.weights, grid.weights)
+        assert (a.applied_curvature_scale, a.applied_torsional_lag, calibrated.engaged) == (b.applied_curvature_scale, b.applied_torsional_lag, default.engaged)
+        a, b = calibrated.predict((0.1 * k, 1.0, 0.02)), default.predict((0.1 * k, 1.0, 0.02))
+
+
+def test_the_loop_moves_off_the_nominal_needle_only_where_the_data_show_it(plan):
+    """loop_prior: a lag whose likelihood-ratio evidence is at most the 1 % point is dropped (the
+    no-lag fit's scale taken), a scale within the 5 % point of 1 is 1 (the lag conditioned on it);
+    a hand-written calibration (no evidence) is taken as it is."""
+    base = dict(needle=plan.needle, curvature_scale=0.85, curvature_scale_sigma=0.04, torsional_lag=0.3, torsional_lag_sigma=0.09, correlation=0.2)
+    assert Calibration(**dict(base, curvature_scale=0.99)).loop_prior() == (0.99, 0.04, 0.3, 0.09)  # hand-written
+    weak = Calibration(**base, lag_evidence=LAG_EVIDENCE - 0.01, curvature_scale_no_lag=0.8, curvature_scale_no_lag_sigma=0.03)
+    assert weak.loop_prior() == (0.8, 0.03, 0.0, 0.09)
+    strong = dataclasses.replace(weak, lag_evidence=LAG_EVIDENCE + 0.01)  # ((0.85 - 1) / 0.04)^2 = 14 > 3.84: both shown
+    assert strong.loop_prior() == (0.85, 0.04, 0.3, 0.09)
+    near = dataclasses.replace(strong, curvature_scale=1.0 - 0.04 * math.sqrt(SCALE_EVIDENCE) + 1e-9)  # just inside the 5 % point
+    scale, _, lag, _ = near.loop_prior()
+    assert scale == 1.0 and lag == pytest.approx(0.3 + 0.2 * 0.09 / 0.04 * (1.0 - near.curvature_scale))  # the lag given scale 1
+    assert dataclasses.replace(near, curvature_scale=near.curvature_scale - 2e-9).loop_prior()[0] < 1.0  # just outside
+    # the rebased calibration (a plan made with the calibrated needle) keeps its decisions
+    # referred to a plan made with the calibrated needle, the decisions stay the calibration's own
+    planned = weak.calibrated_needle()
+    assert weak.loop_prior(planned)[0] == pytest.approx(0.8 / 0.85, rel=1e-12) and weak.loop_prior(planned)[2] == 0.0
+    assert CalibratedModelBank(planned, weak).scale == pytest.approx(0.8 / 0.85, rel=1e-12)
 
 
 def test_simulate_with_a_calibration_runs_the_calibrated_bank(plan):

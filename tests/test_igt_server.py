@@ -157,7 +157,6 @@ def test_a_served_insertion_is_a_record_the_calibration_reads(tmp_path, capsys):
     session_line = results_file.read(tmp_path / "out" / "serve.jsonl").records[0]
     assert session_line["plan_digest"] == plan.digest and session_line["scene_digest"] == plan.scene.digest
     c = calibrate(tmp_path / "out")
-    print(c.describe())
     assert abs(c.curvature_scale - 0.8) <= 0.1 and 0.01 < c.curvature_scale_sigma < 0.1, c.describe()
     assert main(["calibrate", str(tmp_path / "out"), "--out", str(tmp_path / "needle.toml")]) == 0
     assert load_needle(tmp_path / "needle.toml") == c

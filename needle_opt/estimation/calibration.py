@@ -1,15 +1,17 @@
 r"""The needle calibrated in a tissue: :class:`Calibration` (the curvature scale and the torsional
-lag with their uncertainty, saved as a needle file) and :class:`CalibratedScaleBank`, the estimator
+lag with their uncertainty, saved as a needle file) and :class:`CalibratedModelBank`, the estimator
 that starts the closed loop from it.
 
 A calibration is made by :func:`needle_opt.calibrate` (:mod:`needle_opt.loop.calibrate`: a maximum
 a posteriori fit over whole recorded insertions, replaying the plant) or read from a needle file
 (:func:`load_needle`, ``needle-opt calibrate --out``). ``SimConfig(calibration=...)`` makes it the
-loop's prior: the simulator runs :class:`CalibratedScaleBank` (a
-:class:`~needle_opt.estimation.CurvatureScaleBank` whose grid and prior are centred on the
-calibrated scale with its width, and whose members apply the calibrated lag), and controllers use
-the calibrated κ and lag through its estimate; :meth:`Calibration.calibrated_needle` is the needle a
-planner plans with (κmax times the scale).
+loop's prior: the simulator runs :class:`CalibratedModelBank`, the default switch bank
+(:class:`~needle_opt.estimation.NeedleModelBank`) whose nominal model is the calibrated needle
+(:class:`CalibratedNeedleEKF`: the calibrated scale and lag) and whose learning model starts from
+the calibration's prior; controllers use the calibrated κ and lag through its estimate.
+:meth:`Calibration.loop_prior` says what the loop takes from a calibration (it moves off the nominal
+needle only where the data show a difference); :meth:`Calibration.calibrated_needle` is the needle
+a planner plans with (κmax times the scale).
 
 Why the calibration is not a field of :class:`~needle_opt.Needle`: the needle is the instrument,
 the value plans record and every module compares bit for bit; the calibration is how that needle
@@ -31,13 +33,12 @@ from needle_opt._files import parse_toml, read_text_file
 from needle_opt._validation import _fmt, as_float
 from needle_opt.errors import OptionsError
 from needle_opt.estimation.ekf import EKFOptions, NeedleEKF, PoseEstimate
-from needle_opt.estimation.grid_bank import CurvatureScaleBank
 from needle_opt.estimation.learning import AdaptiveOptions, NeedleEstimate, backlash, command_triple
 from needle_opt.estimation.model_bank import NeedleModelBank, _with_needle
 from needle_opt.model.kinematics import Pose
 from needle_opt.needle import Needle, check_needle
 
-__all__ = ["Calibration", "CalibratedModelBank", "CalibratedNeedleEKF", "CalibratedScaleBank", "load_needle", "LAG_EVIDENCE", "SCALE_EVIDENCE", "NEEDLE_FORMAT", "SCALE_BOUNDS"]
+__all__ = ["Calibration", "CalibratedModelBank", "CalibratedNeedleEKF", "load_needle", "LAG_EVIDENCE", "SCALE_EVIDENCE", "NEEDLE_FORMAT", "SCALE_BOUNDS"]
 
 NEEDLE_FORMAT = "needle-opt needle"
 NEEDLE_VERSION = 1
@@ -138,8 +139,11 @@ class Calibration:
         c = self.correlation * a * b
         return np.array([[a * a, c], [c, b * b]])
 
-    def loop_prior(self) -> tuple[float, float, float, float]:
-        """``(scale, scale_sigma, lag, lag_sigma)`` the closed loop starts from (units 1 and rad).
+    def loop_prior(self, needle: Needle | None = None) -> tuple[float, float, float, float]:
+        """``(scale, scale_sigma, lag, lag_sigma)`` the closed loop starts from (units 1 and rad),
+        the scale referred to ``needle`` (default: the calibration's own; another κmax of the same
+        instrument re-bases it, :meth:`for_needle`, after the decisions below, which are taken
+        against the calibration's own needle).
 
         A fitted calibration (one with :attr:`lag_evidence`) moves the loop off the nominal needle
         only where its data show a difference, each by a chi-square test with 1 dof:
@@ -160,14 +164,15 @@ class Calibration:
         scale, scale_sigma = self.curvature_scale, self.curvature_scale_sigma
         lag, lag_sigma = self.torsional_lag, self.torsional_lag_sigma
         if self.lag_evidence is None:
-            return scale, scale_sigma, lag, lag_sigma
+            return self.for_needle(needle).loop_prior() if needle is not None and needle != self.needle else (scale, scale_sigma, lag, lag_sigma)
         if self.lag_evidence <= LAG_EVIDENCE and self.curvature_scale_no_lag is not None:
             scale, scale_sigma, lag = float(np.clip(self.curvature_scale_no_lag, *SCALE_BOUNDS)), self.curvature_scale_no_lag_sigma, 0.0
         if scale_sigma > 0.0 and ((scale - 1.0) / scale_sigma) ** 2 <= SCALE_EVIDENCE:
             if lag > 0.0:
                 lag = float(np.clip(lag + self.correlation * lag_sigma / scale_sigma * (1.0 - scale), 0.0, math.pi))
             scale = 1.0
-        return scale, scale_sigma, lag, lag_sigma
+        factor = 1.0 if needle is None else self.needle.max_curvature / self.for_needle(needle).needle.max_curvature
+        return scale * factor, scale_sigma * factor, lag, lag_sigma
 
     @property
     def effective_max_curvature(self) -> float:
@@ -193,7 +198,9 @@ class Calibration:
                     f"the calibration is for a needle of {name} {getattr(self.needle, name):.6g}, not {getattr(needle, name):.6g}: "
                     "calibrate this needle in the tissue (needle-opt calibrate)")
         factor = self.needle.max_curvature / needle.max_curvature
-        return replace(self, needle=needle, curvature_scale=self.curvature_scale * factor, curvature_scale_sigma=self.curvature_scale_sigma * factor)
+        rebased = {name: getattr(self, name) * factor for name in ("curvature_scale", "curvature_scale_sigma", "curvature_scale_no_lag", "curvature_scale_no_lag_sigma")
+                   if getattr(self, name) is not None}
+        return replace(self, needle=needle, **rebased)
 
     def check_scene(self, scene: Any, where: str = "the plan") -> None:
         """:class:`OptionsError` when ``scene`` is not the tissue this calibration was made in."""
@@ -263,90 +270,6 @@ def load_needle(file: str | FilePath) -> Calibration:
 
 
 # ---------------------------------------------------------------------------------------- the loop's prior
-class CalibratedScaleBank(CurvatureScaleBank):
-    """The curvature-scale bank started from a calibration, an :class:`~needle_opt.interfaces.Estimator`
-    (``SimConfig(calibration=...)``).
-
-    The grid is ``grid_points`` scales spanning the calibrated scale ± ``grid_width`` of its
-    standard deviations (at least ± ``min_half_width``), the prior over it the calibration's
-    Gaussian; every member applies the calibrated lag to the commands (the backlash of
-    :func:`~needle_opt.estimation.learning.backlash` before the arc and the take-up of a spinning
-    step after it), and the estimate carries that lag and the roll bias it causes, so controllers
-    undo both (:func:`~needle_opt.estimation.learning.base_rotation_for`). The lag is not learnt
-    further; the members' roll absorbs a residual error, as for the plain EKF.
-
-    Parameters
-    ----------
-    needle : Needle
-        The nominal needle of the trial (the calibration is re-based to it, :meth:`Calibration.for_needle`).
-    calibration : Calibration
-    options : AdaptiveOptions, optional
-        The pose filter and the switch probability (its scale prior and grid are replaced).
-    """
-
-    name = "calibrated scale bank"
-    kind = "calibrated-grid"
-    summary = "the curvature-scale bank started from a calibration of the needle in the tissue (--needle FILE), the calibrated lag applied"
-    grid_points = 9
-    grid_width = 3.0  # standard deviations each side
-    min_half_width = 0.03  # a calibration tighter than this still leaves the bank room to correct
-
-    @classmethod
-    def for_trial(cls, needle: Needle, config: Any, entry: Pose) -> "CalibratedScaleBank":
-        """The calibrated bank for one trial: ``config.calibration`` and ``config.needle_filter_options()``."""
-        calibration = getattr(config, "calibration", None)
-        if calibration is None:
-            raise OptionsError("the calibrated estimator needs SimConfig(calibration=...) (needle-opt calibrate, then --needle FILE)")
-        return cls(needle, calibration, config.needle_filter_options())
-
-    def __init__(self, needle: Needle, calibration: Calibration, options: AdaptiveOptions | None = None) -> None:
-        if not isinstance(calibration, Calibration):
-            raise OptionsError(f"calibration must be a Calibration, got {type(calibration).__name__}")
-        calibration = calibration.for_needle(check_needle(needle))
-        options = AdaptiveOptions(model_selection="grid") if options is None else options
-        if not isinstance(options, AdaptiveOptions):
-            raise OptionsError(f"options must be AdaptiveOptions, got {type(options).__name__}")
-        half = max(self.grid_width * calibration.curvature_scale_sigma, self.min_half_width)
-        low = max(calibration.curvature_scale - half, options.min_scale)
-        grid = tuple(float(v) for v in np.linspace(low, calibration.curvature_scale + half, self.grid_points))
-        options = replace(options, model_bank=True, model_selection="grid", scale_grid=grid, initial_scale=calibration.curvature_scale,
-                          initial_scale_sigma=max(calibration.curvature_scale_sigma, 1e-6), initial_lag=calibration.torsional_lag)
-        super().__init__(needle, options)
-        self.calibration = calibration
-        self.lag = float(calibration.torsional_lag)
-        self._offset = 0.0
-
-    def reset(self, entry_pose: Pose, covariance: Any = None) -> NeedleEstimate:
-        self._offset = 0.0  # the shaft starts unwound, as the plant
-        return super().reset(entry_pose, covariance)
-
-    def predict(self, command: Any) -> NeedleEstimate:
-        """Every member through the command as the calibrated needle executes it: the bevel turns
-        by the backlash's tip rotation, member ``k`` bends ``scales[k] * curvature``, and a spinning
-        step ends with the shaft's take-up (a roll of the tip about body x)."""
-        theta, length, curvature = command_triple(command)
-        tip, offset = backlash(theta, self._offset, self.lag)
-        super().predict((tip, length, curvature))
-        if self.lag > 0.0 and length > 0.0 and curvature < self.needle.max_curvature * (1.0 - 1e-12):
-            take_up = -self.lag - offset
-            for member in self.members:
-                member.predict(take_up, 0.0, 0.0)
-            offset = -self.lag
-            self._cached = None
-        self._offset = offset
-        return self.estimate
-
-    @property
-    def estimate(self) -> NeedleEstimate:
-        """The bank's posterior moments with the calibrated lag and the roll bias it causes now
-        (no certainty weighting: controllers apply both as they are)."""
-        estimate = super().estimate
-        object.__setattr__(estimate, "torsional_lag", self.lag)
-        object.__setattr__(estimate, "roll_offset", self._offset)
-        return estimate
-
-
-# ---------------------------------------------------------------------------------------- the calibrated switch bank
 class CalibratedNeedleEKF(NeedleEKF):
     """The plain pose EKF of a calibrated needle: a command of curvature ``κ`` bends ``scale * κ``
     and the bevel turns through the backlash of half-width ``lag`` (the backlash of
@@ -431,11 +354,11 @@ class CalibratedModelBank(NeedleModelBank):
     def __init__(self, needle: Needle, calibration: Calibration, options: AdaptiveOptions | None = None) -> None:
         if not isinstance(calibration, Calibration):
             raise OptionsError(f"calibration must be a Calibration, got {type(calibration).__name__}")
-        calibration = calibration.for_needle(check_needle(needle))
+        scale, scale_sigma, lag, lag_sigma = calibration.loop_prior(check_needle(needle))  # another radius or spin length: refused
+        calibration = calibration.for_needle(needle)
         options = AdaptiveOptions() if options is None else options
         if not isinstance(options, AdaptiveOptions):
             raise OptionsError(f"options must be AdaptiveOptions, got {type(options).__name__}")
-        scale, scale_sigma, lag, lag_sigma = calibration.loop_prior()
         options = replace(options, model_bank=True, model_selection=self.selection, initial_scale=scale, initial_scale_sigma=scale_sigma,
                           initial_lag=lag, initial_lag_sigma=lag_sigma)
         super().__init__(needle, options)
