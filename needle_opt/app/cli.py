@@ -859,7 +859,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import math
 
-    from needle_opt.estimation.calibration import load_needle
+    from needle_opt.estimation.calibration import LAG_EVIDENCE, load_needle
     from needle_opt.loop.calibrate import calibrate, read_records
 
     _check_output_file(args.out, "--out")
@@ -872,6 +872,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
           f"{c.rejected_frames} left out as spurious, residual RMS {c.residual_rms:.2f} mm per axis")
     print(f"curvature scale {c.curvature_scale:.3f} ± {c.curvature_scale_sigma:.3f} (kappa_max {c.effective_max_curvature:.5g} 1/mm = 1/{1.0 / c.effective_max_curvature:.4g})")
     print(f"torsional lag {math.degrees(c.torsional_lag):.1f}° ± {math.degrees(c.torsional_lag_sigma):.1f}° (correlation with the scale {c.correlation:+.2f})")
+    scale, _, lag, _ = c.loop_prior()
+    lag_note = "a lag shown" if c.lag_evidence > LAG_EVIDENCE else f"no lag shown (that needs > {LAG_EVIDENCE:.2f}, the 1 % point)"
+    scale_note = "the scale differs from 1 at 5 %" if scale != 1.0 else "the scale is not told from 1 at 5 %"
+    print(f"the loop starts from curvature scale {scale:.3f}, torsional lag {math.degrees(lag):.1f}° "
+          f"(lag evidence 2 log LR = {c.lag_evidence:.2f}: {lag_note}; {scale_note})")
     if not c.converged:
         print(f"warning: the fit stopped before converging ({c.message})")
     FilePath(args.out).parent.mkdir(parents=True, exist_ok=True)  # as the other commands' outputs

@@ -12,7 +12,7 @@ CLI's ``--estimator`` with no other edit).
 | ``switch`` | :class:`NeedleModelBank` | nominal EKF until the data engage the learning filter |
 | ``mixture`` | :class:`MixtureModelBank` | both, mixed by their posterior probability |
 | ``grid`` | :class:`CurvatureScaleBank` | one pose EKF per candidate curvature scale, by Bayes |
-| ``calibrated`` | :class:`~needle_opt.estimation.calibration.CalibratedScaleBank` | the grid bank started from a calibration (``SimConfig(calibration=...)``) |
+| ``calibrated`` | :class:`~needle_opt.estimation.calibration.CalibratedModelBank` | the switch bank started from a calibration (``SimConfig(calibration=...)``) |
 | ``dead-reckoning`` | :class:`DeadReckoningEstimator` | the commands through the model, no images |
 """
 

@@ -87,10 +87,11 @@ class SimConfig:
     calibration : Calibration or None
         The needle calibrated in this tissue (:func:`~needle_opt.loop.calibrate.calibrate`,
         a needle file from ``needle-opt calibrate``): the loop's prior. With ``estimator=None`` it
-        selects :class:`~needle_opt.estimation.calibration.CalibratedScaleBank` (kind
-        ``"calibrated"``: the grid bank centred on the calibrated scale with its width, the
-        calibrated lag applied), whatever ``adaptive`` says, and controllers use the calibrated κ
-        and lag through its estimate. It belongs to the loop, not to :class:`~needle_opt.Needle`:
+        selects :class:`~needle_opt.estimation.calibration.CalibratedModelBank` (kind
+        ``"calibrated"``: the switch bank whose nominal model is the calibrated needle, its
+        learning model started from the calibration; :meth:`Calibration.loop_prior
+        <needle_opt.estimation.calibration.Calibration.loop_prior>`), whatever ``adaptive`` says,
+        and controllers use the calibrated κ and lag through its estimate. It belongs to the loop, not to :class:`~needle_opt.Needle`:
         the needle is the instrument (what plans record and compare bit for bit), the calibration
         how it behaves in one tissue, with an uncertainty. A calibration of another needle radius
         or spin length, or made in another scene, is an :class:`OptionsError` naming the field.
