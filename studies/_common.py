@@ -11,6 +11,8 @@ import matplotlib
 
 matplotlib.use("Agg")  # studies write files only
 
+from needle_opt.app.cli import OneLineParser, at_least  # noqa: E402  (the studies' parsers and counts)
+
 
 def out_dir(path: str | Path) -> Path:
     folder = Path(path)
@@ -217,6 +219,14 @@ def write_results_page(
     if pages.resolve() == PAGES.resolve():
         refresh(pages=pages)  # the README's headline tables follow the pages of the checkout
     return page
+
+
+def study_parser(prog: str | None, description: str | None):
+    """A study's argument parser: its errors are one line (exit code 2), as every needle-opt
+    command's; give its counts the type :func:`at_least` so a bad one fails before any work."""
+    import argparse
+
+    return OneLineParser(prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
 def add_page_option(parser) -> None:

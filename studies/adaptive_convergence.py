@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import add_page_option, run_script, study_command, write_results_page, markdown_table, out_dir
+from studies._common import add_page_option, run_script, study_command, write_results_page, markdown_table, out_dir, at_least, study_parser
 
 CONDITIONS = ("kmax-20%", "kmax+20%", "lag-30deg", "lag-30deg, prior 0.35", "boundary 1.0->0.8", "boundary, walk 0.01",
               "kmax-20%, grid", "kmax+20%, grid", "boundary 1.0->0.8, grid")
@@ -223,8 +223,8 @@ def _scale_panel(ax, runs, grid, colors, conditions, title) -> None:
 
 def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=10, help="trials per path and condition (default: %(default)s)")
+    parser = study_parser(prog, __doc__)
+    parser.add_argument("--trials", type=at_least(1), default=10, help="trials per path and condition (default: %(default)s)")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     parser.add_argument("--figure", default=None, help="figure file (PNG; default: OUT/adaptive_convergence.png)")
     add_page_option(parser)

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page, at_least, study_parser
 
 TISSUES = ("nominal", "kmax-20%", "lag-30deg")
 TRUTH = {"nominal": (1.0, 0.0), "kmax-20%": (0.8, 0.0), "kmax+20%": (1.2, 0.0), "lag-30deg": (1.0, math.radians(30.0))}
@@ -177,22 +177,28 @@ def loop_rows(records: list[dict], controllers) -> tuple[list[dict], list[dict]]
 
 def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--records", type=int, default=40, help="recorded insertions of path A per tissue (part 1; the first --trials are the loop's calibrations) (default: %(default)s)")
-    parser.add_argument("--trials", type=int, default=10, help="loop trials per path, tissue and loop (part 2; <= --records) (default: %(default)s)")
-    parser.add_argument("--targets", type=int, default=6, help="random targets besides paths A and B (default: %(default)s)")
+    parser = study_parser(prog, __doc__)
+    parser.add_argument("--records", type=at_least(1), default=40, help="recorded insertions of path A per tissue (part 1; the first --trials are the loop's calibrations) (default: %(default)s)")
+    parser.add_argument("--trials", type=at_least(1), default=10, help="loop trials per path, tissue and loop (part 2; <= --records) (default: %(default)s)")
+    parser.add_argument("--targets", type=at_least(0), default=6, help="random targets besides paths A and B (default: %(default)s)")
     parser.add_argument("--controllers", default=RECORD_CONTROLLER, help="comma-separated: 'look-ahead L=6', 'MPC' (default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--workers", type=at_least(1), default=None, help="processes (default: all cores)")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     add_page_option(parser)
     return parser
 
 
-def main(argv=None, prog=None) -> None:
+def parse_args(argv=None, prog=None) -> argparse.Namespace:
+    """The study's options, every one checked (before any work: ``needle-opt study`` calls this first)."""
     parser = build_parser(prog)
     args = parser.parse_args(argv)
-    if not 1 <= args.trials <= args.records:
-        parser.error(f"--trials must be in [1, --records={args.records}], got {args.trials}")
+    if args.trials > args.records:  # both >= 1 already (parsed as counts)
+        parser.error(f"--trials {args.trials} must be <= --records {args.records} (trial t of the loop starts from the calibration of record t)")
+    return args
+
+
+def main(argv=None, prog=None) -> None:
+    args = parse_args(argv, prog)
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     from needle_opt.experiments.runner import run_experiment
     from studies.compare_controllers import STUDY_SEED, prepare_paths

@@ -90,7 +90,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import SCENES, add_page_option, check_scene, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
+from studies._common import SCENES, add_page_option, check_scene, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page, at_least, study_parser
 
 CONTROLLERS = ("look-ahead L=0", "look-ahead L=6", "MPC")
 FAULTS = ("nominal", "kmax-20%", "kmax+20%", "lag-30deg", "outliers-5%", "dropout-20%", "ideal-plant")
@@ -768,10 +768,10 @@ def examples_figure(paths_dir: Path, path: str = "A", scene_name: str = "dbs"):
 FAULT_ALIASES = {"lag 30deg": "lag-30deg"}
 
 
-def resolve_faults(text: str | None, known) -> list[str]:
+def resolve_faults(text: str | None, known, note: bool = True) -> list[str]:
     """The condition names of ``--faults`` (all of ``known`` when None); a former spelling
-    (:data:`FAULT_ALIASES`) is replaced by its name with a note on stderr, an unknown name is an
-    OptionsError listing the names."""
+    (:data:`FAULT_ALIASES`) is replaced by its name (with a note on stderr when ``note``), an
+    unknown name is an OptionsError listing the names."""
     import sys
 
     from needle_opt.errors import OptionsError
@@ -781,7 +781,8 @@ def resolve_faults(text: str | None, known) -> list[str]:
         if not name:
             continue
         if name in FAULT_ALIASES:
-            print(f"note: condition {name!r} is written {FAULT_ALIASES[name]!r}; running {FAULT_ALIASES[name]!r}", file=sys.stderr)
+            if note:
+                print(f"note: condition {name!r} is written {FAULT_ALIASES[name]!r}; running {FAULT_ALIASES[name]!r}", file=sys.stderr)
             name = FAULT_ALIASES[name]
         faults.append(name)
     unknown = sorted(set(faults) - set(known))
@@ -792,21 +793,65 @@ def resolve_faults(text: str | None, known) -> list[str]:
 
 def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=20, help="trials per controller, path and condition (default: %(default)s)")
+    parser = study_parser(prog, __doc__)
+    parser.add_argument("--trials", type=at_least(1), default=20, help="trials per controller, path and condition (default: %(default)s)")
     parser.add_argument("--scene", default="dbs", help=f"one of {', '.join(SCENES)}: dbs (default) or mni (the MNI-template brain, see above)")
-    parser.add_argument("--targets", type=int, default=20, help="random targets besides paths A and B (L and R on --scene mni) (default: %(default)s)")
+    parser.add_argument("--targets", type=at_least(0), default=20, help="random targets besides paths A and B (L and R on --scene mni) (default: %(default)s)")
     parser.add_argument("--faults", default=None, help="comma-separated subset of the conditions (of the --adaptive ones with --adaptive)")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--workers", type=at_least(1), default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     parser.add_argument("--adaptive", action="store_true", help="run the needle-learning / replanning comparison instead (see above)")
-    parser.add_argument("--tight", action="store_true", help="run the tight-needle condition instead: look-ahead L=6 and the MPC on random obstacle fields at kappa_max 1/30 and 1/40 (studies/tight_needle.py; --targets random fields, --trials per plan)")
+    parser.add_argument("--tight", action="store_true", help="run the tight-needle study instead: look-ahead L=6 and the MPC on random obstacle fields at kappa_max 1/30 and 1/40 "
+                        "(studies/tight_needle.py; --targets random fields per needle, --trials per plan and controller, --workers, --out and --pages, and its own options below)")
     parser.add_argument("--replan-margin", type=float, default=None, help="with --adaptive: the replanner's clearance margin, mm (default: TargetTreeOptions' own)")
-    parser.add_argument("--replan-iterations", type=int, default=None, help="with --adaptive: bound the replanner's tree by iterations instead of wall time (reproducible replans; TargetTreeOptions.tree_iterations)")
+    parser.add_argument("--replan-iterations", type=at_least(1), default=None, help="with --adaptive: bound the replanner's tree by iterations instead of wall time (reproducible replans; TargetTreeOptions.tree_iterations)")
     parser.add_argument("--loops", default=",".join(LOOPS + TOLD_LOOPS), help=f"with --adaptive: comma-separated subset of {', '.join(LOOPS + TOLD_LOOPS)} (the told loops run under the shift conditions only)")
     add_page_option(parser)
+    _add_tight_options(parser)
     return parser
+
+
+def _add_tight_options(parser: argparse.ArgumentParser) -> None:
+    """The tight-needle study's own options, as that study defines them (type, help, default), in a
+    group of their own: only with ``--tight``."""
+    from studies import tight_needle
+
+    group = parser.add_argument_group("with --tight (the tight-needle study's own options)")
+    own = {option: action for action in tight_needle.build_parser()._actions for option in action.option_strings}
+    for option in tight_needle.OWN_OPTIONS:
+        action = own[option]
+        text = (action.help or "") % {"default": action.default}  # shown with its default; absent unless given
+        group.add_argument(option, dest=f"tight_{action.dest}", type=action.type, metavar=action.metavar, default=argparse.SUPPRESS, help=text)
+
+
+#: Options of the controller study that mean nothing to the tight-needle study, with their defaults.
+_NOT_TIGHT = {"--scene": ("scene", "dbs"), "--faults": ("faults", None), "--adaptive": ("adaptive", False), "--scheduler": ("scheduler", None),
+              "--replan-margin": ("replan_margin", None), "--replan-iterations": ("replan_iterations", None), "--loops": ("loops", ",".join(LOOPS + TOLD_LOOPS))}
+
+
+def _tight_arguments(args: argparse.Namespace, parser: argparse.ArgumentParser) -> list[str]:
+    """The tight-needle study's arguments for ``--tight`` (validated there while parsing); the
+    controller study's options that do not apply, and tight options without ``--tight``, are
+    refused in one line."""
+    from studies import tight_needle
+
+    given = [option for option in tight_needle.OWN_OPTIONS if hasattr(args, "tight_" + option[2:].replace("-", "_"))]
+    if not args.tight:
+        if given:
+            parser.error(f"{', '.join(given)}: option(s) of the tight-needle study; add --tight")
+        return []
+    ignored = [option for option, (dest, default) in _NOT_TIGHT.items() if getattr(args, dest) != default]
+    if ignored:
+        parser.error(f"{', '.join(ignored)} do(es) not apply to --tight (the tight-needle study runs its own needles, fields and conditions); drop them")
+    forwarded = ["--fields", str(args.targets), "--trials", str(args.trials), "--workers", str(args.workers or 1), "--out", args.out]
+    for option in given:
+        forwarded += [option, str(getattr(args, "tight_" + option[2:].replace("-", "_")))]
+    if "--scratch" not in given:
+        forwarded += ["--scratch", str(Path(args.out) / "tight_needle_runs")]
+    if args.pages is not None:
+        forwarded += ["--pages", args.pages]
+    return forwarded
 
 
 INTRO = (
@@ -828,25 +873,32 @@ ADAPTIVE_INTRO = (
 )
 
 
-def main(argv=None, prog=None) -> None:
+def parse_args(argv=None, prog=None) -> argparse.Namespace:
+    """The study's options, every one checked (before any work: ``needle-opt study`` calls this first)."""
+    from needle_opt.errors import OptionsError
+
     parser = build_parser(prog)
     args = parser.parse_args(argv)
+    args.tight_arguments = _tight_arguments(args, parser)
+    if args.tight:
+        return args
     args.loops = tuple(loop.strip() for loop in args.loops.split(",") if loop.strip())
     unknown = sorted(loop for loop in args.loops if not known_loop(loop))
     if unknown:
-        parser.error(f"unknown loop(s) {unknown}; choose from {list(LOOPS + TOLD_LOOPS)} or an estimator kind")
+        parser.error(f"--loops: unknown loop(s) {unknown}; choose from {list(LOOPS + TOLD_LOOPS)} or an estimator kind")
     check_scene(args.scene)  # not argparse choices: a bad name is one line (exit 2)
+    if args.adaptive and args.scene != "dbs":
+        raise OptionsError(f"--adaptive runs on the DBS scene only, not --scene {args.scene}")
+    resolve_faults(args.faults, ADAPTIVE_FAULTS if args.adaptive else FAULTS, note=False)
+    return args
+
+
+def main(argv=None, prog=None) -> None:
+    args = parse_args(argv, prog)
     if args.tight:
         from studies import tight_needle
 
-        forwarded = ["--fields", str(args.targets), "--trials", str(args.trials), "--workers", str(args.workers or 1), "--out", args.out, "--scratch", str(Path(args.out) / "tight_needle_runs")]
-        if args.pages is not None:
-            forwarded += ["--pages", args.pages]
-        return tight_needle.main(forwarded, command=study_command("controllers", argv))
-    if args.adaptive and args.scene != "dbs":
-        from needle_opt.errors import OptionsError
-
-        raise OptionsError(f"--adaptive runs on the DBS scene only, not --scene {args.scene}")
+        return tight_needle.main(args.tight_arguments, prog=prog, command=study_command("controllers", argv))
     from needle_opt.experiments.runner import run_experiment
 
     faults = resolve_faults(args.faults, ADAPTIVE_FAULTS if args.adaptive else FAULTS)

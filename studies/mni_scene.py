@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page, at_least, study_parser
 
 from mpc import LookAheadController, RecedingHorizonController
 from needle_opt import Needle, SimConfig, simulate, smooth
@@ -200,10 +200,10 @@ def figure_plan(side: str):
 
 def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = study_parser(prog, __doc__)
     parser.add_argument("--side", choices=("left", "right"), default="left", help="hemisphere of the STN target (default: %(default)s)")
-    parser.add_argument("--trials", type=int, default=40, help="seeds: random STN targets, each planned, smoothed and steered (default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=2, help="processes (default: %(default)s)")
+    parser.add_argument("--trials", type=at_least(1), default=40, help="seeds: random STN targets, each planned, smoothed and steered (default: %(default)s)")
+    parser.add_argument("--workers", type=at_least(1), default=2, help="processes (default: %(default)s)")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     parser.add_argument("--figure", default=None, help="segmentation figure with a smoothed plan (PNG; default: OUT/mni_segmentation.png)")
     parser.add_argument("--no-figure", dest="draw", action="store_false", help="skip the segmentation figure")

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page, at_least, study_parser
 
 from needle_opt import Needle, dbs_scene
 from needle_opt.world.plan_metrics import plan_metrics
@@ -110,10 +110,10 @@ def figure(examples, out: Path) -> None:
 
 def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", "--targets", dest="targets", type=int, default=20, help="random STN targets (default 20)")
-    parser.add_argument("--seed", type=int, default=2026, help="study seed (default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser = study_parser(prog, __doc__)
+    parser.add_argument("--trials", "--targets", dest="targets", type=at_least(1), default=20, help="random STN targets (default 20)")
+    parser.add_argument("--seed", type=at_least(0), default=2026, help="study seed (default: %(default)s)")
+    parser.add_argument("--workers", type=at_least(1), default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--no-ablation", action="store_true", help="skip the seed ablation (straight and single-arc seeds are slow)")
     parser.add_argument("--out", default="results", help="output folder (default results/)")

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import SCENES, add_page_option, check_scene, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
+from studies._common import SCENES, add_page_option, check_scene, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page, at_least, study_parser
 
 from needle_opt import Needle
 from rrt import RRTOptions, RRTPlanner
@@ -295,12 +295,12 @@ SWEEP_TEXT = (
 
 def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options; ``--trials`` also sizes the sweep unless ``--sweep-trials`` is given."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = study_parser(prog, __doc__)
     parser.add_argument("--scene", default="dbs", help=f"one of {', '.join(SCENES)}: dbs (the embedded scene, default) or mni (the MNI-template brain, left STN)")
-    parser.add_argument("--trials", type=int, default=20, help="trials per row (default 20, as the paper)")
-    parser.add_argument("--sweep-trials", type=int, default=None, help="trials per cell of the bias/length sweep (default: --trials; 0 skips it)")
+    parser.add_argument("--trials", type=at_least(1), default=20, help="trials per row (default 20, as the paper)")
+    parser.add_argument("--sweep-trials", type=at_least(0), default=None, help="trials per cell of the bias/length sweep (default: --trials; 0 skips it)")
     parser.add_argument("--no-figures", dest="figures", action="store_false", help="skip fig3_paths / fig4_tree")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--workers", type=at_least(1), default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     add_page_option(parser)

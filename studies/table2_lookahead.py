@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page, at_least, study_parser
 
 LOOKAHEADS = (0.0, 3.0, 6.0, 9.0)
 #: The paper's Table 2: (path, L) -> ((true mean, sd), (estimated mean, sd), (final mean, sd)), mm.
@@ -159,9 +159,9 @@ def figures(scene, rows, examples, out: Path) -> None:
 
 def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=20, help="trials per cell (default 20, as the paper)")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser = study_parser(prog, __doc__)
+    parser.add_argument("--trials", type=at_least(1), default=20, help="trials per cell (default 20, as the paper)")
+    parser.add_argument("--workers", type=at_least(1), default=None, help="processes (default: all cores)")
     parser.add_argument("--scheduler", default=None, help="'local' or a Dask scheduler address")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     add_page_option(parser)

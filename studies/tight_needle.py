@@ -38,7 +38,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from studies._common import add_page_option, markdown_table, out_dir, run_script, write_csv, write_results_page
+from studies._common import add_page_option, markdown_table, out_dir, run_script, write_csv, write_results_page, at_least, study_parser
 from studies._fields import dbs_field
 
 CONTROLLERS = ("look-ahead L=6", "MPC")
@@ -186,24 +186,78 @@ def must_show(rows: list[dict]) -> list[dict]:
     return out
 
 
+def _list(text: str, parse, what: str) -> list:
+    """Comma-separated values, each parsed by ``parse``; an argparse error naming the bad one."""
+    values = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        try:
+            values.append(parse(item))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be comma-separated {what}, got {item!r} in {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"must name at least one of {what}, got {text!r}")
+    return values
+
+
+def _kappas(text: str) -> str:
+    def kappa(item: str) -> int:
+        value = int(item)
+        if value < 1:
+            raise ValueError(item)
+        return value
+
+    return ",".join(map(str, _list(text, kappa, "positive integers (1/kappa_max in mm)")))
+
+
+def _reserves(text: str) -> str:
+    from needle_opt.needle import MAX_CONTROL_RESERVE
+
+    def reserve(item: str) -> float:
+        value = float(item)
+        if not 0.0 <= value < MAX_CONTROL_RESERVE:
+            raise ValueError(item)
+        return value
+
+    return ",".join(f"{r:g}" for r in _list(text, reserve, f"control reserves in [0, {MAX_CONTROL_RESERVE:g})"))
+
+
+def _one_of(names: tuple[str, ...]):
+    def parse(text: str) -> str:
+        def name(item: str) -> str:
+            if item not in names:
+                raise ValueError(item)
+            return item
+
+        return ",".join(_list(text, name, "of " + ", ".join(names)))
+
+    return parse
+
+
 def build_parser(prog=None) -> argparse.ArgumentParser:
-    """The study's options."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--fields", type=int, default=12, help="random fields per needle (default: %(default)s)")
-    parser.add_argument("--trials", type=int, default=4, help="trials per plan and controller (default: %(default)s)")
-    parser.add_argument("--kappas", default="30,40", help="needles as 1/kappa_max in mm (default: %(default)s)")
-    parser.add_argument("--reserves", default="0.15,0,0.25", help="control reserves to compare; the loop-smoothed plans and the odds check use the first (default: %(default)s)")
-    parser.add_argument("--plans", default=",".join(PLANS), help="RRT, smoothed or both (default: %(default)s)")
-    parser.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated subset of %(default)s")
-    parser.add_argument("--deviation-trials", type=int, default=12, metavar="N", help="also the loop-smoothed plans at the first reserve: clearance in units of the deviation predicted from N look-ahead trials (0: skip; default: %(default)s)")
-    parser.add_argument("--odds-check", type=int, default=20, metavar="N", help="trials of the predicted-vs-observed odds check (0: skip; default: %(default)s)")
-    parser.add_argument("--odds-plans", type=int, default=4, help="plans in the odds check (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=2424, help="study seed (default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=1, help="processes (default: %(default)s)")
+    """The study's options (every value checked here, before any planning)."""
+    parser = study_parser(prog, __doc__)
+    parser.add_argument("--fields", type=at_least(1), default=12, help="random fields per needle (default: %(default)s)")
+    parser.add_argument("--trials", type=at_least(1), default=4, help="trials per plan and controller (default: %(default)s)")
+    parser.add_argument("--kappas", type=_kappas, default="30,40", help="needles as 1/kappa_max in mm, comma-separated (default: %(default)s)")
+    parser.add_argument("--reserves", type=_reserves, default="0.15,0,0.25", help="control reserves to compare, comma-separated; the loop-smoothed plans and the odds check use the first (default: %(default)s)")
+    parser.add_argument("--plans", type=_one_of(PLANS), default=",".join(PLANS), help="comma-separated subset of %(default)s")
+    parser.add_argument("--controllers", type=_one_of(CONTROLLERS), default=",".join(CONTROLLERS), help="comma-separated subset of %(default)s")
+    parser.add_argument("--deviation-trials", type=at_least(0), default=12, metavar="N", help="also the loop-smoothed plans at the first reserve: clearance in units of the deviation predicted from N look-ahead trials (0: skip; default: %(default)s)")
+    parser.add_argument("--odds-check", type=at_least(0), default=20, metavar="N", help="trials of the predicted-vs-observed odds check (0: skip; default: %(default)s)")
+    parser.add_argument("--odds-plans", type=at_least(1), default=4, help="plans in the odds check (default: %(default)s)")
+    parser.add_argument("--seed", type=at_least(0), default=2424, help="study seed (default: %(default)s)")
+    parser.add_argument("--workers", type=at_least(1), default=1, help="processes (default: %(default)s)")
     parser.add_argument("--out", default="results", help="folder of tight_needle.csv (per trial) (default: %(default)s)")
     parser.add_argument("--scratch", default=None, help="folder of the plan files and the resumable trials (default: OUT/tight_needle_runs)")
     add_page_option(parser)
     return parser
+
+
+#: The options of this study that ``needle-opt study controllers --tight`` hands on (it has
+#: ``--trials``, ``--workers``, ``--out`` and ``--pages`` itself, and ``--targets`` for ``--fields``).
+OWN_OPTIONS = ("--kappas", "--reserves", "--plans", "--controllers", "--deviation-trials", "--odds-check", "--odds-plans", "--seed", "--scratch")
 
 
 def main(argv=None, prog=None, command: str | None = None) -> int:

@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_results_page
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_results_page, at_least, study_parser
 
 
 def validate(plan, config, n: int, seed: list) -> dict:
@@ -52,12 +52,12 @@ def validate(plan, config, n: int, seed: list) -> dict:
 
 def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--n", type=int, default=200, help="insertions predicted and observed, each (default: %(default)s)")
+    parser = study_parser(prog, __doc__)
+    parser.add_argument("--n", type=at_least(1), default=200, help="insertions predicted and observed, each (default: %(default)s)")
     parser.add_argument("--plans", default="A,B,T00", help="comma-separated plan names of the controller study (default: %(default)s)")
     parser.add_argument("--fault", default="nominal", choices=("nominal", "kmax-20%"), help="fault model of the insertions: nominal, or the needle bending 20 %% less than modelled (default: %(default)s)")
     parser.add_argument("--tolerance", type=float, default=0.5, help="target tolerance of 'reached', mm (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=17, help="study seed (default: %(default)s)")
+    parser.add_argument("--seed", type=at_least(0), default=17, help="study seed (default: %(default)s)")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     add_page_option(parser)
     return parser

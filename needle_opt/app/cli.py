@@ -1024,7 +1024,7 @@ _MNI_RUNS = ("table1-mni", "controllers-mni", "mni")
 
 
 def _all_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineParser(
         prog="needle-opt study all",
         description="Run every study, one after the other, at its default size (the sizes of two controller runs are "
         "in the list below), and regenerate every results page "
@@ -1112,6 +1112,9 @@ def run_study(name: str, argv: Sequence[str], progress, closing: bool = True) ->
     if {"-h", "--help"} & set(argv):  # just the study's own help
         module.main(list(argv), prog=f"needle-opt study {name}")
         return 0
+    # every option checked before the study starts: a bad one is one line, before any progress line or work
+    check = getattr(module, "parse_args", None) or (lambda options, prog: module.build_parser(prog).parse_args(options))
+    check(list(argv), prog=f"needle-opt study {name}")
     with progress.stage(f"study {name}"):
         module.main(list(argv), prog=f"needle-opt study {name}")
     if closing:
@@ -1244,6 +1247,17 @@ def _vector3(text: str) -> tuple[float, float, float]:
     return tuple(_number(p.strip()) for p in parts)  # type: ignore[return-value]
 
 
+def at_least(low: int):
+    """An argparse type: an integer >= ``low`` (``--trials 0`` is refused while parsing, naming the
+    option, before any work)."""
+
+    def integer(text: str) -> int:
+        return _integer(text, low, f"an integer >= {low}")
+
+    integer.__name__ = f"integer >= {low}"
+    return integer
+
+
 def _seed(text: str) -> int:
     """A random seed: an integer >= 0 (numpy's generators take no negative seeds)."""
     return _integer(text, 0, "an integer >= 0")
@@ -1294,8 +1308,9 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
 _PLAN_DEFAULTS = argparse.Namespace(planner="rrt", seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (``needle-opt plan: error: ...; see --help``), exit code 2."""
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors (``needle-opt plan: error: ... (see needle-opt plan --help)``),
+    exit code 2: the command line's parsers and the studies' (``needle-opt study NAME``)."""
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
@@ -1307,7 +1322,7 @@ def build_parser() -> argparse.ArgumentParser:
     from needle_opt.estimation import estimators
 
     controller_kinds, estimator_kinds = controllers(), estimators()
-    parser = _Parser(
+    parser = OneLineParser(
         prog="needle-opt",
         description="Plan, smooth and follow curved paths for bevel-tip steerable needles (units: mm, rad, 1/mm).",
     )
