@@ -102,3 +102,81 @@ def test_the_tight_studys_own_options_are_reachable_with_tight(monkeypatch, tmp_
 def test_options_of_the_other_study_are_refused_not_ignored(argv, named, capsys):
     assert _run(["study", "controllers", *argv]) == 2
     assert named in _one_line(capsys.readouterr().err)
+
+
+# ------------------------------------------------------------------------------------- plan --start
+
+
+@pytest.mark.parametrize("heading", ["0,0,0", "0,0,1e-300"])
+def test_a_heading_that_is_no_direction_names_heading(heading, tmp_path, capsys):
+    from needle_opt.world.scene import dbs_scene
+
+    start = ",".join(f"{v:g}" for v in dbs_scene().entry_center)
+    assert _run(["plan", "--start", start, "--heading", heading, "--out", str(tmp_path / "p.toml")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert f"--heading {heading}" in line and "non-zero" in line
+    assert not (tmp_path / "p.toml").exists()
+
+
+def test_a_start_at_the_target_asks_for_a_heading(tmp_path, capsys):
+    from needle_opt.world.scene import dbs_scene
+
+    target = ",".join(f"{v:g}" for v in dbs_scene().target)
+    assert _run(["plan", "--start", target, "--out", str(tmp_path / "p.toml")]) == 2
+    assert "--heading" in _one_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("options", [["--goal-bias", "0.3"], ["--segment-length", "3"], ["--variant", "paper"], ["--goal-bias", "0.2", "--variant", "paper"]])
+def test_rrt_options_with_the_fixed_start_planner_are_refused_not_ignored(options, tmp_path, capsys, monkeypatch):
+    from rrt import fixed_start
+
+    monkeypatch.setattr(fixed_start.FixedStartPlanner, "plan", lambda *a, **k: pytest.fail("planned although the options are ignored"))
+    from needle_opt.world.scene import dbs_scene
+
+    start = ",".join(f"{v:g}" for v in dbs_scene().entry_center)
+    assert _run(["plan", "--start", start, *options, "--out", str(tmp_path / "p.toml")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert all(option in line for option in options if option.startswith("--")) and "fixed-start" in line
+
+
+def test_the_options_both_planners_take_still_reach_the_fixed_start_planner(tmp_path, monkeypatch):
+    from rrt import fixed_start
+
+    seen = {}
+
+    def plan(self, rng, start=None):
+        seen["options"] = self.options
+        raise SystemExit(0)
+
+    monkeypatch.setattr(fixed_start.FixedStartPlanner, "plan", plan)
+    from needle_opt.world.scene import dbs_scene
+
+    start = ",".join(f"{v:g}" for v in dbs_scene().entry_center)
+    assert _run(["plan", "--start", start, "--margin", "0.7", "--time-limit", "2", "--out", str(tmp_path / "p.toml")]) == 0
+    assert (seen["options"].clearance_margin, seen["options"].time_limit) == (0.7, 2.0)
+
+
+# --------------------------------------------------------------------------------- odds with a needle
+
+
+def test_odds_of_a_calibrated_needle_say_which_needle_they_ran_with(tmp_path, capsys):
+    from needle_opt.estimation.calibration import Calibration
+    from needle_opt.needle import Needle
+    from needle_opt.plan import load_plan
+
+    needle = tmp_path / "needle.toml"
+    Calibration(Needle(), curvature_scale=0.9, curvature_scale_sigma=0.02, records=1, frames=50).save(needle)
+    out = tmp_path / "p.toml"
+    assert _run(["plan", "--needle", str(needle), "--odds", "2", "--no-smooth", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    model = load_plan(out).odds["fault_model"]
+    assert model.startswith("needle file needle.toml") and "0.036 1/mm" in model and "scale 0.900" in model  # 0.9 / 25
+    assert "calibrated estimator" in model and not model.startswith("SimConfig defaults")
+    assert f"the calibrated needle of {needle}" in printed
+    from needle_opt.app.cli import FAULT_MODEL
+
+    long_name = tmp_path / ("n" * 150 + ".toml")
+    needle.rename(long_name)
+    assert _run(["plan", "--needle", str(long_name), "--odds", "2", "--no-smooth", "--out", str(out)]) == 0
+    model = load_plan(out).odds["fault_model"]  # the file takes at most 200 characters
+    assert len(model) <= 200 and model.endswith(FAULT_MODEL.replace("SimConfig defaults", "else SimConfig defaults")) and "..." in model

@@ -204,13 +204,19 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
     kind = getattr(args, "planner", None) or ("fixed-start" if getattr(args, "start", None) is not None else "rrt")
     cls = planners()[kind]
     needle = _needle(args) if needle is None else needle
-    options = cls.options_class(**_settings(cls.options_class, {
+    given = {key: value for key, value in {
         "goal_bias": args.goal_bias,
         "segment_length": args.segment_length,
         "clearance_margin": args.margin,
         "variant": args.variant,
         "time_limit": args.time_limit,
-    }))
+    }.items() if value is not None}  # the planner's own defaults for the rest
+    ignored = [f"--{key.replace('_', '-')}" for key in given if key not in _settings(cls.options_class, given)]
+    if ignored:
+        why = " (the planner of --start)" if getattr(args, "start", None) is not None and getattr(args, "planner", None) is None else ""
+        them = "them" if len(ignored) > 1 else "it"
+        raise InvalidInputError(f"{', '.join(ignored)}: RRT option(s) the {kind} planner{why} would ignore; drop {them}")
+    options = cls.options_class(**_settings(cls.options_class, given))
     planner = cls(scene, needle, options)
     start = _start_pose(scene, args)
     if progress is None:
@@ -227,9 +233,21 @@ def _start_pose(scene, args: argparse.Namespace):
 
     from ..model.kinematics import Pose
 
-    start = np.array(args.start)
-    heading = np.array(args.heading) if args.heading is not None else scene.target - start
+    start = np.array(args.start, dtype=float)
+    if args.heading is not None:
+        heading = np.array(args.heading, dtype=float)
+        if not np.linalg.norm(heading) > 1e-12:
+            raise InvalidInputError(f"--heading {_triple(args.heading)}: must be a non-zero direction")
+    else:
+        heading = scene.target - start
+        if not np.linalg.norm(heading) > 1e-12:
+            raise InvalidInputError(f"--start {_triple(args.start)} is the target of scene {scene.name!r}, so it gives no heading: give --heading DX,DY,DZ")
     return Pose.looking_along(start, heading)
+
+
+def _triple(values) -> str:
+    """``X,Y,Z`` as the command line takes it."""
+    return ",".join(f"{float(v):g}" for v in values)
 
 
 def _print_plan(result, needle) -> None:
@@ -498,11 +516,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
     scene = _load(args.scene)
     if args.heading is not None and args.start is None:
         raise InvalidInputError("--heading needs --start")
+    _start_pose(scene, args)  # a heading that is no direction fails here, before any work
     if _calibration(args) is not None:
         _calibration(args).check_scene(scene, f"--scene {args.scene or 'dbs'}")
     inside = args.start is not None and not bool(scene.in_entry_zone(np.asarray(args.start, dtype=float), tolerance=1e-6))
     if inside and (args.odds or args.candidates > 1):
-        raise InvalidInputError(f"--start {','.join(f'{v:g}' for v in args.start)} is outside the entry zone of scene {scene.name!r}, "
+        raise InvalidInputError(f"--start {_triple(args.start)} is outside the entry zone of scene {scene.name!r}, "
                                 "and --odds / --candidates simulate whole insertions from the entry zone: plan without them")
     needle = _needle(args)
     if args.candidates > 1:
@@ -597,13 +616,27 @@ def _estimate(plan, args: argparse.Namespace, n: int):
 def _odds_record(estimate, args: argparse.Namespace) -> dict:
     from needle_opt.plan import odds_record
 
-    return odds_record(estimate, _odds_name(args), FAULT_MODEL, args.seed)
+    return odds_record(estimate, _odds_name(args), _fault_model(args), args.seed)
+
+
+def _fault_model(args: argparse.Namespace) -> str:
+    """What the --odds trials assumed, as the plan file records it: :data:`FAULT_MODEL`, or with
+    ``--needle FILE`` the calibrated needle they ran with (at most 200 characters, as the file allows)."""
+    calibration = _calibration(args)
+    if calibration is None:
+        return FAULT_MODEL
+    rest = (f" (kappa_max {calibration.effective_max_curvature:.4g} 1/mm, scale {calibration.curvature_scale:.3f}; calibrated estimator); "
+            + FAULT_MODEL.replace("SimConfig defaults", "else SimConfig defaults"))
+    name, room = FilePath(args.needle).name, 200 - len("needle file ") - len(rest)
+    return "needle file " + (name if len(name) <= room else name[: room - 3] + "...") + rest
 
 
 def _odds_text(odds, args: argparse.Namespace) -> str:
     low, high = odds.interval
     q = odds.final_error_quantiles
     name = _odds_name(args)
+    if _calibration(args) is not None:
+        name += f", the calibrated needle of {args.needle}"
     return (
         f"odds ({name}, {odds.n} trials): reached {odds.reached}/{odds.n} = {100 * odds.probability:.0f} % "
         f"(95 % Wilson CI {100 * low:.0f}-{100 * high:.0f} %), {odds.collisions} collisions; final error median {q['q50']:.2f} mm "
@@ -1298,14 +1331,17 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     parser.add_argument("--planner", choices=list(planners()), default=None, help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: rrt, or fixed-start with --start)")
     _add_needle_options(parser)
-    parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
-    parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
+    from rrt import RRTOptions
+
+    # None unless given: the RRT's options are refused, not ignored, by another planner (plan --start)
+    parser.add_argument("--goal-bias", type=float, default=None, help=f"RRT: entry-zone sampling probability lambda (default: {RRTOptions.goal_bias:g})")
+    parser.add_argument("--segment-length", type=_positive, default=None, help=f"RRT: step L in mm (default: {RRTOptions.segment_length:g})")
     parser.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
-    parser.add_argument("--variant", choices=["improved", "paper"], default="improved", help="RRT variant (default: %(default)s)")
+    parser.add_argument("--variant", choices=["improved", "paper"], default=None, help=f"RRT: variant (default: {RRTOptions.variant})")
     parser.add_argument("--time-limit", type=_positive, default=30.0, help="planning time budget in s (default: %(default)s)")
 
 
-_PLAN_DEFAULTS = argparse.Namespace(planner="rrt", seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
+_PLAN_DEFAULTS = argparse.Namespace(planner="rrt", seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=None, segment_length=None, margin=1.0, variant=None, time_limit=30.0)
 
 
 class OneLineParser(argparse.ArgumentParser):
