@@ -180,3 +180,78 @@ def test_odds_of_a_calibrated_needle_say_which_needle_they_ran_with(tmp_path, ca
     assert _run(["plan", "--needle", str(long_name), "--odds", "2", "--no-smooth", "--out", str(out)]) == 0
     model = load_plan(out).odds["fault_model"]  # the file takes at most 200 characters
     assert len(model) <= 200 and model.endswith(FAULT_MODEL.replace("SimConfig defaults", "else SimConfig defaults")) and "..." in model
+
+
+# ------------------------------------------------------------------------------ smooth --control-reserve
+
+
+@pytest.fixture(scope="module")
+def dbs_plan_file(tmp_path_factory):
+    from needle_opt.needle import Needle
+    from needle_opt.plan import Plan
+    from needle_opt.reference_paths import dbs_path
+    from needle_opt.world.scene import dbs_scene
+
+    file = tmp_path_factory.mktemp("edges") / "A.toml"
+    Plan.from_path(dbs_path("A"), Needle(), dbs_scene()).save(file)
+    return file
+
+
+def test_smooth_control_reserve_smooths_under_that_reserve(dbs_plan_file, tmp_path, monkeypatch, capsys):
+    import needle_opt.smoothing as smoothing
+    from needle_opt.plan import load_plan
+
+    seen = []
+    real = smoothing.smooth
+    monkeypatch.setattr(smoothing, "smooth", lambda plan, **kw: seen.append(plan.needle) or real(plan, **kw))
+    out = tmp_path / "s.toml"
+    assert load_plan(dbs_plan_file).needle.control_reserve == 0.25
+    assert _run(["smooth", str(dbs_plan_file), "--control-reserve", "0.4", "--out", str(out)]) == 0
+    assert [n.control_reserve for n in seen] == [0.4]
+    assert load_plan(out).needle.control_reserve == 0.4 and load_plan(out).needle.max_curvature == load_plan(dbs_plan_file).needle.max_curvature
+    text = capsys.readouterr().out
+    assert "control reserve of 40 % of kappa_max" in text and "within the 40 % control reserve" in text
+
+
+def test_smooth_refuses_a_reserve_out_of_range_naming_the_option(dbs_plan_file, tmp_path, capsys):
+    assert _run(["smooth", str(dbs_plan_file), "--control-reserve", "0.95", "--out", str(tmp_path / "s.toml")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "--control-reserve 0.95" in line and "0.9" in line
+    assert not (tmp_path / "s.toml").exists()
+
+
+def test_smooth_and_simulate_help_state_no_needle_number_the_plan_may_not_have(capsys):
+    from needle_opt.app.cli import build_parser
+
+    parser = build_parser()
+    for command in ("smooth", "simulate"):
+        with pytest.raises(SystemExit):
+            parser.parse_args([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert "(default: the plan's, 1/25)" not in text and "(default: the plan's, 0.5)" not in text
+    with pytest.raises(SystemExit):
+        parser.parse_args(["smooth", "--help"])
+    assert "another value smooths under that reserve" in " ".join(capsys.readouterr().out.split())
+
+
+@pytest.mark.slow
+def test_smooth_control_reserve_keeps_the_reserve_where_the_seed_has_none(tmp_path, capsys):
+    """On a tight field where smoothing without a reserve bends the whole needle (the field of
+    tests/test_control_reserve.py), ``--control-reserve 0.15`` keeps the plan within 85 % of kappa_max."""
+    import numpy as np
+
+    from needle_opt import Needle
+    from needle_opt.plan import load_plan
+    from rrt import RRTOptions, RRTPlanner
+    from studies._fields import dbs_field
+
+    kappa = 1.0 / 40.0
+    scene = dbs_field(np.random.default_rng([99, 8]))
+    seed = RRTPlanner(scene, Needle(max_curvature=kappa, control_reserve=0.0), RRTOptions()).plan(np.random.default_rng([99, 8, 1]))
+    assert seed.success, seed.message
+    seed.plan.save(tmp_path / "seed.toml")
+    assert _run(["smooth", str(tmp_path / "seed.toml"), "--out", str(tmp_path / "free.toml")]) == 0
+    assert _run(["smooth", str(tmp_path / "seed.toml"), "--control-reserve", "0.15", "--out", str(tmp_path / "kept.toml")]) == 0
+    free, kept = load_plan(tmp_path / "free.toml"), load_plan(tmp_path / "kept.toml")
+    assert free.peak_curvature_share > 0.97  # without a reserve the smoothing bends the whole needle here
+    assert kept.needle.control_reserve == 0.15 and kept.peak_curvature_share <= 0.85 * 1.01  # the penalty is soft: within 1 %

@@ -8,7 +8,7 @@ from pathlib import Path as FilePath
 from typing import Sequence
 
 from needle_opt import __version__
-from needle_opt.needle import DEFAULT_CONTROL_RESERVE, same_instrument
+from needle_opt.needle import same_instrument
 from needle_opt.errors import InvalidInputError
 from needle_opt.experiments.runner import ExperimentInterrupted
 
@@ -266,8 +266,10 @@ def _write_plan_figure(scene, result, out: FilePath, title: str) -> FilePath:
     return _write_scene_figure(scene, out, title, paths=[result.path], labels=["RRT plan"], roles=["plan"])
 
 
-def _load_plan_checked(args: argparse.Namespace):
-    """The plan file of ``smooth`` / ``simulate --plan``; a contradicting ``--scene`` or needle option is an error."""
+def _load_plan_checked(args: argparse.Namespace, reserve: bool = False):
+    """The plan file of ``smooth`` / ``simulate --plan``; a contradicting ``--scene`` or needle option
+    is an error. With ``reserve`` (smooth), ``--control-reserve`` is a setting, not a contradiction:
+    the plan comes with that reserve (the share of kappa_max smoothing leaves to the controller)."""
     from needle_opt.errors import OptionsError
     from needle_opt.plan import load_plan
 
@@ -279,7 +281,9 @@ def _load_plan_checked(args: argparse.Namespace):
                 f"--scene {args.scene} ({scene.name!r}, digest {scene.digest[:12]}) contradicts the scene inside {args.plan} "
                 f"({plan.scene.name!r}, digest {plan.scene.digest[:12]}); drop --scene to use the plan's"
             )
-    for option, field, value in (("--max-curvature", "max_curvature", getattr(args, "max_curvature", None)), ("--needle-radius", "radius", getattr(args, "needle_radius", None)), ("--spin-length", "spin_length", getattr(args, "spin_length", None)), ("--control-reserve", "control_reserve", getattr(args, "control_reserve", None))):
+    checked = [("--max-curvature", "max_curvature"), ("--needle-radius", "radius"), ("--spin-length", "spin_length")] + ([] if reserve else [("--control-reserve", "control_reserve")])
+    for option, field in checked:
+        value = getattr(args, option[2:].replace("-", "_"), None)
         if value is not None and value != getattr(plan.needle, field):
             raise OptionsError(f"{option} {value:.6g} contradicts the plan's needle {field} {getattr(plan.needle, field):.6g} in {args.plan}; drop {option} to use the plan's")
     return plan
@@ -672,6 +676,24 @@ def _loop_clearance_step(seed, smoothed, args: argparse.Namespace):
     return result.plan
 
 
+def _with_reserve(plan, reserve: float | None):
+    """``plan`` with its needle's control reserve set to ``reserve`` (``smooth --control-reserve``:
+    the smoothing keeps that share of kappa_max for the controller); one line says so when it changes."""
+    if reserve is None or reserve == plan.needle.control_reserve:
+        return plan
+    from dataclasses import replace
+
+    from needle_opt.errors import OptionsError
+    from needle_opt.plan import Plan
+
+    try:
+        needle = replace(plan.needle, control_reserve=reserve)
+    except OptionsError as exc:
+        raise OptionsError(f"--control-reserve {reserve:g}: {exc}") from None
+    print(f"smoothing under a control reserve of {100 * reserve:g} % of kappa_max (the seed's needle keeps {100 * plan.needle.control_reserve:g} %)")
+    return Plan(plan.entry, plan.triplets, needle, plan.target, plan.scene)
+
+
 def cmd_smooth(args: argparse.Namespace) -> int:
     _check_figure_file(args.plot, "--plot")
     _check_output_file(args.out, "--out")
@@ -679,7 +701,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     _check_plan_file(args.out, "--out")
     if args.loop_clearance is not None and args.deviation_trials < 2:
         raise InvalidInputError(f"--deviation-trials must be >= 2 (a deviation needs a spread), got {args.deviation_trials}")
-    plan = _load_plan_checked(args)
+    plan = _with_reserve(_load_plan_checked(args, reserve=True), args.control_reserve)
     smoothed = _smooth_step(plan, args)
     if smoothed is plan:
         print(args.progress.done())
@@ -1308,12 +1330,27 @@ def _trials(text: str) -> int:
     return value
 
 
-def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False) -> None:
-    where = "the plan's" if from_plan else "needle_opt.Needle()'s"
-    parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 (default: {where}, 1/25)")
-    parser.add_argument("--needle-radius", type=_positive, default=None, help=f"needle radius in mm (default: {where}, 0.5)")
-    parser.add_argument("--spin-length", type=_positive, default=None, help=f"insertion per full duty-cycle spin in mm (default: {where}, 1)")
-    parser.add_argument("--control-reserve", type=_number, default=None, help=f"share of kmax plans leave to the controller, 0 to 0.9 (default: {where}, {DEFAULT_CONTROL_RESERVE:g})")
+def _add_needle_options(parser: argparse.ArgumentParser, from_plan: str | None = None) -> None:
+    """The needle options; ``from_plan`` (``"smooth"``, ``"simulate"``) for a command whose plan
+    file holds the needle: its help names no number the plan may not have."""
+    from needle_opt.needle import Needle
+
+    nominal = Needle()
+    values = {"max_curvature": f"1/{1.0 / nominal.max_curvature:g}", "radius": f"{nominal.radius:g}", "spin_length": f"{nominal.spin_length:g}", "control_reserve": f"{nominal.control_reserve:g}"}
+
+    def default(field: str) -> str:
+        if from_plan == "smooth":
+            if field == "control_reserve":
+                return "default: the plan's; another value smooths under that reserve"
+            return "default: the plan's; another value is refused: the plan is for its own needle"
+        if from_plan == "simulate":
+            return f"default: the plan's with --plan, else {values[field]}"
+        return f"default: needle_opt.Needle()'s, {values[field]}"
+
+    parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 ({default('max_curvature')})")
+    parser.add_argument("--needle-radius", type=_positive, default=None, help=f"needle radius in mm ({default('radius')})")
+    parser.add_argument("--spin-length", type=_positive, default=None, help=f"insertion per full duty-cycle spin in mm ({default('spin_length')})")
+    parser.add_argument("--control-reserve", type=_number, default=None, help=f"share of kmax plans leave to the controller, 0 to 0.9 ({default('control_reserve')})")
 
 
 def _add_odds_options(parser: argparse.ArgumentParser) -> None:
@@ -1388,7 +1425,7 @@ def build_parser() -> argparse.ArgumentParser:
     smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
     smooth.add_argument("plan", help="input plan file (TOML)")
     smooth.add_argument("--scene", default=None, help="must match the plan's scene when given")
-    _add_needle_options(smooth, from_plan=True)
+    _add_needle_options(smooth, from_plan="smooth")
     smooth.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
     smooth.add_argument("--out", default="smoothed.toml", help="output plan file (default: %(default)s)")
     smooth.add_argument("--plot", default=None, help="also write a PNG figure of seed and smoothed plan")
@@ -1411,7 +1448,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--controller", choices=list(controller_kinds), default="lookahead", help=f"controller, by kind (every controller in mpc/): {_kinds_help(controller_kinds)} (default: %(default)s)")
     simulate.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
     simulate.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
-    _add_needle_options(simulate, from_plan=True)
+    _add_needle_options(simulate, from_plan="simulate")
     simulate.add_argument("--noise", type=float, default=1.0, help="imaging noise sigma per axis in mm (default: %(default)s)")
     simulate.add_argument("--dropout", type=float, default=0.0, help="probability of a missing frame (default: %(default)s)")
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
