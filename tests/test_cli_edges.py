@@ -255,3 +255,125 @@ def test_smooth_control_reserve_keeps_the_reserve_where_the_seed_has_none(tmp_pa
     free, kept = load_plan(tmp_path / "free.toml"), load_plan(tmp_path / "kept.toml")
     assert free.peak_curvature_share > 0.97  # without a reserve the smoothing bends the whole needle here
     assert kept.needle.control_reserve == 0.15 and kept.peak_curvature_share <= 0.85 * 1.01  # the penalty is soft: within 1 %
+
+
+# ------------------------------------------------------------------------------------------- view
+
+
+@pytest.fixture(scope="module")
+def two_plans_and_a_record(tmp_path_factory):
+    """Plans of reference paths A and B (same scene and target, different motions), and the
+    trials of a 'simulate --out' run that followed A."""
+    from needle_opt.needle import Needle
+    from needle_opt.plan import Plan
+    from needle_opt.reference_paths import dbs_path
+    from needle_opt.world.scene import dbs_scene
+
+    folder = tmp_path_factory.mktemp("view-edges")
+    files = {}
+    for name in ("A", "B"):
+        files[name] = folder / f"{name}.toml"
+        Plan.from_path(dbs_path(name), Needle(), dbs_scene()).save(files[name])
+    files["sim"] = folder / "sim"
+    assert main(["simulate", "--plan", str(files["A"]), "--trials", "1", "--out", str(files["sim"])]) == 0
+    return files
+
+
+def test_view_refuses_trials_of_another_plan_naming_it(two_plans_and_a_record, tmp_path, capsys):
+    files = two_plans_and_a_record
+    from needle_opt.plan import load_plan
+
+    a, b = load_plan(files["A"]), load_plan(files["B"])
+    assert a.digest != b.digest and a.scene.digest == b.scene.digest  # only the motion tells them apart
+    for trials in (files["sim"], files["sim"] / "trials.csv"):
+        capsys.readouterr()
+        out = tmp_path / "v.html"
+        assert _run(["view", str(files["B"]), "--trials", str(trials), "--out", str(out)]) == 2
+        line = _one_line(capsys.readouterr().err)
+        assert f"--trials {trials}" in line and f"{a.length:.1f} mm plan" in line and f"{b.length:.1f} mm plan" in line and "--other-plans" in line
+        assert not out.exists()
+    assert _run(["view", str(files["B"]), "--trials", str(files["sim"]), "--other-plans", "--out", str(tmp_path / "v.html")]) == 0
+    assert '"trial 0"' in (tmp_path / "v.html").read_text()
+    assert _run(["view", str(files["A"]), "--trials", str(files["sim"]), "--out", str(tmp_path / "a.html")]) == 0  # its own plan
+
+
+def test_view_over_a_scene_takes_trials_of_its_anatomy_and_refuses_another(two_plans_and_a_record, tmp_path, capsys):
+    import numpy as np
+
+    from needle_opt.world.scene import dbs_scene
+
+    files = two_plans_and_a_record
+    scene = dbs_scene()
+    scene.to_toml(tmp_path / "dbs.toml")
+    assert _run(["view", str(tmp_path / "dbs.toml"), "--trials", str(files["sim"]), "--out", str(tmp_path / "s.html")]) == 0
+    moved = type(scene)(scene.workspace, scene.obstacles[1:], scene.entry_zone, scene.target, name="dbs without its first obstacle")
+    moved.to_toml(tmp_path / "other.toml")
+    assert moved.anatomy_digest != scene.anatomy_digest
+    assert _run(["view", str(tmp_path / "other.toml"), "--trials", str(files["sim"]), "--out", str(tmp_path / "o.html")]) == 2
+    assert "dbs without its first obstacle" in _one_line(capsys.readouterr().err)
+
+
+def test_view_refuses_a_seed_plan_of_another_scene_or_needle(two_plans_and_a_record, tmp_path, capsys):
+    from needle_opt.needle import Needle
+    from needle_opt.plan import Plan, load_plan
+
+    files = two_plans_and_a_record
+    a = load_plan(files["A"])
+    other_needle = Plan(a.entry, a.triplets, Needle(max_curvature=a.needle.max_curvature, radius=0.7), a.target, a.scene)
+    other_needle.save(tmp_path / "thick.toml")
+    assert _run(["view", str(files["B"]), "--seed-plan", str(tmp_path / "thick.toml"), "--out", str(tmp_path / "v.html")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "--seed-plan" in line and "radius 0.7 mm" in line and "--other-plans" in line
+    # a seed of the same scene, target and needle is taken (smoothing keeps all three)
+    assert _run(["view", str(files["B"]), "--seed-plan", str(files["A"]), "--out", str(tmp_path / "v.html")]) == 0
+
+
+def test_view_library_refuses_the_same_and_takes_other_plans(two_plans_and_a_record, tmp_path):
+    from needle_opt.app.view import provenance_conflicts, trials_origin, view
+    from needle_opt.errors import InvalidInputError
+    from needle_opt.plan import load_plan
+
+    files = two_plans_and_a_record
+    origin = trials_origin(files["sim"])
+    assert origin.plan.digest == load_plan(files["A"]).digest and origin.source.endswith("record.toml")
+    assert set(provenance_conflicts(files["B"], files["sim"])) == {"trials"} and provenance_conflicts(files["A"], files["sim"]) == {}
+    with pytest.raises(InvalidInputError, match="other_plans=True"):
+        view(files["B"], trials=files["sim"], out=tmp_path / "v.html")
+    assert view(files["B"], trials=files["sim"], out=tmp_path / "v.html", other_plans=True).exists()
+
+
+def test_view_trials_of_a_serve_log_are_checked_by_scene_target_and_length(two_plans_and_a_record, tmp_path):
+    import json
+    import shutil
+
+    from needle_opt.app.view import provenance_conflicts, trials_origin
+    from needle_opt.plan import load_plan
+
+    files = two_plans_and_a_record
+    a = load_plan(files["A"])
+    live = tmp_path / "live"
+    live.mkdir()
+    shutil.copy(files["sim"] / "trials.csv", live / "trials.csv")
+    session = {"_key": "session", "scene_digest": a.scene.digest, "controller": "look-ahead L=6", "estimator": "ekf", "path_length_mm": a.length, "target_mm": a.target.tolist()}
+    (live / "serve.jsonl").write_text(json.dumps(session) + "\n")
+    assert trials_origin(live).plan is None and provenance_conflicts(files["A"], live) == {}
+    assert "trials" in provenance_conflicts(files["B"], live)  # same scene and target, another length
+
+
+def test_view_writes_a_png_when_asked_for_one(two_plans_and_a_record, tmp_path, capsys):
+    files = two_plans_and_a_record
+    out = tmp_path / "v.png"
+    assert _run(["view", str(files["A"]), "--seed-plan", str(files["A"]), "--trials", str(files["sim"]), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # a PNG, not HTML under a .png name
+    assert "static figure" in capsys.readouterr().out
+    assert _run(["view", str(files["A"]), "--out", str(tmp_path / "v.svg")]) == 0
+    assert (tmp_path / "v.svg").read_text().lstrip().startswith("<?xml")
+
+
+@pytest.mark.parametrize("name", ["v.txt", "v.csv", "v.toml"])
+def test_view_refuses_a_suffix_it_cannot_write_naming_those_it_can(name, two_plans_and_a_record, tmp_path, capsys):
+    out = tmp_path / name
+    assert _run(["view", str(two_plans_and_a_record["A"]), "--out", str(out)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert f"--out {out}" in line and ".html" in line and ".png" in line and ".svg" in line
+    assert not out.exists()

@@ -1201,13 +1201,26 @@ def _surface_note(scene) -> None:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from needle_opt.app.view import _load_plan_or_scene, view
+    from needle_opt.app.view import _load_plan_or_scene, check_view_file, provenance_conflicts, view
 
+    kind = check_view_file(args.out, "--out")
     _check_output_file(args.out, "--out")
     scene, plan = _load_plan_or_scene(args.source)
+    source = scene if plan is None else plan
+    conflicts = {} if args.other_plans else provenance_conflicts(source, args.trials, args.seed_plan)
+    for what, option in (("trials", "--trials"), ("seed_path", "--seed-plan")):
+        if what in conflicts:
+            value = args.trials if what == "trials" else args.seed_plan
+            raise InvalidInputError(f"{option} {value} {conflicts[what]}; view it with its own {'plan' if plan is not None else 'scene'}, "
+                                    "or add --other-plans to draw it anyway")
     _surface_note(scene)
-    out = view(scene if plan is None else plan, trials=args.trials, seed_path=args.seed_plan, out=args.out)
-    print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
+    if kind == "image":
+        _figure_backend()
+    out = view(source, trials=args.trials, seed_path=args.seed_plan, out=args.out, other_plans=True)  # checked above
+    if kind == "image":
+        print(f"wrote {out} (a static figure: perspective, top and side; for the interactive 3D view write .html)")
+    else:
+        print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
     return 0
 
 
@@ -1528,7 +1541,8 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("source", metavar="PLAN_OR_SCENE", help="a plan file (from 'plan' or 'smooth') or a scene TOML file")
     view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' or 'serve' output directory or its trials CSV")
     view.add_argument("--seed-plan", metavar="PLAN", default=None, help="the RRT seed plan file the plan was smoothed from (drawn dashed)")
-    view.add_argument("--out", default="view.html", help="output HTML file (default: %(default)s)")
+    view.add_argument("--out", default="view.html", help="output file: .html, the interactive 3D view (default: %(default)s), or .png / .pdf / .svg, the same as a static figure")
+    view.add_argument("--other-plans", action="store_true", help="draw --trials recorded with another plan (or in another scene) and a --seed-plan of another insertion; by default they are refused")
     view.set_defaults(func=cmd_view)
 
     scene = sub.add_parser("scene", help="inspect scene files", description="Inspect and validate scene TOML files.")

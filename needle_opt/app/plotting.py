@@ -248,14 +248,16 @@ def legend_outside(fig: Any, handles: Sequence[Any], *, right: float = 0.82, fon
 # --------------------------------------------------------------------------------------- figures
 
 #: Style of each path role in figures: (colour role, line style, width).
-_PATH_STYLE = {"seed": ("seed", "--", 1.8), "plan": ("plan", "-", 2.4), "planned": ("planned", "--", 1.4)}
+_PATH_STYLE = {"seed": ("seed", "--", 1.8), "plan": ("plan", "-", 2.4), "planned": ("planned", "--", 1.4),
+               "true": ("true", "-", 1.0), "estimated": ("estimated", ":", 1.0)}
 
 
 def scene_figure(scene: Scene, title: str | None = None, paths: Sequence[Any] = (), labels: Sequence[str] = (), roles: Sequence[str] = (), colors: Sequence[Any] = ()) -> Any:
     """The scene (and optional paths) in perspective, from the top and from the side, on one slide.
 
-    ``roles`` gives each path's role (``"seed"``, ``"plan"``, ``"planned"``; default: the last
-    path is the plan, earlier ones seeds), which fixes its colour and style; ``colors`` overrides
+    ``roles`` gives each path's role (``"seed"``, ``"plan"``, ``"planned"``, and a trial's
+    ``"true"`` and ``"estimated"`` tip; default: the last path is the plan, earlier ones seeds),
+    which fixes its colour and style; ``colors`` overrides
     the colours when several paths share one role (say, eight alternative plans).
     """
     import matplotlib.pyplot as plt

@@ -26,7 +26,7 @@ from needle_opt.world.scene import Scene, load_scene
 from needle_opt.app.colors import ROLE, obstacle_color
 from needle_opt.app.units import axis_labels
 
-__all__ = ["view", "view_figure", "view_html", "load_trials", "track", "TrialTrack"]
+__all__ = ["view", "view_figure", "view_image", "view_html", "check_view_file", "image_suffixes", "load_trials", "track", "TrialTrack", "TrialsOrigin", "trials_origin", "provenance_conflicts"]
 
 #: Spacing (mm) at which plans and seeds are resampled along their exact arcs for display.
 DISPLAY_SPACING = 0.5
@@ -170,6 +170,116 @@ def load_trials(file: str | os.PathLike) -> list[TrialTrack]:
     return tracks
 
 
+@dataclass(frozen=True)
+class TrialsOrigin:
+    """What a trials source on disk says it followed (:func:`trials_origin`).
+
+    Attributes
+    ----------
+    source : str
+        The file that says so (``record.toml`` of ``simulate --out``, ``serve.jsonl`` of ``serve``).
+    scene_digest : str
+        :attr:`~needle_opt.world.scene.Scene.digest` of the scene the trials ran in.
+    scene_name : str
+    target : ndarray, shape (3,)
+        The target they aimed at, mm.
+    length : float
+        Length of the plan they followed, mm.
+    plan : Plan or None
+        The plan itself (``record.toml`` holds it; a ``serve`` log does not).
+    """
+
+    source: str
+    scene_digest: str
+    scene_name: str
+    target: np.ndarray
+    length: float
+    plan: Plan | None = None
+
+    def describe(self) -> str:
+        """``a 61.2 mm plan to [1.0, 2.0, 3.0] mm in scene 'dbs' (3f2a9c1b0d4e)``."""
+        return (f"a {self.length:.1f} mm plan to {np.round(self.target, 2).tolist()} mm in scene "
+                f"{self.scene_name!r} ({self.scene_digest[:12]})")
+
+
+def trials_origin(trials: Any) -> TrialsOrigin | None:
+    """The plan a trials directory or trials file on disk was recorded with: ``record.toml``
+    beside it (``needle-opt simulate --out``) or the session line of ``serve.jsonl``
+    (``needle-opt serve --out``); None when neither is there (trials written by other means, or
+    not a path)."""
+    if not isinstance(trials, (str, os.PathLike)):
+        return None
+    from needle_opt.loop.calibrate import RECORD_FILE, TRIALS_FILE
+
+    path = FilePath(trials)
+    folder, name = (path, None) if path.is_dir() else (path.parent, path.name)
+    record = folder / RECORD_FILE
+    if record.is_file():
+        from needle_opt._files import parse_toml, read_text_file
+        from needle_opt.plan import plan_from_dict
+
+        where = f"record file {str(record)!r}"
+        data = parse_toml(read_text_file(record, "record file", InvalidInputError), where, InvalidInputError)
+        if name is None or name == str(data.get("trials_file", TRIALS_FILE)):
+            if not isinstance(data.get("plan"), dict):
+                raise InvalidInputError(f"{where} has no [plan] table")
+            plan = plan_from_dict(data["plan"], f"{where} [plan]", folder.resolve())
+            return TrialsOrigin(str(record), plan.scene.digest, plan.scene.name, plan.target, plan.length, plan)
+    log = folder / "serve.jsonl"
+    if log.is_file() and (name is None or name == "trials.csv"):
+        import json
+
+        try:
+            with log.open(encoding="utf-8") as handle:
+                first = json.loads(handle.readline() or "{}")
+        except (OSError, ValueError):
+            return None
+        if isinstance(first, dict) and first.get("_key") == "session":
+            try:
+                return TrialsOrigin(str(log), str(first["scene_digest"]), "", np.asarray(first["target_mm"], dtype=float).reshape(3),
+                                    float(first["path_length_mm"]))
+            except (KeyError, TypeError, ValueError):
+                return None
+    return None
+
+
+def provenance_conflicts(plan_or_scene: Any, trials: Any = None, seed_path: Any = None) -> dict[str, str]:
+    """Why ``trials`` or ``seed_path`` do not belong to ``plan_or_scene`` (arguments as
+    :func:`view`): ``{"trials": reason, "seed_path": reason}`` for each that does not, empty when
+    both do or cannot tell. Trials recorded on disk (:func:`trials_origin`) belong to a plan when
+    they followed that very plan (:attr:`~needle_opt.plan.Plan.digest`), to a scene when they ran
+    in its anatomy; a seed plan belongs to a plan of its anatomy, target and instrument, to a
+    scene of its anatomy."""
+    from needle_opt.needle import same_instrument
+
+    scene, plan = _load_plan_or_scene(plan_or_scene)
+    conflicts: dict[str, str] = {}
+    origin = trials_origin(trials)
+    if origin is not None:
+        if origin.plan is not None:
+            other = origin.plan.digest != plan.digest if plan is not None else origin.plan.scene.anatomy_digest != scene.anatomy_digest
+        else:  # a serve log: the scene, the target and the length of the plan it followed
+            other = origin.scene_digest != (plan.scene if plan is not None else scene).digest
+            if plan is not None and not other:
+                other = not (np.allclose(origin.target, plan.target, atol=1e-9) and abs(origin.length - plan.length) <= 1e-6)
+        if other:
+            shown = f"a {plan.length:.1f} mm plan to {np.round(plan.target, 2).tolist()} mm in scene {plan.scene.name!r} ({plan.scene.digest[:12]})" if plan is not None \
+                else f"scene {scene.name!r} ({scene.digest[:12]})"
+            conflicts["trials"] = f"followed {origin.describe()} ({origin.source}), not {shown}"
+    if seed_path is not None and isinstance(seed_path, (Plan, str, os.PathLike)):
+        seed = seed_path if isinstance(seed_path, Plan) else load_plan(seed_path)
+        reasons = []
+        if seed.scene.anatomy_digest != scene.anatomy_digest:
+            reasons.append(f"its scene {seed.scene.name!r} ({seed.scene.anatomy_digest[:12]}) is not {scene.name!r} ({scene.anatomy_digest[:12]})")
+        elif plan is not None and not np.allclose(seed.target, plan.target, atol=1e-9):
+            reasons.append(f"its target {np.round(seed.target, 2).tolist()} mm is not the plan's {np.round(plan.target, 2).tolist()} mm")
+        if plan is not None and not same_instrument(seed.needle, plan.needle):
+            reasons.append(f"its needle ({seed.needle.describe()}) is not the plan's ({plan.needle.describe()})")
+        if reasons:
+            conflicts["seed_path"] = "is a plan of another insertion: " + "; ".join(reasons)
+    return conflicts
+
+
 def _tracks(trials: Any) -> list[TrialTrack]:
     if trials is None:
         return []
@@ -221,10 +331,20 @@ def _clearance_note(shape: Any, points: np.ndarray | None, radius: float) -> str
     return f"<br>plan clearance {gap:.2f} mm"
 
 
-def view_figure(plan_or_scene: Any, trials: Any = None, seed_path: Any = None, *, title: str | None = None) -> Any:
+def _check_provenance(plan_or_scene: Any, trials: Any, seed_path: Any, other_plans: bool) -> None:
+    if other_plans:
+        return
+    conflicts = provenance_conflicts(plan_or_scene, trials, seed_path)
+    if conflicts:
+        what, why = next(iter(conflicts.items()))
+        raise InvalidInputError(f"{what} {why}; view them with their own plan, or pass other_plans=True to draw them anyway")
+
+
+def view_figure(plan_or_scene: Any, trials: Any = None, seed_path: Any = None, *, title: str | None = None, other_plans: bool = False) -> Any:
     """The plotly figure :func:`view` writes (arguments as there). Returns a ``plotly.graph_objects.Figure``."""
     import plotly.graph_objects as go
 
+    _check_provenance(plan_or_scene, trials, seed_path, other_plans)
     scene, plan = _load_plan_or_scene(plan_or_scene)
     tracks = _tracks(trials)
     seed = None if seed_path is None else _as_path(seed_path, "seed_path")
@@ -331,8 +451,55 @@ def view_html(fig: Any, name: str = "view") -> str:
     return html.replace("<head>", "<head><style>html, body { margin: 0; height: 100%; overflow: hidden; }</style>", 1)
 
 
-def view(plan_or_scene: Any, trials: Any = None, seed_path: Any = None, out: str | os.PathLike = "view.html", *, title: str | None = None) -> FilePath:
-    """Write a self-contained interactive 3D view (HTML, plotly.js inlined; opens offline).
+#: Suffixes :func:`view` writes as the interactive HTML page (a file without a suffix is one too).
+HTML_SUFFIXES = (".html", ".htm")
+
+
+def image_suffixes() -> tuple[str, ...]:
+    """Suffixes :func:`view` writes as a static figure (matplotlib's: ``.png``, ``.pdf``, ``.svg``, ...)."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    return tuple(sorted("." + name for name in FigureCanvasBase.get_supported_filetypes()))
+
+
+def check_view_file(out: str | os.PathLike, what: str = "out") -> str:
+    """``"html"`` or ``"image"``: how :func:`view` writes ``out``; another suffix is an
+    :class:`InvalidInputError` naming the suffixes it can write."""
+    suffix = FilePath(out).suffix.lower()
+    if suffix in HTML_SUFFIXES or not suffix:
+        return "html"
+    if suffix in image_suffixes():
+        return "image"
+    raise InvalidInputError(f"{what} {str(out)}: cannot write a view as {suffix}; write .html (the interactive 3D view) "
+                            f"or a static figure: {', '.join(image_suffixes())}")
+
+
+def view_image(plan_or_scene: Any, trials: Any = None, seed_path: Any = None, *, title: str | None = None, other_plans: bool = False) -> Any:
+    """The static counterpart of :func:`view_figure`: a matplotlib figure of the same scene, seed,
+    plan and trials (true tips solid, estimates dotted) in perspective, from the top and from the
+    side (:func:`~needle_opt.app.plotting.scene_figure`). Returns a ``matplotlib.figure.Figure``."""
+    from needle_opt.app.plotting import scene_figure
+
+    _check_provenance(plan_or_scene, trials, seed_path, other_plans)
+    scene, plan = _load_plan_or_scene(plan_or_scene)
+    tracks = _tracks(trials)
+    paths, labels, roles = [], [], []
+    if seed_path is not None:
+        paths.append(_as_path(seed_path, "seed_path")), labels.append("RRT seed"), roles.append("seed")
+    if plan is not None:
+        paths.append(plan.path(DISPLAY_SPACING)), labels.append(f"plan ({plan.length:.1f} mm)"), roles.append("plan")
+    for role, label in (("true", "true tip"), ("estimated", "estimated tip")):
+        for track in tracks:
+            points = getattr(track, role)
+            if points is not None and len(points):
+                paths.append(points), labels.append(label), roles.append(role)
+    return scene_figure(scene, title or _title(scene, plan, tracks), paths, labels, roles)
+
+
+def view(plan_or_scene: Any, trials: Any = None, seed_path: Any = None, out: str | os.PathLike = "view.html", *, title: str | None = None,
+         other_plans: bool = False) -> FilePath:
+    """Write a self-contained interactive 3D view (HTML, plotly.js inlined; opens offline), or
+    its static counterpart (:func:`view_image`) when ``out`` ends in an image suffix (``.png``, ``.pdf``, ``.svg``, ...).
 
     Parameters
     ----------
@@ -346,21 +513,35 @@ def view(plan_or_scene: Any, trials: Any = None, seed_path: Any = None, out: str
     seed_path : Plan, Path, or plan file, optional
         The RRT seed the plan was smoothed from (a dashed line).
     out : str or path-like
-        The HTML file to write.
+        The file to write: ``.html`` (or no suffix) for the interactive view, an image suffix
+        (:func:`image_suffixes`) for the static figure; another suffix is an :class:`InvalidInputError`.
     title : str, optional
         Figure title (default: scene, plan and trial facts).
+    other_plans : bool
+        Draw trials recorded with another plan (or in another scene), or a seed plan of another
+        insertion, instead of refusing them (see :func:`provenance_conflicts`).
 
     Returns
     -------
     pathlib.Path
         The written file.
     """
-    fig = view_figure(plan_or_scene, trials, seed_path, title=title)
     out = FilePath(out)
+    kind = check_view_file(out)
     try:
+        if kind == "image":
+            import matplotlib.pyplot as plt
+
+            fig = view_image(plan_or_scene, trials, seed_path, title=title, other_plans=other_plans)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                fig.savefig(out, dpi=130)
+            finally:
+                plt.close(fig)
+            return out
+        fig = view_figure(plan_or_scene, trials, seed_path, title=title, other_plans=other_plans)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(view_html(fig, out.stem), encoding="utf-8")
     except OSError as exc:
         raise InvalidInputError(f"cannot write view {str(out)!r}: {exc.strerror or exc}") from None
     return out
-
