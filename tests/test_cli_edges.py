@@ -216,7 +216,7 @@ def test_smooth_control_reserve_smooths_under_that_reserve(dbs_plan_file, tmp_pa
 def test_smooth_refuses_a_reserve_out_of_range_naming_the_option(dbs_plan_file, tmp_path, capsys):
     assert _run(["smooth", str(dbs_plan_file), "--control-reserve", "0.95", "--out", str(tmp_path / "s.toml")]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "--control-reserve 0.95" in line and "0.9" in line
+    assert "--control-reserve 0.95" in line and "<= 0.9" in line  # the range, not a contradiction with the plan's reserve
     assert not (tmp_path / "s.toml").exists()
 
 
