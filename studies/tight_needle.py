@@ -21,9 +21,10 @@ Writes the results page ``tight_needle.md`` (``--pages``, default docs/results: 
 table, the targets met per reserve, the odds check) and ``OUT/tight_needle.csv`` (per trial); the
 trials go to a resumable ``--scratch``/tight_needle_SEED.jsonl.
 
-Run: ``needle-opt study controllers --tight [--targets 12] [--trials 4]`` (fields and trials; the
-other options at their defaults: about 25 min on one core), or ``python studies/tight_needle.py``
-with every option.
+Run: ``needle-opt study controllers --tight [--targets 12] [--trials 4]`` (fields and trials;
+about 25 min on one core at the other options' defaults), with any of this study's own options
+(``--kappas``, ``--reserves``, ``--plans``, ``--controllers``, ``--deviation-trials``,
+``--odds-check``, ``--odds-plans``, ``--seed``, ``--scratch``), or ``python studies/tight_needle.py``.
 """
 
 from __future__ import annotations
