@@ -483,16 +483,14 @@ def view_image(plan_or_scene: Any, trials: Any = None, seed_path: Any = None, *,
     _check_provenance(plan_or_scene, trials, seed_path, other_plans)
     scene, plan = _load_plan_or_scene(plan_or_scene)
     tracks = _tracks(trials)
-    paths, labels, roles = [], [], []
+    drawn: list[tuple[Any, str, str]] = []  # (path or points, legend label, role)
     if seed_path is not None:
-        paths.append(_as_path(seed_path, "seed_path")), labels.append("RRT seed"), roles.append("seed")
+        drawn.append((_as_path(seed_path, "seed_path"), "RRT seed", "seed"))
     if plan is not None:
-        paths.append(plan.path(DISPLAY_SPACING)), labels.append(f"plan ({plan.length:.1f} mm)"), roles.append("plan")
+        drawn.append((plan.path(DISPLAY_SPACING), f"plan ({plan.length:.1f} mm)", "plan"))
     for role, label in (("true", "true tip"), ("estimated", "estimated tip")):
-        for track in tracks:
-            points = getattr(track, role)
-            if points is not None and len(points):
-                paths.append(points), labels.append(label), roles.append(role)
+        drawn += [(getattr(t, role), label, role) for t in tracks if getattr(t, role) is not None and len(getattr(t, role))]
+    paths, labels, roles = (list(column) for column in zip(*drawn)) if drawn else ([], [], [])
     return scene_figure(scene, title or _title(scene, plan, tracks), paths, labels, roles)
 
 
