@@ -358,6 +358,11 @@ def test_view_trials_of_a_serve_log_are_checked_by_scene_target_and_length(two_p
     (live / "serve.jsonl").write_text(json.dumps(session) + "\n")
     assert trials_origin(live).plan is None and provenance_conflicts(files["A"], live) == {}
     assert "trials" in provenance_conflicts(files["B"], live)  # same scene and target, another length
+    # a log that names its plan is checked by the plan's digest: a moved entry of the same length is another plan
+    (live / "serve.jsonl").write_text(json.dumps({**session, "plan_digest": a.digest}) + "\n")
+    assert trials_origin(live).plan_digest == a.digest and provenance_conflicts(files["A"], live) == {}
+    (live / "serve.jsonl").write_text(json.dumps({**session, "plan_digest": "0" * 64}) + "\n")
+    assert "trials" in provenance_conflicts(files["A"], live)
 
 
 def test_view_writes_a_png_when_asked_for_one(two_plans_and_a_record, tmp_path, capsys):

@@ -187,6 +187,9 @@ class TrialsOrigin:
         Length of the plan they followed, mm.
     plan : Plan or None
         The plan itself (``record.toml`` holds it; a ``serve`` log does not).
+    plan_digest : str
+        :attr:`~needle_opt.plan.Plan.digest` of the plan a ``serve`` log followed ("" when the log
+        does not name it).
     """
 
     source: str
@@ -195,6 +198,7 @@ class TrialsOrigin:
     target: np.ndarray
     length: float
     plan: Plan | None = None
+    plan_digest: str = ""
 
     def describe(self) -> str:
         """``a 61.2 mm plan to [1.0, 2.0, 3.0] mm in scene 'dbs' (3f2a9c1b0d4e)``."""
@@ -237,7 +241,7 @@ def trials_origin(trials: Any) -> TrialsOrigin | None:
         if isinstance(first, dict) and first.get("_key") == "session":
             try:
                 return TrialsOrigin(str(log), str(first["scene_digest"]), "", np.asarray(first["target_mm"], dtype=float).reshape(3),
-                                    float(first["path_length_mm"]))
+                                    float(first["path_length_mm"]), plan_digest=str(first.get("plan_digest", "")))
             except (KeyError, TypeError, ValueError):
                 return None
     return None
@@ -261,7 +265,8 @@ def provenance_conflicts(plan_or_scene: Any, trials: Any = None, seed_path: Any 
         else:  # a serve log: the scene, the target and the length of the plan it followed
             other = origin.scene_digest != (plan.scene if plan is not None else scene).digest
             if plan is not None and not other:
-                other = not (np.allclose(origin.target, plan.target, atol=1e-9) and abs(origin.length - plan.length) <= 1e-6)
+                other = (origin.plan_digest != plan.digest) if origin.plan_digest else \
+                    not (np.allclose(origin.target, plan.target, atol=1e-9) and abs(origin.length - plan.length) <= 1e-6)
         if other:
             shown = f"a {plan.length:.1f} mm plan to {np.round(plan.target, 2).tolist()} mm in scene {plan.scene.name!r} ({plan.scene.digest[:12]})" if plan is not None \
                 else f"scene {scene.name!r} ({scene.digest[:12]})"
