@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page
+from studies._common import add_page_option, markdown_table, out_dir, run_script, study_command, write_csv, write_results_page, at_least, study_parser
 
 TISSUES = ("nominal", "kmax-20%", "lag-30deg")
 TRUTH = {"nominal": (1.0, 0.0), "kmax-20%": (0.8, 0.0), "kmax+20%": (1.2, 0.0), "lag-30deg": (1.0, math.radians(30.0))}
@@ -99,6 +99,8 @@ def loop_trial(condition: dict, rng: np.random.Generator) -> dict:
 
 
 def calibration_rows(records: list[dict]) -> list[dict]:
+    from needle_opt.estimation.calibration import Calibration
+
     rows = []
     for tissue in TISSUES:
         cell = [r for r in records if r["tissue"] == tissue]
@@ -112,6 +114,7 @@ def calibration_rows(records: list[dict]) -> list[dict]:
         crb = np.array([r["scale_crb"] for r in cell])
         crb_known = np.array([r["scale_crb_lag_known"] for r in cell])
         lag_crb = np.array([r["lag_crb_deg"] for r in cell])
+        loop = np.array([Calibration.from_dict(r["calibration"]).loop_prior() for r in cell])  # what the calibrated loop starts from
         rows.append({
             "tissue": tissue,
             "records": len(cell),
@@ -125,6 +128,7 @@ def calibration_rows(records: list[dict]) -> list[dict]:
             "lag within ±10°": f"{np.mean(np.abs(l - math.degrees(lag)) <= 10.0) * 100:.0f} %",
             "lag sd reported / CRB (median, deg)": f"{np.median(l_sd):.1f} / {np.median(lag_crb):.1f}",
             "lag 95 % coverage": f"{np.mean(np.abs(l - math.degrees(lag)) <= 1.96 * l_sd) * 100:.0f} %",
+            "the loop's scale (mean ± sd) / keeps the lag": f"{loop[:, 0].mean():.3f} ± {loop[:, 0].std(ddof=1):.3f} / {np.mean(loop[:, 2] > 0) * 100:.0f} %",
             "fit time median (s)": f"{np.median([r['calibrate_seconds'] for r in cell]):.2f}",
         })
     return rows
@@ -177,22 +181,28 @@ def loop_rows(records: list[dict], controllers) -> tuple[list[dict], list[dict]]
 
 def build_parser(prog=None) -> argparse.ArgumentParser:
     """The study's options."""
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--records", type=int, default=40, help="recorded insertions of path A per tissue (part 1; the first --trials are the loop's calibrations) (default: %(default)s)")
-    parser.add_argument("--trials", type=int, default=10, help="loop trials per path, tissue and loop (part 2; <= --records) (default: %(default)s)")
-    parser.add_argument("--targets", type=int, default=6, help="random targets besides paths A and B (default: %(default)s)")
+    parser = study_parser(prog, __doc__)
+    parser.add_argument("--records", type=at_least(1), default=40, help="recorded insertions of path A per tissue (part 1; the first --trials are the loop's calibrations) (default: %(default)s)")
+    parser.add_argument("--trials", type=at_least(1), default=10, help="loop trials per path, tissue and loop (part 2; <= --records) (default: %(default)s)")
+    parser.add_argument("--targets", type=at_least(0), default=6, help="random targets besides paths A and B (default: %(default)s)")
     parser.add_argument("--controllers", default=RECORD_CONTROLLER, help="comma-separated: 'look-ahead L=6', 'MPC' (default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--workers", type=at_least(1), default=None, help="processes (default: all cores)")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     add_page_option(parser)
     return parser
 
 
-def main(argv=None, prog=None) -> None:
+def parse_args(argv=None, prog=None) -> argparse.Namespace:
+    """The study's options, every one checked (before any work: ``needle-opt study`` calls this first)."""
     parser = build_parser(prog)
     args = parser.parse_args(argv)
-    if not 1 <= args.trials <= args.records:
-        parser.error(f"--trials must be in [1, --records={args.records}], got {args.trials}")
+    if args.trials > args.records:  # both >= 1 already (parsed as counts)
+        parser.error(f"--trials {args.trials} must be <= --records {args.records} (trial t of the loop starts from the calibration of record t)")
+    return args
+
+
+def main(argv=None, prog=None) -> None:
+    args = parse_args(argv, prog)
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     from needle_opt.experiments.runner import run_experiment
     from studies.compare_controllers import STUDY_SEED, prepare_paths
@@ -224,7 +234,9 @@ def main(argv=None, prog=None) -> None:
         ("One recorded insertion of path A: the estimates against the truth and the Cramér–Rao bound",
          f"Each record: path A, {RECORD_CONTROLLER} with the default loop, σ = 1 mm imaging, entry spread 1 mm / 0.05 rad; "
          "the calibration fits the scale, the lag and the entry pose (MAP, the entry's spread as its prior). "
-         "The CRB is at the truth with the true entry; 'lag known' is the bound when the lag is given (the relevant one when the true lag is 0, at its bound).\n\n"
+         "The CRB is at the truth with the true entry; 'lag known' is the bound when the lag is given (the relevant one when the true lag is 0, at its bound). "
+         "'The loop's scale / keeps the lag': what the calibrated loop starts from (Calibration.loop_prior: the lag only when its likelihood-ratio evidence passes "
+         "the chi-square 1 % point, else the scale fitted without a lag; the scale only when it differs from 1 at 5 %).\n\n"
          + markdown_table(calibration_rows(calibrations))),
         (f"The loop started from a calibration ({args.trials} trials × {len(names)} paths per cell, paired seeds)",
          "Trial t of every path uses the calibration of record t made in the same tissue; 'own nominal' is the same loop in nominal tissue "

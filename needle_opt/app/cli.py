@@ -8,7 +8,7 @@ from pathlib import Path as FilePath
 from typing import Sequence
 
 from needle_opt import __version__
-from needle_opt.needle import DEFAULT_CONTROL_RESERVE, same_instrument
+from needle_opt.needle import same_instrument
 from needle_opt.errors import InvalidInputError
 from needle_opt.experiments.runner import ExperimentInterrupted
 
@@ -204,13 +204,19 @@ def _plan(scene, args: argparse.Namespace, needle=None, progress=None):
     kind = getattr(args, "planner", None) or ("fixed-start" if getattr(args, "start", None) is not None else "rrt")
     cls = planners()[kind]
     needle = _needle(args) if needle is None else needle
-    options = cls.options_class(**_settings(cls.options_class, {
+    given = {key: value for key, value in {
         "goal_bias": args.goal_bias,
         "segment_length": args.segment_length,
         "clearance_margin": args.margin,
         "variant": args.variant,
         "time_limit": args.time_limit,
-    }))
+    }.items() if value is not None}  # the planner's own defaults for the rest
+    ignored = [f"--{key.replace('_', '-')}" for key in given if key not in _settings(cls.options_class, given)]
+    if ignored:
+        why = " (the planner of --start)" if getattr(args, "start", None) is not None and getattr(args, "planner", None) is None else ""
+        them = "them" if len(ignored) > 1 else "it"
+        raise InvalidInputError(f"{', '.join(ignored)}: RRT option(s) the {kind} planner{why} would ignore; drop {them}")
+    options = cls.options_class(**_settings(cls.options_class, given))
     planner = cls(scene, needle, options)
     start = _start_pose(scene, args)
     if progress is None:
@@ -227,9 +233,21 @@ def _start_pose(scene, args: argparse.Namespace):
 
     from ..model.kinematics import Pose
 
-    start = np.array(args.start)
-    heading = np.array(args.heading) if args.heading is not None else scene.target - start
+    start = np.array(args.start, dtype=float)
+    if args.heading is not None:
+        heading = np.array(args.heading, dtype=float)
+        if not np.linalg.norm(heading) > 1e-12:
+            raise InvalidInputError(f"--heading {_triple(args.heading)}: must be a non-zero direction")
+    else:
+        heading = scene.target - start
+        if not np.linalg.norm(heading) > 1e-12:
+            raise InvalidInputError(f"--start {_triple(args.start)} is the target of scene {scene.name!r}, so it gives no heading: give --heading DX,DY,DZ")
     return Pose.looking_along(start, heading)
+
+
+def _triple(values) -> str:
+    """``X,Y,Z`` as the command line takes it."""
+    return ",".join(f"{float(v):g}" for v in values)
 
 
 def _print_plan(result, needle) -> None:
@@ -248,8 +266,10 @@ def _write_plan_figure(scene, result, out: FilePath, title: str) -> FilePath:
     return _write_scene_figure(scene, out, title, paths=[result.path], labels=["RRT plan"], roles=["plan"])
 
 
-def _load_plan_checked(args: argparse.Namespace):
-    """The plan file of ``smooth`` / ``simulate --plan``; a contradicting ``--scene`` or needle option is an error."""
+def _load_plan_checked(args: argparse.Namespace, reserve: bool = False):
+    """The plan file of ``smooth`` / ``simulate --plan``; a contradicting ``--scene`` or needle option
+    is an error. With ``reserve`` (smooth), ``--control-reserve`` is a setting, not a contradiction:
+    the plan comes with that reserve (the share of kappa_max smoothing leaves to the controller)."""
     from needle_opt.errors import OptionsError
     from needle_opt.plan import load_plan
 
@@ -261,7 +281,9 @@ def _load_plan_checked(args: argparse.Namespace):
                 f"--scene {args.scene} ({scene.name!r}, digest {scene.digest[:12]}) contradicts the scene inside {args.plan} "
                 f"({plan.scene.name!r}, digest {plan.scene.digest[:12]}); drop --scene to use the plan's"
             )
-    for option, field, value in (("--max-curvature", "max_curvature", getattr(args, "max_curvature", None)), ("--needle-radius", "radius", getattr(args, "needle_radius", None)), ("--spin-length", "spin_length", getattr(args, "spin_length", None)), ("--control-reserve", "control_reserve", getattr(args, "control_reserve", None))):
+    checked = [("--max-curvature", "max_curvature"), ("--needle-radius", "radius"), ("--spin-length", "spin_length")] + ([] if reserve else [("--control-reserve", "control_reserve")])
+    for option, field in checked:
+        value = getattr(args, option[2:].replace("-", "_"), None)
         if value is not None and value != getattr(plan.needle, field):
             raise OptionsError(f"{option} {value:.6g} contradicts the plan's needle {field} {getattr(plan.needle, field):.6g} in {args.plan}; drop {option} to use the plan's")
     return plan
@@ -498,11 +520,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
     scene = _load(args.scene)
     if args.heading is not None and args.start is None:
         raise InvalidInputError("--heading needs --start")
+    _start_pose(scene, args)  # a heading that is no direction fails here, before any work
     if _calibration(args) is not None:
         _calibration(args).check_scene(scene, f"--scene {args.scene or 'dbs'}")
     inside = args.start is not None and not bool(scene.in_entry_zone(np.asarray(args.start, dtype=float), tolerance=1e-6))
     if inside and (args.odds or args.candidates > 1):
-        raise InvalidInputError(f"--start {','.join(f'{v:g}' for v in args.start)} is outside the entry zone of scene {scene.name!r}, "
+        raise InvalidInputError(f"--start {_triple(args.start)} is outside the entry zone of scene {scene.name!r}, "
                                 "and --odds / --candidates simulate whole insertions from the entry zone: plan without them")
     needle = _needle(args)
     if args.candidates > 1:
@@ -597,13 +620,27 @@ def _estimate(plan, args: argparse.Namespace, n: int):
 def _odds_record(estimate, args: argparse.Namespace) -> dict:
     from needle_opt.plan import odds_record
 
-    return odds_record(estimate, _odds_name(args), FAULT_MODEL, args.seed)
+    return odds_record(estimate, _odds_name(args), _fault_model(args), args.seed)
+
+
+def _fault_model(args: argparse.Namespace) -> str:
+    """What the --odds trials assumed, as the plan file records it: :data:`FAULT_MODEL`, or with
+    ``--needle FILE`` the calibrated needle they ran with (at most 200 characters, as the file allows)."""
+    calibration = _calibration(args)
+    if calibration is None:
+        return FAULT_MODEL
+    rest = (f" (kappa_max {calibration.effective_max_curvature:.4g} 1/mm, scale {calibration.curvature_scale:.3f}; calibrated estimator); "
+            + FAULT_MODEL.replace("SimConfig defaults", "else SimConfig defaults"))
+    name, room = FilePath(args.needle).name, 200 - len("needle file ") - len(rest)
+    return "needle file " + (name if len(name) <= room else name[: room - 3] + "...") + rest
 
 
 def _odds_text(odds, args: argparse.Namespace) -> str:
     low, high = odds.interval
     q = odds.final_error_quantiles
     name = _odds_name(args)
+    if _calibration(args) is not None:
+        name += f", the calibrated needle of {args.needle}"
     return (
         f"odds ({name}, {odds.n} trials): reached {odds.reached}/{odds.n} = {100 * odds.probability:.0f} % "
         f"(95 % Wilson CI {100 * low:.0f}-{100 * high:.0f} %), {odds.collisions} collisions; final error median {q['q50']:.2f} mm "
@@ -639,6 +676,24 @@ def _loop_clearance_step(seed, smoothed, args: argparse.Namespace):
     return result.plan
 
 
+def _with_reserve(plan, reserve: float | None):
+    """``plan`` with its needle's control reserve set to ``reserve`` (``smooth --control-reserve``:
+    the smoothing keeps that share of kappa_max for the controller); one line says so when it changes."""
+    if reserve is None or reserve == plan.needle.control_reserve:
+        return plan
+    from dataclasses import replace
+
+    from needle_opt.errors import OptionsError
+    from needle_opt.plan import Plan
+
+    try:
+        needle = replace(plan.needle, control_reserve=reserve)
+    except OptionsError as exc:
+        raise OptionsError(f"--control-reserve {reserve:g}: {exc}") from None
+    print(f"smoothing under a control reserve of {100 * reserve:g} % of kappa_max (the seed's needle keeps {100 * plan.needle.control_reserve:g} %)")
+    return Plan(plan.entry, plan.triplets, needle, plan.target, plan.scene)
+
+
 def cmd_smooth(args: argparse.Namespace) -> int:
     _check_figure_file(args.plot, "--plot")
     _check_output_file(args.out, "--out")
@@ -646,7 +701,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     _check_plan_file(args.out, "--out")
     if args.loop_clearance is not None and args.deviation_trials < 2:
         raise InvalidInputError(f"--deviation-trials must be >= 2 (a deviation needs a spread), got {args.deviation_trials}")
-    plan = _load_plan_checked(args)
+    plan = _with_reserve(_load_plan_checked(args, reserve=True), args.control_reserve)
     smoothed = _smooth_step(plan, args)
     if smoothed is plan:
         print(args.progress.done())
@@ -780,8 +835,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     print(f"{summary.frames} frames from {summary.connections} connection(s): {summary.commands} commands, {summary.held} held; "
           f"compute median {summary.compute_ms_median:.2f} ms; {summary.ended or 'interrupted'}{where}")
     if args.out:
-        print(f"wrote {FilePath(args.out) / 'serve.jsonl'} (every frame and reply) and {FilePath(args.out) / 'trials.csv'} "
-              f"(see it in 3D: needle-opt view {args.plan} --trials {args.out})")
+        print(f"wrote {FilePath(args.out) / 'serve.jsonl'} (every frame and reply), {FilePath(args.out) / 'trials.csv'} "
+              f"(see it in 3D: needle-opt view {args.plan} --trials {args.out}) and {FilePath(args.out) / 'record.toml'} "
+              f"(calibrate from it: needle-opt calibrate {args.out})")
     if stopping:
         return 128 + stopping[0]
     return 0 if summary.ended == "done" else 1
@@ -858,7 +914,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import math
 
-    from needle_opt.estimation.calibration import load_needle
+    from needle_opt.estimation.calibration import LAG_EVIDENCE, load_needle
     from needle_opt.loop.calibrate import calibrate, read_records
 
     _check_output_file(args.out, "--out")
@@ -871,6 +927,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
           f"{c.rejected_frames} left out as spurious, residual RMS {c.residual_rms:.2f} mm per axis")
     print(f"curvature scale {c.curvature_scale:.3f} ± {c.curvature_scale_sigma:.3f} (kappa_max {c.effective_max_curvature:.5g} 1/mm = 1/{1.0 / c.effective_max_curvature:.4g})")
     print(f"torsional lag {math.degrees(c.torsional_lag):.1f}° ± {math.degrees(c.torsional_lag_sigma):.1f}° (correlation with the scale {c.correlation:+.2f})")
+    scale, _, lag, _ = c.loop_prior()
+    lag_note = "a lag shown" if c.lag_evidence > LAG_EVIDENCE else f"no lag shown (that needs > {LAG_EVIDENCE:.2f}, the 1 % point)"
+    scale_note = "the scale differs from 1 at 5 %" if scale != 1.0 else "the scale is not told from 1 at 5 %"
+    print(f"the loop starts from curvature scale {scale:.3f}, torsional lag {math.degrees(lag):.1f}° "
+          f"(lag evidence 2 log LR = {c.lag_evidence:.2f}: {lag_note}; {scale_note})")
     if not c.converged:
         print(f"warning: the fit stopped before converging ({c.message})")
     FilePath(args.out).parent.mkdir(parents=True, exist_ok=True)  # as the other commands' outputs
@@ -952,7 +1013,8 @@ SERVE_PROTOCOL = """protocol (OpenIGTLink; units mm, rad, 1/mm; coordinates: the
   server -> all     TRANSFORM 'NeedleTipEstimate': the estimator's tip pose after each frame
   Clients may disconnect and reconnect; the insertion goes on. The server exits when the insertion
   has ended and no client is connected (exit code 0 after done, 1 after stop).
-  Logs: OUT/serve.jsonl (every frame and reply), OUT/trials.csv (view it: needle-opt view PLAN --trials OUT)."""
+  Logs: OUT/serve.jsonl (every frame and reply), OUT/trials.csv (view it: needle-opt view PLAN --trials OUT),
+  OUT/record.toml (the plan followed: calibrate the needle from the insertion with needle-opt calibrate OUT)."""
 
 
 def _port(text: str) -> int:
@@ -1024,7 +1086,7 @@ _MNI_RUNS = ("table1-mni", "controllers-mni", "mni")
 
 
 def _all_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineParser(
         prog="needle-opt study all",
         description="Run every study, one after the other, at its default size (the sizes of two controller runs are "
         "in the list below), and regenerate every results page "
@@ -1112,6 +1174,9 @@ def run_study(name: str, argv: Sequence[str], progress, closing: bool = True) ->
     if {"-h", "--help"} & set(argv):  # just the study's own help
         module.main(list(argv), prog=f"needle-opt study {name}")
         return 0
+    # every option checked before the study starts: a bad one is one line, before any progress line or work
+    check = getattr(module, "parse_args", None) or (lambda options, prog: module.build_parser(prog).parse_args(options))
+    check(list(argv), prog=f"needle-opt study {name}")
     with progress.stage(f"study {name}"):
         module.main(list(argv), prog=f"needle-opt study {name}")
     if closing:
@@ -1143,13 +1208,26 @@ def _surface_note(scene) -> None:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from needle_opt.app.view import _load_plan_or_scene, view
+    from needle_opt.app.view import _load_plan_or_scene, check_view_file, provenance_conflicts, view
 
+    kind = check_view_file(args.out, "--out")
     _check_output_file(args.out, "--out")
     scene, plan = _load_plan_or_scene(args.source)
+    source = scene if plan is None else plan
+    conflicts = {} if args.other_plans else provenance_conflicts(source, args.trials, args.seed_plan)
+    for what, option in (("trials", "--trials"), ("seed_path", "--seed-plan")):
+        if what in conflicts:
+            value = args.trials if what == "trials" else args.seed_plan
+            raise InvalidInputError(f"{option} {value} {conflicts[what]}; view it with its own {'plan' if plan is not None else 'scene'}, "
+                                    "or add --other-plans to draw it anyway")
     _surface_note(scene)
-    out = view(scene if plan is None else plan, trials=args.trials, seed_path=args.seed_plan, out=args.out)
-    print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
+    if kind == "image":
+        _figure_backend()
+    out = view(source, trials=args.trials, seed_path=args.seed_plan, out=args.out, other_plans=True)  # checked above
+    if kind == "image":
+        print(f"wrote {out} (a static figure: perspective, top and side; for the interactive 3D view write .html)")
+    else:
+        print(f"wrote {out} (self-contained: open it in any browser, offline; drag to rotate, click the legend to toggle)")
     return 0
 
 
@@ -1244,6 +1322,17 @@ def _vector3(text: str) -> tuple[float, float, float]:
     return tuple(_number(p.strip()) for p in parts)  # type: ignore[return-value]
 
 
+def at_least(low: int):
+    """An argparse type: an integer >= ``low`` (``--trials 0`` is refused while parsing, naming the
+    option, before any work)."""
+
+    def integer(text: str) -> int:
+        return _integer(text, low, f"an integer >= {low}")
+
+    integer.__name__ = f"integer >= {low}"
+    return integer
+
+
 def _seed(text: str) -> int:
     """A random seed: an integer >= 0 (numpy's generators take no negative seeds)."""
     return _integer(text, 0, "an integer >= 0")
@@ -1261,12 +1350,27 @@ def _trials(text: str) -> int:
     return value
 
 
-def _add_needle_options(parser: argparse.ArgumentParser, from_plan: bool = False) -> None:
-    where = "the plan's" if from_plan else "needle_opt.Needle()'s"
-    parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 (default: {where}, 1/25)")
-    parser.add_argument("--needle-radius", type=_positive, default=None, help=f"needle radius in mm (default: {where}, 0.5)")
-    parser.add_argument("--spin-length", type=_positive, default=None, help=f"insertion per full duty-cycle spin in mm (default: {where}, 1)")
-    parser.add_argument("--control-reserve", type=_number, default=None, help=f"share of kmax plans leave to the controller, 0 to 0.9 (default: {where}, {DEFAULT_CONTROL_RESERVE:g})")
+def _add_needle_options(parser: argparse.ArgumentParser, from_plan: str | None = None) -> None:
+    """The needle options; ``from_plan`` (``"smooth"``, ``"simulate"``) for a command whose plan
+    file holds the needle: its help names no number the plan may not have."""
+    from needle_opt.needle import Needle
+
+    nominal = Needle()
+    values = {"max_curvature": f"1/{1.0 / nominal.max_curvature:g}", "radius": f"{nominal.radius:g}", "spin_length": f"{nominal.spin_length:g}", "control_reserve": f"{nominal.control_reserve:g}"}
+
+    def default(field: str) -> str:
+        if from_plan == "smooth":
+            if field == "control_reserve":
+                return "default: the plan's; another value smooths under that reserve"
+            return "default: the plan's; another value is refused: the plan is for its own needle"
+        if from_plan == "simulate":
+            return f"default: the plan's with --plan, else {values[field]}"
+        return f"default: needle_opt.Needle()'s, {values[field]}"
+
+    parser.add_argument("--max-curvature", type=_positive, default=None, help=f"needle kmax in 1/mm, e.g. 1/25 ({default('max_curvature')})")
+    parser.add_argument("--needle-radius", type=_positive, default=None, help=f"needle radius in mm ({default('radius')})")
+    parser.add_argument("--spin-length", type=_positive, default=None, help=f"insertion per full duty-cycle spin in mm ({default('spin_length')})")
+    parser.add_argument("--control-reserve", type=_number, default=None, help=f"share of kmax plans leave to the controller, 0 to 0.9 ({default('control_reserve')})")
 
 
 def _add_odds_options(parser: argparse.ArgumentParser) -> None:
@@ -1284,18 +1388,22 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=_seed, default=0, help="random seed, an integer >= 0 (default: %(default)s)")
     parser.add_argument("--planner", choices=list(planners()), default=None, help=f"planner, by kind (every planner in rrt/): {_kinds_help(planners())} (default: rrt, or fixed-start with --start)")
     _add_needle_options(parser)
-    parser.add_argument("--goal-bias", type=float, default=0.1, help="entry-zone sampling probability lambda (default: %(default)s)")
-    parser.add_argument("--segment-length", type=_positive, default=5.0, help="RRT step L in mm (default: %(default)s)")
+    from rrt import RRTOptions
+
+    # None unless given: the RRT's options are refused, not ignored, by another planner (plan --start)
+    parser.add_argument("--goal-bias", type=float, default=None, help=f"RRT: entry-zone sampling probability lambda (default: {RRTOptions.goal_bias:g})")
+    parser.add_argument("--segment-length", type=_positive, default=None, help=f"RRT: step L in mm (default: {RRTOptions.segment_length:g})")
     parser.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
-    parser.add_argument("--variant", choices=["improved", "paper"], default="improved", help="RRT variant (default: %(default)s)")
+    parser.add_argument("--variant", choices=["improved", "paper"], default=None, help=f"RRT: variant (default: {RRTOptions.variant})")
     parser.add_argument("--time-limit", type=_positive, default=30.0, help="planning time budget in s (default: %(default)s)")
 
 
-_PLAN_DEFAULTS = argparse.Namespace(planner="rrt", seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=0.1, segment_length=5.0, margin=1.0, variant="improved", time_limit=30.0)
+_PLAN_DEFAULTS = argparse.Namespace(planner="rrt", seed=0, max_curvature=None, needle_radius=None, spin_length=None, goal_bias=None, segment_length=None, margin=1.0, variant=None, time_limit=30.0)
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (``needle-opt plan: error: ...; see --help``), exit code 2."""
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors (``needle-opt plan: error: ... (see needle-opt plan --help)``),
+    exit code 2: the command line's parsers and the studies' (``needle-opt study NAME``)."""
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
@@ -1307,7 +1415,7 @@ def build_parser() -> argparse.ArgumentParser:
     from needle_opt.estimation import estimators
 
     controller_kinds, estimator_kinds = controllers(), estimators()
-    parser = _Parser(
+    parser = OneLineParser(
         prog="needle-opt",
         description="Plan, smooth and follow curved paths for bevel-tip steerable needles (units: mm, rad, 1/mm).",
     )
@@ -1337,7 +1445,7 @@ def build_parser() -> argparse.ArgumentParser:
     smooth = sub.add_parser("smooth", help="smooth a plan with CasADi", description="Smooth a plan file (from 'plan') in its own scene and for its own needle under curvature and clearance constraints; writes a verified plan file.")
     smooth.add_argument("plan", help="input plan file (TOML)")
     smooth.add_argument("--scene", default=None, help="must match the plan's scene when given")
-    _add_needle_options(smooth, from_plan=True)
+    _add_needle_options(smooth, from_plan="smooth")
     smooth.add_argument("--margin", type=float, default=1.0, help="needle clearance margin in mm (default: %(default)s)")
     smooth.add_argument("--out", default="smoothed.toml", help="output plan file (default: %(default)s)")
     smooth.add_argument("--plot", default=None, help="also write a PNG figure of seed and smoothed plan")
@@ -1360,7 +1468,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--controller", choices=list(controller_kinds), default="lookahead", help=f"controller, by kind (every controller in mpc/): {_kinds_help(controller_kinds)} (default: %(default)s)")
     simulate.add_argument("--lookahead", type=float, default=6.0, help="look-ahead distance L in mm (default: %(default)s)")
     simulate.add_argument("--horizon", type=_count, default=10, help="MPC horizon in steps (default: %(default)s)")
-    _add_needle_options(simulate, from_plan=True)
+    _add_needle_options(simulate, from_plan="simulate")
     simulate.add_argument("--noise", type=float, default=1.0, help="imaging noise sigma per axis in mm (default: %(default)s)")
     simulate.add_argument("--dropout", type=float, default=0.0, help="probability of a missing frame (default: %(default)s)")
     simulate.add_argument("--outliers", type=float, default=0.0, help="probability of a spurious detection (default: %(default)s)")
@@ -1388,7 +1496,7 @@ def build_parser() -> argparse.ArgumentParser:
         "calibrate",
         help="estimate the needle's curvature scale and torsional lag from recorded insertions",
         description="Fit the curvature scale and the torsional lag (with the entry pose as nuisance) to whole recorded insertions "
-        "(directories written by 'simulate --out': record.toml + trials.csv with commands), by maximum a posteriori over every frame; "
+        "(directories written by 'simulate --out' or 'serve --out': record.toml + trials.csv with commands), by maximum a posteriori over every frame; "
         "prints the estimates with their standard deviations and writes a needle file for --needle.",
     )
     calibrate.add_argument("records", nargs="+", metavar="RECORD_DIR", help="record directories (every trial in them is one insertion; all of one needle and one scene)")
@@ -1414,7 +1522,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--estimator", choices=list(estimator_kinds), default=None,
                        help=f"estimator, by kind (every estimator in needle_opt/estimation/): {_kinds_help(estimator_kinds)} (default: switch; calibrated with --needle)")
     serve.add_argument("--noise", type=_positive, default=1.0, help="tracker noise sigma per axis in mm, for the estimator (default: %(default)s)")
-    serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl and trials.csv (default: %(default)s)")
+    serve.add_argument("--out", default="needle-opt-serve", help="folder of the logs serve.jsonl, trials.csv and record.toml (a record needle-opt calibrate reads) (default: %(default)s)")
     serve.add_argument("--idle-timeout", type=_positive, default=None, metavar="S", help="give up after S seconds without a frame (default: wait)")
     serve.add_argument("--keep-serving", action="store_true", help="keep answering (hold) after the insertion ended, until interrupted")
     serve.set_defaults(func=cmd_serve)
@@ -1440,7 +1548,8 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("source", metavar="PLAN_OR_SCENE", help="a plan file (from 'plan' or 'smooth') or a scene TOML file")
     view.add_argument("--trials", metavar="RESULTS", default=None, help="trials to show: a 'simulate' or 'serve' output directory or its trials CSV")
     view.add_argument("--seed-plan", metavar="PLAN", default=None, help="the RRT seed plan file the plan was smoothed from (drawn dashed)")
-    view.add_argument("--out", default="view.html", help="output HTML file (default: %(default)s)")
+    view.add_argument("--out", default="view.html", help="output file: .html, the interactive 3D view (default: %(default)s), or .png / .pdf / .svg, the same as a static figure")
+    view.add_argument("--other-plans", action="store_true", help="draw --trials recorded with another plan (or in another scene) and a --seed-plan of another insertion; by default they are refused")
     view.set_defaults(func=cmd_view)
 
     scene = sub.add_parser("scene", help="inspect scene files", description="Inspect and validate scene TOML files.")
