@@ -128,6 +128,18 @@ def test_background_compile_switches_between_steps_without_changing_a_number(tmp
     assert not [p for p in (tmp_path / "casadi").iterdir() if p.is_dir()]  # the scratch folder is gone
 
 
+def _tiny_script(weight: float) -> str:
+    """Python source that builds a tiny symbolic solver ``s`` with options ``o`` (for a child process)."""
+    return (
+        "import casadi as ca\n"
+        "from mpc import _codegen\n"
+        "x = ca.SX.sym('x', 2); p = ca.SX.sym('p')\n"
+        "o = {'print_time': False, 'print_header': False, 'print_iteration': False, 'print_status': False, 'qpsol': 'qrqp',"
+        " 'qpsol_options': {'print_iter': False, 'print_header': False, 'error_on_fail': False}}\n"
+        f"s = ca.nlpsol('tiny', 'sqpmethod', {{'x': x, 'p': p, 'f': (x[0] - p) ** 2 + {weight!r} * x[1] ** 2, 'g': x[0] + x[1]}}, o)\n"
+    )
+
+
 @needs_cc
 def test_background_compile_outlives_its_process(tmp_path):
     """A process that starts the compile and exits at once still leaves the library in the cache."""
@@ -136,15 +148,7 @@ def test_background_compile_outlives_its_process(tmp_path):
     import sys
     import time
 
-    script = (
-        "import casadi as ca\n"
-        "from mpc import _codegen\n"
-        "x = ca.SX.sym('x', 2); p = ca.SX.sym('p')\n"
-        "o = {'print_time': False, 'print_header': False, 'print_iteration': False, 'print_status': False, 'qpsol': 'qrqp',"
-        " 'qpsol_options': {'print_iter': False, 'print_header': False, 'error_on_fail': False}}\n"
-        "s = ca.nlpsol('tiny', 'sqpmethod', {'x': x, 'p': p, 'f': (x[0] - p) ** 2 + x[1] ** 2, 'g': x[0] + x[1]}, o)\n"
-        "assert _codegen.compile_in_background('tiny', 'sqpmethod', s, o) is not None\n"
-    )
+    script = _tiny_script(1.0) + "assert _codegen.compile_in_background('tiny', 'sqpmethod', s, o) is not None\n"
     env = dict(os.environ, NEEDLE_OPT_CACHE=str(tmp_path), NEEDLE_OPT_MPC_CODEGEN="1")
     subprocess.run([sys.executable, "-c", script], env=env, check=True, timeout=120)
     deadline = time.monotonic() + 120
@@ -202,13 +206,7 @@ def test_background_compiles_of_concurrent_workers_install_one_library(tmp_path)
     import subprocess
     import sys
 
-    script = (
-        "import casadi as ca\n"
-        "from mpc import _codegen\n"
-        "x = ca.SX.sym('x', 2); p = ca.SX.sym('p')\n"
-        "o = {'print_time': False, 'print_header': False, 'print_iteration': False, 'print_status': False, 'qpsol': 'qrqp',"
-        " 'qpsol_options': {'print_iter': False, 'print_header': False, 'error_on_fail': False}}\n"
-        "s = ca.nlpsol('tiny', 'sqpmethod', {'x': x, 'p': p, 'f': (x[0] - p) ** 2 + 3 * x[1] ** 2, 'g': x[0] + x[1]}, o)\n"
+    script = _tiny_script(3.0) + (
         "job = _codegen.compile_in_background('tiny', 'sqpmethod', s, o)\n"
         "again = _codegen.compile_in_background('tiny', 'sqpmethod', s, o)\n"
         "assert len(_codegen._running) <= 1  # one child per problem in a process\n"
