@@ -322,22 +322,30 @@ def test_a_run_with_one_frame_left_out_by_the_data_meets_a_stricter_threshold():
     run's T must pass χ²₃(1 − p/(k n)), not χ²₃(1 − p/k): a T between the two is no jump."""
     from scipy.stats import chi2
 
-    from needle_opt.estimation.jump_detection import JumpDetector, _Shadow
+    from needle_opt.estimation.jump_detection import JumpDetector
 
-    detector = JumpDetector(None, window=8, probability=1e-3, rotation_sigma=0.1, measurement_sigma=1.0)
+    class Still:  # a filter that is never replayed here: its state is a placeholder
+        def _save_state(self):
+            return None
+
     k = 6  # runs of 3..8 frames tested per frame
-    assert detector.threshold == pytest.approx(chi2.ppf(1.0 - 1e-3 / k, 3))
-    assert detector._one_out[5] == pytest.approx(chi2.ppf(1.0 - 1e-3 / (k * 5), 3))
-    for target, found in ((0.5 * (detector.threshold + detector._one_out[5]), False), (detector._one_out[5] + 1.0, True)):
-        shadow = _Shadow(0, np.zeros((6, 6)))
+    for found in (False, True):
+        detector = JumpDetector(Still(), window=8, probability=1e-3, rotation_sigma=0.1, measurement_sigma=1.0)
+        assert detector.threshold == pytest.approx(chi2.ppf(1.0 - 1e-3 / k, 3))
+        assert detector._one_out[5] == pytest.approx(chi2.ppf(1.0 - 1e-3 / (k * 5), 3))
+        target = detector._one_out[5] + 1.0 if found else 0.5 * (detector.threshold + detector._one_out[5])
         size = math.sqrt(target / 4.0)  # four agreeing frames, P = 0: T = |mean|² / (R / 4)
-        shadow.residuals = [np.array([size, 0.0, 0.0])] * 4 + [np.array([30.0, 0.0, 0.0])]
-        shadow.covariances = [np.zeros((3, 3))] * 5
-        statistic, outlier = detector._statistic(shadow)
+        residuals = [np.array([size, 0.0, 0.0])] * 4 + [np.array([30.0, 0.0, 0.0])]
+        statistic, outlier = detector._statistic(np.array(residuals), np.zeros((5, 3, 3)))
         assert outlier == 4 and statistic == pytest.approx(target) and statistic > detector.threshold
         recovered = []
-        detector._shadows = [shadow]
         detector.recover = lambda onset, displacement, spread, skip=None: recovered.append((onset, skip)) or "recovered"
+        # the same five frames through the hooks (predicted at the origin, zero covariance): the
+        # shorter runs before the last frame stay below the threshold
+        for z in residuals[:-1]:
+            detector.before_update(z, np.zeros(3), np.zeros((6, 6)))
+            assert detector.after_update("as fused", None) == "as fused"
+        detector.before_update(residuals[-1], np.zeros(3), np.zeros((6, 6)))
         assert detector.after_update("as fused", None) == ("recovered" if found else "as fused")
         assert bool(recovered) is found
         if found:

@@ -110,20 +110,6 @@ class JumpDetection:
     __hash__ = None  # type: ignore[assignment]
 
 
-class _Shadow:
-    """The open-loop prediction from just before one frame: the correction ``delta`` the filter's
-    updates added since (error-state coordinates), its covariance ``P``, and the residuals."""
-
-    __slots__ = ("frame", "P", "delta", "residuals", "covariances")
-
-    def __init__(self, frame: int, P: np.ndarray) -> None:
-        self.frame = frame
-        self.P = P
-        self.delta = np.zeros(len(P))
-        self.residuals: list[np.ndarray] = []
-        self.covariances: list[np.ndarray] = []
-
-
 class JumpDetector:
     """The jump test and recovery of one filter (see the module docstring).
 
@@ -156,7 +142,17 @@ class JumpDetector:
 
     def reset(self) -> None:
         """Forget every window and detection (a new insertion)."""
-        self._shadows: list[_Shadow] = []
+        # The open-loop predictions ("shadows"), one per held frame, oldest first, stacked so that
+        # every run is propagated and tested by one numpy call (elementwise and batched products:
+        # the same floating-point operations as one run at a time). Shadow i of the ``_held`` ones
+        # started at frame ``frames - _held + i`` and holds ``_held - i`` residuals.
+        self._held = 0
+        self._shadow_P: np.ndarray | None = None  # (window, n, n) predicted error covariances
+        self._delta = np.zeros((0, 0))  # (window, n) corrections the updates added since each start
+        self._residuals = np.zeros((self.window, self.window, 3))  # [shadow, its frame], mm
+        self._covariances = np.zeros((self.window, self.window, 3, 3))  # their position covariances, mm²
+        self._sums = np.zeros((self.window, 3))  # each shadow's residuals summed in order, mm
+        self._run_shapes: dict[int, tuple] = {}  # per number held: the runs' m, m (k, 1, 1), frame masks
         self._starts: list[tuple[int, Any, int]] = []  # (frame, filter state before it, its event index)
         self._events: list[tuple[str, Any]] = []  # ("z", position) / ("c", (theta, length, curvature))
         self._base = 0  # event index of self._events[0]
@@ -187,9 +183,10 @@ class JumpDetector:
         (nothing to do when no frame is held: before the first frame, after a recovery, or off)."""
         if not self._starts:
             return
-        for shadow in self._shadows:
-            shadow.P = F @ shadow.P @ F.T + Q
-            shadow.delta = F @ shadow.delta
+        held = self._held
+        if held:
+            self._shadow_P[:held] = np.matmul(np.matmul(F, self._shadow_P[:held]), F.T) + Q
+            self._delta[:held] = np.matmul(F, self._delta[:held, :, None])[:, :, 0]
         self._events.append(("c", (theta, length, curvature)))
 
     def before_update(self, z: np.ndarray, predicted: np.ndarray, P: np.ndarray) -> None:
@@ -197,10 +194,20 @@ class JumpDetector:
         covariance ``P`` (n, n), before fusing it."""
         frame = self.frames
         self._starts.append((frame, self._filter._save_state(), self._base + len(self._events)))
-        self._shadows.append(_Shadow(frame, P))
-        for shadow in self._shadows:
-            shadow.residuals.append(z - predicted + shadow.delta[:3])
-            shadow.covariances.append(shadow.P[:3, :3])
+        if self._shadow_P is None or self._shadow_P.shape[1] != len(P):
+            self._shadow_P = np.zeros((self.window, len(P), len(P)))
+            self._delta = np.zeros((self.window, len(P)))
+        held = self._held + 1
+        self._held = held
+        self._shadow_P[held - 1] = P
+        self._delta[held - 1] = 0.0
+        residuals = (z - predicted) + self._delta[:held, :3]  # (held, 3): one per open run
+        rows = np.arange(held)
+        slots = held - 1 - rows  # shadow i had held - 1 - i residuals before this one
+        self._residuals[rows, slots] = residuals
+        self._covariances[rows, slots] = self._shadow_P[:held, :3, :3]
+        self._sums[: held - 1] += residuals[: held - 1]
+        self._sums[held - 1] = residuals[held - 1]
         self._events.append(("z", np.array(z, dtype=float)))
         self.frames += 1
 
@@ -208,20 +215,24 @@ class JumpDetector:
         """Test the open windows (``correction``: the error the update injected, or None when the
         frame was not fused); on a jump recover the filter and return the replayed update's
         result, else ``result``."""
-        if correction is not None:
-            for shadow in self._shadows:
-                shadow.delta = shadow.delta + correction
-        for shadow in self._shadows:  # oldest (longest) first
-            if len(shadow.residuals) < _SHORTEST:
-                break
-            statistic, outlier = self._statistic(shadow)
-            # a frame left out because the data singled it out is one of k choices: Bonferroni again
-            if statistic > (self.threshold if outlier is None else self._one_out[len(shadow.residuals)]):
-                onset, mean, spread = self._onset(shadow, outlier)
-                self.detections.append(JumpDetection(self.frames - 1, onset, mean, spread, statistic))
-                return self.recover(onset, mean, spread, skip=None if outlier is None else shadow.frame + outlier)
-        if len(self._shadows[0].residuals) >= self.window:
-            self._shadows.pop(0)
+        held = self._held
+        if correction is not None and held:
+            self._delta[:held] += correction
+        tested = held - _SHORTEST + 1  # the shadows holding at least _SHORTEST frames (oldest first)
+        if tested > 0:
+            for i in self._flagged(tested).tolist():
+                count = held - i
+                statistic, outlier = self._statistic(self._residuals[i, :count], self._covariances[i, :count])
+                # a frame left out because the data singled it out is one of k choices: Bonferroni again
+                if statistic > (self.threshold if outlier is None else self._one_out[count]):
+                    first = self.frames - held + i
+                    onset, mean, spread = self._onset(first, self._residuals[i, :count], self._covariances[i, :count], outlier)
+                    self.detections.append(JumpDetection(self.frames - 1, onset, mean, spread, statistic))
+                    return self.recover(onset, mean, spread, skip=None if outlier is None else first + outlier)
+        if held and held >= self.window:  # the oldest run is complete: drop it
+            for buffer in (self._shadow_P, self._delta, self._residuals, self._covariances, self._sums):
+                buffer[: held - 1] = buffer[1:held].copy()
+            self._held = held - 1
         self._trim()
         return result
 
@@ -249,24 +260,41 @@ class JumpDetector:
             else:
                 f._propagate(*value)
         # every window so far contains the jump: test only frames after it
-        self._shadows, self._starts = [], []
+        self._held, self._starts = 0, []
         self._base += len(self._events)
         self._events = []
         return result
 
     # ------------------------------------------------------------------ internals
-    def _statistic(self, shadow: _Shadow) -> tuple[float, int | None]:
-        """``T`` of a run: the smallest over its leave-one-out subsets when every frame agrees with
-        the run's median residual, that of the subset without the one frame that does not, and 0
-        when more disagree (a jump moves every frame the same way; outlier frames scatter); with
-        the index in the run of the frame left out as an outlier (None when every frame agrees)."""
-        r = np.array(shadow.residuals)
+    def _flagged(self, tested: int) -> np.ndarray:
+        """Indices (oldest first) among the ``tested`` oldest shadows whose run may pass the
+        threshold: every ``T_j`` of a run is at most ``|mean_j|² m / R`` (``C̄_j ⪰ R / m``), so the
+        rest have ``T = 0`` in :meth:`_statistic` and most frames stop here, cheaply, for all runs
+        at once."""
+        held = self._held
+        shape = self._run_shapes.get(held)
+        if shape is None:
+            counts = held - np.arange(tested)
+            m = (counts - 1).astype(float)
+            # 1 on a run's own frames, 0 on the slots past them (finite leftovers of older runs)
+            own = (np.arange(held)[None, :] < counts[:, None]).astype(float)
+            shape = self._run_shapes[held] = (m, m[:, None, None], own)
+        m, divisor, own = shape
+        means = (self._sums[:tested, None, :] - self._residuals[:tested, :held]) / divisor
+        squares = np.einsum("swi,swi->sw", means, means) * own
+        return np.flatnonzero(~(np.max(squares, axis=1) * m / self._r <= self.threshold))
+
+    def _statistic(self, r: np.ndarray, P: np.ndarray) -> tuple[float, int | None]:
+        """``T`` of a run with residuals ``r`` (k, 3) and position covariances ``P`` (k, 3, 3): the
+        smallest over its leave-one-out subsets when every frame agrees with the run's median
+        residual, that of the subset without the one frame that does not, and 0 when more disagree
+        (a jump moves every frame the same way; outlier frames scatter); with the index in the run
+        of the frame left out as an outlier (None when every frame agrees)."""
         m = len(r) - 1
         means = (r.sum(axis=0) - r) / m  # (k, 3): each frame left out once
         # every T_j is at most |mean_j|² m / R (C̄_j ⪰ R / m): most frames stop here, cheaply
         if float(np.max(np.einsum("ki,ki->k", means, means))) * m / self._r <= self.threshold:
             return 0.0, None
-        P = np.array(shadow.covariances)
         off = r - np.median(r, axis=0)
         d2 = np.einsum("ki,ki->k", off, np.linalg.solve(P + np.eye(3) * self._r, off[:, :, None])[:, :, 0])
         disagree = np.flatnonzero(d2 > _AGREEMENT)
@@ -278,15 +306,17 @@ class JumpDetector:
             return float(t[disagree[0]]), int(disagree[0])
         return float(np.min(t)), None
 
-    def _onset(self, shadow: _Shadow, outlier: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
+    def _onset(self, first: int, r: np.ndarray, P: np.ndarray, outlier: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
         """First frame after the jump (the split maximising the tail's ``|Σ r|² / count``), with the
-        tail's mean residual (3,) and ``C̄`` (3, 3), all without the run's frame ``outlier`` (an
-        index in the run): the test left it out, and kept here a single 25 mm outlier after a
-        6 mm jump became the onset and the size of the re-opened covariance, so the replay fused
-        it and the estimate sat on the outlier until a second, spurious jump was found."""
-        keep = [i for i in range(len(shadow.residuals)) if i != outlier]
-        r = np.array(shadow.residuals)[keep]
-        P = np.array(shadow.covariances)[keep]
+        tail's mean residual (3,) and ``C̄`` (3, 3), of the run starting at frame ``first`` with
+        residuals ``r`` (k, 3) and covariances ``P`` (k, 3, 3), all without the run's frame
+        ``outlier`` (an index in the run): the test left it out, and kept here a single 25 mm
+        outlier after a 6 mm jump became the onset and the size of the re-opened covariance, so
+        the replay fused it and the estimate sat on the outlier until a second, spurious jump was
+        found."""
+        keep = [i for i in range(len(r)) if i != outlier]
+        r = r[keep]
+        P = P[keep]
         best, split = -math.inf, 0
         for j in range(len(r)):
             tail = r[j:].sum(axis=0)
@@ -294,7 +324,7 @@ class JumpDetector:
             if score > best:
                 best, split = score, j
         count = len(r) - split
-        return shadow.frame + keep[split], r[split:].mean(axis=0), np.eye(3) * (self._r / count) + P[split:].mean(axis=0)
+        return first + keep[split], r[split:].mean(axis=0), np.eye(3) * (self._r / count) + P[split:].mean(axis=0)
 
     def _trim(self) -> None:
         """Drop saved states and events older than the last ``window`` frames (the window just
