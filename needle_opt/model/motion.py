@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from needle_opt.model import _jit
 from needle_opt.model.kinematics import Pose, duty_cycle_stretches
 from needle_opt.model.rotations import quat_about_x, quat_multiply, quat_normalize, quat_to_matrix
 
@@ -66,6 +67,119 @@ def screw_displacements(twists: np.ndarray, s: np.ndarray) -> np.ndarray:
     out[:, 1] = (c1 * pz + c2 * px * py) * s
     out[:, 2] = (-c1 * py + c2 * px * pz) * s
     return out
+
+
+# ------------------------------------------------------------------ the compiled path of Motion.positions
+# The same operations as ``Motion.positions`` (piece lookup, clamping, ``screw_displacements``, the
+# rotation by ``einsum``), elementwise in the same order; ``sin`` and ``**3`` stay numpy's, between
+# the two kernels. Checked against the numpy path before use (:func:`needle_opt.model._jit.agrees`).
+_TWO_PI = 2.0 * math.pi
+_EPS = float(np.finfo(float).eps)
+
+
+def _maximum(a, b):
+    return a if (a >= b or a != a) else b  # numpy.maximum: NaN propagates, ties keep the first
+
+
+def _minimum(a, b):
+    return a if (a <= b or a != a) else b
+
+
+@_jit.njit
+def _screw_setup(offsets, lengths, twists, s):  # pragma: no cover - compiled
+    n_points, last = s.size, lengths.size - 1
+    piece = np.empty(n_points, np.int64)
+    local = np.empty(n_points)
+    phi = np.empty((n_points, 3))
+    a = np.empty(n_points)
+    trig = np.empty((2, n_points))  # the sine arguments: sinc's pi x (eps at 0), and "safe"
+    for n in range(n_points):
+        v = s[n]
+        k = 0
+        if last > 0:
+            # searchsorted(offsets, v, "right") - 1, clamped to [0, last] (NaN sorts last)
+            k = offsets.size - 1
+            for j in range(1, offsets.size):
+                if v < offsets[j]:
+                    k = j - 1
+                    break
+            k = max(min(k, last), 0)
+        piece[n] = k
+        t = _minimum(_maximum(v - offsets[k], 0.0), lengths[k])
+        local[n] = t
+        px, py, pz = twists[k, 0] * t, twists[k, 1] * t, twists[k, 2] * t
+        phi[n, 0], phi[n, 1], phi[n, 2] = px, py, pz
+        a2 = px * px + py * py + pz * pz
+        root = math.sqrt(a2)
+        a[n] = root
+        x = math.pi * (root / _TWO_PI)
+        trig[0, n] = x if x != 0.0 else _EPS
+        trig[1, n] = 1.0 if root < _SERIES_BELOW else root
+    return piece, local, phi, a, trig
+
+
+@_jit.njit
+def _screw_finish(piece, local, phi, a, trig, sines, cubes, origins, rotations):  # pragma: no cover - compiled
+    out = np.empty((piece.size, 3))
+    for n in range(piece.size):
+        px, py, pz, t = phi[n, 0], phi[n, 1], phi[n, 2], local[n]
+        sinc = sines[0, n] / trig[0, n]
+        c1 = 0.5 * (sinc * sinc)
+        if a[n] < _SERIES_BELOW:
+            a2 = px * px + py * py + pz * pz
+            c2 = 1.0 / 6.0 - a2 / 120.0 + a2 * a2 / 5040.0
+        else:
+            c2 = (trig[1, n] - sines[1, n]) / cubes[n]
+        b0 = (1.0 - c2 * (py * py + pz * pz)) * t
+        b1 = (c1 * pz + c2 * px * py) * t
+        b2 = (-c1 * py + c2 * px * pz) * t
+        k = piece[n]
+        for i in range(3):
+            # einsum("nij,nj->ni")'s order of the three products
+            out[n, i] = origins[k, i] + ((rotations[k, i, 0] * b0 + rotations[k, i, 2] * b2) + rotations[k, i, 1] * b1)
+    return out
+
+
+_maximum, _minimum = _jit.njit(_maximum), _jit.njit(_minimum)
+
+
+def _compiled_positions(offsets, lengths, twists, origins, rotations, s):
+    piece, local, phi, a, trig = _screw_setup(offsets, lengths, twists, s)
+    return _screw_finish(piece, local, phi, a, trig, np.sin(trig), trig[1] ** 3, origins, rotations)
+
+
+def _numpy_positions(offsets, lengths, twists, origins, rotations, s):
+    if lengths.size == 1:
+        piece = np.zeros(s.shape, dtype=int)
+    else:
+        piece = np.minimum(np.searchsorted(offsets, s, side="right") - 1, lengths.size - 1)
+        piece = np.maximum(piece, 0)
+    local = np.minimum(np.maximum(s - offsets[piece], 0.0), lengths[piece])
+    body = screw_displacements(twists[piece], local)
+    return origins[piece] + np.einsum("nij,nj->ni", rotations[piece], body)
+
+
+def _positions_cases(rng):
+    """Motions of 1 to 9 arcs and helices (as the plant builds them) at 1 to 200 arc lengths,
+    straight and tiny-angle pieces, ends and out-of-range values."""
+    cases = []
+    for count in (1, 1, 2, 3, 9):
+        for size in (1, 2, 3, 5, 8, 13, 31, 200):
+            lengths = rng.uniform(0.05, 3.0, count)
+            twists = np.column_stack([rng.choice([0.0, 2.0 * math.pi / 0.4], count), np.zeros(count), rng.uniform(0.0, 0.05, count)])
+            twists[rng.uniform(size=count) < 0.2] = [0.0, 0.0, 0.0]
+            twists[rng.uniform(size=count) < 0.2, 2] = 1e-7
+            q = rng.normal(size=(count, 4))
+            rotations = np.array([_rotation(r / np.linalg.norm(r)) for r in q])
+            offsets = np.concatenate([[0.0], np.cumsum(lengths)])
+            s = rng.uniform(-0.1, offsets[-1] + 0.1, size)
+            s[: min(size, 3)] = [0.0, offsets[-1], offsets[min(1, count)]][: min(size, 3)]
+            cases.append((offsets, lengths, twists, rng.normal(size=(count, 3)) * 20.0, rotations, s))
+    return cases
+
+
+def _rotation(q):
+    return quat_to_matrix(q[None])[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,14 +225,10 @@ class Motion:
         s = np.asarray(s, dtype=float)
         if self.lengths.size == 0:
             return np.broadcast_to(self.start, s.shape + (3,)).copy()
-        if self.lengths.size == 1:
-            piece = np.zeros(s.shape, dtype=int)
-        else:
-            piece = np.minimum(np.searchsorted(self._offsets, s, side="right") - 1, self.lengths.size - 1)
-            piece = np.maximum(piece, 0)
-        local = np.minimum(np.maximum(s - self._offsets[piece], 0.0), self.lengths[piece])
-        body = screw_displacements(self.twists[piece], local)
-        return self.origins[piece] + np.einsum("nij,nj->ni", self.rotations[piece], body)
+        args = (self._offsets, self.lengths, self.twists, self.origins, self.rotations, s)
+        if s.ndim == 1 and _jit.agrees("Motion.positions", _compiled_positions, _numpy_positions, _positions_cases):
+            return _compiled_positions(*args)
+        return _numpy_positions(*args)
 
     def sample(self, spacing: float) -> np.ndarray:
         """Positions at every piece boundary and at most ``spacing`` mm apart, start included, (M, 3)."""

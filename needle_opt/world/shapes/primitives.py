@@ -36,6 +36,7 @@ import numpy as np
 
 from needle_opt._validation import _fmt, MAX_COORDINATE, FrozenState, as_array, as_float, as_points, frozen
 from needle_opt.errors import ScenarioError
+from needle_opt.model import _jit
 
 __all__ = ["Shape", "SHAPES", "Box", "Sphere", "Cylinder", "TruncatedCone", "shape_from_dict", "check_name"]
 
@@ -319,8 +320,9 @@ class Sphere(Shape):
 
     @classmethod
     def batch_sdf_with(cls, params: tuple[np.ndarray, np.ndarray], p: np.ndarray) -> np.ndarray:
-        centers, radii = params
-        return np.linalg.norm(p[:, None, :] - centers[None], axis=-1) - radii[None]
+        if _jit.agrees("Sphere.batch_sdf_with", _sphere_kernel, _sphere_numpy, _sphere_cases):
+            return _sphere_kernel(p, *params)
+        return _sphere_numpy(p, *params)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self.center - self.radius, self.center + self.radius
@@ -376,6 +378,92 @@ def frustum_sdf(points: np.ndarray, start: np.ndarray, axis: np.ndarray, height,
     return np.where(inside, -unsigned, unsigned)
 
 
+# The compiled forms of the batched distances: the same operations per point and shape as the
+# numpy expressions (sums of three terms left to right, numpy's NaN-propagating minimum, hypot from
+# the C library), checked against them bit for bit before use (needle_opt.model._jit.agrees).
+@_jit.njit
+def _nan_minimum(a, b):
+    return a if (a <= b or a != a) else b
+
+
+@_jit.njit
+def _clip01(x):
+    return x if x != x else min(max(x, 0.0), 1.0)
+
+
+@_jit.njit
+def _segment_distance_kernel(px, py, ax, ay, bx, by):  # pragma: no cover - compiled
+    dx, dy = bx - ax, by - ay
+    t = _clip01(((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy))
+    return math.hypot(px - ax - t * dx, py - ay - t * dy)
+
+
+@_jit.njit
+def _frustum_kernel(p, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
+    out = np.empty((p.shape[0], starts.shape[0]))
+    for n in range(p.shape[0]):
+        for m in range(starts.shape[0]):
+            ex, ey, ez = p[n, 0] - starts[m, 0], p[n, 1] - starts[m, 1], p[n, 2] - starts[m, 2]
+            ux, uy, uz = axes[m, 0], axes[m, 1], axes[m, 2]
+            t = ex * ux + ey * uy + ez * uz
+            wx, wy, wz = ex - t * ux, ey - t * uy, ez - t * uz
+            rho = math.sqrt(wx * wx + wy * wy + wz * wz)
+            h, r0, r1 = heights[m], r0s[m], r1s[m]
+            d_bottom = _segment_distance_kernel(rho, t, 0.0, 0.0, r0, 0.0)
+            d_side = _segment_distance_kernel(rho, t, r0, 0.0, r1, h)
+            d_top = _segment_distance_kernel(rho, t, r1, h, 0.0, h)
+            unsigned = _nan_minimum(_nan_minimum(d_bottom, d_side), d_top)
+            inside = t >= 0.0 and t <= h and rho <= r0 + (r1 - r0) * t / h
+            out[n, m] = -unsigned if inside else unsigned
+    return out
+
+
+def _frustum_numpy(p, starts, axes, heights, r0, r1):
+    return frustum_sdf(p[:, None, :], starts[None], axes[None], heights, r0, r1)
+
+
+def _frustum_cases(rng):
+    """Cones and cylinders in any pose, points around, inside, on the axis and on the caps."""
+    cases = []
+    for shapes, points in ((1, 1), (1, 7), (3, 1), (3, 9), (4, 40), (11, 3)):
+        starts = rng.normal(size=(shapes, 3)) * 10.0
+        axes = rng.normal(size=(shapes, 3))
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        heights = rng.uniform(1.0, 20.0, shapes)
+        r0 = rng.uniform(0.5, 6.0, shapes)
+        r1 = np.where(rng.uniform(size=shapes) < 0.3, r0, rng.uniform(0.5, 6.0, shapes))
+        k = rng.integers(0, shapes, points)
+        along = rng.uniform(-0.3, 1.3, points) * heights[k]
+        p = starts[k] + along[:, None] * axes[k] + rng.normal(size=(points, 3)) * rng.choice([0.0, 0.5, 5.0], (points, 1))
+        p[0] = starts[k[0]]  # on a cap, on the axis
+        cases.append((p, starts, axes, heights, r0, r1))
+    return cases
+
+
+@_jit.njit
+def _sphere_kernel(p, centers, radii):  # pragma: no cover - compiled
+    out = np.empty((p.shape[0], centers.shape[0]))
+    for n in range(p.shape[0]):
+        for m in range(centers.shape[0]):
+            dx, dy, dz = p[n, 0] - centers[m, 0], p[n, 1] - centers[m, 1], p[n, 2] - centers[m, 2]
+            out[n, m] = math.sqrt(dx * dx + dy * dy + dz * dz) - radii[m]
+    return out
+
+
+def _sphere_numpy(p, centers, radii):
+    return np.linalg.norm(p[:, None, :] - centers[None], axis=-1) - radii[None]
+
+
+def _sphere_cases(rng):
+    cases = []
+    for shapes, points in ((1, 1), (2, 5), (4, 1), (4, 30), (9, 7)):
+        centers = rng.normal(size=(shapes, 3)) * 10.0
+        p = rng.normal(size=(points, 3)) * 12.0
+        p[0] = centers[0]
+        cases.append((p, centers, rng.uniform(0.5, 8.0, shapes)))
+    return cases
+
+
 def _ca_norm(v):
     return ca.sqrt(ca.sumsqr(v) + _EPS)
 
@@ -424,8 +512,9 @@ class _Revolved(Shape):
 
     @classmethod
     def batch_sdf_with(cls, params: tuple[np.ndarray, ...], p: np.ndarray) -> np.ndarray:
-        starts, axes, heights, r0, r1 = params
-        return frustum_sdf(p[:, None, :], starts[None], axes[None], heights, r0, r1)
+        if _jit.agrees("frustum_sdf", _frustum_kernel, _frustum_numpy, _frustum_cases):
+            return _frustum_kernel(p, *params)
+        return _frustum_numpy(p, *params)
 
     def contains(self, points: Any, margin: float = 0.0) -> np.ndarray:
         """Whether points (..., 3) lie inside the solid (by axial and radial coordinates, not

@@ -1,0 +1,86 @@
+"""Compiled kernels for the closed loop's hottest small-array arithmetic, when numba is installed.
+
+A kernel here replaces a chain of small numpy calls by one compiled loop doing the *same*
+floating-point operations in the same order (elementwise ``+ - * /`` and ``sqrt`` are exactly
+rounded, so they agree bit for bit); anything whose rounding belongs to numpy or the C library
+(``sin``, ``power``, ``hypot``) is either left to numpy around the kernel or checked. Before a
+kernel is used it is run once against its numpy reference on seeded random inputs of many sizes
+(:func:`agrees`): any difference at all, or no numba, and the numpy code runs instead, so results
+never depend on whether the kernels are there.
+
+``NEEDLE_OPT_JIT=0`` in the environment switches the kernels off.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["AVAILABLE", "njit", "agrees"]
+
+_log = logging.getLogger(__name__)
+
+#: Whether numba can be imported (it is imported, and each kernel compiled, on first use; each
+#: kernel is still checked by :func:`agrees` before it is used).
+AVAILABLE = os.environ.get("NEEDLE_OPT_JIT", "1") != "0" and importlib.util.find_spec("numba") is not None
+
+
+class _Kernel:
+    """A function compiled by ``numba.njit(cache=True)`` on its first call (so importing the
+    package does not import numba); the compiled dispatcher then takes the function's name in its
+    module, and kernels it calls are compiled first."""
+
+    def __init__(self, function: Callable) -> None:
+        self.function = function
+        self.compiled: Any = None
+
+    def compile(self) -> Any:
+        if self.compiled is None:
+            import numba
+
+            names = self.function.__globals__
+            for name in self.function.__code__.co_names:
+                if isinstance(names.get(name), _Kernel):
+                    names[name] = names[name].compile()
+            self.compiled = numba.njit(cache=True, nogil=True)(self.function)
+            if names.get(self.function.__name__) is self:
+                names[self.function.__name__] = self.compiled
+        return self.compiled
+
+    def __call__(self, *args: Any) -> Any:
+        return self.compile()(*args)
+
+
+def njit(function: Callable) -> Callable:
+    """The function as a kernel compiled on first use, or unchanged without numba."""
+    return _Kernel(function) if AVAILABLE else function
+
+
+_verdicts: dict[str, bool] = {}
+
+
+def agrees(name: str, kernel: Callable[..., Any], reference: Callable[..., Any], cases: Callable[[np.random.Generator], list]) -> bool:
+    """Whether ``kernel(*args)`` equals ``reference(*args)`` bit for bit (NaN where NaN) on every
+    argument tuple of ``cases(rng)`` (seeded); decided once per process and ``name``."""
+    verdict = _verdicts.get(name)
+    if verdict is None:
+        verdict = AVAILABLE
+        if verdict:
+            try:
+                for args in cases(np.random.default_rng(20261223)):
+                    got, want = np.asarray(kernel(*args)), np.asarray(reference(*args))
+                    if got.shape != want.shape or not np.array_equal(got, want, equal_nan=True) or \
+                            not np.array_equal(np.signbit(got), np.signbit(want)):
+                        verdict = False
+                        break
+            except Exception:  # a kernel that does not compile here is not used
+                _log.warning("kernel %s failed its self-check run; numpy is used", name, exc_info=True)
+                verdict = False
+            if not verdict:
+                _log.info("kernel %s differs from numpy on this machine; numpy is used", name)
+        _verdicts[name] = verdict
+    return verdict

@@ -1,0 +1,67 @@
+"""The compiled kernels (numba, when installed) give the numpy code's results bit for bit.
+
+Each kernel is checked against its numpy reference before use; here they are compared on inputs
+the self-check never saw: motions the plant executed (duty-cycled helices and arcs), and the
+distances of the DBS scene's obstacles along them.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from needle_opt import Needle, dbs_scene
+from needle_opt.model import _jit, motion
+from needle_opt.model.kinematics import Pose
+from needle_opt.model.motion import Motion
+from needle_opt.world.shapes import primitives
+from needle_opt.world.shapes.primitives import Cylinder, Sphere, TruncatedCone, group_by_kind
+
+needs_numba = pytest.mark.skipif(not _jit.AVAILABLE, reason="numba is not installed: the numpy code runs")
+
+
+def _plant_motions(rng, count):
+    needle = Needle()
+    for _ in range(count):
+        q = rng.normal(size=4)
+        pose = Pose(rng.normal(size=3) * 20.0, q / np.linalg.norm(q))
+        length = rng.choice([0.3, 1.0, 2.5, 6.0])
+        curvature = rng.uniform(0.0, needle.max_curvature) if rng.uniform() < 0.8 else needle.max_curvature
+        yield Motion.duty_cycled(pose, rng.uniform(-math.pi, math.pi), length, curvature, needle.max_curvature, needle.spin_length)[0]
+
+
+@needs_numba
+def test_compiled_positions_are_numpys_bit_for_bit():
+    rng = np.random.default_rng(7)
+    for m in _plant_motions(rng, 300):
+        s = np.concatenate([[0.0, m.length], rng.uniform(0.0, m.length, rng.integers(1, 40)), m.breaks])
+        args = (m.breaks, m.lengths, m.twists, m.origins, m.rotations, s)
+        compiled, reference = motion._compiled_positions(*args), motion._numpy_positions(*args)
+        assert np.array_equal(compiled, reference)
+    assert _jit.agrees("Motion.positions", motion._compiled_positions, motion._numpy_positions, motion._positions_cases)
+
+
+@needs_numba
+def test_compiled_distances_are_numpys_bit_for_bit():
+    scene = dbs_scene()
+    groups = group_by_kind(scene.obstacles)
+    rng = np.random.default_rng(8)
+    points = np.concatenate([m.positions(np.linspace(0.0, m.length, 9)) for m in _plant_motions(rng, 100)])
+    points = np.concatenate([points, rng.uniform(-40.0, 90.0, (500, 3))])
+    for cls, idx in groups.items():
+        params = cls.batch_params([scene.obstacles[i] for i in idx])
+        if issubclass(cls, Sphere):
+            kernel, reference = primitives._sphere_kernel, primitives._sphere_numpy
+        else:
+            assert issubclass(cls, (Cylinder, TruncatedCone))
+            kernel, reference = primitives._frustum_kernel, primitives._frustum_numpy
+        for chunk in (points[:1], points[:5], points):
+            assert np.array_equal(kernel(chunk, *params), reference(chunk, *params)), cls.__name__
+        # and the shape's own exact distance, one shape at a time
+        single = np.stack([scene.obstacles[i]._sdf(points) for i in idx], axis=1)
+        np.testing.assert_allclose(cls.batch_sdf_with(params, points), single, rtol=0, atol=1e-12)
+
+
+def test_a_kernel_that_disagrees_is_not_used():
+    assert not _jit.agrees("a kernel off by one ulp", lambda x: np.nextafter(x, 2.0), lambda x: x, lambda rng: [(rng.normal(size=4),)])
+    assert not _jit.agrees("a kernel that raises", lambda x: 1 / 0, lambda x: x, lambda rng: [(1.0,)])
