@@ -326,10 +326,13 @@ class NeedleEKF:
         else:
             theta = command
         # real numbers within the physics (no bools, strings, complex; length <= MAX_NEEDLE_LENGTH)
-        theta, length, curvature = check_controls(theta, length, curvature, where="predict ")
+        self._predict(*check_controls(theta, length, curvature, where="predict "))
+        return self.estimate
+
+    def _predict(self, theta: float, length: float, curvature: float) -> None:
+        """:meth:`predict` of a checked command, without building the estimate (for a bank)."""
         self._propagate(theta, length, curvature)
         self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
-        return self.estimate
 
     def _propagate(self, theta: float, length: float, curvature: float) -> None:
         o = self.options
@@ -355,9 +358,12 @@ class NeedleEKF:
         if measurement is None:
             self.last_update = UpdateResult(False, math.nan)
             return self.estimate
-        z = as_array("measurement", measurement, (3,))
-        self.last_update = self._jumps.fuse(z)
+        self._fuse(as_array("measurement", measurement, (3,)))
         return self.estimate
+
+    def _fuse(self, z: np.ndarray) -> None:
+        """:meth:`update` with a checked measurement (3,), without building the estimate (for a bank)."""
+        self.last_update = self._jumps.fuse(z)
 
     # ------------------------------------------------------------------ what the jump detector uses
     def _save_state(self) -> tuple:

@@ -394,10 +394,13 @@ class AdaptiveNeedleEKF:
         """Propagate through the executed command (``theta`` rad, ``length`` mm, ``curvature`` 1/mm:
         a :class:`~needle_opt.interfaces.Command` or any ``(theta, length, curvature)`` triple)."""
         self._require_started()
-        theta, length, curvature = command_triple(command)
+        self._predict(*command_triple(command))
+        return self.estimate
+
+    def _predict(self, theta: float, length: float, curvature: float) -> None:
+        """:meth:`predict` of a checked command, without building the estimate (for a bank)."""
         self._propagate(theta, length, curvature)
         self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
-        return self.estimate
 
     def update(self, measurement: Any) -> NeedleEstimate:
         """Fuse a measured tip position (3,) in mm; ``None`` (a missing frame) is predict-only.
@@ -409,9 +412,12 @@ class AdaptiveNeedleEKF:
         if measurement is None:
             self.last_update = UpdateResult(False, math.nan)
             return self.estimate
-        z = as_array("measurement", measurement, (3,))
-        self.last_update = self._jumps.fuse(z)
+        self._fuse(as_array("measurement", measurement, (3,)))
         return self.estimate
+
+    def _fuse(self, z: np.ndarray) -> None:
+        """:meth:`update` with a checked measurement (3,), without building the estimate (for a bank)."""
+        self.last_update = self._jumps.fuse(z)
 
     @property
     def jumps(self) -> list:
@@ -554,7 +560,13 @@ def command_triple(command: Any) -> tuple[float, float, float]:
 
 def _log_likelihood(estimate: PoseEstimate, sigma: float, z: np.ndarray) -> float:
     """Log density of the measured position ``z`` under an estimate's predictive distribution."""
-    S = np.asarray(estimate.covariance)[:3, :3] + np.eye(3) * sigma**2
-    y = z - estimate.position
+    return _log_likelihood_of(np.asarray(estimate.covariance), estimate.position, sigma, z)
+
+
+def _log_likelihood_of(covariance: np.ndarray, position: np.ndarray, sigma: float, z: np.ndarray) -> float:
+    """:func:`_log_likelihood` of a filter's error covariance (n >= 3, position first) and
+    position (3,) (a bank asks it of its members' states without building their estimates)."""
+    S = covariance[:3, :3] + np.eye(3) * sigma**2
+    y = z - position
     sign, logdet = np.linalg.slogdet(S)
     return float(-0.5 * (y @ np.linalg.solve(S, y) + logdet + 3.0 * math.log(_TWO_PI)))

@@ -16,7 +16,7 @@ from needle_opt.estimation.ekf import NeedleEKF, UpdateResult, pose_error
 from needle_opt.model.kinematics import Pose
 from needle_opt.needle import Needle
 from needle_opt.model.rotations import slerp
-from needle_opt.estimation.learning import AdaptiveNeedleEKF, AdaptiveOptions, NeedleEstimate, _log_likelihood
+from needle_opt.estimation.learning import AdaptiveNeedleEKF, AdaptiveOptions, NeedleEstimate, _log_likelihood_of, command_triple
 
 __all__ = ["NeedleModelBank", "MixtureModelBank"]
 
@@ -100,9 +100,12 @@ class NeedleModelBank:
 
     def predict(self, command: Any) -> NeedleEstimate:
         """Propagate both models through the executed command ``(theta, length, curvature)``."""
-        self.learning.predict(command)  # validates the command
+        self.learning._require_started()
+        theta, length, curvature = command_triple(command)
         self._require_started()
-        self.nominal.predict(float(command[0]), float(command[1]), float(command[2]))
+        # the members' own steps, without building estimates nobody reads
+        self.learning._predict(theta, length, curvature)
+        self.nominal._predict(theta, length, curvature)
         return self.estimate
 
     def update(self, measurement: Any) -> NeedleEstimate:
@@ -115,12 +118,12 @@ class NeedleModelBank:
             return self.estimate
         z = as_array("measurement", measurement, (3,))
         sigma = self.options.pose.measurement_sigma
-        log_learning = _log_likelihood(self.learning.estimate, sigma, z)
-        log_nominal = _log_likelihood(self.nominal.estimate, sigma, z)
+        log_learning = _log_likelihood_of(self.learning._filter.P, self.learning._p, sigma, z)
+        log_nominal = _log_likelihood_of(self.nominal._filter.P, self.nominal._p, sigma, z)
         self._history.append((self.model_probability, self.evidence, self.engaged))
         del self._history[: -max(self.options.pose.jump_window, 1)]
-        self.learning.update(z)
-        self.nominal.update(z)
+        self.learning._fuse(z)
+        self.nominal._fuse(z)
         self.last_update = self.learning.last_update
         if self.learning.last_update.jump or self.nominal.last_update.jump:
             # both models see the same tip: a jump one of them found is re-fused by the other too
