@@ -65,3 +65,20 @@ def test_compiled_distances_are_numpys_bit_for_bit():
 def test_a_kernel_that_disagrees_is_not_used():
     assert not _jit.agrees("a kernel off by one ulp", lambda x: np.nextafter(x, 2.0), lambda x: x, lambda rng: [(rng.normal(size=4),)])
     assert not _jit.agrees("a kernel that raises", lambda x: 1 / 0, lambda x: x, lambda rng: [(1.0,)])
+
+
+@needs_numba
+def test_compiled_nearest_chord_points_are_numpys_bit_for_bit():
+    from needle_opt.model import path as path_module
+    from needle_opt.reference_paths import dbs_path
+
+    rng = np.random.default_rng(9)
+    for spacing in (0.5, 1.0, 5.0):
+        path = dbs_path("A").interpolate(spacing)
+        a, d, dd = path._chords
+        for count in (1, 2, 5):
+            points = path.positions[rng.integers(0, len(path), count)] + rng.normal(size=(count, 3)) * rng.choice([0.0, 0.5, 10.0])
+            compiled = path_module._project_kernel(points, a, d, dd)
+            reference = path_module._project_numpy(points, a, d, dd)
+            assert _jit._same(compiled, reference)
+    assert _jit.agrees("Path._project", path_module._project_kernel, path_module._project_numpy, path_module._project_cases)

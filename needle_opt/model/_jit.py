@@ -46,7 +46,7 @@ class _Kernel:
             for name in self.function.__code__.co_names:
                 if isinstance(names.get(name), _Kernel):
                     names[name] = names[name].compile()
-            self.compiled = numba.njit(cache=True, nogil=True)(self.function)
+            self.compiled = numba.njit(cache=True, nogil=True, error_model="numpy")(self.function)  # x / 0 is IEEE, as in numpy
             if names.get(self.function.__name__) is self:
                 names[self.function.__name__] = self.compiled
         return self.compiled
@@ -71,12 +71,11 @@ def agrees(name: str, kernel: Callable[..., Any], reference: Callable[..., Any],
         verdict = AVAILABLE
         if verdict:
             try:
-                for args in cases(np.random.default_rng(20261223)):
-                    got, want = np.asarray(kernel(*args)), np.asarray(reference(*args))
-                    if got.shape != want.shape or not np.array_equal(got, want, equal_nan=True) or \
-                            not np.array_equal(np.signbit(got), np.signbit(want)):
-                        verdict = False
-                        break
+                with np.errstate(all="ignore"):  # the cases include 0/0 on purpose
+                    for args in cases(np.random.default_rng(20261223)):
+                        verdict = _same(kernel(*args), reference(*args))
+                        if not verdict:
+                            break
             except Exception:  # a kernel that does not compile here is not used
                 _log.warning("kernel %s failed its self-check run; numpy is used", name, exc_info=True)
                 verdict = False
@@ -84,3 +83,12 @@ def agrees(name: str, kernel: Callable[..., Any], reference: Callable[..., Any],
                 _log.info("kernel %s differs from numpy on this machine; numpy is used", name)
         _verdicts[name] = verdict
     return verdict
+
+
+def _same(got: Any, want: Any) -> bool:
+    """Arrays (or tuples of arrays) equal in shape, dtype kind, value and sign of zero (NaN where NaN)."""
+    if isinstance(want, tuple):
+        return isinstance(got, tuple) and len(got) == len(want) and all(_same(g, w) for g, w in zip(got, want))
+    got, want = np.asarray(got), np.asarray(want)
+    return (got.shape == want.shape and got.dtype.kind == want.dtype.kind and np.array_equal(got, want, equal_nan=got.dtype.kind == "f")
+            and np.array_equal(np.signbit(got), np.signbit(want)))

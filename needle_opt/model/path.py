@@ -9,6 +9,7 @@ follow the needle rather than the chords. Lengths in mm.
 from __future__ import annotations
 
 import io
+import math
 from functools import cached_property
 from pathlib import Path as FilePath
 from typing import Any, Iterable, NamedTuple, Sequence
@@ -18,6 +19,7 @@ import numpy as np
 from needle_opt._files import read_text_file
 from needle_opt._validation import FrozenState, as_array, as_float, frozen
 from needle_opt.errors import PathError
+from needle_opt.model import _jit
 from needle_opt.model.kinematics import Pose, Triplet, _move_scalar, move_arrays, triplets_arrays
 from needle_opt.needle import MAX_NEEDLE_LENGTH
 from needle_opt.model.rotations import quat_conjugate, quat_multiply, quat_normalize, quat_rotate, slerp
@@ -261,13 +263,9 @@ class Path(FrozenState):
     def _project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Closest chord point for points (M, 3): segment index, fraction, distance, closest point."""
         a, d, dd = self._chords
-        rel = points[:, None, :] - a[None, :, :]
-        t = np.clip(np.einsum("mnk,nk->mn", rel, d) / dd, 0.0, 1.0)
-        closest = a[None] + t[..., None] * d[None]
-        dist = np.linalg.norm(points[:, None, :] - closest, axis=-1)
-        idx = np.argmin(dist, axis=1)
-        rows = np.arange(points.shape[0])
-        return idx, t[rows, idx], dist[rows, idx], closest[rows, idx]
+        if _jit.agrees("Path._project", _project_kernel, _project_numpy, _project_cases):
+            return _project_kernel(points, a, d, dd)
+        return _project_numpy(points, a, d, dd)
 
     def nearest(self, point: Any) -> NearestPoint:
         """Closest point of the polyline through the positions to ``point`` (3,).
@@ -387,3 +385,61 @@ def _is_float(text: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+def _project_numpy(points: np.ndarray, a: np.ndarray, d: np.ndarray, dd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`Path._project` of points (M, 3) onto chords from ``a`` (N, 3) along ``d`` (N, 3) with
+    squared lengths ``dd`` (N,) (numpy: the reference of the compiled form)."""
+    rel = points[:, None, :] - a[None, :, :]
+    t = np.clip(np.einsum("mnk,nk->mn", rel, d) / dd, 0.0, 1.0)
+    closest = a[None] + t[..., None] * d[None]
+    dist = np.linalg.norm(points[:, None, :] - closest, axis=-1)
+    idx = np.argmin(dist, axis=1)
+    rows = np.arange(points.shape[0])
+    return idx, t[rows, idx], dist[rows, idx], closest[rows, idx]
+
+
+@_jit.njit
+def _clip01(x):
+    """numpy.clip(x, 0.0, 1.0): NaN stays NaN, -0.0 becomes 0.0."""
+    if x != x:
+        return x
+    x = x if x > 0.0 else 0.0
+    return x if x < 1.0 else 1.0
+
+
+@_jit.njit
+def _project_kernel(points, a, d, dd):  # pragma: no cover - compiled
+    """:func:`_project_numpy` compiled: per point and chord the same operations (einsum's order of
+    the three products, the norm's sum left to right, argmin's first minimum or first NaN)."""
+    m_points, n_chords = points.shape[0], a.shape[0]
+    index = np.zeros(m_points, np.int64)
+    fraction, distance, closest = np.empty(m_points), np.empty(m_points), np.empty((m_points, 3))
+    for m in range(m_points):
+        best = math.nan
+        for n in range(n_chords):
+            r0, r1, r2 = points[m, 0] - a[n, 0], points[m, 1] - a[n, 1], points[m, 2] - a[n, 2]
+            t = _clip01(((r0 * d[n, 0] + r2 * d[n, 2]) + r1 * d[n, 1]) / dd[n])
+            c0, c1, c2 = a[n, 0] + t * d[n, 0], a[n, 1] + t * d[n, 1], a[n, 2] + t * d[n, 2]
+            e0, e1, e2 = points[m, 0] - c0, points[m, 1] - c1, points[m, 2] - c2
+            dist = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            if n > 0 and (best != best or not (dist < best or dist != dist)):
+                continue  # argmin keeps the first minimum, or the first NaN
+            best = dist
+            index[m], fraction[m], distance[m] = n, t, dist
+            closest[m, 0], closest[m, 1], closest[m, 2] = c0, c1, c2
+    return index, fraction, distance, closest
+
+
+def _project_cases(rng):
+    """Polylines of 1 to 300 chords (some of zero length) and 1 to 6 points near and far."""
+    cases = []
+    for n_chords in (1, 2, 7, 140, 300):
+        for m_points in (1, 2, 6):
+            positions = np.cumsum(rng.normal(size=(n_chords + 1, 3)) * rng.choice([0.5, 3.0]), axis=0)
+            if n_chords > 2:
+                positions[2] = positions[1]  # a zero-length chord
+            a, d = positions[:-1], np.diff(positions, axis=0)
+            points = positions[rng.integers(0, n_chords + 1, m_points)] + rng.normal(size=(m_points, 3)) * rng.choice([0.0, 0.3, 20.0])
+            cases.append((points, a, d, np.einsum("nk,nk->n", d, d)))
+    return cases

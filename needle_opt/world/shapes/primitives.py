@@ -388,7 +388,11 @@ def _nan_minimum(a, b):
 
 @_jit.njit
 def _clip01(x):
-    return x if x != x else min(max(x, 0.0), 1.0)
+    """numpy.clip(x, 0.0, 1.0): NaN stays NaN, -0.0 becomes 0.0."""
+    if x != x:
+        return x
+    x = x if x > 0.0 else 0.0
+    return x if x < 1.0 else 1.0
 
 
 @_jit.njit
