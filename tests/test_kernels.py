@@ -82,3 +82,15 @@ def test_compiled_nearest_chord_points_are_numpys_bit_for_bit():
             reference = path_module._project_numpy(points, a, d, dd)
             assert _jit._same(compiled, reference)
     assert _jit.agrees("Path._project", path_module._project_kernel, path_module._project_numpy, path_module._project_cases)
+
+
+@needs_numba
+def test_compiled_rotation_matrices_are_numpys_bit_for_bit():
+    from needle_opt.model import rotations
+
+    rng = np.random.default_rng(10)
+    for count in (1, 3, 4, 17):
+        q = rng.normal(size=(count, 4))
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        assert _jit._same(rotations._matrices_compiled(q), rotations._matrices_numpy(q))
+        assert _jit._same(rotations.quat_to_matrix(q), rotations._matrices_numpy(q))

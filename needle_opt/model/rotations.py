@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from needle_opt.model import _jit
+
 __all__ = [
     "IDENTITY",
     "cross",
@@ -110,6 +112,12 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
             [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ])
+    if q.ndim == 2 and q.shape[1] == 4 and _jit.agrees("quat_to_matrix", _matrices_compiled, _matrices_numpy, _matrices_cases):
+        return _matrices_compiled(q)  # a motion's pieces, a controller's few frames: one compiled loop
+    return _matrices_numpy(q)
+
+
+def _matrices_numpy(q: np.ndarray) -> np.ndarray:
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     out = np.empty(q.shape[:-1] + (3, 3))
     out[..., 0, 0] = 1 - 2 * (y * y + z * z)
@@ -122,6 +130,30 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     out[..., 2, 1] = 2 * (y * z + x * w)
     out[..., 2, 2] = 1 - 2 * (x * x + y * y)
     return out
+
+
+def _matrices_loop(q: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """:func:`_matrices_numpy` for (N, 4), one quaternion at a time (the same operations)."""
+    out = np.empty((q.shape[0], 3, 3))
+    for n in range(q.shape[0]):
+        x, y, z, w = q[n, 0], q[n, 1], q[n, 2], q[n, 3]
+        out[n, 0, 0] = 1 - 2 * (y * y + z * z)
+        out[n, 0, 1] = 2 * (x * y - z * w)
+        out[n, 0, 2] = 2 * (x * z + y * w)
+        out[n, 1, 0] = 2 * (x * y + z * w)
+        out[n, 1, 1] = 1 - 2 * (x * x + z * z)
+        out[n, 1, 2] = 2 * (y * z - x * w)
+        out[n, 2, 0] = 2 * (x * z - y * w)
+        out[n, 2, 1] = 2 * (y * z + x * w)
+        out[n, 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
+
+
+_matrices_compiled = _jit.njit(_matrices_loop)
+
+
+def _matrices_cases(rng):
+    return [(rng.normal(size=(n, 4)) * rng.choice([1e-9, 1.0, 3.0]),) for n in (1, 2, 4, 9, 40)]
 
 
 def matrix_to_quat(matrix: np.ndarray) -> np.ndarray:
