@@ -94,3 +94,17 @@ def test_compiled_rotation_matrices_are_numpys_bit_for_bit():
         q /= np.linalg.norm(q, axis=1, keepdims=True)
         assert _jit._same(rotations._matrices_compiled(q), rotations._matrices_numpy(q))
         assert _jit._same(rotations.quat_to_matrix(q), rotations._matrices_numpy(q))
+
+
+def test_one_quaternion_fast_paths_are_numpys_bit_for_bit():
+    """The float paths for one quaternion (normalise, from a rotation vector) against numpy on
+    random inputs, tiny angles and zero (these need no numba: they are used whenever they agree)."""
+    from needle_opt.model import rotations
+
+    rng = np.random.default_rng(11)
+    vectors = [np.zeros(3), np.array([1e-300, 0.0, 0.0])] + [rng.normal(size=3) * 10.0 ** rng.uniform(-9, 0.6) for _ in range(5000)]
+    for v in vectors:
+        assert _jit._same(rotations._from_rotvec_one(v), rotations._from_rotvec_numpy(v))
+    for _ in range(5000):
+        q = rng.normal(size=4) * 10.0 ** rng.uniform(-3, 3)
+        assert _jit._same(rotations._normalize_one(q), rotations._normalize_numpy(q))

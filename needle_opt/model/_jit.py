@@ -6,7 +6,9 @@ rounded, so they agree bit for bit); anything whose rounding belongs to numpy or
 (``sin``, ``power``, ``hypot``) is either left to numpy around the kernel or checked. Before a
 kernel is used it is run once against its numpy reference on seeded random inputs of many sizes
 (:func:`agrees`): any difference at all, or no numba, and the numpy code runs instead, so results
-never depend on whether the kernels are there.
+never depend on whether the kernels are there. A few plain-Python float paths for one quaternion
+(cheaper than numpy calls on 3- or 4-vectors, but with ``math.sin``/``math.cos``) are checked the
+same way.
 
 ``NEEDLE_OPT_JIT=0`` in the environment switches the kernels off.
 """
@@ -63,12 +65,15 @@ def njit(function: Callable) -> Callable:
 _verdicts: dict[str, bool] = {}
 
 
-def agrees(name: str, kernel: Callable[..., Any], reference: Callable[..., Any], cases: Callable[[np.random.Generator], list]) -> bool:
-    """Whether ``kernel(*args)`` equals ``reference(*args)`` bit for bit (NaN where NaN) on every
-    argument tuple of ``cases(rng)`` (seeded); decided once per process and ``name``."""
+def agrees(name: str, kernel: Callable[..., Any], reference: Callable[..., Any], cases: Callable[[np.random.Generator], list],
+           *, compiled: bool = True) -> bool:
+    """Whether ``kernel(*args)`` equals ``reference(*args)`` bit for bit (NaN where NaN, the sign of
+    zero too) on every argument tuple of ``cases(rng)`` (seeded); decided once per process and
+    ``name``. ``compiled=False``: a plain-Python fast path (float arithmetic instead of numpy calls
+    on tiny arrays), checked the same way but used without numba too."""
     verdict = _verdicts.get(name)
     if verdict is None:
-        verdict = AVAILABLE
+        verdict = AVAILABLE or not compiled
         if verdict:
             try:
                 with np.errstate(all="ignore"):  # the cases include 0/0 on purpose

@@ -8,6 +8,8 @@ The order matches :mod:`scipy.spatial.transform` and ROS.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from needle_opt.model import _jit
@@ -83,7 +85,23 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Scale to unit norm, shape ``(..., 4)``. The caller guarantees a non-zero input."""
     q = np.asarray(q, dtype=float)
+    if q.shape == (4,) and _jit.agrees("quat_normalize", _normalize_one, _normalize_numpy, _normalize_cases, compiled=False):
+        return _normalize_one(q)  # one quaternion (the loop's case): the same IEEE operations on floats
+    return _normalize_numpy(q)
+
+
+def _normalize_numpy(q: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _normalize_one(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q.tolist()
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    return np.array([x / norm, y / norm, z / norm, w / norm])
+
+
+def _normalize_cases(rng):
+    return [(rng.normal(size=4) * scale,) for scale in (1e-3, 0.5, 1.0, 1.0, 2.0, 1e3) for _ in range(40)]
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -214,10 +232,35 @@ def quat_about_z(angle: np.ndarray | float) -> np.ndarray:
 def quat_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
     """Quaternions ``(..., 4)`` of rotation vectors ``(..., 3)`` (axis × angle in rad)."""
     rotvec = np.asarray(rotvec, dtype=float)
+    if rotvec.shape == (3,) and _jit.agrees("quat_from_rotvec", _from_rotvec_one, _from_rotvec_numpy, _from_rotvec_cases, compiled=False):
+        return _from_rotvec_one(rotvec)  # one rotation (a filter's correction): the same operations on floats
+    return _from_rotvec_numpy(rotvec)
+
+
+def _from_rotvec_numpy(rotvec: np.ndarray) -> np.ndarray:
     angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
     # sin(a/2)/a written with np.sinc (sin(pi x)/(pi x)) stays exact as a -> 0.
     scale = 0.5 * np.sinc(angle / (2.0 * np.pi))
     return np.concatenate([rotvec * scale, np.cos(0.5 * angle)], axis=-1)
+
+
+_SINC_EPS = float(np.finfo(float).eps)  # numpy.sinc's stand-in for 0
+
+
+def _from_rotvec_one(rotvec: np.ndarray) -> np.ndarray:
+    x, y, z = rotvec.tolist()
+    angle = math.sqrt(x * x + y * y + z * z)
+    t = np.pi * (angle / (2.0 * np.pi))
+    t = t if t != 0.0 else _SINC_EPS
+    scale = 0.5 * (math.sin(t) / t)
+    return np.array([x * scale, y * scale, z * scale, math.cos(0.5 * angle)])
+
+
+def _from_rotvec_cases(rng):
+    cases = [(np.zeros(3),), (np.array([1e-12, 0.0, -1e-13]),)]
+    for scale in (1e-9, 1e-4, 0.01, 0.1, 1.0, 3.0):
+        cases += [(rng.normal(size=3) * scale,) for _ in range(40)]
+    return cases
 
 
 def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
