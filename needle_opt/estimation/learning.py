@@ -428,22 +428,23 @@ class AdaptiveNeedleEKF:
     @property
     def estimate(self) -> NeedleEstimate:
         """Current estimate (pose, its covariance and the needle parameters)."""
-        P = self._filter.P
-        estimate = NeedleEstimate._trusted_with(self._p, self._q, P[:6, :6])
-        full = np.array(P, dtype=float)
+        estimate = NeedleEstimate._trusted_with(self._p, self._q, self._filter.P[:6, :6])
+        for name, value in self._needle_fields():
+            object.__setattr__(estimate, name, value)
+        return estimate
+
+    def _needle_fields(self) -> list[tuple[str, Any]]:
+        """The needle's part of :attr:`estimate` (its field names and values), also what a model
+        bank attaches to another member's pose."""
+        full = np.array(self._filter.P, dtype=float)
         full.setflags(write=False)
-        object.__setattr__(estimate, "state_covariance", full)
-        object.__setattr__(estimate, "curvature_scale", self._scale)
-        object.__setattr__(estimate, "torsional_lag", self._lag)
-        object.__setattr__(estimate, "roll_offset", self._offset)
-        object.__setattr__(estimate, "needle", self.needle)
+        fields = [("state_covariance", full), ("curvature_scale", self._scale), ("torsional_lag", self._lag),
+                  ("roll_offset", self._offset), ("needle", self.needle)]
         if self.options.certainty_weighting:
             o = self.options
-            object.__setattr__(estimate, "prior_scale", float(o.initial_scale))
-            object.__setattr__(estimate, "prior_scale_sigma", float(o.initial_scale_sigma))
-            object.__setattr__(estimate, "prior_lag", float(o.initial_lag))
-            object.__setattr__(estimate, "prior_lag_sigma", float(o.initial_lag_sigma))
-        return estimate
+            fields += [("prior_scale", float(o.initial_scale)), ("prior_scale_sigma", float(o.initial_scale_sigma)),
+                       ("prior_lag", float(o.initial_lag)), ("prior_lag_sigma", float(o.initial_lag_sigma))]
+        return fields
 
     @property
     def covariance(self) -> np.ndarray:

@@ -21,13 +21,12 @@ from needle_opt.estimation.learning import AdaptiveNeedleEKF, AdaptiveOptions, N
 __all__ = ["NeedleModelBank", "MixtureModelBank"]
 
 
-def _with_needle(position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray, learnt: NeedleEstimate, weight: float) -> NeedleEstimate:
-    """A pose (and its (6, 6) covariance) with the needle parameters of ``learnt``, whose
-    corrections count with ``weight`` (:attr:`NeedleEstimate.model_weight`)."""
+def _with_needle(position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray, learning: AdaptiveNeedleEKF, weight: float) -> NeedleEstimate:
+    """A pose (and its (6, 6) covariance) with the needle parameters of the ``learning`` filter,
+    whose corrections count with ``weight`` (:attr:`NeedleEstimate.model_weight`)."""
     estimate = NeedleEstimate._trusted_with(position, quaternion, covariance)
-    for name in ("state_covariance", "curvature_scale", "torsional_lag", "roll_offset", "needle",
-                 "prior_scale", "prior_scale_sigma", "prior_lag", "prior_lag_sigma"):
-        object.__setattr__(estimate, name, getattr(learnt, name))
+    for name, value in learning._needle_fields():
+        object.__setattr__(estimate, name, value)
     object.__setattr__(estimate, "model_weight", weight)
     return estimate
 
@@ -163,11 +162,12 @@ class NeedleModelBank:
     def estimate(self) -> NeedleEstimate:
         """The estimate controllers get (see the class docstring)."""
         self._require_started()
-        learnt, nominal, mu = self.learning.estimate, self.nominal.estimate, self.model_probability
         if self.options.model_selection == "switch":
             if self.engaged:
-                return learnt
-            return _with_needle(np.asarray(nominal.position), np.asarray(nominal.quaternion), np.asarray(nominal.covariance), learnt, 0.0)
+                return self.learning.estimate
+            nominal = self.nominal  # its state, not its estimate: the pose is all that is taken
+            return _with_needle(nominal._p, nominal._q, nominal._filter.P, self.learning, 0.0)
+        learnt, nominal, mu = self.learning.estimate, self.nominal.estimate, self.model_probability
         position = mu * learnt.position + (1.0 - mu) * nominal.position
         quaternion = slerp(nominal.quaternion, learnt.quaternion, mu)
         mean = Pose._trusted(position, quaternion)
@@ -175,7 +175,7 @@ class NeedleModelBank:
         for weight, member in ((mu, learnt), (1.0 - mu, nominal)):
             spread = pose_error(mean, member)
             cov += weight * (np.asarray(member.covariance) + np.outer(spread, spread))
-        return _with_needle(position, np.asarray(mean.quaternion), 0.5 * (cov + cov.T), learnt, float(mu))
+        return _with_needle(position, np.asarray(mean.quaternion), 0.5 * (cov + cov.T), self.learning, float(mu))
 
     def _require_started(self) -> None:
         if self.nominal is None:
