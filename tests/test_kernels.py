@@ -108,3 +108,10 @@ def test_one_quaternion_fast_paths_are_numpys_bit_for_bit():
     for _ in range(5000):
         q = rng.normal(size=4) * 10.0 ** rng.uniform(-3, 3)
         assert _jit._same(rotations._normalize_one(q), rotations._normalize_numpy(q))
+
+
+def test_trace_sample_arc_lengths_are_numpys_bit_for_bit():
+    rng = np.random.default_rng(12)
+    for m in _plant_motions(rng, 300):
+        for spacing in (0.25, 0.5, 1.0):
+            assert _jit._same(motion._sample_floats(m.breaks, spacing), motion._sample_numpy(m.breaks, spacing))

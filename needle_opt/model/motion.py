@@ -182,6 +182,42 @@ def _rotation(q):
     return quat_to_matrix(q[None])[0]
 
 
+def _sample_numpy(offsets: np.ndarray, spacing: float) -> np.ndarray:
+    """Arc lengths of :meth:`Motion.sample` for piece ``offsets`` (P + 1,)."""
+    pieces = [np.zeros(1)]
+    for a, b in zip(offsets[:-1], offsets[1:]):
+        n = max(1, math.ceil((b - a) / spacing - 1e-9))
+        pieces.append(np.linspace(a, b, n + 1)[1:])
+    return np.concatenate(pieces)
+
+
+def _sample_floats(offsets: np.ndarray, spacing: float) -> np.ndarray:
+    """:func:`_sample_numpy` on floats: ``numpy.linspace``'s ``i * step + a`` (``(i / n) * delta + a``
+    for a zero step) and its exact end, without a numpy call per piece."""
+    out = [0.0]
+    ends = offsets.tolist()
+    for a, b in zip(ends[:-1], ends[1:]):
+        n = max(1, math.ceil((b - a) / spacing - 1e-9))
+        delta = b - a
+        step = delta / n
+        if step == 0.0:
+            out.extend([(i / n) * delta + a for i in range(1, n)])
+        else:
+            out.extend([i * step + a for i in range(1, n)])
+        out.append(b)
+    return np.array(out)
+
+
+def _sample_cases(rng):
+    cases = []
+    for count in (1, 2, 3, 9):
+        for spacing in (0.25, 0.3, 1.0, 7.0):
+            lengths = rng.uniform(1e-6, 4.0, count)
+            lengths[rng.uniform(size=count) < 0.2] = spacing * rng.integers(1, 5)  # a whole number of spacings
+            cases.append((np.concatenate([[0.0], np.cumsum(lengths)]) + rng.choice([0.0, 1e-300]), spacing))
+    return cases
+
+
 @dataclass(frozen=True, eq=False)
 class Motion:
     """Tip motion of one executed command: consecutive screw pieces, parametrised by arc length.
@@ -232,11 +268,9 @@ class Motion:
 
     def sample(self, spacing: float) -> np.ndarray:
         """Positions at every piece boundary and at most ``spacing`` mm apart, start included, (M, 3)."""
-        pieces = [np.zeros(1)]
-        for a, b in zip(self._offsets[:-1], self._offsets[1:]):
-            n = max(1, math.ceil((b - a) / spacing - 1e-9))
-            pieces.append(np.linspace(a, b, n + 1)[1:])
-        return self.positions(np.concatenate(pieces))
+        if _jit.agrees("Motion.sample", _sample_floats, _sample_numpy, _sample_cases, compiled=False):
+            return self.positions(_sample_floats(self._offsets, spacing))
+        return self.positions(_sample_numpy(self._offsets, spacing))
 
     # ---------------------------------------------------------------------------------- builders
     @classmethod
