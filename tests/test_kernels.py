@@ -115,3 +115,17 @@ def test_trace_sample_arc_lengths_are_numpys_bit_for_bit():
     for m in _plant_motions(rng, 300):
         for spacing in (0.25, 0.5, 1.0):
             assert _jit._same(motion._sample_floats(m.breaks, spacing), motion._sample_numpy(m.breaks, spacing))
+
+
+@needs_numba
+def test_compiled_jump_bookkeeping_is_numpys_bit_for_bit():
+    from needle_opt.estimation import jump_detection as jd
+
+    for seed in range(20):
+        rng = np.random.default_rng(100 + seed)
+        for args in jd._add_frame_cases(rng):
+            assert _jit._same(jd._applied(jd._add_frame_compiled)(*args), jd._applied(jd._add_frame)(*args))
+        for args in jd._drop_oldest_cases(rng):
+            assert _jit._same(jd._applied(jd._drop_oldest_compiled)(*args), jd._applied(jd._drop_oldest)(*args))
+        for args in jd._flagged_cases(rng):
+            assert _jit._same(jd._flagged_compiled(*args), jd._flagged_numpy(*args))

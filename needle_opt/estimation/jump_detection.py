@@ -54,6 +54,8 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.stats import chi2
 
+from needle_opt.model import _jit
+
 __all__ = ["JumpDetector", "JumpDetection", "Jumpable"]
 
 _SHORTEST = 3  # frames of the shortest window tested (leave-one-out leaves two)
@@ -152,7 +154,6 @@ class JumpDetector:
         self._residuals = np.zeros((self.window, self.window, 3))  # [shadow, its frame], mm
         self._covariances = np.zeros((self.window, self.window, 3, 3))  # their position covariances, mm²
         self._sums = np.zeros((self.window, 3))  # each shadow's residuals summed in order, mm
-        self._run_shapes: dict[int, tuple] = {}  # per number held: the runs' m, m (k, 1, 1), frame masks
         self._starts: list[tuple[int, Any, int]] = []  # (frame, filter state before it, its event index)
         self._events: list[tuple[str, Any]] = []  # ("z", position) / ("c", (theta, length, curvature))
         self._base = 0  # event index of self._events[0]
@@ -197,17 +198,9 @@ class JumpDetector:
         if self._shadow_P is None or self._shadow_P.shape[1] != len(P):
             self._shadow_P = np.zeros((self.window, len(P), len(P)))
             self._delta = np.zeros((self.window, len(P)))
-        held = self._held + 1
-        self._held = held
-        self._shadow_P[held - 1] = P
-        self._delta[held - 1] = 0.0
-        residuals = (z - predicted) + self._delta[:held, :3]  # (held, 3): one per open run
-        rows = np.arange(held)
-        slots = held - 1 - rows  # shadow i had held - 1 - i residuals before this one
-        self._residuals[rows, slots] = residuals
-        self._covariances[rows, slots] = self._shadow_P[:held, :3, :3]
-        self._sums[: held - 1] += residuals[: held - 1]
-        self._sums[held - 1] = residuals[held - 1]
+        self._held += 1
+        buffers = (self._residuals, self._covariances, self._sums, self._shadow_P, self._delta)
+        _kernel("add_frame", _add_frame_compiled, _add_frame)(*buffers, P, z, predicted, self._held)
         self._events.append(("z", np.array(z, dtype=float)))
         self.frames += 1
 
@@ -230,8 +223,7 @@ class JumpDetector:
                     self.detections.append(JumpDetection(self.frames - 1, onset, mean, spread, statistic))
                     return self.recover(onset, mean, spread, skip=None if outlier is None else first + outlier)
         if held and held >= self.window:  # the oldest run is complete: drop it
-            for buffer in (self._shadow_P, self._delta, self._residuals, self._covariances, self._sums):
-                buffer[: held - 1] = buffer[1:held].copy()
+            _kernel("drop_oldest", _drop_oldest_compiled, _drop_oldest)(self._shadow_P, self._delta, self._residuals, self._covariances, self._sums, held)
             self._held = held - 1
         self._trim()
         return result
@@ -271,18 +263,9 @@ class JumpDetector:
         threshold: every ``T_j`` of a run is at most ``|mean_j|² m / R`` (``C̄_j ⪰ R / m``), so the
         rest have ``T = 0`` in :meth:`_statistic` and most frames stop here, cheaply, for all runs
         at once."""
-        held = self._held
-        shape = self._run_shapes.get(held)
-        if shape is None:
-            counts = held - np.arange(tested)
-            m = (counts - 1).astype(float)
-            # 1 on a run's own frames, 0 on the slots past them (finite leftovers of older runs)
-            own = (np.arange(held)[None, :] < counts[:, None]).astype(float)
-            shape = self._run_shapes[held] = (m, m[:, None, None], own)
-        m, divisor, own = shape
-        means = (self._sums[:tested, None, :] - self._residuals[:tested, :held]) / divisor
-        squares = np.einsum("swi,swi->sw", means, means) * own
-        return np.flatnonzero(~(np.max(squares, axis=1) * m / self._r <= self.threshold))
+        if _jit.agrees("jump runs flagged", _flagged_compiled, _flagged_numpy, _flagged_cases):
+            return _flagged_compiled(self._residuals, self._sums, self._held, tested, self._r, self.threshold)
+        return _flagged_numpy(self._residuals, self._sums, self._held, tested, self._r, self.threshold)
 
     def _statistic(self, r: np.ndarray, P: np.ndarray) -> tuple[float, int | None]:
         """``T`` of a run with residuals ``r`` (k, 3) and position covariances ``P`` (k, 3, 3): the
@@ -337,3 +320,135 @@ class JumpDetector:
         if drop > 0:
             del self._events[:drop]
             self._base += drop
+
+
+# ------------------------------------------------------------------ the stacked runs' bookkeeping
+# numpy forms (the reference) and compiled forms (the same operations, one loop): each compiled
+# form is used only where it agrees with the numpy one bit for bit (needle_opt.model._jit).
+def _add_frame(residuals, covariances, sums, shadow_P, delta, P, z, predicted, held):
+    """A new shadow (row ``held - 1``: covariance ``P``, no correction yet) and every open run's
+    residual of the frame ``z`` against ``predicted`` (3,), its covariance and running sum."""
+    shadow_P[held - 1] = P
+    delta[held - 1] = 0.0
+    new = (z - predicted) + delta[:held, :3]  # (held, 3): one per open run
+    rows = np.arange(held)
+    slots = held - 1 - rows  # shadow i had held - 1 - i residuals before this one
+    residuals[rows, slots] = new
+    covariances[rows, slots] = shadow_P[:held, :3, :3]
+    sums[: held - 1] += new[: held - 1]
+    sums[held - 1] = new[held - 1]
+
+
+def _add_frame_loop(residuals, covariances, sums, shadow_P, delta, P, z, predicted, held):  # pragma: no cover - compiled
+    n = P.shape[0]
+    last = held - 1
+    for j in range(n):
+        delta[last, j] = 0.0
+        for k in range(n):
+            shadow_P[last, j, k] = P[j, k]
+    for i in range(held):
+        slot = last - i
+        for k in range(3):
+            value = (z[k] - predicted[k]) + delta[i, k]
+            residuals[i, slot, k] = value
+            sums[i, k] = sums[i, k] + value if i < last else value
+            for j in range(3):
+                covariances[i, slot, k, j] = shadow_P[i, k, j]
+
+
+def _drop_oldest(shadow_P, delta, residuals, covariances, sums, held):
+    """Shift rows 1..held-1 of every buffer down by one (the oldest run is complete)."""
+    for buffer in (shadow_P, delta, residuals, covariances, sums):
+        buffer[: held - 1] = buffer[1:held].copy()
+
+
+def _drop_oldest_loop(shadow_P, delta, residuals, covariances, sums, held):  # pragma: no cover - compiled
+    for i in range(held - 1):
+        shadow_P[i] = shadow_P[i + 1]
+        delta[i] = delta[i + 1]
+        residuals[i] = residuals[i + 1]
+        covariances[i] = covariances[i + 1]
+        sums[i] = sums[i + 1]
+
+
+def _flagged_numpy(residuals, sums, held, tested, r, threshold):
+    counts = held - np.arange(tested)
+    m = (counts - 1).astype(float)
+    own = (np.arange(held)[None, :] < counts[:, None]).astype(float)  # 0 past a run's frames
+    means = (sums[:tested, None, :] - residuals[:tested, :held]) / m[:, None, None]
+    squares = np.einsum("swi,swi->sw", means, means) * own
+    return np.flatnonzero(~(np.max(squares, axis=1) * m / r <= threshold))
+
+
+def _flagged_loop(residuals, sums, held, tested, r, threshold):  # pragma: no cover - compiled
+    out = np.empty(tested, np.int64)
+    found = 0
+    for i in range(tested):
+        count = held - i
+        m = float(count - 1)
+        largest = 0.0
+        for w in range(count):
+            a = (sums[i, 0] - residuals[i, w, 0]) / m
+            b = (sums[i, 1] - residuals[i, w, 1]) / m
+            c = (sums[i, 2] - residuals[i, w, 2]) / m
+            square = (a * a + c * c) + b * b  # einsum's order of the three products
+            if square != square or largest != largest:
+                largest = math.nan
+            elif square > largest:
+                largest = square
+        if not (largest * m / r <= threshold):
+            out[found] = i
+            found += 1
+    return out[:found]
+
+
+_add_frame_compiled = _jit.njit(_add_frame_loop)
+_drop_oldest_compiled = _jit.njit(_drop_oldest_loop)
+_flagged_compiled = _jit.njit(_flagged_loop)
+
+
+def _buffers(rng, window=8, n=8, held=5):
+    return (rng.normal(size=(window, window, 3)), rng.normal(size=(window, window, 3, 3)), rng.normal(size=(window, 3)),
+            rng.normal(size=(window, n, n)), rng.normal(size=(window, n)))
+
+
+def _applied(function):
+    """``function`` on copies of its arguments, returning the arrays it changed (for :func:`_jit.agrees`)."""
+    def run(*args):
+        copies = [a.copy() if isinstance(a, np.ndarray) else a for a in args]
+        function(*copies)
+        return tuple(a for a in copies if isinstance(a, np.ndarray))
+    return run
+
+
+def _add_frame_cases(rng):
+    cases = []
+    for n in (6, 8):
+        for held in (1, 2, 5, 8):
+            cases.append((*_buffers(rng, 8, n), rng.normal(size=(n, n)), rng.normal(size=3) * 30.0, rng.normal(size=3) * 30.0, held))
+    return cases
+
+
+def _drop_oldest_cases(rng):
+    return [(*_buffers(rng, 8, n)[3:4], *_buffers(rng, 8, n)[4:5], *_buffers(rng, 8, n)[:3], held) for n in (6, 8) for held in (1, 2, 8)]
+
+
+def _flagged_cases(rng):
+    cases = []
+    for held in (3, 4, 6, 8):
+        for scale in (0.1, 1.0, 3.0):
+            residuals, _, _, _, _ = _buffers(rng)
+            residuals *= scale
+            sums = np.array([residuals[i, : held - i].sum(axis=0) for i in range(8)])
+            cases.append((residuals, sums, held, held - _SHORTEST + 1, 1.0, 12.0))
+    return cases
+
+
+_CHECKED = {"add_frame": (_add_frame_cases,), "drop_oldest": (_drop_oldest_cases,)}
+
+
+def _kernel(name, compiled, reference):
+    """The compiled in-place step ``name`` when it agrees with ``reference`` bit for bit, else the reference."""
+    if _jit.agrees(f"jump {name}", _applied(compiled), _applied(reference), _CHECKED[name][0]):
+        return compiled
+    return reference
