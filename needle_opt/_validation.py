@@ -15,6 +15,7 @@ from needle_opt.errors import InvalidInputError
 MAX_COORDINATE = 1e6
 
 _REAL_TYPES = (int, float, np.integer, np.floating)
+_SMALL = 16  # arrays up to this size are checked on floats (cheaper than numpy calls)
 
 
 def _fmt(value: Any) -> str:
@@ -60,6 +61,13 @@ def as_array(
     finite and, unless ``limit`` is ``None``, at most ``limit`` in magnitude (default
     :data:`MAX_COORDINATE`). The message names the field, the expected shape and the bad value.
     """
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.size <= _SMALL and value.ndim == len(shape) \
+            and all(s is None or s == a for s, a in zip(shape, value.shape)):
+        # a small float array (a measured position, a pose's vector: every step of the loop): the
+        # same checks on floats; anything they do not pass takes the full path below for its message
+        entries = value.ravel().tolist()
+        if not finite or (all(-limit <= v <= limit for v in entries) if limit is not None else all(math.isfinite(v) for v in entries)):
+            return np.array(value, dtype=np.float64)
     try:
         bad = _non_real(value)
     except (TypeError, ValueError):
