@@ -129,3 +129,25 @@ def test_compiled_jump_bookkeeping_is_numpys_bit_for_bit():
             assert _jit._same(jd._applied(jd._drop_oldest_compiled)(*args), jd._applied(jd._drop_oldest)(*args))
         for args in jd._flagged_cases(rng):
             assert _jit._same(jd._flagged_compiled(*args), jd._flagged_numpy(*args))
+
+
+@needs_numba
+def test_the_certified_search_gives_the_same_bound_compiled_or_not(monkeypatch):
+    from needle_opt.world import judge
+
+    rng = np.random.default_rng(13)
+    spheres = [(rng.normal(size=3) * 20.0, rng.uniform(1.0, 6.0)) for _ in range(40)]
+    motions = list(_plant_motions(rng, 40))
+
+    def bounds():
+        out = []
+        for m, (centre, radius) in zip(motions, spheres):
+            f = lambda p, c=centre, r=radius: np.linalg.norm(p - c, axis=1) - r  # noqa: E731
+            for kwargs in ({"tolerance": 1e-3}, {"tolerance": math.inf, "sign_floor": 0.0, "sign_ceiling": 0.0}, {"tolerance": 0.01, "cap": 2.0}):
+                out.append(judge.certified_minimum(m, f, **kwargs))
+        return out
+
+    assert _jit.agrees("certified_minimum rounds", judge._rounds_compiled, judge._rounds_numpy, judge._rounds_cases)
+    compiled = bounds()
+    monkeypatch.setitem(_jit._verdicts, "certified_minimum rounds", False)
+    assert bounds() == compiled

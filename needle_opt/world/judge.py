@@ -45,6 +45,7 @@ import numpy as np
 
 from needle_opt._validation import as_float
 from needle_opt.errors import InvalidInputError
+from needle_opt.model import _jit
 from needle_opt.model.motion import Motion
 from needle_opt.world.shapes.primitives import Box, Shape, group_by_kind, subset_params
 
@@ -131,29 +132,130 @@ def certified_minimum(
     a, b, fa, fb = nodes[:-1], nodes[1:], values[:-1], values[1:]
     narrowest = length * 2.0**-MAX_LEVELS
     settled = math.inf
+    compiled = _jit.agrees("certified_minimum rounds", _rounds_compiled, _rounds_numpy, _rounds_cases)
+    select, split = (_select_compiled, _split_compiled) if compiled else (_select, _split)
     while a.size:
-        lb = 0.5 * (fa + fb) - 0.5 * (b - a)
-        refine = lb < min(cap, upper) - tolerance
-        if upper >= sign_ceiling:
-            refine |= lb < sign_floor
-        refine &= (b - a) > narrowest
-        if not refine.all():
-            settled = min(settled, float(lb[~refine].min()))
-        a, b, fa, fb = a[refine], b[refine], fa[refine], fb[refine]
+        # the intervals whose bound may hide a smaller value (or a sign change) and their inner nodes
+        unsettled, a, b, fa, fb, inner = select(a, b, fa, fb, min(cap, upper) - tolerance, upper >= sign_ceiling, sign_floor, narrowest)
+        settled = min(settled, float(unsettled))
         if not a.size:
             break
-        # split each open interval into SPLIT parts at once: fewer, larger vectorised calls
-        grid = a[:, None] + (b - a)[:, None] * _FRACTIONS  # (n, SPLIT + 1), ends included
-        inner = grid[:, 1:-1]
-        fi = f(motion.positions(inner.ravel())).reshape(inner.shape)
+        # each open interval cut into SPLIT parts at once: fewer, larger vectorised calls
+        fi = f(motion.positions(inner))
         evaluations += fi.size
-        k = int(np.argmin(fi))
-        if fi.flat[k] < upper:
-            upper, at = float(fi.flat[k]), float(inner.flat[k])
-        values = np.concatenate([fa[:, None], fi, fb[:, None]], axis=1)
-        a, b = grid[:, :-1].ravel(), grid[:, 1:].ravel()
-        fa, fb = values[:, :-1].ravel(), values[:, 1:].ravel()
+        k, a, b, fa, fb = split(a, b, fa, fb, fi)
+        if fi[k] < upper:
+            upper, at = float(fi[k]), float(inner[k])
     return Bound(min(settled, upper), upper, at, evaluations)
+
+
+# One round of the search, numpy form (the reference) and compiled form (the same operations per
+# interval), used where they agree bit for bit (needle_opt.model._jit).
+def _select(a, b, fa, fb, below, sign_open, sign_floor, narrowest):
+    """Bounds of the intervals [a, b] (values fa, fb): the smallest bound among those settled
+    (``inf`` when none is), the intervals to refine, and their inner nodes (n * (SPLIT - 1),)."""
+    lb = 0.5 * (fa + fb) - 0.5 * (b - a)
+    refine = lb < below
+    if sign_open:
+        refine |= lb < sign_floor
+    refine &= (b - a) > narrowest
+    unsettled = lb[~refine].min() if not refine.all() else math.inf
+    a, b, fa, fb = a[refine], b[refine], fa[refine], fb[refine]
+    grid = a[:, None] + (b - a)[:, None] * _FRACTIONS  # (n, SPLIT + 1), ends included
+    return unsettled, a, b, fa, fb, grid[:, 1:-1].ravel()
+
+
+def _split(a, b, fa, fb, fi):
+    """The SPLIT parts of every interval with the inner values ``fi`` (n * (SPLIT - 1),) and the
+    index of the smallest inner value (argmin: the first minimum, or the first NaN)."""
+    grid = a[:, None] + (b - a)[:, None] * _FRACTIONS
+    values = np.concatenate([fa[:, None], fi.reshape(-1, SPLIT - 1), fb[:, None]], axis=1)
+    return int(np.argmin(fi)), grid[:, :-1].ravel(), grid[:, 1:].ravel(), values[:, :-1].ravel(), values[:, 1:].ravel()
+
+
+def _select_loop(a, b, fa, fb, below, sign_open, sign_floor, narrowest):  # pragma: no cover - compiled
+    n = a.size
+    keep = np.zeros(n, np.bool_)
+    unsettled, seen, count = math.inf, False, 0
+    for i in range(n):
+        width = b[i] - a[i]
+        lb = 0.5 * (fa[i] + fb[i]) - 0.5 * width
+        refine = (lb < below or (sign_open and lb < sign_floor)) and width > narrowest
+        keep[i] = refine
+        if refine:
+            count += 1
+        elif not seen:
+            unsettled, seen = lb, True
+        elif unsettled == unsettled and (lb != lb or lb < unsettled):
+            unsettled = lb  # numpy's min: the smallest, or NaN once there is one
+    out_a, out_b, out_fa, out_fb = np.empty(count), np.empty(count), np.empty(count), np.empty(count)
+    inner = np.empty(count * (_SPLIT - 1))
+    j = 0
+    for i in range(n):
+        if keep[i]:
+            out_a[j], out_b[j], out_fa[j], out_fb[j] = a[i], b[i], fa[i], fb[i]
+            width = b[i] - a[i]
+            for q in range(1, _SPLIT):
+                inner[j * (_SPLIT - 1) + q - 1] = a[i] + width * _FRACTION_LIST[q]
+            j += 1
+    return unsettled, out_a, out_b, out_fa, out_fb, inner
+
+
+def _split_loop(a, b, fa, fb, fi):  # pragma: no cover - compiled
+    n = a.size
+    out_a, out_b, out_fa, out_fb = np.empty(n * _SPLIT), np.empty(n * _SPLIT), np.empty(n * _SPLIT), np.empty(n * _SPLIT)
+    best = 0
+    for k in range(fi.size):
+        if fi[best] != fi[best]:
+            break
+        if fi[k] != fi[k] or fi[k] < fi[best]:
+            best = k
+    for i in range(n):
+        width = b[i] - a[i]
+        for q in range(_SPLIT):
+            out_a[i * _SPLIT + q] = a[i] + width * _FRACTION_LIST[q]
+            out_b[i * _SPLIT + q] = a[i] + width * _FRACTION_LIST[q + 1]
+            out_fa[i * _SPLIT + q] = fa[i] if q == 0 else fi[i * (_SPLIT - 1) + q - 1]
+            out_fb[i * _SPLIT + q] = fb[i] if q == _SPLIT - 1 else fi[i * (_SPLIT - 1) + q]
+    return best, out_a, out_b, out_fa, out_fb
+
+
+_SPLIT = SPLIT
+_FRACTION_LIST = tuple(float(v) for v in _FRACTIONS[0])
+_select_compiled = _jit.njit(_select_loop)
+_split_compiled = _jit.njit(_split_loop)
+
+
+def _rounds_numpy(*args):
+    return _rounds(_select, _split, *args)
+
+
+def _rounds_compiled(*args):
+    return _rounds(_select_compiled, _split_compiled, *args)
+
+
+def _rounds(select, split, a, b, fa, fb, below, sign_open, sign_floor, narrowest, nan_every):
+    """A select, then a split of the selected intervals with made-up inner values (every
+    ``nan_every``-th NaN when > 0): the self-check of the compiled forms."""
+    unsettled, a, b, fa, fb, inner = select(a, b, fa, fb, below, sign_open, sign_floor, narrowest)
+    fi = np.cos(7.0 * inner) + 0.3
+    if nan_every:
+        fi[::nan_every] = np.nan
+    k, *parts = split(a, b, fa, fb, fi) if a.size else (-1,)
+    return (np.float64(unsettled), a, b, fa, fb, inner, np.int64(k), *parts)
+
+
+def _rounds_cases(rng):
+    cases = []
+    for n in (1, 2, 5, 12, 40):
+        for below in (-1.0, 0.2, 0.6, 2.0):
+            a = np.sort(rng.uniform(0.0, 10.0, n))
+            b = a + rng.choice([1e-14, 0.01, 0.25, 1.0], n)
+            fa, fb = rng.normal(size=n) * 0.7, rng.normal(size=n) * 0.7
+            if n > 4:
+                fa[1] = np.nan
+            cases.append((a, b, fa, fb, below, bool(rng.integers(2)), 0.0, 1e-12, int(rng.choice([0, 0, 4]))))
+    return cases
 
 
 @dataclass(frozen=True)
