@@ -36,12 +36,11 @@ from dataclasses import dataclass, field, fields
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.stats import chi2
 
 from needle_opt._validation import as_array, as_float, as_int, frozen, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.estimation._kalman import ErrorStateKalman
-from needle_opt.estimation.jump_detection import JumpDetector
+from needle_opt.estimation.jump_detection import JumpDetector, chi2_3_quantile
 from needle_opt.model.kinematics import Pose, _move_scalar, check_controls
 from needle_opt.model.rotations import cross, quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, quat_to_rotvec, quat_conjugate
 
@@ -273,7 +272,7 @@ class NeedleEKF:
         elif not isinstance(options, EKFOptions):
             raise OptionsError(f"options must be EKFOptions, got {type(options).__name__}")
         self.options = options
-        self._gate = math.inf if options.gate_probability >= 1.0 else float(chi2.ppf(options.gate_probability, 3))
+        self._gate = math.inf if options.gate_probability >= 1.0 else chi2_3_quantile(options.gate_probability)
         self._filter = ErrorStateKalman(6)
         self._filter.R = np.eye(3) * options.measurement_sigma**2
         self._jumps = JumpDetector(self, options.jump_window, options.jump_probability, options.jump_rotation_sigma, options.measurement_sigma)

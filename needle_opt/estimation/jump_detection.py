@@ -47,6 +47,7 @@ shift of the tissue is not a change of the needle.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -60,6 +61,12 @@ __all__ = ["JumpDetector", "JumpDetection", "Jumpable"]
 
 _SHORTEST = 3  # frames of the shortest window tested (leave-one-out leaves two)
 _AGREEMENT = float(chi2.ppf(0.9999, 3))  # a frame agrees with its run's median within this Mahalanobis²
+
+
+@functools.lru_cache(maxsize=1024)
+def chi2_3_quantile(probability: float) -> float:
+    """``chi2.ppf(probability, 3)`` (remembered: every filter of every trial asks for the same few)."""
+    return float(chi2.ppf(probability, 3))
 
 
 class Jumpable(Protocol):
@@ -135,9 +142,9 @@ class JumpDetector:
         self.window = int(window)
         # every open window of >= _SHORTEST frames is tested at each frame: Bonferroni over them
         tests = max(self.window - _SHORTEST + 1, 1)
-        self.threshold = float(chi2.ppf(1.0 - probability / tests, 3)) if self.window else math.inf
+        self.threshold = chi2_3_quantile(1.0 - probability / tests) if self.window else math.inf
         # the run's statistic when the one frame left out was chosen by the data (k frames, k choices)
-        self._one_out = {k: float(chi2.ppf(1.0 - probability / (tests * k), 3)) for k in range(_SHORTEST, self.window + 1)}
+        self._one_out = {k: chi2_3_quantile(1.0 - probability / (tests * k)) for k in range(_SHORTEST, self.window + 1)}
         self.rotation_variance = float(rotation_sigma) ** 2
         self._r = float(measurement_sigma) ** 2
         self.reset()

@@ -48,13 +48,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
 from needle_opt._validation import _fmt, as_array, as_float, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.estimation.ekf import EKFOptions, PoseEstimate, UpdateResult, motion_jacobians, pose_error, prior_covariance
 from needle_opt.estimation._kalman import ErrorStateKalman
-from needle_opt.estimation.jump_detection import JumpDetector
+from needle_opt.estimation.jump_detection import JumpDetector, chi2_3_quantile
 from needle_opt.model.kinematics import Pose, _move_scalar, check_controls
 from needle_opt.needle import Needle, check_needle
 from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_normalize
@@ -362,7 +361,7 @@ class AdaptiveNeedleEKF:
             raise OptionsError(f"options must be AdaptiveOptions, got {type(options).__name__}")
         self.options = options
         pose = options.pose
-        self._gate = math.inf if pose.gate_probability >= 1.0 else float(chi2.ppf(pose.gate_probability, 3))
+        self._gate = math.inf if pose.gate_probability >= 1.0 else chi2_3_quantile(pose.gate_probability)
         self._filter = ErrorStateKalman(_DIM)
         self._filter.R = np.eye(3) * pose.measurement_sigma**2
         self._jumps = JumpDetector(self, pose.jump_window, pose.jump_probability, pose.jump_rotation_sigma, pose.measurement_sigma)
