@@ -102,6 +102,14 @@ def position_sigma(estimate: Pose) -> float | None:
 def estimate_is_lost(estimate: Pose, max_position_sigma: float) -> bool:
     """True when the estimate's covariance says the tip position is not known to within
     ``max_position_sigma`` mm (1 sigma, worst direction), or the covariance is not finite."""
+    covariance = getattr(estimate, "covariance", None)
+    if covariance is not None and type(covariance) is np.ndarray and covariance.shape == (6, 6):
+        # every eigenvalue of the block is at most its largest absolute row sum: well inside the
+        # limit, the eigenvalues (LAPACK, every step) are not needed to say "not lost"
+        rows = covariance[:3, :3].tolist()
+        if all(math.isfinite(v) for row in rows for v in row) and \
+                max(abs(r[0]) + abs(r[1]) + abs(r[2]) for r in rows) < 0.99 * max_position_sigma * max_position_sigma:
+            return False
     sigma = position_sigma(estimate)
     return sigma is not None and sigma > max_position_sigma
 

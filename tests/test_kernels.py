@@ -1,4 +1,4 @@
-"""The compiled kernels (numba, when installed) give the numpy code's results bit for bit.
+"""The compiled kernels (numba, when installed) and the float fast paths give the numpy code's results bit for bit.
 
 Each kernel is checked against its numpy reference before use; here they are compared on inputs
 the self-check never saw: motions the plant executed (duty-cycled helices and arcs), and the
@@ -151,3 +151,33 @@ def test_the_certified_search_gives_the_same_bound_compiled_or_not(monkeypatch):
     compiled = bounds()
     monkeypatch.setitem(_jit._verdicts, "certified_minimum rounds", False)
     assert bounds() == compiled
+
+
+def test_few_path_frames_on_floats_are_numpys_bit_for_bit():
+    from needle_opt.model import path as path_module
+    from needle_opt.reference_paths import dbs_path
+
+    path = dbs_path("A").interpolate(0.5)
+    rng = np.random.default_rng(14)
+    for _ in range(500):
+        s = rng.uniform(-5.0, path.length + 5.0, rng.integers(1, 9))
+        s[rng.uniform(size=s.size) < 0.3] = rng.choice([0.0, -0.0, path.length, path.arc_lengths[7]])
+        clipped = np.clip(s, 0.0, path.length)
+        i = np.clip(np.searchsorted(path.arc_lengths, clipped, side="right") - 1, 0, len(path) - 2)
+        rows = [path_module._move_scalar(path._positions[j], path._quaternions[j], path._theta[j], d, path._curvatures[j])
+                for j, d in zip(i.tolist(), (clipped - path.arc_lengths[i]).tolist())]
+        expected = (np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), path._curvatures[i])
+        assert _jit._same(tuple(path.frames_at(s)), expected)
+
+
+def test_the_lost_estimate_shortcut_decides_as_the_eigenvalues_do():
+    from mpc.base import estimate_is_lost, position_sigma
+    from needle_opt.estimation.ekf import PoseEstimate
+
+    rng = np.random.default_rng(15)
+    for _ in range(3000):
+        a = rng.normal(size=(6, 6)) * 10.0 ** rng.uniform(-2, 1.2)
+        cov = a @ a.T
+        estimate = PoseEstimate._trusted_with(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), cov)
+        for limit in (0.5, 2.0, 5.0, float(np.sqrt(np.linalg.eigvalsh(cov[:3, :3])[-1])) * rng.choice([0.999, 1.0, 1.001])):
+            assert estimate_is_lost(estimate, limit) == (position_sigma(estimate) > limit)

@@ -8,6 +8,7 @@ follow the needle rather than the chords. Lengths in mm.
 
 from __future__ import annotations
 
+import bisect
 import io
 import math
 from functools import cached_property
@@ -72,7 +73,7 @@ class Path(FrozenState):
         above ``MAX_NEEDLE_LENGTH``.
     """
 
-    _transient = ("_chords",)  # derived per process (cached on first nearest-point query)
+    _transient = ("_chords", "_arc_list")  # derived per process (cached on first nearest-point query)
 
     def __init__(self, positions: Any, quaternions: Any) -> None:
         positions = as_array("positions", positions, (None, 3), PathError)
@@ -182,6 +183,11 @@ class Path(FrozenState):
     def arc_lengths(self) -> np.ndarray:
         """Cumulative arc length at each pose, shape (N,), starting at 0, mm."""
         return frozen(np.concatenate([[0.0], np.cumsum(self._segment_lengths)]))
+
+    @cached_property
+    def _arc_list(self) -> list[float]:
+        """:attr:`arc_lengths` as floats (for bisection on a few queries)."""
+        return self.arc_lengths.tolist()
 
     @property
     def length(self) -> float:
@@ -314,12 +320,20 @@ class Path(FrozenState):
         curvatures : ndarray (M,), 1/mm
             Curvature of the segment containing each point.
         """
-        s = np.clip(as_array("arc_lengths", np.atleast_1d(arc_lengths), (None,), PathError), 0.0, self.length)
+        s = as_array("arc_lengths", np.atleast_1d(arc_lengths), (None,), PathError)
+        if len(s) <= 8:  # controllers ask for a few points per step: floats and the scalar kernel are 10x faster
+            arcs, top, last = self._arc_list, self.length, len(self) - 2
+            rows, segments = [], []
+            for v in s.tolist():
+                v = v if v > 0.0 else 0.0  # numpy.clip(s, 0, length), and searchsorted(..., "right") - 1 clipped
+                v = v if v < top else top
+                j = min(max(bisect.bisect_right(arcs, v) - 1, 0), last)
+                segments.append(j)
+                rows.append(_move_scalar(self._positions[j], self._quaternions[j], self._theta[j], v - arcs[j], self._curvatures[j]))
+            return np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), self._curvatures[segments]
+        s = np.clip(s, 0.0, self.length)
         i = np.clip(np.searchsorted(self.arc_lengths, s, side="right") - 1, 0, len(self) - 2)
         ds = s - self.arc_lengths[i]
-        if len(s) <= 8:  # controllers ask for a few points per step: the scalar kernel is 10x faster
-            rows = [_move_scalar(self._positions[j], self._quaternions[j], self._theta[j], d, self._curvatures[j]) for j, d in zip(i.tolist(), ds.tolist())]
-            return np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), self._curvatures[i].copy()
         p, q = move_arrays(self._positions[i], self._quaternions[i], self._theta[i], ds, self._curvatures[i])
         return p, quat_normalize(q), self._curvatures[i].copy()
 
