@@ -181,3 +181,17 @@ def test_the_lost_estimate_shortcut_decides_as_the_eigenvalues_do():
         estimate = PoseEstimate._trusted_with(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), cov)
         for limit in (0.5, 2.0, 5.0, float(np.sqrt(np.linalg.eigvalsh(cov[:3, :3])[-1])) * rng.choice([0.999, 1.0, 1.001])):
             assert estimate_is_lost(estimate, limit) == (position_sigma(estimate) > limit)
+
+
+@needs_numba
+def test_compiled_box_distances_and_judge_candidates_are_numpys_bit_for_bit():
+    from needle_opt.world import judge
+
+    rng = np.random.default_rng(16)
+    workspace = dbs_scene().workspace
+    for count in (1, 4, 33, 500):
+        points = rng.uniform(-60.0, 120.0, (count, 3))
+        assert _jit._same(workspace._sdf(points), primitives._box_numpy(points, workspace.center, 0.5 * workspace.size))
+    for seed in range(30):
+        for args in judge._candidates_cases(np.random.default_rng(200 + seed)):
+            assert _jit._same(judge._candidates_compiled(*args), judge._candidates(*args))

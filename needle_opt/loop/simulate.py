@@ -123,7 +123,7 @@ def _checked_estimate(estimate: Any, name: str, call: str) -> Any:
     try:
         p = np.asarray(position, dtype=float)
         q = np.asarray(quaternion, dtype=float)
-        ok = p.shape == (3,) and q.shape == (4,) and bool(np.all(np.isfinite(p)) and np.all(np.isfinite(q))) and abs(float(q @ q) - 1.0) < 1e-6
+        ok = p.shape == (3,) and q.shape == (4,) and all(map(math.isfinite, p.tolist() + q.tolist())) and abs(float(q @ q) - 1.0) < 1e-6
     except (TypeError, ValueError):
         ok = False
     if not ok or not callable(getattr(estimate, "as_vector", None)):

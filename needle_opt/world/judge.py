@@ -220,6 +220,35 @@ def _split_loop(a, b, fa, fb, fi):  # pragma: no cover - compiled
     return best, out_a, out_b, out_fa, out_fb
 
 
+def _candidates(known, references, middle, half, threshold):
+    """Obstacles whose last clearance ``known`` (taken at ``references``) does not keep them
+    above ``threshold`` within ``half`` mm of ``middle`` (a signed distance is 1-Lipschitz)."""
+    bound = known - np.linalg.norm(references - middle, axis=1) - half
+    return np.flatnonzero(bound < threshold)
+
+
+def _candidates_loop(known, references, middle, half, threshold):  # pragma: no cover - compiled
+    out = np.empty(known.size, np.int64)
+    found = 0
+    for i in range(known.size):
+        d0, d1, d2 = references[i, 0] - middle[0], references[i, 1] - middle[1], references[i, 2] - middle[2]
+        if known[i] - math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - half < threshold:
+            out[found] = i
+            found += 1
+    return out[:found]
+
+
+def _candidates_cases(rng):
+    cases = []
+    for count in (1, 3, 11, 60):
+        known = rng.uniform(-1.0, 20.0, count)
+        known[0] = -np.inf
+        references = rng.normal(size=(count, 3)) * 15.0
+        cases.append((known, references, rng.normal(size=3) * 15.0, float(rng.uniform(0.0, 3.0)), float(rng.uniform(0.0, 5.0))))
+    return cases
+
+
+_candidates_compiled = _jit.njit(_candidates_loop)
 _SPLIT = SPLIT
 _FRACTION_LIST = tuple(float(v) for v in _FRACTIONS[0])
 _select_compiled = _jit.njit(_select_loop)
@@ -362,8 +391,10 @@ class ClearanceJudge:
 
     def _near(self, middle: np.ndarray, half: float, threshold: float) -> np.ndarray:
         """Obstacles that may come below ``threshold`` within ``half`` mm of ``middle``."""
-        bound = self._known - np.linalg.norm(self._references - middle, axis=1) - half
-        candidates = np.flatnonzero(bound < threshold)
+        if _jit.agrees("judge candidates", _candidates_compiled, _candidates, _candidates_cases):
+            candidates = _candidates_compiled(self._known, self._references, middle, half, threshold)
+        else:
+            candidates = _candidates(self._known, self._references, middle, half, threshold)
         if candidates.size:
             fresh = self._clearance_each(candidates, middle)
             self._references[candidates] = middle

@@ -206,6 +206,39 @@ def shape_from_dict(where: str, table: Any, allowed: tuple[str, ...] | None = No
 # --------------------------------------------------------------------------------------------- box
 
 
+def _box_numpy(p: np.ndarray, center: np.ndarray, half: np.ndarray) -> np.ndarray:
+    q = np.abs(p - center) - half
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+    return outside + np.minimum(np.max(q, axis=-1), 0.0)
+
+
+def _box_loop(p, center, half):  # pragma: no cover - compiled
+    out = np.empty(p.shape[0])
+    for n in range(p.shape[0]):
+        q0, q1, q2 = abs(p[n, 0] - center[0]) - half[0], abs(p[n, 1] - center[1]) - half[1], abs(p[n, 2] - center[2]) - half[2]
+        o0, o1, o2 = (q0 if q0 >= 0.0 or q0 != q0 else 0.0), (q1 if q1 >= 0.0 or q1 != q1 else 0.0), (q2 if q2 >= 0.0 or q2 != q2 else 0.0)
+        if q0 != q0 or q1 != q1 or q2 != q2:
+            largest = math.nan
+        else:
+            largest = max(q0, q1, q2)
+        inside = largest if (largest <= 0.0 or largest != largest) else 0.0
+        out[n] = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + inside
+    return out
+
+
+_box_kernel = _jit.njit(_box_loop)
+
+
+def _box_cases(rng):
+    cases = []
+    for count in (1, 2, 7, 50):
+        center, half = rng.normal(size=3) * 20.0, rng.uniform(1.0, 50.0, 3)
+        p = center + rng.uniform(-1.5, 1.5, (count, 3)) * half
+        p[0] = center + half * np.sign(rng.normal(size=3))  # a corner
+        cases.append((p, center, half))
+    return cases
+
+
 @dataclass(frozen=True, eq=False)
 class Box(Shape):
     """Axis-aligned box ``lower <= p <= upper`` (mm). Used for workspaces, zones and obstacles."""
@@ -235,9 +268,9 @@ class Box(Shape):
         return self.upper - self.lower
 
     def _sdf(self, p: np.ndarray) -> np.ndarray:
-        q = np.abs(p - self.center) - 0.5 * self.size
-        outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-        return outside + np.minimum(np.max(q, axis=-1), 0.0)
+        if p.ndim == 2 and p.shape[1] == 3 and p.dtype == np.float64 and _jit.agrees("Box._sdf", _box_kernel, _box_numpy, _box_cases):
+            return _box_kernel(p, self.center, 0.5 * self.size)
+        return _box_numpy(p, self.center, 0.5 * self.size)
 
     @classmethod
     def batch_sdf(cls, shapes: list["Shape"], p: np.ndarray) -> np.ndarray:
