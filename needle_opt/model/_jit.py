@@ -49,8 +49,9 @@ class _Kernel:
                 if isinstance(names.get(name), _Kernel):
                     names[name] = names[name].compile()
             self.compiled = numba.njit(cache=True, nogil=True, error_model="numpy")(self.function)  # x / 0 is IEEE, as in numpy
-            if names.get(self.function.__name__) is self:
-                names[self.function.__name__] = self.compiled
+            for key, value in list(names.items()):  # every module name of this kernel calls the dispatcher directly
+                if value is self:
+                    names[key] = self.compiled
         return self.compiled
 
     def __call__(self, *args: Any) -> Any:
