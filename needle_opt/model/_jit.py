@@ -22,7 +22,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["AVAILABLE", "njit", "agrees"]
+__all__ = ["AVAILABLE", "njit", "agrees", "maximum", "minimum", "clip01"]
 
 _log = logging.getLogger(__name__)
 
@@ -98,3 +98,23 @@ def _same(got: Any, want: Any) -> bool:
     got, want = np.asarray(got), np.asarray(want)
     return (got.shape == want.shape and got.dtype.kind == want.dtype.kind and np.array_equal(got, want, equal_nan=got.dtype.kind == "f")
             and np.array_equal(np.signbit(got), np.signbit(want)))
+
+
+# numpy's elementwise rules on two floats, for the kernels (a NaN propagates; a tie keeps the first)
+def _maximum(a, b):
+    return a if (a >= b or a != a) else b  # numpy.maximum
+
+
+def _minimum(a, b):
+    return a if (a <= b or a != a) else b  # numpy.minimum
+
+
+def _clip01(x):
+    """numpy.clip(x, 0.0, 1.0): NaN stays NaN, -0.0 becomes 0.0."""
+    if x != x:
+        return x
+    x = x if x > 0.0 else 0.0
+    return x if x < 1.0 else 1.0
+
+
+maximum, minimum, clip01 = njit(_maximum), njit(_minimum), njit(_clip01)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from needle_opt.model import _jit
+from needle_opt.model._jit import maximum, minimum
 from needle_opt.model.kinematics import Pose, duty_cycle_stretches
 from needle_opt.model.rotations import quat_about_x, quat_multiply, quat_normalize, quat_to_matrix
 
@@ -77,14 +78,6 @@ _TWO_PI = 2.0 * math.pi
 _EPS = float(np.finfo(float).eps)
 
 
-def _maximum(a, b):
-    return a if (a >= b or a != a) else b  # numpy.maximum: NaN propagates, ties keep the first
-
-
-def _minimum(a, b):
-    return a if (a <= b or a != a) else b
-
-
 @_jit.njit
 def _screw_setup(offsets, lengths, twists, s):  # pragma: no cover - compiled
     n_points, last = s.size, lengths.size - 1
@@ -105,7 +98,7 @@ def _screw_setup(offsets, lengths, twists, s):  # pragma: no cover - compiled
                     break
             k = max(min(k, last), 0)
         piece[n] = k
-        t = _minimum(_maximum(v - offsets[k], 0.0), lengths[k])
+        t = minimum(maximum(v - offsets[k], 0.0), lengths[k])
         local[n] = t
         px, py, pz = twists[k, 0] * t, twists[k, 1] * t, twists[k, 2] * t
         phi[n, 0], phi[n, 1], phi[n, 2] = px, py, pz
@@ -140,7 +133,6 @@ def _screw_finish(piece, local, phi, a, trig, sines, cubes, origins, rotations):
     return out
 
 
-_maximum, _minimum = _jit.njit(_maximum), _jit.njit(_minimum)
 
 
 def _compiled_positions(offsets, lengths, twists, origins, rotations, s):

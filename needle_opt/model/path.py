@@ -21,6 +21,7 @@ from needle_opt._files import read_text_file
 from needle_opt._validation import FrozenState, as_array, as_float, frozen
 from needle_opt.errors import PathError
 from needle_opt.model import _jit
+from needle_opt.model._jit import clip01
 from needle_opt.model.kinematics import Pose, Triplet, _move_scalar, move_arrays, triplets_arrays
 from needle_opt.needle import MAX_NEEDLE_LENGTH
 from needle_opt.model.rotations import quat_conjugate, quat_multiply, quat_normalize, quat_rotate, slerp
@@ -414,15 +415,6 @@ def _project_numpy(points: np.ndarray, a: np.ndarray, d: np.ndarray, dd: np.ndar
 
 
 @_jit.njit
-def _clip01(x):
-    """numpy.clip(x, 0.0, 1.0): NaN stays NaN, -0.0 becomes 0.0."""
-    if x != x:
-        return x
-    x = x if x > 0.0 else 0.0
-    return x if x < 1.0 else 1.0
-
-
-@_jit.njit
 def _project_kernel(points, a, d, dd):  # pragma: no cover - compiled
     """:func:`_project_numpy` compiled: per point and chord the same operations (einsum's order of
     the three products, the norm's sum left to right, argmin's first minimum or first NaN)."""
@@ -433,7 +425,7 @@ def _project_kernel(points, a, d, dd):  # pragma: no cover - compiled
         best = math.nan
         for n in range(n_chords):
             r0, r1, r2 = points[m, 0] - a[n, 0], points[m, 1] - a[n, 1], points[m, 2] - a[n, 2]
-            t = _clip01(((r0 * d[n, 0] + r2 * d[n, 2]) + r1 * d[n, 1]) / dd[n])
+            t = clip01(((r0 * d[n, 0] + r2 * d[n, 2]) + r1 * d[n, 1]) / dd[n])
             c0, c1, c2 = a[n, 0] + t * d[n, 0], a[n, 1] + t * d[n, 1], a[n, 2] + t * d[n, 2]
             e0, e1, e2 = points[m, 0] - c0, points[m, 1] - c1, points[m, 2] - c2
             dist = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)

@@ -37,6 +37,7 @@ import numpy as np
 from needle_opt._validation import _fmt, MAX_COORDINATE, FrozenState, as_array, as_float, as_points, frozen
 from needle_opt.errors import ScenarioError
 from needle_opt.model import _jit
+from needle_opt.model._jit import clip01, minimum
 
 __all__ = ["Shape", "SHAPES", "Box", "Sphere", "Cylinder", "TruncatedCone", "shape_from_dict", "check_name"]
 
@@ -415,23 +416,9 @@ def frustum_sdf(points: np.ndarray, start: np.ndarray, axis: np.ndarray, height,
 # numpy expressions (sums of three terms left to right, numpy's NaN-propagating minimum, hypot from
 # the C library), checked against them bit for bit before use (needle_opt.model._jit.agrees).
 @_jit.njit
-def _nan_minimum(a, b):
-    return a if (a <= b or a != a) else b
-
-
-@_jit.njit
-def _clip01(x):
-    """numpy.clip(x, 0.0, 1.0): NaN stays NaN, -0.0 becomes 0.0."""
-    if x != x:
-        return x
-    x = x if x > 0.0 else 0.0
-    return x if x < 1.0 else 1.0
-
-
-@_jit.njit
 def _segment_distance_kernel(px, py, ax, ay, bx, by):  # pragma: no cover - compiled
     dx, dy = bx - ax, by - ay
-    t = _clip01(((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy))
+    t = clip01(((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy))
     return math.hypot(px - ax - t * dx, py - ay - t * dy)
 
 
@@ -449,7 +436,7 @@ def _frustum_kernel(p, starts, axes, heights, r0s, r1s):  # pragma: no cover - c
             d_bottom = _segment_distance_kernel(rho, t, 0.0, 0.0, r0, 0.0)
             d_side = _segment_distance_kernel(rho, t, r0, 0.0, r1, h)
             d_top = _segment_distance_kernel(rho, t, r1, h, 0.0, h)
-            unsigned = _nan_minimum(_nan_minimum(d_bottom, d_side), d_top)
+            unsigned = minimum(minimum(d_bottom, d_side), d_top)
             inside = t >= 0.0 and t <= h and rho <= r0 + (r1 - r0) * t / h
             out[n, m] = -unsigned if inside else unsigned
     return out
