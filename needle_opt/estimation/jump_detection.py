@@ -47,6 +47,7 @@ shift of the tissue is not a change of the needle.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -54,10 +55,18 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.stats import chi2
 
+from needle_opt.model import _jit
+
 __all__ = ["JumpDetector", "JumpDetection", "Jumpable"]
 
 _SHORTEST = 3  # frames of the shortest window tested (leave-one-out leaves two)
 _AGREEMENT = float(chi2.ppf(0.9999, 3))  # a frame agrees with its run's median within this Mahalanobis²
+
+
+@functools.lru_cache(maxsize=1024)
+def chi2_3_quantile(probability: float) -> float:
+    """``chi2.ppf(probability, 3)`` (remembered: every filter of every trial asks for the same few)."""
+    return float(chi2.ppf(probability, 3))
 
 
 class Jumpable(Protocol):
@@ -110,20 +119,6 @@ class JumpDetection:
     __hash__ = None  # type: ignore[assignment]
 
 
-class _Shadow:
-    """The open-loop prediction from just before one frame: the correction ``delta`` the filter's
-    updates added since (error-state coordinates), its covariance ``P``, and the residuals."""
-
-    __slots__ = ("frame", "P", "delta", "residuals", "covariances")
-
-    def __init__(self, frame: int, P: np.ndarray) -> None:
-        self.frame = frame
-        self.P = P
-        self.delta = np.zeros(len(P))
-        self.residuals: list[np.ndarray] = []
-        self.covariances: list[np.ndarray] = []
-
-
 class JumpDetector:
     """The jump test and recovery of one filter (see the module docstring).
 
@@ -147,16 +142,25 @@ class JumpDetector:
         self.window = int(window)
         # every open window of >= _SHORTEST frames is tested at each frame: Bonferroni over them
         tests = max(self.window - _SHORTEST + 1, 1)
-        self.threshold = float(chi2.ppf(1.0 - probability / tests, 3)) if self.window else math.inf
+        self.threshold = chi2_3_quantile(1.0 - probability / tests) if self.window else math.inf
         # the run's statistic when the one frame left out was chosen by the data (k frames, k choices)
-        self._one_out = {k: float(chi2.ppf(1.0 - probability / (tests * k), 3)) for k in range(_SHORTEST, self.window + 1)}
+        self._one_out = {k: chi2_3_quantile(1.0 - probability / (tests * k)) for k in range(_SHORTEST, self.window + 1)}
         self.rotation_variance = float(rotation_sigma) ** 2
         self._r = float(measurement_sigma) ** 2
         self.reset()
 
     def reset(self) -> None:
         """Forget every window and detection (a new insertion)."""
-        self._shadows: list[_Shadow] = []
+        # The open-loop predictions ("shadows"), one per held frame, oldest first, stacked so that
+        # every run is propagated and tested by one numpy call (elementwise and batched products:
+        # the same floating-point operations as one run at a time). Shadow i of the ``_held`` ones
+        # started at frame ``frames - _held + i`` and holds ``_held - i`` residuals.
+        self._held = 0
+        self._shadow_P: np.ndarray | None = None  # (window, n, n) predicted error covariances
+        self._delta = np.zeros((0, 0))  # (window, n) corrections the updates added since each start
+        self._residuals = np.zeros((self.window, self.window, 3))  # [shadow, its frame], mm
+        self._covariances = np.zeros((self.window, self.window, 3, 3))  # their position covariances, mm²
+        self._sums = np.zeros((self.window, 3))  # each shadow's residuals summed in order, mm
         self._starts: list[tuple[int, Any, int]] = []  # (frame, filter state before it, its event index)
         self._events: list[tuple[str, Any]] = []  # ("z", position) / ("c", (theta, length, curvature))
         self._base = 0  # event index of self._events[0]
@@ -187,9 +191,10 @@ class JumpDetector:
         (nothing to do when no frame is held: before the first frame, after a recovery, or off)."""
         if not self._starts:
             return
-        for shadow in self._shadows:
-            shadow.P = F @ shadow.P @ F.T + Q
-            shadow.delta = F @ shadow.delta
+        held = self._held
+        if held:
+            self._shadow_P[:held] = np.matmul(np.matmul(F, self._shadow_P[:held]), F.T) + Q
+            self._delta[:held] = np.matmul(F, self._delta[:held, :, None])[:, :, 0]
         self._events.append(("c", (theta, length, curvature)))
 
     def before_update(self, z: np.ndarray, predicted: np.ndarray, P: np.ndarray) -> None:
@@ -197,10 +202,12 @@ class JumpDetector:
         covariance ``P`` (n, n), before fusing it."""
         frame = self.frames
         self._starts.append((frame, self._filter._save_state(), self._base + len(self._events)))
-        self._shadows.append(_Shadow(frame, P))
-        for shadow in self._shadows:
-            shadow.residuals.append(z - predicted + shadow.delta[:3])
-            shadow.covariances.append(shadow.P[:3, :3])
+        if self._shadow_P is None or self._shadow_P.shape[1] != len(P):
+            self._shadow_P = np.zeros((self.window, len(P), len(P)))
+            self._delta = np.zeros((self.window, len(P)))
+        self._held += 1
+        buffers = (self._residuals, self._covariances, self._sums, self._shadow_P, self._delta)
+        _kernel("add_frame", _add_frame_compiled, _add_frame)(*buffers, P, z, predicted, self._held)
         self._events.append(("z", np.array(z, dtype=float)))
         self.frames += 1
 
@@ -208,20 +215,23 @@ class JumpDetector:
         """Test the open windows (``correction``: the error the update injected, or None when the
         frame was not fused); on a jump recover the filter and return the replayed update's
         result, else ``result``."""
-        if correction is not None:
-            for shadow in self._shadows:
-                shadow.delta = shadow.delta + correction
-        for shadow in self._shadows:  # oldest (longest) first
-            if len(shadow.residuals) < _SHORTEST:
-                break
-            statistic, outlier = self._statistic(shadow)
-            # a frame left out because the data singled it out is one of k choices: Bonferroni again
-            if statistic > (self.threshold if outlier is None else self._one_out[len(shadow.residuals)]):
-                onset, mean, spread = self._onset(shadow, outlier)
-                self.detections.append(JumpDetection(self.frames - 1, onset, mean, spread, statistic))
-                return self.recover(onset, mean, spread, skip=None if outlier is None else shadow.frame + outlier)
-        if len(self._shadows[0].residuals) >= self.window:
-            self._shadows.pop(0)
+        held = self._held
+        if correction is not None and held:
+            self._delta[:held] += correction
+        tested = held - _SHORTEST + 1  # the shadows holding at least _SHORTEST frames (oldest first)
+        if tested > 0:
+            for i in self._flagged(tested).tolist():
+                count = held - i
+                statistic, outlier = self._statistic(self._residuals[i, :count], self._covariances[i, :count])
+                # a frame left out because the data singled it out is one of k choices: Bonferroni again
+                if statistic > (self.threshold if outlier is None else self._one_out[count]):
+                    first = self.frames - held + i
+                    onset, mean, spread = self._onset(first, self._residuals[i, :count], self._covariances[i, :count], outlier)
+                    self.detections.append(JumpDetection(self.frames - 1, onset, mean, spread, statistic))
+                    return self.recover(onset, mean, spread, skip=None if outlier is None else first + outlier)
+        if held and held >= self.window:  # the oldest run is complete: drop it
+            _kernel("drop_oldest", _drop_oldest_compiled, _drop_oldest)(self._shadow_P, self._delta, self._residuals, self._covariances, self._sums, held)
+            self._held = held - 1
         self._trim()
         return result
 
@@ -249,24 +259,32 @@ class JumpDetector:
             else:
                 f._propagate(*value)
         # every window so far contains the jump: test only frames after it
-        self._shadows, self._starts = [], []
+        self._held, self._starts = 0, []
         self._base += len(self._events)
         self._events = []
         return result
 
     # ------------------------------------------------------------------ internals
-    def _statistic(self, shadow: _Shadow) -> tuple[float, int | None]:
-        """``T`` of a run: the smallest over its leave-one-out subsets when every frame agrees with
-        the run's median residual, that of the subset without the one frame that does not, and 0
-        when more disagree (a jump moves every frame the same way; outlier frames scatter); with
-        the index in the run of the frame left out as an outlier (None when every frame agrees)."""
-        r = np.array(shadow.residuals)
+    def _flagged(self, tested: int) -> np.ndarray:
+        """Indices (oldest first) among the ``tested`` oldest shadows whose run may pass the
+        threshold: every ``T_j`` of a run is at most ``|mean_j|² m / R`` (``C̄_j ⪰ R / m``), so the
+        rest have ``T = 0`` in :meth:`_statistic` and most frames stop here, cheaply, for all runs
+        at once."""
+        if _jit.agrees("jump runs flagged", _flagged_compiled, _flagged_numpy, _flagged_cases):
+            return _flagged_compiled(self._residuals, self._sums, self._held, tested, self._r, self.threshold)
+        return _flagged_numpy(self._residuals, self._sums, self._held, tested, self._r, self.threshold)
+
+    def _statistic(self, r: np.ndarray, P: np.ndarray) -> tuple[float, int | None]:
+        """``T`` of a run with residuals ``r`` (k, 3) and position covariances ``P`` (k, 3, 3): the
+        smallest over its leave-one-out subsets when every frame agrees with the run's median
+        residual, that of the subset without the one frame that does not, and 0 when more disagree
+        (a jump moves every frame the same way; outlier frames scatter); with the index in the run
+        of the frame left out as an outlier (None when every frame agrees)."""
         m = len(r) - 1
         means = (r.sum(axis=0) - r) / m  # (k, 3): each frame left out once
         # every T_j is at most |mean_j|² m / R (C̄_j ⪰ R / m): most frames stop here, cheaply
         if float(np.max(np.einsum("ki,ki->k", means, means))) * m / self._r <= self.threshold:
             return 0.0, None
-        P = np.array(shadow.covariances)
         off = r - np.median(r, axis=0)
         d2 = np.einsum("ki,ki->k", off, np.linalg.solve(P + np.eye(3) * self._r, off[:, :, None])[:, :, 0])
         disagree = np.flatnonzero(d2 > _AGREEMENT)
@@ -278,15 +296,17 @@ class JumpDetector:
             return float(t[disagree[0]]), int(disagree[0])
         return float(np.min(t)), None
 
-    def _onset(self, shadow: _Shadow, outlier: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
+    def _onset(self, first: int, r: np.ndarray, P: np.ndarray, outlier: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
         """First frame after the jump (the split maximising the tail's ``|Σ r|² / count``), with the
-        tail's mean residual (3,) and ``C̄`` (3, 3), all without the run's frame ``outlier`` (an
-        index in the run): the test left it out, and kept here a single 25 mm outlier after a
-        6 mm jump became the onset and the size of the re-opened covariance, so the replay fused
-        it and the estimate sat on the outlier until a second, spurious jump was found."""
-        keep = [i for i in range(len(shadow.residuals)) if i != outlier]
-        r = np.array(shadow.residuals)[keep]
-        P = np.array(shadow.covariances)[keep]
+        tail's mean residual (3,) and ``C̄`` (3, 3), of the run starting at frame ``first`` with
+        residuals ``r`` (k, 3) and covariances ``P`` (k, 3, 3), all without the run's frame
+        ``outlier`` (an index in the run): the test left it out, and kept here a single 25 mm
+        outlier after a 6 mm jump became the onset and the size of the re-opened covariance, so
+        the replay fused it and the estimate sat on the outlier until a second, spurious jump was
+        found."""
+        keep = [i for i in range(len(r)) if i != outlier]
+        r = r[keep]
+        P = P[keep]
         best, split = -math.inf, 0
         for j in range(len(r)):
             tail = r[j:].sum(axis=0)
@@ -294,7 +314,7 @@ class JumpDetector:
             if score > best:
                 best, split = score, j
         count = len(r) - split
-        return shadow.frame + keep[split], r[split:].mean(axis=0), np.eye(3) * (self._r / count) + P[split:].mean(axis=0)
+        return first + keep[split], r[split:].mean(axis=0), np.eye(3) * (self._r / count) + P[split:].mean(axis=0)
 
     def _trim(self) -> None:
         """Drop saved states and events older than the last ``window`` frames (the window just
@@ -307,3 +327,135 @@ class JumpDetector:
         if drop > 0:
             del self._events[:drop]
             self._base += drop
+
+
+# ------------------------------------------------------------------ the stacked runs' bookkeeping
+# numpy forms (the reference) and compiled forms (the same operations, one loop): each compiled
+# form is used only where it agrees with the numpy one bit for bit (needle_opt.model._jit).
+def _add_frame(residuals, covariances, sums, shadow_P, delta, P, z, predicted, held):
+    """A new shadow (row ``held - 1``: covariance ``P``, no correction yet) and every open run's
+    residual of the frame ``z`` against ``predicted`` (3,), its covariance and running sum."""
+    shadow_P[held - 1] = P
+    delta[held - 1] = 0.0
+    new = (z - predicted) + delta[:held, :3]  # (held, 3): one per open run
+    rows = np.arange(held)
+    slots = held - 1 - rows  # shadow i had held - 1 - i residuals before this one
+    residuals[rows, slots] = new
+    covariances[rows, slots] = shadow_P[:held, :3, :3]
+    sums[: held - 1] += new[: held - 1]
+    sums[held - 1] = new[held - 1]
+
+
+def _add_frame_loop(residuals, covariances, sums, shadow_P, delta, P, z, predicted, held):  # pragma: no cover - compiled
+    n = P.shape[0]
+    last = held - 1
+    for j in range(n):
+        delta[last, j] = 0.0
+        for k in range(n):
+            shadow_P[last, j, k] = P[j, k]
+    for i in range(held):
+        slot = last - i
+        for k in range(3):
+            value = (z[k] - predicted[k]) + delta[i, k]
+            residuals[i, slot, k] = value
+            sums[i, k] = sums[i, k] + value if i < last else value
+            for j in range(3):
+                covariances[i, slot, k, j] = shadow_P[i, k, j]
+
+
+def _drop_oldest(shadow_P, delta, residuals, covariances, sums, held):
+    """Shift rows 1..held-1 of every buffer down by one (the oldest run is complete)."""
+    for buffer in (shadow_P, delta, residuals, covariances, sums):
+        buffer[: held - 1] = buffer[1:held].copy()
+
+
+def _drop_oldest_loop(shadow_P, delta, residuals, covariances, sums, held):  # pragma: no cover - compiled
+    for i in range(held - 1):
+        shadow_P[i] = shadow_P[i + 1]
+        delta[i] = delta[i + 1]
+        residuals[i] = residuals[i + 1]
+        covariances[i] = covariances[i + 1]
+        sums[i] = sums[i + 1]
+
+
+def _flagged_numpy(residuals, sums, held, tested, r, threshold):
+    counts = held - np.arange(tested)
+    m = (counts - 1).astype(float)
+    own = (np.arange(held)[None, :] < counts[:, None]).astype(float)  # 0 past a run's frames
+    means = (sums[:tested, None, :] - residuals[:tested, :held]) / m[:, None, None]
+    squares = np.einsum("swi,swi->sw", means, means) * own
+    return np.flatnonzero(~(np.max(squares, axis=1) * m / r <= threshold))
+
+
+def _flagged_loop(residuals, sums, held, tested, r, threshold):  # pragma: no cover - compiled
+    out = np.empty(tested, np.int64)
+    found = 0
+    for i in range(tested):
+        count = held - i
+        m = float(count - 1)
+        largest = 0.0
+        for w in range(count):
+            a = (sums[i, 0] - residuals[i, w, 0]) / m
+            b = (sums[i, 1] - residuals[i, w, 1]) / m
+            c = (sums[i, 2] - residuals[i, w, 2]) / m
+            square = (a * a + c * c) + b * b  # einsum's order of the three products
+            if square != square or largest != largest:
+                largest = math.nan
+            elif square > largest:
+                largest = square
+        if not (largest * m / r <= threshold):
+            out[found] = i
+            found += 1
+    return out[:found]
+
+
+_add_frame_compiled = _jit.njit(_add_frame_loop)
+_drop_oldest_compiled = _jit.njit(_drop_oldest_loop)
+_flagged_compiled = _jit.njit(_flagged_loop)
+
+
+def _buffers(rng, window=8, n=8, held=5):
+    return (rng.normal(size=(window, window, 3)), rng.normal(size=(window, window, 3, 3)), rng.normal(size=(window, 3)),
+            rng.normal(size=(window, n, n)), rng.normal(size=(window, n)))
+
+
+def _applied(function):
+    """``function`` on copies of its arguments, returning the arrays it changed (for :func:`_jit.agrees`)."""
+    def run(*args):
+        copies = [a.copy() if isinstance(a, np.ndarray) else a for a in args]
+        function(*copies)
+        return tuple(a for a in copies if isinstance(a, np.ndarray))
+    return run
+
+
+def _add_frame_cases(rng):
+    cases = []
+    for n in (6, 8):
+        for held in (1, 2, 5, 8):
+            cases.append((*_buffers(rng, 8, n), rng.normal(size=(n, n)), rng.normal(size=3) * 30.0, rng.normal(size=3) * 30.0, held))
+    return cases
+
+
+def _drop_oldest_cases(rng):
+    return [(*_buffers(rng, 8, n)[3:4], *_buffers(rng, 8, n)[4:5], *_buffers(rng, 8, n)[:3], held) for n in (6, 8) for held in (1, 2, 8)]
+
+
+def _flagged_cases(rng):
+    cases = []
+    for held in (3, 4, 6, 8):
+        for scale in (0.1, 1.0, 3.0):
+            residuals, _, _, _, _ = _buffers(rng)
+            residuals *= scale
+            sums = np.array([residuals[i, : held - i].sum(axis=0) for i in range(8)])
+            cases.append((residuals, sums, held, held - _SHORTEST + 1, 1.0, 12.0))
+    return cases
+
+
+_CHECKED = {"add_frame": (_add_frame_cases,), "drop_oldest": (_drop_oldest_cases,)}
+
+
+def _kernel(name, compiled, reference):
+    """The compiled in-place step ``name`` when it agrees with ``reference`` bit for bit, else the reference."""
+    if _jit.agrees(f"jump {name}", _applied(compiled), _applied(reference), _CHECKED[name][0]):
+        return compiled
+    return reference

@@ -48,13 +48,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
 from needle_opt._validation import _fmt, as_array, as_float, strict_options
 from needle_opt.errors import InvalidInputError, OptionsError
 from needle_opt.estimation.ekf import EKFOptions, PoseEstimate, UpdateResult, motion_jacobians, pose_error, prior_covariance
 from needle_opt.estimation._kalman import ErrorStateKalman
-from needle_opt.estimation.jump_detection import JumpDetector
+from needle_opt.estimation.jump_detection import JumpDetector, chi2_3_quantile
 from needle_opt.model.kinematics import Pose, _move_scalar, check_controls
 from needle_opt.needle import Needle, check_needle
 from needle_opt.model.rotations import quat_from_rotvec, quat_multiply, quat_normalize
@@ -362,7 +361,7 @@ class AdaptiveNeedleEKF:
             raise OptionsError(f"options must be AdaptiveOptions, got {type(options).__name__}")
         self.options = options
         pose = options.pose
-        self._gate = math.inf if pose.gate_probability >= 1.0 else float(chi2.ppf(pose.gate_probability, 3))
+        self._gate = math.inf if pose.gate_probability >= 1.0 else chi2_3_quantile(pose.gate_probability)
         self._filter = ErrorStateKalman(_DIM)
         self._filter.R = np.eye(3) * pose.measurement_sigma**2
         self._jumps = JumpDetector(self, pose.jump_window, pose.jump_probability, pose.jump_rotation_sigma, pose.measurement_sigma)
@@ -394,10 +393,13 @@ class AdaptiveNeedleEKF:
         """Propagate through the executed command (``theta`` rad, ``length`` mm, ``curvature`` 1/mm:
         a :class:`~needle_opt.interfaces.Command` or any ``(theta, length, curvature)`` triple)."""
         self._require_started()
-        theta, length, curvature = command_triple(command)
+        self._predict(*command_triple(command))
+        return self.estimate
+
+    def _predict(self, theta: float, length: float, curvature: float) -> None:
+        """:meth:`predict` of a checked command, without building the estimate (for a bank)."""
         self._propagate(theta, length, curvature)
         self._jumps.propagated(theta, length, curvature, self._filter.F, self._filter.Q)
-        return self.estimate
 
     def update(self, measurement: Any) -> NeedleEstimate:
         """Fuse a measured tip position (3,) in mm; ``None`` (a missing frame) is predict-only.
@@ -409,9 +411,12 @@ class AdaptiveNeedleEKF:
         if measurement is None:
             self.last_update = UpdateResult(False, math.nan)
             return self.estimate
-        z = as_array("measurement", measurement, (3,))
-        self.last_update = self._jumps.fuse(z)
+        self._fuse(as_array("measurement", measurement, (3,)))
         return self.estimate
+
+    def _fuse(self, z: np.ndarray) -> None:
+        """:meth:`update` with a checked measurement (3,), without building the estimate (for a bank)."""
+        self.last_update = self._jumps.fuse(z)
 
     @property
     def jumps(self) -> list:
@@ -422,22 +427,23 @@ class AdaptiveNeedleEKF:
     @property
     def estimate(self) -> NeedleEstimate:
         """Current estimate (pose, its covariance and the needle parameters)."""
-        P = self._filter.P
-        estimate = NeedleEstimate._trusted_with(self._p, self._q, P[:6, :6])
-        full = np.array(P, dtype=float)
+        estimate = NeedleEstimate._trusted_with(self._p, self._q, self._filter.P[:6, :6])
+        for name, value in self._needle_fields():
+            object.__setattr__(estimate, name, value)
+        return estimate
+
+    def _needle_fields(self) -> list[tuple[str, Any]]:
+        """The needle's part of :attr:`estimate` (its field names and values), also what a model
+        bank attaches to another member's pose."""
+        full = np.array(self._filter.P, dtype=float)
         full.setflags(write=False)
-        object.__setattr__(estimate, "state_covariance", full)
-        object.__setattr__(estimate, "curvature_scale", self._scale)
-        object.__setattr__(estimate, "torsional_lag", self._lag)
-        object.__setattr__(estimate, "roll_offset", self._offset)
-        object.__setattr__(estimate, "needle", self.needle)
+        fields = [("state_covariance", full), ("curvature_scale", self._scale), ("torsional_lag", self._lag),
+                  ("roll_offset", self._offset), ("needle", self.needle)]
         if self.options.certainty_weighting:
             o = self.options
-            object.__setattr__(estimate, "prior_scale", float(o.initial_scale))
-            object.__setattr__(estimate, "prior_scale_sigma", float(o.initial_scale_sigma))
-            object.__setattr__(estimate, "prior_lag", float(o.initial_lag))
-            object.__setattr__(estimate, "prior_lag_sigma", float(o.initial_lag_sigma))
-        return estimate
+            fields += [("prior_scale", float(o.initial_scale)), ("prior_scale_sigma", float(o.initial_scale_sigma)),
+                       ("prior_lag", float(o.initial_lag)), ("prior_lag_sigma", float(o.initial_lag_sigma))]
+        return fields
 
     @property
     def covariance(self) -> np.ndarray:
@@ -554,7 +560,13 @@ def command_triple(command: Any) -> tuple[float, float, float]:
 
 def _log_likelihood(estimate: PoseEstimate, sigma: float, z: np.ndarray) -> float:
     """Log density of the measured position ``z`` under an estimate's predictive distribution."""
-    S = np.asarray(estimate.covariance)[:3, :3] + np.eye(3) * sigma**2
-    y = z - estimate.position
+    return _log_likelihood_of(np.asarray(estimate.covariance), estimate.position, sigma, z)
+
+
+def _log_likelihood_of(covariance: np.ndarray, position: np.ndarray, sigma: float, z: np.ndarray) -> float:
+    """:func:`_log_likelihood` of a filter's error covariance (n >= 3, position first) and
+    position (3,) (a bank asks it of its members' states without building their estimates)."""
+    S = covariance[:3, :3] + np.eye(3) * sigma**2
+    y = z - position
     sign, logdet = np.linalg.slogdet(S)
     return float(-0.5 * (y @ np.linalg.solve(S, y) + logdet + 3.0 * math.log(_TWO_PI)))

@@ -16,18 +16,17 @@ from needle_opt.estimation.ekf import NeedleEKF, UpdateResult, pose_error
 from needle_opt.model.kinematics import Pose
 from needle_opt.needle import Needle
 from needle_opt.model.rotations import slerp
-from needle_opt.estimation.learning import AdaptiveNeedleEKF, AdaptiveOptions, NeedleEstimate, _log_likelihood
+from needle_opt.estimation.learning import AdaptiveNeedleEKF, AdaptiveOptions, NeedleEstimate, _log_likelihood_of, command_triple
 
 __all__ = ["NeedleModelBank", "MixtureModelBank"]
 
 
-def _with_needle(position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray, learnt: NeedleEstimate, weight: float) -> NeedleEstimate:
-    """A pose (and its (6, 6) covariance) with the needle parameters of ``learnt``, whose
-    corrections count with ``weight`` (:attr:`NeedleEstimate.model_weight`)."""
+def _with_needle(position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray, learning: AdaptiveNeedleEKF, weight: float) -> NeedleEstimate:
+    """A pose (and its (6, 6) covariance) with the needle parameters of the ``learning`` filter,
+    whose corrections count with ``weight`` (:attr:`NeedleEstimate.model_weight`)."""
     estimate = NeedleEstimate._trusted_with(position, quaternion, covariance)
-    for name in ("state_covariance", "curvature_scale", "torsional_lag", "roll_offset", "needle",
-                 "prior_scale", "prior_scale_sigma", "prior_lag", "prior_lag_sigma"):
-        object.__setattr__(estimate, name, getattr(learnt, name))
+    for name, value in learning._needle_fields():
+        object.__setattr__(estimate, name, value)
     object.__setattr__(estimate, "model_weight", weight)
     return estimate
 
@@ -104,9 +103,12 @@ class NeedleModelBank:
 
     def predict(self, command: Any) -> NeedleEstimate:
         """Propagate both models through the executed command ``(theta, length, curvature)``."""
-        self.learning.predict(command)  # validates the command
+        self.learning._require_started()
+        theta, length, curvature = command_triple(command)
         self._require_started()
-        self.nominal.predict(float(command[0]), float(command[1]), float(command[2]))
+        # the members' own steps, without building estimates nobody reads
+        self.learning._predict(theta, length, curvature)
+        self.nominal._predict(theta, length, curvature)
         return self.estimate
 
     def update(self, measurement: Any) -> NeedleEstimate:
@@ -119,12 +121,12 @@ class NeedleModelBank:
             return self.estimate
         z = as_array("measurement", measurement, (3,))
         sigma = self.options.pose.measurement_sigma
-        log_learning = _log_likelihood(self.learning.estimate, sigma, z)
-        log_nominal = _log_likelihood(self.nominal.estimate, sigma, z)
+        log_learning = _log_likelihood_of(self.learning._filter.P, self.learning._p, sigma, z)
+        log_nominal = _log_likelihood_of(self.nominal._filter.P, self.nominal._p, sigma, z)
         self._history.append((self.model_probability, self.evidence, self.engaged))
         del self._history[: -max(self.options.pose.jump_window, 1)]
-        self.learning.update(z)
-        self.nominal.update(z)
+        self.learning._fuse(z)
+        self.nominal._fuse(z)
         self.last_update = self.learning.last_update
         if self.learning.last_update.jump or self.nominal.last_update.jump:
             # both models see the same tip: a jump one of them found is re-fused by the other too
@@ -164,11 +166,12 @@ class NeedleModelBank:
     def estimate(self) -> NeedleEstimate:
         """The estimate controllers get (see the class docstring)."""
         self._require_started()
-        learnt, nominal, mu = self.learning.estimate, self.nominal.estimate, self.model_probability
         if self.options.model_selection == "switch":
             if self.engaged:
-                return learnt
-            return _with_needle(np.asarray(nominal.position), np.asarray(nominal.quaternion), np.asarray(nominal.covariance), learnt, 0.0)
+                return self.learning.estimate
+            nominal = self.nominal  # its state, not its estimate: the pose is all that is taken
+            return _with_needle(nominal._p, nominal._q, nominal._filter.P, self.learning, 0.0)
+        learnt, nominal, mu = self.learning.estimate, self.nominal.estimate, self.model_probability
         position = mu * learnt.position + (1.0 - mu) * nominal.position
         quaternion = slerp(nominal.quaternion, learnt.quaternion, mu)
         mean = Pose._trusted(position, quaternion)
@@ -176,7 +179,7 @@ class NeedleModelBank:
         for weight, member in ((mu, learnt), (1.0 - mu, nominal)):
             spread = pose_error(mean, member)
             cov += weight * (np.asarray(member.covariance) + np.outer(spread, spread))
-        return _with_needle(position, np.asarray(mean.quaternion), 0.5 * (cov + cov.T), learnt, float(mu))
+        return _with_needle(position, np.asarray(mean.quaternion), 0.5 * (cov + cov.T), self.learning, float(mu))
 
     def _require_started(self) -> None:
         if self.nominal is None:

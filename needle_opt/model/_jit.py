@@ -1,0 +1,120 @@
+"""Compiled kernels for the closed loop's hottest small-array arithmetic, when numba is installed.
+
+A kernel here replaces a chain of small numpy calls by one compiled loop doing the *same*
+floating-point operations in the same order (elementwise ``+ - * /`` and ``sqrt`` are exactly
+rounded, so they agree bit for bit); anything whose rounding belongs to numpy or the C library
+(``sin``, ``power``, ``hypot``) is either left to numpy around the kernel or checked. Before a
+kernel is used it is run once against its numpy reference on seeded random inputs of many sizes
+(:func:`agrees`): any difference at all, or no numba, and the numpy code runs instead, so results
+never depend on whether the kernels are there. A few plain-Python float paths for one quaternion
+(cheaper than numpy calls on 3- or 4-vectors, but with ``math.sin``/``math.cos``) are checked the
+same way.
+
+``NEEDLE_OPT_JIT=0`` in the environment switches the kernels off.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["AVAILABLE", "njit", "agrees", "maximum", "minimum", "clip01"]
+
+_log = logging.getLogger(__name__)
+
+#: Whether numba can be imported (it is imported, and each kernel compiled, on first use; each
+#: kernel is still checked by :func:`agrees` before it is used).
+AVAILABLE = os.environ.get("NEEDLE_OPT_JIT", "1") != "0" and importlib.util.find_spec("numba") is not None
+
+
+class _Kernel:
+    """A function compiled by ``numba.njit(cache=True)`` on its first call (so importing the
+    package does not import numba); the compiled dispatcher then takes the function's name in its
+    module, and kernels it calls are compiled first."""
+
+    def __init__(self, function: Callable) -> None:
+        self.function = function
+        self.compiled: Any = None
+
+    def compile(self) -> Any:
+        if self.compiled is None:
+            import numba
+
+            names = self.function.__globals__
+            for name in self.function.__code__.co_names:
+                if isinstance(names.get(name), _Kernel):
+                    names[name] = names[name].compile()
+            self.compiled = numba.njit(cache=True, nogil=True, error_model="numpy")(self.function)  # x / 0 is IEEE, as in numpy
+            for key, value in list(names.items()):  # every module name of this kernel calls the dispatcher directly
+                if value is self:
+                    names[key] = self.compiled
+        return self.compiled
+
+    def __call__(self, *args: Any) -> Any:
+        return self.compile()(*args)
+
+
+def njit(function: Callable) -> Callable:
+    """The function as a kernel compiled on first use, or unchanged without numba."""
+    return _Kernel(function) if AVAILABLE else function
+
+
+_verdicts: dict[str, bool] = {}
+
+
+def agrees(name: str, kernel: Callable[..., Any], reference: Callable[..., Any], cases: Callable[[np.random.Generator], list],
+           *, compiled: bool = True) -> bool:
+    """Whether ``kernel(*args)`` equals ``reference(*args)`` bit for bit (NaN where NaN, the sign of
+    zero too) on every argument tuple of ``cases(rng)`` (seeded); decided once per process and
+    ``name``. ``compiled=False``: a plain-Python fast path (float arithmetic instead of numpy calls
+    on tiny arrays), checked the same way but used without numba too."""
+    verdict = _verdicts.get(name)
+    if verdict is None:
+        verdict = AVAILABLE or not compiled
+        if verdict:
+            try:
+                with np.errstate(all="ignore"):  # the cases include 0/0 on purpose
+                    for args in cases(np.random.default_rng(20261223)):
+                        verdict = _same(kernel(*args), reference(*args))
+                        if not verdict:
+                            break
+            except Exception:  # a kernel that does not compile here is not used
+                _log.warning("kernel %s failed its self-check run; numpy is used", name, exc_info=True)
+                verdict = False
+            if not verdict:
+                _log.info("kernel %s differs from numpy on this machine; numpy is used", name)
+        _verdicts[name] = verdict
+    return verdict
+
+
+def _same(got: Any, want: Any) -> bool:
+    """Arrays (or tuples of arrays) equal in shape, dtype kind, value and sign of zero (NaN where NaN)."""
+    if isinstance(want, tuple):
+        return isinstance(got, tuple) and len(got) == len(want) and all(_same(g, w) for g, w in zip(got, want))
+    got, want = np.asarray(got), np.asarray(want)
+    return (got.shape == want.shape and got.dtype.kind == want.dtype.kind and np.array_equal(got, want, equal_nan=got.dtype.kind == "f")
+            and np.array_equal(np.signbit(got), np.signbit(want)))
+
+
+# numpy's elementwise rules on two floats, for the kernels (a NaN propagates; a tie keeps the first)
+def _maximum(a, b):
+    return a if (a >= b or a != a) else b  # numpy.maximum
+
+
+def _minimum(a, b):
+    return a if (a <= b or a != a) else b  # numpy.minimum
+
+
+def _clip01(x):
+    """numpy.clip(x, 0.0, 1.0): NaN stays NaN, -0.0 becomes 0.0."""
+    if x != x:
+        return x
+    x = x if x > 0.0 else 0.0
+    return x if x < 1.0 else 1.0
+
+
+maximum, minimum, clip01 = njit(_maximum), njit(_minimum), njit(_clip01)
