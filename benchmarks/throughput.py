@@ -226,7 +226,11 @@ def compare_odds(sides: list[Side], n: int) -> None:
             records = [{k: v for k, v in r.items() if "seconds" not in k} for r in estimate.records]
             out[side.label] = (seconds / n, records)
     (tb, rb), (tc, rc) = out.values()
-    same = sum(repr(sorted(a.items())) == repr(sorted(b.items())) for a, b in zip(rb, rc))
+    # the records' identity fields (``_key``, the digests of plan, scene, config; added after 0.2.0) aside
+    def common(a: dict, b: dict) -> str:
+        return repr(sorted((k, v) for k, v in a.items() if k in b and k != "_key"))
+
+    same = sum(common(a, b) == common(b, a) for a, b in zip(rb, rc))
     print(f"{'estimate_success, look-ahead (per trial)':38s} baseline {tb * 1e3:8.1f} ms  current {tc * 1e3:8.1f} ms  ratio {tb / tc:6.2f}x  "
           f"identical records {same}/{len(rb)}")
 
