@@ -33,7 +33,7 @@ from needle_opt._files import parse_toml, read_text_file
 from needle_opt._validation import _fmt, as_float
 from needle_opt.errors import OptionsError
 from needle_opt.estimation.ekf import EKFOptions, NeedleEKF, PoseEstimate
-from needle_opt.estimation.learning import AdaptiveOptions, NeedleEstimate, backlash, command_triple
+from needle_opt.estimation.learning import AdaptiveOptions, NeedleEstimate, backlash
 from needle_opt.estimation.model_bank import NeedleModelBank, _with_needle
 from needle_opt.model.kinematics import Pose
 from needle_opt.needle import Needle, check_needle
@@ -301,16 +301,15 @@ class CalibratedNeedleEKF(NeedleEKF):
         self.roll_offset = 0.0  # the shaft starts unwound, as the plant
         return super().reset(pose, covariance)
 
-    def predict(self, command: Any, length: float | None = None, curvature: float | None = None) -> PoseEstimate:
-        """Propagate an executed command ``(theta, length, curvature)`` as the calibrated needle executes it."""
-        theta, length, curvature = command_triple(command if length is None and curvature is None else (command, length, curvature))
+    def _predict(self, theta: float, length: float, curvature: float) -> None:
+        """Propagate a checked command ``(theta, length, curvature)`` as the calibrated needle
+        executes it (:meth:`predict` and the model bank both come here)."""
         tip, offset = backlash(theta, self.roll_offset, self.lag)
-        super().predict(tip, length, self.scale * curvature)
+        super()._predict(tip, length, self.scale * curvature)
         if self.lag > 0.0 and length > 0.0 and curvature < self.needle.max_curvature * (1.0 - 1e-12):
-            super().predict(-self.lag - offset, 0.0, 0.0)  # the spin winds the shaft: the tip trails by the lag
+            super()._predict(-self.lag - offset, 0.0, 0.0)  # the spin winds the shaft: the tip trails by the lag
             offset = -self.lag
         self.roll_offset = offset
-        return self.estimate
 
 
 class CalibratedModelBank(NeedleModelBank):
@@ -385,7 +384,7 @@ class CalibratedModelBank(NeedleModelBank):
         if self.engaged:
             return self.learning.estimate
         nominal = self.nominal.estimate
-        estimate = _with_needle(np.asarray(nominal.position), np.asarray(nominal.quaternion), np.asarray(nominal.covariance), self.learning.estimate, 0.0)
+        estimate = _with_needle(np.asarray(nominal.position), np.asarray(nominal.quaternion), np.asarray(nominal.covariance), self.learning, 0.0)
         for name, value in (("curvature_scale", self.scale), ("prior_scale", self.scale), ("torsional_lag", self.lag), ("prior_lag", self.lag),
                             ("roll_offset", self.nominal.roll_offset)):
             object.__setattr__(estimate, name, value)  # model weight 0: controllers apply these as they are
