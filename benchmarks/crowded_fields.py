@@ -143,7 +143,7 @@ def _turned(rng: np.random.Generator, direction: np.ndarray, angle: float) -> np
 
 
 def vessel_field(rng: np.random.Generator, n_obstacles: int = 500, depth: float = 65.0, keep: float = 2.0, kmax: float = 1.0 / 25.0,
-                 max_bend: float = 0.85) -> Scene:
+                 max_bend: float = 0.85, planted_line: bool = False) -> Scene:
     """A crowded scene of ``n_obstacles`` vessel segments crossing the volume, with a planted insertion.
 
     Parameters
@@ -160,6 +160,8 @@ def vessel_field(rng: np.random.Generator, n_obstacles: int = 500, depth: float 
         The needle's largest curvature, 1/mm (the planted arcs use up to ``max_bend`` of it).
     max_bend : float
         Largest planted curvature as a share of ``kmax``.
+    planted_line : bool
+        Also return the planted centre line's points every 0.25 mm, (M, 3), as ``(scene, line)``.
     """
     down = np.array([0.0, 0.0, -1.0])
     while True:  # a planted line whose entry heading is within 45 deg of the entry-to-target chord
@@ -216,7 +218,7 @@ def vessel_field(rng: np.random.Generator, n_obstacles: int = 500, depth: float 
                 if rng.random() < 0.12:  # a branch leaves at 30-60 deg, thinner
                     stack.append((p.copy(), _turned(rng, d, float(rng.uniform(math.radians(30.0), math.radians(60.0)))), max(0.3, 0.7 * r)))
     workspace = Box(lo - 5.0, hi + 5.0, name="workspace")
-    return Scene(
+    scene = Scene(
         workspace=workspace,
         obstacles=tuple(obstacles),
         entry_zone=Sphere([0.0, 0.0, 0.0], 5.0, name="entry zone"),
@@ -224,6 +226,7 @@ def vessel_field(rng: np.random.Generator, n_obstacles: int = 500, depth: float 
         name=f"vessels-{len(obstacles)}",
         axes=("x", "y", "z: up"),
     )
+    return (scene, line) if planted_line else scene
 
 
 FAMILIES = {"clustered": clustered_field, "vessels": vessel_field}

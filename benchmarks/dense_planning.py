@@ -52,6 +52,8 @@ OWN = ("planted crowded", "planted uniform")
 
 
 def _level(message: str) -> str:
+    if "at the whole kappa_max" in message:
+        return "full"
     if "clearance >=" in message:
         return "wide"
     if "within the control reserve" in message:

@@ -107,6 +107,18 @@ class _Tree:
         self.n += 1
         return self.n - 1
 
+    def merge(self, other: "_Tree") -> None:
+        """Append ``other``'s nodes; a node whose parent is ``other``'s root 0 and that root is the
+        same free root as this tree's node 0 (the target) hangs from node 0 instead."""
+        shared = self.n > 0 and other.n > 0 and bool(self.free[0]) and bool(other.free[0]) and np.array_equal(self.p[0], other.p[0]) and other.parent[0] < 0
+        first = 1 if shared else 0
+        offset = self.n - first
+        for i in range(first, other.n):
+            parent = int(other.parent[i])
+            if parent >= 0:
+                parent = 0 if (shared and parent == 0) else parent + offset
+            self.add(other.p[i], other.q[i], parent, bool(other.free[i]))
+
     def chain(self, node: int) -> list[int]:
         """Node indices from ``node`` up to its root."""
         out = [node]
@@ -133,6 +145,7 @@ class Search:
         self._pool: np.ndarray | None = None  # narrow-passage points found so far (k, 3)
         self._draws = 0
         self._next_growth = 0
+        self.iterations = 0  # samples drawn so far by :meth:`rounds`
 
     # -------------------------------------------------------------------------------- helpers
     def _cone_ok(self, forward: np.ndarray) -> np.ndarray:
@@ -362,11 +375,35 @@ class Search:
     # -------------------------------------------------------------------------------- main loop
     def run(self, rng: np.random.Generator, start: Pose | None = None, t0: float | None = None) -> SearchOutcome:
         """Search from ``start`` (a fixed forward pose) or from the entry zone (``start=None``)."""
+        steps = self.rounds(rng, start, t0)
+        while True:
+            try:
+                next(steps)
+            except StopIteration as done:
+                return done.value
+
+    def rounds(self, rng: np.random.Generator, start: Pose | None = None, t0: float | None = None, grown: "list[Search] | tuple[Search, ...]" = ()):
+        """:meth:`run` one round at a time: a generator that yields after each batched round (with
+        :attr:`iterations` the samples drawn so far) and returns the :class:`SearchOutcome`, for
+        callers that take turns between searches.
+
+        ``grown``: earlier searches of the same query from the entry zone (``start=None``) whose
+        trees this one continues (their nodes merged, each tree's target root shared). Sound only
+        when their settings were at least as strict: no more curvature and at least this checker's
+        clearance, so that every arc of their trees is valid here too."""
         s, scene = self.s, self.scene
+        self.iterations = 0
         t0 = time.perf_counter() if t0 is None else t0
         back, fwd = _Tree(), _Tree(64)
+        self.back, self.fwd = back, fwd
         back.add(scene.target.copy(), _ID, -1, free=True)
-        if start is not None:
+        if grown and start is None:
+            for other in grown:
+                back.merge(other.back)
+                fwd.merge(other.fwd)
+        if grown and start is None and fwd.n:
+            pass  # the merged trees: their root connections were tried by the searches that grew them
+        elif start is not None:
             fwd.add(start.position.copy(), start.quaternion.copy(), -1)
             # one arc from the start pose straight to the target?
             th, ln, kp = (float(v) for v in triplets_arrays(start.position, start.quaternion, scene.target))
@@ -378,7 +415,7 @@ class Search:
             zone = scene.entry_zone
             for c in np.vstack([zone.center[None], zone.sample(rng, 7)]):
                 fwd.add(c, _ID, -1, free=True)
-        if start is None:
+        if start is None and not grown:
             node = self._connect_zone(back, [0], rng)
             if node >= 0:
                 return self._zone_outcome(back, fwd, node, 0)
@@ -392,6 +429,7 @@ class Search:
                 return self._outcome(False, f"time limit reached: {s.time_limit:g} s without a connection", iterations, back, fwd)
             b = min(s.batch, s.max_iterations - iterations)
             iterations += b
+            self.iterations = iterations
             samples = self.sampling.sample(rng, b)
             goal = rng.random(b) < s.goal_bias
             through = np.zeros(b, dtype=bool)
@@ -434,6 +472,7 @@ class Search:
                         return self._joined(back, fwd, *found, iterations)
             rounds += 1
             grow_back = not two_trees or rounds % s.forward_every != 0
+            yield
 
     def _thread_zone(self, fwd: _Tree, points: np.ndarray, rng: np.random.Generator) -> list[int]:
         """Straight insertions from fresh entry-zone points through passage ``points`` (k, 3).

@@ -1,0 +1,117 @@
+"""The improved planner's levels of preference (reserve + wide clearance, reserve, whole κmax): the
+first level alone decides what it solves early, searches taking turns give the same outcome as one
+run, and a search that continues stricter searches' trees holds only arcs valid at its own settings."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from needle_opt import Needle, dbs_scene
+from needle_opt.model.kinematics import move_arrays, triplets_arrays
+from needle_opt.world.planted import crowded_scene
+from rrt import RRTOptions, RRTPlanner
+from rrt import planner as planner_module
+from rrt.arcs import ArcChecker
+from rrt.search import Search, SearchSettings
+
+NEED = 1.5  # default needle radius 0.5 + 1 mm margin
+
+
+def _settings(planner: RRTPlanner, kappa: float, samples: int) -> SearchSettings:
+    o = planner.options
+    return SearchSettings(
+        max_curvature=kappa, segment_length=o.segment_length, goal_bias=o.goal_bias, max_iterations=samples, time_limit=None,
+        max_arc_angle=o.max_arc_angle, connect_candidates=o.connect_candidates, entry_dir=planner._entry_dir,
+        entry_cos=math.cos(o.entry_cone), bidirectional=o.bidirectional, greedy=o.greedy, passage=o.passage_bias, batch=o.batch,
+        forward_every=o.forward_every,
+    )
+
+
+def test_rounds_in_turns_give_the_outcome_of_one_run():
+    scene = crowded_scene(np.random.default_rng(3), 200).scene
+    planner = RRTPlanner(scene, Needle(), RRTOptions())
+    checker = ArcChecker(scene.workspace, scene.obstacles, NEED)
+    settings = _settings(planner, 1 / 25, 3000)
+    whole = Search(scene, checker, settings, planner._sampling).run(np.random.default_rng(5))
+    search = Search(scene, checker, settings, planner._sampling)
+    steps, outcome, turns = search.rounds(np.random.default_rng(5)), None, 0
+    while outcome is None:
+        outcome = planner_module._advance(steps)
+        turns += 1
+    assert whole.found and outcome.found
+    assert outcome.iterations == whole.iterations == search.iterations
+    assert np.array_equal(outcome.waypoints, whole.waypoints)
+    assert turns == math.ceil(whole.iterations / settings.batch)  # one turn per round (the last returns its outcome)
+
+
+def test_first_level_alone_decides_what_it_solves_early():
+    """The DBS scene is solved by the first level within its solo samples: the plan is the one a single
+    search at that level's settings (planning curvature, margin + reserve clearance) finds."""
+    scene, needle = dbs_scene(), Needle()
+    planner = RRTPlanner(scene, needle, RRTOptions())
+    result = planner.plan(np.random.default_rng(0))
+    assert result.success and "clearance >= 2 mm" in result.message, result.message
+    assert result.iterations < planner_module.SOLO_SAMPLES
+    wide = ArcChecker(scene.workspace, scene.obstacles, planner._need + planner.options.reserve_clearance + scene.distance_error)
+    settings = _settings(planner, needle.planning_curvature, math.ceil(planner_module.RESERVED_SHARE / 2 * planner.options.max_iterations))
+    alone = Search(scene, wide, settings, planner._sampling).run(np.random.default_rng(0))
+    assert alone.found and alone.iterations == result.iterations
+    assert np.array_equal(alone.waypoints, result.waypoints)
+
+
+def _arc_margin(scene, p, q, child, spacing=0.01):
+    """The arc from pose (p, q) to ``child`` (the planner's own closed form), its curvature and the
+    least exact clearance along it, densely sampled."""
+    th, ln, k = (float(v) for v in triplets_arrays(p, q, child))
+    s = np.append(np.arange(0.0, ln, spacing), ln)
+    pts, _ = move_arrays(p, q, th, s, k)
+    return k, ln, float(scene.clearance(pts).min())
+
+
+def test_continued_trees_hold_only_arcs_valid_at_the_looser_level():
+    """A strict search (planning curvature, 2.5 mm clearance) that finds nothing in 160 samples, then a
+    search at the whole κmax with 1.5 mm that continues its trees: every merged node hangs from a
+    node of its own tree by an arc within κmax that keeps 1.5 mm (checked densely with the exact
+    distance), and the merged target root is shared."""
+    scene = crowded_scene(np.random.default_rng(11), 300).scene
+    planner = RRTPlanner(scene, Needle(), RRTOptions())
+    strict = Search(scene, ArcChecker(scene.workspace, scene.obstacles, NEED + 1.0), _settings(planner, 0.03, 160), planner._sampling)
+    first = strict.run(np.random.default_rng(1))
+    assert not first.found and strict.back.n > 20 and strict.fwd.n > 8
+    loose = Search(scene, ArcChecker(scene.workspace, scene.obstacles, NEED), _settings(planner, 1 / 25, 0), planner._sampling)
+    steps = loose.rounds(np.random.default_rng(2), grown=[strict])
+    planner_module._advance(steps)  # the setup merges; max_iterations 0 then ends the search
+    back, fwd = loose.back, loose.fwd
+    assert back.n == strict.back.n and fwd.n == strict.fwd.n  # one target root, all forward roots kept
+    assert int(np.sum(back.parent[: back.n] < 0)) == 1 and back.free[0]
+    assert np.array_equal(back.p[: back.n], strict.back.p[: strict.back.n])
+    for tree in (back, fwd):
+        for i in range(tree.n):
+            parent = int(tree.parent[i])
+            if parent < 0 or tree.free[parent]:
+                continue  # roots, and straight segments from a free-heading root
+            k, ln, clearance = _arc_margin(scene, tree.p[parent], tree.q[parent], tree.p[i])
+            assert k <= 0.03 * (1 + 1e-9) and ln > 0.0
+            assert clearance >= NEED + 1.0 - 1e-6  # the strict level's clearance, so the looser one too
+
+
+def test_a_plan_found_in_turns_names_its_level_and_is_verified():
+    """On a 500-obstacle planted field whose first level needs more than its solo samples, the plan
+    is verified, its message names the level, and its curvature and clearance keep that level."""
+    scene = crowded_scene(np.random.default_rng(1000), 500).scene
+    needle = Needle()
+    result = RRTPlanner(scene, needle, RRTOptions()).plan(np.random.default_rng(0))
+    assert result.success and result.verification.ok, result.message
+    assert result.iterations > planner_module.SOLO_SAMPLES
+    v = result.verification
+    if "clearance >=" in result.message:
+        assert v.min_clearance >= 2.0 - 1e-6 and v.max_curvature <= needle.planning_curvature * (1 + 1e-9)
+    elif "within the control reserve" in result.message and "whole kappa_max" not in result.message:
+        assert v.min_clearance >= 1.0 - 1e-6 and v.max_curvature <= needle.planning_curvature * (1 + 1e-9)
+    else:
+        assert "at the whole kappa_max (none within the control reserve after" in result.message
+        assert v.max_curvature <= needle.max_curvature * (1 + 1e-9)
