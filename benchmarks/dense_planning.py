@@ -12,7 +12,7 @@ Families (500 obstacles each, ``--fields`` fields per family, scene seeds 5000 +
 
 Every scene is generated once by the current code and written to TOML; each side loads it with its
 own ``load_scene`` and plans it with ``RRTOptions()`` (no wall-clock limit: deterministic under
-load) and planning seed i. Each plan is verified by the current ``verify_plan`` (the exact judge).
+load) and planning seed ``--plan-seed`` + i. Each plan is verified by the current ``verify_plan`` (the exact judge).
 A field succeeds when its plan verifies within 1 s of CPU time. The sides run interleaved field by
 field (load drift hits both alike); times are CPU seconds of this process. Also printed: which
 search level the plans came from (``wide``: within the control reserve with the reserve clearance;
@@ -80,6 +80,7 @@ def main() -> None:
     parser.add_argument("--own-fields", type=int, default=10, help="fields per planted family (0: skip them)")
     parser.add_argument("--dbs-seeds", type=int, default=20)
     parser.add_argument("--families", default=",".join(FAMILIES), help="comma-separated, of: " + ", ".join(FAMILIES))
+    parser.add_argument("--plan-seed", type=int, default=0, help="planning seed of field i is plan-seed + i")
     args = parser.parse_args()
     families = [f.strip() for f in args.families.split(",") if f.strip()]
     unknown = [f for f in families if f not in FAMILIES]
@@ -100,7 +101,7 @@ def main() -> None:
                     needle = side["needle_opt"].Needle()
                     scene = side["needle_opt"].dbs_scene() if file is None else side["scene"].load_scene(file)
                     planner = side["rrt"].RRTPlanner(scene, needle, side["rrt"].RRTOptions())
-                    seconds, result = cpu(planner.plan, np.random.default_rng(seed))
+                    seconds, result = cpu(planner.plan, np.random.default_rng(args.plan_seed + seed))
                     entry, triplets = result.entry, result.triplets
                     waypoints = np.asarray(result.waypoints)
                     message = result.message

@@ -115,3 +115,16 @@ def test_a_plan_found_in_turns_names_its_level_and_is_verified():
     else:
         assert "at the whole kappa_max (none within the control reserve after" in result.message
         assert v.max_curvature <= needle.max_curvature * (1 + 1e-9)
+
+
+def test_reserve_levels_use_their_whole_share_before_the_whole_needle():
+    """An 89 % reserve leaves 1/227 mm^-1, too little to get round the DBS scene's blocked straight
+    line: the first level alone for 512 samples, then both reserve levels in turns, each to its
+    eighth of 8000 samples; the plan at the whole κmax says that all 2 x 1000 samples within the
+    reserve were spent; it bends beyond the planning curvature, within κmax, and is verified."""
+    needle = Needle(max_curvature=1.0 / 25.0, control_reserve=0.89)
+    result = RRTPlanner(dbs_scene(), needle, RRTOptions(max_iterations=8000)).plan(np.random.default_rng(0))
+    assert result.success and result.verification.ok, result.message
+    assert "at the whole kappa_max (none within the control reserve after 2000 samples)" in result.message
+    assert needle.planning_curvature < result.verification.max_curvature <= needle.max_curvature * (1 + 1e-9)
+    assert result.iterations > 2000
