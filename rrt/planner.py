@@ -24,11 +24,10 @@ Three variants (``RRTOptions.variant``):
     entry zone. ``plan(rng, start=pose)`` plans from
     a given tip pose instead of the entry zone (replanning).
     The search keeps the needle's control reserve (:attr:`~needle_opt.needle.Needle.control_reserve`)
-    in levels: within ``(1 - r) κmax`` with ``reserve_clearance`` more clearance, within
-    ``(1 - r) κmax`` at the margin (these two on :data:`RESERVED_SHARE` of the sample and time
-    budget, the first alone for its first :data:`SOLO_SAMPLES` samples, then both in turns), and at
-    the whole κmax on the rest only when neither found anything, continuing their trees (the
-    message says which level the plan took).
+    in levels: it runs within ``(1 - r) κmax`` on :data:`RESERVED_SHARE` of the sample and time
+    budget first (with ``reserve_clearance`` more clearance on half of it, then at the margin),
+    and at the whole κmax on the rest only when that found nothing, each level continuing the
+    trees of the one before (the message says which level the plan took).
 
 ``"legacy"``
     The improved variant before the batched search (kept as the benchmarks' baseline).
@@ -68,7 +67,7 @@ from needle_opt.world.scene import Box, Scene, Sphere
 from needle_opt.world.verify import Verification, verify_plan
 
 from .arcs import ArcChecker
-from .search import Search, SearchOutcome, SearchSettings
+from .search import Search, SearchSettings
 
 __all__ = ["RRTOptions", "RRTPlanner", "PlanResult", "Tree"]
 
@@ -77,29 +76,6 @@ _VARIANTS = ("improved", "legacy", "paper")
 #: Share of the sample and time budget the improved search spends within the needle's control
 #: reserve before it may use the whole κmax.
 RESERVED_SHARE = 0.25
-#: Samples the first (most preferred) level of the improved search draws alone before the other
-#: levels join it in turns.
-SOLO_SAMPLES = 512
-#: When a less preferred level finds a plan while more preferred ones still run, each of those may
-#: draw this many times the samples the finder drew before its plan is taken.
-PREFERENCE_GRACE = 1.0
-
-
-def _finish_rounds(steps) -> SearchOutcome:
-    """Run a :meth:`rrt.search.Search.rounds` generator to its end; its outcome."""
-    while True:
-        outcome = _advance(steps)
-        if outcome is not None:
-            return outcome
-
-
-def _advance(steps) -> "SearchOutcome | None":
-    """One round of a :meth:`rrt.search.Search.rounds` generator: its outcome when it ended, else None."""
-    try:
-        next(steps)
-    except StopIteration as done:
-        return done.value
-    return None
 
 
 @strict_options
@@ -582,79 +558,48 @@ class RRTPlanner:
 
     # ---------------------------------------------------------------------------------- improved
     def _two_level(self, settings: SearchSettings, sampling: Box, rng: np.random.Generator, start: Pose | None, t0: float):
-        """The search in levels of preference: within the needle's planning curvature
-        ``(1 - control_reserve) κmax`` with ``clearance_margin + reserve_clearance`` first, then
-        within the planning curvature at ``clearance_margin``, then at the whole κmax. From a given
-        ``start`` (replanning) the caller keeps its own reserve, so the search runs at the needle's
-        κmax at once.
+        """The search within the needle's planning curvature ``(1 - control_reserve) κmax`` first
+        (with ``clearance_margin + reserve_clearance`` on half of :data:`RESERVED_SHARE` of the
+        sample and time budget, then with ``clearance_margin`` on the other half), and at the
+        whole κmax on the rest only when that found nothing (the anatomy forces it). From a given
+        ``start`` (replanning) the caller keeps its own reserve, so the search runs at the
+        needle's κmax at once.
 
-        The first level runs alone for its first :data:`SOLO_SAMPLES` samples (and at most half of
-        :data:`RESERVED_SHARE` of a time limit); a query it solves there never meets the other
-        levels (the DBS scene's plans). Then the two reserve levels run one batched round in turn,
-        the first on the caller's stream, the second on its own, each on its own trees and up to
-        half of :data:`RESERVED_SHARE` of the sample budget (together at most RESERVED_SHARE of a
-        time limit). When the second finds a plan while the first still runs, the first may draw
-        :data:`PREFERENCE_GRACE` times the samples the second took before that plan is taken. When
-        neither finds one, the search at the whole κmax takes the rest of the budget and continues
-        both levels' trees (their arcs bend less and keep at least its clearance, so every one is
-        valid there): the work spent within the reserve is not thrown away.
+        Each level after the first continues the trees of the level before it: their arcs bend no
+        more and keep at least its clearance, so every one is valid there too, and the samples a
+        level spent without a plan are not thrown away. A query the first level solves is planned
+        as by that level alone.
 
         Returns the outcome and a note for the message (empty, or which level it took)."""
         reserve = self.needle.control_reserve
         if start is not None or reserve <= 0.0:
             return Search(self.scene, self._arcs, settings, sampling).run(rng, start=start, t0=t0), ""
         limit, extra = settings.time_limit, self.options.reserve_clearance
-        planning = self.needle.planning_curvature
-        levels = [(self._arcs, planning, f" within the control reserve (curvature <= {planning:.4g} 1/mm)")]
+        levels = [(self._arcs, "")]
         if extra > 0.0:
             if self._reserved_arcs is None:
                 self._reserved_arcs = ArcChecker(self.scene.workspace, self.scene.obstacles, self._need + extra + self.scene.distance_error)
-            levels.insert(0, (self._reserved_arcs, planning, f" within the control reserve (curvature <= {planning:.4g} 1/mm, clearance >= {self.options.clearance_margin + extra:g} mm)"))
-        cap = max(1, math.ceil(RESERVED_SHARE / len(levels) * settings.max_iterations))
-        caps = [cap] * len(levels) + [max(1, settings.max_iterations - cap * len(levels))]
-        levels.append((self._arcs, self.needle.max_curvature, ""))
-        # the reserve levels share RESERVED_SHARE of a time limit; the whole-kappa_max level has all of it
-        shared = None if limit is None else RESERVED_SHARE * limit
-        searches = [
-            Search(self.scene, arcs, dataclasses.replace(settings, max_curvature=kappa, max_iterations=n, time_limit=shared if k < len(levels) - 1 else limit), sampling)
-            for k, ((arcs, kappa, _), n) in enumerate(zip(levels, caps))
-        ]
-        # the first level alone, on the caller's stream
-        first = searches[0].rounds(rng, start=None, t0=t0)
-        solo_until = None if limit is None else t0 + RESERVED_SHARE / (len(levels) - 1) * limit
-        outcome = _advance(first)
-        while outcome is None and searches[0].iterations < SOLO_SAMPLES and (solo_until is None or time.perf_counter() < solo_until):
-            outcome = _advance(first)
-        if outcome is not None and outcome.found:
-            return outcome, levels[0][2]
-        # then the reserve levels in turn, each on its own stream (the first keeps the caller's)
-        reserved = len(levels) - 1
-        streams = [rng] + ([np.random.default_rng(int(seed)) for seed in rng.integers(2**63, size=reserved - 1)] if reserved > 1 else [])
-        running = [first] + [search.rounds(stream, start=None, t0=t0) for search, stream in zip(searches[1:reserved], streams[1:])]
-        ended: list[SearchOutcome | None] = [outcome] + [None] * (reserved - 1)
-        best, until = None, None  # the level of the best plan found, and how far the others may go on
-        while True:
-            active = [k for k in range(reserved if best is None else best) if ended[k] is None and (until is None or searches[k].iterations < until[k])]
-            if not active:
-                break
-            for k in active:
-                ended[k] = _advance(running[k])
-                if ended[k] is not None and ended[k].found:
-                    # more preferred levels that still run may each draw PREFERENCE_GRACE times the
-                    # samples this one took before its plan is taken
-                    best = k
-                    if until is None:
-                        until = [search.iterations + PREFERENCE_GRACE * searches[k].iterations for search in searches]
-                    break
-        if best is not None:
-            used = sum(search.iterations for search in searches)
-            return dataclasses.replace(ended[best], iterations=used), levels[best][2]
-        # nothing within the reserve: the whole kappa_max, continuing the reserve levels' trees
-        # (their arcs bend less and keep at least its clearance: valid here too)
-        tried = sum(search.iterations for search in searches[:reserved])
-        full = _finish_rounds(searches[-1].rounds(rng, start=None, t0=t0, grown=searches[:reserved]))
-        full = dataclasses.replace(full, iterations=tried + full.iterations)
-        note = f" at the whole kappa_max (none within the control reserve after {tried} samples)"
+            levels.insert(0, (self._reserved_arcs, f", clearance >= {self.options.clearance_margin + extra:g} mm"))
+        share = RESERVED_SHARE / len(levels)
+        used = 0
+        grown: list[Search] = []
+        for arcs, wide in levels:
+            reserved = dataclasses.replace(
+                settings,
+                max_curvature=self.needle.planning_curvature,
+                max_iterations=max(1, math.ceil(share * settings.max_iterations)),
+                time_limit=None if limit is None else share * limit + (time.perf_counter() - t0),
+            )
+            search = Search(self.scene, arcs, reserved, sampling)
+            outcome = search.run(rng, start=None, t0=t0, grown=grown[-1:])
+            grown.append(search)
+            used += outcome.iterations
+            if outcome.found:
+                return dataclasses.replace(outcome, iterations=used), f" within the control reserve (curvature <= {self.needle.planning_curvature:.4g} 1/mm{wide})"
+        rest = dataclasses.replace(settings, max_iterations=max(1, settings.max_iterations - used))
+        full = Search(self.scene, self._arcs, rest, sampling).run(rng, start=None, t0=t0, grown=grown[-1:])
+        full = dataclasses.replace(full, iterations=used + full.iterations)
+        note = f" at the whole kappa_max (none within the control reserve after {used} samples)"
         if not full.found:
             full = dataclasses.replace(full, message=f"{full.message}{note}")
         return full, note

@@ -373,9 +373,10 @@ class Search:
         return order[np.isfinite(dist[order])]
 
     # -------------------------------------------------------------------------------- main loop
-    def run(self, rng: np.random.Generator, start: Pose | None = None, t0: float | None = None) -> SearchOutcome:
-        """Search from ``start`` (a fixed forward pose) or from the entry zone (``start=None``)."""
-        steps = self.rounds(rng, start, t0)
+    def run(self, rng: np.random.Generator, start: Pose | None = None, t0: float | None = None, grown=()) -> SearchOutcome:
+        """Search from ``start`` (a fixed forward pose) or from the entry zone (``start=None``),
+        continuing the trees of the searches ``grown`` (see :meth:`rounds`)."""
+        steps = self.rounds(rng, start, t0, grown)
         while True:
             try:
                 next(steps)
@@ -402,7 +403,7 @@ class Search:
                 back.merge(other.back)
                 fwd.merge(other.fwd)
         if grown and start is None and fwd.n:
-            pass  # the merged trees: their root connections were tried by the searches that grew them
+            pass  # the merged forward trees keep their entry-zone roots
         elif start is not None:
             fwd.add(start.position.copy(), start.quaternion.copy(), -1)
             # one arc from the start pose straight to the target?
@@ -415,7 +416,7 @@ class Search:
             zone = scene.entry_zone
             for c in np.vstack([zone.center[None], zone.sample(rng, 7)]):
                 fwd.add(c, _ID, -1, free=True)
-        if start is None and not grown:
+        if start is None:  # (a continued search tries it again: its clearance may be smaller)
             node = self._connect_zone(back, [0], rng)
             if node >= 0:
                 return self._zone_outcome(back, fwd, node, 0)

@@ -1,6 +1,6 @@
 """The improved planner's levels of preference (reserve + wide clearance, reserve, whole κmax): the
-first level alone decides what it solves early, searches taking turns give the same outcome as one
-run, and a search that continues stricter searches' trees holds only arcs valid at its own settings."""
+first level alone decides what it solves, a search stepped round by round gives the outcome of one
+run, and a search that continues a stricter search's trees holds only arcs valid at its settings."""
 
 from __future__ import annotations
 
@@ -21,6 +21,15 @@ from rrt.search import Search, SearchSettings
 NEED = 1.5  # default needle radius 0.5 + 1 mm margin
 
 
+def _advance(steps):
+    """One round of a Search.rounds generator: its outcome when it ended, else None."""
+    try:
+        next(steps)
+    except StopIteration as done:
+        return done.value
+    return None
+
+
 def _settings(planner: RRTPlanner, kappa: float, samples: int) -> SearchSettings:
     o = planner.options
     return SearchSettings(
@@ -31,7 +40,7 @@ def _settings(planner: RRTPlanner, kappa: float, samples: int) -> SearchSettings
     )
 
 
-def test_rounds_in_turns_give_the_outcome_of_one_run():
+def test_rounds_one_at_a_time_give_the_outcome_of_one_run():
     scene = crowded_scene(np.random.default_rng(3), 200).scene
     planner = RRTPlanner(scene, Needle(), RRTOptions())
     checker = ArcChecker(scene.workspace, scene.obstacles, NEED)
@@ -40,7 +49,7 @@ def test_rounds_in_turns_give_the_outcome_of_one_run():
     search = Search(scene, checker, settings, planner._sampling)
     steps, outcome, turns = search.rounds(np.random.default_rng(5)), None, 0
     while outcome is None:
-        outcome = planner_module._advance(steps)
+        outcome = _advance(steps)
         turns += 1
     assert whole.found and outcome.found
     assert outcome.iterations == whole.iterations == search.iterations
@@ -48,16 +57,17 @@ def test_rounds_in_turns_give_the_outcome_of_one_run():
     assert turns == math.ceil(whole.iterations / settings.batch)  # one turn per round (the last returns its outcome)
 
 
-def test_first_level_alone_decides_what_it_solves_early():
-    """The DBS scene is solved by the first level within its solo samples: the plan is the one a single
-    search at that level's settings (planning curvature, margin + reserve clearance) finds."""
+def test_first_level_alone_decides_what_it_solves():
+    """The DBS scene is solved by the first level: the plan is the one a single search at that level's
+    settings (planning curvature, margin + reserve clearance, an eighth of the samples) finds."""
     scene, needle = dbs_scene(), Needle()
     planner = RRTPlanner(scene, needle, RRTOptions())
     result = planner.plan(np.random.default_rng(0))
     assert result.success and "clearance >= 2 mm" in result.message, result.message
-    assert result.iterations < planner_module.SOLO_SAMPLES
+    share = math.ceil(planner_module.RESERVED_SHARE / 2 * planner.options.max_iterations)
+    assert result.iterations < share
     wide = ArcChecker(scene.workspace, scene.obstacles, planner._need + planner.options.reserve_clearance + scene.distance_error)
-    settings = _settings(planner, needle.planning_curvature, math.ceil(planner_module.RESERVED_SHARE / 2 * planner.options.max_iterations))
+    settings = _settings(planner, needle.planning_curvature, share)
     alone = Search(scene, wide, settings, planner._sampling).run(np.random.default_rng(0))
     assert alone.found and alone.iterations == result.iterations
     assert np.array_equal(alone.waypoints, result.waypoints)
@@ -84,7 +94,7 @@ def test_continued_trees_hold_only_arcs_valid_at_the_looser_level():
     assert not first.found and strict.back.n > 20 and strict.fwd.n > 8
     loose = Search(scene, ArcChecker(scene.workspace, scene.obstacles, NEED), _settings(planner, 1 / 25, 0), planner._sampling)
     steps = loose.rounds(np.random.default_rng(2), grown=[strict])
-    planner_module._advance(steps)  # the setup merges; max_iterations 0 then ends the search
+    _advance(steps)  # the setup merges; max_iterations 0 then ends the search
     back, fwd = loose.back, loose.fwd
     assert back.n == strict.back.n and fwd.n == strict.fwd.n  # one target root, all forward roots kept
     assert int(np.sum(back.parent[: back.n] < 0)) == 1 and back.free[0]
@@ -99,14 +109,15 @@ def test_continued_trees_hold_only_arcs_valid_at_the_looser_level():
             assert clearance >= NEED + 1.0 - 1e-6  # the strict level's clearance, so the looser one too
 
 
-def test_a_plan_found_in_turns_names_its_level_and_is_verified():
-    """On a 500-obstacle planted field whose first level needs more than its solo samples, the plan
-    is verified, its message names the level, and its curvature and clearance keep that level."""
+def test_a_plan_from_a_continued_level_names_its_level_and_is_verified():
+    """On a 500-obstacle planted field whose first level finds nothing, the plan (from a level that
+    continued its trees) is verified, its message names the level, and its curvature and clearance
+    keep that level."""
     scene = crowded_scene(np.random.default_rng(1000), 500).scene
     needle = Needle()
     result = RRTPlanner(scene, needle, RRTOptions()).plan(np.random.default_rng(0))
     assert result.success and result.verification.ok, result.message
-    assert result.iterations > planner_module.SOLO_SAMPLES
+    assert result.iterations > planner_module.RESERVED_SHARE / 2 * 20000
     v = result.verification
     if "clearance >=" in result.message:
         assert v.min_clearance >= 2.0 - 1e-6 and v.max_curvature <= needle.planning_curvature * (1 + 1e-9)
@@ -119,8 +130,8 @@ def test_a_plan_found_in_turns_names_its_level_and_is_verified():
 
 def test_reserve_levels_use_their_whole_share_before_the_whole_needle():
     """An 89 % reserve leaves 1/227 mm^-1, too little to get round the DBS scene's blocked straight
-    line: the first level alone for 512 samples, then both reserve levels in turns, each to its
-    eighth of 8000 samples; the plan at the whole κmax says that all 2 x 1000 samples within the
+    line: both reserve levels run to their eighth of 8000 samples (the second continuing the first's
+    trees), and the plan at the whole κmax says that all 2 x 1000 samples within the
     reserve were spent; it bends beyond the planning curvature, within κmax, and is verified."""
     needle = Needle(max_curvature=1.0 / 25.0, control_reserve=0.89)
     result = RRTPlanner(dbs_scene(), needle, RRTOptions(max_iterations=8000)).plan(np.random.default_rng(0))
