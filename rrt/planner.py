@@ -26,8 +26,8 @@ Three variants (``RRTOptions.variant``):
     The search keeps the needle's control reserve (:attr:`~needle_opt.needle.Needle.control_reserve`)
     in levels: it runs within ``(1 - r) κmax`` on :data:`RESERVED_SHARE` of the sample and time
     budget first (with ``reserve_clearance`` more clearance on half of it, then at the margin),
-    and at the whole κmax on the rest only when that found nothing, each level continuing the
-    trees of the one before (the message says which level the plan took).
+    and at the whole κmax on the rest only when that found nothing, continuing the trees grown
+    within the reserve (the message says which level the plan took).
 
 ``"legacy"``
     The improved variant before the batched search (kept as the benchmarks' baseline).
@@ -565,10 +565,11 @@ class RRTPlanner:
         ``start`` (replanning) the caller keeps its own reserve, so the search runs at the
         needle's κmax at once.
 
-        Each level after the first continues the trees of the level before it: their arcs bend no
-        more and keep at least its clearance, so every one is valid there too, and the samples a
-        level spent without a plan are not thrown away. A query the first level solves is planned
-        as by that level alone.
+        The search at the whole κmax continues the trees both reserve levels grew (their arcs bend
+        less and keep at least its clearance, so every one is valid there too): the samples spent
+        within the reserve are not thrown away. The reserve levels each start afresh (a tree that
+        found nothing within the reserve clearance is often one that will not: a fresh one does
+        better there), so every plan within the reserve is the one the levels alone would find.
 
         Returns the outcome and a note for the message (empty, or which level it took)."""
         reserve = self.needle.control_reserve
@@ -591,13 +592,13 @@ class RRTPlanner:
                 time_limit=None if limit is None else share * limit + (time.perf_counter() - t0),
             )
             search = Search(self.scene, arcs, reserved, sampling)
-            outcome = search.run(rng, start=None, t0=t0, grown=grown[-1:])
+            outcome = search.run(rng, start=None, t0=t0)
             grown.append(search)
             used += outcome.iterations
             if outcome.found:
                 return dataclasses.replace(outcome, iterations=used), f" within the control reserve (curvature <= {self.needle.planning_curvature:.4g} 1/mm{wide})"
         rest = dataclasses.replace(settings, max_iterations=max(1, settings.max_iterations - used))
-        full = Search(self.scene, self._arcs, rest, sampling).run(rng, start=None, t0=t0, grown=grown[-1:])
+        full = Search(self.scene, self._arcs, rest, sampling).run(rng, start=None, t0=t0, grown=grown)
         full = dataclasses.replace(full, iterations=used + full.iterations)
         note = f" at the whole kappa_max (none within the control reserve after {used} samples)"
         if not full.found:

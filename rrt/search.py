@@ -108,8 +108,9 @@ class _Tree:
         return self.n - 1
 
     def merge(self, other: "_Tree") -> None:
-        """Append ``other``'s nodes; a node whose parent is ``other``'s root 0 and that root is the
-        same free root as this tree's node 0 (the target) hangs from node 0 instead."""
+        """Append ``other``'s nodes; when ``other``'s node 0 is the same free root as this tree's node
+        0 (the target, or the entry-zone centre a forward tree starts from), it is not copied and
+        its children hang from node 0."""
         shared = self.n > 0 and other.n > 0 and bool(self.free[0]) and bool(other.free[0]) and np.array_equal(self.p[0], other.p[0]) and other.parent[0] < 0
         first = 1 if shared else 0
         offset = self.n - first

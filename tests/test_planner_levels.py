@@ -83,22 +83,28 @@ def _arc_margin(scene, p, q, child, spacing=0.01):
 
 
 def test_continued_trees_hold_only_arcs_valid_at_the_looser_level():
-    """A strict search (planning curvature, 2.5 mm clearance) that finds nothing in 160 samples, then a
-    search at the whole κmax with 1.5 mm that continues its trees: every merged node hangs from a
-    node of its own tree by an arc within κmax that keeps 1.5 mm (checked densely with the exact
-    distance), and the merged target root is shared."""
+    """Two strict searches (planning curvature; 2.5 mm and 1.5 mm clearance) that find nothing in 160
+    samples, then a search at the whole κmax with 1.5 mm that continues both: the merged trees hold
+    every node of both (the target root and the entry-zone centre root shared), and every merged node hangs
+    from a node of its own tree by an arc within the planning curvature that keeps 1.5 mm (checked
+    densely with the exact distance)."""
     scene = crowded_scene(np.random.default_rng(11), 300).scene
     planner = RRTPlanner(scene, Needle(), RRTOptions())
-    strict = Search(scene, ArcChecker(scene.workspace, scene.obstacles, NEED + 1.0), _settings(planner, 0.03, 160), planner._sampling)
-    first = strict.run(np.random.default_rng(1))
-    assert not first.found and strict.back.n > 20 and strict.fwd.n > 8
+    strict = [Search(scene, ArcChecker(scene.workspace, scene.obstacles, need), _settings(planner, 0.03, 160), planner._sampling) for need in (NEED + 1.0, NEED)]
+    for search, seed in zip(strict, (1, 4)):
+        assert not search.run(np.random.default_rng(seed)).found and search.back.n > 20 and search.fwd.n > 8
     loose = Search(scene, ArcChecker(scene.workspace, scene.obstacles, NEED), _settings(planner, 1 / 25, 0), planner._sampling)
-    steps = loose.rounds(np.random.default_rng(2), grown=[strict])
+    steps = loose.rounds(np.random.default_rng(2), grown=strict)
     _advance(steps)  # the setup merges; max_iterations 0 then ends the search
     back, fwd = loose.back, loose.fwd
-    assert back.n == strict.back.n and fwd.n == strict.fwd.n  # one target root, all forward roots kept
+    a, b = strict
+    # both trees' first roots are shared: the target, and the entry zone's centre (the forward trees' first free root)
+    assert back.n == a.back.n + b.back.n - 1 and fwd.n == a.fwd.n + b.fwd.n - 1
     assert int(np.sum(back.parent[: back.n] < 0)) == 1 and back.free[0]
-    assert np.array_equal(back.p[: back.n], strict.back.p[: strict.back.n])
+    assert np.array_equal(back.p[: back.n], np.vstack([a.back.p[: a.back.n], b.back.p[1 : b.back.n]]))
+    assert np.array_equal(fwd.p[: fwd.n], np.vstack([a.fwd.p[: a.fwd.n], b.fwd.p[1 : b.fwd.n]]))
+    assert int(np.sum(fwd.parent[: fwd.n] < 0)) == int(np.sum(a.fwd.parent[: a.fwd.n] < 0)) + int(np.sum(b.fwd.parent[: b.fwd.n] < 0)) - 1
+    checked = 0
     for tree in (back, fwd):
         for i in range(tree.n):
             parent = int(tree.parent[i])
@@ -106,7 +112,9 @@ def test_continued_trees_hold_only_arcs_valid_at_the_looser_level():
                 continue  # roots, and straight segments from a free-heading root
             k, ln, clearance = _arc_margin(scene, tree.p[parent], tree.q[parent], tree.p[i])
             assert k <= 0.03 * (1 + 1e-9) and ln > 0.0
-            assert clearance >= NEED + 1.0 - 1e-6  # the strict level's clearance, so the looser one too
+            assert clearance >= NEED - 1e-6
+            checked += 1
+    assert checked > 40
 
 
 def test_a_plan_from_a_continued_level_names_its_level_and_is_verified():
