@@ -123,9 +123,15 @@ def main() -> None:
         print(f"Planning on 500-obstacle fields, CPU time (baseline {args.baseline} vs current); success = verified within 1 s CPU")
         print(f"{'family':20s} {'n':>3s} {'median base':>12s} {'median now':>11s} {'ratio':>6s} {'<=1 s base':>11s} {'<=1 s now':>10s} "
               f"{'p90 now':>8s} {'verified':>9s} {'levels now (wide/reserve/full)':>31s} {'same plans':>10s}")
+        changed = []
         for family, by_side in rows.items():
             same = by_side.pop("same")
             rb, rc = by_side.values()
+            differ = [i for i, s in enumerate(same) if not s]
+            if differ:
+                changed.append(f"{family}: {len(differ)} fields, baseline median {statistics.median(rb[i][0] for i in differ) * 1e3:.0f} ms, "
+                               f"current {statistics.median(rc[i][0] for i in differ) * 1e3:.0f} ms; per field (base/now, s): "
+                               + " ".join(f"{rb[i][0]:.2f}{rb[i][2][0]}/{rc[i][0]:.2f}{rc[i][2][0]}" for i in differ))
             tb, tc = statistics.median(t for t, _, _ in rb), statistics.median(t for t, _, _ in rc)
             fast_b = sum(ok and t <= 1.0 for t, ok, _ in rb) / len(rb)
             fast_c = sum(ok and t <= 1.0 for t, ok, _ in rc) / len(rc)
@@ -134,6 +140,9 @@ def main() -> None:
             levels_b = "/".join(str(sum(lv == k for _, _, lv in rb)) for k in ("wide", "reserve", "full"))
             print(f"{family:20s} {len(rc):3d} {tb * 1e3:9.0f} ms {tc * 1e3:8.0f} ms {tb / tc:5.2f}x {100 * fast_b:10.0f}% {100 * fast_c:9.0f}% "
                   f"{p90 * 1e3:5.0f} ms {sum(ok for _, ok, _ in rc):4d}/{len(rc):<4d} {levels:>14s} (base {levels_b:>9s}) {sum(same):5d}/{len(same)}")
+
+        for line in changed:
+            print("  plans that differ, " + line)
 
 
 if __name__ == "__main__":

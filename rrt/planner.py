@@ -24,10 +24,9 @@ Three variants (``RRTOptions.variant``):
     entry zone. ``plan(rng, start=pose)`` plans from
     a given tip pose instead of the entry zone (replanning).
     The search keeps the needle's control reserve (:attr:`~needle_opt.needle.Needle.control_reserve`)
-    in levels: it runs within ``(1 - r) κmax`` on :data:`RESERVED_SHARE` of the sample and time
-    budget first (with ``reserve_clearance`` more clearance on half of it, then at the margin),
-    and at the whole κmax on the rest only when that found nothing, continuing the trees grown
-    within the reserve (the message says which level the plan took).
+    in two levels: it runs within ``(1 - r) κmax`` on :data:`RESERVED_SHARE` of the sample and time
+    budget first, and at the whole κmax on the rest only when that found nothing (the message says
+    which level the plan took).
 
 ``"legacy"``
     The improved variant before the batched search (kept as the benchmarks' baseline).
@@ -565,12 +564,6 @@ class RRTPlanner:
         ``start`` (replanning) the caller keeps its own reserve, so the search runs at the
         needle's κmax at once.
 
-        The search at the whole κmax continues the trees both reserve levels grew (their arcs bend
-        less and keep at least its clearance, so every one is valid there too): the samples spent
-        within the reserve are not thrown away. The reserve levels each start afresh (a tree that
-        found nothing within the reserve clearance is often one that will not: a fresh one does
-        better there), so every plan within the reserve is the one the levels alone would find.
-
         Returns the outcome and a note for the message (empty, or which level it took)."""
         reserve = self.needle.control_reserve
         if start is not None or reserve <= 0.0:
@@ -583,7 +576,6 @@ class RRTPlanner:
             levels.insert(0, (self._reserved_arcs, f", clearance >= {self.options.clearance_margin + extra:g} mm"))
         share = RESERVED_SHARE / len(levels)
         used = 0
-        grown: list[Search] = []
         for arcs, wide in levels:
             reserved = dataclasses.replace(
                 settings,
@@ -591,14 +583,12 @@ class RRTPlanner:
                 max_iterations=max(1, math.ceil(share * settings.max_iterations)),
                 time_limit=None if limit is None else share * limit + (time.perf_counter() - t0),
             )
-            search = Search(self.scene, arcs, reserved, sampling)
-            outcome = search.run(rng, start=None, t0=t0)
-            grown.append(search)
+            outcome = Search(self.scene, arcs, reserved, sampling).run(rng, start=None, t0=t0)
             used += outcome.iterations
             if outcome.found:
                 return dataclasses.replace(outcome, iterations=used), f" within the control reserve (curvature <= {self.needle.planning_curvature:.4g} 1/mm{wide})"
         rest = dataclasses.replace(settings, max_iterations=max(1, settings.max_iterations - used))
-        full = Search(self.scene, self._arcs, rest, sampling).run(rng, start=None, t0=t0, grown=grown)
+        full = Search(self.scene, self._arcs, rest, sampling).run(rng, start=None, t0=t0)
         full = dataclasses.replace(full, iterations=used + full.iterations)
         note = f" at the whole kappa_max (none within the control reserve after {used} samples)"
         if not full.found:

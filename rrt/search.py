@@ -107,19 +107,6 @@ class _Tree:
         self.n += 1
         return self.n - 1
 
-    def merge(self, other: "_Tree") -> None:
-        """Append ``other``'s nodes; when ``other``'s node 0 is the same free root as this tree's node
-        0 (the target, or the entry-zone centre a forward tree starts from), it is not copied and
-        its children hang from node 0."""
-        shared = self.n > 0 and other.n > 0 and bool(self.free[0]) and bool(other.free[0]) and np.array_equal(self.p[0], other.p[0]) and other.parent[0] < 0
-        first = 1 if shared else 0
-        offset = self.n - first
-        for i in range(first, other.n):
-            parent = int(other.parent[i])
-            if parent >= 0:
-                parent = 0 if (shared and parent == 0) else parent + offset
-            self.add(other.p[i], other.q[i], parent, bool(other.free[i]))
-
     def chain(self, node: int) -> list[int]:
         """Node indices from ``node`` up to its root."""
         out = [node]
@@ -146,7 +133,6 @@ class Search:
         self._pool: np.ndarray | None = None  # narrow-passage points found so far (k, 3)
         self._draws = 0
         self._next_growth = 0
-        self.iterations = 0  # samples drawn so far by :meth:`rounds`
 
     # -------------------------------------------------------------------------------- helpers
     def _cone_ok(self, forward: np.ndarray) -> np.ndarray:
@@ -374,38 +360,13 @@ class Search:
         return order[np.isfinite(dist[order])]
 
     # -------------------------------------------------------------------------------- main loop
-    def run(self, rng: np.random.Generator, start: Pose | None = None, t0: float | None = None, grown=()) -> SearchOutcome:
-        """Search from ``start`` (a fixed forward pose) or from the entry zone (``start=None``),
-        continuing the trees of the searches ``grown`` (see :meth:`rounds`)."""
-        steps = self.rounds(rng, start, t0, grown)
-        while True:
-            try:
-                next(steps)
-            except StopIteration as done:
-                return done.value
-
-    def rounds(self, rng: np.random.Generator, start: Pose | None = None, t0: float | None = None, grown: "list[Search] | tuple[Search, ...]" = ()):
-        """:meth:`run` one round at a time: a generator that yields after each batched round (with
-        :attr:`iterations` the samples drawn so far) and returns the :class:`SearchOutcome`, for
-        callers that take turns between searches.
-
-        ``grown``: earlier searches of the same query from the entry zone (``start=None``) whose
-        trees this one continues (their nodes merged, each tree's target root shared). Sound only
-        when their settings were at least as strict: no more curvature and at least this checker's
-        clearance, so that every arc of their trees is valid here too."""
+    def run(self, rng: np.random.Generator, start: Pose | None = None, t0: float | None = None) -> SearchOutcome:
+        """Search from ``start`` (a fixed forward pose) or from the entry zone (``start=None``)."""
         s, scene = self.s, self.scene
-        self.iterations = 0
         t0 = time.perf_counter() if t0 is None else t0
         back, fwd = _Tree(), _Tree(64)
-        self.back, self.fwd = back, fwd
         back.add(scene.target.copy(), _ID, -1, free=True)
-        if grown and start is None:
-            for other in grown:
-                back.merge(other.back)
-                fwd.merge(other.fwd)
-        if grown and start is None and fwd.n:
-            pass  # the merged forward trees keep their entry-zone roots
-        elif start is not None:
+        if start is not None:
             fwd.add(start.position.copy(), start.quaternion.copy(), -1)
             # one arc from the start pose straight to the target?
             th, ln, kp = (float(v) for v in triplets_arrays(start.position, start.quaternion, scene.target))
@@ -417,7 +378,7 @@ class Search:
             zone = scene.entry_zone
             for c in np.vstack([zone.center[None], zone.sample(rng, 7)]):
                 fwd.add(c, _ID, -1, free=True)
-        if start is None:  # (a continued search tries it again: its clearance may be smaller)
+        if start is None:
             node = self._connect_zone(back, [0], rng)
             if node >= 0:
                 return self._zone_outcome(back, fwd, node, 0)
@@ -431,7 +392,6 @@ class Search:
                 return self._outcome(False, f"time limit reached: {s.time_limit:g} s without a connection", iterations, back, fwd)
             b = min(s.batch, s.max_iterations - iterations)
             iterations += b
-            self.iterations = iterations
             samples = self.sampling.sample(rng, b)
             goal = rng.random(b) < s.goal_bias
             through = np.zeros(b, dtype=bool)
@@ -474,7 +434,6 @@ class Search:
                         return self._joined(back, fwd, *found, iterations)
             rounds += 1
             grow_back = not two_trees or rounds % s.forward_every != 0
-            yield
 
     def _thread_zone(self, fwd: _Tree, points: np.ndarray, rng: np.random.Generator) -> list[int]:
         """Straight insertions from fresh entry-zone points through passage ``points`` (k, 3).
