@@ -939,10 +939,11 @@ def _segments(scene: Scene, target: np.ndarray, options: SmoothingOptions) -> in
 def smoother_for(scene: Scene, needle: Needle, target: Any = None, options: SmoothingOptions | None = None, *, seed: Plan | None = None) -> tuple[Smoother, float]:
     """The cached :class:`Smoother` for this anatomy, needle and options (built on a miss).
 
-    Returns the smoother and the build time paid by this call (s, 0 on a hit). A cached NLP whose
-    segment count is within −10 %…+25 % of the one ``target`` asks for is reused (``h`` is free, so
-    any count in that range discretises the path well); one that holds a warm start for ``seed``
-    (a plan it produced) wins.
+    Returns the smoother and the build time paid by this call (s, 0 on a hit). The segment count is
+    the one ``target`` asks for, whatever is cached, so a seed smooths to the same plan whatever the
+    process smoothed before; only a re-solve of a plan a cached smoother produced (its warm start,
+    ``seed``) goes back to that smoother, if its count is within −10 %…+25 % of the one asked for
+    (``h`` is free, so any count in that range discretises the path well).
     """
     if not isinstance(scene, Scene):
         raise ScenarioError(f"scene must be a needle_opt.Scene, got {type(scene).__name__}")
@@ -955,12 +956,9 @@ def smoother_for(scene: Scene, needle: Needle, target: Any = None, options: Smoo
     base = (scene.anatomy_digest, needle, options)
     candidates = [key[-1] for key in _CACHE if key[:-1] == base and math.ceil(0.9 * wanted) <= key[-1] <= math.ceil(1.25 * wanted)]
     warm = [c for c in candidates if seed is not None and _plan_key(seed) in _CACHE[base + (c,)]._states]
-    if warm:
-        n = warm[0]
-    elif candidates:
-        n = min(candidates, key=lambda c: (abs(c - wanted), c))
-    else:
-        n = wanted
+    # a cold solve always takes the count the target asks for: reusing a neighbouring count would
+    # make the plan depend on what the process happened to smooth before
+    n = warm[0] if warm else wanted
     key = base + (n,)
     smoother = _CACHE.get(key)
     built = 0.0

@@ -300,3 +300,31 @@ def test_bad_barrier_graph_and_pruning_options():
         SmoothingOptions(pruning_window=0.0)
     with pytest.raises(OptionsError, match="pruning_rounds"):
         SmoothingOptions(pruning_rounds=-1)
+
+
+def test_a_seed_smooths_to_the_same_plan_whatever_the_process_smoothed_before():
+    """A cold solve takes the segment count its own target asks for: smoothing another target first
+    (whose NLP, one segment longer, would have served) changes nothing, bit for bit."""
+    from needle_opt.smoothing import _segments, clear_cache
+
+    scene = dbs_scene()
+    options = SmoothingOptions()
+    seed = _dbs_seed(4).plan
+    direction = scene.target - scene.entry_center
+    direction /= np.linalg.norm(direction)
+    deeper = None
+    for step in np.arange(0.5, 8.0, 0.5):  # a target whose NLP has one more segment than this one's
+        candidate = scene.target + step * direction
+        if _segments(scene, candidate, options) == _segments(scene, scene.target, options) + 1:
+            deeper = scene.with_target(candidate)
+            break
+    assert deeper is not None
+    clear_cache()
+    alone = smooth(seed)
+    clear_cache()
+    other = smooth(RRTPlanner(deeper).plan(np.random.default_rng(4)).plan)
+    assert other.success and len(other.controls) != len(alone.controls)
+    after = smooth(seed)
+    assert alone.success and after.success and not after.warm
+    np.testing.assert_array_equal(after.controls, alone.controls)
+    assert after.triplets == alone.triplets
