@@ -21,9 +21,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from needle_opt.model import _jit
+from needle_opt.model._jit import minimum
 from needle_opt.model.kinematics import move_arrays
 from needle_opt.model.rotations import quat_to_matrix
-from needle_opt.world.shapes.primitives import frustum_sdf, group_by_kind
+from needle_opt.world.shapes.primitives import box_distance, frustum_distance, frustum_sdf, group_by_kind, sphere_distance
 
 __all__ = ["ArcChecker", "biarc_lengths", "biarcs", "frames_along"]
 
@@ -102,6 +104,108 @@ def _pack_other(cls, members):
 _PACKERS = {"sphere": _pack_spheres, "box": _pack_boxes, "cylinder": _pack_revolved, "truncated_cone": _pack_revolved}
 
 
+# The compiled exact distances of point-obstacle pairs (numba, when installed): per pair the same
+# floating-point operations as the packed numpy distances above, and per point the same reduction
+# (the first pair's distance, then numpy's minimum left to right, then the minimum with the
+# workspace depth), checked against the numpy path bit for bit before use (needle_opt.model._jit).
+# Obstacle codes: 0 sphere, 1 box, 2 cylinder or truncated cone.
+_CODES = {"sphere": 0, "box": 1, "cylinder": 2, "truncated_cone": 2}
+
+
+@_jit.njit
+def _pair_distance(x, y, z, o, code, centers, radii, halves, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
+    kind = code[o]
+    if kind == 0:
+        return sphere_distance(x - centers[o, 0], y - centers[o, 1], z - centers[o, 2], radii[o])
+    if kind == 1:
+        return box_distance(x, y, z, centers[o, 0], centers[o, 1], centers[o, 2], halves[o, 0], halves[o, 1], halves[o, 2])
+    return frustum_distance(x - starts[o, 0], y - starts[o, 1], z - starts[o, 2], axes[o, 0], axes[o, 1], axes[o, 2], heights[o], r0s[o], r1s[o])
+
+
+@_jit.njit
+def _pairs_kernel(points, pi, oi, code, centers, radii, halves, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
+    out = np.empty(pi.shape[0])
+    for k in range(pi.shape[0]):
+        n = pi[k]
+        out[k] = _pair_distance(points[n, 0], points[n, 1], points[n, 2], oi[k], code, centers, radii, halves, starts, axes, heights, r0s, r1s)
+    return out
+
+
+@_jit.njit
+def _values_kernel(points, arc, count, first, members, depth, need, code, centers, radii, halves, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
+    out = depth.copy()
+    for n in range(points.shape[0]):
+        a = arc[n]
+        if count[a] == 0:
+            continue
+        x, y, z = points[n, 0], points[n, 1], points[n, 2]
+        b = first[a]
+        low = _pair_distance(x, y, z, members[b], code, centers, radii, halves, starts, axes, heights, r0s, r1s) - need
+        for k in range(b + 1, b + count[a]):
+            low = minimum(low, _pair_distance(x, y, z, members[k], code, centers, radii, halves, starts, axes, heights, r0s, r1s) - need)
+        out[n] = minimum(out[n], low)
+    return out
+
+
+def _packed(obstacles) -> tuple | None:
+    """The compiled distances' obstacle arrays (codes, then the parameters of every kind, indexed
+    by obstacle), or None when a kind has no compiled distance."""
+    codes = [_CODES.get(o.kind, -1) for o in obstacles]
+    if -1 in codes:
+        return None
+    n = len(obstacles)
+    centers, radii, halves = np.zeros((n, 3)), np.zeros(n), np.zeros((n, 3))
+    starts, axes, heights, r0s, r1s = np.zeros((n, 3)), np.zeros((n, 3)), np.ones(n), np.zeros(n), np.zeros(n)
+    for i, (o, c) in enumerate(zip(obstacles, codes)):
+        if c == 0:
+            centers[i], radii[i] = o.center, o.radius
+        elif c == 1:
+            centers[i], halves[i] = o.center, 0.5 * o.size
+        else:
+            starts[i], axes[i], heights[i], r0s[i], r1s[i] = o.start, o.axis, o.height, o.start_radius, o.end_radius
+    return (np.array(codes, dtype=np.int64), centers, radii, halves, starts, axes, heights, r0s, r1s)
+
+
+def _checker_cases(rng):
+    """Checkers on random spheres, boxes, cylinders and cones with points near and inside them, and
+    random arcs' near-obstacle lists (some arcs with none)."""
+    from needle_opt.world.shapes.primitives import Box, Cylinder, Sphere, TruncatedCone
+
+    cases = []
+    for count, points in ((1, 1), (3, 5), (6, 40), (12, 200)):
+        shapes = []
+        for _ in range(count):
+            c, r = rng.normal(size=3) * 10.0, rng.uniform(0.3, 4.0)
+            kind = rng.integers(4)
+            if kind == 0:
+                shapes.append(Sphere(c, r))
+            elif kind == 1:
+                shapes.append(Box(c - rng.uniform(0.2, 3.0, 3), c + rng.uniform(0.2, 3.0, 3)))
+            else:
+                axis = rng.normal(size=3)
+                end = c + rng.uniform(1.0, 8.0) * axis / np.linalg.norm(axis)
+                shapes.append(Cylinder(c, end, r) if kind == 2 else TruncatedCone(c, end, r, rng.uniform(0.1, 4.0)))
+        checker = ArcChecker(Box(np.full(3, -30.0), np.full(3, 30.0)), shapes, rng.uniform(0.0, 1.5))
+        centres = bounding_spheres(shapes)[0]
+        p = centres[rng.integers(0, count, points)] + rng.normal(size=(points, 3)) * rng.choice([0.0, 1.0, 6.0], (points, 1))
+        arcs = max(1, points // 4)
+        arc = rng.integers(0, arcs, points)
+        per = rng.integers(0, count + 1, arcs)
+        per[0] = 0
+        members = np.concatenate([np.sort(rng.choice(count, k, replace=False)) for k in per]).astype(int)
+        pi, oi = rng.integers(0, points, 3 * points), rng.integers(0, count, 3 * points)
+        cases.append((checker, p, arc, (per, members), pi, oi))
+    return cases
+
+
+def _compiled_values(checker, points, arc, near, pi, oi):
+    return checker._values(points, arc, near, compiled=True), checker._pair_sdf(points, pi, oi, compiled=True)
+
+
+def _numpy_values(checker, points, arc, near, pi, oi):
+    return checker._values(points, arc, near, compiled=False), checker._pair_sdf(points, pi, oi, compiled=False)
+
+
 def bounding_spheres(obstacles) -> tuple[np.ndarray, np.ndarray]:
     """Centres (n, 3) and radii (n,) of spheres that contain each obstacle, mm.
 
@@ -160,7 +264,12 @@ class ArcChecker:
             packer = _PACKERS.get(cls.kind)
             self._sdfs.append(_pack_other(cls, members) if packer is None else packer(members))
             self._kind[idx], self._local[idx] = g, np.arange(idx.size)
+        self._packed = _packed(self.obstacles)  # the compiled distances' arrays (None: numpy only)
         self.evaluations = 0  # points evaluated (diagnostics)
+
+    def _compiled(self) -> bool:
+        """Whether the compiled pair distances are used (every kind has one, and they agree)."""
+        return self._packed is not None and _jit.agrees("ArcChecker distances", _compiled_values, _numpy_values, _checker_cases)
 
     # ------------------------------------------------------------------------------------------
     def _near(self, points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -181,8 +290,11 @@ class ArcChecker:
             return np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0)
         return tuple(np.concatenate(p) for p in zip(*parts))
 
-    def _pair_sdf(self, points: np.ndarray, pi: np.ndarray, oi: np.ndarray) -> np.ndarray:
-        """Exact signed distance of point ``pi[k]`` to obstacle ``oi[k]``, mm (one call per kind)."""
+    def _pair_sdf(self, points: np.ndarray, pi: np.ndarray, oi: np.ndarray, compiled: bool | None = None) -> np.ndarray:
+        """Exact signed distance of point ``pi[k]`` to obstacle ``oi[k]``, mm (one call per kind, or
+        one compiled loop; ``compiled`` None: whenever the compiled distances are used)."""
+        if self._compiled() if compiled is None else compiled:
+            return _pairs_kernel(points, pi, oi, *self._packed)
         d = np.empty(pi.size)
         kinds = self._kind[oi]
         for g in np.unique(kinds):
@@ -190,13 +302,16 @@ class ArcChecker:
             d[sel] = self._sdfs[g](points[pi[sel]], self._local[oi[sel]])
         return d
 
-    def _values(self, points: np.ndarray, arc: np.ndarray, near: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    def _values(self, points: np.ndarray, arc: np.ndarray, near: tuple[np.ndarray, np.ndarray], compiled: bool | None = None) -> np.ndarray:
         """Lower bound of clearance − need (and of the workspace depth) at points (N, 3) of arcs
         ``arc`` (N,), mm, from the obstacles near each point's arc (``near`` from :meth:`_arc_near`);
-        the obstacles not evaluated are bounded by the caller's floor."""
+        the obstacles not evaluated are bounded by the caller's floor. ``compiled``: as in
+        :meth:`_pair_sdf`."""
         self.evaluations += points.shape[0]
         f = -self.workspace._sdf(points)
         count, members = near
+        if members.size and (self._compiled() if compiled is None else compiled):
+            return _values_kernel(points, arc, count, np.cumsum(count) - count, members, f, self.need, *self._packed)
         if members.size:
             first = np.cumsum(count) - count
             reps = count[arc]
@@ -204,7 +319,7 @@ class ArcChecker:
             if pk.size:
                 offset = np.arange(pk.size) - np.repeat(np.cumsum(reps) - reps, reps)
                 oj = members[first[arc[pk]] + offset]
-                d = self._pair_sdf(points, pk, oj) - self.need
+                d = self._pair_sdf(points, pk, oj, compiled=False) - self.need
                 has = np.flatnonzero(reps)
                 # pairs are grouped by point: one reduction per group
                 f[has] = np.minimum(f[has], np.minimum.reduceat(d, np.cumsum(reps)[has] - reps[has]))

@@ -213,20 +213,26 @@ def _box_numpy(p: np.ndarray, center: np.ndarray, half: np.ndarray) -> np.ndarra
     return outside + np.minimum(np.max(q, axis=-1), 0.0)
 
 
+def _box_one(x, y, z, cx, cy, cz, hx, hy, hz):  # pragma: no cover - compiled
+    """:func:`_box_numpy` of one point and one box (centre, half sizes), on floats."""
+    q0, q1, q2 = abs(x - cx) - hx, abs(y - cy) - hy, abs(z - cz) - hz
+    o0, o1, o2 = (q0 if q0 >= 0.0 or q0 != q0 else 0.0), (q1 if q1 >= 0.0 or q1 != q1 else 0.0), (q2 if q2 >= 0.0 or q2 != q2 else 0.0)
+    if q0 != q0 or q1 != q1 or q2 != q2:
+        largest = math.nan
+    else:
+        largest = max(q0, q1, q2)
+    inside = largest if (largest <= 0.0 or largest != largest) else 0.0
+    return math.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + inside
+
+
 def _box_loop(p, center, half):  # pragma: no cover - compiled
     out = np.empty(p.shape[0])
     for n in range(p.shape[0]):
-        q0, q1, q2 = abs(p[n, 0] - center[0]) - half[0], abs(p[n, 1] - center[1]) - half[1], abs(p[n, 2] - center[2]) - half[2]
-        o0, o1, o2 = (q0 if q0 >= 0.0 or q0 != q0 else 0.0), (q1 if q1 >= 0.0 or q1 != q1 else 0.0), (q2 if q2 >= 0.0 or q2 != q2 else 0.0)
-        if q0 != q0 or q1 != q1 or q2 != q2:
-            largest = math.nan
-        else:
-            largest = max(q0, q1, q2)
-        inside = largest if (largest <= 0.0 or largest != largest) else 0.0
-        out[n] = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + inside
+        out[n] = box_distance(p[n, 0], p[n, 1], p[n, 2], center[0], center[1], center[2], half[0], half[1], half[2])
     return out
 
 
+box_distance = _jit.njit(_box_one)
 _box_kernel = _jit.njit(_box_loop)
 
 
@@ -423,22 +429,26 @@ def _segment_distance_kernel(px, py, ax, ay, bx, by):  # pragma: no cover - comp
 
 
 @_jit.njit
+def frustum_distance(ex, ey, ez, ux, uy, uz, h, r0, r1):  # pragma: no cover - compiled
+    """:func:`frustum_sdf` of one point, given relative to the shape's start (``ex, ey, ez``), on floats."""
+    t = ex * ux + ey * uy + ez * uz
+    wx, wy, wz = ex - t * ux, ey - t * uy, ez - t * uz
+    rho = math.sqrt(wx * wx + wy * wy + wz * wz)
+    d_bottom = _segment_distance_kernel(rho, t, 0.0, 0.0, r0, 0.0)
+    d_side = _segment_distance_kernel(rho, t, r0, 0.0, r1, h)
+    d_top = _segment_distance_kernel(rho, t, r1, h, 0.0, h)
+    unsigned = minimum(minimum(d_bottom, d_side), d_top)
+    inside = t >= 0.0 and t <= h and rho <= r0 + (r1 - r0) * t / h
+    return -unsigned if inside else unsigned
+
+
+@_jit.njit
 def _frustum_kernel(p, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
     out = np.empty((p.shape[0], starts.shape[0]))
     for n in range(p.shape[0]):
         for m in range(starts.shape[0]):
-            ex, ey, ez = p[n, 0] - starts[m, 0], p[n, 1] - starts[m, 1], p[n, 2] - starts[m, 2]
-            ux, uy, uz = axes[m, 0], axes[m, 1], axes[m, 2]
-            t = ex * ux + ey * uy + ez * uz
-            wx, wy, wz = ex - t * ux, ey - t * uy, ez - t * uz
-            rho = math.sqrt(wx * wx + wy * wy + wz * wz)
-            h, r0, r1 = heights[m], r0s[m], r1s[m]
-            d_bottom = _segment_distance_kernel(rho, t, 0.0, 0.0, r0, 0.0)
-            d_side = _segment_distance_kernel(rho, t, r0, 0.0, r1, h)
-            d_top = _segment_distance_kernel(rho, t, r1, h, 0.0, h)
-            unsigned = minimum(minimum(d_bottom, d_side), d_top)
-            inside = t >= 0.0 and t <= h and rho <= r0 + (r1 - r0) * t / h
-            out[n, m] = -unsigned if inside else unsigned
+            out[n, m] = frustum_distance(p[n, 0] - starts[m, 0], p[n, 1] - starts[m, 1], p[n, 2] - starts[m, 2],
+                                         axes[m, 0], axes[m, 1], axes[m, 2], heights[m], r0s[m], r1s[m])
     return out
 
 
@@ -465,12 +475,17 @@ def _frustum_cases(rng):
 
 
 @_jit.njit
+def sphere_distance(dx, dy, dz, r):  # pragma: no cover - compiled
+    """Signed distance to a sphere of radius ``r`` of a point at ``dx, dy, dz`` from its centre."""
+    return math.sqrt(dx * dx + dy * dy + dz * dz) - r
+
+
+@_jit.njit
 def _sphere_kernel(p, centers, radii):  # pragma: no cover - compiled
     out = np.empty((p.shape[0], centers.shape[0]))
     for n in range(p.shape[0]):
         for m in range(centers.shape[0]):
-            dx, dy, dz = p[n, 0] - centers[m, 0], p[n, 1] - centers[m, 1], p[n, 2] - centers[m, 2]
-            out[n, m] = math.sqrt(dx * dx + dy * dy + dz * dz) - radii[m]
+            out[n, m] = sphere_distance(p[n, 0] - centers[m, 0], p[n, 1] - centers[m, 1], p[n, 2] - centers[m, 2], radii[m])
     return out
 
 
