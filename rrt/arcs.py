@@ -18,6 +18,8 @@ the connection step between the planner's backward tree (from the target) and it
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -132,18 +134,34 @@ def _pairs_kernel(points, pi, oi, code, centers, radii, halves, starts, axes, he
 
 
 @_jit.njit
-def _values_kernel(points, arc, count, first, members, depth, need, code, centers, radii, halves, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
-    out = depth.copy()
+def _values_kernel(points, arc, count, first, members, depth, floor, need, reach, spheres, sphere_radii,
+                   code, centers, radii, halves, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
+    """``minimum(_values(...), floor[arc])``: per point, the minimum of the workspace depth, the
+    arc's floor and the exact distances − need of the arc's near obstacles. An obstacle whose
+    bounding-sphere gap − need exceeds the running minimum by more than ``reach`` (mm, far above
+    rounding) cannot lower it (the gap is a lower bound of the distance) and is not evaluated; the
+    nearest one by its gap is evaluated first."""
+    out = np.empty(points.shape[0])
     for n in range(points.shape[0]):
         a = arc[n]
-        if count[a] == 0:
-            continue
+        low = minimum(depth[n], floor[a])
+        b, c = first[a], count[a]
         x, y, z = points[n, 0], points[n, 1], points[n, 2]
-        b = first[a]
-        low = _pair_distance(x, y, z, members[b], code, centers, radii, halves, starts, axes, heights, r0s, r1s) - need
-        for k in range(b + 1, b + count[a]):
-            low = minimum(low, _pair_distance(x, y, z, members[k], code, centers, radii, halves, starts, axes, heights, r0s, r1s) - need)
-        out[n] = minimum(out[n], low)
+        if c > 0:
+            gaps = np.empty(c)
+            best = 0
+            for k in range(c):
+                o = members[b + k]
+                dx, dy, dz = x - spheres[o, 0], y - spheres[o, 1], z - spheres[o, 2]
+                gaps[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - sphere_radii[o] - need
+                if gaps[k] < gaps[best]:
+                    best = k
+            if gaps[best] <= low + reach:
+                low = minimum(low, _pair_distance(x, y, z, members[b + best], code, centers, radii, halves, starts, axes, heights, r0s, r1s) - need)
+            for k in range(c):
+                if k != best and gaps[k] <= low + reach:
+                    low = minimum(low, _pair_distance(x, y, z, members[b + k], code, centers, radii, halves, starts, axes, heights, r0s, r1s) - need)
+        out[n] = low
     return out
 
 
@@ -194,16 +212,17 @@ def _checker_cases(rng):
         per[0] = 0
         members = np.concatenate([np.sort(rng.choice(count, k, replace=False)) for k in per]).astype(int)
         pi, oi = rng.integers(0, points, 3 * points), rng.integers(0, count, 3 * points)
-        cases.append((checker, p, arc, (per, members), pi, oi))
+        floor = rng.choice([PAD, 0.1, 2.0, np.inf], arcs)
+        cases.append((checker, p, arc, (per, members), floor, pi, oi))
     return cases
 
 
-def _compiled_values(checker, points, arc, near, pi, oi):
-    return checker._values(points, arc, near, compiled=True), checker._pair_sdf(points, pi, oi, compiled=True)
+def _compiled_values(checker, points, arc, near, floor, pi, oi):
+    return checker._floored(points, arc, near, floor, compiled=True), checker._pair_sdf(points, pi, oi, compiled=True)
 
 
-def _numpy_values(checker, points, arc, near, pi, oi):
-    return checker._values(points, arc, near, compiled=False), checker._pair_sdf(points, pi, oi, compiled=False)
+def _numpy_values(checker, points, arc, near, floor, pi, oi):
+    return checker._floored(points, arc, near, floor, compiled=False), checker._pair_sdf(points, pi, oi, compiled=False)
 
 
 def bounding_spheres(obstacles) -> tuple[np.ndarray, np.ndarray]:
@@ -302,16 +321,13 @@ class ArcChecker:
             d[sel] = self._sdfs[g](points[pi[sel]], self._local[oi[sel]])
         return d
 
-    def _values(self, points: np.ndarray, arc: np.ndarray, near: tuple[np.ndarray, np.ndarray], compiled: bool | None = None) -> np.ndarray:
+    def _values(self, points: np.ndarray, arc: np.ndarray, near: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """Lower bound of clearance − need (and of the workspace depth) at points (N, 3) of arcs
         ``arc`` (N,), mm, from the obstacles near each point's arc (``near`` from :meth:`_arc_near`);
-        the obstacles not evaluated are bounded by the caller's floor. ``compiled``: as in
-        :meth:`_pair_sdf`."""
+        the obstacles not evaluated are bounded by the caller's floor."""
         self.evaluations += points.shape[0]
         f = -self.workspace._sdf(points)
         count, members = near
-        if members.size and (self._compiled() if compiled is None else compiled):
-            return _values_kernel(points, arc, count, np.cumsum(count) - count, members, f, self.need, *self._packed)
         if members.size:
             first = np.cumsum(count) - count
             reps = count[arc]
@@ -324,6 +340,19 @@ class ArcChecker:
                 # pairs are grouped by point: one reduction per group
                 f[has] = np.minimum(f[has], np.minimum.reduceat(d, np.cumsum(reps)[has] - reps[has]))
         return f
+
+    def _floored(self, points: np.ndarray, arc: np.ndarray, near: tuple[np.ndarray, np.ndarray], floor: np.ndarray,
+                 compiled: bool | None = None) -> np.ndarray:
+        """:meth:`_values` bounded above by ``floor[arc]`` (the caller's bound of the obstacles not
+        evaluated, per arc), mm; ``compiled``: as in :meth:`_pair_sdf` (the compiled loop skips
+        the near obstacles whose bounding-sphere gap shows they cannot lower the result)."""
+        count, members = near
+        if members.size and (self._compiled() if compiled is None else compiled):
+            self.evaluations += points.shape[0]
+            depth = -self.workspace._sdf(points)
+            return _values_kernel(points, arc, count, np.cumsum(count) - count, members, depth, floor, self.need, 1e-6,
+                                  self._centers, self._radii, *self._packed)
+        return np.minimum(self._values(points, arc, near), floor[arc])
 
     def _arc_near(self, mid: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Obstacles whose bounding sphere comes within need + PAD of an arc's points (every point of
@@ -416,7 +445,7 @@ class ArcChecker:
         # the obstacles not evaluated are at least PAD clear of the arc: a certified lower bound that
         # never decides an interval (PAD + PAD >= any interval width STEP)
         floor = np.full(m, PAD if self._radii.size else np.inf)
-        f = np.minimum(self._values(points, arc, near), floor[arc])
+        f = self._floored(points, arc, near, floor)
         # intervals [k, k + 1] of each arc
         last = np.zeros(arc.size, dtype=bool)
         last[first + n] = True
@@ -443,7 +472,7 @@ class ArcChecker:
             sj = a[:, None] + width[:, None] * t[None]  # (u, SPLIT + 1)
             jj = np.repeat(j, SPLIT + 1)
             pts = _arc_points(frames[jj], position[jj], theta[jj], sj.ravel(), curvature[jj])
-            f = np.minimum(self._values(pts, jj, near), floor[jj]).reshape(-1, SPLIT + 1)
+            f = self._floored(pts, jj, near, floor).reshape(-1, SPLIT + 1)
             fa, fb = f[:, :-1], f[:, 1:]
             sub = (width / SPLIT)[:, None]
             bad = (fa < 0.0) | (fb < 0.0)

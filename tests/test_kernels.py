@@ -195,3 +195,67 @@ def test_compiled_box_distances_and_judge_candidates_are_numpys_bit_for_bit():
     for seed in range(30):
         for args in judge._candidates_cases(np.random.default_rng(200 + seed)):
             assert _jit._same(judge._candidates_compiled(*args), judge._candidates(*args))
+
+
+def _crowded_checker(rng, need=0.8):
+    """An arc checker on a planted 500-obstacle field (cylinders, cones, spheres) with 30 boxes
+    added among them, and random arcs through it."""
+    from needle_opt.world.planted import crowded_scene
+    from needle_opt.world.shapes.primitives import Box
+    from rrt.arcs import ArcChecker
+
+    scene = crowded_scene(rng, 500).scene
+    lo, hi = scene.workspace.lower, scene.workspace.upper
+    corners = rng.uniform(lo + 5.0, hi - 5.0, (30, 3))
+    boxes = [Box(c, c + rng.uniform(0.5, 4.0, 3)) for c in corners]
+    checker = ArcChecker(scene.workspace, (*scene.obstacles, *boxes), need)
+    m = 400
+    q = rng.normal(size=(m, 4))
+    arcs = (rng.uniform(lo, hi, (m, 3)), q / np.linalg.norm(q, axis=1, keepdims=True), rng.uniform(-math.pi, math.pi, m),
+            rng.choice([0.3, 2.0, 4.9, 12.0, 40.0], m), rng.uniform(0.0, 0.04, m))
+    return checker, arcs
+
+
+@needs_numba
+def test_compiled_arc_checks_are_numpys_bit_for_bit(monkeypatch):
+    from rrt import arcs as arcs_module
+
+    checker, arcs = _crowded_checker(np.random.default_rng(21))
+    assert checker._packed is not None and checker._compiled()
+    compiled = checker.free_lengths(*arcs)
+    length = arcs[3]
+    partial = (compiled > 0.0) & (compiled < length)
+    assert partial.sum() > 20 and (compiled == length).sum() > 20  # the refinement and the early stop both ran
+    points = checker.workspace.sample(np.random.default_rng(3), 300)
+    floor_compiled = checker.clearance_floor(points)
+    monkeypatch.setitem(_jit._verdicts, "ArcChecker distances", False)
+    assert not checker._compiled()
+    assert np.array_equal(checker.free_lengths(*arcs), compiled)
+    assert np.array_equal(checker.clearance_floor(points), floor_compiled)
+    assert arcs_module.ArcChecker is type(checker)
+
+
+def test_compiled_free_prefixes_keep_the_clearance_and_stop_near_a_contact():
+    """Independent of both paths (each shape's own distance at dense samples): along every certified
+    free prefix every obstacle keeps the need and the workspace holds the arc; where an arc is cut
+    short, the clearance − need falls below the refinement's last interval width (0.5 / 64 mm) within
+    one sample step (0.5 mm) after the prefix."""
+    from needle_opt.model.kinematics import move_arrays
+
+    checker, (position, quaternion, theta, length, curvature) = _crowded_checker(np.random.default_rng(22))
+    free = checker.free_lengths(position, quaternion, theta, length, curvature)
+
+    def margin(j, a, b, step):
+        s = np.linspace(a, b, max(2, int((b - a) / step) + 1))
+        k = s.size
+        p, _ = move_arrays(np.repeat(position[j][None], k, 0), np.repeat(quaternion[j][None], k, 0), np.full(k, theta[j]), s, np.full(k, curvature[j]))
+        near = np.flatnonzero(np.linalg.norm(checker._centers - p[k // 2], axis=1) - checker._radii < (b - a) + checker.need + 1.0)
+        obstacle = np.min([checker.obstacles[i]._sdf(p) for i in near], axis=0) if near.size else np.full(k, np.inf)
+        return np.minimum(obstacle - checker.need, -checker.workspace._sdf(p))
+
+    for j in np.flatnonzero(free > 0.0)[:120]:
+        assert margin(j, 0.0, free[j], 0.02).min() >= -1e-9, j
+    cut = np.flatnonzero(free < length)
+    assert cut.size > 50
+    for j in cut[:80]:
+        assert margin(j, free[j], min(free[j] + 0.5, length[j]), 0.0005).min() < 0.5 / 64 + 0.001, j
