@@ -59,6 +59,53 @@ def _arc_points(frames: np.ndarray, position: np.ndarray, theta: np.ndarray, s: 
     return position + forward[:, None] * frames[:, :, 0] + sideways[:, None] * bend
 
 
+def _points_numpy(frames, position, theta, curvature, arc, s):
+    return _arc_points(frames[arc], position[arc], theta[arc], s, curvature[arc])
+
+
+@_jit.njit
+def _sinc(x):  # pragma: no cover - compiled
+    """numpy.sinc of one float."""
+    y = math.pi * (1.0e-20 if x == 0.0 else x)
+    return math.sin(y) / y
+
+
+@_jit.njit
+def _points_loop(frames, position, theta, curvature, arc, s):  # pragma: no cover - compiled
+    """:func:`_arc_points` of arcs ``arc`` (N,) at arc lengths ``s`` (N,), the same operations per point."""
+    out = np.empty((s.shape[0], 3))
+    for n in range(s.shape[0]):
+        a, sn = arc[n], s[n]
+        phi = curvature[a] * sn
+        forward = sn * _sinc(phi / math.pi)
+        sideways = sn * math.sin(0.5 * phi) * _sinc(0.5 * phi / math.pi)
+        c, si = math.cos(theta[a]), math.sin(theta[a])
+        for i in range(3):
+            bend = c * frames[a, i, 1] + si * frames[a, i, 2]
+            out[n, i] = position[a, i] + forward * frames[a, i, 0] + sideways * bend
+    return out
+
+
+def _points_cases(rng):
+    """Rotations, rolls, curvatures (0 and straight arcs too) and arc lengths (0 included)."""
+    cases = []
+    for arcs, points in ((1, 1), (3, 12), (20, 300)):
+        q = rng.normal(size=(arcs, 4))
+        frames = quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
+        curvature = np.where(rng.uniform(size=arcs) < 0.2, 0.0, rng.uniform(0.0, 0.05, arcs))
+        s = rng.uniform(0.0, 40.0, points)
+        s[0] = 0.0
+        cases.append((frames, rng.normal(size=(arcs, 3)) * 30.0, rng.uniform(-4.0, 4.0, arcs), curvature, rng.integers(0, arcs, points), s))
+    return cases
+
+
+def _points(frames, position, theta, curvature, arc, s):
+    """:func:`_arc_points` at ``s`` (N,) along arcs ``arc`` (N,) of the per-arc arrays (compiled when it agrees)."""
+    if _jit.agrees("arc points", _points_loop, _points_numpy, _points_cases):
+        return _points_loop(frames, position, theta, curvature, arc, s)
+    return _points_numpy(frames, position, theta, curvature, arc, s)
+
+
 # Packed distance functions take points p (..., 3) and obstacle indices i broadcastable to p's
 # leading shape: ``sdf(p[:, None, :], idx[None, :])`` is the (N, k) table, ``sdf(p, idx)`` pairs.
 
@@ -438,9 +485,9 @@ class ArcChecker:
         k = np.arange(arc.size) - first[arc]
         s = k * h[arc]
         frames = quat_to_matrix(quaternion)
-        points = _arc_points(frames[arc], position[arc], theta[arc], s, curvature[arc])
+        points = _points(frames, position, theta, curvature, arc, s)
         # every point of arc j lies within length_j / 2 of its middle point (1-Lipschitz in s)
-        mid = _arc_points(frames, position, theta, 0.5 * length, curvature)
+        mid = _points(frames, position, theta, curvature, np.arange(m), 0.5 * length)
         near = self._arc_near(mid, 0.5 * length)
         # the obstacles not evaluated are at least PAD clear of the arc: a certified lower bound that
         # never decides an interval (PAD + PAD >= any interval width STEP)
@@ -471,7 +518,7 @@ class ArcChecker:
             t = np.linspace(0.0, 1.0, SPLIT + 1)
             sj = a[:, None] + width[:, None] * t[None]  # (u, SPLIT + 1)
             jj = np.repeat(j, SPLIT + 1)
-            pts = _arc_points(frames[jj], position[jj], theta[jj], sj.ravel(), curvature[jj])
+            pts = _points(frames, position, theta, curvature, jj, sj.ravel())
             f = self._floored(pts, jj, near, floor).reshape(-1, SPLIT + 1)
             fa, fb = f[:, :-1], f[:, 1:]
             sub = (width / SPLIT)[:, None]

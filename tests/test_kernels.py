@@ -228,11 +228,16 @@ def test_compiled_arc_checks_are_numpys_bit_for_bit(monkeypatch):
     assert partial.sum() > 20 and (compiled == length).sum() > 20  # the refinement and the early stop both ran
     points = checker.workspace.sample(np.random.default_rng(3), 300)
     floor_compiled = checker.clearance_floor(points)
-    monkeypatch.setitem(_jit._verdicts, "ArcChecker distances", False)
+    for name in ("ArcChecker distances", "arc points"):
+        assert _jit._verdicts[name]
+        monkeypatch.setitem(_jit._verdicts, name, False)
+        assert np.array_equal(checker.free_lengths(*arcs), compiled), name
+        assert np.array_equal(checker.clearance_floor(points), floor_compiled), name
     assert not checker._compiled()
-    assert np.array_equal(checker.free_lengths(*arcs), compiled)
-    assert np.array_equal(checker.clearance_floor(points), floor_compiled)
-    assert arcs_module.ArcChecker is type(checker)
+    frames, arc = arcs_module.quat_to_matrix(arcs[1]), np.repeat(np.arange(400), 7)
+    s = np.tile(np.linspace(0.0, 1.0, 7), 400) * arcs[3][arc]
+    expected = arcs_module._arc_points(frames[arc], arcs[0][arc], arcs[2][arc], s, arcs[4][arc])
+    assert np.array_equal(arcs_module._points_loop(frames, arcs[0], arcs[2], arcs[4], arc, s), expected)
 
 
 def test_compiled_free_prefixes_keep_the_clearance_and_stop_near_a_contact():
