@@ -8,8 +8,11 @@ workspace. It needs no python-fcl: the clearance ``f(s)`` along an arc is 1-Lips
 this bound cannot clear are subdivided (twice, 8× each) and refused if still uncertain, so a
 verdict of "free" is a proof, and "not free" is at worst 0.008 mm pessimistic. Obstacles far from an
 arc (bounding-sphere gap above the need plus a pad) are dropped with their gap as a certified lower
-bound; the rest are evaluated with one vectorised call per obstacle kind
-(:func:`needle_opt.world.shapes.primitives.distances_by_kind`), for all points of all arcs at once.
+bound; the rest are evaluated with one vectorised call per obstacle kind, for all points of all
+arcs at once — or, for spheres, boxes, cylinders and truncated cones when numba is installed, in one
+compiled loop that does the same floating-point operations per point and obstacle and skips the
+obstacles whose bounding-sphere gap shows they cannot lower a point's value (checked bit for bit
+against the numpy path before use, see :mod:`needle_opt.model._jit`; the verdicts are the same).
 
 :func:`biarcs` joins two poses (position + forward tangent) by two tangent-continuous circular arcs,
 the connection step between the planner's backward tree (from the target) and its forward tree
