@@ -8,8 +8,11 @@ workspace. It needs no python-fcl: the clearance ``f(s)`` along an arc is 1-Lips
 this bound cannot clear are subdivided (twice, 8× each) and refused if still uncertain, so a
 verdict of "free" is a proof, and "not free" is at worst 0.008 mm pessimistic. Obstacles far from an
 arc (bounding-sphere gap above the need plus a pad) are dropped with their gap as a certified lower
-bound; the rest are evaluated with one vectorised call per obstacle kind
-(:func:`needle_opt.world.shapes.primitives.distances_by_kind`), for all points of all arcs at once.
+bound; the rest are evaluated with one vectorised call per obstacle kind, for all points of all
+arcs at once — or, for spheres, boxes, cylinders and truncated cones when numba is installed, in one
+compiled loop that does the same floating-point operations per point and obstacle and skips the
+obstacles whose bounding-sphere gap shows they cannot lower a point's value (checked bit for bit
+against the numpy path before use, see :mod:`needle_opt.model._jit`; the verdicts are the same).
 
 :func:`biarcs` joins two poses (position + forward tangent) by two tangent-continuous circular arcs,
 the connection step between the planner's backward tree (from the target) and its forward tree
@@ -18,12 +21,16 @@ the connection step between the planner's backward tree (from the target) and it
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial import cKDTree
 
+from needle_opt.model import _jit
+from needle_opt.model._jit import minimum
 from needle_opt.model.kinematics import move_arrays
 from needle_opt.model.rotations import quat_to_matrix
-from needle_opt.world.shapes.primitives import frustum_sdf, group_by_kind
+from needle_opt.world.shapes.primitives import box_distance, frustum_distance, frustum_sdf, group_by_kind, sphere_distance
 
 __all__ = ["ArcChecker", "biarc_lengths", "biarcs", "frames_along"]
 
@@ -53,6 +60,53 @@ def _arc_points(frames: np.ndarray, position: np.ndarray, theta: np.ndarray, s: 
     sideways = s * np.sin(0.5 * phi) * np.sinc(0.5 * phi / np.pi)
     bend = np.cos(theta)[:, None] * frames[:, :, 1] + np.sin(theta)[:, None] * frames[:, :, 2]
     return position + forward[:, None] * frames[:, :, 0] + sideways[:, None] * bend
+
+
+def _points_numpy(frames, position, theta, curvature, arc, s):
+    return _arc_points(frames[arc], position[arc], theta[arc], s, curvature[arc])
+
+
+@_jit.njit
+def _sinc(x):  # pragma: no cover - compiled
+    """numpy.sinc of one float."""
+    y = math.pi * (1.0e-20 if x == 0.0 else x)
+    return math.sin(y) / y
+
+
+@_jit.njit
+def _points_loop(frames, position, theta, curvature, arc, s):  # pragma: no cover - compiled
+    """:func:`_arc_points` of arcs ``arc`` (N,) at arc lengths ``s`` (N,), the same operations per point."""
+    out = np.empty((s.shape[0], 3))
+    for n in range(s.shape[0]):
+        a, sn = arc[n], s[n]
+        phi = curvature[a] * sn
+        forward = sn * _sinc(phi / math.pi)
+        sideways = sn * math.sin(0.5 * phi) * _sinc(0.5 * phi / math.pi)
+        c, si = math.cos(theta[a]), math.sin(theta[a])
+        for i in range(3):
+            bend = c * frames[a, i, 1] + si * frames[a, i, 2]
+            out[n, i] = position[a, i] + forward * frames[a, i, 0] + sideways * bend
+    return out
+
+
+def _points_cases(rng):
+    """Rotations, rolls, curvatures (0 and straight arcs too) and arc lengths (0 included)."""
+    cases = []
+    for arcs, points in ((1, 1), (3, 12), (20, 300)):
+        q = rng.normal(size=(arcs, 4))
+        frames = quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
+        curvature = np.where(rng.uniform(size=arcs) < 0.2, 0.0, rng.uniform(0.0, 0.05, arcs))
+        s = rng.uniform(0.0, 40.0, points)
+        s[0] = 0.0
+        cases.append((frames, rng.normal(size=(arcs, 3)) * 30.0, rng.uniform(-4.0, 4.0, arcs), curvature, rng.integers(0, arcs, points), s))
+    return cases
+
+
+def _points(frames, position, theta, curvature, arc, s):
+    """:func:`_arc_points` at ``s`` (N,) along arcs ``arc`` (N,) of the per-arc arrays (compiled when it agrees)."""
+    if _jit.agrees("arc points", _points_loop, _points_numpy, _points_cases):
+        return _points_loop(frames, position, theta, curvature, arc, s)
+    return _points_numpy(frames, position, theta, curvature, arc, s)
 
 
 # Packed distance functions take points p (..., 3) and obstacle indices i broadcastable to p's
@@ -100,6 +154,125 @@ def _pack_other(cls, members):
 #: of obstacles millions of times; ``Shape.batch_sdf`` rebuilds its arrays from the shape list on
 #: every call). Other kinds go through ``batch_sdf`` on the subset.
 _PACKERS = {"sphere": _pack_spheres, "box": _pack_boxes, "cylinder": _pack_revolved, "truncated_cone": _pack_revolved}
+
+
+# The compiled exact distances of point-obstacle pairs (numba, when installed): per pair the same
+# floating-point operations as the packed numpy distances above, and per point the same reduction
+# (the first pair's distance, then numpy's minimum left to right, then the minimum with the
+# workspace depth), checked against the numpy path bit for bit before use (needle_opt.model._jit).
+# Obstacle codes: 0 sphere, 1 box, 2 cylinder or truncated cone.
+_CODES = {"sphere": 0, "box": 1, "cylinder": 2, "truncated_cone": 2}
+
+
+@_jit.njit
+def _pair_distance(x, y, z, o, code, centers, radii, halves, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
+    kind = code[o]
+    if kind == 0:
+        return sphere_distance(x - centers[o, 0], y - centers[o, 1], z - centers[o, 2], radii[o])
+    if kind == 1:
+        return box_distance(x, y, z, centers[o, 0], centers[o, 1], centers[o, 2], halves[o, 0], halves[o, 1], halves[o, 2])
+    return frustum_distance(x - starts[o, 0], y - starts[o, 1], z - starts[o, 2], axes[o, 0], axes[o, 1], axes[o, 2], heights[o], r0s[o], r1s[o])
+
+
+@_jit.njit
+def _pairs_kernel(points, pi, oi, code, centers, radii, halves, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
+    out = np.empty(pi.shape[0])
+    for k in range(pi.shape[0]):
+        n = pi[k]
+        out[k] = _pair_distance(points[n, 0], points[n, 1], points[n, 2], oi[k], code, centers, radii, halves, starts, axes, heights, r0s, r1s)
+    return out
+
+
+@_jit.njit
+def _values_kernel(points, arc, count, first, members, depth, floor, need, reach, spheres, sphere_radii,
+                   code, centers, radii, halves, starts, axes, heights, r0s, r1s):  # pragma: no cover - compiled
+    """``minimum(_values(...), floor[arc])``: per point, the minimum of the workspace depth, the
+    arc's floor and the exact distances − need of the arc's near obstacles. An obstacle whose
+    bounding-sphere gap − need exceeds the running minimum by more than ``reach`` (mm, far above
+    rounding) cannot lower it (the gap is a lower bound of the distance) and is not evaluated; the
+    nearest one by its gap is evaluated first."""
+    out = np.empty(points.shape[0])
+    for n in range(points.shape[0]):
+        a = arc[n]
+        low = minimum(depth[n], floor[a])
+        b, c = first[a], count[a]
+        x, y, z = points[n, 0], points[n, 1], points[n, 2]
+        if c > 0:
+            gaps = np.empty(c)
+            best = 0
+            for k in range(c):
+                o = members[b + k]
+                dx, dy, dz = x - spheres[o, 0], y - spheres[o, 1], z - spheres[o, 2]
+                gaps[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - sphere_radii[o] - need
+                if gaps[k] < gaps[best]:
+                    best = k
+            if gaps[best] <= low + reach:
+                low = minimum(low, _pair_distance(x, y, z, members[b + best], code, centers, radii, halves, starts, axes, heights, r0s, r1s) - need)
+            for k in range(c):
+                if k != best and gaps[k] <= low + reach:
+                    low = minimum(low, _pair_distance(x, y, z, members[b + k], code, centers, radii, halves, starts, axes, heights, r0s, r1s) - need)
+        out[n] = low
+    return out
+
+
+def _packed(obstacles) -> tuple | None:
+    """The compiled distances' obstacle arrays (codes, then the parameters of every kind, indexed
+    by obstacle), or None when a kind has no compiled distance."""
+    codes = [_CODES.get(o.kind, -1) for o in obstacles]
+    if -1 in codes:
+        return None
+    n = len(obstacles)
+    centers, radii, halves = np.zeros((n, 3)), np.zeros(n), np.zeros((n, 3))
+    starts, axes, heights, r0s, r1s = np.zeros((n, 3)), np.zeros((n, 3)), np.ones(n), np.zeros(n), np.zeros(n)
+    for i, (o, c) in enumerate(zip(obstacles, codes)):
+        if c == 0:
+            centers[i], radii[i] = o.center, o.radius
+        elif c == 1:
+            centers[i], halves[i] = o.center, 0.5 * o.size
+        else:
+            starts[i], axes[i], heights[i], r0s[i], r1s[i] = o.start, o.axis, o.height, o.start_radius, o.end_radius
+    return (np.array(codes, dtype=np.int64), centers, radii, halves, starts, axes, heights, r0s, r1s)
+
+
+def _checker_cases(rng):
+    """Checkers on random spheres, boxes, cylinders and cones with points near and inside them, and
+    random arcs' near-obstacle lists (some arcs with none)."""
+    from needle_opt.world.shapes.primitives import Box, Cylinder, Sphere, TruncatedCone
+
+    cases = []
+    for count, points in ((1, 1), (3, 5), (6, 40), (12, 200)):
+        shapes = []
+        for _ in range(count):
+            c, r = rng.normal(size=3) * 10.0, rng.uniform(0.3, 4.0)
+            kind = rng.integers(4)
+            if kind == 0:
+                shapes.append(Sphere(c, r))
+            elif kind == 1:
+                shapes.append(Box(c - rng.uniform(0.2, 3.0, 3), c + rng.uniform(0.2, 3.0, 3)))
+            else:
+                axis = rng.normal(size=3)
+                end = c + rng.uniform(1.0, 8.0) * axis / np.linalg.norm(axis)
+                shapes.append(Cylinder(c, end, r) if kind == 2 else TruncatedCone(c, end, r, rng.uniform(0.1, 4.0)))
+        checker = ArcChecker(Box(np.full(3, -30.0), np.full(3, 30.0)), shapes, rng.uniform(0.0, 1.5))
+        centres = bounding_spheres(shapes)[0]
+        p = centres[rng.integers(0, count, points)] + rng.normal(size=(points, 3)) * rng.choice([0.0, 1.0, 6.0], (points, 1))
+        arcs = max(1, points // 4)
+        arc = rng.integers(0, arcs, points)
+        per = rng.integers(0, count + 1, arcs)
+        per[0] = 0
+        members = np.concatenate([np.sort(rng.choice(count, k, replace=False)) for k in per]).astype(int)
+        pi, oi = rng.integers(0, points, 3 * points), rng.integers(0, count, 3 * points)
+        floor = rng.choice([PAD, 0.1, 2.0, np.inf], arcs)
+        cases.append((checker, p, arc, (per, members), floor, pi, oi))
+    return cases
+
+
+def _compiled_values(checker, points, arc, near, floor, pi, oi):
+    return checker._floored(points, arc, near, floor, compiled=True), checker._pair_sdf(points, pi, oi, compiled=True)
+
+
+def _numpy_values(checker, points, arc, near, floor, pi, oi):
+    return checker._floored(points, arc, near, floor, compiled=False), checker._pair_sdf(points, pi, oi, compiled=False)
 
 
 def bounding_spheres(obstacles) -> tuple[np.ndarray, np.ndarray]:
@@ -160,7 +333,12 @@ class ArcChecker:
             packer = _PACKERS.get(cls.kind)
             self._sdfs.append(_pack_other(cls, members) if packer is None else packer(members))
             self._kind[idx], self._local[idx] = g, np.arange(idx.size)
+        self._packed = _packed(self.obstacles)  # the compiled distances' arrays (None: numpy only)
         self.evaluations = 0  # points evaluated (diagnostics)
+
+    def _compiled(self) -> bool:
+        """Whether the compiled pair distances are used (every kind has one, and they agree)."""
+        return self._packed is not None and _jit.agrees("ArcChecker distances", _compiled_values, _numpy_values, _checker_cases)
 
     # ------------------------------------------------------------------------------------------
     def _near(self, points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -181,8 +359,11 @@ class ArcChecker:
             return np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0)
         return tuple(np.concatenate(p) for p in zip(*parts))
 
-    def _pair_sdf(self, points: np.ndarray, pi: np.ndarray, oi: np.ndarray) -> np.ndarray:
-        """Exact signed distance of point ``pi[k]`` to obstacle ``oi[k]``, mm (one call per kind)."""
+    def _pair_sdf(self, points: np.ndarray, pi: np.ndarray, oi: np.ndarray, compiled: bool | None = None) -> np.ndarray:
+        """Exact signed distance of point ``pi[k]`` to obstacle ``oi[k]``, mm (one call per kind, or
+        one compiled loop; ``compiled`` None: whenever the compiled distances are used)."""
+        if self._compiled() if compiled is None else compiled:
+            return _pairs_kernel(points, pi, oi, *self._packed)
         d = np.empty(pi.size)
         kinds = self._kind[oi]
         for g in np.unique(kinds):
@@ -204,11 +385,24 @@ class ArcChecker:
             if pk.size:
                 offset = np.arange(pk.size) - np.repeat(np.cumsum(reps) - reps, reps)
                 oj = members[first[arc[pk]] + offset]
-                d = self._pair_sdf(points, pk, oj) - self.need
+                d = self._pair_sdf(points, pk, oj, compiled=False) - self.need
                 has = np.flatnonzero(reps)
                 # pairs are grouped by point: one reduction per group
                 f[has] = np.minimum(f[has], np.minimum.reduceat(d, np.cumsum(reps)[has] - reps[has]))
         return f
+
+    def _floored(self, points: np.ndarray, arc: np.ndarray, near: tuple[np.ndarray, np.ndarray], floor: np.ndarray,
+                 compiled: bool | None = None) -> np.ndarray:
+        """:meth:`_values` bounded above by ``floor[arc]`` (the caller's bound of the obstacles not
+        evaluated, per arc), mm; ``compiled``: as in :meth:`_pair_sdf` (the compiled loop skips
+        the near obstacles whose bounding-sphere gap shows they cannot lower the result)."""
+        count, members = near
+        if members.size and (self._compiled() if compiled is None else compiled):
+            self.evaluations += points.shape[0]
+            depth = -self.workspace._sdf(points)
+            return _values_kernel(points, arc, count, np.cumsum(count) - count, members, depth, floor, self.need, 1e-6,
+                                  self._centers, self._radii, *self._packed)
+        return np.minimum(self._values(points, arc, near), floor[arc])
 
     def _arc_near(self, mid: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Obstacles whose bounding sphere comes within need + PAD of an arc's points (every point of
@@ -294,14 +488,14 @@ class ArcChecker:
         k = np.arange(arc.size) - first[arc]
         s = k * h[arc]
         frames = quat_to_matrix(quaternion)
-        points = _arc_points(frames[arc], position[arc], theta[arc], s, curvature[arc])
+        points = _points(frames, position, theta, curvature, arc, s)
         # every point of arc j lies within length_j / 2 of its middle point (1-Lipschitz in s)
-        mid = _arc_points(frames, position, theta, 0.5 * length, curvature)
+        mid = _points(frames, position, theta, curvature, np.arange(m), 0.5 * length)
         near = self._arc_near(mid, 0.5 * length)
         # the obstacles not evaluated are at least PAD clear of the arc: a certified lower bound that
         # never decides an interval (PAD + PAD >= any interval width STEP)
         floor = np.full(m, PAD if self._radii.size else np.inf)
-        f = np.minimum(self._values(points, arc, near), floor[arc])
+        f = self._floored(points, arc, near, floor)
         # intervals [k, k + 1] of each arc
         last = np.zeros(arc.size, dtype=bool)
         last[first + n] = True
@@ -327,8 +521,8 @@ class ArcChecker:
             t = np.linspace(0.0, 1.0, SPLIT + 1)
             sj = a[:, None] + width[:, None] * t[None]  # (u, SPLIT + 1)
             jj = np.repeat(j, SPLIT + 1)
-            pts = _arc_points(frames[jj], position[jj], theta[jj], sj.ravel(), curvature[jj])
-            f = np.minimum(self._values(pts, jj, near), floor[jj]).reshape(-1, SPLIT + 1)
+            pts = _points(frames, position, theta, curvature, jj, sj.ravel())
+            f = self._floored(pts, jj, near, floor).reshape(-1, SPLIT + 1)
             fa, fb = f[:, :-1], f[:, 1:]
             sub = (width / SPLIT)[:, None]
             bad = (fa < 0.0) | (fb < 0.0)
