@@ -58,6 +58,18 @@ def _planted_line(rng: np.random.Generator, depth: float, kmax: float) -> tuple[
     return entry, np.array(points)
 
 
+def _field_scene(lo: np.ndarray, hi: np.ndarray, obstacles: list, target: np.ndarray, family: str, axes: tuple) -> Scene:
+    """A field's scene: the obstacles' box grown by 5 mm, the entry zone a 5 mm ball at the origin."""
+    return Scene(
+        workspace=Box(lo - 5.0, hi + 5.0, name="workspace"),
+        obstacles=tuple(obstacles),
+        entry_zone=Sphere([0.0, 0.0, 0.0], 5.0, name="entry zone"),
+        target=target,
+        name=f"{family}-{len(obstacles)}",
+        axes=axes,
+    )
+
+
 def clustered_field(rng: np.random.Generator, n_obstacles: int = 500, depth: float = 70.0, keep: float = 2.5, kmax: float = 1.0 / 25.0,
                     along: float = 0.0) -> Scene:
     """A crowded scene of ``n_obstacles`` clustered obstacles with a planted feasible insertion.
@@ -120,15 +132,7 @@ def clustered_field(rng: np.random.Generator, n_obstacles: int = 500, depth: flo
         obstacles.append(shape)
         placed_c.append(c)
         placed_r.append(reach)
-    workspace = Box(lo - 5.0, hi + 5.0, name="workspace")
-    return Scene(
-        workspace=workspace,
-        obstacles=tuple(obstacles),
-        entry_zone=Sphere([0.0, 0.0, 0.0], 5.0, name="entry zone"),
-        target=target,
-        name=f"clustered-{len(obstacles)}",
-        axes=("x: depth", "y", "z"),
-    )
+    return _field_scene(lo, hi, obstacles, target, "clustered", ("x: depth", "y", "z"))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -217,15 +221,7 @@ def vessel_field(rng: np.random.Generator, n_obstacles: int = 500, depth: float 
                     break
                 if rng.random() < 0.12:  # a branch leaves at 30-60 deg, thinner
                     stack.append((p.copy(), _turned(rng, d, float(rng.uniform(math.radians(30.0), math.radians(60.0)))), max(0.3, 0.7 * r)))
-    workspace = Box(lo - 5.0, hi + 5.0, name="workspace")
-    scene = Scene(
-        workspace=workspace,
-        obstacles=tuple(obstacles),
-        entry_zone=Sphere([0.0, 0.0, 0.0], 5.0, name="entry zone"),
-        target=target,
-        name=f"vessels-{len(obstacles)}",
-        axes=("x", "y", "z: up"),
-    )
+    scene = _field_scene(lo, hi, obstacles, target, "vessels", ("x", "y", "z: up"))
     return (scene, line) if planted_line else scene
 
 
