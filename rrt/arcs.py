@@ -104,9 +104,7 @@ def _points_cases(rng):
 
 def _points(frames, position, theta, curvature, arc, s):
     """:func:`_arc_points` at ``s`` (N,) along arcs ``arc`` (N,) of the per-arc arrays (compiled when it agrees)."""
-    if _jit.agrees("arc points", _points_loop, _points_numpy, _points_cases):
-        return _points_loop(frames, position, theta, curvature, arc, s)
-    return _points_numpy(frames, position, theta, curvature, arc, s)
+    return _jit.choose("arc points", _points_loop, _points_numpy, _points_cases)(frames, position, theta, curvature, arc, s)
 
 
 # Packed distance functions take points p (..., 3) and obstacle indices i broadcastable to p's

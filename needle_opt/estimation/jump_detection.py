@@ -270,9 +270,8 @@ class JumpDetector:
         threshold: every ``T_j`` of a run is at most ``|mean_j|² m / R`` (``C̄_j ⪰ R / m``), so the
         rest have ``T = 0`` in :meth:`_statistic` and most frames stop here, cheaply, for all runs
         at once."""
-        if _jit.agrees("jump runs flagged", _flagged_compiled, _flagged_numpy, _flagged_cases):
-            return _flagged_compiled(self._residuals, self._sums, self._held, tested, self._r, self.threshold)
-        return _flagged_numpy(self._residuals, self._sums, self._held, tested, self._r, self.threshold)
+        flagged = _jit.choose("jump runs flagged", _flagged_compiled, _flagged_numpy, _flagged_cases)
+        return flagged(self._residuals, self._sums, self._held, tested, self._r, self.threshold)
 
     def _statistic(self, r: np.ndarray, P: np.ndarray) -> tuple[float, int | None]:
         """``T`` of a run with residuals ``r`` (k, 3) and position covariances ``P`` (k, 3, 3): the

@@ -22,7 +22,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["AVAILABLE", "njit", "agrees", "maximum", "minimum", "clip01"]
+__all__ = ["AVAILABLE", "njit", "agrees", "choose", "maximum", "minimum", "clip01"]
 
 _log = logging.getLogger(__name__)
 
@@ -89,6 +89,12 @@ def agrees(name: str, kernel: Callable[..., Any], reference: Callable[..., Any],
                 _log.info("kernel %s differs from numpy on this machine; numpy is used", name)
         _verdicts[name] = verdict
     return verdict
+
+
+def choose(name: str, kernel: Callable[..., Any], reference: Callable[..., Any], cases: Callable[[np.random.Generator], list],
+           *, compiled: bool = True) -> Callable[..., Any]:
+    """``kernel`` where it :func:`agrees` with ``reference`` (same arguments), else ``reference``."""
+    return kernel if agrees(name, kernel, reference, cases, compiled=compiled) else reference
 
 
 def _same(got: Any, want: Any) -> bool:

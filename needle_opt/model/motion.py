@@ -260,9 +260,7 @@ class Motion:
 
     def sample(self, spacing: float) -> np.ndarray:
         """Positions at every piece boundary and at most ``spacing`` mm apart, start included, (M, 3)."""
-        if _jit.agrees("Motion.sample", _sample_floats, _sample_numpy, _sample_cases, compiled=False):
-            return self.positions(_sample_floats(self._offsets, spacing))
-        return self.positions(_sample_numpy(self._offsets, spacing))
+        return self.positions(_jit.choose("Motion.sample", _sample_floats, _sample_numpy, _sample_cases, compiled=False)(self._offsets, spacing))
 
     # ---------------------------------------------------------------------------------- builders
     @classmethod

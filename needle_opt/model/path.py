@@ -270,9 +270,7 @@ class Path(FrozenState):
     def _project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Closest chord point for points (M, 3): segment index, fraction, distance, closest point."""
         a, d, dd = self._chords
-        if _jit.agrees("Path._project", _project_kernel, _project_numpy, _project_cases):
-            return _project_kernel(points, a, d, dd)
-        return _project_numpy(points, a, d, dd)
+        return _jit.choose("Path._project", _project_kernel, _project_numpy, _project_cases)(points, a, d, dd)
 
     def nearest(self, point: Any) -> NearestPoint:
         """Closest point of the polyline through the positions to ``point`` (3,).

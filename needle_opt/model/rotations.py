@@ -130,8 +130,8 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
             [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ])
-    if q.ndim == 2 and q.shape[1] == 4 and _jit.agrees("quat_to_matrix", _matrices_compiled, _matrices_numpy, _matrices_cases):
-        return _matrices_compiled(q)  # a motion's pieces, a controller's few frames: one compiled loop
+    if q.ndim == 2 and q.shape[1] == 4:  # a motion's pieces, a controller's few frames: one compiled loop
+        return _jit.choose("quat_to_matrix", _matrices_compiled, _matrices_numpy, _matrices_cases)(q)
     return _matrices_numpy(q)
 
 

@@ -391,10 +391,7 @@ class ClearanceJudge:
 
     def _near(self, middle: np.ndarray, half: float, threshold: float) -> np.ndarray:
         """Obstacles that may come below ``threshold`` within ``half`` mm of ``middle``."""
-        if _jit.agrees("judge candidates", _candidates_compiled, _candidates, _candidates_cases):
-            candidates = _candidates_compiled(self._known, self._references, middle, half, threshold)
-        else:
-            candidates = _candidates(self._known, self._references, middle, half, threshold)
+        candidates = _jit.choose("judge candidates", _candidates_compiled, _candidates, _candidates_cases)(self._known, self._references, middle, half, threshold)
         if candidates.size:
             fresh = self._clearance_each(candidates, middle)
             self._references[candidates] = middle

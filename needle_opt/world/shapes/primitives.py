@@ -37,7 +37,7 @@ import numpy as np
 from needle_opt._validation import _fmt, MAX_COORDINATE, FrozenState, as_array, as_float, as_points, frozen
 from needle_opt.errors import ScenarioError
 from needle_opt.model import _jit
-from needle_opt.model._jit import clip01, minimum
+from needle_opt.model._jit import clip01, maximum, minimum
 
 __all__ = ["Shape", "SHAPES", "Box", "Sphere", "Cylinder", "TruncatedCone", "shape_from_dict", "check_name"]
 
@@ -216,13 +216,8 @@ def _box_numpy(p: np.ndarray, center: np.ndarray, half: np.ndarray) -> np.ndarra
 def _box_one(x, y, z, cx, cy, cz, hx, hy, hz):  # pragma: no cover - compiled
     """:func:`_box_numpy` of one point and one box (centre, half sizes), on floats."""
     q0, q1, q2 = abs(x - cx) - hx, abs(y - cy) - hy, abs(z - cz) - hz
-    o0, o1, o2 = (q0 if q0 >= 0.0 or q0 != q0 else 0.0), (q1 if q1 >= 0.0 or q1 != q1 else 0.0), (q2 if q2 >= 0.0 or q2 != q2 else 0.0)
-    if q0 != q0 or q1 != q1 or q2 != q2:
-        largest = math.nan
-    else:
-        largest = max(q0, q1, q2)
-    inside = largest if (largest <= 0.0 or largest != largest) else 0.0
-    return math.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + inside
+    o0, o1, o2 = maximum(q0, 0.0), maximum(q1, 0.0), maximum(q2, 0.0)
+    return math.sqrt(o0 * o0 + o1 * o1 + o2 * o2) + minimum(maximum(maximum(q0, q1), q2), 0.0)
 
 
 def _box_loop(p, center, half):  # pragma: no cover - compiled
@@ -360,9 +355,7 @@ class Sphere(Shape):
 
     @classmethod
     def batch_sdf_with(cls, params: tuple[np.ndarray, np.ndarray], p: np.ndarray) -> np.ndarray:
-        if _jit.agrees("Sphere.batch_sdf_with", _sphere_kernel, _sphere_numpy, _sphere_cases):
-            return _sphere_kernel(p, *params)
-        return _sphere_numpy(p, *params)
+        return _jit.choose("Sphere.batch_sdf_with", _sphere_kernel, _sphere_numpy, _sphere_cases)(p, *params)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self.center - self.radius, self.center + self.radius
@@ -551,9 +544,7 @@ class _Revolved(Shape):
 
     @classmethod
     def batch_sdf_with(cls, params: tuple[np.ndarray, ...], p: np.ndarray) -> np.ndarray:
-        if _jit.agrees("frustum_sdf", _frustum_kernel, _frustum_numpy, _frustum_cases):
-            return _frustum_kernel(p, *params)
-        return _frustum_numpy(p, *params)
+        return _jit.choose("frustum_sdf", _frustum_kernel, _frustum_numpy, _frustum_cases)(p, *params)
 
     def contains(self, points: Any, margin: float = 0.0) -> np.ndarray:
         """Whether points (..., 3) lie inside the solid (by axial and radial coordinates, not
